@@ -1,6 +1,6 @@
 """Closed-loop throughput (simulator + sensors + controller + allocation) per controller (markdown table).
 
-Env-steps per second of `diffquad.closed_loop.fly` on the paper's vehicle tracking random motion primitives
+Env-steps per second of `diffquad.evaluation.closed_loop.fly` on the paper's vehicle tracking random motion primitives
 (no disturbance, float32, eager, default substeps), and the ratio to the open-loop simulator measured in the
 same run at the same batch size.
 
@@ -18,7 +18,7 @@ import torch
 
 from classical.registry import make_controller
 from diffquad import QuadParams, QuadSim
-from diffquad.closed_loop import fly
+from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import make_trajectory
 
 

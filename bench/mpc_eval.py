@@ -10,7 +10,7 @@ Each controller is run serially and, with ``--workers N`` (N > 1), again with N 
 wall time of the whole batch (controller construction, i.e. loading the cached solver, and worker start-up
 excluded; printed separately), median / 95th percentile of the per-solve time inside the closed loop (from
 `solver_stats()`: `MPCSolver.solve` wall time incl. its Python overhead), solves and failed solves, mean NLP
-iterations, and the mean / std position RMSE over the successful trials (`diffquad.metrics.summarize`).
+iterations, and the mean / std position RMSE over the successful trials (`diffquad.evaluation.metrics.summarize`).
 The paper reports RMSE 0.040 m (mpc) and 0.035 m (l1mpc) on its random trajectories.
 With fewer trials the wall time for 100 is extrapolated linearly (the cost is per env and solve).
 """
@@ -31,9 +31,9 @@ import torch
 
 from classical.registry import make_controller
 from diffquad import metrics
-from diffquad.closed_loop import fly
-from diffquad.params import QuadParams
-from diffquad.sim import QuadSim
+from diffquad.core.params import QuadParams
+from diffquad.core.sim import QuadSim
+from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import make_trajectory
 
 

@@ -28,9 +28,9 @@ import numpy as np
 
 from classical.mpc_solver import NX as NX_
 from classical.mpc_solver import MPCConfig, MPCSolver, preset_solver_kwargs, rk4_function
-from diffquad.constants import GRAVITY
+from diffquad.core.constants import GRAVITY
 
-LARGE_QUAD = preset_solver_kwargs("large_quad")  # the paper's Table I, from diffquad.params
+LARGE_QUAD = preset_solver_kwargs("large_quad")  # the paper's Table I, from diffquad.core.params
 
 
 # name → (MPCConfig.solver, MPCConfig.hessian)

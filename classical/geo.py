@@ -5,7 +5,7 @@ z-down equations become, with e_x = x − x_d, e_v = v − v_d (world):
 
     F_des = m (ẍ_d + g e3 − k_x∘e_x − k_v∘e_v) + D(v_d) + f_extra          desired rotor force (world, N)
     f     = F_des · R e3                                                     collective thrust (N)
-    b3c   = F_des / ‖F_des‖,  R_c = [b1c b2c b3c] with heading ψ_d           (diffquad.flatness construction)
+    b3c   = F_des / ‖F_des‖,  R_c = [b1c b2c b3c] with heading ψ_d           (diffquad.control.flatness construction)
     e_R   = ½ (R_cᵀ R − Rᵀ R_c)^∨,   e_Ω = Ω − Rᵀ R_c Ω_c
     M     = −J (k_R∘e_R + k_Ω∘e_Ω) + Ω × JΩ − J ([Ω]× Rᵀ R_c Ω_c − Rᵀ R_c Ω̇_c) + M_extra
 
@@ -13,7 +13,7 @@ Gains are *normalised* by the reference model so the same numbers suit vehicles 
 k_v (1/s) are multiplied by the reference mass, k_R (1/s²) and k_Ω (1/s) by the reference inertia J (so for a
 diagonal J the moment gains of Lee's paper are J_ii k_R,i and J_ii k_Ω,i).
 
-Ω_c, Ω̇_c are analytic (no numerical differentiation): `diffquad.flatness.thrust_vector_attitude` of F_des with
+Ω_c, Ω̇_c are analytic (no numerical differentiation): `diffquad.control.flatness.thrust_vector_attitude` of F_des with
 the feed-forward derivatives Ḟ ≈ m x⃛_d + D(ẍ_d) and F̈ ≈ m x⁗_d + D(x⃛_d) (the derivatives of the feedback
 terms and of f_extra are neglected, as is usual; at zero tracking error they are exact).
 
@@ -41,12 +41,12 @@ import torch
 from torch import Tensor
 
 from classical.gains import Gains, as_gains, gain
-from diffquad.constants import GRAVITY
-from diffquad.controller import THRUST_MOMENTS, Command, Observation
-from diffquad.envs import env_mask, merge_envs
-from diffquad.flatness import thrust_vector_attitude
-from diffquad.params import QuadParams
-from diffquad.rotation import mtv, mv, quat_to_rotmat, vee
+from diffquad.control.controller import THRUST_MOMENTS, Command, Observation
+from diffquad.control.flatness import thrust_vector_attitude
+from diffquad.core.batch import env_mask, merge_envs
+from diffquad.core.constants import GRAVITY
+from diffquad.core.params import QuadParams
+from diffquad.core.rotation import mtv, mv, quat_to_rotmat, vee
 
 
 @dataclass(eq=False)
@@ -175,6 +175,7 @@ class GeoController:
     """
 
     name = "geo"
+    registry_order: ClassVar[int] = 10
     output_level = THRUST_MOMENTS
     gains_class: ClassVar[type[Gains]] = GeoGains
 
@@ -292,4 +293,4 @@ class GeoController:
         return Command(thrust=f, moments=M)
 
 
-__all__ = ["AttitudeErrors", "GeoController", "GeoGains", "OuterLoop", "ThrustMomentLimiter", "env_mask", "merge_envs"]
+__all__ = ["AttitudeErrors", "GeoController", "GeoGains", "OuterLoop", "ThrustMomentLimiter"]

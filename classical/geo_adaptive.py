@@ -44,9 +44,10 @@ import torch
 from torch import Tensor
 
 from classical.gains import Gains, gain
-from classical.geo import GeoController, GeoGains, merge_envs
-from diffquad.controller import Command, Observation
-from diffquad.rotation import mv
+from classical.geo import GeoController, GeoGains
+from diffquad.control.controller import Command, Observation
+from diffquad.core.batch import merge_envs
+from diffquad.core.rotation import mv
 
 
 @dataclass(eq=False)
@@ -92,6 +93,7 @@ class GeoAdaptiveController(GeoController):
     """Goodarzi et al. 2015 geometric adaptive controller (see the module docstring)."""
 
     name = "geo-a"
+    registry_order: ClassVar[int] = 20
     gains_class: ClassVar[type[Gains]] = GeoAdaptiveGains
 
     def __init__(self, gains: GeoAdaptiveGains | None = None, dt: float = 0.01, device="cpu",

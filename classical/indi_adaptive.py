@@ -12,7 +12,7 @@ reference model's nominal effectiveness
 
     G₀ = diag(1/m, J⁻¹) · A · diag(k_eff,i k_t) · ω_h²        (A: allocation matrix, (T, τ) per rotor thrust).
 
-Signals (subscript F: through the *same* second-order Butterworth low-pass, `diffquad.filters`, cutoff
+Signals (subscript F: through the *same* second-order Butterworth low-pass, `diffquad.control.filters`, cutoff
 `filter_cutoff`, so all delays match), at control instant k:
   p = R (f + k_d∘Rᵀv / m)           world specific force less the reference model's linear drag (accelerometer);
   q_i = R e3 u_i                    world thrust direction of each rotor, [B,3,4] (so p = q G₀,row0 + d/m);
@@ -67,12 +67,13 @@ import torch
 from torch import Tensor
 
 from classical.gains import as_gains, gain
-from classical.geo import GeoController, GeoGains, env_mask, merge_envs
-from diffquad.controller import ROTOR_SPEEDS, Command, Observation
-from diffquad.dynamics import inv3
-from diffquad.filters import ButterworthLowPass
-from diffquad.params import QuadParams
-from diffquad.rotation import mtv, mv, quat_conj, quat_mul, quat_to_rotmat, rotmat_to_quat
+from classical.geo import GeoController, GeoGains
+from diffquad.control.controller import ROTOR_SPEEDS, Command, Observation
+from diffquad.control.filters import ButterworthLowPass
+from diffquad.core.batch import env_mask, merge_envs
+from diffquad.core.dynamics import inv3
+from diffquad.core.params import QuadParams
+from diffquad.core.rotation import mtv, mv, quat_conj, quat_mul, quat_to_rotmat, rotmat_to_quat
 
 
 @dataclass(eq=False)
@@ -160,6 +161,7 @@ class INDIAdaptiveController:
     """
 
     name = "indi-a"
+    registry_order: ClassVar[int] = 40
     output_level = ROTOR_SPEEDS
     gains_class: ClassVar[type] = INDIAdaptiveGains
 

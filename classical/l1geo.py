@@ -49,11 +49,12 @@ import torch
 from torch import Tensor
 
 from classical.gains import Gains, as_gains, gain
-from classical.geo import GeoController, GeoGains, env_mask, merge_envs
-from diffquad.constants import GRAVITY
-from diffquad.controller import Command, Observation
-from diffquad.params import QuadParams
-from diffquad.rotation import mtv, mv, quat_to_rotmat
+from classical.geo import GeoController, GeoGains
+from diffquad.control.controller import Command, Observation
+from diffquad.core.batch import env_mask, merge_envs
+from diffquad.core.constants import GRAVITY
+from diffquad.core.params import QuadParams
+from diffquad.core.rotation import mtv, mv, quat_to_rotmat
 
 _L1_SHAPES: dict[str, tuple[int, ...]] = {
     "as_v": (3,), "as_w": (3,), "w_thrust": (), "w_moment1": (3,), "w_moment2": (3,),
@@ -230,6 +231,7 @@ class L1GeoController(GeoController):
     """`geo` + `L1Augmentation` (matched uncertainty cancelled from thrust and moments)."""
 
     name = "l1geo"
+    registry_order: ClassVar[int] = 30
     gains_class: ClassVar[type[Gains]] = L1GeoGains
 
     def __init__(self, gains: L1GeoGains | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,

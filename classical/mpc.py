@@ -14,7 +14,7 @@ Design (docs/mpc.md has the numbers):
   the stage times; otherwise the current `ref` is extrapolated with its derivatives (Taylor to 4th order in
   position: p + vτ + aτ²/2 + jτ³/6 + sτ⁴/24 and consistently for vel, acc, jerk; yaw to 2nd order). The stage
   states (attitude, body rates) and the feed-forward rotor thrusts u_ref = G⁻¹ [T, J Ω̇ + Ω × JΩ] come from
-  differential flatness (`diffquad.flatness`) of the reference model, with its linear drag R diag(k_d) Rᵀ v in
+  differential flatness (`diffquad.control.flatness`) of the reference model, with its linear drag R diag(k_d) Rᵀ v in
   the thrust vector (R from a first drag-free pass). Reference quaternions are sign-aligned with the
   measured one and along the horizon.
 * Re-solve at `solve_rate_hz` (default 50 Hz: every 2nd call at dt = 0.01 s). Between solves the command
@@ -57,14 +57,15 @@ import torch
 from torch import Tensor
 
 from classical.gains import Gains, as_gains, gain
-from classical.geo import ThrustMomentLimiter, env_mask
+from classical.geo import ThrustMomentLimiter
 from classical.l1geo import L1Augmentation, L1Config
 from classical.mpc_solver import NU, NX, MPCConfig, MPCSolver, WarmStart
-from diffquad.constants import GRAVITY
-from diffquad.controller import THRUST_MOMENTS, Command, Observation
-from diffquad.flatness import thrust_vector_attitude
-from diffquad.params import QuadParams
-from diffquad.rotation import rotmat_to_quat
+from diffquad.control.controller import THRUST_MOMENTS, Command, Observation
+from diffquad.control.flatness import thrust_vector_attitude
+from diffquad.core.batch import env_mask
+from diffquad.core.constants import GRAVITY
+from diffquad.core.params import QuadParams
+from diffquad.core.rotation import rotmat_to_quat
 
 __all__ = ["L1MPCController", "L1MPCGains", "MPCController", "MPCGains", "horizon_references"]
 
@@ -434,6 +435,8 @@ class MPCController:
     """
 
     name = "mpc"
+    registry_order: ClassVar[int] = 60
+    accepts_workers: ClassVar[bool] = True
     output_level = THRUST_MOMENTS
     gains_class: ClassVar[type[Gains]] = MPCGains
 
@@ -763,6 +766,7 @@ class L1MPCController(MPCController):
     the matched uncertainty, updated at every control call (the MPC re-solves at `solve_rate_hz`)."""
 
     name = "l1mpc"
+    registry_order: ClassVar[int] = 70
     gains_class: ClassVar[type[Gains]] = L1MPCGains
 
     def __init__(self, gains: L1MPCGains | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,

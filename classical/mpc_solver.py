@@ -48,7 +48,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from diffquad.constants import GRAVITY
+from diffquad.core.constants import GRAVITY
 
 __all__ = [
     "NU",
@@ -620,9 +620,9 @@ class MPCSolver:
 
 
 def preset_solver_kwargs(name: str = "large_quad") -> dict:
-    """`pack_params` keyword arguments of a vehicle preset (`diffquad.params.PRESETS`, diagonal inertia),
+    """`pack_params` keyword arguments of a vehicle preset (`diffquad.core.params.PRESETS`, diagonal inertia),
     with the rotor thrust bounds k_t·ω_min² … k_t·ω_max²: for benchmarks and tests of the bare solver."""
-    from diffquad.params import PRESETS
+    from diffquad.core.vehicles import PRESETS
 
     p = PRESETS[name]
     J = p["inertia"]

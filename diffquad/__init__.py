@@ -3,13 +3,14 @@
 Public API of the core: `QuadParams`, `QuadState`, `step`, `rollout`, `QuadSim`, `Disturbances`.
 """
 
-from diffquad.constants import GRAVITY
-from diffquad.disturbance import Disturbances, WindModel, schedule_active
-from diffquad.dynamics import VehicleModel, derivatives, vehicle_model
-from diffquad.integrator import default_substeps, rollout, step
-from diffquad.params import PRESETS, VEHICLES, QuadParams, attach_point_mass
-from diffquad.sim import QuadSim
-from diffquad.state import QuadState
+from diffquad.core.constants import GRAVITY
+from diffquad.core.disturbance import Disturbances, WindModel, schedule_active
+from diffquad.core.dynamics import VehicleModel, derivatives, vehicle_model
+from diffquad.core.integrator import default_substeps, rollout, step
+from diffquad.core.params import QuadParams, attach_point_mass
+from diffquad.core.sim import QuadSim
+from diffquad.core.state import QuadState
+from diffquad.core.vehicles import PRESETS, VEHICLES
 
 __all__ = [
     "GRAVITY",

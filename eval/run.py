@@ -13,7 +13,6 @@ with status 2 and a message saying what is allowed.
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import math
 import os
@@ -26,7 +25,7 @@ from pathlib import Path
 import torch
 
 from diffquad import harness, results
-from diffquad.params import VEHICLES
+from diffquad.core.vehicles import VEHICLES
 from diffquad.scenarios import INTENSITY, SCENARIOS, make_scenario
 from diffquad.trajectories import TRAJECTORIES
 
@@ -82,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # ---------------------------------------------------------------------- input checks (all → parser.error)
 def _registry():
-    from classical import registry  # the one place that names controllers
+    from diffquad.control import registry  # names come from the installed entry points
 
     return registry
 
@@ -202,21 +201,12 @@ def noise_options(a) -> dict:
     return {"motor_noise": a.motor_noise} if a.motor_noise else {}
 
 
-def controller_kwargs(name: str, workers: int) -> dict:
-    """Extra constructor arguments a controller accepts (only `workers` for now)."""
-    try:
-        sig = inspect.signature(_registry().controller_class(name).__init__)
-    except (TypeError, ValueError):
-        return {}
-    return {"workers": workers} if "workers" in sig.parameters else {}
-
-
 def make_factories(parser, names, gains, device, dt: float, workers: int) -> dict:
     """name → zero-argument factory; builds each controller once now so bad gains fail before any flight."""
     reg = _registry()
     factories = {}
     for n in names:
-        kw = dict(gains=gains.get(n), dt=dt, device=device, dtype=torch.float32, **controller_kwargs(n, workers))
+        kw = dict(gains=gains.get(n), dt=dt, device=device, dtype=torch.float32, workers=workers)
         try:
             reg.make_controller(n, **kw)
         except (ValueError, TypeError, KeyError) as e:

@@ -3,7 +3,7 @@
 import torch
 
 from diffquad import Disturbances, QuadParams, QuadSim
-from diffquad.closed_loop import fly
+from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import FlatRef, make_trajectory
 
 DT = 0.01

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from diffquad import GRAVITY, QuadParams, QuadState, attach_point_mass, rollout, step, vehicle_model
-from diffquad.dynamics import body_wrench, derivatives
-from diffquad.params import PRESETS
-from diffquad.rotation import quat_from_axis_angle, quat_to_rotmat
+from diffquad.core.dynamics import body_wrench, derivatives
+from diffquad.core.rotation import quat_from_axis_angle, quat_to_rotmat
+from diffquad.core.vehicles import PRESETS
 
 F64 = torch.float64
 
@@ -249,7 +249,7 @@ def test_com_offset_kinematics_match_direct_com_integration():
     m = vehicle_model(p)
     s = traj[k]
     # a_c from the wrench at step k (cmd held), with the state's own COM velocity
-    from diffquad.rotation import cross, mtv, mv
+    from diffquad.core.rotation import cross, mtv, mv
 
     Rk = quat_to_rotmat(s.quat)
     v_c = s.vel + mv(Rk, cross(s.omega, m.com))

@@ -16,7 +16,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 RUN = ROOT / "eval" / "run.py"
 
-pytest.importorskip("classical.registry")
+pytest.importorskip("diffquad.control.registry")
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +97,7 @@ def test_input_only_the_run_can_reject_exits_2(cli, capsys, tmp_path):
 
 
 def test_all_means_every_available_controller(cli):
-    from classical.registry import available_controllers
+    from diffquad.control.registry import available_controllers
 
     assert cli.resolve_controllers(cli.build_parser(), ["all"]) == available_controllers()
     assert cli.resolve_controllers(cli.build_parser(), ["geo", "geo"]) == ["geo"]

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from diffquad.filters import ButterworthLowPass, FirstOrderLowPass, butterworth2_coefficients
+from diffquad.control.filters import ButterworthLowPass, FirstOrderLowPass, butterworth2_coefficients
 
 D = torch.float64
 

@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from diffquad.constants import GRAVITY
-from diffquad.flatness import flat_outputs, flat_ref, thrust_vector_attitude
-from diffquad.rotation import rotmat_to_quat, vee, yaw_from_quat
+from diffquad.control.flatness import flat_outputs, flat_ref, thrust_vector_attitude
+from diffquad.core.constants import GRAVITY
+from diffquad.core.rotation import rotmat_to_quat, vee, yaw_from_quat
 
 F64 = torch.float64
 

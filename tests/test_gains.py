@@ -9,8 +9,8 @@ from classical.gains import Gains
 from classical.geo import GeoController, GeoGains
 from classical.geo_adaptive import GeoAdaptiveController, GeoAdaptiveGains
 from classical.l1geo import L1Config, L1GeoController, L1GeoGains
-from classical.registry import CONTROLLERS, available_controllers, make_controller
-from diffquad.params import QuadParams
+from diffquad.control.registry import available_controllers, make_controller, registered
+from diffquad.core.params import QuadParams
 
 
 @pytest.mark.parametrize("cls", [GeoGains, GeoAdaptiveGains, L1GeoGains, L1Config])
@@ -98,7 +98,7 @@ def test_replace_validates():
 
 
 def test_registry():
-    assert {"geo", "geo-a", "l1geo", "indi-a", "mpc", "l1mpc"} <= set(CONTROLLERS)
+    assert {"geo", "geo-a", "l1geo", "indi-a", "mpc", "l1mpc"} <= set(registered())
     avail = available_controllers()
     assert {"geo", "geo-a", "l1geo"} <= set(avail)
     with pytest.raises(ValueError, match=r"unknown controller 'nope'.*geo-a.*l1geo"):

@@ -7,8 +7,8 @@ from flights import DT, circle_rmse, scenario_flight
 
 from classical.geo import GeoController, GeoGains, OuterLoop, ThrustMomentLimiter
 from diffquad import QuadParams, QuadSim, QuadState
-from diffquad.closed_loop import fly
-from diffquad.controller import THRUST_MOMENTS, Observation
+from diffquad.control.controller import THRUST_MOMENTS, Observation
+from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import FlatRef, make_trajectory
 
 MASS, KX = 0.75, 16.0  # large_quad mass and the default position gain: geo's offset under 1 N is 1/(m kx)
@@ -108,8 +108,8 @@ def test_outer_loop_on_reference_is_flatness_and_moment_is_feedforward():
     ref = _circle_ref(B, dtype, t=2.3)
     c = GeoController(dtype=dtype, drag_feedforward=False)
     c.reset(p)
-    from diffquad.flatness import flat_ref
-    from diffquad.rotation import rotmat_to_quat
+    from diffquad.control.flatness import flat_ref
+    from diffquad.core.rotation import rotmat_to_quat
 
     flat = flat_ref(ref, mass=p.mass)
     state = QuadState(pos=ref.pos, vel=ref.vel, quat=rotmat_to_quat(flat.R), omega=flat.omega,

@@ -7,8 +7,8 @@ from flights import DT, GEO_OFFSET, circle_rmse, scenario_flight, steady
 
 from classical.geo_adaptive import GeoAdaptiveController, GeoAdaptiveGains
 from diffquad import Disturbances, QuadParams, QuadSim
-from diffquad.closed_loop import fly
-from diffquad.controller import Observation
+from diffquad.control.controller import Observation
+from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import make_trajectory
 
 

@@ -3,7 +3,7 @@
 import torch
 
 from diffquad import QuadParams, QuadState, rollout
-from diffquad.params import PRESETS
+from diffquad.core.vehicles import PRESETS
 
 F64 = torch.float64
 

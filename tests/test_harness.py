@@ -10,15 +10,15 @@ import pytest
 import torch
 
 from diffquad import harness, metrics, results
-from diffquad.closed_loop import fly
-from diffquad.constants import GRAVITY
-from diffquad.controller import THRUST_MOMENTS, Command
-from diffquad.disturbance import Disturbances
-from diffquad.params import QuadParams
-from diffquad.rotation import quat_to_rotmat, wrap_angle, yaw_from_quat
+from diffquad.control.controller import THRUST_MOMENTS, Command
+from diffquad.core.constants import GRAVITY
+from diffquad.core.disturbance import Disturbances
+from diffquad.core.params import QuadParams
+from diffquad.core.rotation import quat_to_rotmat, wrap_angle, yaw_from_quat
+from diffquad.core.sim import QuadSim
+from diffquad.core.state import QuadState
+from diffquad.evaluation.closed_loop import fly
 from diffquad.scenarios import SCENARIOS
-from diffquad.sim import QuadSim
-from diffquad.state import QuadState
 
 SUMMARY_TOP = {"experiment", "trajectory", "intensity", "num_trials", "seed", "controllers"}
 SUMMARY_CTRL = {"pos_rmse_mean", "pos_rmse_std", "heading_err_mean_deg", "heading_err_std_deg", "success_rate",
@@ -60,7 +60,7 @@ class PD:
 
 @pytest.fixture(scope="module")
 def geo_pair():
-    registry = pytest.importorskip("classical.registry")
+    registry = pytest.importorskip("diffquad.control.registry")
     return {n: (lambda n=n: registry.make_controller(n)) for n in ("geo", "geo-a")}
 
 
@@ -213,7 +213,7 @@ def test_intensity_grid_and_seeds():
 
 
 def test_motor_noise_option_perturbs_the_flight_reproducibly():
-    from classical.registry import make_controller
+    from diffquad.control.registry import make_controller
 
     ctl = {"geo": lambda: make_controller("geo")}
     quiet = harness.evaluate(ctl, "no", "circle", 3, seed=1, duration=1.0)

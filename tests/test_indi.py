@@ -15,12 +15,12 @@ import torch
 
 from classical.geo import GeoController
 from classical.indi_adaptive import INDIAdaptiveController, INDIAdaptiveGains, nominal_effectiveness
-from diffquad.closed_loop import fly
-from diffquad.controller import ROTOR_SPEEDS, Observation
-from diffquad.disturbance import Disturbances
-from diffquad.params import QuadParams
-from diffquad.sensors import observe
-from diffquad.sim import QuadSim
+from diffquad.control.controller import ROTOR_SPEEDS, Observation
+from diffquad.control.sensors import observe
+from diffquad.core.disturbance import Disturbances
+from diffquad.core.params import QuadParams
+from diffquad.core.sim import QuadSim
+from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import make_trajectory
 
 CIRCLE_T = 7.0  # 1.5 s smooth start + one 5 s lap
@@ -104,7 +104,7 @@ def test_weak_motor_beats_geo_and_is_detected(circle_flights):
 
 
 def test_interface_and_registry():
-    from classical.registry import make_controller
+    from diffquad.control.registry import make_controller
 
     c = make_controller("indi-a")
     assert isinstance(c, INDIAdaptiveController) and c.name == "indi-a" and c.output_level == ROTOR_SPEEDS
@@ -195,7 +195,7 @@ def test_gains_json_round_trip_and_validation(tmp_path):
 
 
 def test_observation_from_fly_matches_sensors():
-    """`fly` builds the same observation as `diffquad.sensors.observe` without noise."""
+    """`fly` builds the same observation as `diffquad.control.sensors.observe` without noise."""
     ref = QuadParams.large_quad(batch=1)
     sim = QuadSim(ref, dt=0.01)
     sim.step(sim.state.rotor * 1.01)

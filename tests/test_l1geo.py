@@ -7,8 +7,8 @@ from flights import DT, GEO_OFFSET, circle_rmse, scenario_flight, steady
 from classical.geo import GeoController
 from classical.l1geo import L1Augmentation, L1Config, L1GeoController
 from diffquad import Disturbances, QuadParams, QuadSim
-from diffquad.closed_loop import fly
-from diffquad.controller import Observation
+from diffquad.control.controller import Observation
+from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import make_trajectory
 
 
@@ -64,7 +64,7 @@ def test_augmentation_reuse_and_reset():
     geo.reset(p)
     aug = L1Augmentation(L1Config(), dt=DT)
     aug.reset(p)
-    from diffquad.allocation import Allocator
+    from diffquad.control.allocation import Allocator
 
     alloc = Allocator(p)
     ref_traj = make_trajectory("hover", B)
@@ -102,7 +102,7 @@ def test_measured_rotor_wrench_keeps_l1_stable_with_slow_motors():
     """Crazyflie (τ_m = 72 ms): the predictor driven by the commanded wrench mistakes the motor lag for an
     uncertainty and loses the circle; driven by the measured rotor speeds' wrench it tracks it."""
     from diffquad import QuadParams, QuadSim
-    from diffquad.closed_loop import fly
+    from diffquad.evaluation.closed_loop import fly
     from diffquad.trajectories import make_trajectory
 
     p = QuadParams.crazyflie(batch=2)

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from diffquad.metrics import (
+from diffquad.evaluation.metrics import (
     delay_margin,
     failed,
     heading_error_deg,

@@ -22,14 +22,14 @@ from classical.mpc import (
     horizon_references,
 )
 from classical.mpc_solver import MPCConfig
-from classical.registry import make_controller
+from diffquad.control.registry import make_controller
 from diffquad import metrics
-from diffquad.closed_loop import fly
-from diffquad.constants import GRAVITY
-from diffquad.controller import THRUST_MOMENTS, Observation
-from diffquad.params import QuadParams
-from diffquad.sim import QuadSim
-from diffquad.state import QuadState
+from diffquad.control.controller import THRUST_MOMENTS, Observation
+from diffquad.core.constants import GRAVITY
+from diffquad.core.params import QuadParams
+from diffquad.core.sim import QuadSim
+from diffquad.core.state import QuadState
+from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import FlatRef, make_trajectory
 
 DT = 0.01

@@ -15,7 +15,7 @@ from classical import mpc_solver as M
 from classical.mpc_solver import MPCConfig, MPCSolver, preset_solver_kwargs
 
 G = 9.81
-LARGE_QUAD = preset_solver_kwargs("large_quad")  # the paper's Table I, from diffquad.params
+LARGE_QUAD = preset_solver_kwargs("large_quad")  # the paper's Table I, from diffquad.core.params
 
 
 # ---------------------------------------------------------------- independent numpy model (from the equations)
@@ -28,7 +28,7 @@ def _np_quat_mul(a, b):
 
 
 def _np_rotmat(q):
-    """R(q) in the form 1 − 2(y² + z²), … (diffquad.rotation.quat_to_rotmat; RK4 stages see non-unit q)."""
+    """R(q) in the form 1 − 2(y² + z²), … (diffquad.core.rotation.quat_to_rotmat; RK4 stages see non-unit q)."""
     w, x, y, z = q
     return np.array(
         [

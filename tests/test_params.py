@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from diffquad import GRAVITY, QuadParams, attach_point_mass
-from diffquad.params import PRESETS
+from diffquad.core.vehicles import PRESETS
 
 
 def paper_G(l, beta, kt, ktau):

@@ -5,12 +5,12 @@ import math
 import pytest
 import torch
 
-from diffquad.constants import GRAVITY
-from diffquad.params import QuadParams
-from diffquad.rotation import quat_from_axis_angle
-from diffquad.sensors import SensorNoise, observe
-from diffquad.sim import QuadSim
-from diffquad.state import QuadState
+from diffquad.control.sensors import SensorNoise, observe
+from diffquad.core.constants import GRAVITY
+from diffquad.core.params import QuadParams
+from diffquad.core.rotation import quat_from_axis_angle
+from diffquad.core.sim import QuadSim
+from diffquad.core.state import QuadState
 
 
 def make_sim(B=2, dtype=torch.float64):

@@ -144,7 +144,7 @@ def test_bad_state_is_a_clear_error():
 
 def test_reduced_terms_are_exact_for_vehicles_without_them():
     """The fast path (only the groups a vehicle has) equals evaluating every term."""
-    from diffquad.dynamics import ALL_TERMS, terms_for
+    from diffquad.core.dynamics import ALL_TERMS, terms_for
 
     p = QuadParams.large_quad(batch=3, dtype=F64)
     assert terms_for(p) == type(ALL_TERMS)(com=False, rotor_aero=False, parasitic=False)

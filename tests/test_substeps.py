@@ -2,10 +2,10 @@
 
 import torch
 
-from classical.registry import make_controller
+from diffquad.control.registry import make_controller
 from diffquad import QuadParams, QuadSim
-from diffquad.closed_loop import fly
-from diffquad.metrics import heading_error_deg, position_rmse
+from diffquad.evaluation.closed_loop import fly
+from diffquad.evaluation.metrics import heading_error_deg, position_rmse
 from diffquad.trajectories import make_trajectory
 
 

@@ -7,7 +7,7 @@ import warnings
 import pytest
 import torch
 
-from diffquad.constants import GRAVITY
+from diffquad.core.constants import GRAVITY
 from diffquad.trajectories import (
     TRAJECTORIES,
     Circle,

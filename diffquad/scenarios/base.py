@@ -15,8 +15,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from diffquad.disturbance import Disturbances
-from diffquad.params import QuadParams
+from diffquad.core.disturbance import Disturbances
+from diffquad.core.params import QuadParams
 from diffquad.scenarios.ranges import INTENSITY, NoConfig, SwitchConfig, build_config
 
 _F64 = torch.float64

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from diffquad.disturbance import Disturbances
-from diffquad.params import QuadParams
+from diffquad.core.disturbance import Disturbances
+from diffquad.core.params import QuadParams
 from diffquad.scenarios.base import (
     Scenario,
     ScenarioSample,

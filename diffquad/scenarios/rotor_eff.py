@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 from torch import Tensor
 
-from diffquad.params import QuadParams
+from diffquad.core.params import QuadParams
 from diffquad.scenarios.base import Scenario, ScenarioSample, expand_params, uniform
 from diffquad.scenarios.ranges import RotorEffConfig
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from diffquad.params import QuadParams
+from diffquad.core.params import QuadParams
 from diffquad.scenarios.base import Scenario, ScenarioSample, expand_params, uniform
 from diffquad.scenarios.ranges import UncertaintyConfig
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from diffquad.constants import GRAVITY
+from diffquad.core.constants import GRAVITY
 
 
 @dataclass

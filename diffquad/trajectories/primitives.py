@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from diffquad.constants import GRAVITY
+from diffquad.core.constants import GRAVITY
 from diffquad.trajectories.base import FlatRef, Trajectory, check_feasibility
 from diffquad.trajectories.min_jerk import min_jerk_coeffs, min_jerk_eval
 

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from diffquad.controller import Observation
-from diffquad.state import QuadState
+from diffquad.control.controller import Observation
+from diffquad.core.state import QuadState
 
 
 @dataclass(frozen=True)

@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from matplotlib.figure import Figure
 
-from diffquad.disturbance import schedule_active
-from diffquad.results import atomic_write_bytes
+from diffquad.core.disturbance import schedule_active
+from diffquad.evaluation.results import atomic_write_bytes
 
 #: the reference/true ratios drawn in the uncertainty polar chart: (label, field, index or None)
 RATIO_FIELDS = (("mass", "mass", None), ("Jxx", "inertia", (0, 0)), ("Jyy", "inertia", (1, 1)),

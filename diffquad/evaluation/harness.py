@@ -18,7 +18,7 @@ beyond it are resampled). By default all controllers of a run are flown in ONE b
 k·B … (k+1)·B − 1 of a simulator whose batch is the trials tiled; identical, to rounding, to one simulator
 per controller, and about twice as fast on a CPU); `stack=False` flies them one after the other.
 
-Metrics (`diffquad.metrics`), once at the end of a flight: position RMSE over the whole trial, mean wrapped
+Metrics (`diffquad.evaluation.metrics`), once at the end of a flight: position RMSE over the whole trial, mean wrapped
 heading error (deg), max position error, failed = error > e_max (5 m) at any instant or the state went
 non-finite (the simulator freezes such an env and flags it; a divergence is a failed trial, never a crash).
 Summary means/stds are over the successful trials.
@@ -54,14 +54,15 @@ import torch
 from torch import Tensor
 
 from diffquad import metrics
-from diffquad.allocation import Allocator
-from diffquad.closed_loop import Recording, fly
-from diffquad.controller import ROTOR_SPEEDS, Command, Controller, Observation
-from diffquad.disturbance import Disturbances
-from diffquad.params import VEHICLES, QuadParams
+from diffquad.control.allocation import Allocator
+from diffquad.control.controller import ROTOR_SPEEDS, Command, Controller, Observation
+from diffquad.core.disturbance import Disturbances
+from diffquad.core.params import QuadParams
+from diffquad.core.sim import QuadSim
+from diffquad.core.state import QuadState
+from diffquad.core.vehicles import VEHICLES
+from diffquad.evaluation.closed_loop import Recording, fly
 from diffquad.scenarios import SCENARIOS, ScenarioSample, make_scenario
-from diffquad.sim import QuadSim
-from diffquad.state import QuadState
 from diffquad.trajectories import TRAJECTORIES, FlatRef, Trajectory, make_trajectory
 
 #: a controller factory (zero arguments → fresh `Controller`) or a `Controller` instance

@@ -1,4 +1,5 @@
-"""Vehicle parameters: the `QuadParams` dataclass of batched tensors, its presets and derived quantities.
+"""Vehicle parameters: the `QuadParams` dataclass of batched tensors and its derived quantities (the preset
+tables live in `diffquad.core.vehicles`).
 
 Every field carries a leading batch dimension B so that each env can fly its own vehicle (DESIGN.md §3).
 Units are SI; vectors are in body axes (x forward, y left, z up). Rotors are in X configuration: rotor 1
@@ -19,7 +20,8 @@ from typing import Any, Mapping
 import torch
 from torch import Tensor
 
-from diffquad.constants import GRAVITY
+from diffquad.core.constants import GRAVITY
+from diffquad.core.vehicles import PRESETS
 
 #: per-field trailing shape (after the batch dimension)
 FIELD_SHAPES: dict[str, tuple[int, ...]] = {
@@ -371,62 +373,3 @@ def _preview(t: Tensor) -> str:
     bad = flat[~torch.isfinite(flat)] if not bool(torch.isfinite(flat).all()) else flat
     vals = bad[:4].tolist()
     return f"{vals}{' …' if bad.numel() > 4 else ''}"
-
-
-def _rotorpy_inertia(ixx: float, iyy: float, izz: float) -> list[list[float]]:
-    return [[ixx, 0.0, 0.0], [0.0, iyy, 0.0], [0.0, 0.0, izz]]
-
-
-#: Parameter tables (plain data with provenance). One source of truth for every preset.
-PRESETS: dict[str, dict[str, Any]] = {
-    # Paper Table I ("large quadrotor", Zhang et al. T-RO 2025). beta 45°, k_h 0.
-    "large_quad": {
-        "mass": 0.75,
-        "inertia": [0.0047, 0.005, 0.0074],
-        "arm_length": 0.166,
-        "beta": math.radians(45.0),
-        "k_thrust": 7.64e-6,
-        "k_torque": 1.07e-7,
-        "tau_motor": 0.01,
-        "omega_min": 0.0,
-        "omega_max": 1000.0,
-        "drag": [0.62, 0.62, 0.62],
-        "k_h": 0.0,
-    },
-    # RotorPy 3.0.0 crazyflie_params.py: d = 0.043 m at ±45°, k_eta 2.3e-8, k_m 7.8e-10, k_d 10.2506e-7,
-    # k_z 7.553e-7, k_h 0, k_flap 0, c_D 0, tau_m 0.072 s, omega in [0, 2500] rad/s.
-    "crazyflie": {
-        "mass": 0.03,
-        "inertia": _rotorpy_inertia(1.43e-5, 1.43e-5, 2.89e-5),
-        "arm_length": 0.043,
-        "beta": math.radians(45.0),
-        "k_thrust": 2.3e-08,
-        "k_torque": 7.8e-10,
-        "tau_motor": 0.072,
-        "omega_min": 0.0,
-        "omega_max": 2500.0,
-        "rotor_drag": [10.2506e-07, 10.2506e-07, 7.553e-07],
-        "k_flap": 0.0,
-        "drag_quad": [0.0, 0.0, 0.0],
-        "rotor_lift": 0.0,
-    },
-    # RotorPy 3.0.0 hummingbird_params.py: d = 0.17 m at ±45°, k_eta 5.57e-6, k_m 1.36e-7, k_d 1.19e-4,
-    # k_z 2.32e-4, k_h 3.39e-3, k_flap 0, c_D (0.005, 0.005, 0.01), tau_m 0.005 s, omega in [0, 1500] rad/s.
-    "hummingbird": {
-        "mass": 0.5,
-        "inertia": _rotorpy_inertia(3.65e-3, 3.68e-3, 7.03e-3),
-        "arm_length": 0.17,
-        "beta": math.radians(45.0),
-        "k_thrust": 5.57e-06,
-        "k_torque": 1.36e-07,
-        "tau_motor": 0.005,
-        "omega_min": 0.0,
-        "omega_max": 1500.0,
-        "rotor_drag": [1.19e-04, 1.19e-04, 2.32e-04],
-        "k_flap": 0.0,
-        "drag_quad": [0.5e-2, 0.5e-2, 1e-2],
-        "rotor_lift": 3.39e-3,
-    },
-}
-
-VEHICLES = tuple(PRESETS)

@@ -12,9 +12,9 @@ import math
 import torch
 from torch import Tensor
 
-from diffquad.dynamics import ALL_TERMS, Terms, VehicleModel, rhs, vehicle_model
-from diffquad.params import QuadParams
-from diffquad.state import QuadState
+from diffquad.core.dynamics import ALL_TERMS, Terms, VehicleModel, rhs, vehicle_model
+from diffquad.core.params import QuadParams
+from diffquad.core.state import QuadState
 
 
 def default_substeps(params: QuadParams, dt: float) -> int:
@@ -96,7 +96,7 @@ def step(
     dt (s): control period; substeps: RK4 substeps per period (None: `default_substeps`, which reads
     τ_m from the device once per call — pass it explicitly in a loop); wind [B,3] m/s world, force [B,3] N world
     (at the COM), torque [B,3] N m body — each held over the period, zero when None. `terms` may drop
-    groups of terms the vehicle does not have (`diffquad.dynamics.terms_for`); the default evaluates all.
+    groups of terms the vehicle does not have (`diffquad.core.dynamics.terms_for`); the default evaluates all.
     """
     m = vehicle_model(params)
     substeps = default_substeps(params, dt) if substeps is None else substeps

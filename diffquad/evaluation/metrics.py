@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from diffquad.rotation import wrap_angle
+from diffquad.core.rotation import wrap_angle
 
 
 def _masked_mean(x: Tensor, mask: Tensor | None) -> Tensor:

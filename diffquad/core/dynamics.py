@@ -27,9 +27,9 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from diffquad.constants import GRAVITY
-from diffquad.params import ROTOR_DIRECTIONS, QuadParams
-from diffquad.rotation import _const, cross, mtv, mv, quat_derivative, quat_to_rotmat
+from diffquad.core.constants import GRAVITY
+from diffquad.core.params import ROTOR_DIRECTIONS, QuadParams
+from diffquad.core.rotation import _const, cross, mtv, mv, quat_derivative, quat_to_rotmat
 
 
 @dataclass(frozen=True)

@@ -10,9 +10,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from diffquad.constants import GRAVITY
-from diffquad.disturbance import Disturbances, schedule_active
-from diffquad.dynamics import (
+from diffquad.core.batch import env_mask
+from diffquad.core.constants import GRAVITY
+from diffquad.core.disturbance import Disturbances, schedule_active
+from diffquad.core.dynamics import (
     ALL_TERMS,
     Terms,
     VehicleModel,
@@ -21,11 +22,10 @@ from diffquad.dynamics import (
     terms_for,
     vehicle_model,
 )
-from diffquad.envs import env_mask
-from diffquad.integrator import advance, clip_command, default_substeps
-from diffquad.params import QuadParams, attach_point_mass
-from diffquad.rotation import quat_rotate_inverse
-from diffquad.state import QuadState
+from diffquad.core.integrator import advance, clip_command, default_substeps
+from diffquad.core.params import QuadParams, attach_point_mass
+from diffquad.core.rotation import quat_rotate_inverse
+from diffquad.core.state import QuadState
 
 
 def control_period(

@@ -9,8 +9,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from diffquad.controller import ROTOR_SPEEDS, THRUST_MOMENTS, Command
-from diffquad.params import QuadParams
+from diffquad.control.controller import ROTOR_SPEEDS, THRUST_MOMENTS, Command
+from diffquad.core.params import QuadParams
 
 
 class Allocator:

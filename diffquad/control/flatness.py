@@ -7,7 +7,7 @@ m/s²) and its first two time derivatives ṫ, ẗ, plus the heading ψ, ψ̇, �
 
 (Faessler, Franchi, Scaramuzza, RA-L 2018, "Differential flatness of quadrotor dynamics subject to rotor drag
 ...": x_b is orthogonal to y_c, so its horizontal projection is along x_c = (cos ψ, sin ψ, 0) and the ZYX
-Euler yaw of R = [x_b y_b z_b] — what `diffquad.rotation.yaw_from_quat` returns — is exactly ψ).
+Euler yaw of R = [x_b y_b z_b] — what `diffquad.core.rotation.yaw_from_quat` returns — is exactly ψ).
 
 Body rates Ω (body axes, Rᵀ Ṙ = [Ω]×) follow from ż_b = R (Ω × e3) = Ω_y x_b − Ω_x y_b and the constraint
 x_b · y_c = 0 (Mellinger & Kumar, ICRA 2011, with the Faessler heading constraint):
@@ -33,8 +33,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from diffquad.constants import GRAVITY
-from diffquad.rotation import cross
+from diffquad.core.constants import GRAVITY
+from diffquad.core.rotation import cross
 
 
 class FlatAttitude(NamedTuple):

@@ -4,7 +4,7 @@ A controller is batched over B envs. `reset(reference_params, env_ids)` (re)init
 **reference** model it is built on (possibly perturbed by model uncertainty, never the true vehicle) for all
 envs or a subset; `__call__(obs, ref)` maps what the sensors give and the trajectory's flat outputs at this
 instant to a `Command` at the level the controller declares in `output_level`. The harness turns a
-thrust/moment command into rotor speeds with `diffquad.allocation` using the same reference model.
+thrust/moment command into rotor speeds with `diffquad.control.allocation` using the same reference model.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from typing import Protocol, runtime_checkable
 
 from torch import Tensor
 
-from diffquad.params import QuadParams
-from diffquad.state import QuadState
+from diffquad.core.params import QuadParams
+from diffquad.core.state import QuadState
 
 #: output levels a controller may declare
 ROTOR_SPEEDS = "rotor_speeds"

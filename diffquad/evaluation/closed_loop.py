@@ -12,11 +12,11 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from diffquad.allocation import Allocator
-from diffquad.controller import Controller, Observation
-from diffquad.params import QuadParams
-from diffquad.rotation import yaw_from_quat
-from diffquad.sim import QuadSim
+from diffquad.control.allocation import Allocator
+from diffquad.control.controller import Controller, Observation
+from diffquad.core.params import QuadParams
+from diffquad.core.rotation import yaw_from_quat
+from diffquad.core.sim import QuadSim
 
 
 @dataclass

@@ -24,7 +24,7 @@ import math
 import torch
 from torch import Tensor
 
-from diffquad.envs import env_mask
+from diffquad.core.batch import env_mask
 
 
 def butterworth2_coefficients(cutoff_hz: float, dt: float) -> tuple[tuple[float, float, float], tuple[float, float, float]]:

@@ -1,0 +1,1 @@
+"""The controller side of the world: protocol, allocation, sensors, flatness, filters and the controller registry."""

@@ -1,0 +1,1 @@
+"""The simulator core: constants, rotations, parameters, state, dynamics, integrator, disturbances, `QuadSim`."""

@@ -1,0 +1,1 @@
+"""Evaluation: closed loop, trials, experiments (evaluate, when2fail, delay margin), metrics, results, plots."""
