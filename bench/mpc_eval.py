@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from classical.registry import make_controller
-from diffquad import metrics
+from diffquad.evaluation import metrics
 from diffquad.core.params import QuadParams
 from diffquad.core.sim import QuadSim
 from diffquad.evaluation.closed_loop import fly

@@ -24,7 +24,7 @@ from pathlib import Path
 # A separate, explicit CLI: `eval/` is not a package, everything it needs is installed (`pip install -e .`).
 import torch
 
-from diffquad import harness, results
+from diffquad.evaluation import harness, results
 from diffquad.core.vehicles import VEHICLES
 from diffquad.scenarios import INTENSITY, SCENARIOS, make_scenario
 from diffquad.trajectories import TRAJECTORIES
@@ -88,7 +88,7 @@ def _registry():
 
 def resolve_controllers(parser, names: list[str]) -> list[str]:
     reg = _registry()
-    registered = list(reg.CONTROLLERS)
+    registered = list(reg.registered())
     available = reg.available_controllers()
     if "all" in names:
         if not available:
@@ -120,7 +120,7 @@ def load_gains(parser, path: str | None, names: list[str]) -> dict[str, dict]:
         parser.error(f"--gains: cannot read {path!r}: {e}")
     except json.JSONDecodeError as e:
         parser.error(f"--gains: {path!r} is not valid JSON ({e})")
-    registered = list(_registry().CONTROLLERS)
+    registered = list(_registry().registered())
     if not isinstance(data, dict):
         parser.error(f'--gains: {path!r} must hold a JSON object {{"<controller>": {{gains}}, ...}}, got '
                      f"{type(data).__name__}")
@@ -245,7 +245,7 @@ def run_normal(a, factories, device, out: Path, progress: bool) -> list[Path]:
     print(results.format_summary(res))
     paths = results.write_summary(out, res)
     if a.vis:
-        from diffquad import plots
+        from diffquad.evaluation import plots
 
         paths += plots.plot_rollout(res, out)
     print(f"({res.wall_s:.1f} s)", file=sys.stderr)
@@ -273,7 +273,7 @@ def run_when2fail(a, factories, device, out: Path, progress: bool) -> list[Path]
                             device=device, vehicle=a.vehicle, duration=a.duration, progress=progress,
                             **scenario_options(a), **noise_options(a))
     print(results.format_when2fail(res))
-    from diffquad import plots
+    from diffquad.evaluation import plots
 
     paths = results.write_when2fail(out, res) + plots.plot_when2fail(res, out)
     print(f"({res.wall_s:.1f} s)", file=sys.stderr)
@@ -284,7 +284,7 @@ def run_delay_margin(a, factories, device, out: Path, progress: bool) -> list[Pa
     res = harness.delay_margin(factories, a.seed, a.max_delay, a.e_th, device=device, vehicle=a.vehicle,
                                duration=a.duration, progress=progress)
     print(results.format_delay_margin(res))
-    from diffquad import plots
+    from diffquad.evaluation import plots
 
     paths = results.write_delay_margin(out, res) + plots.plot_delay_margin(res, out)
     print(f"({res.wall_s:.1f} s)", file=sys.stderr)

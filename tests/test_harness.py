@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from diffquad import harness, metrics, results
+from diffquad.evaluation import harness, metrics, results
 from diffquad.control.controller import THRUST_MOMENTS, Command
 from diffquad.core.constants import GRAVITY
 from diffquad.core.disturbance import Disturbances

@@ -23,7 +23,7 @@ from classical.mpc import (
 )
 from classical.mpc_solver import MPCConfig
 from diffquad.control.registry import make_controller
-from diffquad import metrics
+from diffquad.evaluation import metrics
 from diffquad.control.controller import THRUST_MOMENTS, Observation
 from diffquad.core.constants import GRAVITY
 from diffquad.core.params import QuadParams

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 from test_harness import PD  # pytest puts tests/ on sys.path
 
-from diffquad import harness, plots
+from diffquad.evaluation import harness, plots
 from diffquad.scenarios import SCENARIOS
 
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -53,7 +53,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from diffquad import metrics
+from diffquad.evaluation import metrics
 from diffquad.control.allocation import Allocator
 from diffquad.control.controller import ROTOR_SPEEDS, Command, Controller, Observation
 from diffquad.core.disturbance import Disturbances
