@@ -31,7 +31,9 @@ each forward-Euler step of length dt the estimate is clamped to its box, the exa
 which never increases ‖Δ̃‖ when the true disturbance is in the box (so the Lyapunov argument is kept).
 
 The estimates are updated at every call (control period dt) from the current errors, then used in the same
-call. `reset(reference, env_ids)` zeroes the estimates of only those envs. Current estimates: `delta_x` [B,3]
+call. `force_along_thrust=True` (the paper's code; default False) cancels only the component of Δ̂_x along
+the current thrust axis R e3 (f ← f − Δ̂_x · R e3), leaving the commanded attitude to geo's own feedback;
+by default −Δ̂_x enters F_des, so it tilts the commanded thrust too. `reset(reference, env_ids)` zeroes the estimates of only those envs. Current estimates: `delta_x` [B,3]
 (world, N) and `delta_R` [B,3] (body, N m).
 """
 
@@ -47,7 +49,7 @@ from classical.gains import Gains, gain
 from classical.geo import GeoController, GeoGains
 from diffquad.control.controller import Command, Observation
 from diffquad.core.batch import merge_envs
-from diffquad.core.rotation import mv
+from diffquad.core.rotation import mv, quat_to_rotmat
 
 
 @dataclass(eq=False)
@@ -97,8 +99,9 @@ class GeoAdaptiveController(GeoController):
     gains_class: ClassVar[type[Gains]] = GeoAdaptiveGains
 
     def __init__(self, gains: GeoAdaptiveGains | None = None, dt: float = 0.01, device="cpu",
-                 dtype=torch.float32, **options) -> None:
+                 dtype=torch.float32, force_along_thrust: bool = False, **options) -> None:
         super().__init__(gains, dt, device, dtype, **options)
+        self.force_along_thrust = bool(force_along_thrust)
         self.delta_x: Tensor | None = None
         self.delta_R: Tensor | None = None
 
@@ -116,7 +119,12 @@ class GeoAdaptiveController(GeoController):
         e_v = s.vel - ref.vel
         dx = self.delta_x + self.dt * m * g.gamma_x * (e_v + g.view("c_x") * e_x)
         self.delta_x = _box(dx, g.bound_x)
-        outer = self.outer_loop(obs, ref, extra_force=-self.delta_x)
+        if self.force_along_thrust:
+            outer = self.outer_loop(obs, ref)
+            b3 = quat_to_rotmat(s.quat)[..., :, 2]
+            outer = outer._replace(thrust=outer.thrust - (self.delta_x * b3).sum(-1))
+        else:
+            outer = self.outer_loop(obs, ref, extra_force=-self.delta_x)
         err = self.attitude_errors(obs, outer)
         dR = self.delta_R + self.dt * mv(self.inertia, g.gamma_R * (err.e_w + g.view("c_R") * err.e_R))
         self.delta_R = _box(dR, g.bound_R)

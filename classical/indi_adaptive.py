@@ -53,6 +53,15 @@ HᵀH = 4I; G = D (H + H∘E) with |E_ij| ≤ δ = max(1 − eff_min, eff_max �
 2 = σ_min(H): G stays invertible (`validate` enforces δ < ½). `effectiveness()` is the mean over the thrust,
 roll and pitch rows of G_ij / G₀,ij, per rotor. `lms_rate = 0` turns the adaptation off (plain INDI).
 
+Options (the paper's code made other design choices; defaults are this project's):
+  `outer_loop="geo"` (default) as above; `"se3"`: RotorPy's SE3Control outer loop as the paper's code uses it:
+  F_des without the disturbance estimate, commanded rates Ω_c = (0, 0, ψ̇_d), Ω̇_c = 0 (no flatness
+  feed-forward), and an incremental thrust row G_row0 u_cmd = G_row0 ū_F + F_des·R e3 / m − ‖p_F‖ (the
+  measured specific force closes the thrust loop instead of the force estimate).
+  `filtered="all"` (default): every INDI signal through the Butterworth filter; `"rotor_speeds"`: only the
+  rotor-speed signal ū (the paper's code filters the rotor speeds only; gyro differences and the
+  accelerometer are used raw).
+
 All batched torch ops, no host syncs in `__call__` (`solve`/`inv` via the `_ex` variants), differentiable
 (the state keeps its autograd history; `detach_()` cuts it). `reset(reference, env_ids)` re-initialises only
 those envs' filters, previous samples, estimates and geo.
@@ -150,6 +159,11 @@ def nominal_effectiveness(p: QuadParams) -> tuple[Tensor, Tensor]:
     return G, w_h2
 
 
+#: `INDIAdaptiveController(outer_loop=...)` and `(filtered=...)` choices (see the module docstring)
+OUTER_LOOPS = ("geo", "se3")
+FILTERED_SIGNALS = ("all", "rotor_speeds")
+
+
 class INDIAdaptiveController:
     """Adaptive INDI controller (see the module docstring); output level: rotor speeds.
 
@@ -166,9 +180,15 @@ class INDIAdaptiveController:
     gains_class: ClassVar[type] = INDIAdaptiveGains
 
     def __init__(self, gains: INDIAdaptiveGains | None = None, dt: float = 0.01, device="cpu",
-                 dtype=torch.float32, min_thrust_ratio: float = 0.05, air_mode: bool = True) -> None:
+                 dtype=torch.float32, min_thrust_ratio: float = 0.05, air_mode: bool = True,
+                 outer_loop: str = "geo", filtered: str = "all") -> None:
         if not (isinstance(dt, (int, float)) and dt > 0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        if outer_loop not in OUTER_LOOPS:
+            raise ValueError(f"outer_loop must be one of {OUTER_LOOPS}, got {outer_loop!r}")
+        if filtered not in FILTERED_SIGNALS:
+            raise ValueError(f"filtered must be one of {FILTERED_SIGNALS}, got {filtered!r}")
+        self.outer_mode, self.filtered = outer_loop, filtered
         self.gains = as_gains(self.gains_class, gains).to(device=device, dtype=dtype)
         self.dt = float(dt)
         self.device, self.dtype = torch.device(device), dtype
@@ -268,6 +288,8 @@ class INDIAdaptiveController:
         alpha = (w - w0) / self.dt + mv(self.inertia_inv, torch.linalg.cross(wm, mv(self.inertia, wm), dim=-1))
         ubar = self._interval_mean_u(rot0, rot)
         B = p.shape[0]
+        if self.filtered == "rotor_speeds":
+            return p, q, alpha, self.filter(ubar)
         y = self.filter(torch.cat((p, q.reshape(B, 12), alpha, ubar), -1))
         return y[:, :3], y[:, 3:15].reshape(B, 3, 4), y[:, 15:18], y[:, 18:]
 
@@ -303,7 +325,15 @@ class INDIAdaptiveController:
         # outer loop with the measured force disturbance (beyond the modelled drag) cancelled
         m = self.mass[:, None]
         self.disturbance = m * (p_F - mv(q_F, self.G[:, 0, :]))
-        outer = self.geo.outer_loop(obs, ref, extra_force=-self.disturbance)
+        if self.outer_mode == "se3":
+            outer = self.geo.outer_loop(obs, ref)
+            zero = torch.zeros_like(outer.omega_des)
+            w_c = torch.cat((zero[:, :2], ref.yaw_rate[:, None].to(zero.dtype)), -1)
+            outer = outer._replace(omega_des=w_c, omega_dot_des=zero)
+            thrust_sp = (self.G[:, 0, :] * u_F).sum(-1) + outer.thrust / self.mass - p_F.norm(dim=-1)
+        else:
+            outer = self.geo.outer_loop(obs, ref, extra_force=-self.disturbance)
+            thrust_sp = outer.thrust / self.mass
 
         # inner loop: angular-acceleration command and the INDI increment
         err = self.geo.attitude_errors(obs, outer)
@@ -316,7 +346,7 @@ class INDIAdaptiveController:
                                                     - err.omega_dot_c_body)
         gyro = mv(self.inertia_inv, torch.linalg.cross(w, mv(self.inertia, w), dim=-1))
         rhs_att = mv(self.G[:, 1:, :], u_F) + alpha + gyro - a_F
-        u_cmd = prioritized_inverse(self.G, outer.thrust / self.mass, rhs_att, self.u_min, self.u_max,
+        u_cmd = prioritized_inverse(self.G, thrust_sp, rhs_att, self.u_min, self.u_max,
                                     self.min_thrust_ratio, self.air_mode)
         u_floor = torch.maximum(self.u_min, 1e-6 * self.u_max)
         u_cmd = torch.minimum(torch.maximum(u_cmd, u_floor[:, None]), self.u_max[:, None])

@@ -51,6 +51,7 @@ class Disturbances:
     wind: WindModel | None = None
     latency_steps: Tensor | None = None
     motor_noise_std: float = 0.0
+    motor_noise_clip: bool = False  # clip the noisy rotor speeds to [omega_min, omega_max]
 
     def validate(self, batch: int) -> "Disturbances":
         """Check shapes and values at the API boundary; raise `ValueError` naming the field."""

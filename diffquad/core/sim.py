@@ -40,13 +40,18 @@ def control_period(
     terms: Terms,
     rotor_noise: Tensor | None,
     diverged: Tensor,
+    noise_clip: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """One control period of the flat state [B,17] with divergence masking: an env whose new state is not
     finite keeps its old state and is flagged (sticky). `rotor_noise` [B,4] rad/s is added to the rotor
-    speeds after the step. Returns (new state, new diverged flags). The whole function compiles as one graph."""
+    speeds after the step (then clipped to the motor range if `noise_clip`). Returns (new state, new diverged
+    flags). The whole function compiles as one graph."""
     new = advance(m, x, cmd, dt, substeps, wind, force, torque, terms)
     if rotor_noise is not None:
-        new = torch.cat((new[:, :13], new[:, 13:] + rotor_noise), -1)
+        noisy = new[:, 13:] + rotor_noise
+        if noise_clip:  # the rotor speeds stay within the motor range (as the paper's simulator does)
+            noisy = torch.minimum(torch.maximum(noisy, m.omega_min), m.omega_max)
+        new = torch.cat((new[:, :13], noisy), -1)
     finite = torch.isfinite(new).all(-1)
     ok = finite & ~diverged
     return torch.where(ok[:, None], new, x), diverged | ~finite
@@ -204,7 +209,7 @@ class QuadSim:
                 (self.batch_size, 4), generator=self.generator, device=self.device, dtype=self.dtype
             )
         x, self.diverged = self._period(m, self.state.flat(), cmd, self.dt, self.substeps, self._wind, force,
-                                        torque, self.terms, noise, self.diverged)
+                                        torque, self.terms, noise, self.diverged, d.motor_noise_clip)
         self.state = QuadState.from_flat(x)
         self.last_command = cmd
         self.k = self.k + 1

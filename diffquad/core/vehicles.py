@@ -30,6 +30,29 @@ PRESETS: dict[str, dict[str, Any]] = {
         "drag": [0.62, 0.62, 0.62],
         "k_h": 0.0,
     },
+    # The vehicle the paper's code actually flies (github valmik/AdaptiveQuadBench, aqb/quad_param/quadrotor.py,
+    # on its simulator fork Dz298/rotorpy, vehicles/multirotor.py). It differs from Table I: mass 0.826 kg
+    # (Table I 0.75), tau_m 0.005 s (0.01), k_m = 7.64e-6 * 0.0140 = 1.0696e-7, RotorPy's Hummingbird rotor
+    # drag k_d 1.19e-4 and k_z 2.32e-4 kg/rad at each hub, k_flap 0. Its planar drag 0.62 is given under the
+    # keys 'cd1x/cd1y/cd1z' while the simulator reads 'cd1_x' (key mismatch) and falls back to the parasitic
+    # c_D = 0: the planar drag is never applied, so it is 0 here. d = 0.166 m at ±45°, omega in [0, 1000].
+    "aqb_quad": {
+        "mass": 0.826,
+        "inertia": [0.0047, 0.005, 0.0074],
+        "arm_length": 0.166,
+        "beta": math.radians(45.0),
+        "k_thrust": 7.64e-6,
+        "k_torque": 7.64e-6 * 0.0140,
+        "tau_motor": 0.005,
+        "omega_min": 0.0,
+        "omega_max": 1000.0,
+        "drag": [0.0, 0.0, 0.0],
+        "k_h": 0.0,
+        "rotor_drag": [1.19e-04, 1.19e-04, 2.32e-04],
+        "k_flap": 0.0,
+        "drag_quad": [0.0, 0.0, 0.0],
+        "rotor_lift": 0.0,
+    },
     # RotorPy 3.0.0 crazyflie_params.py: d = 0.043 m at ±45°, k_eta 2.3e-8, k_m 7.8e-10, k_d 10.2506e-7,
     # k_z 7.553e-7, k_h 0, k_flap 0, c_D 0, tau_m 0.072 s, omega in [0, 2500] rad/s.
     "crazyflie": {

@@ -1,0 +1,197 @@
+"""Named evaluation settings: everything a run takes for granted besides the controllers and the experiment.
+
+A `Setting` bundles the true vehicle, the reference model the controllers are built on, the gain set, the
+motor noise, what the trajectory name "random" means, the scenario variants and the when2fail / delay-margin
+conventions. Two exist:
+
+* ``paper`` (the default, `DEFAULT_SETTING`): the setup of the paper's code (github valmik/AdaptiveQuadBench
+  with its simulator fork Dz298/rotorpy), i.e. the setting that produced the paper's Table II, with the
+  original's bugs left fixed (docs/reproduction.md lists both).
+* ``clean``: this project's setup before settings existed (Table I vehicle with planar drag fed forward,
+  no motor noise, the random primitive chain, uniform-direction force/torque, stationary horizontal Dryden
+  wind): every value resolves to the behaviour of that time exactly.
+
+Every explicit CLI flag overrides its value in the setting (`Setting.resolve`). docs/eval.md tabulates every
+value of both settings; the results files record `as_dict()` of the setting and the resolved values.
+
+Field meanings (units SI):
+  vehicle            true-vehicle preset (`diffquad.core.vehicles.PRESETS`)
+  reference_vehicle  preset the controllers are built on: what the designer knew (for `paper` the same
+                     preset: no controller reads its rotor-drag terms, so the rotor drag stays unmodelled)
+  gains              built-in gain set (`classical.gain_sets`)
+  controller_options controller name → constructor keyword arguments (design choices of the original)
+  motor_noise        std of the Gaussian noise added to the rotor speeds every control period, rad/s
+  motor_noise_clip   clip the noisy rotor speeds to [omega_min, omega_max] (the original does)
+  trajectory         which sampler "random" means: "primitive" (one min-jerk primitive) or "chain" (chain)
+  initial_rotors     "hover" (rotors start at hover speed) or "zero" (at 0 rad/s, as the original)
+  seed               default seed
+  wind               "stationary" (horizontal mean, stationary Dryden) or "aqb" (3-D mean direction
+                     v/‖v‖, v ~ U(−1, 1)³; the original's Dryden filter with σ ~ U(30, 60) per axis scaling
+                     U(−1, 1) white noise, airspeed 1 m/s, length scales 15.4 m / 2 m, filters from zero)
+  force_torque       "direction" (uniform direction, magnitude U(0, max)) or "octant" (each world/body
+                     component U(0, max))
+  when2fail          "clean" (per-experiment grids, stop below `fail_threshold`, same draws at every
+                     intensity) or "paper" (intensities 0..10 step 1, the original's intensity meanings,
+                     stop at 0 % success, fresh draws at every intensity)
+  fail_threshold     when2fail stop rule: a controller stops after an intensity whose success rate is below
+                     this (clean) / at or below it (paper: 0.0, i.e. at 0 %)
+  max_intensity, intensity_step   when2fail grid (None: the experiment's own defaults)
+  e_th               delay-margin error threshold, m
+  hover_offset       delay-margin hover start offset from the hover point, m
+  circle_ramp_s      ramp-up time of the circle's phase, s (0: the circle starts at full speed)
+  delay_margin_motor_noise   whether the delay-margin flights have the motor noise
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+#: which sampler the trajectory name "random" means
+RANDOM_SAMPLERS = ("primitive", "chain")
+WIND_VARIANTS = ("stationary", "aqb")
+FORCE_VARIANTS = ("direction", "octant")
+WHEN2FAIL_VARIANTS = ("clean", "paper")
+INITIAL_ROTORS = ("hover", "zero")
+
+
+def _frozen(d: Mapping[str, Mapping[str, Any]]) -> Mapping[str, Mapping[str, Any]]:
+    return MappingProxyType({k: MappingProxyType(dict(v)) for k, v in d.items()})
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One named evaluation setting (see the module docstring for every field)."""
+
+    name: str
+    description: str
+    vehicle: str
+    reference_vehicle: str
+    gains: str
+    motor_noise: float
+    motor_noise_clip: bool
+    trajectory: str
+    initial_rotors: str
+    seed: int
+    wind: str
+    force_torque: str
+    when2fail: str
+    fail_threshold: float
+    max_intensity: float | None
+    intensity_step: float | None
+    e_th: float
+    hover_offset: float
+    circle_ramp_s: float
+    delay_margin_motor_noise: bool
+    controller_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for fname, allowed in (("trajectory", RANDOM_SAMPLERS), ("wind", WIND_VARIANTS),
+                               ("force_torque", FORCE_VARIANTS), ("when2fail", WHEN2FAIL_VARIANTS),
+                               ("initial_rotors", INITIAL_ROTORS)):
+            if getattr(self, fname) not in allowed:
+                raise ValueError(f"Setting {self.name!r}: {fname} must be one of {allowed}, "
+                                 f"got {getattr(self, fname)!r}")
+        object.__setattr__(self, "controller_options", _frozen(self.controller_options))
+
+    def options_for(self, controller: str) -> dict[str, Any]:
+        """Constructor keyword arguments of `controller` in this setting ({} if none)."""
+        return dict(self.controller_options.get(controller, {}))
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain JSON-able values of every field."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["controller_options"] = {k: dict(v) for k, v in self.controller_options.items()}
+        return out
+
+    def resolve(self, **explicit: Any) -> dict[str, Any]:
+        """Every field's value with the explicit ones (not None) taking precedence; unknown names →
+        `ValueError`. Returns a plain dict (as `as_dict`)."""
+        out = self.as_dict()
+        unknown = set(explicit) - set(out)
+        if unknown:
+            raise ValueError(f"unknown setting field(s) {sorted(unknown)}; allowed: {sorted(out)}")
+        out.update({k: v for k, v in explicit.items() if v is not None})
+        return out
+
+
+#: every setting by name
+SETTINGS: dict[str, Setting] = {
+    "paper": Setting(
+        name="paper",
+        description="the paper's code (valmik/AdaptiveQuadBench on Dz298/rotorpy), its bugs left fixed",
+        vehicle="aqb_quad",
+        reference_vehicle="aqb_quad",
+        gains="paper",
+        motor_noise=50.0,
+        motor_noise_clip=True,
+        trajectory="primitive",
+        initial_rotors="zero",
+        seed=42,
+        wind="aqb",
+        force_torque="octant",
+        when2fail="paper",
+        fail_threshold=0.0,
+        max_intensity=10.0,
+        intensity_step=1.0,
+        e_th=1.0,
+        hover_offset=0.0,
+        circle_ramp_s=0.0,
+        delay_margin_motor_noise=True,
+        controller_options={
+            "geo-a": {"force_along_thrust": True},
+            "l1geo": {"measured_input": False},
+            "indi-a": {"outer_loop": "se3", "filtered": "rotor_speeds"},
+            "mpc": {"solve_rate_hz": 20.0},
+            "l1mpc": {"solve_rate_hz": 20.0},
+        },
+    ),
+    "clean": Setting(
+        name="clean",
+        description="this project's setup: Table I vehicle, planar drag known to the controllers, no noise",
+        vehicle="large_quad",
+        reference_vehicle="large_quad",
+        gains="default",
+        motor_noise=0.0,
+        motor_noise_clip=False,
+        trajectory="chain",
+        initial_rotors="hover",
+        seed=42,
+        wind="stationary",
+        force_torque="direction",
+        when2fail="clean",
+        fail_threshold=0.1,
+        max_intensity=None,
+        intensity_step=None,
+        e_th=0.5,
+        hover_offset=0.2,
+        circle_ramp_s=1.5,
+        delay_margin_motor_noise=False,
+        controller_options={},
+    ),
+}
+
+#: the setting a run uses unless told otherwise
+DEFAULT_SETTING = "paper"
+
+
+def setting_names() -> list[str]:
+    return list(SETTINGS)
+
+
+def get_setting(name: str | Setting | None = None) -> Setting:
+    """The setting `name` (None: `DEFAULT_SETTING`; a `Setting` is returned as is). Unknown name →
+    `ValueError` listing the allowed names."""
+    if isinstance(name, Setting):
+        return name
+    if name is None:
+        name = DEFAULT_SETTING
+    if name not in SETTINGS:
+        raise ValueError(f"unknown setting {name!r}; allowed: {', '.join(SETTINGS)}")
+    return SETTINGS[name]
+
+
+__all__ = ["DEFAULT_SETTING", "SETTINGS", "Setting", "get_setting", "setting_names"]
