@@ -1,0 +1,220 @@
+"""Optimisers of a `Problem` under one budget: Adam through the differentiable simulator, CMA-ES and random
+search without gradients.
+
+Budget unit: simulated env-seconds (envs × simulated seconds of every rollout). A forward rollout of B envs
+over H s costs B·H; a backward pass is charged as the forward seconds it costs, B·H · (backward wall time /
+forward wall time), measured on every gradient evaluation. Held-out evaluations are counted separately
+(`heldout_env_seconds`), not charged: every method evaluates the same held-out trials equally often. Wall time
+is reported too.
+
+Per iteration i (training batch `problem.train_trials(i)`: fresh trials every iteration, the same for every
+candidate of that iteration):
+
+* `adam`: one gradient of the training loss (divided by the held-out loss of the starting point, so the
+  scale is ≈ 1 whatever the setting), gradient-norm clipping (`clip`), an Adam step of `lr` in z, then
+  projection into the parameter boxes; a non-finite gradient skips the step (counted in the history).
+* `cmaes`: one generation of CMA-ES (`cma` library; `popsize` candidates, initial step `sigma` in z; the
+  candidates are projected before evaluation); the current point is the distribution mean.
+* `random`: `popsize` candidates drawn uniformly in z₀ ± `spread` (per coordinate), flown with the incumbent
+  on the same batch; the incumbent is replaced by a candidate that beats it there.
+
+Every `eval_every` iterations (and after the last) the current point is scored on the held-out trials; the
+best held-out point (by held-out loss) is kept. The starting point is scored first (iteration 0).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from diffquad.optim.problem import Problem
+from diffquad.optim.rollout import Score
+
+METHODS = ("adam", "cmaes", "random")
+#: methods that need d loss / d parameters
+GRADIENT_METHODS = ("adam",)
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    """iterations (max), budget (env-seconds, None = no limit), eval_every (iterations), Adam `lr` (z units per
+    step) and `clip` (gradient-norm limit of the normalised loss, None = off), `popsize` (cmaes / random;
+    None: cma's default 4 + ⌊3 ln D⌋), `sigma` (cmaes initial step in z), `spread` (random: half-width in z;
+    ln 4 = gains from ¼ to 4 × the start), `seed` (candidate draws)."""
+
+    method: str = "adam"
+    iterations: int = 100
+    budget: float | None = None
+    eval_every: int = 5
+    lr: float = 0.05
+    clip: float | None = 1.0
+    popsize: int | None = None
+    sigma: float = 0.3
+    spread: float = math.log(4.0)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; allowed: {', '.join(METHODS)}")
+        for name, lo in (("iterations", 1), ("eval_every", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"{name} must be an integer ≥ {lo}, got {v!r}")
+        for name in ("lr", "sigma", "spread"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        if self.budget is not None and not (self.budget > 0):
+            raise ValueError(f"budget must be > 0 env-seconds or None, got {self.budget!r}")
+        if self.clip is not None and not (self.clip > 0):
+            raise ValueError(f"clip must be > 0 or None, got {self.clip!r}")
+        if self.popsize is not None and (isinstance(self.popsize, bool) or self.popsize < 2):
+            raise ValueError(f"popsize must be an integer ≥ 2, got {self.popsize!r}")
+
+    def population(self, dim: int) -> int:
+        return self.popsize if self.popsize is not None else 4 + int(3 * math.log(dim))
+
+
+@dataclass
+class SearchResult:
+    """best_z: the best held-out point; best / start: their held-out scores; final_z: the last point;
+    history: one row per iteration (dicts, JSON-ready); env_seconds (charged), heldout_env_seconds, wall_s."""
+
+    best_z: Tensor
+    best: Score
+    start: Score
+    final_z: Tensor
+    history: list[dict] = field(default_factory=list)
+    env_seconds: float = 0.0
+    heldout_env_seconds: float = 0.0
+    wall_s: float = 0.0
+    stopped: str = "iterations"
+
+
+class _Adam:
+    def __init__(self, problem: Problem, z0: Tensor, cfg: SearchConfig, scale: float) -> None:
+        self.problem, self.cfg, self.scale = problem, cfg, scale
+        self.z = z0.detach().clone().requires_grad_(True)
+        self.opt = torch.optim.Adam([self.z], lr=cfg.lr)
+
+    def current(self) -> Tensor:
+        return self.z.detach().clone()
+
+    def step(self, trials) -> tuple[float, float, dict]:
+        r = self.problem.loss_grad(self.z, trials)
+        g = r.grad / self.scale
+        norm = float(g.norm())
+        info = {"grad_norm": norm, "backward_factor": r.backward_s / max(r.forward_s, 1e-9), "skipped": False}
+        cost = r.env_seconds * (1.0 + info["backward_factor"])
+        if not math.isfinite(norm) or not math.isfinite(r.loss):
+            info["skipped"] = True
+            return r.loss, cost, info
+        if self.cfg.clip is not None and norm > self.cfg.clip:
+            g = g * (self.cfg.clip / norm)
+        self.opt.zero_grad()
+        self.z.grad = g.to(self.z.dtype)
+        self.opt.step()
+        with torch.no_grad():
+            self.z.copy_(self.problem.space.project(self.z))
+        return r.loss, cost, info
+
+
+class _CMA:
+    def __init__(self, problem: Problem, z0: Tensor, cfg: SearchConfig) -> None:
+        import cma
+
+        self.problem = problem
+        self.es = cma.CMAEvolutionStrategy(z0.double().numpy(), cfg.sigma, {
+            "popsize": cfg.population(problem.space.dim), "seed": cfg.seed + 1, "verbose": -9})
+
+    def current(self) -> Tensor:
+        return self.problem.space.project(torch.as_tensor(np.asarray(self.es.mean), dtype=torch.float64))
+
+    def step(self, trials) -> tuple[float, float, dict]:
+        xs = self.es.ask()
+        zs = [self.problem.space.project(torch.as_tensor(np.asarray(x), dtype=torch.float64)) for x in xs]
+        losses, cost = self.problem.losses(zs, trials)
+        finite = [v if math.isfinite(v) else 1e30 for v in losses]
+        self.es.tell(xs, finite)
+        return float(min(finite)), cost, {"sigma": float(self.es.sigma)}
+
+
+class _Random:
+    def __init__(self, problem: Problem, z0: Tensor, cfg: SearchConfig) -> None:
+        self.problem, self.cfg = problem, cfg
+        self.z0 = z0.detach().double().clone()
+        self.best = self.z0.clone()
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+
+    def current(self) -> Tensor:
+        return self.best.clone()
+
+    def step(self, trials) -> tuple[float, float, dict]:
+        n, d = self.cfg.population(self.problem.space.dim), self.problem.space.dim
+        u = torch.rand(n, d, generator=self.gen, dtype=torch.float64) * 2 - 1
+        cands = [self.problem.space.project(self.z0 + self.cfg.spread * u[i]) for i in range(n)]
+        losses, cost = self.problem.losses([self.best, *cands], trials)
+        k = min(range(len(losses)), key=lambda i: losses[i] if math.isfinite(losses[i]) else math.inf)
+        if k > 0:
+            self.best = cands[k - 1]
+        return float(losses[k]), cost, {"replaced": k > 0}
+
+
+def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[[dict], None] | None = None,
+           progress=None) -> SearchResult:
+    """Optimise `problem` from z0 [D] with `cfg.method` (see the module docstring). `on_row(row)` is called
+    after every history row (e.g. TensorBoard logging); `progress` an optional tqdm-like bar (one tick per
+    iteration)."""
+    t_start = time.perf_counter()
+    z0 = problem.space.project(z0.detach().double().cpu())
+    start = problem.score(z0)
+    held_s = start.env_seconds
+    best_z, best = z0.clone(), start
+    scale = start.loss if start.loss > 0 and math.isfinite(start.loss) else 1.0
+    if cfg.method == "adam":
+        method = _Adam(problem, z0, cfg, scale)
+    elif cfg.method == "cmaes":
+        method = _CMA(problem, z0, cfg)
+    else:
+        method = _Random(problem, z0, cfg)
+    spent = 0.0
+    row0 = {"iteration": 0, "env_seconds": 0.0, "wall_s": time.perf_counter() - t_start, "train_loss": None,
+            "heldout_loss": start.loss, "heldout_rmse": start.rmse, "heldout_success": start.success_rate}
+    history = [row0]
+    if on_row is not None:
+        on_row(row0)
+    stopped = "iterations"
+    for it in range(1, cfg.iterations + 1):
+        train_loss, cost, info = method.step(problem.train_trials(it))
+        spent += cost
+        out_of_budget = cfg.budget is not None and spent >= cfg.budget
+        row = {"iteration": it, "env_seconds": spent, "train_loss": train_loss, **info}
+        if it % cfg.eval_every == 0 or it == cfg.iterations or out_of_budget:
+            z = method.current()
+            s = problem.score(z)
+            held_s += s.env_seconds
+            row.update(heldout_loss=s.loss, heldout_rmse=s.rmse, heldout_success=s.success_rate)
+            if math.isfinite(s.loss) and s.loss < best.loss:
+                best_z, best = z.clone(), s
+        row["wall_s"] = time.perf_counter() - t_start
+        history.append(row)
+        if on_row is not None:
+            on_row(row)
+        if progress is not None:
+            progress.update(1)
+            progress.set_postfix(train=f"{train_loss:.3g}", best=f"{best.loss:.3g}", refresh=False)
+        if out_of_budget:
+            stopped = "budget"
+            break
+    return SearchResult(best_z=best_z, best=best, start=start, final_z=method.current(), history=history,
+                        env_seconds=spent, heldout_env_seconds=held_s, wall_s=time.perf_counter() - t_start,
+                        stopped=stopped)
+
+
+__all__ = ["GRADIENT_METHODS", "METHODS", "SearchConfig", "SearchResult", "search"]

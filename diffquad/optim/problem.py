@@ -1,0 +1,107 @@
+"""A rollout optimisation problem: a parameter space, how parameters become a flight, and the trial streams.
+
+`Problem` ties together a `ParamSpace`, a `build(values, trials) -> Flight` function (values: the decoded
+parameters, name → tensor, still carrying their graph), a stream of training batches (`train_trials(i)`, a
+fresh batch of trials for iteration i) and a fixed held-out batch (sampled from another seed stream). It
+offers what the optimisers need, with the simulated cost of each call in env-seconds (envs × simulated s):
+
+* `loss_grad(z, trials)`: the training loss and d loss / d z (forward and backward wall times measured, so the
+  backward pass can be charged as the forward seconds it costs);
+* `losses(zs, trials)`: the losses of several parameter vectors on the same trials, without gradients (all
+  candidates flown as one stacked batch where the flights allow it);
+* `score(z)`: loss, mean RMSE and success rate on the held-out trials.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from diffquad.evaluation.harness import Trials, fly_controllers, score
+from diffquad.optim.params import ParamSpace
+from diffquad.optim.rollout import Flight, GradConfig, LossConfig, Score, env_losses, rollout
+
+Build = Callable[[dict[str, Tensor], Trials], Flight]
+
+
+@dataclass
+class GradResult:
+    """One differentiable evaluation: loss (m²), gradient d loss / d z [D] (float64, CPU), forward and backward
+    wall times (s), simulated env-seconds of the forward pass."""
+
+    loss: float
+    grad: Tensor
+    forward_s: float
+    backward_s: float
+    env_seconds: float
+
+
+class Problem:
+    """See the module docstring. `dtype`: the dtype the decoded values are cast to before `build` (the
+    simulation's; z itself is float64)."""
+
+    def __init__(self, space: ParamSpace, build: Build, train_trials: Callable[[int], Trials], heldout: Trials,
+                 loss: LossConfig = LossConfig(), grad: GradConfig = GradConfig(), dtype=torch.float32) -> None:
+        self.space = space
+        self.build = build
+        self.train_trials = train_trials
+        self.heldout = heldout
+        self.loss_cfg = loss
+        self.grad_cfg = grad
+        self.dtype = dtype
+
+    def values(self, z: Tensor) -> dict[str, Tensor]:
+        """Decoded parameters of z, cast to the simulation dtype (differentiable)."""
+        return {k: v.to(self.dtype) for k, v in self.space.decode(z).items()}
+
+    # ------------------------------------------------------------------ differentiable
+    def loss_grad(self, z: Tensor, trials: Trials) -> GradResult:
+        """Training loss of z [D] on `trials` and its gradient (with the problem's gradient shaping)."""
+        zl = z.detach().clone().requires_grad_(True)
+        t0 = time.perf_counter()
+        flight = self.build(self.values(zl), trials)
+        rec = rollout(flight, self.grad_cfg)
+        loss = env_losses(rec, trials.reference_params, self.loss_cfg).mean()
+        t1 = time.perf_counter()
+        (g,) = torch.autograd.grad(loss, zl, allow_unused=True)
+        t2 = time.perf_counter()
+        g = torch.zeros_like(zl) if g is None else g
+        return GradResult(float(loss.detach()), g.detach().double().cpu(), t1 - t0, t2 - t1, flight.env_seconds)
+
+    # ------------------------------------------------------------------ gradient-free
+    @torch.no_grad()
+    def recordings(self, zs: Sequence[Tensor], trials: Trials):
+        """Recordings of every z on the same trials (one stacked flight if every flight uses the trials' own
+        disturbances and horizon), and the env-seconds they cost."""
+        flights = [self.build(self.values(z), trials) for z in zs]
+        cost = sum(f.env_seconds for f in flights)
+        same = all(f.disturbances is None and f.horizon == flights[0].horizon for f in flights)
+        if same and len(flights) > 1:
+            recs = fly_controllers(
+                {str(i): f.controller for i, f in enumerate(flights)}, true_params=trials.true_params,
+                reference_params=trials.reference_params, disturbances=trials.disturbances,
+                trajectory=trials.trajectory, dt=trials.dt, duration=flights[0].horizon, seed=trials.seed,
+                init_state=trials.init_state, stack=True)
+            return [recs[str(i)] for i in range(len(flights))], cost
+        return [rollout(f) for f in flights], cost
+
+    def losses(self, zs: Sequence[Tensor], trials: Trials) -> tuple[list[float], float]:
+        """The loss (m²) of every z on the same trials, and the env-seconds it cost."""
+        recs, cost = self.recordings(zs, trials)
+        return [float(env_losses(r, trials.reference_params, self.loss_cfg).mean()) for r in recs], cost
+
+    def score(self, z: Tensor, trials: Trials | None = None) -> Score:
+        """Loss, mean RMSE and success rate of z on the held-out trials (or `trials`)."""
+        trials = self.heldout if trials is None else trials
+        (rec,), cost = self.recordings([z], trials)
+        per_env = env_losses(rec, trials.reference_params, self.loss_cfg).detach().double().cpu()
+        s = score("heldout", rec, self.loss_cfg.e_max, keep_recording=False).summary
+        return Score(loss=float(per_env.mean()), rmse=s["pos_rmse_mean"], success_rate=float(s["success_rate"]),
+                     env_seconds=cost, per_env=per_env.tolist())
+
+
+__all__ = ["Build", "GradResult", "Problem"]

@@ -1,0 +1,186 @@
+"""Batched differentiable rollout losses: fly a batch of trials, reduce the recording to one scalar.
+
+A `Flight` is what one rollout needs: a controller, the `Trials` it flies (vehicles, reference models,
+trajectories, scenario draw) and optionally replacement disturbances and a shorter horizon. Whatever is being
+optimised (controller gains now, disturbance parameters later) enters through the function that builds the
+`Flight` from the decoded parameter values; this module names no controller.
+
+Loss of one env (`LossConfig`), averaged over the T + 1 control instants of the recording:
+
+    ℓ = mean_k min(‖x_k − x_d,k‖², e_max²)                        [m²]
+        + heading_weight · mean_k wrap(ψ_k − ψ_d,k)²               [heading_weight in m²/rad²]
+        + effort_weight  · mean_k mean_i ((u_k,i − ω_hover,i) / ω_max)²   [effort_weight in m²]
+
+with u the commanded rotor speeds (rad/s) and ω_hover, ω_max those of the env's reference model. The per-step
+cap e_max (default 5 m, the harness's failure threshold) keeps a lost trial from dominating the batch (its
+gradient vanishes beyond the cap); a diverged env (non-finite state) counts e_max² at every instant, with no
+gradient. The batch loss is the mean of ℓ over envs.
+
+Long horizons (`GradConfig`), applied to the simulator state after every control period:
+
+* `decay` γ ∈ (0, 1]: the state's gradient is multiplied by γ per period (identity in the forward pass), so
+  a loss term k periods later reaches a state through at most γ^k of its sensitivity;
+* `window` W s: truncated back-propagation, the state is detached every W seconds (the loss terms of one
+  window see the gains' effect through the dynamics of that window only).
+Controller-internal states (integrators, filters, adaptation) and the latency buffer are not truncated.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from diffquad.control.controller import Controller
+from diffquad.core.disturbance import Disturbances
+from diffquad.core.sim import QuadSim
+from diffquad.evaluation.closed_loop import Recording, fly
+from diffquad.evaluation.harness import E_MAX, Trials, derive_seed
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of the rollout loss (see the module docstring): heading_weight (m²/rad²), effort_weight (m²),
+    e_max (m) per-step error cap."""
+
+    heading_weight: float = 0.0
+    effort_weight: float = 0.0
+    e_max: float = E_MAX
+
+    def __post_init__(self) -> None:
+        for name in ("heading_weight", "effort_weight"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number ≥ 0, got {v!r}")
+        if not (math.isfinite(self.e_max) and self.e_max > 0):
+            raise ValueError(f"e_max must be a finite number > 0, got {self.e_max!r}")
+
+
+@dataclass(frozen=True)
+class GradConfig:
+    """Gradient shaping over long horizons: per-period decay γ ∈ (0, 1] and truncation window (s, None = the
+    whole flight)."""
+
+    decay: float = 1.0
+    window: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (0 < self.decay <= 1):
+            raise ValueError(f"gradient decay must be in (0, 1], got {self.decay!r}")
+        if self.window is not None and not (math.isfinite(self.window) and self.window > 0):
+            raise ValueError(f"truncation window must be a positive number of seconds or None, got {self.window!r}")
+
+
+@dataclass(eq=False)
+class Flight:
+    """One rollout: `controller` flies `trials` (disturbances: `trials.disturbances()` unless given) for
+    `duration` s (default the trials' duration)."""
+
+    controller: Controller
+    trials: Trials
+    disturbances: Disturbances | None = None
+    duration: float | None = None
+
+    @property
+    def horizon(self) -> float:
+        return self.trials.duration if self.duration is None else float(self.duration)
+
+    @property
+    def env_seconds(self) -> float:
+        """Simulated seconds of this rollout summed over envs (the budget unit)."""
+        return self.trials.num_trials * self.horizon
+
+
+class _ScaleGrad(torch.autograd.Function):
+    """Identity forward; the backward multiplies the gradient by `factor`."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, factor: float) -> Tensor:
+        ctx.factor = factor
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        return g * ctx.factor, None
+
+
+class ShapedGradSim(QuadSim):
+    """`QuadSim` whose state gradient is decayed every period and/or detached every `window_steps` periods."""
+
+    def __init__(self, *args, decay: float = 1.0, window_steps: int | None = None, **kw) -> None:
+        self.decay = float(decay)
+        self.window_steps = window_steps
+        super().__init__(*args, **kw)
+
+    def step(self, command: Tensor):
+        super().step(command)
+        if self.window_steps is not None and self.steps % self.window_steps == 0:
+            self.state = self.state.detach()
+        elif self.decay < 1.0 and torch.is_grad_enabled():
+            self.state = self.state.map(lambda t: _ScaleGrad.apply(t, self.decay))
+        return self.state
+
+
+def make_sim(flight: Flight, grad: GradConfig | None = None) -> QuadSim:
+    """The simulator of a flight: the trials' vehicles and disturbances, motor noise seeded like the harness's
+    (`derive_seed(seed, "sim")`), reset to the trials' initial state."""
+    tr = flight.trials
+    g = torch.Generator(device=tr.true_params.device)
+    g.manual_seed(derive_seed(tr.seed, "sim"))
+    d = flight.disturbances if flight.disturbances is not None else tr.disturbances()
+    if grad is None:
+        sim = QuadSim(tr.true_params, tr.dt, disturbances=d, generator=g)
+    else:
+        steps = None if grad.window is None else max(1, round(grad.window / tr.dt))
+        sim = ShapedGradSim(tr.true_params, tr.dt, disturbances=d, generator=g, decay=grad.decay,
+                            window_steps=steps)
+    sim.reset(state=tr.init_state)
+    return sim
+
+
+def env_losses(rec: Recording, reference, cfg: LossConfig) -> Tensor:
+    """Per-env loss ℓ [B] of a recording (see the module docstring); `reference` is the reference model
+    (`QuadParams` [B]) the effort term is normalised by."""
+    e2 = ((rec.pos - rec.pos_des) ** 2).sum(-1)  # [T+1, B]
+    per_step = e2.clamp(max=cfg.e_max ** 2)
+    if cfg.heading_weight:
+        d = rec.yaw - rec.yaw_des
+        per_step = per_step + cfg.heading_weight * torch.atan2(torch.sin(d), torch.cos(d)) ** 2
+    loss = per_step.mean(0)
+    if cfg.effort_weight:
+        hover = reference.hover_rotor_speeds()  # [B, 4]
+        u = (rec.command - hover) / reference.omega_max[:, None]
+        loss = loss + cfg.effort_weight * (u ** 2).mean(-1).mean(0)
+    lost = rec.diverged | ~torch.isfinite(loss)
+    return torch.where(lost, torch.full_like(loss, cfg.e_max ** 2), loss)
+
+
+def rollout(flight: Flight, grad: GradConfig | None = None) -> Recording:
+    """Fly `flight` (differentiably when grad mode is on; `grad` shapes the state gradient)."""
+    sim = make_sim(flight, grad)
+    return fly(sim, flight.controller, flight.trials.trajectory, flight.trials.reference_params, flight.horizon)
+
+
+def rollout_loss(flight: Flight, cfg: LossConfig = LossConfig(), grad: GradConfig | None = None
+                 ) -> tuple[Tensor, Recording]:
+    """The batch loss (scalar tensor, m²) of one flight and its recording."""
+    rec = rollout(flight, grad)
+    return env_losses(rec, flight.trials.reference_params, cfg).mean(), rec
+
+
+@dataclass
+class Score:
+    """Held-out numbers of one parameter vector: loss (m²), mean position RMSE (m, over the successful
+    trials, as the harness reports it), success rate, and the simulated env-seconds it cost."""
+
+    loss: float
+    rmse: float | None
+    success_rate: float
+    env_seconds: float
+    per_env: list[float] = field(default_factory=list)
+
+
+__all__ = ["Flight", "GradConfig", "LossConfig", "Score", "ShapedGradSim", "env_losses", "make_sim", "rollout",
+           "rollout_loss"]
