@@ -1,0 +1,84 @@
+"""Named settings and built-in gain sets resolve to their documented values."""
+
+import pytest
+import torch
+
+from classical.gain_sets import GAIN_SETS, gain_set, gain_set_names
+from diffquad.control.registry import controller_class
+from diffquad.core.vehicles import PRESETS
+from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS, Setting, get_setting
+
+# docs/eval.md, "Settings": every value of both settings
+DOCUMENTED = {
+    "paper": dict(vehicle="aqb_quad", reference_vehicle="aqb_quad", gains="paper", motor_noise=50.0,
+                  motor_noise_clip=True, trajectory="primitive", initial_rotors="zero", seed=42, wind="aqb",
+                  force_torque="octant", when2fail="paper", fail_threshold=0.0, max_intensity=10.0,
+                  intensity_step=1.0, e_th=1.0, hover_offset=0.0, circle_ramp_s=0.0,
+                  delay_margin_motor_noise=True,
+                  controller_options={"geo-a": {"force_along_thrust": True}, "l1geo": {"measured_input": False},
+                                      "indi-a": {"outer_loop": "se3", "filtered": "rotor_speeds"},
+                                      "mpc": {"solve_rate_hz": 20.0}, "l1mpc": {"solve_rate_hz": 20.0}}),
+    "clean": dict(vehicle="large_quad", reference_vehicle="large_quad", gains="default", motor_noise=0.0,
+                  motor_noise_clip=False, trajectory="chain", initial_rotors="hover", seed=42, wind="stationary",
+                  force_torque="direction", when2fail="clean", fail_threshold=0.1, max_intensity=None,
+                  intensity_step=None, e_th=0.5, hover_offset=0.2, circle_ramp_s=1.5,
+                  delay_margin_motor_noise=False, controller_options={}),
+}
+
+
+@pytest.mark.parametrize("name", sorted(DOCUMENTED))
+def test_setting_resolves_to_documented_values(name):
+    d = get_setting(name).as_dict()
+    for k, v in DOCUMENTED[name].items():
+        assert d[k] == v, k
+    assert d["vehicle"] in PRESETS and d["reference_vehicle"] in PRESETS and d["gains"] in GAIN_SETS
+
+
+def test_default_setting_and_lookup():
+    assert DEFAULT_SETTING == "paper" and get_setting() is SETTINGS["paper"]
+    assert get_setting(SETTINGS["clean"]) is SETTINGS["clean"]
+    with pytest.raises(ValueError, match="allowed: paper, clean"):
+        get_setting("bogus")
+
+
+def test_explicit_values_override_the_setting():
+    r = get_setting("paper").resolve(vehicle="large_quad", motor_noise=0.0, trajectory=None)
+    assert r["vehicle"] == "large_quad" and r["motor_noise"] == 0.0 and r["trajectory"] == "primitive"
+    with pytest.raises(ValueError, match="unknown setting field"):
+        get_setting("paper").resolve(bogus=1)
+
+
+def test_setting_is_frozen_and_validated():
+    s = get_setting("paper")
+    with pytest.raises(Exception):
+        s.vehicle = "x"
+    with pytest.raises(TypeError):
+        s.controller_options["l1geo"]["measured_input"] = True
+    with pytest.raises(ValueError, match="wind must be one of"):
+        Setting(**{**s.as_dict(), "wind": "bogus"})
+
+
+def test_gain_sets_load_for_every_controller():
+    assert gain_set_names() == ["default", "paper"]
+    for set_name, table in GAIN_SETS.items():
+        for ctrl, values in table.items():
+            cls = controller_class(ctrl).gains_class
+            g = cls.from_json(gain_set(set_name, ctrl))
+            if set_name == "default":
+                for k, v in cls().items():
+                    torch.testing.assert_close(getattr(g, k), v)
+    with pytest.raises(ValueError, match="allowed: default, paper"):
+        gain_set("bogus", "geo")
+
+
+def test_paper_gains_are_the_original_absolute_gains():
+    """kx·m, kv·m, kR·J_ii, kw·J_ii of the `paper` geo set are the original's (5,5,10), (4,4,8), 0.3, 0.03."""
+    p = PRESETS["aqb_quad"]
+    g = gain_set("paper", "geo")
+    m, J = p["mass"], p["inertia"]
+    assert [round(k * m, 4) for k in g["kx"]] == [5.0, 5.0, 10.0]
+    assert [round(k * m, 4) for k in g["kv"]] == [4.0, 4.0, 8.0]
+    assert [round(k * j, 5) for k, j in zip(g["kR"], J)] == [0.3] * 3
+    assert [round(k * j, 6) for k, j in zip(g["kw"], J)] == [0.03] * 3
+    ga = gain_set("paper", "geo-a")
+    assert round(ga["gamma_x"][0] * m, 4) == 1.0 and round(ga["c_x"], 3) == 2.46 and round(ga["c_R"], 2) == 6.33
