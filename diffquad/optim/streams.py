@@ -38,14 +38,14 @@ class TrialStream:
         self._heldout: Trials | None = None
 
     def __call__(self, i: int) -> Trials:
-        return make_trials(self.experiment, self.trajectory, self.batch, stream_seed(self.seed, "train", i),
-                           duration=self.horizon, **self.make_kw)
+        return make_trials(experiment=self.experiment, trajectory=self.trajectory, num_trials=self.batch,
+                           seed=stream_seed(self.seed, "train", i), duration=self.horizon, **self.make_kw)
 
     def heldout(self) -> Trials:
         if self._heldout is None:
-            self._heldout = make_trials(self.experiment, self.trajectory, self.heldout_trials,
-                                        stream_seed(self.seed, "heldout"), duration=self.heldout_duration,
-                                        **self.make_kw)
+            self._heldout = make_trials(experiment=self.experiment, trajectory=self.trajectory,
+                                        num_trials=self.heldout_trials, seed=stream_seed(self.seed, "heldout"),
+                                        duration=self.heldout_duration, **self.make_kw)
         return self._heldout
 
 

@@ -1,0 +1,101 @@
+"""Tune a controller's gains through the differentiable simulator: `python train/tune_gains.py --controller geo`.
+
+Adam on the log-gains through batched differentiable rollouts (or the gradient-free baselines `--method cmaes`
+/ `random` under the same budget of simulated env-seconds), held-out trials from another seed stream scored
+every few iterations, the best held-out gains written to `--out` (default: a new folder under runs/) in the
+format `eval/run.py --gains` reads, with `<name>.tune.json` (settings, history), `<name>.png` (loss curves) and
+`<name>_tb/` (TensorBoard) beside it. See docs/tuning.md. Bad input exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from classical import tuning
+from classical.tuning_run import TuneOptions, check, run
+from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS
+from diffquad.optim.methods import METHODS
+from diffquad.scenarios import SCENARIOS
+from diffquad.trajectories import TRAJECTORIES
+
+D = TuneOptions()
+
+
+def _none_or_float(text: str) -> float | None:
+    return None if text.lower() in ("none", "off", "0") else float(text)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="train/tune_gains.py", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--controller", required=True, help=f"one of {', '.join(tuning.TUNED)} "
+                   f"({', '.join(tuning.GRADIENT_FREE_ONLY)}: gradient-free methods only)")
+    p.add_argument("--experiment", choices=tuple(SCENARIOS), default=D.experiment, help="disturbance scenario")
+    p.add_argument("--trajectory", choices=TRAJECTORIES, default=D.trajectory, help="reference trajectory")
+    p.add_argument("--setting", choices=tuple(SETTINGS), default=DEFAULT_SETTING,
+                   help="evaluation setting (vehicle, motor noise, starting gain set, controller options)")
+    p.add_argument("--method", choices=METHODS, default=D.method, help="optimiser")
+    p.add_argument("--iterations", type=int, default=D.iterations, help="maximum iterations")
+    p.add_argument("--budget", type=_none_or_float, default=D.budget, metavar="ENV_S",
+                   help="budget in simulated env-seconds (envs × s; backward charged as its forward-equivalent "
+                        "cost); 'none' for no limit")
+    p.add_argument("--batch", type=int, default=D.batch, help="training trials per iteration (fresh each iteration)")
+    p.add_argument("--horizon", type=float, default=D.horizon, help="training flight length (s)")
+    p.add_argument("--heldout_trials", type=int, default=D.heldout_trials, help="held-out trials")
+    p.add_argument("--eval_every", type=int, default=D.eval_every, help="held-out scoring every N iterations")
+    p.add_argument("--seed", type=int, default=D.seed, help="seed of the training / held-out streams and draws")
+    p.add_argument("--init", default=None, metavar="NAME|FILE.json",
+                   help="starting gains: a built-in gain set or a gains file (default: the setting's gain set)")
+    p.add_argument("--init_scale", type=float, default=D.init_scale, help="factor on the starting tuned gains")
+    p.add_argument("--tune", nargs="+", default=None, metavar="GAIN",
+                   help="gains to tune (default: the controller's list in docs/tuning.md)")
+    p.add_argument("--lr", type=float, default=D.lr, help="Adam step in log-gain units")
+    p.add_argument("--clip", type=_none_or_float, default=D.clip,
+                   help="gradient-norm clip of the normalised loss ('none': off)")
+    p.add_argument("--grad_decay", type=float, default=D.grad_decay,
+                   help="per-period gradient decay on the simulator state, in (0, 1]")
+    p.add_argument("--window", type=_none_or_float, default=D.window, metavar="S",
+                   help="truncated back-propagation window (s; 'none': whole flight)")
+    p.add_argument("--popsize", type=int, default=None, help="cmaes / random: candidates per iteration")
+    p.add_argument("--sigma", type=float, default=D.sigma, help="cmaes: initial step in log-gain units")
+    p.add_argument("--heading_weight", type=float, default=D.heading_weight, help="loss weight on yaw error² (m²/rad²)")
+    p.add_argument("--effort_weight", type=float, default=D.effort_weight, help="loss weight on control effort (m²)")
+    p.add_argument("--out", default=None, metavar="gains.json", help="gains file (default: a new folder under runs/)")
+    p.add_argument("--device", default=D.device, help="torch device")
+    p.add_argument("--no_tensorboard", action="store_true", help="no TensorBoard log")
+    p.add_argument("--no_progress", action="store_true", help="no progress bar")
+    return p
+
+
+def options(a: argparse.Namespace) -> TuneOptions:
+    return TuneOptions(
+        controller=a.controller, experiment=a.experiment, trajectory=a.trajectory, setting=a.setting,
+        iterations=a.iterations, budget=a.budget, batch=a.batch, horizon=a.horizon, heldout_trials=a.heldout_trials,
+        eval_every=a.eval_every, seed=a.seed, init=a.init, init_scale=a.init_scale, method=a.method, lr=a.lr,
+        clip=a.clip, grad_decay=a.grad_decay, window=a.window, popsize=a.popsize, sigma=a.sigma,
+        heading_weight=a.heading_weight, effort_weight=a.effort_weight,
+        tune=None if a.tune is None else tuple(a.tune), out=a.out, device=a.device, progress=not a.no_progress,
+        tensorboard=not a.no_tensorboard)
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    opts = options(a)
+    try:
+        check(opts)
+        record = run(opts)
+    except (ValueError, FileExistsError) as e:
+        parser.error(str(e))
+    h = record["heldout"]
+    print(json.dumps({"gains": record["paths"]["gains"], "start": h["start"], "best": h["best"],
+                      "budget": record["budget"]}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
