@@ -28,6 +28,14 @@ floor), raised or lowered if that makes room for the roll/pitch moment ("air mod
 the yaw moment are scaled down until every rotor is inside its bounds. Feasible commands pass unchanged. On
 aggressive random primitive chains this cut geo's mean RMSE from 1.1 m (frequent loss of control) to 0.10 m.
 
+Heading construction (`heading`): "zyx" (default) builds R_c with exactly the commanded ZYX-Euler yaw ψ_d
+(body x in the vertical plane of the heading, `thrust_vector_attitude`); "projection" is Lee's construction
+as the paper's code writes it, b1c = the projection of (cos ψ_d, sin ψ_d, 0) onto the plane ⊥ b3c, whose
+ZYX yaw differs from ψ_d by δ = atan2(−a b, 1 − a²), (a, b) = b3c in the heading frame (a second-order
+effect of the tilt). It is built here as the "zyx" attitude for the heading ψ_d + δ, with δ̇, δ̈ from the
+derivatives of b3c (so Ω_c, Ω̇_c stay analytic); the heading error it causes is what the paper's heading
+errors of geo, geo-a, l1geo (and indi-a's SE3 outer loop) mostly measure.
+
 All operations are batched torch ops without host syncs or in-place writes on tensors that may need grad;
 `GeoController` works on any device and in float32/float64 (it follows the reference model's).
 """
@@ -164,6 +172,35 @@ class ThrustMomentLimiter:
         return f, moments * scale
 
 
+HEADINGS = ("zyx", "projection")
+
+
+def projection_heading(F: Tensor, F_dot: Tensor, F_ddot: Tensor, yaw: Tensor, yaw_rate: Tensor,
+                       yaw_acc: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """ZYX yaw ψ + δ [B] (rad) and its first two time derivatives of Lee's projected b1c for the thrust vector
+    F [B,3] (with Ḟ, F̈) and commanded heading ψ, ψ̇, ψ̈ [B] (see the module docstring)."""
+    n = torch.linalg.vector_norm(F, dim=-1, keepdim=True).clamp_min(1e-9)
+    z = F / n
+    n_dot = (z * F_dot).sum(-1, keepdim=True)
+    z_dot = (F_dot - n_dot * z) / n
+    n_ddot = (z_dot * F_dot).sum(-1, keepdim=True) + (z * F_ddot).sum(-1, keepdim=True)
+    z_ddot = (F_ddot - n_ddot * z - 2.0 * n_dot * z_dot) / n
+    c, s, w, dw = torch.cos(yaw), torch.sin(yaw), yaw_rate, yaw_acc
+    a, b = c * z[:, 0] + s * z[:, 1], -s * z[:, 0] + c * z[:, 1]  # b3c in the heading frame
+    ax, bx = c * z_dot[:, 0] + s * z_dot[:, 1], -s * z_dot[:, 0] + c * z_dot[:, 1]
+    a1, b1 = ax + w * b, bx - w * a
+    a2 = c * z_ddot[:, 0] + s * z_ddot[:, 1] + w * bx + dw * b + w * b1
+    b2 = -s * z_ddot[:, 0] + c * z_ddot[:, 1] - w * ax - dw * a - w * a1
+    p, q = -a * b, 1.0 - a * a
+    p1, q1 = -(a1 * b + a * b1), -2.0 * a * a1
+    p2, q2 = -(a2 * b + 2.0 * a1 * b1 + a * b2), -2.0 * (a1 * a1 + a * a2)
+    D = p * p + q * q
+    N = q * p1 - p * q1
+    d1 = N / D
+    d2 = ((q * p2 - p * q2) * D - N * 2.0 * (p * p1 + q * q1)) / (D * D)
+    return yaw + torch.atan2(p, q), yaw_rate + d1, yaw_acc + d2
+
+
 class GeoController:
     """Lee et al. 2010 SE(3) controller (see the module docstring). Output level: thrust + moments.
 
@@ -171,7 +208,8 @@ class GeoController:
     used by the adaptive subclasses); device/dtype: where the gains are kept until `reset`, which moves them to
     the reference model's device and dtype. `drag_feedforward`: add the reference model's linear drag
     feed-forward (default True). `saturation`: pass the output through `ThrustMomentLimiter` (default True;
-    `outer_loop` / `attitude_moments` are never limited) with `min_thrust_ratio` and `air_mode`.
+    `outer_loop` / `attitude_moments` are never limited) with `min_thrust_ratio` and `air_mode`. `heading`:
+    "zyx" (default) or "projection" (Lee's b1c, as the paper's code; module docstring).
     """
 
     name = "geo"
@@ -181,9 +219,12 @@ class GeoController:
 
     def __init__(self, gains: GeoGains | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  drag_feedforward: bool = True, saturation: bool = True, min_thrust_ratio: float = 0.05,
-                 air_mode: bool = True) -> None:
+                 air_mode: bool = True, heading: str = "zyx") -> None:
         if not (isinstance(dt, (int, float)) and dt > 0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        if heading not in HEADINGS:
+            raise ValueError(f"heading must be one of {HEADINGS}, got {heading!r}")
+        self.heading = heading
         self.gains = as_gains(self.gains_class, gains).to(device=device, dtype=dtype)
         self.dt = float(dt)
         self.device = torch.device(device)
@@ -250,7 +291,10 @@ class GeoController:
             F_ddot = F_ddot + self._drag_world(R, ref.jerk)
         if extra_force is not None:
             F = F + extra_force
-        att = thrust_vector_attitude(F, F_dot, F_ddot, ref.yaw, ref.yaw_rate, ref.yaw_acc)
+        yaw = (ref.yaw, ref.yaw_rate, ref.yaw_acc)
+        if self.heading == "projection":
+            yaw = projection_heading(F, F_dot, F_ddot, *yaw)
+        att = thrust_vector_attitude(F, F_dot, F_ddot, *yaw)
         thrust = (F * R[..., :, 2]).sum(-1)
         return OuterLoop(thrust, att.R, att.omega, att.omega_dot, F / m)
 

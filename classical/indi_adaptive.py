@@ -60,7 +60,8 @@ Options (the paper's code made other design choices; defaults are this project's
   measured specific force closes the thrust loop instead of the force estimate).
   `filtered="all"` (default): every INDI signal through the Butterworth filter; `"rotor_speeds"`: only the
   rotor-speed signal ū (the paper's code filters the rotor speeds only; gyro differences and the
-  accelerometer are used raw).
+  accelerometer are used raw). `heading`: the outer loop's heading construction (`classical.geo`; RotorPy's
+  SE3Control uses Lee's "projection").
 
 All batched torch ops, no host syncs in `__call__` (`solve`/`inv` via the `_ex` variants), differentiable
 (the state keeps its autograd history; `detach_()` cuts it). `reset(reference, env_ids)` re-initialises only
@@ -181,7 +182,7 @@ class INDIAdaptiveController:
 
     def __init__(self, gains: INDIAdaptiveGains | None = None, dt: float = 0.01, device="cpu",
                  dtype=torch.float32, min_thrust_ratio: float = 0.05, air_mode: bool = True,
-                 outer_loop: str = "geo", filtered: str = "all") -> None:
+                 outer_loop: str = "geo", filtered: str = "all", heading: str = "zyx") -> None:
         if not (isinstance(dt, (int, float)) and dt > 0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
         if outer_loop not in OUTER_LOOPS:
@@ -193,7 +194,8 @@ class INDIAdaptiveController:
         self.dt = float(dt)
         self.device, self.dtype = torch.device(device), dtype
         self.min_thrust_ratio, self.air_mode = float(min_thrust_ratio), bool(air_mode)
-        self.geo = GeoController(self.gains, dt=dt, device=device, dtype=dtype, drag_feedforward=True)
+        self.geo = GeoController(self.gains, dt=dt, device=device, dtype=dtype, drag_feedforward=True,
+                                 heading=heading)
         self.filter = ButterworthLowPass(float(self.gains.filter_cutoff.detach()), self.dt, device=device, dtype=dtype)
         self.batch_size: int | None = None
         self.G = self.G0 = self.w_h2 = None
