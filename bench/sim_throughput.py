@@ -37,6 +37,7 @@ class ConstantWind:
 
     def __init__(self, v: torch.Tensor) -> None:
         self.v = v
+        self.batch_size = v.shape[0]
 
     def reset(self, env_ids=None) -> None:
         pass

@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
+import re
 import sys
 import time
 from datetime import datetime
@@ -24,13 +24,18 @@ from pathlib import Path
 # A separate, explicit CLI: `eval/` is not a package, everything it needs is installed (`pip install -e .`).
 import torch
 
-from diffquad.evaluation import harness, results
 from diffquad.core.vehicles import VEHICLES
-from diffquad.scenarios import INTENSITY, SCENARIOS, make_scenario
+from diffquad.evaluation import harness, results
+from diffquad.evaluation.config import RunConfig, check_float
+from diffquad.scenarios import INTENSITY, SCENARIO_CLASSES, SCENARIOS, make_scenario, when2fail_defaults
 from diffquad.trajectories import TRAJECTORIES
 
 EXPERIMENTS = tuple(SCENARIOS)
-UNCERTAINTY_MODES = ("uniform", "scaled")
+
+
+def scenario_flags() -> dict[str, tuple[str, object]]:
+    """CLI flag → (scenario name, `CliOption`) of every scenario's own options."""
+    return {o.flag: (name, o) for name, cls in SCENARIO_CLASSES.items() for o in cls.cli_options}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,10 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="controller name(s), or 'all' for every available controller")
     p.add_argument("--experiment", choices=EXPERIMENTS, default=None,
                    help="disturbance scenario (default: no)")
-    p.add_argument("--uncertainty", choices=UNCERTAINTY_MODES, default=None,
-                   help="model-uncertainty mode for --experiment uncertainty (default: uniform)")
-    p.add_argument("--delay", type=float, default=None, metavar="SECONDS",
-                   help="actuation delay for --experiment latency (default: the scenario's 0.02 s)")
+    for flag, (_, o) in scenario_flags().items():
+        p.add_argument(flag, type=o.type, choices=o.choices, default=None, metavar=o.metavar, help=o.help)
     p.add_argument("--trajectory", choices=TRAJECTORIES, default="random", help="reference trajectory")
     p.add_argument("--num_trials", type=int, default=100, help="trials per controller (one batch)")
     p.add_argument("--seed", type=int, default=0, help="seed of the trials (same seed: identical results)")
@@ -150,55 +153,61 @@ def check_device(parser, spec: str) -> torch.device:
 def check_args(parser, a) -> None:
     if a.when2fail and a.delay_margin:
         parser.error("--when2fail and --delay_margin are separate modes: choose one")
-    if a.num_trials < 1:
-        parser.error(f"--num_trials must be a positive integer, got {a.num_trials}")
-    if not (0 <= a.motor_noise < float("inf")):
-        parser.error(f"--motor_noise must be a finite number ≥ 0 (rad/s), got {a.motor_noise}")
-    if a.seed < 0:
-        parser.error(f"--seed must be ≥ 0, got {a.seed}")
     if a.workers < 1:
         parser.error(f"--workers must be ≥ 1, got {a.workers}")
     if a.threads is not None and a.threads < 1:
         parser.error(f"--threads must be ≥ 1, got {a.threads}")
-    for flag, v, strict in (("--duration", a.duration, True), ("--e_th", a.e_th, True),
-                            ("--max_delay", a.max_delay, False), ("--delay", a.delay, False),
-                            ("--intensity", a.intensity, False), ("--max_intensity", a.max_intensity, False),
-                            ("--intensity_step", a.intensity_step, True), ("--fail_threshold", a.fail_threshold, False)):
-        if v is None:
-            continue
-        if not math.isfinite(v) or v < 0 or (strict and v == 0):
-            parser.error(f"{flag} must be a finite number {'> 0' if strict else '≥ 0'}, got {v}")
-    if a.fail_threshold > 1:
-        parser.error(f"--fail_threshold is a success rate in [0, 1], got {a.fail_threshold}")
     exp = a.experiment or "no"
-    if a.uncertainty is not None and exp != "uncertainty":
-        parser.error("--uncertainty only applies to --experiment uncertainty")
-    if a.delay is not None and exp != "latency":
-        parser.error("--delay only applies to --experiment latency (for a delay sweep use --delay_margin)")
+    for flag, (name, o) in scenario_flags().items():
+        if getattr(a, o.flag.lstrip("-")) is not None and exp != name:
+            hint = " (for a delay sweep use --delay_margin)" if flag == "--delay" else ""
+            parser.error(f"{flag} only applies to --experiment {name}{hint}")
     if a.delay_margin and exp not in ("no", "latency"):
         parser.error("--delay_margin flies the nominal vehicle without other disturbances; drop --experiment "
                      f"{exp} (or use 'no')")
     if a.intensity is not None and (a.when2fail or a.delay_margin):
         parser.error("--intensity is for a single run; --when2fail sweeps intensities itself")
-    if a.intensity is not None:
-        try:
-            make_scenario(exp, **scenario_options(a)).check_intensity(a.intensity)
-        except ValueError as e:
-            parser.error(f"--intensity: {e}")
 
 
 def scenario_options(a) -> dict:
+    """Config fields of the chosen experiment set by its own flags."""
+    cls = SCENARIO_CLASSES[a.experiment or "no"]
+    vals = {o.field: getattr(a, o.flag.lstrip("-")) for o in cls.cli_options}
+    return {k: v for k, v in vals.items() if v is not None}
+
+
+def run_config(parser, a, device) -> RunConfig:
+    """The run's `RunConfig` (every value validated there), plus the sweep values of the chosen mode checked
+    with the harness's own rules — all before any controller is built. Errors name the flag."""
     exp = a.experiment or "no"
-    if exp == "uncertainty" and a.uncertainty is not None:
-        return {"mode": a.uncertainty}
-    if exp == "latency" and a.delay is not None:
-        return {"delay": a.delay}
-    return {}
+    try:
+        scenario = make_scenario(exp, **scenario_options(a))
+        cfg = RunConfig(experiment=exp, trajectory=a.trajectory, num_trials=a.num_trials, seed=a.seed,
+                        intensity=a.intensity, vehicle=a.vehicle, duration=a.duration, motor_noise=a.motor_noise,
+                        device=device, scenario_options=scenario_options(a))
+        if a.when2fail:
+            sweep(cfg, a)
+            thr = check_float("fail_threshold", a.fail_threshold)
+            if thr > 1:
+                raise harness.InputError(f"fail_threshold is a success rate in [0, 1], got {a.fail_threshold}")
+        if a.delay_margin:
+            check_float("max_delay", a.max_delay)
+            check_float("e_th", a.e_th, strict=True)
+    except ValueError as e:  # InputError, or a scenario option's own rule
+        msg = re.sub(r"^([a-z_]+) must", r"--\1 must", str(e))
+        for o in SCENARIO_CLASSES[exp].cli_options:
+            msg = msg.replace(f"{SCENARIO_CLASSES[exp].config_cls.__name__}.{o.field}", o.flag)
+        parser.error(msg)
+    try:
+        scenario.check_intensity(a.intensity)
+    except ValueError as e:
+        parser.error(f"--intensity must be valid for --experiment {exp}: {e}")
+    return cfg
 
 
-def noise_options(a) -> dict:
-    """Harness options that are not scenario ranges (motor-speed noise)."""
-    return {"motor_noise": a.motor_noise} if a.motor_noise else {}
+def sweep(cfg: RunConfig, a) -> list[float]:
+    """The when2fail intensities of the run (see `harness.sweep_intensities`)."""
+    return harness.sweep_intensities(cfg.experiment, a.max_intensity, a.intensity_step, **cfg.scenario_options)
 
 
 def make_factories(parser, names, gains, device, dt: float, workers: int) -> dict:
@@ -237,11 +246,8 @@ def output_dir(a, label: str) -> tuple[Path, bool]:
 
 
 # ---------------------------------------------------------------------- modes
-def run_normal(a, factories, device, out: Path, progress: bool) -> list[Path]:
-    exp = a.experiment or "no"
-    res = harness.evaluate(factories, exp, a.trajectory, a.num_trials, a.seed, a.intensity, device=device,
-                           vehicle=a.vehicle, duration=a.duration, progress=progress,
-                           keep_recordings=a.vis, **scenario_options(a), **noise_options(a))
+def run_normal(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
+    res = harness.evaluate(factories, cfg, progress=progress, keep_recordings=a.vis)
     print(results.format_summary(res))
     paths = results.write_summary(out, res)
     if a.vis:
@@ -252,26 +258,17 @@ def run_normal(a, factories, device, out: Path, progress: bool) -> list[Path]:
     return paths
 
 
-def run_when2fail(a, factories, device, out: Path, progress: bool) -> list[Path]:
-    exp = a.experiment or "no"
-    d_max, d_step = harness.WHEN2FAIL_DEFAULTS[exp]
-    mx = d_max if a.max_intensity is None else a.max_intensity
-    st = d_step if a.intensity_step is None else a.intensity_step
-    grid = harness.intensity_grid(mx, st)
-    scen = make_scenario(exp, **scenario_options(a))
-    ok = []
-    for x in grid:
-        try:
-            scen.check_intensity(x)
-        except ValueError:
-            break
-        ok.append(x)
+def run_when2fail(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
+    exp = cfg.experiment
+    ok = sweep(cfg, a)
+    d_max, d_step = when2fail_defaults(exp)
+    grid = harness.intensity_grid(d_max if a.max_intensity is None else a.max_intensity,
+                                  d_step if a.intensity_step is None else a.intensity_step)
     if len(ok) < len(grid):
         print(f"note: {exp} intensities must satisfy {INTENSITY[exp].allowed()}; sweeping up to {ok[-1]:g}",
               file=sys.stderr)
-    res = harness.when2fail(factories, exp, a.trajectory, a.num_trials, a.seed, mx, st, a.fail_threshold,
-                            device=device, vehicle=a.vehicle, duration=a.duration, progress=progress,
-                            **scenario_options(a), **noise_options(a))
+    res = harness.when2fail(factories, cfg, max_intensity=a.max_intensity, intensity_step=a.intensity_step,
+                            fail_threshold=a.fail_threshold, progress=progress)
     print(results.format_when2fail(res))
     from diffquad.evaluation import plots
 
@@ -280,9 +277,8 @@ def run_when2fail(a, factories, device, out: Path, progress: bool) -> list[Path]
     return paths
 
 
-def run_delay_margin(a, factories, device, out: Path, progress: bool) -> list[Path]:
-    res = harness.delay_margin(factories, a.seed, a.max_delay, a.e_th, device=device, vehicle=a.vehicle,
-                               duration=a.duration, progress=progress)
+def run_delay_margin(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
+    res = harness.delay_margin(factories, cfg, max_delay=a.max_delay, e_th=a.e_th, progress=progress)
     print(results.format_delay_margin(res))
     from diffquad.evaluation import plots
 
@@ -300,6 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     elif "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(1)
     device = check_device(parser, a.device)
+    cfg = run_config(parser, a, device)
     names = resolve_controllers(parser, a.controller)
     gains = load_gains(parser, a.gains, names)
     factories = make_factories(parser, names, gains, device, dt=0.01, workers=a.workers)
@@ -312,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--out: {e}")
     mode = run_delay_margin if a.delay_margin else run_when2fail if a.when2fail else run_normal
     try:
-        paths = mode(a, factories, device, out, progress)
+        paths = mode(a, factories, cfg, out, progress)
     except harness.InputError as e:  # input the checks above could not see (e.g. infeasible trajectory limits)
         if created and out.is_dir() and not any(out.iterdir()):
             out.rmdir()

@@ -42,7 +42,7 @@ BAD = [
     (["--controller", "geo", "--num_trials", "many"], "invalid int value"),
     (["--controller", "geo", "--when2fail", "--intensity_step", "0"], "--intensity_step must be a finite number > 0"),
     (["--controller", "geo", "--when2fail", "--max_intensity", "-1"], "--max_intensity must be a finite number ≥ 0"),
-    (["--controller", "geo", "--experiment", "latency", "--delay", "-0.1"], "--delay must be a finite number ≥ 0"),
+    (["--controller", "geo", "--experiment", "latency", "--delay", "-0.1"], "--delay must satisfy 0.0 ≤ delay"),
     (["--controller", "geo", "--delay_margin", "--max_delay", "-1"], "--max_delay must be"),
     (["--controller", "geo", "--delay_margin", "--e_th", "0"], "--e_th must be"),
     (["--controller", "geo", "--experiment", "wind", "--intensity", "-2"], "--intensity must be"),

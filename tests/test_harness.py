@@ -79,7 +79,7 @@ def _check_summary(path, names, experiment, trials):
 
 @pytest.mark.parametrize("experiment", SCENARIOS)
 def test_every_experiment_end_to_end(experiment, geo_pair, tmp_path):
-    res = harness.evaluate(geo_pair, experiment, "random", num_trials=4, seed=3, duration=1.0)
+    res = harness.evaluate(geo_pair, experiment=experiment, trajectory="random", num_trials=4, seed=3, duration=1.0)
     results.write_summary(tmp_path, res)
     data = _check_summary(tmp_path / "summary.json", geo_pair, experiment, 4)
     assert data["intensity"] is None and data["trajectory"] == "random"
@@ -98,7 +98,7 @@ def test_every_experiment_end_to_end(experiment, geo_pair, tmp_path):
 def test_same_seed_same_files_other_seed_differs(geo_pair, tmp_path):
     files = []
     for k, seed in enumerate((5, 5, 6)):
-        res = harness.evaluate(geo_pair, "wind", num_trials=3, seed=seed, duration=0.6)
+        res = harness.evaluate(geo_pair, experiment="wind", num_trials=3, seed=seed, duration=0.6)
         results.write_summary(tmp_path / str(k), res)
         files.append(((tmp_path / str(k) / "summary.json").read_bytes(), (tmp_path / str(k) / "trials.csv").read_bytes()))
     assert files[0] == files[1]
@@ -119,7 +119,7 @@ def test_stacked_equals_one_simulator_per_controller(geo_pair):
 
 def test_diverging_trial_is_a_failure_and_the_run_finishes():
     ctrls = {"pd": lambda: PD(), "nan0": lambda: PD(nan_env=0)}
-    res = harness.evaluate(ctrls, "no", "circle", num_trials=3, seed=0, duration=0.5)
+    res = harness.evaluate(ctrls, experiment="no", trajectory="circle", num_trials=3, seed=0, duration=0.5)
     bad, good = res.controllers["nan0"], res.controllers["pd"]
     assert bad.diverged.tolist() == [True, False, False]
     assert bad.failed.tolist() == [True, False, False]
@@ -128,7 +128,7 @@ def test_diverging_trial_is_a_failure_and_the_run_finishes():
     # the other envs of the batch are untouched by the NaN env
     torch.testing.assert_close(bad.pos_rmse[1:], good.pos_rmse[1:])
     # every trial failed: summary means are None, JSON stays valid (null)
-    huge = harness.evaluate({"pd": PD}, "force", "hover", num_trials=2, seed=0, intensity=200.0, duration=1.0,
+    huge = harness.evaluate({"pd": PD}, experiment="force", trajectory="hover", num_trials=2, seed=0, intensity=200.0, duration=1.0,
                             switch={"window": (0.1, 0.2), "count": (1, 1)})
     s = huge.controllers["pd"].summary
     assert s["success_rate"] == 0.0 and s["pos_rmse_mean"] is None
@@ -138,7 +138,7 @@ def test_diverging_trial_is_a_failure_and_the_run_finishes():
 def test_when2fail_stops_a_controller_below_the_threshold():
     kw = {"trajectory": "hover", "num_trials": 2, "seed": 0, "max_intensity": 100.0, "intensity_step": 50.0, "duration": 1.0,
               "switch": {"window": (0.1, 0.3), "count": (1, 1)}}  # force on from ≤ 0.3 s to the end
-    res = harness.when2fail({"pd": PD}, "force", **kw)
+    res = harness.when2fail({"pd": PD}, experiment="force", **kw)
     assert res.intensities == [0.0, 50.0]  # 50 N on a 0.75 kg vehicle: all trials fail → stop there
     pts = res.curves["pd"]
     assert [p["intensity"] for p in pts] == [0.0, 50.0]
@@ -147,12 +147,12 @@ def test_when2fail_stops_a_controller_below_the_threshold():
     assert {"experiment", "intensities", "controllers"} <= set(data)
     assert {"intensity", "success_rate", "pos_rmse_mean", "heading_err_mean_deg"} <= set(data["controllers"]["pd"][0])
     # threshold 0 never stops: every intensity is tested
-    res0 = harness.when2fail({"pd": PD}, "force", fail_threshold=0.0, **kw)
+    res0 = harness.when2fail({"pd": PD}, experiment="force", fail_threshold=0.0, **kw)
     assert res0.intensities == [0.0, 50.0, 100.0]
 
 
 def test_when2fail_respects_the_scenario_intensity_range():
-    res = harness.when2fail({"pd": PD}, "uncertainty", "hover", num_trials=1, max_intensity=1.5, intensity_step=0.5,
+    res = harness.when2fail({"pd": PD}, experiment="uncertainty", trajectory="hover", num_trials=1, max_intensity=1.5, intensity_step=0.5,
                             duration=0.2)
     assert res.intensities == [0.0, 0.5]  # uncertainty needs I < 1
 
@@ -163,7 +163,7 @@ def test_delay_margin_batched_equals_sequential():
     assert res.delays == [0.0, 0.01, 0.02]
     nominal = QuadParams.preset("large_quad", 1)
     for tname in trajs:
-        traj = harness.delay_trajectory(tname, 1, nominal, 0, 1.0, "cpu", torch.float32)
+        traj = harness.delay_trajectory(tname, 1, nominal, 0, 1.0)
         errs = []
         for k in range(3):
             sim = QuadSim(nominal, 0.01, disturbances=Disturbances(latency_steps=torch.tensor([k])))
@@ -216,9 +216,9 @@ def test_motor_noise_option_perturbs_the_flight_reproducibly():
     from diffquad.control.registry import make_controller
 
     ctl = {"geo": lambda: make_controller("geo")}
-    quiet = harness.evaluate(ctl, "no", "circle", 3, seed=1, duration=1.0)
-    noisy = harness.evaluate(ctl, "no", "circle", 3, seed=1, duration=1.0, motor_noise=50.0)
-    again = harness.evaluate(ctl, "no", "circle", 3, seed=1, duration=1.0, motor_noise=50.0)
+    quiet = harness.evaluate(ctl, experiment="no", trajectory="circle", num_trials=3, seed=1, duration=1.0)
+    noisy = harness.evaluate(ctl, experiment="no", trajectory="circle", num_trials=3, seed=1, duration=1.0, motor_noise=50.0)
+    again = harness.evaluate(ctl, experiment="no", trajectory="circle", num_trials=3, seed=1, duration=1.0, motor_noise=50.0)
     q, n = quiet.controllers["geo"].pos_rmse, noisy.controllers["geo"].pos_rmse
     assert (n > q).all()
     assert torch.equal(n, again.controllers["geo"].pos_rmse)
@@ -247,7 +247,7 @@ def test_controller_hooks_trajectory_stats_and_close(tmp_path, stack):
         made.append(CountingPD())
         return made[-1]
 
-    res = harness.evaluate({"pd": PD, "counting": factory}, "no", "circle", 3, seed=0, duration=0.5, stack=stack)
+    res = harness.evaluate({"pd": PD, "counting": factory}, experiment="no", trajectory="circle", num_trials=3, seed=0, duration=0.5, stack=stack)
     c = made[0]
     assert isinstance(c.traj, harness.Trajectory) and c.traj.batch_size == 3  # the real trajectory, not a wrapper
     assert c.closed

@@ -20,7 +20,7 @@ def _is_png(path) -> bool:
 @pytest.mark.parametrize("experiment", SCENARIOS)
 def test_rollout_plot_for_every_experiment(experiment, tmp_path):
     ctrls = {"pd": PD, "pd-soft": lambda: PD(kp=3.0, kd=3.0)}
-    res = harness.evaluate(ctrls, experiment, "circle", num_trials=2, seed=0, duration=0.8,
+    res = harness.evaluate(ctrls, experiment=experiment, trajectory="circle", num_trials=2, seed=0, duration=0.8,
                            **({"switch": {"window": (0.1, 0.6), "count": (1, 2), "min_gap": 0.2}}
                               if experiment in ("force", "torque", "payload") else {}))
     paths = plots.plot_rollout(res, tmp_path)
@@ -30,7 +30,7 @@ def test_rollout_plot_for_every_experiment(experiment, tmp_path):
 
 
 def test_rollout_plot_needs_recordings(tmp_path):
-    res = harness.evaluate({"pd": PD}, "no", "hover", num_trials=1, duration=0.1, keep_recordings=False)
+    res = harness.evaluate({"pd": PD}, experiment="no", trajectory="hover", num_trials=1, duration=0.1, keep_recordings=False)
     with pytest.raises(ValueError, match="recordings"):
         plots.plot_rollout(res, tmp_path)
 

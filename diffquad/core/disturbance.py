@@ -13,6 +13,8 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
+from diffquad.core.batch import Batched
+
 
 def schedule_active(switch_times: Tensor, t: Tensor) -> Tensor:
     """On/off state [B] of schedules that start off and toggle at each of `switch_times` [B,K] (s, +inf =
@@ -23,15 +25,38 @@ def schedule_active(switch_times: Tensor, t: Tensor) -> Tensor:
 
 class WindModel(Protocol):
     """A batched wind field. `step(dt)` advances it by one control period and returns the wind velocity
-    [B,3] (m/s, world) held over that period; `reset(env_ids)` restarts the given envs (None: all)."""
+    [B,3] (m/s, world) held over that period; `reset(env_ids)` restarts the given envs (None: all);
+    `batch_size` is B."""
+
+    batch_size: int
 
     def reset(self, env_ids: Tensor | None = None) -> None: ...
 
     def step(self, dt: float) -> Tensor: ...
 
 
+class TiledWind:
+    """`WindModel` of `copies` tiled copies of a batch of `batch` envs: every copy sees the inner model's gusts
+    (env j·batch + i gets the wind of env i)."""
+
+    def __init__(self, inner: WindModel, copies: int, batch: int) -> None:
+        self.inner, self.copies, self.batch = inner, copies, batch
+        self.batch_size = copies * batch
+
+    def reset(self, env_ids: Tensor | None = None) -> None:
+        if env_ids is None:
+            self.inner.reset(None)
+        else:
+            ids = torch.as_tensor(env_ids)
+            ids = ids.nonzero().reshape(-1) if ids.dtype == torch.bool else ids.long().reshape(-1)
+            self.inner.reset(torch.unique(ids % self.batch))
+
+    def step(self, dt: float) -> Tensor:
+        return self.inner.step(dt).repeat(self.copies, 1)
+
+
 @dataclass
-class Disturbances:
+class Disturbances(Batched):
     """Per-env disturbance inputs for a batch of B envs; every part is optional.
 
     force [B,3] N (world) active per `force_switch` [B,K] (None: always on); torque [B,3] N m (body) per
@@ -52,6 +77,11 @@ class Disturbances:
     latency_steps: Tensor | None = None
     motor_noise_std: float = 0.0
     motor_noise_clip: bool = False  # clip the noisy rotor speeds to [omega_min, omega_max]
+
+    def _map_other(self, name: str, value, fn_name: str, *args):
+        if name == "wind" and value is not None and fn_name == "repeat":
+            return TiledWind(value, args[0], value.batch_size)
+        return value
 
     def validate(self, batch: int) -> "Disturbances":
         """Check shapes and values at the API boundary; raise `ValueError` naming the field."""

@@ -16,6 +16,15 @@ from torch import Tensor
 
 from diffquad.core.rotation import wrap_angle
 
+#: a trial fails when the position error exceeds this (m) at any instant (the paper's rule)
+E_MAX = 5.0
+#: the keys of `summarize` (and of every summary.json controller entry), in file order
+SUMMARY_KEYS = ("pos_rmse_mean", "pos_rmse_std", "heading_err_mean_deg", "heading_err_std_deg", "success_rate",
+                "n_trials", "n_failed")
+#: the keys of one when2fail curve point after "intensity", in file order
+CURVE_KEYS = ("success_rate", "pos_rmse_mean", "heading_err_mean_deg", "pos_rmse_std", "heading_err_std_deg",
+              "n_trials", "n_failed")
+
 
 def _masked_mean(x: Tensor, mask: Tensor | None) -> Tensor:
     """Mean over dim 0 of x [T,B] restricted to mask (NaN where an env has no valid instant)."""
@@ -48,7 +57,7 @@ def max_position_error(pos: Tensor, pos_des: Tensor, mask: Tensor | None = None)
     return err.amax(0)
 
 
-def failed(pos: Tensor, pos_des: Tensor, finite: Tensor | None = None, e_max: float = 5.0,
+def failed(pos: Tensor, pos_des: Tensor, finite: Tensor | None = None, e_max: float = E_MAX,
            *, mask: Tensor | None = None) -> Tensor:
     """Bool [B]: the paper's failure rule — ‖pos_des − pos‖ > e_max (m) at any valid instant, or the state was
     non-finite at any valid instant. `finite` [T,B] (bool, e.g. all state entries finite) is optional; a
@@ -86,15 +95,8 @@ def summarize(rmse, heading, failed) -> dict:
 
     r_mean, r_std = stats(rmse)
     h_mean, h_std = stats(heading)
-    return {
-        "pos_rmse_mean": r_mean,
-        "pos_rmse_std": r_std,
-        "heading_err_mean_deg": h_mean,
-        "heading_err_std_deg": h_std,
-        "success_rate": (n - n_failed) / n if n else None,
-        "n_trials": n,
-        "n_failed": n_failed,
-    }
+    values = (r_mean, r_std, h_mean, h_std, (n - n_failed) / n if n else None, n, n_failed)
+    return dict(zip(SUMMARY_KEYS, values))
 
 
 def delay_margin(max_errors: Sequence[float], delays: Sequence[float], e_th: float) -> float:

@@ -16,7 +16,6 @@ no `show()`, no global backend switch, no LaTeX). Files are written atomically.
 from __future__ import annotations
 
 import io
-import math
 import os
 import re
 from pathlib import Path
@@ -25,14 +24,8 @@ import numpy as np
 import torch
 from matplotlib.figure import Figure
 
-from diffquad.core.disturbance import schedule_active
 from diffquad.evaluation.results import atomic_write_bytes
-
-#: the reference/true ratios drawn in the uncertainty polar chart: (label, field, index or None)
-RATIO_FIELDS = (("mass", "mass", None), ("Jxx", "inertia", (0, 0)), ("Jyy", "inertia", (1, 1)),
-                ("Jzz", "inertia", (2, 2)), ("arm", "arm_length", None), ("k_t", "k_thrust", None),
-                ("k_τ", "k_torque", None), ("τ_m", "tau_motor", None), ("ω_max", "omega_max", None),
-                ("k_d,x", "drag", (0,)), ("k_d,y", "drag", (1,)), ("k_d,z", "drag", (2,)))
+from diffquad.scenarios import INTENSITY, make_scenario
 
 
 def _save(fig: Figure, path: Path) -> Path:
@@ -113,119 +106,52 @@ def _equal_3d(ax, pts: np.ndarray, min_span: float = 1.0) -> None:
     ax.tick_params(labelsize=7)
 
 
-def _scenario_panels(fig: Figure, sub, result, recs, trial: int) -> None:
-    tr = result.trials
-    exp = tr.experiment
-    first = next(iter(recs.values()))
-    t = _np(first.t)
-    tc = t[:-1]  # command / wind instants
-    a = fig.add_subplot(sub[0, 0])
-    b = fig.add_subplot(sub[0, 1], projection="polar" if exp == "uncertainty" else None)
-    d = tr.disturbances()
+class PanelView:
+    """What a scenario's `plot_panels` draws from: the time bases `t` [T+1] and `tc` [T] (command / wind
+    instants, s), the recordings `recs` (name → `Recording`, CPU), `first` of them, the `trial` index, the run's
+    `trials`, a fresh `disturbances` of them, the control period `dt`, and small drawing helpers."""
 
-    def rotor_mean(ax, title="mean rotor speed"):
-        for n, rec in recs.items():
-            ax.plot(t, _np(rec.rotor[:, trial]).mean(-1), lw=1.2, label=n)
-        ax.set(xlabel="t [s]", ylabel="ω̄ [rad/s]", title=title)
+    def __init__(self, result, recs, trial: int) -> None:
+        self.trials, self.recs, self.trial = result.trials, recs, trial
+        self.first = next(iter(recs.values()))
+        self.t = _np(self.first.t)
+        self.tc = self.t[:-1]
+        self.dt = self.trials.dt
+        self.disturbances = self.trials.disturbances()
+
+    @staticmethod
+    def np(x) -> np.ndarray:
+        """A tensor (or array) as a float64 numpy array."""
+        return _np(x)
+
+    @staticmethod
+    def circle(center, radius):
+        """An unfilled grey circle patch (for `ax.add_patch`)."""
+        return _circle(center, radius)
+
+    def rotor_np(self) -> dict[str, np.ndarray]:
+        """Rotor speeds [T+1, 4] (rad/s) of the trial per controller."""
+        return {n: _np(rec.rotor[:, self.trial]) for n, rec in self.recs.items()}
+
+    @staticmethod
+    def finish(ax, xlabel: str, ylabel: str, title: str, fontsize: int = 8, ncol: int = 1) -> None:
+        """Labels, title, legend and grid of a line panel."""
+        ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
+        ax.legend(fontsize=fontsize, ncol=ncol)
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8)
 
-    if exp == "wind":
-        w = _np(first.wind[:, trial])
-        for i, c in enumerate("xyz"):
-            a.plot(tc, w[:, i], lw=1.1, label=f"v_wind,{c}")
-        a.plot(tc, np.linalg.norm(w, axis=-1), "k", lw=1.3, label="‖v_wind‖")
-        a.set(xlabel="t [s]", ylabel="[m/s]", title="wind velocity (world)")
-        a.legend(fontsize=8)
-        a.grid(True, alpha=0.3)
-        rotor_mean(b)
-    elif exp in ("force", "torque"):
-        vec = d.force if exp == "force" else d.torque
-        sw = d.force_switch if exp == "force" else d.torque_switch
-        tt = torch.as_tensor(t, dtype=vec.dtype, device=vec.device)
-        on = schedule_active(sw[trial:trial + 1].expand(len(t), -1), tt)
-        v = _np(vec[trial])[None, :] * _np(on)[:, None]
-        unit, frame = ("N", "world") if exp == "force" else ("N m", "body")
-        for i, c in enumerate("xyz"):
-            a.plot(t, v[:, i], lw=1.2, label=f"{exp[0]}_{c}")
-        a.plot(t, np.linalg.norm(v, axis=-1), "k", lw=1.3, label="norm")
-        a.set(xlabel="t [s]", ylabel=f"[{unit}]", title=f"external {exp} ({frame} frame)")
-        a.legend(fontsize=8)
-        a.grid(True, alpha=0.3)
-        rotor_mean(b)
-    elif exp == "rotoreff":
-        k = _np(tr.true_params.motor_eff[trial])
-        bars = a.bar(np.arange(1, 5), k, color=["C0", "C1", "C2", "C3"])
-        a.axhline(1.0, color="k", lw=0.8, ls="--")
-        a.bar_label(bars, fmt="%.2f", fontsize=8)
-        a.set(xlabel="rotor", ylabel="k_eff", title="rotor effectiveness", xticks=[1, 2, 3, 4])
-        styles = ["-", "--", ":", "-."]
-        for j, (n, rec) in enumerate(recs.items()):
-            r = _np(rec.rotor[:, trial])
-            for i in range(4):
-                b.plot(t, r[:, i], color=f"C{i}", ls=styles[j % 4], lw=1.0,
-                       label=f"{n} rotor {i + 1}" if len(recs) <= 2 else (f"rotor {i + 1}" if j == 0 else None))
-        b.set(xlabel="t [s]", ylabel="ω [rad/s]", title="rotor speeds" + ("" if len(recs) <= 2 else
-                                                                        " (line style = controller order)"))
-        b.legend(fontsize=7, ncol=2)
-        b.grid(True, alpha=0.3)
-    elif exp == "payload":
-        hubs = _np(tr.nominal.rotor_positions()[0])
-        for i in range(4):
-            a.plot([0, hubs[i, 0]], [0, hubs[i, 1]], "k-", lw=2)
-            a.add_patch(_circle(hubs[i, :2], 0.35 * float(tr.nominal.arm_length[0])))
-        off = _np(d.payload_offset[trial])
-        ratio = float(d.payload_mass[trial] / tr.nominal.mass[0])
-        a.plot([off[0]], [off[1]], "o", color="C3", ms=6 + 20 * min(ratio, 1.0),
-               label=f"payload at ({off[0]:.3f}, {off[1]:.3f}, {off[2]:.3f}) m")
-        a.set(xlabel="x_body [m]", ylabel="y_body [m]", title="payload location (body frame, top view)")
-        a.set_aspect("equal", adjustable="datalim")
-        a.legend(fontsize=8, loc="lower right")
-        a.grid(True, alpha=0.3)
-        tt = torch.as_tensor(t, dtype=d.payload_switch.dtype, device=d.payload_switch.device)
-        on = _np(schedule_active(d.payload_switch[trial:trial + 1].expand(len(t), -1), tt))
-        b.step(t, ratio * on, where="post", color="C3", lw=1.5)
-        b.set(xlabel="t [s]", ylabel="m_payload / m", title="payload mass ratio", ylim=(-0.02, max(ratio, 0.05) * 1.2))
-        b.grid(True, alpha=0.3)
-    elif exp == "uncertainty":
-        labels, vals = [], []
-        for lab, fld, idx in RATIO_FIELDS:
-            true = getattr(tr.true_params, fld)[trial]
-            refv = getattr(tr.reference_params, fld)[trial]
-            if idx is not None:
-                true, refv = true[idx], refv[idx]
-            if float(true) != 0:
-                labels.append(lab)
-                vals.append(float(refv / true))
-        ang = np.linspace(0, 2 * math.pi, len(vals), endpoint=False)
-        closed = np.r_[ang, ang[:1]]
-        b.plot(closed, np.r_[vals, vals[:1]], "C3-o", lw=1.5, ms=3, label="reference / true")
-        b.plot(closed, np.ones_like(closed), "k--", lw=1.0, label="true")
-        b.set_ylim(0, max(1.2, 1.1 * max(vals)))
-        b.set_yticks([0.5, 1.0])
-        b.set_xticks(ang)
-        b.set_xticklabels(labels, fontsize=8)
-        b.set_title("reference model / true parameters", fontsize=10)
-        b.legend(fontsize=7, loc="lower left", bbox_to_anchor=(-0.15, -0.15))
-        rotor_mean(a)
-    elif exp == "latency":
-        lat = d.latency_steps
-        k = int(lat[trial]) if lat is not None else 0
-        for n, rec in recs.items():
-            line, = a.plot(tc, _np(rec.command[:, trial, 0]), lw=1.0, ls="--", label=f"{n} commanded")
-            a.plot(t, _np(rec.rotor[:, trial, 0]), lw=1.2, color=line.get_color(), label=f"{n} actual")
-        a.set(xlabel="t [s]", ylabel="ω₁ [rad/s]", title=f"rotor 1: command vs actual (delay {k * tr.dt:.3f} s)")
-        a.legend(fontsize=7)
-        a.grid(True, alpha=0.3)
-        rotor_mean(b)
-    else:  # "no"
-        r = {n: _np(rec.rotor[:, trial]) for n, rec in recs.items()}
-        for n, x in r.items():
-            a.plot(t, x.max(-1) - x.min(-1), lw=1.2, label=n)
-        a.set(xlabel="t [s]", ylabel="[rad/s]", title="rotor speed spread (max − min)")
-        a.legend(fontsize=8)
-        a.grid(True, alpha=0.3)
-        rotor_mean(b)
+    def rotor_mean(self, ax, title: str = "mean rotor speed") -> None:
+        """The trial's mean rotor speed per controller."""
+        for n, x in self.rotor_np().items():
+            ax.plot(self.t, x.mean(-1), lw=1.2, label=n)
+        self.finish(ax, "t [s]", "ω̄ [rad/s]", title)
+
+
+def _scenario_panels(fig: Figure, sub, result, recs, trial: int) -> None:
+    scenario = make_scenario(result.trials.experiment, **result.trials.scenario_options)
+    a = fig.add_subplot(sub[0, 0])
+    b = fig.add_subplot(sub[0, 1], projection=scenario.panel_projection)
+    scenario.plot_panels(a, b, PanelView(result, recs, trial))
 
 
 def _circle(center, radius):
@@ -237,8 +163,6 @@ def _circle(center, radius):
 # ====================================================================== when2fail
 def plot_when2fail(res, out_dir: str | os.PathLike) -> list[Path]:
     """`when2fail_<experiment>.png`: success rate, position RMSE and heading error vs intensity."""
-    from diffquad.scenarios import INTENSITY
-
     fig = Figure(figsize=(14, 4.2), layout="constrained")
     axs = fig.subplots(1, 3)
     for n, pts in res.curves.items():

@@ -31,8 +31,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-SUMMARY_KEYS = ("pos_rmse_mean", "pos_rmse_std", "heading_err_mean_deg", "heading_err_std_deg", "success_rate",
-                "n_trials", "n_failed")
+from diffquad.evaluation.metrics import SUMMARY_KEYS
+
 TRIAL_COLUMNS = ("controller", "trial", "pos_rmse", "heading_err_deg", "max_err", "failed", "diverged")
 
 

@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
 
 from diffquad.core.disturbance import Disturbances
 from diffquad.core.params import QuadParams
-from diffquad.scenarios.ranges import INTENSITY, NoConfig, SwitchConfig, build_config
+from diffquad.scenarios.ranges import IntensitySpec, NoConfig, SwitchConfig, build_config
 
 _F64 = torch.float64
 
@@ -96,12 +96,38 @@ class ScenarioSample:
         return {}
 
 
-class Scenario:
-    """Base class: subclasses set `name`, `config_cls` and implement `_sample`. `config` is the frozen
-    config dataclass (see `ranges.py`); keyword overrides replace its fields."""
+@dataclass(frozen=True)
+class CliOption:
+    """A command-line flag of a scenario: `--flag VALUE` sets config field `field` (type `type`, one of
+    `choices` if given); `help` for `--help`."""
 
-    name: str = ""
-    config_cls: type = NoConfig
+    flag: str
+    field: str
+    type: type
+    help: str
+    choices: tuple[str, ...] | None = None
+    metavar: str | None = None
+
+
+class Scenario:
+    """Base class of a self-describing scenario. A subclass sets, in its own module:
+
+    - `name` (registry name) and `config_cls` (its frozen config dataclass: the normal-mode ranges);
+    - `intensity_spec` (`IntensitySpec`: what a when2fail intensity I means and which values are allowed) and
+      `when2fail_default` ((max_intensity, intensity_step) of a default sweep);
+    - `cli_options` (flags of `eval/run.py` that set config fields) and `panel_projection` (None or "polar",
+      for the second plot panel);
+    - `_sample` (the draw) and, optionally, `plot_panels(a, b, view)` (its two panels of the rollout figure).
+
+    Registering it is one line in `diffquad.scenarios.SCENARIO_CLASSES`. `config` is the config dataclass;
+    keyword overrides replace its fields."""
+
+    name: ClassVar[str] = ""
+    config_cls: ClassVar[type] = NoConfig
+    intensity_spec: ClassVar[IntensitySpec] = IntensitySpec("ignored (no disturbance)")
+    when2fail_default: ClassVar[tuple[float, float]] = (0.0, 1.0)
+    cli_options: ClassVar[tuple[CliOption, ...]] = ()
+    panel_projection: ClassVar[str | None] = None
 
     def __init__(self, config: Any = None, **overrides: Any) -> None:
         self.config = build_config(self.config_cls, config, overrides)
@@ -113,7 +139,7 @@ class Scenario:
         """None, or the when2fail intensity as a float; ValueError naming the value and the allowed range."""
         if intensity is None:
             return None
-        spec = INTENSITY[self.name]
+        spec = self.intensity_spec
         try:
             val = float(intensity)
         except (TypeError, ValueError):
@@ -136,7 +162,7 @@ class Scenario:
         dtype: torch.dtype = torch.float32,
     ) -> ScenarioSample:
         """Draw the scenario for `batch` envs from `generator` (same seed → same sample). intensity None =
-        normal mode; a number = when2fail intensity (see `ranges.INTENSITY`)."""
+        normal mode; a number = when2fail intensity (see the class's `intensity_spec`)."""
         if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
             raise ValueError(f"batch must be an integer ≥ 1, got {batch!r}")
         if not isinstance(generator, torch.Generator):
@@ -149,6 +175,15 @@ class Scenario:
     def _sample(self, batch: int, g: torch.Generator, intensity: float | None, device: torch.device,
                 dtype: torch.dtype) -> ScenarioSample:
         raise NotImplementedError
+
+    def plot_panels(self, a, b, view) -> None:
+        """Draw this scenario's two panels of the rollout figure on axes `a` and `b`; `view` is a
+        `diffquad.evaluation.plots.PanelView` (time bases, recordings, the trial, disturbances, helpers).
+        Default: the rotor-speed spread and the mean rotor speed."""
+        for n, x in view.rotor_np().items():
+            a.plot(view.t, x.max(-1) - x.min(-1), lw=1.2, label=n)
+        view.finish(a, "t [s]", "[rad/s]", "rotor speed spread (max − min)")
+        view.rotor_mean(b)
 
 
 class NoScenario(Scenario):

@@ -7,12 +7,13 @@ on the sphere and the magnitude U(0, max) (normal mode) or exactly I (when2fail)
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from diffquad.core.disturbance import Disturbances
+from diffquad.core.disturbance import Disturbances, schedule_active
 from diffquad.core.params import QuadParams
 from diffquad.scenarios.base import (
     Scenario,
@@ -23,7 +24,26 @@ from diffquad.scenarios.base import (
     uniform,
     unit_vectors,
 )
-from diffquad.scenarios.ranges import ForceConfig, TorqueConfig
+from diffquad.scenarios.ranges import Config, IntensitySpec, Range, SwitchConfig, check_range
+
+
+@dataclass(frozen=True)
+class ForceConfig(Config):
+    """External force at the COM, world frame: direction uniform on the sphere, magnitude U(magnitude) N.
+    (The paper's code draws each component in U(0, max), i.e. the positive octant only; we do not.)"""
+
+    magnitude: Range = (0.0, 1.0)
+    switch: SwitchConfig = field(default_factory=SwitchConfig)
+
+    def _check(self) -> None:
+        self._set("magnitude", check_range(type(self).__name__, "magnitude", self.magnitude))
+
+
+@dataclass(frozen=True)
+class TorqueConfig(ForceConfig):
+    """External torque, body frame: direction uniform on the sphere, magnitude U(magnitude) N m."""
+
+    magnitude: Range = (0.0, 0.1)
 
 
 @dataclass(eq=False)
@@ -55,6 +75,26 @@ class ForceScenario(Scenario):
 
     name = "force"
     config_cls = ForceConfig
+    intensity_spec = IntensitySpec("force magnitude = exactly I N, random direction (schedule as in normal mode)")
+    when2fail_default = (5.0, 1.0)
+    #: the vector's unit and frame (for plots)
+    unit_frame = ("N", "world")
+
+    def _vector_and_switch(self, d: Disturbances) -> tuple[Tensor, Tensor]:
+        return d.force, d.force_switch
+
+    def plot_panels(self, a, b, view) -> None:
+        """The applied vector over time (zero while switched off), and the mean rotor speed."""
+        vec, sw = self._vector_and_switch(view.disturbances)
+        tt = torch.as_tensor(view.t, dtype=vec.dtype, device=vec.device)
+        on = schedule_active(sw[view.trial:view.trial + 1].expand(len(view.t), -1), tt)
+        v = view.np(vec[view.trial])[None, :] * view.np(on)[:, None]
+        unit, frame = self.unit_frame
+        for i, c in enumerate("xyz"):
+            a.plot(view.t, v[:, i], lw=1.2, label=f"{self.name[0]}_{c}")
+        a.plot(view.t, np.linalg.norm(v, axis=-1), "k", lw=1.3, label="norm")
+        view.finish(a, "t [s]", f"[{unit}]", f"external {self.name} ({frame} frame)")
+        view.rotor_mean(b)
 
     def _sample(self, batch, g, intensity, device, dtype) -> VectorSample:
         cfg = self.config
@@ -75,3 +115,9 @@ class TorqueScenario(ForceScenario):
 
     name = "torque"
     config_cls = TorqueConfig
+    intensity_spec = IntensitySpec("torque magnitude = exactly I N m, random direction (schedule as in normal mode)")
+    when2fail_default = (0.5, 0.1)
+    unit_frame = ("N m", "body")
+
+    def _vector_and_switch(self, d: Disturbances) -> tuple[Tensor, Tensor]:
+        return d.torque, d.torque_switch

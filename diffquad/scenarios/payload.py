@@ -8,12 +8,12 @@ detached at the second, and so on. It is not part of `true_params`: `QuadSim` at
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
 
-from diffquad.core.disturbance import Disturbances
+from diffquad.core.disturbance import Disturbances, schedule_active
 from diffquad.core.params import QuadParams
 from diffquad.scenarios.base import (
     Scenario,
@@ -23,7 +23,21 @@ from diffquad.scenarios.base import (
     sample_switch_times,
     uniform,
 )
-from diffquad.scenarios.ranges import PayloadConfig
+from diffquad.scenarios.ranges import Config, IntensitySpec, Range, SwitchConfig, check_number, check_range
+
+
+@dataclass(frozen=True)
+class PayloadConfig(Config):
+    """Point-mass payload: mass_ratio × vehicle mass (kg/kg); offset: each body-axis component of the attach
+    point U(−offset, offset) × arm length (from the body-frame origin); switch: attach/detach schedule."""
+
+    mass_ratio: Range = (0.0, 0.5)
+    offset: float = 0.2
+    switch: SwitchConfig = field(default_factory=SwitchConfig)
+
+    def _check(self) -> None:
+        self._set("mass_ratio", check_range("PayloadConfig", "mass_ratio", self.mass_ratio))
+        self._set("offset", check_number("PayloadConfig", "offset", self.offset))
 
 
 @dataclass(eq=False)
@@ -55,6 +69,29 @@ class PayloadScenario(Scenario):
 
     name = "payload"
     config_cls = PayloadConfig
+    intensity_spec = IntensitySpec("payload mass ratio = I (offset and schedule as in normal mode)")
+    when2fail_default = (2.0, 0.5)
+
+    def plot_panels(self, a, b, view) -> None:
+        """Top view of the payload's attach point on the airframe, and its mass ratio over time."""
+        tr, d, trial = view.trials, view.disturbances, view.trial
+        hubs = view.np(tr.nominal.rotor_positions()[0])
+        for i in range(4):
+            a.plot([0, hubs[i, 0]], [0, hubs[i, 1]], "k-", lw=2)
+            a.add_patch(view.circle(hubs[i, :2], 0.35 * float(tr.nominal.arm_length[0])))
+        off = view.np(d.payload_offset[trial])
+        ratio = float(d.payload_mass[trial] / tr.nominal.mass[0])
+        a.plot([off[0]], [off[1]], "o", color="C3", ms=6 + 20 * min(ratio, 1.0),
+               label=f"payload at ({off[0]:.3f}, {off[1]:.3f}, {off[2]:.3f}) m")
+        a.set(xlabel="x_body [m]", ylabel="y_body [m]", title="payload location (body frame, top view)")
+        a.set_aspect("equal", adjustable="datalim")
+        a.legend(fontsize=8, loc="lower right")
+        a.grid(True, alpha=0.3)
+        tt = torch.as_tensor(view.t, dtype=d.payload_switch.dtype, device=d.payload_switch.device)
+        on = view.np(schedule_active(d.payload_switch[trial:trial + 1].expand(len(view.t), -1), tt))
+        b.step(view.t, ratio * on, where="post", color="C3", lw=1.5)
+        b.set(xlabel="t [s]", ylabel="m_payload / m", title="payload mass ratio", ylim=(-0.02, max(ratio, 0.05) * 1.2))
+        b.grid(True, alpha=0.3)
 
     def _sample(self, batch, g, intensity, device, dtype) -> PayloadSample:
         cfg = self.config

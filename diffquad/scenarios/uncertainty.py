@@ -14,20 +14,53 @@ diagonal entries × f_i), arm_length, k_thrust, k_torque, tau_motor, omega_max, 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from diffquad.core.params import QuadParams
-from diffquad.scenarios.base import Scenario, ScenarioSample, expand_params, uniform
-from diffquad.scenarios.ranges import UncertaintyConfig
+from diffquad.scenarios.base import CliOption, Scenario, ScenarioSample, expand_params, uniform
+from diffquad.scenarios.ranges import Config, IntensitySpec, check_number
 
 #: perturbed parameters and their number of independent factors (drawn in this order)
 PERTURBED: dict[str, int] = {
     "mass": 1, "inertia": 3, "arm_length": 1, "k_thrust": 1, "k_torque": 1, "tau_motor": 1, "omega_max": 1,
     "drag": 3, "rotor_drag": 3,
 }
+
+
+UNCERTAINTY_MODES = ("uniform", "scaled")
+#: the reference/true ratios drawn in the uncertainty polar chart: (label, field, index or None)
+RATIO_FIELDS = (("mass", "mass", None), ("Jxx", "inertia", (0, 0)), ("Jyy", "inertia", (1, 1)),
+                ("Jzz", "inertia", (2, 2)), ("arm", "arm_length", None), ("k_t", "k_thrust", None),
+                ("k_τ", "k_torque", None), ("τ_m", "tau_motor", None), ("ω_max", "omega_max", None),
+                ("k_d,x", "drag", (0,)), ("k_d,y", "drag", (1,)), ("k_d,z", "drag", (2,)))
+
+
+@dataclass(frozen=True)
+class UncertaintyConfig(Config):
+    """Model uncertainty of the controller's reference model (the true vehicle stays nominal).
+
+    mode "uniform": every reference parameter × (1 + U(−uniform_range, uniform_range)).
+    mode "scaled": scale c ~ U(−c_max, c_max), physical scaling laws (see `uncertainty.py`), then every
+    parameter × (1 + U(−noise, noise)); kt_exponent: k_t,ref = k_t,true · exp(kt_exponent · c).
+    """
+
+    mode: str = "uniform"
+    uniform_range: float = 0.1
+    c_max: float = 0.3
+    noise: float = 0.2
+    kt_exponent: float = 4.73
+
+    def _check(self) -> None:
+        if self.mode not in UNCERTAINTY_MODES:
+            raise ValueError(f"UncertaintyConfig.mode must be one of {UNCERTAINTY_MODES}, got {self.mode!r}")
+        for name in ("uniform_range", "c_max", "noise"):
+            self._set(name, check_number("UncertaintyConfig", name, getattr(self, name), hi=1.0, hi_open=True))
+        self._set("kt_exponent", check_number("UncertaintyConfig", "kt_exponent", self.kt_exponent, lo=-math.inf))
 
 
 @dataclass(eq=False)
@@ -58,6 +91,35 @@ class UncertaintyScenario(Scenario):
 
     name = "uncertainty"
     config_cls = UncertaintyConfig
+    intensity_spec = IntensitySpec("uniform: range r = I; scaled: c_max = I", upper=1.0, upper_open=True)
+    when2fail_default = (0.9, 0.1)
+    cli_options = (CliOption("--uncertainty", "mode", str, "model-uncertainty mode for --experiment uncertainty "
+                             "(default: uniform)", choices=UNCERTAINTY_MODES),)
+    panel_projection = "polar"
+
+    def plot_panels(self, a, b, view) -> None:
+        """The mean rotor speed, and a polar chart of reference / true parameter ratios of the trial."""
+        tr, trial = view.trials, view.trial
+        labels, vals = [], []
+        for lab, fld, idx in RATIO_FIELDS:
+            true = getattr(tr.true_params, fld)[trial]
+            refv = getattr(tr.reference_params, fld)[trial]
+            if idx is not None:
+                true, refv = true[idx], refv[idx]
+            if float(true) != 0:
+                labels.append(lab)
+                vals.append(float(refv / true))
+        ang = np.linspace(0, 2 * math.pi, len(vals), endpoint=False)
+        closed = np.r_[ang, ang[:1]]
+        b.plot(closed, np.r_[vals, vals[:1]], "C3-o", lw=1.5, ms=3, label="reference / true")
+        b.plot(closed, np.ones_like(closed), "k--", lw=1.0, label="true")
+        b.set_ylim(0, max(1.2, 1.1 * max(vals)))
+        b.set_yticks([0.5, 1.0])
+        b.set_xticks(ang)
+        b.set_xticklabels(labels, fontsize=8)
+        b.set_title("reference model / true parameters", fontsize=10)
+        b.legend(fontsize=7, loc="lower left", bbox_to_anchor=(-0.15, -0.15))
+        view.rotor_mean(a)
 
     def _sample(self, batch, g, intensity, device, dtype) -> UncertaintySample:
         cfg = self.config

@@ -26,16 +26,38 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from diffquad.core.disturbance import Disturbances
 from diffquad.core.params import QuadParams
 from diffquad.scenarios.base import Scenario, ScenarioSample, check_dt, expand_params, uniform
-from diffquad.scenarios.ranges import WindConfig
+from diffquad.scenarios.ranges import Config, IntensitySpec, Range, check_number, check_range
 
 FT = 0.3048  # m per ft
 _SQRT3 = math.sqrt(3.0)
+
+
+@dataclass(frozen=True)
+class WindConfig(Config):
+    """Mean wind + Dryden turbulence (MIL-F-8785C low altitude). mean_speed m/s (horizontal, azimuth uniform);
+    gust_std m/s = σ_u = σ_v (σ_w from the spec's ratio at `altitude`); altitude m (converted to ft for the
+    spec's formulas); min_airspeed m/s: V = max(mean speed, min_airspeed) sets the turbulence time scales;
+    turbulence False = mean wind only."""
+
+    mean_speed: Range = (0.0, 3.0)
+    gust_std: Range = (0.25, 0.5)
+    altitude: float = 2.0
+    min_airspeed: float = 1.0
+    turbulence: bool = True
+
+    def _check(self) -> None:
+        self._set("mean_speed", check_range("WindConfig", "mean_speed", self.mean_speed))
+        self._set("gust_std", check_range("WindConfig", "gust_std", self.gust_std))
+        self._set("altitude", check_number("WindConfig", "altitude", self.altitude, lo=1e-3))
+        self._set("min_airspeed", check_number("WindConfig", "min_airspeed", self.min_airspeed, lo=1e-3))
+        self._set("turbulence", bool(self.turbulence))
 
 
 def dryden_low_altitude(altitude_m: float) -> tuple[float, float, float, float]:
@@ -191,6 +213,17 @@ class WindScenario(Scenario):
 
     name = "wind"
     config_cls = WindConfig
+    intensity_spec = IntensitySpec("mean wind speed = I m/s (gust std as in normal mode)")
+    when2fail_default = (5.0, 1.0)
+
+    def plot_panels(self, a, b, view) -> None:
+        """Wind velocity (world) of the trial, and the mean rotor speed."""
+        w = view.np(view.first.wind[:, view.trial])
+        for i, c in enumerate("xyz"):
+            a.plot(view.tc, w[:, i], lw=1.1, label=f"v_wind,{c}")
+        a.plot(view.tc, np.linalg.norm(w, axis=-1), "k", lw=1.3, label="‖v_wind‖")
+        view.finish(a, "t [s]", "[m/s]", "wind velocity (world)")
+        view.rotor_mean(b)
 
     def _sample(self, batch, g, intensity, device, dtype) -> WindSample:
         cfg = self.config

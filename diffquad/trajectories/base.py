@@ -13,11 +13,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from diffquad.core.batch import Batched
 from diffquad.core.constants import GRAVITY
 
 
 @dataclass
-class FlatRef:
+class FlatRef(Batched):
     """Flat outputs at one time instant, batched (leading dims [..., B])."""
 
     pos: Tensor  # [B,3] m, world

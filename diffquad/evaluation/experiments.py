@@ -1,0 +1,340 @@
+"""The three experiments of the paper on top of trials and stacking: `evaluate` (normal mode or one intensity),
+`when2fail` (intensity sweep) and `delay_margin`. Controller-agnostic: controllers come in as a dict name →
+spec (a zero-argument factory, preferred, or a `Controller` instance that is reset before every flight).
+
+Each takes a `RunConfig` (positional) and/or its fields as keywords (`RunConfig.build`); names that are not
+fields are scenario options (e.g. mode="scaled", delay=0.05). The same arguments give identical numbers.
+
+Metrics (`diffquad.evaluation.metrics`), once at the end of a flight: position RMSE over the whole trial, mean
+wrapped heading error (deg), max position error, failed = error > e_max (5 m) at any instant or the state went
+non-finite (the simulator freezes such an env and flags it; a divergence is a failed trial, never a crash).
+Summary means/stds are over the successful trials.
+
+when2fail: intensities 0, step, 2·step, … ≤ max_intensity (each from the same seed: common random numbers
+along the sweep); a controller stops after the first intensity whose success rate is below `fail_threshold`.
+
+Delay margin (paper §III-B.4): on the nominal vehicle without other disturbances, for each trajectory of
+`DELAY_TRAJECTORIES` the delay is raised in steps of one control period (0.01 s at 100 Hz) from 0 to
+`max_delay` until max ‖e‖ > e_th; the margin is the last delay that stayed within e_th (0 if already the
+undelayed flight exceeds it, `max_delay` if no delay does). All delays (and all trajectories) of a
+controller fly as one batch, env k with latency k control periods and a fresh simulator and controller
+state; the first failing delay is then read off, which gives exactly the sequential definition.
+Trajectories: "hover" (start offset `HOVER_OFFSET` m along (1, 1, 1)/√3 from the hover point, so it is a
+test at all), "circle" (radius 2 m, 0.2 Hz) and three random primitive chains of rising difficulty,
+"random_easy" / "random_medium" / "random_hard": one chain drawn from the seed with the "random" sampling
+bounds (displacement, velocity, acceleration) scaled by 0.2 / 0.35 / 0.5 — the same path shape at rising
+size, speed and acceleration (the full-size "random" chains are too aggressive to fly within 0.5 m even
+without delay).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from diffquad.core.disturbance import Disturbances
+from diffquad.core.params import QuadParams
+from diffquad.core.state import QuadState
+from diffquad.evaluation import metrics
+from diffquad.evaluation.closed_loop import Recording
+from diffquad.evaluation.config import InputError, RunConfig, check_choice, check_float
+from diffquad.evaluation.stacking import (
+    ConcatTrajectory,
+    ControllerSpec,
+    check_controllers,
+    fly_controllers,
+    recording_to_cpu,
+    steps_per_flight,
+)
+from diffquad.evaluation.trials import Trials, make_trials, sample_trajectory
+from diffquad.scenarios import make_scenario, when2fail_defaults
+from diffquad.trajectories import Trajectory
+
+#: initial position offset (m) of the hover trajectory in the delay-margin test
+HOVER_OFFSET = 0.2
+#: the delay-margin trajectories; random_* scale the "random" sampling bounds by these factors
+RANDOM_LEVELS = {"random_easy": 0.2, "random_medium": 0.35, "random_hard": 0.5}
+DELAY_TRAJECTORIES = ("hover", "circle", *RANDOM_LEVELS)
+
+
+# ====================================================================== metrics of one controller
+@dataclass(eq=False)
+class ControllerResult:
+    """Per-trial metrics [B] (CPU; float64 / bool) and the summary of one controller's run; `recording` on
+    the CPU when kept."""
+
+    name: str
+    pos_rmse: Tensor
+    heading_err_deg: Tensor
+    max_err: Tensor
+    failed: Tensor
+    diverged: Tensor
+    summary: dict[str, Any]
+    recording: Recording | None = None
+    stats: dict[str, Tensor] = field(default_factory=dict)
+
+
+def score(name: str, rec: Recording, e_max: float = metrics.E_MAX, keep_recording: bool = True) -> ControllerResult:
+    """Metrics of one recording (one host sync at the end)."""
+    finite = (~rec.diverged)[None].expand(rec.pos.shape[0], -1)
+    rmse = metrics.position_rmse(rec.pos, rec.pos_des)
+    head = metrics.heading_error_deg(rec.yaw, rec.yaw_des)
+    emax = metrics.max_position_error(rec.pos, rec.pos_des)
+    fail = metrics.failed(rec.pos, rec.pos_des, finite, e_max=e_max)
+    rmse, head, emax = (x.detach().to("cpu", torch.float64) for x in (rmse, head, emax))
+    fail, div = fail.cpu(), rec.diverged.cpu()
+    return ControllerResult(
+        name=name, pos_rmse=rmse, heading_err_deg=head, max_err=emax, failed=fail, diverged=div,
+        summary=metrics.summarize(rmse, head, fail),
+        recording=recording_to_cpu(rec) if keep_recording else None,
+        stats={k: v.detach().to("cpu", torch.float64) for k, v in rec.stats.items()},
+    )
+
+
+def _progress(progress: bool | Any, total: int, desc: str):
+    if progress is False or progress is None:
+        return None
+    if progress is True:
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc=desc, unit="step", leave=False, dynamic_ncols=True, mininterval=0.5)
+    return progress  # a caller's bar
+
+
+def _close_bar(bar, progress) -> None:
+    if bar is not None and progress is True:
+        bar.close()
+
+
+# ====================================================================== evaluate
+@dataclass(eq=False)
+class EvalResult:
+    """A normal (or fixed-intensity) run: the trials and each controller's results (in the given order)."""
+
+    trials: Trials
+    controllers: dict[str, ControllerResult]
+    wall_s: float = 0.0
+
+    @property
+    def experiment(self) -> str:
+        return self.trials.experiment
+
+    def scenario_values(self) -> dict[str, Tensor]:
+        return self.trials.describe()
+
+
+def evaluate(controllers: Mapping[str, ControllerSpec], config: RunConfig | None = None, /, *,
+             progress: bool | Any = False, keep_recordings: bool = True, **fields: Any) -> EvalResult:
+    """Run `num_trials` paired trials of the config's experiment for every controller (module docstring).
+    intensity None = normal mode (each disturbance from its normal-mode ranges), a number = the when2fail
+    intensity. `InputError` for bad names/values."""
+    t0 = time.perf_counter()
+    controllers = check_controllers(controllers)
+    trials = make_trials(config, **fields)
+    res = evaluate_trials(controllers, trials, progress, keep_recordings=keep_recordings)
+    res.wall_s = time.perf_counter() - t0
+    return res
+
+
+def evaluate_trials(controllers, trials: Trials, progress, *, keep_recordings: bool,
+                    desc: str | None = None) -> EvalResult:
+    """Fly and score `controllers` on already sampled `trials`."""
+    cfg = trials.config
+    n_flights = 1 if cfg.stack else len(controllers)
+    bar = _progress(progress, n_flights * steps_per_flight(cfg.duration, cfg.dt),
+                    desc or f"{cfg.experiment}: {', '.join(controllers)}")
+    try:
+        recs = fly_controllers(
+            controllers, true_params=trials.true_params, reference_params=trials.reference_params,
+            disturbances=trials.disturbances, trajectory=trials.trajectory, dt=cfg.dt,
+            duration=cfg.duration, seed=cfg.seed, init_state=trials.init_state, stack=cfg.stack, progress=bar)
+    finally:
+        _close_bar(bar, progress)
+    results = {n: score(n, r, cfg.e_max, keep_recordings) for n, r in recs.items()}
+    return EvalResult(trials=trials, controllers=results)
+
+
+# ====================================================================== when2fail
+@dataclass(eq=False)
+class When2FailResult:
+    """`curves[name]`: one point per tested intensity ({intensity, success_rate, pos_rmse_mean,
+    heading_err_mean_deg, …}); `runs[i]` the `EvalResult` (metrics only) of `intensities[i]`."""
+
+    experiment: str
+    trajectory: str
+    num_trials: int
+    seed: int
+    fail_threshold: float
+    intensities: list[float]
+    curves: dict[str, list[dict[str, Any]]]
+    runs: list[EvalResult]
+    scenario_options: dict[str, Any] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+
+def intensity_grid(max_intensity: float, intensity_step: float) -> list[float]:
+    """0, step, 2·step, … ≤ max_intensity (rounded to 12 digits)."""
+    mx = check_float("max_intensity", max_intensity)
+    st = check_float("intensity_step", intensity_step, strict=True)
+    n = math.floor(mx / st + 1e-9)
+    return [round(i * st, 12) for i in range(n + 1)]
+
+
+def sweep_intensities(experiment: str, max_intensity: float | None = None, intensity_step: float | None = None,
+                      **scenario_options: Any) -> list[float]:
+    """The when2fail grid of `experiment` (defaults: the scenario's `when2fail_defaults`), cut before the first
+    intensity the scenario does not allow (uncertainty: I < 1)."""
+    d_max, d_step = when2fail_defaults(experiment)
+    grid = intensity_grid(d_max if max_intensity is None else max_intensity,
+                          d_step if intensity_step is None else intensity_step)
+    try:
+        scenario = make_scenario(experiment, **scenario_options)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    allowed = []
+    for x in grid:
+        try:
+            scenario.check_intensity(x)
+        except ValueError:
+            break
+        allowed.append(x)
+    return allowed
+
+
+def when2fail(controllers: Mapping[str, ControllerSpec], config: RunConfig | None = None, /, *,
+              max_intensity: float | None = None, intensity_step: float | None = None, fail_threshold: float = 0.1,
+              progress: bool | Any = False, **fields: Any) -> When2FailResult:
+    """Raise the intensity from 0 to `max_intensity` in `intensity_step` (see `sweep_intensities`); a controller
+    stops after its success rate drops below `fail_threshold`."""
+    t0 = time.perf_counter()
+    controllers = check_controllers(controllers)
+    cfg = RunConfig.build(config, **fields)
+    allowed = sweep_intensities(cfg.experiment, max_intensity, intensity_step, **cfg.scenario_options)
+    thr = check_float("fail_threshold", fail_threshold)
+    if thr > 1:
+        raise InputError(f"fail_threshold must be in [0, 1], got {fail_threshold!r}")
+    active = dict(controllers)
+    curves: dict[str, list[dict[str, Any]]] = {n: [] for n in controllers}
+    runs, tested = [], []
+    bar = _progress(progress, 0, f"when2fail {cfg.experiment}")
+    for x in allowed:
+        if not active:
+            break
+        trials = make_trials(cfg.replace(intensity=x))
+        if bar is not None:
+            bar.total = (bar.total or 0) + (1 if cfg.stack else len(active)) * steps_per_flight(cfg.duration, cfg.dt)
+            bar.set_description(f"when2fail {cfg.experiment} I={x:g}")
+            bar.refresh()
+        res = evaluate_trials(active, trials, bar, keep_recordings=False)
+        runs.append(res)
+        tested.append(x)
+        for n, r in res.controllers.items():
+            curves[n].append({"intensity": x, **{k: r.summary[k] for k in metrics.CURVE_KEYS}})
+            if r.summary["success_rate"] < thr:
+                del active[n]
+    _close_bar(bar, progress)
+    return When2FailResult(experiment=cfg.experiment, trajectory=cfg.trajectory, num_trials=cfg.num_trials,
+                           seed=cfg.seed, fail_threshold=thr, intensities=tested, curves=curves, runs=runs,
+                           scenario_options=dict(cfg.scenario_options), wall_s=time.perf_counter() - t0)
+
+
+# ====================================================================== delay margin
+def delay_trajectory(name: str, batch: int, nominal: QuadParams, seed: int, duration: float) -> Trajectory:
+    """One of `DELAY_TRAJECTORIES`, the same path for all `batch` envs (on `nominal`'s device and dtype)."""
+    check_choice("delay-margin trajectory", name, DELAY_TRAJECTORIES)
+    if name in RANDOM_LEVELS:
+        s = RANDOM_LEVELS[name]
+        one = sample_trajectory("random", 1, nominal, seed, duration,
+                                {"max_displacement": 1.5 * s, "max_vel": 2.0 * s, "max_acc": 2.0 * s})
+    else:
+        one = sample_trajectory(name, 1, nominal, seed, duration)
+    return one[torch.zeros(batch, dtype=torch.long)]
+
+
+@dataclass(eq=False)
+class DelayMarginResult:
+    """`margins[name][traj]` (s), `mean`/`min` over trajectories; `max_err[name][traj]` [n_delays] (m, inf
+    where the flight diverged); `first_fail[name][traj]` index of the first failing delay or None; recordings
+    [T+1, n_delays] per (name, traj) on the CPU when kept."""
+
+    e_th: float
+    max_delay: float
+    delays: list[float]
+    trajectories: list[str]
+    margins: dict[str, dict[str, float]]
+    mean: dict[str, float]
+    min: dict[str, float]
+    max_err: dict[str, dict[str, list[float]]]
+    first_fail: dict[str, dict[str, int | None]]
+    recordings: dict[str, dict[str, Recording]] = field(default_factory=dict)
+    hover_offset: float = HOVER_OFFSET
+    seed: int = 0
+    wall_s: float = 0.0
+
+
+def delay_margin(controllers: Mapping[str, ControllerSpec], config: RunConfig | None = None, /, *,
+                 max_delay: float = 0.5, e_th: float = 0.5, trajectories: Sequence[str] = DELAY_TRAJECTORIES,
+                 hover_offset: float = HOVER_OFFSET, progress: bool | Any = False, keep_recordings: bool = True,
+                 **fields: Any) -> DelayMarginResult:
+    """Delay margin of every controller on each of `trajectories` (module docstring); the config gives the
+    vehicle, seed, dt, duration, device, dtype and stacking."""
+    t0 = time.perf_counter()
+    controllers = check_controllers(controllers)
+    cfg = RunConfig.build(config, **fields)
+    max_delay = check_float("max_delay", max_delay)
+    e_th = check_float("e_th", e_th, strict=True)
+    hover_offset = check_float("hover_offset", hover_offset)
+    trajectories = list(trajectories)
+    if not trajectories:
+        raise InputError("need at least one delay-margin trajectory")
+    for name in trajectories:
+        check_choice("delay-margin trajectory", name, DELAY_TRAJECTORIES)
+    dt, duration, device, dtype = cfg.dt, cfg.duration, cfg.device, cfg.dtype
+    n_steps = math.floor(max_delay / dt + 1e-9)
+    delays = [round(k * dt, 12) for k in range(n_steps + 1)]
+    N, J = len(delays), len(trajectories)
+    nominal = QuadParams.preset(cfg.vehicle, 1, device=device, dtype=dtype)
+    params = nominal.expand(N * J)
+    traj = ConcatTrajectory([delay_trajectory(n, N, nominal, cfg.seed, duration) for n in trajectories])
+    latency = torch.arange(N, device=device).repeat(J)
+    init = QuadState.hover(params)
+    if "hover" in trajectories:
+        j = trajectories.index("hover")
+        off = torch.full((3,), hover_offset / math.sqrt(3.0), device=device, dtype=dtype)
+        pos = init.pos.clone()
+        pos[j * N:(j + 1) * N] += off
+        init = QuadState(pos=pos, vel=init.vel, quat=init.quat, omega=init.omega, rotor=init.rotor)
+    bar = _progress(progress, (1 if cfg.stack else len(controllers)) * steps_per_flight(duration, dt),
+                    f"delay margin: {', '.join(controllers)}")
+    try:
+        recs = fly_controllers(controllers, true_params=params, reference_params=params,
+                               disturbances=lambda: Disturbances(latency_steps=latency.clone()), trajectory=traj,
+                               dt=dt, duration=duration, seed=cfg.seed, init_state=init, stack=cfg.stack,
+                               progress=bar)
+    finally:
+        _close_bar(bar, progress)
+    margins, means, mins, errs, firsts, keep = {}, {}, {}, {}, {}, {}
+    for name, rec in recs.items():
+        err = metrics.max_position_error(rec.pos, rec.pos_des)
+        err = torch.where(rec.diverged, torch.full_like(err, math.inf), err).detach().to("cpu", torch.float64)
+        margins[name], errs[name], firsts[name], keep[name] = {}, {}, {}, {}
+        for j, tname in enumerate(trajectories):
+            e = err[j * N:(j + 1) * N].tolist()
+            margins[name][tname] = metrics.delay_margin(e, delays, e_th)
+            errs[name][tname] = e
+            bad = [k for k, x in enumerate(e) if not (math.isfinite(x) and x <= e_th)]
+            firsts[name][tname] = bad[0] if bad else None
+            if keep_recordings:
+                keep[name][tname] = recording_to_cpu(rec[slice(j * N, (j + 1) * N)])
+        vals = list(margins[name].values())
+        means[name], mins[name] = round(sum(vals) / len(vals), 12), float(min(vals))
+    return DelayMarginResult(e_th=e_th, max_delay=max_delay, delays=delays, trajectories=trajectories,
+                             margins=margins, mean=means, min=mins, max_err=errs, first_fail=firsts,
+                             recordings=keep if keep_recordings else {}, hover_offset=hover_offset, seed=cfg.seed,
+                             wall_s=time.perf_counter() - t0)
