@@ -101,6 +101,15 @@ def check(opts: TuneOptions) -> None:
     if opts.seed < 0:
         raise ValueError(f"seed must be ≥ 0, got {opts.seed}")
     tuning.tuned_names(opts.controller, opts.tune)
+    GradConfig(decay=opts.grad_decay, window=opts.window)
+    LossConfig(heading_weight=opts.heading_weight, effort_weight=opts.effort_weight)
+    search_config(opts)
+
+
+def search_config(opts: TuneOptions) -> SearchConfig:
+    return SearchConfig(method=opts.method, iterations=opts.iterations, budget=opts.budget,
+                        eval_every=opts.eval_every, lr=opts.lr, clip=opts.clip, popsize=opts.popsize,
+                        sigma=opts.sigma, seed=opts.seed)
 
 
 def setting_values(opts: TuneOptions) -> dict[str, Any]:
@@ -175,9 +184,7 @@ def run(opts: TuneOptions) -> dict[str, Any]:
     paths = output_paths(opts)
     problem, _ = build_problem(opts, base)
     z0 = problem.space.encode({n: getattr(base, n) for n in names})
-    cfg = SearchConfig(method=opts.method, iterations=opts.iterations, budget=opts.budget,
-                       eval_every=opts.eval_every, lr=opts.lr, clip=opts.clip, popsize=opts.popsize,
-                       sigma=opts.sigma, seed=opts.seed)
+    cfg = search_config(opts)
     tb = TensorBoardLog(paths["tensorboard"]) if opts.tensorboard else None
     bar = None
     if opts.progress:

@@ -159,7 +159,7 @@ class ParamSpace:
         out = {}
         lead = tuple(z.shape[:-1])
         for p, o in zip(self.params, self.offsets):
-            out[p.name] = p.transform.forward(z[..., o:o + p.size]).reshape(*lead, *p.shape)
+            out[p.name] = p.transform.forward(z[..., o:o + p.size]).reshape(lead + tuple(p.shape))
         return out
 
     def project(self, z: Tensor) -> Tensor:

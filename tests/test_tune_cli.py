@@ -1,0 +1,99 @@
+"""`train/tune_gains.py`: a tiny run writes gains.json (read back by `eval/run.py --gains`), gains.tune.json,
+the loss PNG and TensorBoard events; bad input exits with status 2 and says what is allowed."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from classical import tuning
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(name: str, path: Path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def tune():
+    return _load("tune_gains", ROOT / "train" / "tune_gains.py")
+
+
+@pytest.fixture(scope="module")
+def evalrun():
+    return _load("eval_run_for_tune", ROOT / "eval" / "run.py")
+
+
+TINY = ["--iterations", "1", "--eval_every", "1", "--batch", "2", "--heldout_trials", "1", "--horizon", "0.5",
+        "--trajectory", "circle", "--no_progress"]
+
+
+def _exit(mod, argv, capsys) -> tuple[int, str]:
+    with pytest.raises(SystemExit) as e:
+        mod.main(argv)
+    return e.value.code, capsys.readouterr().err
+
+
+def test_tiny_run_round_trips_through_eval_run(tune, evalrun, tmp_path, capsys):
+    out = tmp_path / "g" / "gains.json"
+    assert tune.main(["--controller", "geo", "--out", str(out), *TINY]) == 0
+    capsys.readouterr()
+    data = json.loads(out.read_text())
+    assert list(data) == ["geo"] and set(data["geo"]) == {"kx", "kv", "kR", "kw"}
+    rec = json.loads((tmp_path / "g" / "gains.tune.json").read_text())
+    assert rec["best_gains"] == data["geo"] and rec["options"]["controller"] == "geo"
+    assert [r["iteration"] for r in rec["history"]] == [0, 1] and rec["budget"]["env_seconds_charged"] > 0
+    assert (tmp_path / "g" / "gains.png").stat().st_size > 0
+    assert any((tmp_path / "g" / "gains_tb").iterdir())
+    back = tuning.parse_gains("geo", out).to_dict()
+    assert all(back[k] == pytest.approx(v, rel=1e-6) for k, v in data["geo"].items())
+    res = tmp_path / "eval"
+    code = evalrun.main(["--controller", "geo", "--gains", str(out), "--num_trials", "2", "--duration", "0.5",
+                         "--trajectory", "circle", "--out", str(res), "--no_progress"])
+    assert code == 0 and (res / "summary.json").is_file()
+    # never overwrites
+    code, err = _exit(tune, ["--controller", "geo", "--out", str(out), *TINY], capsys)
+    assert code == 2 and "exists" in err
+
+
+def _gains_file(tmp_path: Path, content: str) -> str:
+    p = tmp_path / "init.json"
+    p.write_text(content)
+    return str(p)
+
+
+@pytest.mark.parametrize("content, message", [
+    ('{"geo": {"kx": [1, 2, 3], "kq": 1}}', "unknown GeoGains gain(s) ['kq']"),
+    ('{"geo": {"kx": [1, -2, 3]}}', "GeoGains.kx must be ≥ 0"),
+    ('{"geo": {"kx": [1, 2, 3', "not valid JSON"),
+    ('[1, 2]', "must be a JSON object"),
+    ('{"l1geo": {}}', "not 'geo'"),
+])
+def test_bad_init_file_exits_2(tune, tmp_path, capsys, content, message):
+    path = _gains_file(tmp_path, content)
+    code, err = _exit(tune, ["--controller", "geo", "--init", path, "--out", str(tmp_path / "x.json"), *TINY],
+                      capsys)
+    assert code == 2 and message in err, err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--controller", "pid"], "cannot be tuned; allowed: geo, geo-a, l1geo, indi-a, mpc, l1mpc"),
+    (["--controller", "mpc"], "'mpc' cannot be differentiated: use --method cmaes or random"),
+    (["--controller", "geo", "--init", "softest"], "neither a gain set (default, paper"),
+    (["--controller", "geo", "--init", "missing.json"], "no such gains file"),
+    (["--controller", "geo", "--tune", "kx", "kq"], "cannot tune ['kq'] of 'geo'"),
+    (["--controller", "geo", "--init_scale", "-1"], "init_scale must be a finite number > 0"),
+    (["--controller", "geo", "--batch", "0"], "batch must be an integer ≥ 1"),
+    (["--controller", "geo", "--grad_decay", "2"], "gradient decay must be in (0, 1]"),
+    (["--controller", "geo", "--method", "sgd"], "invalid choice: 'sgd'"),
+])
+def test_bad_arguments_exit_2(tune, capsys, argv, message):
+    code, err = _exit(tune, argv, capsys)
+    assert code == 2 and message in err, err
