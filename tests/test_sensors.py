@@ -72,3 +72,27 @@ def test_noise_off_by_default_and_reproducible():
         SensorNoise(accel=-1.0)
     with pytest.raises(ValueError):
         SensorNoise(gyro=math.inf)
+
+
+def test_closed_loop_observes_through_the_sensor_model():
+    """`fly` builds its observations with `observe`: gyro noise changes the flight (reproducibly from its
+    generator), no noise gives exactly the ideal-sensor flight."""
+    from diffquad.control.registry import make_controller
+    from diffquad.evaluation.closed_loop import fly
+    from diffquad.trajectories import make_trajectory
+
+    p = QuadParams.large_quad(batch=2, dtype=torch.float64)
+    traj = make_trajectory("circle", 2, dtype=torch.float64)
+
+    def run(noise, seed=0):
+        sim = QuadSim(p, dt=0.01)
+        sim.reset()
+        g = torch.Generator().manual_seed(seed)
+        ctl = make_controller("geo", dtype=torch.float64)
+        return fly(sim, ctl, traj, p, 0.5, sensor_noise=noise, sensor_generator=g).pos
+
+    ideal = run(None)
+    assert torch.equal(run(SensorNoise()), ideal)
+    noisy = run(SensorNoise(gyro=0.05))
+    assert not torch.allclose(noisy, ideal, atol=1e-9)
+    assert torch.equal(run(SensorNoise(gyro=0.05)), noisy)

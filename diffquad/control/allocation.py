@@ -19,9 +19,8 @@ class Allocator:
 
     def __init__(self, reference: QuadParams) -> None:
         self.G_inv = reference.allocation_matrix_inv()  # [B,4,4]
-        self.k_thrust = reference.k_thrust[:, None] * reference.motor_eff  # what the model believes per rotor
-        self.u_min = self.k_thrust * reference.omega_min[:, None] ** 2
-        self.u_max = self.k_thrust * reference.omega_max[:, None] ** 2
+        self.k_thrust = reference.rotor_thrust_coefficients()  # what the model believes per rotor
+        self.u_min, self.u_max = reference.rotor_thrust_limits()
         # a floor keeps sqrt differentiable at zero thrust: 1e-6 of the max rotor thrust
         self._u_floor = torch.maximum(self.u_min, 1e-6 * self.u_max)
 

@@ -25,6 +25,7 @@ import torch
 from torch import Tensor
 
 from diffquad.core.batch import env_mask
+from diffquad.core.checks import check_dt
 
 
 def butterworth2_coefficients(cutoff_hz: float, dt: float) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
@@ -45,8 +46,7 @@ def first_order_coefficients(cutoff_hz: float, dt: float) -> tuple[tuple[float, 
 
 
 def _check(cutoff_hz: float, dt: float) -> None:
-    if not (isinstance(dt, (int, float)) and 0 < dt < float("inf")):
-        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+    check_dt(dt)
     if not (isinstance(cutoff_hz, (int, float)) and 0 < cutoff_hz < 0.5 / dt):
         raise ValueError(f"cutoff_hz must be in (0, Nyquist = {0.5 / dt:g} Hz), got {cutoff_hz!r}")
 

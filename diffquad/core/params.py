@@ -307,9 +307,18 @@ class QuadParams:
         """Nominal hover rotor speed [B] of a symmetric vehicle: sqrt(m g / (4 k_t))."""
         return torch.sqrt(self.mass * GRAVITY / (4 * self.k_thrust))
 
+    def rotor_thrust_coefficients(self) -> Tensor:
+        """Effective thrust coefficient of each rotor [B,4] (N/(rad/s)²): k_t · k_eff,i."""
+        return self.k_thrust[:, None] * self.motor_eff
+
+    def rotor_thrust_limits(self) -> tuple[Tensor, Tensor]:
+        """Thrust range of each rotor, (u_min, u_max) [B,4] (N): k_t k_eff,i ω_min², k_t k_eff,i ω_max²."""
+        kt = self.rotor_thrust_coefficients()
+        return kt * self.omega_min[:, None] ** 2, kt * self.omega_max[:, None] ** 2
+
     def max_rotor_thrust(self) -> Tensor:
         """Max thrust of each rotor [B,4] (N): k_eff k_t ω_max²."""
-        return self.motor_eff * (self.k_thrust * self.omega_max**2)[:, None]
+        return self.rotor_thrust_limits()[1]
 
     def max_thrust(self) -> Tensor:
         """Max collective thrust [B] (N)."""

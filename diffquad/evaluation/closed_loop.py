@@ -13,7 +13,8 @@ import torch
 from torch import Tensor
 
 from diffquad.control.allocation import Allocator
-from diffquad.control.controller import Controller, Observation
+from diffquad.control.controller import Controller
+from diffquad.control.sensors import SensorNoise, observe
 from diffquad.core.params import QuadParams
 from diffquad.core.rotation import yaw_from_quat
 from diffquad.core.sim import QuadSim
@@ -58,13 +59,17 @@ def fly(
     reference: QuadParams,
     duration: float,
     record: bool = True,
+    sensor_noise: SensorNoise | None = None,
+    sensor_generator: torch.Generator | None = None,
 ) -> Recording:
     """Fly `duration` seconds from the simulator's current state (call `sim.reset(...)` first).
 
     The controller is reset with the `reference` model; `trajectory(t)` gives the flat outputs at each env's
     time. Returns a `Recording` (if `record` is False only the final sample is kept in each series).
     A controller with `set_trajectory(traj)` (e.g. MPC, which needs the reference over its horizon) is given
-    the trajectory (unwrapped from a harness wrapper's `.traj`) after its reset.
+    the trajectory (unwrapped from a harness wrapper's `.traj`) after its reset. The controller observes the
+    simulator through `diffquad.control.sensors.observe` (with `sensor_noise` drawn from `sensor_generator`;
+    None: ideal sensors).
     """
     controller.reset(reference)
     if hasattr(controller, "set_trajectory"):
@@ -86,7 +91,7 @@ def fly(
     for _ in range(n):
         ref = trajectory(sim.t)
         sample(ref)
-        obs = Observation(state=sim.state, specific_force=sim.specific_force(), rotor_speeds=sim.state.rotor, t=sim.t)
+        obs = observe(sim, sensor_noise, sensor_generator)
         cmd = alloc.rotor_speeds(controller(obs, ref), controller.output_level)
         sim.step(cmd)
         if record or not series["command"]:

@@ -15,6 +15,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
+from diffquad.core.checks import check_dt
 from diffquad.core.disturbance import Disturbances
 from diffquad.core.params import QuadParams
 from diffquad.scenarios.ranges import IntensitySpec, NoConfig, SwitchConfig, build_config
@@ -30,12 +31,6 @@ def expand_params(nominal: QuadParams, batch: int) -> QuadParams:
     if nominal.batch_size not in (1, batch):
         raise ValueError(f"nominal params have batch {nominal.batch_size}; expected 1 or {batch}")
     return nominal.expand(batch)
-
-
-def check_dt(dt: Any) -> float:
-    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (0 < dt < math.inf):
-        raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
-    return float(dt)
 
 
 def uniform(generator: torch.Generator, shape: tuple[int, ...], lo: float | Tensor, hi: float | Tensor) -> Tensor:
