@@ -84,7 +84,7 @@ def parse_gains(name: str, data: Any) -> Gains:
         except json.JSONDecodeError as e:
             raise ValueError(f"gains file {str(data)[:80]!r} is not valid JSON ({e})") from None
     if not isinstance(data, Mapping):
-        raise ValueError(f"gains must be a JSON object, got {type(data).__name__}")
+        raise ValueError(f"gains must be a JSON object, got {type(data).__name__}")  # noqa: TRY004 (exit 2)
     if name in data:
         data = data[name]
         if not isinstance(data, Mapping):

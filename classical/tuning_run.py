@@ -156,7 +156,7 @@ def output_paths(opts: TuneOptions) -> dict[str, Path]:
         gains = Path(opts.out)
     if gains.exists():
         raise FileExistsError(f"--out {str(gains)!r} exists; tuning never overwrites a gains file")
-    stem = gains.name[:-5] if gains.name.endswith(".json") else gains.name
+    stem = gains.name.removesuffix(".json")
     return {"gains": gains, "record": gains.with_name(stem + ".tune.json"), "plot": gains.with_name(stem + ".png"),
             "tensorboard": gains.with_name(stem + "_tb")}
 

@@ -12,12 +12,22 @@ import torch
 from classical import tuning
 from classical.geo import GeoGains
 from diffquad.evaluation.harness import make_trials
-from diffquad.optim import (GradConfig, Log, Logit, LossConfig, Param, ParamSpace, Problem, SearchConfig,
-                            TrialStream, search)
+from diffquad.optim import (
+    GradConfig,
+    Log,
+    Logit,
+    LossConfig,
+    Param,
+    ParamSpace,
+    Problem,
+    SearchConfig,
+    TrialStream,
+    search,
+)
 
 
-def _problem(batch=3, horizon=1.0, dtype=torch.float32, scale=1.0, grad=GradConfig(), experiment="no",
-             loss=LossConfig(), trajectory="random"):
+def _problem(batch=3, horizon=1.0, dtype=torch.float32, scale=1.0, grad=None, experiment="no", loss=None,
+             trajectory="random"):
     stream = TrialStream(experiment, trajectory, batch, 0, horizon, batch, horizon, {"dtype": dtype})
     base = tuning.scaled(GeoGains(), tuning.TUNED["geo"], scale) if scale != 1 else GeoGains()
     space = tuning.gain_space("geo")

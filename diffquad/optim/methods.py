@@ -2,10 +2,10 @@
 search without gradients.
 
 Budget unit: simulated env-seconds (envs × simulated seconds of every rollout). A forward rollout of B envs
-over H s costs B·H; a backward pass is charged as the forward seconds it costs, B·H · (backward wall time /
-forward wall time), measured on every gradient evaluation. Held-out evaluations are counted separately
-(`heldout_env_seconds`), not charged: every method evaluates the same held-out trials equally often. Wall time
-is reported too.
+over H s costs B·H; a backward pass is charged as the forward seconds it costs, B·H · (backward CPU time /
+forward CPU time of this process), measured on every gradient evaluation. Held-out evaluations are counted
+separately (`heldout_env_seconds`), not charged: every method evaluates the same held-out trials equally
+often. Wall time is reported too.
 
 Per iteration i (training batch `problem.train_trials(i)`: fresh trials every iteration, the same for every
 candidate of that iteration):

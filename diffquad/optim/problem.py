@@ -5,7 +5,7 @@ parameters, name → tensor, still carrying their graph), a stream of training b
 fresh batch of trials for iteration i) and a fixed held-out batch (sampled from another seed stream). It
 offers what the optimisers need, with the simulated cost of each call in env-seconds (envs × simulated s):
 
-* `loss_grad(z, trials)`: the training loss and d loss / d z (forward and backward wall times measured, so the
+* `loss_grad(z, trials)`: the training loss and d loss / d z (forward and backward CPU times measured, so the
   backward pass can be charged as the forward seconds it costs);
 * `losses(zs, trials)`: the losses of several parameter vectors on the same trials, without gradients (all
   candidates flown as one stacked batch where the flights allow it);
@@ -31,7 +31,8 @@ Build = Callable[[dict[str, Tensor], Trials], Flight]
 @dataclass
 class GradResult:
     """One differentiable evaluation: loss (m²), gradient d loss / d z [D] (float64, CPU), forward and backward
-    wall times (s), simulated env-seconds of the forward pass."""
+    CPU times of this process (s: `time.process_time`, so other processes on a shared machine do not skew
+    their ratio), simulated env-seconds of the forward pass."""
 
     loss: float
     grad: Tensor
@@ -45,13 +46,13 @@ class Problem:
     simulation's; z itself is float64)."""
 
     def __init__(self, space: ParamSpace, build: Build, train_trials: Callable[[int], Trials], heldout: Trials,
-                 loss: LossConfig = LossConfig(), grad: GradConfig = GradConfig(), dtype=torch.float32) -> None:
+                 loss: LossConfig | None = None, grad: GradConfig | None = None, dtype=torch.float32) -> None:
         self.space = space
         self.build = build
         self.train_trials = train_trials
         self.heldout = heldout
-        self.loss_cfg = loss
-        self.grad_cfg = grad
+        self.loss_cfg = LossConfig() if loss is None else loss
+        self.grad_cfg = GradConfig() if grad is None else grad
         self.dtype = dtype
 
     def values(self, z: Tensor) -> dict[str, Tensor]:
@@ -62,13 +63,13 @@ class Problem:
     def loss_grad(self, z: Tensor, trials: Trials) -> GradResult:
         """Training loss of z [D] on `trials` and its gradient (with the problem's gradient shaping)."""
         zl = z.detach().clone().requires_grad_(True)
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         flight = self.build(self.values(zl), trials)
         rec = rollout(flight, self.grad_cfg)
         loss = env_losses(rec, trials.reference_params, self.loss_cfg).mean()
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         (g,) = torch.autograd.grad(loss, zl, allow_unused=True)
-        t2 = time.perf_counter()
+        t2 = time.process_time()
         g = torch.zeros_like(zl) if g is None else g
         return GradResult(float(loss.detach()), g.detach().double().cpu(), t1 - t0, t2 - t1, flight.env_seconds)
 

@@ -91,7 +91,7 @@ class TensorBoardLog:
                 self.writer.add_scalar(k, float(v), it)
         for k in ("train_loss", "heldout_loss", "heldout_rmse"):
             if _finite(row.get(k)):
-                self.writer.add_scalar(f"by_env_seconds/{k}", float(row[k]), int(round(row["env_seconds"])))
+                self.writer.add_scalar(f"by_env_seconds/{k}", float(row[k]), round(row["env_seconds"]))
 
     def close(self) -> None:
         self.writer.flush()

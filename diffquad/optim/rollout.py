@@ -163,11 +163,11 @@ def rollout(flight: Flight, grad: GradConfig | None = None) -> Recording:
     return fly(sim, flight.controller, flight.trials.trajectory, flight.trials.reference_params, flight.horizon)
 
 
-def rollout_loss(flight: Flight, cfg: LossConfig = LossConfig(), grad: GradConfig | None = None
+def rollout_loss(flight: Flight, cfg: LossConfig | None = None, grad: GradConfig | None = None
                  ) -> tuple[Tensor, Recording]:
-    """The batch loss (scalar tensor, m²) of one flight and its recording."""
+    """The batch loss (scalar tensor, m²) of one flight (default `LossConfig()`) and its recording."""
     rec = rollout(flight, grad)
-    return env_losses(rec, flight.trials.reference_params, cfg).mean(), rec
+    return env_losses(rec, flight.trials.reference_params, cfg or LossConfig()).mean(), rec
 
 
 @dataclass
