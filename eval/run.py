@@ -7,13 +7,13 @@ Three modes (see docs/eval.md):
   --delay_margin  the largest control delay each controller survives on five trajectories:
               delay_margin.json, delay_margin.csv, delay_margin.png, delay_traces_<controller>.png
 Results go to --out (default: results/<timestamp>_<experiment> under the current directory). Bad input exits
-with status 2 and a message saying what is allowed.
+with status 2 and a message saying what is allowed. `--setting` (default "paper", the paper code's setup;
+"clean": this project's) supplies every value a flag leaves unset (`diffquad.evaluation.resolve`).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import sys
@@ -27,6 +27,8 @@ import torch
 from diffquad.core.vehicles import VEHICLES
 from diffquad.evaluation import harness, results
 from diffquad.evaluation.config import RunConfig, check_float
+from diffquad.evaluation.resolve import Resolved, ResolveError, resolve
+from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS, get_setting
 from diffquad.scenarios import INTENSITY, SCENARIO_CLASSES, SCENARIOS, make_scenario, when2fail_defaults
 from diffquad.trajectories import TRAJECTORIES
 
@@ -46,29 +48,37 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--controller", nargs="+", required=True, metavar="NAME",
                    help="controller name(s), or 'all' for every available controller")
+    p.add_argument("--setting", choices=tuple(SETTINGS), default=None,
+                   help=f"named evaluation setting supplying every unset value (default: {DEFAULT_SETTING})")
     p.add_argument("--experiment", choices=EXPERIMENTS, default=None,
                    help="disturbance scenario (default: no)")
     for flag, (_, o) in scenario_flags().items():
         p.add_argument(flag, type=o.type, choices=o.choices, default=None, metavar=o.metavar, help=o.help)
-    p.add_argument("--trajectory", choices=TRAJECTORIES, default="random", help="reference trajectory")
+    p.add_argument("--trajectory", choices=TRAJECTORIES, default=None,
+                   help="reference trajectory (default and 'random': the setting's sampler)")
     p.add_argument("--num_trials", type=int, default=100, help="trials per controller (one batch)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the trials (same seed: identical results)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of the trials (same seed: identical results; default: the setting's, 42)")
     p.add_argument("--intensity", type=float, default=None,
                    help="run the normal mode at this when2fail intensity instead of the normal-mode ranges")
     p.add_argument("--duration", type=float, default=5.0, help="trial length (s)")
-    p.add_argument("--motor_noise", type=float, default=0.0, metavar="RAD_S",
-                   help="std of Gaussian noise added to the rotor speeds every period (paper's code: 50; default 0)")
+    p.add_argument("--motor_noise", type=float, default=None, metavar="RAD_S",
+                   help="std of Gaussian noise added to the rotor speeds every period (default: the setting's)")
     p.add_argument("--vis", action="store_true", help="plot one rollout (trial 0) of every controller")
     p.add_argument("--when2fail", action="store_true", help="stress test: sweep the disturbance intensity")
     p.add_argument("--max_intensity", type=float, default=None,
                    help="largest when2fail intensity (default per experiment, e.g. wind 5 m/s)")
     p.add_argument("--intensity_step", type=float, default=None, help="when2fail intensity step")
-    p.add_argument("--fail_threshold", type=float, default=0.1,
-                   help="when2fail stops a controller once its success rate is below this")
+    p.add_argument("--fail_threshold", type=float, default=None,
+                   help="when2fail stops a controller once its success rate is below this (default: the "
+                        "setting's; paper: at 0 %%)")
     p.add_argument("--delay_margin", action="store_true", help="find each controller's delay margin")
     p.add_argument("--max_delay", type=float, default=0.5, help="largest delay tried (s)")
-    p.add_argument("--e_th", type=float, default=0.5, help="delay-margin position error threshold (m)")
-    p.add_argument("--vehicle", choices=VEHICLES, default="large_quad", help="vehicle preset")
+    p.add_argument("--e_th", type=float, default=None,
+                   help="delay-margin position error threshold (m; default: the setting's)")
+    p.add_argument("--vehicle", choices=VEHICLES, default=None, help="vehicle preset (default: the setting's)")
+    p.add_argument("--reference_vehicle", choices=VEHICLES, default=None,
+                   help="preset the controllers are built on (default: --vehicle if given, else the setting's)")
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, …")
     p.add_argument("--workers", type=int, default=1,
                    help="worker processes for controllers that support it (e.g. MPC)")
@@ -76,9 +86,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch CPU threads (default: 1 unless OMP_NUM_THREADS is set; small batches run "
                         "fastest on one thread)")
     p.add_argument("--out", default=None, help="output folder (default: results/<timestamp>_<experiment>)")
-    p.add_argument("--gains", default=None, metavar="FILE.json",
-                   help='per-controller gains: {"geo": {...}, "l1geo": {...}}')
+    p.add_argument("--gains", default=None, metavar="NAME|FILE.json",
+                   help='a built-in gain set (default, paper) or a file {"geo": {...}, "l1geo": {...}} '
+                        "(default: the setting's set)")
+    p.add_argument("--save_trials", action="store_true",
+                   help="also write every trial's time series to trials.npz (normal mode, --delay_margin)")
+    p.add_argument("--serial", action="store_true",
+                   help="fly the controllers one after another (no stacked batch, no worker processes)")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
+    p.add_argument("--checkpoint", default=None, metavar="FILE",
+                   help="policy file of the learned controller(s) (e.g. xadap) instead of the shipped one")
     return p
 
 
@@ -109,30 +126,6 @@ def resolve_controllers(parser, names: list[str]) -> list[str]:
         if n not in out:
             out.append(n)
     return out
-
-
-def load_gains(parser, path: str | None, names: list[str]) -> dict[str, dict]:
-    if path is None:
-        return {}
-    p = Path(path)
-    if not p.is_file():
-        parser.error(f"--gains: no such file {path!r}")
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as e:
-        parser.error(f"--gains: cannot read {path!r}: {e}")
-    except json.JSONDecodeError as e:
-        parser.error(f"--gains: {path!r} is not valid JSON ({e})")
-    registered = list(_registry().registered())
-    if not isinstance(data, dict):
-        parser.error(f'--gains: {path!r} must hold a JSON object {{"<controller>": {{gains}}, ...}}, got '
-                     f"{type(data).__name__}")
-    for k, v in data.items():
-        if k not in registered:
-            parser.error(f"--gains: unknown controller {k!r} in {path!r}; allowed: {', '.join(registered)}")
-        if not isinstance(v, dict):
-            parser.error(f"--gains: the gains of {k!r} must be a JSON object, got {type(v).__name__}")
-    return {k: v for k, v in data.items() if k in names}
 
 
 def check_device(parser, spec: str) -> torch.device:
@@ -167,6 +160,8 @@ def check_args(parser, a) -> None:
                      f"{exp} (or use 'no')")
     if a.intensity is not None and (a.when2fail or a.delay_margin):
         parser.error("--intensity is for a single run; --when2fail sweeps intensities itself")
+    if a.save_trials and a.when2fail:
+        parser.error("--save_trials writes the trials of the normal mode or of --delay_margin, not of --when2fail")
 
 
 def scenario_options(a) -> dict:
@@ -176,23 +171,26 @@ def scenario_options(a) -> dict:
     return {k: v for k, v in vals.items() if v is not None}
 
 
-def run_config(parser, a, device) -> RunConfig:
-    """The run's `RunConfig` (every value validated there), plus the sweep values of the chosen mode checked
-    with the harness's own rules — all before any controller is built. Errors name the flag."""
+def run_config(parser, a, r: Resolved, device) -> RunConfig:
+    """The run's `RunConfig` (every value validated there) from the resolved values `r`, plus the sweep values
+    of the chosen mode checked with the harness's own rules — all before any controller is built. Errors name
+    the flag."""
     exp = a.experiment or "no"
+    options = {**r.scenario_options, **scenario_options(a)}  # the scenario's own flags win
     try:
-        scenario = make_scenario(exp, **scenario_options(a))
-        cfg = RunConfig(experiment=exp, trajectory=a.trajectory, num_trials=a.num_trials, seed=a.seed,
-                        intensity=a.intensity, vehicle=a.vehicle, duration=a.duration, motor_noise=a.motor_noise,
-                        device=device, scenario_options=scenario_options(a))
+        scenario = make_scenario(exp, **options)
+        cfg = RunConfig(experiment=exp, trajectory=r.trajectory, num_trials=a.num_trials, seed=r.seed,
+                        intensity=a.intensity, vehicle=r.vehicle, reference_vehicle=r.reference_vehicle,
+                        duration=a.duration, motor_noise=r.motor_noise, motor_noise_clip=r.motor_noise_clip,
+                        initial_rotors=r.initial_rotors, stack=r.stack, device=device, scenario_options=options)
         if a.when2fail:
-            sweep(cfg, a)
-            thr = check_float("fail_threshold", a.fail_threshold)
+            sweep(cfg, r)
+            thr = check_float("fail_threshold", r.fail_threshold)
             if thr > 1:
-                raise harness.InputError(f"fail_threshold is a success rate in [0, 1], got {a.fail_threshold}")
+                raise harness.InputError(f"fail_threshold is a success rate in [0, 1], got {r.fail_threshold}")
         if a.delay_margin:
             check_float("max_delay", a.max_delay)
-            check_float("e_th", a.e_th, strict=True)
+            check_float("e_th", r.e_th, strict=True)
     except ValueError as e:  # InputError, or a scenario option's own rule
         msg = re.sub(r"^([a-z_]+) must", r"--\1 must", str(e))
         for o in SCENARIO_CLASSES[exp].cli_options:
@@ -205,23 +203,41 @@ def run_config(parser, a, device) -> RunConfig:
     return cfg
 
 
-def sweep(cfg: RunConfig, a) -> list[float]:
+def sweep(cfg: RunConfig, r: Resolved) -> list[float]:
     """The when2fail intensities of the run (see `harness.sweep_intensities`)."""
-    return harness.sweep_intensities(cfg.experiment, a.max_intensity, a.intensity_step, **cfg.scenario_options)
+    return harness.sweep_intensities(cfg.experiment, r.max_intensity, r.intensity_step, **cfg.scenario_options)
 
 
-def make_factories(parser, names, gains, device, dt: float, workers: int) -> dict:
-    """name → zero-argument factory; builds each controller once now so bad gains fail before any flight."""
+def make_factories(parser, names, r: Resolved, device, dt: float, checkpoint: str | None = None) -> dict:
+    """name → zero-argument factory; builds each controller once now so bad gains fail before any flight.
+    `checkpoint` goes to the learned controllers (classes with `accepts_checkpoint`); without one → exit 2.
+    Gains and constructor options come from the resolved setting `r`."""
     reg = _registry()
     factories = {}
+    learned = [n for n in names if getattr(reg.controller_class(n), "accepts_checkpoint", False)]
+    if checkpoint is not None and not learned:
+        parser.error(f"--checkpoint needs a learned controller (one of: {', '.join(learned_names(reg))}); "
+                     f"got --controller {' '.join(names)}")
     for n in names:
-        kw = dict(gains=gains.get(n), dt=dt, device=device, dtype=torch.float32, workers=workers)
+        kw = dict(gains=r.gains.get(n) or None, dt=dt, device=device, dtype=torch.float32, workers=r.workers,
+                  **r.controller_options.get(n, {}))
+        if checkpoint is not None and n in learned:
+            kw["checkpoint"] = checkpoint
         try:
             reg.make_controller(n, **kw)
         except (ValueError, TypeError, KeyError) as e:
-            parser.error(f"controller {n!r}: cannot build it{' with the given --gains' if n in gains else ''}: {e}")
+            parser.error(f"controller {n!r}: cannot build it with the gains of {r.gains_source!r}: {e}")
         factories[n] = lambda kw=kw, n=n: reg.make_controller(n, **kw)
     return factories
+
+
+def learned_names(reg) -> list[str]:
+    """Registered controllers that take a `checkpoint` (learned policies)."""
+    out = []
+    for n in reg.available_controllers():
+        if getattr(reg.controller_class(n), "accepts_checkpoint", False):
+            out.append(n)
+    return out
 
 
 def output_dir(a, label: str) -> tuple[Path, bool]:
@@ -246,10 +262,12 @@ def output_dir(a, label: str) -> tuple[Path, bool]:
 
 
 # ---------------------------------------------------------------------- modes
-def run_normal(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
-    res = harness.evaluate(factories, cfg, progress=progress, keep_recordings=a.vis)
+def run_normal(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress: bool) -> list[Path]:
+    res = harness.evaluate(factories, cfg, progress=progress, keep_recordings=a.vis or a.save_trials)
     print(results.format_summary(res))
-    paths = results.write_summary(out, res)
+    paths = results.write_summary(out, res, extra=r.record())
+    if a.save_trials:
+        paths.append(results.write_trials_npz(out, {n: c.recording for n, c in res.controllers.items()}))
     if a.vis:
         from diffquad.evaluation import plots
 
@@ -258,31 +276,36 @@ def run_normal(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[
     return paths
 
 
-def run_when2fail(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
+def run_when2fail(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress: bool) -> list[Path]:
     exp = cfg.experiment
-    ok = sweep(cfg, a)
+    ok = sweep(cfg, r)
     d_max, d_step = when2fail_defaults(exp)
-    grid = harness.intensity_grid(d_max if a.max_intensity is None else a.max_intensity,
-                                  d_step if a.intensity_step is None else a.intensity_step)
+    grid = harness.intensity_grid(d_max if r.max_intensity is None else r.max_intensity,
+                                  d_step if r.intensity_step is None else r.intensity_step)
     if len(ok) < len(grid):
         print(f"note: {exp} intensities must satisfy {INTENSITY[exp].allowed()}; sweeping up to {ok[-1]:g}",
               file=sys.stderr)
-    res = harness.when2fail(factories, cfg, max_intensity=a.max_intensity, intensity_step=a.intensity_step,
-                            fail_threshold=a.fail_threshold, progress=progress)
+    res = harness.when2fail(factories, cfg, max_intensity=r.max_intensity, intensity_step=r.intensity_step,
+                            fail_threshold=r.fail_threshold, stop_rule=r.when2fail_stop,
+                            fresh_draws=r.when2fail_fresh_draws, progress=progress)
     print(results.format_when2fail(res))
     from diffquad.evaluation import plots
 
-    paths = results.write_when2fail(out, res) + plots.plot_when2fail(res, out)
+    paths = results.write_when2fail(out, res, extra=r.record()) + plots.plot_when2fail(res, out)
     print(f"({res.wall_s:.1f} s)", file=sys.stderr)
     return paths
 
 
-def run_delay_margin(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
-    res = harness.delay_margin(factories, cfg, max_delay=a.max_delay, e_th=a.e_th, progress=progress)
+def run_delay_margin(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress: bool) -> list[Path]:
+    res = harness.delay_margin(factories, cfg, max_delay=a.max_delay, e_th=r.e_th, hover_offset=r.hover_offset,
+                               circle_ramp_s=r.circle_ramp_s, progress=progress)
     print(results.format_delay_margin(res))
     from diffquad.evaluation import plots
 
-    paths = results.write_delay_margin(out, res) + plots.plot_delay_margin(res, out)
+    paths = results.write_delay_margin(out, res, extra=r.record()) + plots.plot_delay_margin(res, out)
+    if a.save_trials:
+        paths.append(results.write_trials_npz(out, {f"{n}/{t}": rec for n, per in res.recordings.items()
+                                                    for t, rec in per.items()}))
     print(f"({res.wall_s:.1f} s)", file=sys.stderr)
     return paths
 
@@ -296,10 +319,16 @@ def main(argv: list[str] | None = None) -> int:
     elif "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(1)
     device = check_device(parser, a.device)
-    cfg = run_config(parser, a, device)
     names = resolve_controllers(parser, a.controller)
-    gains = load_gains(parser, a.gains, names)
-    factories = make_factories(parser, names, gains, device, dt=0.01, workers=a.workers)
+    setting = get_setting(a.setting)
+    try:
+        r = resolve(a, setting, names, list(_registry().registered()))
+    except ResolveError as e:
+        parser.error(str(e))
+    print(f"setting {setting.name!r}: vehicle {r.vehicle}, gains {r.gains_source}, trajectory {r.trajectory}, "
+          f"motor noise {r.motor_noise:g} rad/s, seed {r.seed}", file=sys.stderr)
+    cfg = run_config(parser, a, r, device)
+    factories = make_factories(parser, names, r, device, dt=0.01, checkpoint=a.checkpoint)
     label = "delay_margin" if a.delay_margin else (a.experiment or "no") + ("_when2fail" if a.when2fail else "")
     progress = not a.no_progress
     t0 = time.perf_counter()
@@ -309,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--out: {e}")
     mode = run_delay_margin if a.delay_margin else run_when2fail if a.when2fail else run_normal
     try:
-        paths = mode(a, factories, cfg, out, progress)
+        paths = mode(a, factories, cfg, r, out, progress)
     except harness.InputError as e:  # input the checks above could not see (e.g. infeasible trajectory limits)
         if created and out.is_dir() and not any(out.iterdir()):
             out.rmdir()

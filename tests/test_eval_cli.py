@@ -90,8 +90,8 @@ def test_bad_gains_file(cli, capsys, tmp_path, content, msg):
 def test_input_only_the_run_can_reject_exits_2(cli, capsys, tmp_path):
     # 0.3-s random chains are far beyond the vehicle's thrust: the trajectory sampler gives up
     out = tmp_path / "never"
-    code, err = _exit_code(cli, ["--controller", "geo", "--duration", "0.3", "--num_trials", "2", "--out", str(out),
-                                 "--no_progress"], capsys)
+    code, err = _exit_code(cli, ["--setting", "clean", "--controller", "geo", "--duration", "0.3", "--num_trials",
+                                 "2", "--out", str(out), "--no_progress"], capsys)
     assert code == 2 and "cannot sample 'random' trajectories" in err and "Traceback" not in err
     assert not out.exists()  # the folder this run created is removed again
 
@@ -120,7 +120,8 @@ def test_normal_run_default_folder_and_gains(cli, capsys, tmp_path, monkeypatch)
 
 def test_when2fail_and_delay_margin_runs(cli, capsys, tmp_path):
     out = tmp_path / "w2f"
-    assert cli.main(["--controller", "geo", "--experiment", "force", "--when2fail", "--max_intensity", "2",
+    assert cli.main(["--setting", "clean", "--controller", "geo", "--experiment", "force", "--when2fail",
+                     "--max_intensity", "2",
                      "--intensity_step", "1", "--trajectory", "hover", "--num_trials", "2", "--duration", "0.3",
                      "--out", str(out),
                      "--no_progress"]) == 0
@@ -129,7 +130,8 @@ def test_when2fail_and_delay_margin_runs(cli, capsys, tmp_path):
     assert [p["intensity"] for p in data["controllers"]["geo"]] == [0.0, 1.0, 2.0]
     assert (out / "when2fail_force.png").stat().st_size > 0 and (out / "when2fail_trials.csv").exists()
     out = tmp_path / "dm"
-    assert cli.main(["--controller", "geo", "--delay_margin", "--max_delay", "0.02", "--duration", "1.0",
+    assert cli.main(["--setting", "clean", "--controller", "geo", "--delay_margin", "--max_delay", "0.02",
+                     "--duration", "1.0",
                      "--out", str(out), "--no_progress"]) == 0
     data = json.loads((out / "delay_margin.json").read_text())
     assert data["e_th"] == 0.5

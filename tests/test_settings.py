@@ -11,8 +11,8 @@ from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS, Setting, get
 # docs/eval.md, "Settings": every value of both settings
 DOCUMENTED = {
     "paper": dict(vehicle="aqb_quad", reference_vehicle="aqb_quad", gains="paper", motor_noise=50.0,
-                  motor_noise_clip=True, trajectory="primitive", initial_rotors="zero", seed=42, wind="aqb",
-                  force_torque="octant", when2fail="paper", fail_threshold=0.0, max_intensity=10.0,
+                  motor_noise_clip=True, trajectory="primitive", initial_rotors="zero", seed=42,
+                  when2fail_fresh_draws=True, when2fail_stop="at_or_below", fail_threshold=0.0, max_intensity=10.0,
                   intensity_step=1.0, e_th=1.0, hover_offset=0.0, circle_ramp_s=0.0,
                   delay_margin_motor_noise=True,
                   controller_options={"geo": {"heading": "projection"},
@@ -20,12 +20,17 @@ DOCUMENTED = {
                                       "l1geo": {"measured_input": False, "heading": "projection"},
                                       "indi-a": {"outer_loop": "se3", "filtered": "rotor_speeds",
                                                  "heading": "projection"},
-                                      "mpc": {"solve_rate_hz": 20.0}, "l1mpc": {"solve_rate_hz": 20.0}}),
+                                      "mpc": {"solve_rate_hz": 20.0}, "l1mpc": {"solve_rate_hz": 20.0}},
+                  scenario_options={"wind": {"variant": "aqb"}, "force": {"variant": "octant"},
+                                    "torque": {"variant": "octant"}, "rotoreff": {"max_delta": 0.6},
+                                    "payload": {"max_ratio": 2.0}},
+                  when2fail_options={"uncertainty": {"mode": "scaled"}}),
     "clean": dict(vehicle="large_quad", reference_vehicle="large_quad", gains="default", motor_noise=0.0,
-                  motor_noise_clip=False, trajectory="chain", initial_rotors="hover", seed=42, wind="stationary",
-                  force_torque="direction", when2fail="clean", fail_threshold=0.1, max_intensity=None,
+                  motor_noise_clip=False, trajectory="random", initial_rotors="hover", seed=42,
+                  when2fail_fresh_draws=False, when2fail_stop="below", fail_threshold=0.1, max_intensity=None,
                   intensity_step=None, e_th=0.5, hover_offset=0.2, circle_ramp_s=1.5,
-                  delay_margin_motor_noise=False, controller_options={}),
+                  delay_margin_motor_noise=False, controller_options={}, scenario_options={},
+                  when2fail_options={}),
 }
 
 
@@ -57,8 +62,10 @@ def test_setting_is_frozen_and_validated():
         s.vehicle = "x"
     with pytest.raises(TypeError):
         s.controller_options["l1geo"]["measured_input"] = True
-    with pytest.raises(ValueError, match="wind must be one of"):
-        Setting(**{**s.as_dict(), "wind": "bogus"})
+    with pytest.raises(ValueError, match="when2fail_stop must be one of"):
+        Setting(**{**s.as_dict(), "when2fail_stop": "bogus"})
+    assert s.scenario_options_for("uncertainty") == {}
+    assert s.scenario_options_for("uncertainty", when2fail=True) == {"mode": "scaled"}
 
 
 def test_gain_sets_load_for_every_controller():

@@ -223,7 +223,7 @@ def test_smooth_phase_is_c4_at_ramp_end():
 
 
 def test_hover_and_factory():
-    assert set(TRAJECTORIES) == {"random", "primitive", "circle", "hover", "lemniscate"}
+    assert set(TRAJECTORIES) == {"random", "chain", "primitive", "circle", "hover", "lemniscate"}
     for name in TRAJECTORIES:
         traj = make_trajectory(name, 5, generator=gen(0))
         r = traj(torch.linspace(0, 6, 5))

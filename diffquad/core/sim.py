@@ -190,6 +190,10 @@ class QuadSim:
             tq = tq * schedule_active(d.torque_switch, self.t)[:, None]
         return f, tq
 
+    #: the motor noise of the batch is `noise_tiles` copies of the noise of its first B / noise_tiles envs
+    #: (a stack of K controllers on the same trials: each sees the noise of an unstacked run of the trials)
+    noise_tiles: int = 1
+
     def step(self, command: Tensor) -> QuadState:
         """Apply rotor-speed command [B,4] (rad/s; delayed by the latency buffer, clipped, held for dt) and
         advance one control period. Returns the new state."""
@@ -206,8 +210,11 @@ class QuadSim:
         noise = None
         if d.motor_noise_std > 0:
             noise = d.motor_noise_std * torch.randn(
-                (self.batch_size, 4), generator=self.generator, device=self.device, dtype=self.dtype
+                (self.batch_size // self.noise_tiles, 4), generator=self.generator, device=self.device,
+                dtype=self.dtype
             )
+            if self.noise_tiles > 1:
+                noise = noise.repeat(self.noise_tiles, 1)
         x, self.diverged = self._period(m, self.state.flat(), cmd, self.dt, self.substeps, self._wind, force,
                                         torque, self.terms, noise, self.diverged, d.motor_noise_clip)
         self.state = QuadState.from_flat(x)

@@ -21,10 +21,12 @@ import torch
 
 from diffquad.core.vehicles import VEHICLES
 from diffquad.evaluation.metrics import E_MAX
-from diffquad.scenarios import SCENARIOS
+from diffquad.scenarios import SCENARIO_CLASSES
 from diffquad.trajectories import TRAJECTORIES
 
 _STREAMS = {"trajectory": 1, "scenario": 2, "sim": 3}
+#: `RunConfig.initial_rotors` choices
+INITIAL_ROTORS = ("hover", "zero")
 
 
 class InputError(ValueError):
@@ -32,16 +34,18 @@ class InputError(ValueError):
     be sampled within the vehicle's limits). A `ValueError`; the CLI turns exactly these into exit status 2."""
 
 
-def derive_seed(seed: int, stream: str) -> int:
-    """An independent 63-bit seed for `stream` ("trajectory", "scenario", "sim") of the run seed."""
-    ss = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, (int(seed) >> 32) & 0xFFFFFFFF, _STREAMS[stream]])
+def derive_seed(seed: int, stream: str, offset: int = 0) -> int:
+    """An independent 63-bit seed for `stream` ("trajectory", "scenario", "sim") of the run seed; `offset` ≠ 0
+    gives further independent streams (e.g. one per when2fail intensity)."""
+    key = [int(seed) & 0xFFFFFFFF, (int(seed) >> 32) & 0xFFFFFFFF, _STREAMS[stream]] + ([int(offset)] if offset else [])
+    ss = np.random.SeedSequence(key)
     return int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
-def generator(seed: int, stream: str, device: torch.device | str = "cpu") -> torch.Generator:
-    """A `torch.Generator` on `device` seeded with `derive_seed(seed, stream)`."""
+def generator(seed: int, stream: str, device: torch.device | str = "cpu", offset: int = 0) -> torch.Generator:
+    """A `torch.Generator` on `device` seeded with `derive_seed(seed, stream, offset)`."""
     g = torch.Generator(device=device)
-    g.manual_seed(derive_seed(seed, stream))
+    g.manual_seed(derive_seed(seed, stream, offset))
     return g
 
 
@@ -78,8 +82,12 @@ class RunConfig:
     """One evaluation run: scenario `experiment` (with `scenario_options` for `make_scenario`, e.g.
     mode="scaled", delay=0.05) at `intensity` (None: normal mode; a number: the when2fail intensity),
     `num_trials` paired trials of `trajectory` (with `trajectory_options`) on `vehicle`, `duration` s at control
-    period `dt` s, seed `seed`, rotor-speed noise `motor_noise` (rad/s std per control period, every scenario),
-    failure threshold `e_max` (m), on `device` / `dtype`; `stack`: fly all controllers in one batch.
+    period `dt` s, seed `seed`, rotor-speed noise `motor_noise` (rad/s std per control period, every scenario;
+    `motor_noise_clip`: clip the noisy speeds to the motor range), failure threshold `e_max` (m), on `device`
+    / `dtype`; `stack`: fly all controllers in one batch. `reference_vehicle`: the preset the controllers'
+    reference model is built from (None: `vehicle`; the scenario's model perturbations apply to it);
+    `initial_rotors`: "hover" (rotors start at hover speed) or "zero" (at 0 rad/s). The defaults are the
+    `clean` setting's (`diffquad.evaluation.settings`); `eval/run.py` resolves its `--setting` into these.
 
     Validated at construction (`InputError`); use `RunConfig.build(base, **fields)` to start from keyword
     arguments, where names that are not fields go to `scenario_options`."""
@@ -93,6 +101,9 @@ class RunConfig:
     dt: float = 0.01
     duration: float = 5.0
     motor_noise: float = 0.0
+    motor_noise_clip: bool = False
+    reference_vehicle: str | None = None
+    initial_rotors: str = "hover"
     e_max: float = E_MAX
     stack: bool = True
     device: torch.device | str = "cpu"
@@ -101,15 +112,19 @@ class RunConfig:
     scenario_options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        check_choice("experiment", self.experiment, SCENARIOS)
+        check_choice("experiment", self.experiment, tuple(SCENARIO_CLASSES))  # live: register() works
         check_choice("trajectory", self.trajectory, TRAJECTORIES)
         check_choice("vehicle", self.vehicle, VEHICLES)
+        if self.reference_vehicle is not None:
+            check_choice("reference vehicle", self.reference_vehicle, VEHICLES)
+        check_choice("initial_rotors", self.initial_rotors, INITIAL_ROTORS)
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen: normalise in place)
         set_("num_trials", check_int("num_trials", self.num_trials, 1))
         set_("seed", check_int("seed", self.seed, 0))
         set_("dt", check_float("dt", self.dt, strict=True))
         set_("duration", check_float("duration", self.duration, strict=True))
         set_("motor_noise", check_float("motor_noise", self.motor_noise))
+        set_("motor_noise_clip", bool(self.motor_noise_clip))
         set_("e_max", check_float("e_max", self.e_max, strict=True))
         try:
             set_("device", torch.device(self.device))

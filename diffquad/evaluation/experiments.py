@@ -52,7 +52,7 @@ from diffquad.evaluation.stacking import (
     recording_to_cpu,
     steps_per_flight,
 )
-from diffquad.evaluation.trials import Trials, make_trials, sample_trajectory
+from diffquad.evaluation.trials import Trials, initial_state, make_trials, sample_trajectory
 from diffquad.scenarios import make_scenario, when2fail_defaults
 from diffquad.trajectories import Trajectory
 
@@ -176,6 +176,8 @@ class When2FailResult:
     runs: list[EvalResult]
     scenario_options: dict[str, Any] = field(default_factory=dict)
     wall_s: float = 0.0
+    fresh_draws: bool = False
+    stop_rule: str = "below"
 
 
 def intensity_grid(max_intensity: float, intensity_step: float) -> list[float]:
@@ -207,11 +209,18 @@ def sweep_intensities(experiment: str, max_intensity: float | None = None, inten
     return allowed
 
 
+#: when2fail stop rules: "below" (success rate < fail_threshold) or "at_or_below" (≤; with 0: at 0 % success)
+STOP_RULES = ("below", "at_or_below")
+
+
 def when2fail(controllers: Mapping[str, ControllerSpec], config: RunConfig | None = None, /, *,
               max_intensity: float | None = None, intensity_step: float | None = None, fail_threshold: float = 0.1,
-              progress: bool | Any = False, **fields: Any) -> When2FailResult:
+              stop_rule: str = "below", fresh_draws: bool = False, progress: bool | Any = False,
+              **fields: Any) -> When2FailResult:
     """Raise the intensity from 0 to `max_intensity` in `intensity_step` (see `sweep_intensities`); a controller
-    stops after its success rate drops below `fail_threshold`."""
+    stops after an intensity whose success rate is below `fail_threshold` (`stop_rule` "below") or at or below
+    it ("at_or_below"). `fresh_draws`: draw the scenario afresh at every intensity (another stream of the
+    seed per intensity; the trajectories stay) instead of common random numbers along the sweep."""
     t0 = time.perf_counter()
     controllers = check_controllers(controllers)
     cfg = RunConfig.build(config, **fields)
@@ -219,14 +228,15 @@ def when2fail(controllers: Mapping[str, ControllerSpec], config: RunConfig | Non
     thr = check_float("fail_threshold", fail_threshold)
     if thr > 1:
         raise InputError(f"fail_threshold must be in [0, 1], got {fail_threshold!r}")
+    check_choice("when2fail stop rule", stop_rule, STOP_RULES)
     active = dict(controllers)
     curves: dict[str, list[dict[str, Any]]] = {n: [] for n in controllers}
     runs, tested = [], []
     bar = _progress(progress, 0, f"when2fail {cfg.experiment}")
-    for x in allowed:
+    for i, x in enumerate(allowed):
         if not active:
             break
-        trials = make_trials(cfg.replace(intensity=x))
+        trials = make_trials(cfg.replace(intensity=x), seed_offset=i + 1 if fresh_draws else 0)
         if bar is not None:
             bar.total = (bar.total or 0) + (1 if cfg.stack else len(active)) * steps_per_flight(cfg.duration, cfg.dt)
             bar.set_description(f"when2fail {cfg.experiment} I={x:g}")
@@ -236,24 +246,29 @@ def when2fail(controllers: Mapping[str, ControllerSpec], config: RunConfig | Non
         tested.append(x)
         for n, r in res.controllers.items():
             curves[n].append({"intensity": x, **{k: r.summary[k] for k in metrics.CURVE_KEYS}})
-            if r.summary["success_rate"] < thr:
+            rate = r.summary["success_rate"]
+            if rate < thr or (stop_rule == "at_or_below" and rate <= thr):
                 del active[n]
     _close_bar(bar, progress)
     return When2FailResult(experiment=cfg.experiment, trajectory=cfg.trajectory, num_trials=cfg.num_trials,
                            seed=cfg.seed, fail_threshold=thr, intensities=tested, curves=curves, runs=runs,
-                           scenario_options=dict(cfg.scenario_options), wall_s=time.perf_counter() - t0)
+                           scenario_options=dict(cfg.scenario_options), wall_s=time.perf_counter() - t0,
+                           fresh_draws=bool(fresh_draws), stop_rule=stop_rule)
 
 
 # ====================================================================== delay margin
-def delay_trajectory(name: str, batch: int, nominal: QuadParams, seed: int, duration: float) -> Trajectory:
-    """One of `DELAY_TRAJECTORIES`, the same path for all `batch` envs (on `nominal`'s device and dtype)."""
+def delay_trajectory(name: str, batch: int, nominal: QuadParams, seed: int, duration: float,
+                     circle_ramp_s: float | None = None) -> Trajectory:
+    """One of `DELAY_TRAJECTORIES`, the same path for all `batch` envs (on `nominal`'s device and dtype);
+    `circle_ramp_s` (s) sets the circle's ramp-up (None: the circle's default; 0: from full speed)."""
     check_choice("delay-margin trajectory", name, DELAY_TRAJECTORIES)
     if name in RANDOM_LEVELS:
         s = RANDOM_LEVELS[name]
         one = sample_trajectory("random", 1, nominal, seed, duration,
                                 {"max_displacement": 1.5 * s, "max_vel": 2.0 * s, "max_acc": 2.0 * s})
     else:
-        one = sample_trajectory(name, 1, nominal, seed, duration)
+        opts = {"ramp_time": circle_ramp_s} if name == "circle" and circle_ramp_s is not None else None
+        one = sample_trajectory(name, 1, nominal, seed, duration, opts)
     return one[torch.zeros(batch, dtype=torch.long)]
 
 
@@ -276,14 +291,17 @@ class DelayMarginResult:
     hover_offset: float = HOVER_OFFSET
     seed: int = 0
     wall_s: float = 0.0
+    circle_ramp_s: float | None = None
+    motor_noise: float = 0.0
 
 
 def delay_margin(controllers: Mapping[str, ControllerSpec], config: RunConfig | None = None, /, *,
                  max_delay: float = 0.5, e_th: float = 0.5, trajectories: Sequence[str] = DELAY_TRAJECTORIES,
-                 hover_offset: float = HOVER_OFFSET, progress: bool | Any = False, keep_recordings: bool = True,
-                 **fields: Any) -> DelayMarginResult:
+                 hover_offset: float = HOVER_OFFSET, circle_ramp_s: float | None = None,
+                 progress: bool | Any = False, keep_recordings: bool = True, **fields: Any) -> DelayMarginResult:
     """Delay margin of every controller on each of `trajectories` (module docstring); the config gives the
-    vehicle, seed, dt, duration, device, dtype and stacking."""
+    vehicle (and reference vehicle), seed, dt, duration, device, dtype, stacking, the motor noise (0: none)
+    and the initial rotor speeds; `circle_ramp_s` the circle's ramp-up (see `delay_trajectory`)."""
     t0 = time.perf_counter()
     controllers = check_controllers(controllers)
     cfg = RunConfig.build(config, **fields)
@@ -301,9 +319,14 @@ def delay_margin(controllers: Mapping[str, ControllerSpec], config: RunConfig | 
     N, J = len(delays), len(trajectories)
     nominal = QuadParams.preset(cfg.vehicle, 1, device=device, dtype=dtype)
     params = nominal.expand(N * J)
-    traj = ConcatTrajectory([delay_trajectory(n, N, nominal, cfg.seed, duration) for n in trajectories])
+    reference = params if cfg.reference_vehicle in (None, cfg.vehicle) else \
+        QuadParams.preset(cfg.reference_vehicle, 1, device=device, dtype=dtype).expand(N * J)
+    if circle_ramp_s is not None:
+        circle_ramp_s = check_float("circle_ramp_s", circle_ramp_s)
+    traj = ConcatTrajectory([delay_trajectory(n, N, nominal, cfg.seed, duration, circle_ramp_s)
+                             for n in trajectories])
     latency = torch.arange(N, device=device).repeat(J)
-    init = QuadState.hover(params)
+    init = initial_state(params, cfg.initial_rotors) or QuadState.hover(params)
     if "hover" in trajectories:
         j = trajectories.index("hover")
         off = torch.full((3,), hover_offset / math.sqrt(3.0), device=device, dtype=dtype)
@@ -313,8 +336,11 @@ def delay_margin(controllers: Mapping[str, ControllerSpec], config: RunConfig | 
     bar = _progress(progress, (1 if cfg.stack else len(controllers)) * steps_per_flight(duration, dt),
                     f"delay margin: {', '.join(controllers)}")
     try:
-        recs = fly_controllers(controllers, true_params=params, reference_params=params,
-                               disturbances=lambda: Disturbances(latency_steps=latency.clone()), trajectory=traj,
+        recs = fly_controllers(controllers, true_params=params, reference_params=reference,
+                               disturbances=lambda: Disturbances(latency_steps=latency.clone(),
+                                                                 motor_noise_std=cfg.motor_noise,
+                                                                 motor_noise_clip=cfg.motor_noise_clip),
+                               trajectory=traj,
                                dt=dt, duration=duration, seed=cfg.seed, init_state=init, stack=cfg.stack,
                                progress=bar)
     finally:
@@ -337,4 +363,5 @@ def delay_margin(controllers: Mapping[str, ControllerSpec], config: RunConfig | 
     return DelayMarginResult(e_th=e_th, max_delay=max_delay, delays=delays, trajectories=trajectories,
                              margins=margins, mean=means, min=mins, max_err=errs, first_fail=firsts,
                              recordings=keep if keep_recordings else {}, hover_offset=hover_offset, seed=cfg.seed,
-                             wall_s=time.perf_counter() - t0)
+                             wall_s=time.perf_counter() - t0, circle_ramp_s=circle_ramp_s,
+                             motor_noise=cfg.motor_noise)

@@ -163,16 +163,40 @@ def trial_rows(result, prefix: list[Any] | None = None) -> tuple[list[str], list
     return list(TRIAL_COLUMNS) + names + stat_keys, rows
 
 
-def write_summary(out_dir: str | os.PathLike, result) -> list[Path]:
-    """summary.json and trials.csv of an `EvalResult` into `out_dir`."""
+def write_summary(out_dir: str | os.PathLike, result, extra: dict[str, Any] | None = None) -> list[Path]:
+    """summary.json and trials.csv of an `EvalResult` into `out_dir`; `extra` (e.g. the resolved setting,
+    `diffquad.evaluation.resolve.Resolved.record()`) is added to summary.json."""
     out = Path(out_dir)
     header, rows = trial_rows(result)
-    return [write_json(out / "summary.json", summary_dict(result)), write_csv(out / "trials.csv", header, rows)]
+    return [write_json(out / "summary.json", {**summary_dict(result), **(extra or {})}),
+            write_csv(out / "trials.csv", header, rows)]
+
+
+#: `write_trials_npz` arrays of each recording (see `closed_loop.Recording`)
+NPZ_FIELDS = ("t", "pos", "vel", "quat", "rotor", "pos_des", "yaw", "yaw_des", "command", "wind", "diverged")
+
+
+def write_trials_npz(out_dir: str | os.PathLike, recordings: dict[str, Any]) -> Path:
+    """trials.npz (compressed): for every recording name (controller, or controller/trajectory in the delay
+    margin) the arrays `NAME/FIELD` of `NPZ_FIELDS`, time first ([T+1, B, ...]; command and wind [T, B, ...]),
+    float32 / bool. Written atomically."""
+    import numpy as np
+
+    arrays = {}
+    for name, rec in recordings.items():
+        for f in NPZ_FIELDS:
+            x = getattr(rec, f).detach().cpu()
+            arrays[f"{name}/{f}"] = x.numpy() if x.dtype == torch.bool else x.to(torch.float32).numpy()
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return atomic_write_bytes(Path(out_dir) / "trials.npz", buf.getvalue())
 
 
 # ---------------------------------------------------------------------- when2fail
 def when2fail_dict(res) -> dict[str, Any]:
-    return {
+    extra = {"stop_rule": res.stop_rule, "fresh_draws": res.fresh_draws} if res.fresh_draws or \
+        res.stop_rule != "below" else {}
+    return {**extra,
         "experiment": res.experiment,
         "trajectory": res.trajectory,
         "num_trials": res.num_trials,
@@ -184,15 +208,15 @@ def when2fail_dict(res) -> dict[str, Any]:
     }
 
 
-def write_when2fail(out_dir: str | os.PathLike, res) -> list[Path]:
-    """when2fail.json and when2fail_trials.csv (every trial of every tested intensity)."""
+def write_when2fail(out_dir: str | os.PathLike, res, extra: dict[str, Any] | None = None) -> list[Path]:
+    """when2fail.json (+ `extra`) and when2fail_trials.csv (every trial of every tested intensity)."""
     out = Path(out_dir)
     header, rows = None, []
     for x, run in zip(res.intensities, res.runs):
         h, r = trial_rows(run, prefix=[x])
         header = header or ["intensity", *h]  # the scenario's columns are the same at every intensity
         rows += r
-    paths = [write_json(out / "when2fail.json", when2fail_dict(res))]
+    paths = [write_json(out / "when2fail.json", {**when2fail_dict(res), **(extra or {})})]
     if header is not None:
         paths.append(write_csv(out / "when2fail_trials.csv", header, rows))
     return paths
@@ -216,15 +240,16 @@ def delay_margin_dict(res) -> dict[str, Any]:
     }
 
 
-def write_delay_margin(out_dir: str | os.PathLike, res) -> list[Path]:
-    """delay_margin.json and delay_margin.csv (max error of every controller × trajectory × delay)."""
+def write_delay_margin(out_dir: str | os.PathLike, res, extra: dict[str, Any] | None = None) -> list[Path]:
+    """delay_margin.json (+ `extra`) and delay_margin.csv (max error of every controller × trajectory ×
+    delay)."""
     out = Path(out_dir)
     rows = []
     for n, per_traj in res.max_err.items():
         for t, errs in per_traj.items():
             for d, e in zip(res.delays, errs):
                 rows.append([n, t, d, e, not (math.isfinite(e) and e <= res.e_th)])
-    return [write_json(out / "delay_margin.json", delay_margin_dict(res)),
+    return [write_json(out / "delay_margin.json", {**delay_margin_dict(res), **(extra or {})}),
             write_csv(out / "delay_margin.csv", ["controller", "trajectory", "delay", "max_err", "failed"], rows)]
 
 

@@ -22,19 +22,17 @@ Field meanings (units SI):
   controller_options controller name → constructor keyword arguments (design choices of the original)
   motor_noise        std of the Gaussian noise added to the rotor speeds every control period, rad/s
   motor_noise_clip   clip the noisy rotor speeds to [omega_min, omega_max] (the original does)
-  trajectory         which sampler "random" means: "primitive" (one min-jerk primitive) or "chain" (chain)
+  trajectory         what the trajectory name "random" means: "primitive" (one min-jerk primitive, the paper's
+                     Table II) or "random" (this project's random primitive chain, also named "chain")
   initial_rotors     "hover" (rotors start at hover speed) or "zero" (at 0 rad/s, as the original)
   seed               default seed
-  wind               "stationary" (horizontal mean, stationary Dryden) or "aqb" (3-D mean direction
-                     v/‖v‖, v ~ U(−1, 1)³; the original's Dryden filter with σ ~ U(30, 60) per axis scaling
-                     U(−1, 1) white noise, airspeed 1 m/s, length scales 15.4 m / 2 m, filters from zero)
-  force_torque       "direction" (uniform direction, magnitude U(0, max)) or "octant" (each world/body
-                     component U(0, max))
-  when2fail          "clean" (per-experiment grids, stop below `fail_threshold`, same draws at every
-                     intensity) or "paper" (intensities 0..10 step 1, the original's intensity meanings,
-                     stop at 0 % success, fresh draws at every intensity)
-  fail_threshold     when2fail stop rule: a controller stops after an intensity whose success rate is below
-                     this (clean) / at or below it (paper: 0.0, i.e. at 0 %)
+  scenario_options   experiment → scenario config overrides in every mode (`make_scenario`), e.g. the
+                     paper's wind {"variant": "aqb"} (3-D mean direction v/‖v‖, v ~ U(−1, 1)³, the original's
+                     Dryden filter from zero) and force/torque {"variant": "octant"} (each component U(0, max))
+  when2fail_options  experiment → further overrides for when2fail only (paper: uncertainty in "scaled" mode)
+  when2fail_fresh_draws   draw the scenario afresh at every intensity (paper) instead of reusing one stream
+  when2fail_stop     "below": a controller stops after an intensity whose success rate is below
+                     `fail_threshold` (clean, 0.1); "at_or_below": at or below it (paper: 0.0, i.e. 0 %)
   max_intensity, intensity_step   when2fail grid (None: the experiment's own defaults)
   e_th               delay-margin error threshold, m
   hover_offset       delay-margin hover start offset from the hover point, m
@@ -51,10 +49,8 @@ from types import MappingProxyType
 from typing import Any
 
 #: which sampler the trajectory name "random" means
-RANDOM_SAMPLERS = ("primitive", "chain")
-WIND_VARIANTS = ("stationary", "aqb")
-FORCE_VARIANTS = ("direction", "octant")
-WHEN2FAIL_VARIANTS = ("clean", "paper")
+RANDOM_SAMPLERS = ("primitive", "random")
+WHEN2FAIL_STOPS = ("below", "at_or_below")
 INITIAL_ROTORS = ("hover", "zero")
 
 
@@ -76,9 +72,8 @@ class Setting:
     trajectory: str
     initial_rotors: str
     seed: int
-    wind: str
-    force_torque: str
-    when2fail: str
+    when2fail_fresh_draws: bool
+    when2fail_stop: str
     fail_threshold: float
     max_intensity: float | None
     intensity_step: float | None
@@ -87,15 +82,24 @@ class Setting:
     circle_ramp_s: float
     delay_margin_motor_noise: bool
     controller_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    scenario_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    when2fail_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for fname, allowed in (("trajectory", RANDOM_SAMPLERS), ("wind", WIND_VARIANTS),
-                               ("force_torque", FORCE_VARIANTS), ("when2fail", WHEN2FAIL_VARIANTS),
+        for fname, allowed in (("trajectory", RANDOM_SAMPLERS), ("when2fail_stop", WHEN2FAIL_STOPS),
                                ("initial_rotors", INITIAL_ROTORS)):
             if getattr(self, fname) not in allowed:
                 raise ValueError(f"Setting {self.name!r}: {fname} must be one of {allowed}, "
                                  f"got {getattr(self, fname)!r}")
-        object.__setattr__(self, "controller_options", _frozen(self.controller_options))
+        for name in ("controller_options", "scenario_options", "when2fail_options"):
+            object.__setattr__(self, name, _frozen(getattr(self, name)))
+
+    def scenario_options_for(self, experiment: str, when2fail: bool = False) -> dict[str, Any]:
+        """Scenario config overrides of `experiment` in this setting (when2fail ones on top if `when2fail`)."""
+        out = dict(self.scenario_options.get(experiment, {}))
+        if when2fail:
+            out.update(self.when2fail_options.get(experiment, {}))
+        return out
 
     def options_for(self, controller: str) -> dict[str, Any]:
         """Constructor keyword arguments of `controller` in this setting ({} if none)."""
@@ -104,7 +108,8 @@ class Setting:
     def as_dict(self) -> dict[str, Any]:
         """Plain JSON-able values of every field."""
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        out["controller_options"] = {k: dict(v) for k, v in self.controller_options.items()}
+        for name in ("controller_options", "scenario_options", "when2fail_options"):
+            out[name] = {k: dict(v) for k, v in getattr(self, name).items()}
         return out
 
     def resolve(self, **explicit: Any) -> dict[str, Any]:
@@ -131,9 +136,8 @@ SETTINGS: dict[str, Setting] = {
         trajectory="primitive",
         initial_rotors="zero",
         seed=42,
-        wind="aqb",
-        force_torque="octant",
-        when2fail="paper",
+        when2fail_fresh_draws=True,
+        when2fail_stop="at_or_below",
         fail_threshold=0.0,
         max_intensity=10.0,
         intensity_step=1.0,
@@ -149,6 +153,14 @@ SETTINGS: dict[str, Setting] = {
             "mpc": {"solve_rate_hz": 20.0},
             "l1mpc": {"solve_rate_hz": 20.0},
         },
+        scenario_options={
+            "wind": {"variant": "aqb"},
+            "force": {"variant": "octant"},
+            "torque": {"variant": "octant"},
+            "rotoreff": {"max_delta": 0.6},
+            "payload": {"max_ratio": 2.0},
+        },
+        when2fail_options={"uncertainty": {"mode": "scaled"}},
     ),
     "clean": Setting(
         name="clean",
@@ -158,12 +170,11 @@ SETTINGS: dict[str, Setting] = {
         gains="default",
         motor_noise=0.0,
         motor_noise_clip=False,
-        trajectory="chain",
+        trajectory="random",
         initial_rotors="hover",
         seed=42,
-        wind="stationary",
-        force_torque="direction",
-        when2fail="clean",
+        when2fail_fresh_draws=False,
+        when2fail_stop="below",
         fail_threshold=0.1,
         max_intensity=None,
         intensity_step=None,

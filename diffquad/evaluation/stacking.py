@@ -2,6 +2,7 @@
 
 Stacked (the default): controller k drives envs k·B … (k+1)·B − 1 of a simulator whose batch is the trials
 tiled K times; identical, to rounding, to one simulator per controller, and about twice as fast on a CPU.
+With motor noise each controller's block gets the same noise sequence, the one an unstacked flight draws.
 """
 
 from __future__ import annotations
@@ -169,10 +170,11 @@ def fly_controllers(
         raise InputError("the same controller instance appears under several names; pass factories instead")
     B = true_params.batch_size
     d0 = disturbances()
-    if stack and len(names) > 1 and d0.motor_noise_std == 0:
+    if stack and len(names) > 1:
         K = len(names)
         sim = make_sim(true_params.repeat(K), dt, d0.repeat(K), seed,
                        None if init_state is None else init_state.map(lambda t: repeat_envs(t, K)))
+        sim.noise_tiles = K  # every controller sees the motor noise of an unstacked flight
         stacked = StackedController([ctrls[n] for n in names], B)
         try:
             rec = fly(sim, stacked, TiledTrajectory(trajectory, K, progress), reference_params.repeat(K), duration)

@@ -70,16 +70,19 @@ class Trials:
     def disturbances(self) -> Disturbances:
         """A fresh `Disturbances` of the sample (a new wind model, same gusts), with the run's motor noise."""
         d = self.sample.disturbances(self.nominal, self.dt)
-        return dataclasses.replace(d, motor_noise_std=self.motor_noise) if self.motor_noise else d
+        if not self.motor_noise:
+            return d
+        return dataclasses.replace(d, motor_noise_std=self.motor_noise, motor_noise_clip=self.config.motor_noise_clip)
 
     def describe(self) -> dict[str, Tensor]:
         """Per-trial scenario values on the CPU (each [B] or [B,k])."""
         return {k: v.detach().cpu() for k, v in self.sample.describe().items()}
 
 
-def make_trials(config: RunConfig | None = None, /, **fields: Any) -> Trials:
+def make_trials(config: RunConfig | None = None, /, *, seed_offset: int = 0, **fields: Any) -> Trials:
     """Sample the trials of `config` (or of `RunConfig.build(config, **fields)`; see the module docstring).
-    `InputError` for bad names or values."""
+    `seed_offset` ≠ 0 draws the scenario from another stream of the same seed (when2fail's fresh draws at
+    every intensity); the trajectories never change. `InputError` for bad names or values."""
     cfg = RunConfig.build(config, **fields)
     try:
         scenario = make_scenario(cfg.experiment, **cfg.scenario_options)
@@ -87,12 +90,24 @@ def make_trials(config: RunConfig | None = None, /, **fields: Any) -> Trials:
     except (ValueError, RuntimeError) as e:
         raise InputError(str(e)) from None
     nominal = QuadParams.preset(cfg.vehicle, 1, device=cfg.device, dtype=cfg.dtype)
-    sample = scenario.sample(cfg.num_trials, generator(cfg.seed, "scenario"), cfg.intensity, device=cfg.device,
-                             dtype=cfg.dtype)
+    designer = nominal if cfg.reference_vehicle in (None, cfg.vehicle) else \
+        QuadParams.preset(cfg.reference_vehicle, 1, device=cfg.device, dtype=cfg.dtype)
+    sample = scenario.sample(cfg.num_trials, generator(cfg.seed, "scenario", offset=seed_offset), cfg.intensity,
+                             device=cfg.device, dtype=cfg.dtype)
     traj = sample_trajectory(cfg.trajectory, cfg.num_trials, nominal, cfg.seed, cfg.duration,
                              cfg.trajectory_options)
-    return Trials(config=cfg, nominal=nominal, sample=sample, true_params=sample.true_params(nominal),
-                  reference_params=sample.reference_params(nominal), trajectory=traj)
+    true_params = sample.true_params(nominal)
+    return Trials(config=cfg, nominal=nominal, sample=sample, true_params=true_params,
+                  reference_params=sample.reference_params(designer), trajectory=traj,
+                  init_state=initial_state(true_params, cfg.initial_rotors))
+
+
+def initial_state(params: QuadParams, initial_rotors: str) -> QuadState | None:
+    """At rest at the origin: None (the simulator's hover state) for "hover", rotors at 0 rad/s for "zero"."""
+    if initial_rotors == "hover":
+        return None
+    s = QuadState.hover(params)
+    return QuadState(pos=s.pos, vel=s.vel, quat=s.quat, omega=s.omega, rotor=torch.zeros_like(s.rotor))
 
 
 def max_accel_of(nominal: QuadParams) -> float:

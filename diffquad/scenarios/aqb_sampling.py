@@ -28,9 +28,14 @@ All draws come from a `torch.Generator` (float64 on the generator's device), so 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
+
+from diffquad.core.disturbance import Disturbances
+from diffquad.core.params import QuadParams
+from diffquad.scenarios.base import ScenarioSample, check_dt, expand_params
 
 #: the original's Dryden length scales (m) at 2 m altitude: x, y (15.41 m) and z (2 m)
 _H_FT = 3.281 * 2.0
@@ -54,9 +59,9 @@ def aqb_wind_mean(g: torch.Generator, speed: Tensor) -> Tensor:
     return speed.to(torch.float64)[:, None] * aqb_wind_direction(g, speed.shape[0])
 
 
-def octant_vectors(g: torch.Generator, batch: int, maximum: float) -> Tensor:
-    """Vectors [batch,3] with every component U(0, maximum) (float64)."""
-    return _u(g, (batch, 3), 0.0, float(maximum))
+def octant_vectors(g: torch.Generator, batch: int, maximum: float, minimum: float = 0.0) -> Tensor:
+    """Vectors [batch,3] with every component U(minimum, maximum) (float64; the original: minimum 0)."""
+    return _u(g, (batch, 3), float(minimum), float(maximum))
 
 
 def aqb_gust_sigma(g: torch.Generator, batch: int) -> Tensor:
@@ -131,5 +136,35 @@ class AQBDrydenWind:
         return self.mean + y
 
 
-__all__ = ["AQBDrydenWind", "AQB_LENGTHS", "aqb_filter_coefficients", "aqb_gust_sigma", "aqb_wind_direction",
+@dataclass(eq=False)
+class AQBWindSample(ScenarioSample):
+    """The paper code's wind draw: mean [B,3] m/s (world), sigma [B,3] (per axis), seed of the white noise."""
+
+    mean: Tensor
+    sigma: Tensor
+    seed: int
+
+    def wind_model(self, device=None, dtype=None) -> AQBDrydenWind:
+        return AQBDrydenWind(self.mean, self.sigma, seed=self.seed, device=device or self.mean.device,
+                             dtype=dtype or self.mean.dtype)
+
+    def disturbances(self, nominal: QuadParams, dt: float) -> Disturbances:
+        p = expand_params(nominal, self.batch)
+        check_dt(dt)
+        return Disturbances(wind=self.wind_model(p.device, p.dtype))
+
+    def describe(self) -> dict[str, Tensor]:
+        return {"wind_mean_speed": self.mean.norm(dim=-1), "wind_mean": self.mean, "gust_sigma": self.sigma}
+
+
+def sample_aqb_wind(name: str, batch: int, intensity: float | None, g: torch.Generator, speed: Tensor,
+                    device, dtype) -> AQBWindSample:
+    """Draw the paper code's wind for `batch` envs with mean speeds `speed` [B] (m/s): direction, σ, seed."""
+    mean = aqb_wind_mean(g, speed)
+    sigma = aqb_gust_sigma(g, batch)
+    seed = int(torch.randint(0, 2**62, (1,), generator=g, device=g.device))
+    return AQBWindSample(name, batch, intensity, mean.to(device, dtype), sigma.to(device, dtype), seed)
+
+
+__all__ = ["AQBWindSample", "sample_aqb_wind", "AQBDrydenWind", "AQB_LENGTHS", "aqb_filter_coefficients", "aqb_gust_sigma", "aqb_wind_direction",
            "aqb_wind_mean", "octant_vectors"]

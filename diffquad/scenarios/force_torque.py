@@ -15,6 +15,7 @@ from torch import Tensor
 
 from diffquad.core.disturbance import Disturbances, schedule_active
 from diffquad.core.params import QuadParams
+from diffquad.scenarios.aqb_sampling import octant_vectors
 from diffquad.scenarios.base import (
     Scenario,
     ScenarioSample,
@@ -27,16 +28,24 @@ from diffquad.scenarios.base import (
 from diffquad.scenarios.ranges import Config, IntensitySpec, Range, SwitchConfig, check_range
 
 
+#: `ForceConfig.variant` / `TorqueConfig.variant` choices
+VECTOR_VARIANTS = ("direction", "octant")
+
+
 @dataclass(frozen=True)
 class ForceConfig(Config):
-    """External force at the COM, world frame: direction uniform on the sphere, magnitude U(magnitude) N.
-    (The paper's code draws each component in U(0, max), i.e. the positive octant only; we do not.)"""
+    """External force at the COM, world frame: variant "direction" (default): direction uniform on the
+    sphere, magnitude U(magnitude) N (when2fail: exactly I); "octant" (the paper's code): each component
+    U(magnitude) N, i.e. the positive octant (when2fail: every component I)."""
 
     magnitude: Range = (0.0, 1.0)
     switch: SwitchConfig = field(default_factory=SwitchConfig)
+    variant: str = "direction"
 
     def _check(self) -> None:
         self._set("magnitude", check_range(type(self).__name__, "magnitude", self.magnitude))
+        if self.variant not in VECTOR_VARIANTS:
+            raise ValueError(f"{type(self).__name__}.variant must be one of {VECTOR_VARIANTS}, got {self.variant!r}")
 
 
 @dataclass(frozen=True)
@@ -98,16 +107,19 @@ class ForceScenario(Scenario):
 
     def _sample(self, batch, g, intensity, device, dtype) -> VectorSample:
         cfg = self.config
-        direction = unit_vectors(g, batch)
-        if intensity is None:
-            mag = uniform(g, (batch,), *cfg.magnitude)
+        if cfg.variant == "octant":
+            vector = (octant_vectors(g, batch, cfg.magnitude[1], cfg.magnitude[0]) if intensity is None else
+                      torch.full((batch, 3), intensity, device=g.device, dtype=torch.float64))
         else:
-            mag = torch.full((batch,), intensity, device=g.device, dtype=torch.float64)
+            direction = unit_vectors(g, batch)
+            if intensity is None:
+                mag = uniform(g, (batch,), *cfg.magnitude)
+            else:
+                mag = torch.full((batch,), intensity, device=g.device, dtype=torch.float64)
+            vector = direction * mag[:, None]
         switch, count = sample_switch_times(batch, g, cfg.switch)
-        return VectorSample(
-            self.name, batch, intensity, (direction * mag[:, None]).to(device, dtype),
-            switch.to(device, dtype), count.to(device),
-        )
+        return VectorSample(self.name, batch, intensity, vector.to(device, dtype), switch.to(device, dtype),
+                            count.to(device))
 
 
 class TorqueScenario(ForceScenario):

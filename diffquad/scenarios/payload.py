@@ -8,6 +8,8 @@ detached at the second, and so on. It is not part of `true_params`: `QuadSim` at
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field
 
 import torch
@@ -29,15 +31,20 @@ from diffquad.scenarios.ranges import Config, IntensitySpec, Range, SwitchConfig
 @dataclass(frozen=True)
 class PayloadConfig(Config):
     """Point-mass payload: mass_ratio × vehicle mass (kg/kg); offset: each body-axis component of the attach
-    point U(−offset, offset) × arm length (from the body-frame origin); switch: attach/detach schedule."""
+    point U(−offset, offset) × arm length (from the body-frame origin); switch: attach/detach schedule;
+    max_ratio caps the when2fail ratio, min(I, max_ratio) (default no cap; the paper's code caps it at 2)."""
 
     mass_ratio: Range = (0.0, 0.5)
     offset: float = 0.2
     switch: SwitchConfig = field(default_factory=SwitchConfig)
+    max_ratio: float = math.inf
 
     def _check(self) -> None:
         self._set("mass_ratio", check_range("PayloadConfig", "mass_ratio", self.mass_ratio))
         self._set("offset", check_number("PayloadConfig", "offset", self.offset))
+        if not (float(self.max_ratio) >= 0):
+            raise ValueError(f"PayloadConfig.max_ratio must be ≥ 0, got {self.max_ratio!r}")
+        self._set("max_ratio", float(self.max_ratio))
 
 
 @dataclass(eq=False)
@@ -69,7 +76,8 @@ class PayloadScenario(Scenario):
 
     name = "payload"
     config_cls = PayloadConfig
-    intensity_spec = IntensitySpec("payload mass ratio = I (offset and schedule as in normal mode)")
+    intensity_spec = IntensitySpec("payload mass ratio = min(I, max_ratio) (offset and schedule as in normal "
+                                   "mode)")
     when2fail_default = (2.0, 0.5)
 
     def plot_panels(self, a, b, view) -> None:
@@ -98,7 +106,7 @@ class PayloadScenario(Scenario):
         if intensity is None:
             ratio = uniform(g, (batch,), *cfg.mass_ratio)
         else:
-            ratio = torch.full((batch,), intensity, device=g.device, dtype=torch.float64)
+            ratio = torch.full((batch,), min(intensity, cfg.max_ratio), device=g.device, dtype=torch.float64)
         offset = uniform(g, (batch, 3), -cfg.offset, cfg.offset)
         switch, count = sample_switch_times(batch, g, cfg.switch)
         return PayloadSample(

@@ -32,9 +32,12 @@ from torch import Tensor
 
 from diffquad.core.disturbance import Disturbances
 from diffquad.core.params import QuadParams
+from diffquad.scenarios.aqb_sampling import AQBWindSample, sample_aqb_wind
 from diffquad.scenarios.base import Scenario, ScenarioSample, check_dt, expand_params, uniform
 from diffquad.scenarios.ranges import Config, IntensitySpec, Range, check_number, check_range
 
+#: `WindConfig.variant` choices
+WIND_VARIANTS = ("stationary", "aqb")
 FT = 0.3048  # m per ft
 _SQRT3 = math.sqrt(3.0)
 
@@ -44,15 +47,20 @@ class WindConfig(Config):
     """Mean wind + Dryden turbulence (MIL-F-8785C low altitude). mean_speed m/s (horizontal, azimuth uniform);
     gust_std m/s = σ_u = σ_v (σ_w from the spec's ratio at `altitude`); altitude m (converted to ft for the
     spec's formulas); min_airspeed m/s: V = max(mean speed, min_airspeed) sets the turbulence time scales;
-    turbulence False = mean wind only."""
+    turbulence False = mean wind only. variant "stationary" (this model) or "aqb" (the paper code's wind:
+    3-D mean direction and its Dryden filter from zero, `diffquad.scenarios.aqb_sampling`; there gust_std,
+    altitude, min_airspeed and turbulence do not apply: σ ~ U(30, 60) per axis)."""
 
     mean_speed: Range = (0.0, 3.0)
     gust_std: Range = (0.25, 0.5)
     altitude: float = 2.0
     min_airspeed: float = 1.0
     turbulence: bool = True
+    variant: str = "stationary"
 
     def _check(self) -> None:
+        if self.variant not in WIND_VARIANTS:
+            raise ValueError(f"WindConfig.variant must be one of {WIND_VARIANTS}, got {self.variant!r}")
         self._set("mean_speed", check_range("WindConfig", "mean_speed", self.mean_speed))
         self._set("gust_std", check_range("WindConfig", "gust_std", self.gust_std))
         self._set("altitude", check_number("WindConfig", "altitude", self.altitude, lo=1e-3))
@@ -225,12 +233,14 @@ class WindScenario(Scenario):
         view.finish(a, "t [s]", "[m/s]", "wind velocity (world)")
         view.rotor_mean(b)
 
-    def _sample(self, batch, g, intensity, device, dtype) -> WindSample:
+    def _sample(self, batch, g, intensity, device, dtype) -> WindSample | AQBWindSample:
         cfg = self.config
         if intensity is None:
             speed = uniform(g, (batch,), *cfg.mean_speed)
         else:
             speed = torch.full((batch,), intensity, device=g.device, dtype=torch.float64)
+        if cfg.variant == "aqb":
+            return sample_aqb_wind(self.name, batch, intensity, g, speed, device, dtype)
         psi = uniform(g, (batch,), 0.0, 2.0 * math.pi)
         gust = uniform(g, (batch,), *cfg.gust_std)
         seed = int(torch.randint(0, 2**62, (1,), generator=g, device=g.device))

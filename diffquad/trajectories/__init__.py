@@ -17,9 +17,11 @@ from diffquad.trajectories.base import (
 from diffquad.trajectories.min_jerk import min_jerk_coeffs, min_jerk_eval
 from diffquad.trajectories.primitives import Primitive, RandomPrimitiveConfig, RandomPrimitives, SegmentChain
 
-TRAJECTORIES = ("random", "primitive", "circle", "hover", "lemniscate")
+#: "random" is the primitive chain here; `eval/run.py` maps it to its setting's sampler ("chain" always names
+#: the chain, "primitive" the single primitive)
+TRAJECTORIES = ("random", "chain", "primitive", "circle", "hover", "lemniscate")
 
-_SAMPLED = {"random": RandomPrimitives, "primitive": Primitive}
+_SAMPLED = {"random": RandomPrimitives, "chain": RandomPrimitives, "primitive": Primitive}
 _ANALYTIC = {"circle": Circle, "hover": Hover, "lemniscate": Lemniscate}
 
 
