@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np
 import torch
 
-from classical.registry import make_controller
+from diffquad.control.registry import make_controller
 from diffquad.evaluation import metrics
 from diffquad.core.params import QuadParams
 from diffquad.core.sim import QuadSim

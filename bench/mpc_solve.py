@@ -26,8 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 
-from classical.mpc_solver import NX as NX_
-from classical.mpc_solver import MPCConfig, MPCSolver, preset_solver_kwargs, rk4_function
+from classical.mpc import NX as NX_
+from classical.mpc import MPCConfig, MPCSolver, preset_solver_kwargs, rk4_function
 from diffquad.core.constants import GRAVITY
 
 LARGE_QUAD = preset_solver_kwargs("large_quad")  # the paper's Table I, from diffquad.core.params

@@ -1,4 +1,4 @@
-"""Tests of the MPC controllers (classical/mpc.py): `mpc` and `l1mpc`.
+"""Tests of the MPC controllers (classical/mpc/): `mpc` and `l1mpc`.
 
 The controllers use the default compiled solver (generated C cached in the default cache folder; the first
 run on a machine compiles it once, ≈ 10–25 s). Flights are short and use few envs; the `slow` ones fly 2–4 s.
@@ -14,14 +14,15 @@ import pytest
 import torch
 
 from classical.mpc import (
+    PARAM_INDEX,
     L1MPCController,
     L1MPCGains,
+    MPCConfig,
     MPCController,
     MPCGains,
-    _taylor_refs,
     horizon_references,
 )
-from classical.mpc_solver import MPCConfig
+from classical.mpc.references import taylor_refs
 from diffquad.control.registry import make_controller
 from diffquad.evaluation import metrics
 from diffquad.control.controller import THRUST_MOMENTS, Observation
@@ -93,9 +94,10 @@ def test_reference_params_reach_the_solver():
     p = p.replace(mass=torch.tensor([0.7, 0.8, 0.9]), drag=torch.tensor([[0.1] * 3, [0.2] * 3, [0.3] * 3]))
     c = MPCController()
     c.reset(p)
-    np.testing.assert_allclose(c._params[:, 0], [0.7, 0.8, 0.9], rtol=1e-6)
-    np.testing.assert_allclose(c._params[:, 8:11], [[0.1] * 3, [0.2] * 3, [0.3] * 3], rtol=1e-6)
-    np.testing.assert_allclose(c._params[:, 12], 7.64e-6 * 1000.0**2, rtol=1e-6)
+    kd = [PARAM_INDEX[n] for n in ("kd_x", "kd_y", "kd_z")]
+    np.testing.assert_allclose(c._params[:, PARAM_INDEX["mass"]], [0.7, 0.8, 0.9], rtol=1e-6)
+    np.testing.assert_allclose(c._params[:, kd], [[0.1] * 3, [0.2] * 3, [0.3] * 3], rtol=1e-6)
+    np.testing.assert_allclose(c._params[:, PARAM_INDEX["u_max"]], 7.64e-6 * 1000.0**2, rtol=1e-6)
 
 
 def test_taylor_extrapolation_is_exact_for_a_quartic():
@@ -109,7 +111,7 @@ def test_taylor_extrapolation_is_exact_for_a_quartic():
     ref = FlatRef(vec(0), vec(1), vec(2), vec(3), vec(4), torch.tensor([0.2]), torch.tensor([0.5]),
                   torch.tensor([-1.0]))
     taus = torch.linspace(0, 0.5, 6, dtype=torch.float64)
-    out = _taylor_refs(ref, taus)
+    out = taylor_refs(ref, taus)
     for i, tau in enumerate(taus.tolist()):
         for o, key in enumerate(("pos", "vel", "acc", "jerk", "snap")):
             assert float(out[key][i, 0, 0]) == pytest.approx(deriv(o, t0 + tau), abs=1e-5)

@@ -1,4 +1,4 @@
-"""Tests of the CasADi NMPC core (classical/mpc_solver.py).
+"""Tests of the CasADi NMPC core (classical/mpc/: model, config, codegen, solver).
 
 Fast tests use the uncompiled solver (builds in < 1 s). The `slow` ones compile the C code once per session into
 a temporary cache folder (≈ 10–25 s) and check the compiled solver, the cache hit and the fall-back.
@@ -11,8 +11,8 @@ import warnings
 import numpy as np
 import pytest
 
-from classical import mpc_solver as M
-from classical.mpc_solver import MPCConfig, MPCSolver, preset_solver_kwargs
+from classical import mpc as M
+from classical.mpc import MPCConfig, MPCSolver, preset_solver_kwargs
 
 G = 9.81
 LARGE_QUAD = preset_solver_kwargs("large_quad")  # the paper's Table I, from diffquad.core.params
@@ -228,6 +228,27 @@ def test_warm_start_is_shifted(fast_solver):
     np.testing.assert_array_equal(first.warm_unshifted.x[iu], first.u_plan)
 
 
+def test_fractional_shift_interpolates_and_is_the_solver_shift_at_one():
+    """`DecisionLayout.shift` at s = 1 is the one-interval shift (exact indexing); at s = 2.25 every stage
+    sequence is a_{k+2.25}, linearly interpolated, held at the end; the x_0 bound multiplier is zeroed."""
+    N = 4
+    lay = M.DecisionLayout(N)
+    rng = np.random.default_rng(0)
+    warm = M.WarmStart(rng.normal(size=lay.n_w), rng.normal(size=lay.n_w), rng.normal(size=lay.n_g))
+    one = lay.shift(warm, 1)
+    xs, us, lg = warm.x[lay.ix], warm.x[lay.iu], warm.lam_g.reshape(N, M.NX)
+    np.testing.assert_array_equal(one.x[lay.ix], np.concatenate([xs[1:], xs[-1:]]))
+    np.testing.assert_array_equal(one.x[lay.iu], np.concatenate([us[1:], us[-1:]]))
+    np.testing.assert_array_equal(one.lam_g.reshape(N, M.NX), np.concatenate([lg[1:], lg[-1:]]))
+    np.testing.assert_array_equal(one.lam_x[lay.ix[0]], 0.0)
+    np.testing.assert_array_equal(one.lam_x[lay.iu[0]], warm.lam_x[lay.iu[1]])
+    frac = lay.shift(warm, 2.25)
+    np.testing.assert_allclose(frac.x[lay.ix[0]], 0.75 * xs[2] + 0.25 * xs[3], rtol=1e-12)
+    np.testing.assert_allclose(frac.x[lay.ix[2]], 0.75 * xs[4] + 0.25 * xs[4], rtol=1e-12)
+    np.testing.assert_allclose(frac.x[lay.iu[1]], 0.75 * us[3] + 0.25 * us[3], rtol=1e-12)
+    np.testing.assert_allclose(frac.x[lay.iu[0]], 0.75 * us[2] + 0.25 * us[3], rtol=1e-12)
+
+
 @pytest.mark.parametrize("case", ["far_reference", "nan_x0", "inf_reference", "nan_params", "zero_quat"])
 def test_absurd_inputs_fail_gracefully(fast_solver, case):
     x_ref, u_ref = _hover_problem(fast_solver)
@@ -338,7 +359,7 @@ def test_default_cache_dir_env(monkeypatch, tmp_path):
 
 _BUILD_SCRIPT = """
 import sys, numpy as np
-from classical.mpc_solver import MPCConfig, MPCSolver, preset_solver_kwargs
+from classical.mpc import MPCConfig, MPCSolver, preset_solver_kwargs
 s = MPCSolver(MPCConfig(intervals=2, solver="sqpmethod", hessian="gauss-newton", cache_dir=sys.argv[1]))
 assert s.library_path is not None
 x = np.zeros(13); x[6] = 1.0

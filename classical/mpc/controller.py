@@ -4,10 +4,10 @@ adaptive augmentation of `classical.l1geo`).
 
 Design (docs/mpc.md has the numbers):
 
-* One compiled NMPC (`classical.mpc_solver.MPCSolver`: multiple shooting, fatrop, generated C cached per
-  machine) serves every env. Everything about the vehicle enters it as a parameter vector packed per env from
-  the *reference* model at `reset` (`MPCSolver.pack_params`), so every sampled model uncertainty reaches the
-  MPC. Each env has its own warm-start state; `__call__` loops over the envs (CasADi is not batched), or hands
+* One compiled NMPC (`classical.mpc.solver.MPCSolver`: multiple shooting, fatrop, generated C cached per
+  machine) serves every env. Everything about the vehicle enters it as a parameter vector packed per env
+  from the *reference* model at `reset` (`classical.mpc.model.pack_params`), so every sampled model
+  uncertainty reaches the MPC. Each env has its own warm-start state; `__call__` loops over the envs (CasADi is not batched), or hands
   contiguous shards of envs to worker processes (``workers=N``), each with its own solver instance.
 * References over the horizon (stage times t + k·Δt, Δt = horizon / N, k = 0..N): if a trajectory was given
   with `set_trajectory(traj)` (a callable of per-env time [B] → flat outputs, as `fly` uses), it is sampled at
@@ -43,12 +43,9 @@ rotor's range is used for all four).
 
 from __future__ import annotations
 
-import dataclasses
 import multiprocessing as mp
-import time
 import warnings
 import weakref
-from dataclasses import dataclass, fields
 from types import SimpleNamespace
 from typing import Any, ClassVar, Self
 
@@ -56,364 +53,27 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from classical.gains import Gains, as_gains, gain
+from classical.gains import Gains, as_gains
 from classical.geo import ThrustMomentLimiter
 from classical.l1geo import L1Augmentation, L1Config
-from classical.mpc_solver import NU, NX, MPCConfig, MPCSolver, WarmStart
+from classical.mpc.config import MPCConfig
+from classical.mpc.gains import L1MPCGains, MPCGains
+from classical.mpc.model import NU, NX, PARAM_INDEX, pack_params
+from classical.mpc.references import FLAT_NAMES, horizon_references, stack_refs, taylor_refs
+from classical.mpc.shard import Shard
+from classical.mpc.workers import Worker, close_workers
 from diffquad.control.controller import THRUST_MOMENTS, Command, Observation
-from diffquad.control.flatness import thrust_vector_attitude
 from diffquad.core.batch import env_mask
 from diffquad.core.constants import GRAVITY
 from diffquad.core.params import QuadParams
-from diffquad.core.rotation import rotmat_to_quat
 
-__all__ = ["L1MPCController", "L1MPCGains", "MPCController", "MPCGains", "horizon_references"]
+__all__ = ["L1MPCController", "MPCController"]
 
-_DEFAULT_CFG = MPCConfig()
 _WARM_STARTS = ("shift", "unshifted", "cold")
 _DUE = np.iinfo(np.int64).max // 4  # "calls since the last solve" of an env that must solve at its next call
+_U_MIN, _U_MAX = PARAM_INDEX["u_min"], PARAM_INDEX["u_max"]
 
 
-# ====================================================================== gains
-@dataclass(eq=False)
-class MPCGains(Gains):
-    """MPC cost weights (diagonal, ≥ 0; defaults = `MPCConfig`'s): w_pos (3,) 1/m², w_vel (3,) s²/m², w_att
-    (3,) on vec(q_ref⁻¹ ⊗ q) (roll, pitch, yaw), w_rate (3,) s²/rad², w_thrust (4,) 1/N² on u − u_ref,
-    terminal_scale () Q_N = terminal_scale · Q."""
-
-    w_pos: Tensor = gain(*_DEFAULT_CFG.w_pos)
-    w_vel: Tensor = gain(*_DEFAULT_CFG.w_vel)
-    w_att: Tensor = gain(*_DEFAULT_CFG.w_att)
-    w_rate: Tensor = gain(*_DEFAULT_CFG.w_rate)
-    w_thrust: Tensor = gain(*_DEFAULT_CFG.w_thrust)
-    terminal_scale: Tensor = gain(_DEFAULT_CFG.terminal_scale)
-
-    SHAPES: ClassVar[dict[str, tuple[int, ...]]] = {
-        "w_pos": (3,), "w_vel": (3,), "w_att": (3,), "w_rate": (3,), "w_thrust": (4,), "terminal_scale": (),
-    }
-    DOC: ClassVar[dict[str, str]] = {
-        "w_pos": "position error weight, 1/m^2, world axes",
-        "w_vel": "velocity error weight, s^2/m^2, world axes",
-        "w_att": "attitude error weight on vec(q_ref^-1 q) (roll, pitch, yaw)",
-        "w_rate": "body-rate error weight, s^2/rad^2",
-        "w_thrust": "rotor-thrust deviation weight (u - u_ref), 1/N^2",
-        "terminal_scale": "terminal weights Q_N = terminal_scale * Q",
-    }
-
-    def apply_to(self, config: MPCConfig) -> MPCConfig:
-        """A copy of `config` with these weights (per-env weights are refused: one weight vector per solve)."""
-        vals: dict[str, Any] = {}
-        for name in MPCGains.SHAPES:
-            v = getattr(self, name).detach().cpu().double()
-            if v.dim() > len(self.SHAPES[name]):
-                if v.shape[0] != 1:
-                    raise ValueError(f"{type(self).__name__}.{name}: per-env MPC weights are not supported "
-                                     f"(shape {tuple(v.shape)}); give one value for all envs")
-                v = v[0]
-            vals[name] = float(v) if name == "terminal_scale" else tuple(float(x) for x in v.reshape(-1))
-        return dataclasses.replace(config, **vals)
-
-
-_L1_FIELDS = {f.name: f for f in fields(L1Config)}
-
-
-@dataclass(eq=False)
-class L1MPCGains(MPCGains):
-    """`MPCGains` plus the `L1Config` parameters (same names, units and defaults as `classical.l1geo`)."""
-
-    as_v: Tensor = dataclasses.field(default_factory=_L1_FIELDS["as_v"].default_factory)
-    as_w: Tensor = dataclasses.field(default_factory=_L1_FIELDS["as_w"].default_factory)
-    w_thrust_lp: Tensor = dataclasses.field(default_factory=_L1_FIELDS["w_thrust"].default_factory)
-    w_moment1: Tensor = dataclasses.field(default_factory=_L1_FIELDS["w_moment1"].default_factory)
-    w_moment2: Tensor = dataclasses.field(default_factory=_L1_FIELDS["w_moment2"].default_factory)
-
-    # L1Config's `w_thrust` (low-pass bandwidth) is called `w_thrust_lp` here: `w_thrust` is the MPC weight.
-    _L1_RENAME: ClassVar[dict[str, str]] = {"w_thrust_lp": "w_thrust"}
-    SHAPES: ClassVar[dict[str, tuple[int, ...]]] = {
-        **MPCGains.SHAPES, "as_v": (3,), "as_w": (3,), "w_thrust_lp": (), "w_moment1": (3,), "w_moment2": (3,),
-    }
-    POSITIVE: ClassVar[frozenset[str]] = frozenset(("as_v", "as_w", "w_thrust_lp", "w_moment1", "w_moment2"))
-    DOC: ClassVar[dict[str, str]] = {
-        **MPCGains.DOC,
-        **{k: v for k, v in L1Config.DOC.items() if k != "w_thrust"},
-        "w_thrust_lp": L1Config.DOC["w_thrust"],
-    }
-
-    def l1_config(self) -> L1Config:
-        vals = {self._L1_RENAME.get(n, n): getattr(self, n) for n in ("as_v", "as_w", "w_thrust_lp", "w_moment1",
-                                                                       "w_moment2")}
-        return L1Config(**vals)
-
-
-# ====================================================================== references over the horizon
-def _stack_refs(refs: list) -> dict[str, Tensor]:
-    names = ("pos", "vel", "acc", "jerk", "snap", "yaw", "yaw_rate", "yaw_acc")
-    return {n: torch.stack([getattr(r, n).detach().to("cpu", torch.float64) for r in refs], 0) for n in names}
-
-
-def _taylor_refs(ref, taus: Tensor) -> dict[str, Tensor]:
-    """Extrapolate `ref` [B] to the offsets taus [K] (s): polynomial of its derivatives (see module doc)."""
-    tau = taus.to(torch.float64)[:, None, None]  # [K,1,1]
-    p, v, a, j, s = (getattr(ref, n).to(torch.float64)[None] for n in ("pos", "vel", "acc", "jerk", "snap"))
-    out = {
-        "pos": p + v * tau + a * tau**2 / 2 + j * tau**3 / 6 + s * tau**4 / 24,
-        "vel": v + a * tau + j * tau**2 / 2 + s * tau**3 / 6,
-        "acc": a + j * tau + s * tau**2 / 2,
-        "jerk": j + s * tau,
-        "snap": s.expand_as(j + s * tau),
-    }
-    t1 = tau[..., 0]
-    y, yr, ya = (getattr(ref, n).to(torch.float64)[None] for n in ("yaw", "yaw_rate", "yaw_acc"))
-    out["yaw"] = y + yr * t1 + ya * t1**2 / 2
-    out["yaw_rate"] = yr + ya * t1
-    out["yaw_acc"] = ya + 0.0 * t1
-    return out
-
-
-def horizon_references(ref_stages: dict[str, Tensor], mass: Tensor, inertia: Tensor, drag: Tensor,
-                       G_inv: Tensor, u_lo: Tensor, u_hi: Tensor, quat_now: Tensor | None = None
-                       ) -> tuple[Tensor, Tensor]:
-    """Stage states x_ref [B,K,13] and feed-forward rotor thrusts u_ref [B,K−1,4] (float64) from flat outputs
-    at K stage times (`ref_stages`: pos … snap [K,B,3], yaw … yaw_acc [K,B]) of the reference model (mass [B],
-    inertia [B,3,3], drag [B,3], G_inv [B,4,4], rotor thrust bounds u_lo, u_hi [B]). `quat_now` [B,4]: the
-    measured attitude the first reference quaternion's sign is aligned with."""
-    r = ref_stages
-    m = mass[None, :, None]
-    ge3 = torch.zeros_like(r["acc"])
-    ge3[..., 2] = GRAVITY
-    F0 = m * (r["acc"] + ge3)
-    att0 = thrust_vector_attitude(F0, m * r["jerk"], m * r["snap"], r["yaw"], r["yaw_rate"], r["yaw_acc"])
-    R0 = att0.R
-
-    def drag_world(v: Tensor) -> Tensor:  # R diag(kd) Rᵀ v with the drag-free attitude
-        vb = (R0 * v.unsqueeze(-1)).sum(-2)
-        return (R0 * (drag[None] * vb).unsqueeze(-2)).sum(-1)
-
-    att = thrust_vector_attitude(F0 + drag_world(r["vel"]), m * r["jerk"] + drag_world(r["acc"]),
-                                 m * r["snap"] + drag_world(r["jerk"]), r["yaw"], r["yaw_rate"], r["yaw_acc"])
-    q = rotmat_to_quat(att.R)  # [K,B,4]
-    prev = quat_now.to(q.dtype) if quat_now is not None else q[0]
-    qs = []
-    for k in range(q.shape[0]):  # sign continuity (the cost is sign invariant; the shooting guess is not)
-        qk = q[k] * torch.where((q[k] * prev).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(q.dtype)
-        qs.append(qk)
-        prev = qk
-    q = torch.stack(qs, 0)
-    w, dw = att.omega, att.omega_dot
-    J = inertia[None]
-    Jw = (J * w.unsqueeze(-2)).sum(-1)
-    tau = (J * dw.unsqueeze(-2)).sum(-1) + torch.linalg.cross(w, Jw, dim=-1)
-    wrench = torch.cat((att.thrust.unsqueeze(-1), tau), -1)  # [K,B,4]
-    u = (G_inv[None] * wrench.unsqueeze(-2)).sum(-1)
-    u = torch.minimum(torch.maximum(u, u_lo[None, :, None]), u_hi[None, :, None])
-    x_ref = torch.cat((r["pos"], r["vel"], q, w), -1)
-    return x_ref.transpose(0, 1), u[:-1].transpose(0, 1)
-
-
-# ====================================================================== per-env solver state (one shard)
-def _lerp_rows(a: np.ndarray, s: float) -> np.ndarray:
-    """Rows of a [n, d] at fractional positions k + s (k = 0..n−1), linearly interpolated, clamped at n − 1."""
-    n = a.shape[0]
-    pos = np.minimum(np.arange(n) + s, n - 1)
-    lo = np.floor(pos).astype(int)
-    hi = np.minimum(lo + 1, n - 1)
-    f = (pos - lo)[:, None]
-    return (1 - f) * a[lo] + f * a[hi]
-
-
-class _Shard:
-    """Solver state of a contiguous block of envs: the (shared) solver, per-env parameters, the current plan
-    and the last converged solution. Runs in the main process (serial) or in a worker; pure numpy."""
-
-    def __init__(self, config: MPCConfig, dt: float, solver: MPCSolver | None = None, warm_start: str = "shift"
-                 ) -> None:
-        self.warm_start = warm_start
-        self.solver = solver if solver is not None else MPCSolver(config)
-        self.N = N = self.solver.N
-        self.h = self.solver.config.horizon / N
-        self.dt = float(dt)
-        stride = NX + NU
-        self.ix = np.array([[k * stride + i for i in range(NX)] for k in range(N + 1)])
-        self.iu = np.array([[k * stride + NX + i for i in range(NU)] for k in range(N)])
-        self.reset(np.zeros((0, 13)), None)
-
-    def reset(self, params: np.ndarray, mask: np.ndarray | None) -> None:
-        b = params.shape[0]
-        if mask is None or getattr(self, "params", np.zeros((0, 13))).shape[0] != b:
-            self.params = params.copy()
-            self.plan = np.zeros((b, self.N, NU))
-            self.age = np.zeros(b, dtype=np.int64)
-            self.has_plan = np.zeros(b, dtype=bool)
-            self.sol: list[WarmStart | None] = [None] * b
-            return
-        for i in np.flatnonzero(mask):
-            self.params[i] = params[i]
-            self.plan[i] = 0.0
-            self.age[i] = 0
-            self.has_plan[i] = False
-            self.sol[i] = None
-
-    def _warm(self, i: int) -> WarmStart | None:
-        sol = self.sol[i]
-        if sol is None or self.warm_start == "cold":
-            return None
-        if self.warm_start == "unshifted":
-            return sol
-        s = self.age[i] * self.dt / self.h
-        if s >= self.N:
-            return None
-        if s < 1e-9:
-            return sol
-        w, lx = np.empty_like(sol.x), np.empty_like(sol.lam_x)
-        w[self.ix] = _lerp_rows(sol.x[self.ix], s)
-        w[self.iu] = _lerp_rows(sol.x[self.iu], s)
-        lx[self.ix] = _lerp_rows(sol.lam_x[self.ix], s)
-        lx[self.iu] = _lerp_rows(sol.lam_x[self.iu], s)
-        lx[self.ix[0]] = 0.0
-        lg = _lerp_rows(sol.lam_g.reshape(self.N, NX), s).reshape(-1)
-        return WarmStart(w, lx, lg)
-
-    def step(self, solve: np.ndarray, x0: np.ndarray, x_ref: np.ndarray | None, u_ref: np.ndarray | None):
-        """One control call for every env of the shard. solve [b] bool: re-solve now (x0 [b,13], x_ref
-        [b,N+1,13], u_ref [b,N,4] needed then). Returns (u [b,4] rotor thrusts to apply now, ok [b] bool (a
-        solve converged), time_s [b], iters [b]) — ok/time/iters only meaningful where `solve`."""
-        b = solve.shape[0]
-        ok = np.zeros(b, dtype=bool)
-        t_s = np.zeros(b)
-        iters = np.zeros(b, dtype=np.int64)
-        self.age += 1
-        for i in np.flatnonzero(solve):
-            t0 = time.perf_counter()
-            try:
-                res = self.solver.solve(x0[i], x_ref[i], u_ref[i], self.params[i], self._warm(i))
-                good = bool(res.success) and np.all(np.isfinite(res.u_plan))
-                iters[i] = res.iterations
-                t_s[i] = res.solve_time_s
-            except Exception:  # noqa: BLE001  (solve() should not raise; never let it escape)
-                good, res = False, None
-                t_s[i] = time.perf_counter() - t0
-            ok[i] = good
-            if good:
-                self.plan[i] = res.u_plan
-                self.sol[i] = res.warm_unshifted if res.warm_unshifted is not None else None
-                self.age[i] = 0
-                self.has_plan[i] = True
-            else:
-                self.sol[i] = None  # next solve starts cold
-                if not self.has_plan[i]:  # nothing flown yet: the feed-forward, else the hover thrust
-                    hover = self.params[i, 0] * GRAVITY / NU
-                    ur = u_ref[i] if u_ref is not None else np.full((self.N, NU), np.nan)
-                    ur = np.where(np.isfinite(ur), ur, hover)
-                    self.plan[i] = np.clip(ur, self.params[i, 11], self.params[i, 12])
-                    self.age[i] = 0
-                    self.has_plan[i] = True
-        idx = np.minimum(np.floor(self.age * self.dt / self.h + 1e-9).astype(np.int64), self.N - 1)
-        u = self.plan[np.arange(b), idx]
-        return u, ok, t_s, iters
-
-
-# ====================================================================== worker processes
-def _worker_main(conn, config: MPCConfig, dt: float, warm_start: str) -> None:  # pragma: no cover (child)
-    torch.set_num_threads(1)
-    try:
-        shard = _Shard(config, dt, warm_start=warm_start)
-        conn.send(("ready", shard.solver.library_path is not None))
-    except Exception as exc:  # noqa: BLE001
-        conn.send(("error", repr(exc)))
-        return
-    while True:
-        try:
-            msg = conn.recv()
-        except (EOFError, OSError):
-            return
-        op = msg[0]
-        try:
-            if op == "close":
-                conn.send(("ok", None))
-                return
-            if op == "reset":
-                shard.reset(msg[1], msg[2])
-                conn.send(("ok", None))
-            elif op == "step":
-                conn.send(("ok", shard.step(*msg[1:])))
-            else:
-                conn.send(("error", f"unknown op {op!r}"))
-        except Exception as exc:  # noqa: BLE001
-            try:
-                conn.send(("error", repr(exc)))
-            except (OSError, EOFError):
-                return
-
-
-class _Worker:
-    """A child process owning one shard (its own solver, loaded from the compiled cache)."""
-
-    def __init__(self, ctx, config: MPCConfig, dt: float, warm_start: str, timeout: float) -> None:
-        self.conn, child = ctx.Pipe(duplex=True)
-        self.proc = ctx.Process(target=_worker_main, args=(child, config, dt, warm_start), daemon=True)
-        self.proc.start()
-        child.close()
-        self.timeout = timeout
-        self.alive = True
-
-    def send(self, *msg) -> None:
-        try:
-            self.conn.send(msg)
-        except (OSError, EOFError, ValueError):
-            self.kill()
-
-    def recv(self, timeout: float | None = None):
-        """The reply to the last message; raises RuntimeError if the worker failed or died."""
-        if not self.alive:
-            raise RuntimeError("worker is gone")
-        try:
-            if not self.conn.poll(self.timeout if timeout is None else timeout):
-                raise RuntimeError("worker timed out")
-            status, payload = self.conn.recv()
-        except (OSError, EOFError) as exc:
-            self.kill()
-            raise RuntimeError(f"worker died: {exc!r}") from None
-        except RuntimeError:
-            self.kill()
-            raise
-        if status == "error":
-            raise RuntimeError(f"worker error: {payload}")
-        return payload
-
-    def close(self) -> None:
-        """Ask the worker to exit (it answers, then returns); terminate it if it does not within 5 s."""
-        if self.alive:
-            try:
-                self.conn.send(("close",))
-                if self.conn.poll(5.0):
-                    self.conn.recv()
-                self.proc.join(timeout=5.0)
-            except (OSError, EOFError, ValueError):
-                pass
-        self.kill()
-
-    def kill(self) -> None:
-        """Terminate the process now (if still running) and close the pipe."""
-        self.alive = False
-        try:
-            if self.proc.is_alive():
-                self.proc.terminate()
-            self.proc.join(timeout=5.0)
-        except (OSError, ValueError, AssertionError):
-            pass
-        try:
-            self.conn.close()
-        except OSError:
-            pass
-
-
-def _close_workers(workers: list[_Worker]) -> None:
-    for w in workers:
-        w.close()
-    workers.clear()
-
-
-# ====================================================================== the controllers
 class MPCController:
     """Nonlinear MPC on rotor thrusts (see the module docstring). Output level: thrust + moments.
 
@@ -465,14 +125,14 @@ class MPCController:
         self.worker_timeout = float(worker_timeout)
         self.warm_start = warm_start
         # shard 0 (and the solver of this process: compiles or loads the cached library; workers hit the cache)
-        self._local = _Shard(cfg, self.dt, warm_start=warm_start)
+        self._local = Shard(cfg, self.dt, warm_start=warm_start)
         self.N = self._local.N
         self.stage_dt = self._local.h
         self.trajectory = None
         self.batch_size: int | None = None
-        self._workers: list[_Worker] = []
+        self._workers: list[Worker] = []
         self._bounds: list[tuple[int, int]] = []  # env range of each shard
-        self._shards: list[_Shard | _Worker] = []
+        self._shards: list[Shard | Worker] = []
         self._finalizer = None
         self._warned: set[str] = set()
 
@@ -490,7 +150,7 @@ class MPCController:
         self._workers = []
         self.n_workers = 1
         for k, sh in enumerate(self._shards):
-            if isinstance(sh, _Worker):
+            if isinstance(sh, Worker):
                 self._replace_shard(k, None)
 
     def __enter__(self) -> Self:
@@ -505,9 +165,9 @@ class MPCController:
         if self._finalizer is not None:
             self._finalizer()
         ctx = mp.get_context(self.mp_context)
-        self._workers = [_Worker(ctx, self.config, self.dt, self.warm_start, self.worker_timeout) for _ in range(n)]
+        self._workers = [Worker(ctx, self.config, self.dt, self.warm_start, self.worker_timeout) for _ in range(n)]
         # closes the workers when this controller is collected, or at interpreter exit
-        self._finalizer = weakref.finalize(self, _close_workers, list(self._workers))
+        self._finalizer = weakref.finalize(self, close_workers, list(self._workers))
         for w in self._workers:
             try:
                 w.recv(timeout=max(self.worker_timeout, 60.0))  # "ready" (solver loaded)
@@ -537,8 +197,8 @@ class MPCController:
         self._inertia = p.inertia.detach().to(**d)
         self._drag = p.drag.detach().to(**d)
         self._G_inv = p.allocation_matrix_inv().detach().to(**d)
-        self._u_lo = torch.as_tensor(params[:, 11])
-        self._u_hi = torch.as_tensor(params[:, 12])
+        self._u_lo = torch.as_tensor(params[:, _U_MIN])
+        self._u_hi = torch.as_tensor(params[:, _U_MAX])
         self._G_out = p.allocation_matrix().detach()  # thrusts → wrench, on the command's device / dtype
         if new_batch:
             self._since = np.zeros(B, dtype=np.int64)
@@ -572,7 +232,7 @@ class MPCController:
         u_hi = (kt * cpu["omega_max"][:, None] ** 2).amin(-1).numpy()
         J = torch.diagonal(cpu["inertia"], dim1=-2, dim2=-1).numpy()
         c = {k: v.numpy() for k, v in cpu.items()}
-        return np.stack([MPCSolver.pack_params(c["mass"][i], J[i], c["arm_length"][i], c["beta"][i],
+        return np.stack([pack_params(c["mass"][i], J[i], c["arm_length"][i], c["beta"][i],
                                                c["k_thrust"][i], c["k_torque"][i], c["drag"][i], u_lo[i], u_hi[i])
                          for i in range(p.batch_size)])
 
@@ -590,7 +250,7 @@ class MPCController:
     def _reset_shard(self, k: int, mask: np.ndarray | None) -> None:
         a, b = self._bounds[k]
         sh = self._shards[k]
-        if isinstance(sh, _Worker):
+        if isinstance(sh, Worker):
             sh.send("reset", self._params[a:b], mask)
             try:
                 sh.recv()
@@ -599,15 +259,15 @@ class MPCController:
         else:
             sh.reset(self._params[a:b], mask)
 
-    def _replace_shard(self, k: int, exc: Exception | None) -> _Shard:
+    def _replace_shard(self, k: int, exc: Exception | None) -> Shard:
         """Swap worker shard k for an in-process one (fresh state: its envs solve cold at the next call)."""
         if exc is not None:
             self._warn("worker", f"MPC worker failed ({exc}); its envs continue in this process")
         old = self._shards[k]
-        if isinstance(old, _Worker):
+        if isinstance(old, Worker):
             old.kill()
         a, b = self._bounds[k]
-        sh = _Shard(self.config, self.dt, solver=self._local.solver, warm_start=self.warm_start)
+        sh = Shard(self.config, self.dt, solver=self._local.solver, warm_start=self.warm_start)
         sh.reset(self._params[a:b], None)
         self._shards[k] = sh
         self._since[a:b] = _DUE
@@ -625,16 +285,15 @@ class MPCController:
                 tdt = getattr(self.trajectory, "dtype", obs.t.dtype)
                 tdev = getattr(self.trajectory, "device", obs.t.device)
                 refs = [ref] + [self.trajectory((t + tau).to(device=tdev, dtype=tdt)) for tau in taus[1:]]
-                stages = _stack_refs(refs)
+                stages = stack_refs(refs)
                 if stages["pos"].shape != (self.N + 1, B, 3) or stages["yaw"].shape != (self.N + 1, B):
                     raise ValueError(f"trajectory gives batch {tuple(stages['pos'].shape[1:2])}, controller has {B}")
             except Exception as exc:  # noqa: BLE001
                 self._warn("traj", f"MPC: sampling the trajectory failed ({exc!r}); extrapolating ref instead")
                 stages = None
         if stages is None:
-            cpu_ref = SimpleNamespace(**{n: getattr(ref, n).detach().cpu() for n in
-                                         ("pos", "vel", "acc", "jerk", "snap", "yaw", "yaw_rate", "yaw_acc")})
-            stages = _taylor_refs(cpu_ref, taus)
+            cpu_ref = SimpleNamespace(**{n: getattr(ref, n).detach().cpu() for n in FLAT_NAMES})
+            stages = taylor_refs(cpu_ref, taus)
         quat = obs.state.quat.detach().to("cpu", torch.float64)
         return horizon_references(stages, self._mass, self._inertia, self._drag, self._G_inv, self._u_lo,
                                   self._u_hi, quat_now=quat)
@@ -674,13 +333,13 @@ class MPCController:
             get_inputs()
         outs: list = [None] * len(self._shards)
         for k, sh in enumerate(self._shards):  # workers first, then this process's shard meanwhile
-            if isinstance(sh, _Worker):
+            if isinstance(sh, Worker):
                 sh.send("step", *args(k))
         for k, sh in enumerate(self._shards):
-            if isinstance(sh, _Shard):
+            if isinstance(sh, Shard):
                 outs[k] = sh.step(*args(k))
         for k, sh in enumerate(self._shards):
-            if isinstance(sh, _Worker):
+            if isinstance(sh, Worker):
                 try:
                     outs[k] = sh.recv()
                 except RuntimeError as exc:
@@ -718,7 +377,7 @@ class MPCController:
             self._warn("call", f"MPC step failed ({exc!r}); commanding the reference hover thrust")
             self._failures += 1
             u = (self._mass * GRAVITY / 4).numpy()[:, None].repeat(4, 1)
-        return np.clip(np.nan_to_num(u, nan=0.0), self._params[:, 11:12], self._params[:, 12:13])
+        return np.clip(np.nan_to_num(u, nan=0.0), self._params[:, _U_MIN, None], self._params[:, _U_MAX, None])
 
     def _wrench(self, u: np.ndarray) -> tuple[Tensor, Tensor]:
         ut = torch.as_tensor(u, dtype=self.dtype).to(self.device)
