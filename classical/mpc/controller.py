@@ -224,12 +224,11 @@ class MPCController:
     def _pack(p: QuadParams) -> np.ndarray:
         """Solver parameter vectors [B, N_PARAMS] of the reference model (rotor thrust bounds: the tightest
         rotor's, with its motor effectiveness)."""
-        cpu = {k: getattr(p, k).detach().to("cpu", torch.float64) for k in (
-            "mass", "inertia", "arm_length", "beta", "k_thrust", "k_torque", "drag", "omega_min", "omega_max",
-            "motor_eff")}
-        kt = cpu["k_thrust"][:, None] * cpu["motor_eff"]
-        u_lo = (kt * cpu["omega_min"][:, None] ** 2).amax(-1).numpy()
-        u_hi = (kt * cpu["omega_max"][:, None] ** 2).amin(-1).numpy()
+        p64 = p.to("cpu", torch.float64)
+        cpu = {k: getattr(p64, k).detach() for k in (
+            "mass", "inertia", "arm_length", "beta", "k_thrust", "k_torque", "drag")}
+        lo, hi = p64.rotor_thrust_limits()
+        u_lo, u_hi = lo.detach().amax(-1).numpy(), hi.detach().amin(-1).numpy()
         J = torch.diagonal(cpu["inertia"], dim1=-2, dim2=-1).numpy()
         c = {k: v.numpy() for k, v in cpu.items()}
         return np.stack([pack_params(c["mass"][i], J[i], c["arm_length"][i], c["beta"][i],
