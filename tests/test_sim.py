@@ -167,3 +167,36 @@ def test_default_substeps_rule_in_both_precisions():
         assert default_substeps(QuadParams.large_quad(dtype=dt), 0.01) == 2  # h = τ_m / 2 = 5 ms
         assert default_substeps(QuadParams.hummingbird(dtype=dt), 0.01) == 4  # τ_m = 5 ms
         assert default_substeps(QuadParams.large_quad(dtype=dt), 0.015) == 3
+
+
+def test_reset_swaps_vehicle_and_disturbances_of_some_envs_only():
+    from diffquad.scenarios import make_scenario
+
+    p = QuadParams.large_quad(batch=4)
+    wind = make_scenario("wind").sample(4, torch.Generator().manual_seed(0)).disturbances(p, 0.01).wind
+    sim = QuadSim(p, disturbances=Disturbances(wind=wind), all_terms=True, max_latency_steps=2)
+    for _ in range(10):
+        sim.step(p.hover_rotor_speeds() * 1.02)
+    before, t_before, wind_before = sim.state.clone(), sim.t.clone(), sim.wind.clone()
+    heavy = p.replace(mass=p.mass * torch.tensor([1.0, 2.0, 1.0, 1.0]))
+    force = torch.tensor([[0.0, 0, 0], [0, 0, 5.0], [0, 0, 0], [0, 0, 0]])
+    d = Disturbances(force=force, payload_mass=torch.full((4,), 0.1), payload_offset=torch.zeros(4, 3),
+                     latency_steps=torch.tensor([0, 2, 0, 0]), wind=wind)
+    mask = torch.tensor([False, True, False, False])
+    sim.reset(mask, params=heavy, disturbances=d)
+    keep = [0, 2, 3]
+    torch.testing.assert_close(sim.state[keep].flat(), before[keep].flat())
+    torch.testing.assert_close(sim.t[keep], t_before[keep])
+    torch.testing.assert_close(sim.wind[keep], wind_before[keep])
+    assert sim.t[1] == 0 and sim.state.pos[1].abs().max() == 0
+    assert sim.params.mass.tolist() == pytest.approx([0.75, 1.5, 0.75, 0.75])
+    assert sim.inputs()[0][:, 2].tolist() == pytest.approx([0.0, 5.0, 0.0, 0.0])
+    assert sim.model().inv_mass[:, 0].tolist() == pytest.approx([1 / 0.75, 1 / 1.6, 1 / 0.75, 1 / 0.75])
+    assert sim._latency.tolist() == [0, 2, 0, 0]
+    # the reset env hovers at its own (heavier) hover speed
+    torch.testing.assert_close(sim.state.rotor[1], heavy.hover_rotor_speeds()[1])
+    with pytest.raises(ValueError, match="wind"):
+        sim.reset(mask, disturbances=Disturbances(wind=make_scenario("wind").sample(
+            4, torch.Generator().manual_seed(1)).disturbances(p, 0.01).wind))
+    with pytest.raises(ValueError, match="whole batch"):
+        sim.reset(mask, params=p[:2])

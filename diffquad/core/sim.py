@@ -10,7 +10,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from diffquad.core.batch import env_mask
+from diffquad.core.batch import env_mask, merge_envs
+from diffquad.core.checks import check_dt
 from diffquad.core.constants import GRAVITY
 from diffquad.core.disturbance import Disturbances, schedule_active
 from diffquad.core.dynamics import (
@@ -66,7 +67,12 @@ class QuadSim:
     `torch.compile` (fast path; the first step compiles for 10–60 s, once per batch size and term set; torch
     keeps at most 8 versions per function, so reset with `torch._dynamo.reset()` when sweeping many batch
     sizes in one process); all_terms: evaluate every term of
-    the dynamics even where the vehicle's coefficients are zero (default: only the groups it has, exact).
+    the dynamics even where the vehicle's coefficients are zero (default: only the groups it has, exact);
+    max_latency_steps: length of the latency ring buffer minus one (default: the largest latency of the
+    initial disturbances). The term set and the buffer length are fixed at construction (and by
+    `set_disturbances`): `reset(env_ids, params=..., disturbances=...)` swaps vehicles and disturbances of some
+    envs without host syncs, so construct with a superset (`all_terms=True` for vehicles with rotor
+    aerodynamics or a payload that the first ones lack, `max_latency_steps` ≥ any later latency).
     """
 
     def __init__(
@@ -78,11 +84,11 @@ class QuadSim:
         generator: torch.Generator | None = None,
         compile: bool = False,
         all_terms: bool = False,
+        max_latency_steps: int | None = None,
     ) -> None:
         if not isinstance(params, QuadParams):
             raise ValueError(f"params must be a QuadParams, got {type(params).__name__}")
-        if not (isinstance(dt, (int, float)) and 0 < dt < float("inf")):
-            raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        check_dt(dt)
         params.validate()
         self.dt = float(dt)
         self.substeps = default_substeps(params, dt) if substeps is None else int(substeps)
@@ -92,6 +98,10 @@ class QuadSim:
         self.generator = generator
         self.all_terms = all_terms
         self._period = torch.compile(control_period, fullgraph=True, dynamic=False) if compile else control_period
+        if max_latency_steps is not None and (isinstance(max_latency_steps, bool) or
+                                              not isinstance(max_latency_steps, int) or max_latency_steps < 0):
+            raise ValueError(f"max_latency_steps must be an integer ≥ 0 or None, got {max_latency_steps!r}")
+        self.max_latency_steps = max_latency_steps
         self.set_disturbances(disturbances or Disturbances())
         self.reset()
 
@@ -125,23 +135,60 @@ class QuadSim:
             self._model_loaded = None
         lat = d.latency_steps
         self._latency = None if lat is None else lat.to(device=dev, dtype=torch.long)
-        self._buf_len = 1 if lat is None else int(lat.max()) + 1 if lat.numel() else 1
+        need = 0 if lat is None or not lat.numel() else int(lat.max())
+        if self.max_latency_steps is not None:
+            if need > self.max_latency_steps:
+                raise ValueError(f"Disturbances.latency_steps reach {need}, above max_latency_steps="
+                                 f"{self.max_latency_steps}")
+            need = self.max_latency_steps
+            if self._latency is None and need > 0:
+                self._latency = torch.zeros(B, device=dev, dtype=torch.long)
+        self._buf_len = need + 1
 
     # ------------------------------------------------------------------ episode control
-    def reset(self, env_ids: Tensor | None = None, state: QuadState | None = None) -> QuadState:
+    def reset(
+        self,
+        env_ids: Tensor | None = None,
+        state: QuadState | None = None,
+        params: QuadParams | None = None,
+        disturbances: Disturbances | None = None,
+    ) -> QuadState:
         """Restart the given envs (index tensor or bool mask; None: all) at `state` (a `QuadState` of the
         selected envs, or of the whole batch; default: hover at the origin). Clock, divergence flag,
-        latency buffer (filled with the hover command) and wind of those envs restart too."""
+        latency buffer (filled with the hover command) and wind of those envs restart too; the other envs'
+        state, clocks, latency buffer and wind are untouched.
+
+        params: a new vehicle for the selected envs (a `QuadParams` of the whole batch: only the selected rows
+        are used); disturbances: new disturbances for the selected envs (whole-batch tensors; the selected rows
+        are used; a missing part means none for those envs: no force/torque, no payload, no latency). The
+        wind model and `motor_noise_std` are batch-wide: `disturbances.wind` must be the installed model (or
+        None) and the noise level the installed one. Latencies above the buffer length fixed at construction
+        are clipped to it. With a full-batch `state` (or none) this makes no host sync (a bool mask or index
+        tensor both work); a subset `state` looks up the selected indices.
+        """
         B = self.batch_size
+        if _is_index(env_ids) and any(x is not None and _batch_of(x) == env_ids.numel() != B
+                                      for x in (state, params, disturbances)):
+            return self._reset_rows(env_ids.reshape(-1), state, params, disturbances)
         mask = self._mask(env_ids)
-        hover = QuadState.hover(self.params).detach()
+        if params is not None:
+            self._replace_params(mask, env_ids is None, params)
+        if disturbances is not None:
+            self._replace_disturbances(mask, disturbances)
+        hover_rotor = self.params.hover_rotor_speeds().detach()
+        z3 = torch.zeros(B, 3, device=self.device, dtype=self.dtype)
+        quat = torch.nn.functional.pad(torch.ones(B, 1, device=self.device, dtype=self.dtype), (0, 3))
+        hover = QuadState.unchecked(z3, z3, quat, z3, hover_rotor)
         if state is None:
             new = hover
         else:
-            state.validate()
+            if not isinstance(state, QuadState):
+                raise ValueError(f"reset state must be a QuadState, got {type(state).__name__}")
             if state.batch_size == B:
+                _check_shapes(state, B)  # shapes only: a non-finite value is caught by the divergence mask
                 new = state
             else:
+                state.validate()
                 idx = mask.nonzero().squeeze(-1)
                 if state.batch_size != idx.numel():
                     raise ValueError(f"reset state has batch {state.batch_size}; expected {B} or {idx.numel()}")
@@ -153,19 +200,165 @@ class QuadSim:
             self.state = new
             self.k = torch.zeros(B, device=self.device, dtype=torch.long)
             self.diverged = torch.zeros(B, dtype=torch.bool, device=self.device)
-            self._buf = hover.rotor[None].expand(self._buf_len, B, 4).clone()
+            self._buf = hover_rotor[None].expand(self._buf_len, B, 4).clone()
             self.steps = 0
-            self.last_command = hover.rotor.clone()
+            self.last_command = hover_rotor.clone()
+            self._wind = torch.zeros(B, 3, device=self.device, dtype=self.dtype)
+            if self.disturbances.wind is not None:
+                self.disturbances.wind.reset(None)
         else:
             self.state = QuadState.where(mask, new, self.state)
             self.k = torch.where(mask, torch.zeros_like(self.k), self.k)
             self.diverged = self.diverged & ~mask
-            self._buf = torch.where(mask[None, :, None], hover.rotor[None], self._buf)
-            self.last_command = torch.where(mask[:, None], hover.rotor, self.last_command)
-        if self.disturbances.wind is not None:
-            self.disturbances.wind.reset(None if env_ids is None else mask.nonzero().squeeze(-1))
-        self._wind = torch.zeros(B, 3, device=self.device, dtype=self.dtype)
+            self._buf = torch.where(mask[None, :, None], hover_rotor[None], self._buf)
+            self.last_command = torch.where(mask[:, None], hover_rotor, self.last_command)
+            self._wind = torch.where(mask[:, None], torch.zeros_like(self._wind), self._wind)
+            if self.disturbances.wind is not None:
+                self.disturbances.wind.reset(mask)
         return self.state
+
+    def _reset_rows(self, ids: Tensor, state: QuadState | None, params: QuadParams | None,
+                    disturbances: Disturbances | None) -> QuadState:
+        """`reset` of the envs `ids` [n] with state / params / disturbances given for those n envs only:
+        every derived quantity is computed for the n rows and scattered in (cost ∝ n; no host sync)."""
+        n, dev, dt = ids.numel(), self.device, self.dtype
+        ids = ids.to(dev, torch.long)
+        for name, x in (("state", state), ("params", params), ("disturbances", disturbances)):
+            if x is not None and _batch_of(x) != n:
+                raise ValueError(f"reset {name} has batch {_batch_of(x)}; expected {n} (the selected envs) or "
+                                 f"{self.batch_size}")
+
+        def put(full: Tensor, rows: Tensor) -> Tensor:
+            return full.index_copy(0, ids, rows.to(full.device, full.dtype))
+
+        if params is not None:
+            sub = params.to(dev, dt)
+            self.params = QuadParams(**{k: put(v, getattr(sub, k)) for k, v in self.params.as_dict().items()})
+            self._model_base = VehicleModel(*(put(a, b) for a, b in zip(self._model_base, vehicle_model(sub))))
+        else:
+            sub = self.params[ids]
+        if disturbances is not None:
+            self._replace_disturbance_rows(ids, sub, disturbances, put)
+        elif params is not None and self._model_loaded is not None:
+            d = self.disturbances
+            loaded = attach_point_mass(sub, d.payload_mass[ids], d.payload_offset[ids])
+            self._model_loaded = VehicleModel(*(put(a, b) for a, b in zip(self._model_loaded, vehicle_model(loaded))))
+        hover_rotor = sub.hover_rotor_speeds().detach()
+        if state is None:
+            z3 = torch.zeros(n, 3, device=dev, dtype=dt)
+            quat = torch.nn.functional.pad(torch.ones(n, 1, device=dev, dtype=dt), (0, 3))
+            state = QuadState.unchecked(z3, z3, quat, z3, hover_rotor)
+        else:
+            _check_shapes(state, n)
+        self.state = QuadState.unchecked(*(put(a, b) for a, b in zip(self.state.as_tuple(), state.as_tuple())))
+        self.k = self.k.index_fill(0, ids, 0)
+        self.diverged = self.diverged.index_fill(0, ids, False)
+        self._buf = self._buf.index_copy(1, ids, hover_rotor[None].expand(self._buf_len, n, 4))
+        self.last_command = put(self.last_command, hover_rotor)
+        self._wind = self._wind.index_fill(0, ids, 0.0)
+        if self.disturbances.wind is not None:
+            self.disturbances.wind.reset(ids)
+        return self.state
+
+    def _replace_disturbance_rows(self, ids: Tensor, sub: QuadParams, new: Disturbances, put) -> None:
+        """Disturbances of the envs `ids` from `new` (given for those envs only); see `_replace_disturbances`."""
+        B, n, dev, dt = self.batch_size, ids.numel(), self.device, self.dtype
+        full = Disturbances(wind=new.wind, motor_noise_std=new.motor_noise_std, motor_noise_clip=new.motor_noise_clip)
+        mask = torch.zeros(B, dtype=torch.bool, device=dev).index_fill(0, ids, True)
+
+        def spread(v: Tensor | None, fill: float = 0.0) -> Tensor | None:
+            if v is None:
+                return None
+            out = torch.full((B, *v.shape[1:]), fill, device=dev, dtype=v.dtype)
+            return out.index_copy(0, ids, v.to(dev))
+
+        full.force, full.torque = spread(new.force), spread(new.torque)
+        full.payload_mass, full.payload_offset = spread(new.payload_mass), spread(new.payload_offset)
+        full.latency_steps = spread(new.latency_steps)
+        for name in ("force_switch", "torque_switch", "payload_switch"):
+            setattr(full, name, spread(getattr(new, name), float("inf")))
+        loaded_before = self._model_loaded
+        self._replace_disturbances(mask, full, refresh=False)
+        d = self.disturbances
+        if d.payload_mass is None:
+            return
+        loaded = vehicle_model(attach_point_mass(sub, d.payload_mass[ids], d.payload_offset[ids]))
+        if loaded_before is None:
+            self._refresh_loaded_model()
+        else:
+            self._model_loaded = VehicleModel(*(put(a, b) for a, b in zip(loaded_before, loaded)))
+
+    def _replace_params(self, mask: Tensor, everything: bool, params: QuadParams) -> None:
+        """Swap the vehicle of the masked envs (no host sync; the term set stays the one of construction)."""
+        if not isinstance(params, QuadParams):
+            raise ValueError(f"params must be a QuadParams, got {type(params).__name__}")
+        if params.batch_size != self.batch_size:
+            raise ValueError(f"reset params have batch {params.batch_size}; expected the whole batch "
+                             f"{self.batch_size} (only the selected envs are used)")
+        p = params.to(self.device, self.dtype)
+        if not everything:
+            p = QuadParams(**{k: merge_envs(mask, v, getattr(self.params, k)) for k, v in p.as_dict().items()})
+        self.params = p
+        self._model_base = vehicle_model(p)
+        self._refresh_loaded_model()
+
+    def _refresh_loaded_model(self) -> None:
+        d = self.disturbances
+        if d.payload_mass is None:
+            self._model_loaded = None
+        else:
+            self._model_loaded = vehicle_model(attach_point_mass(self.params, d.payload_mass, d.payload_offset))
+
+    def _replace_disturbances(self, mask: Tensor, new: Disturbances, refresh: bool = True) -> None:
+        """Merge `new` into the installed disturbances for the masked envs (no host sync)."""
+        old, B = self.disturbances, self.batch_size
+        if not isinstance(new, Disturbances):
+            raise ValueError(f"disturbances must be a Disturbances, got {type(new).__name__}")
+        if new.wind is not None and new.wind is not old.wind:
+            raise ValueError("reset cannot install a new wind model for some envs: pass the installed one or None "
+                             "(use set_disturbances to replace it for the whole batch)")
+        if new.motor_noise_std != old.motor_noise_std or new.motor_noise_clip != old.motor_noise_clip:
+            raise ValueError(f"motor_noise_std and motor_noise_clip are batch-wide ({old.motor_noise_std}, "
+                             f"{old.motor_noise_clip}); reset got ({new.motor_noise_std}, {new.motor_noise_clip})")
+        for name, shape in (("force", (B, 3)), ("torque", (B, 3)), ("payload_mass", (B,)),
+                            ("payload_offset", (B, 3)), ("latency_steps", (B,))):
+            v = getattr(new, name)
+            if v is not None and (not isinstance(v, Tensor) or tuple(v.shape) != shape):
+                raise ValueError(f"Disturbances.{name} must be a tensor of shape {shape} for reset")
+        if (new.payload_mass is None) != (new.payload_offset is None):
+            raise ValueError("Disturbances.payload_mass and payload_offset must be given together")
+        if new.payload_mass is not None and not self.terms.com:
+            raise ValueError("this QuadSim was built without the COM-offset terms: construct it with "
+                             "all_terms=True (or an initial payload) to install payloads on reset")
+        dev, dt = self.device, self.dtype
+        zero3 = torch.zeros(B, 3, device=dev, dtype=dt)
+
+        def pick(new_v: Tensor | None, old_v: Tensor | None, fill: Tensor) -> Tensor:
+            a = fill if new_v is None else new_v.to(dev, fill.dtype)
+            b = fill if old_v is None else old_v.to(dev, fill.dtype)
+            return merge_envs(mask, a, b)
+
+        self._force = pick(new.force, self._force, zero3)
+        self._torque = pick(new.torque, self._torque, zero3)
+        merged = Disturbances(wind=old.wind, motor_noise_std=old.motor_noise_std,
+                              motor_noise_clip=old.motor_noise_clip)
+        merged.force, merged.torque = self._force, self._torque
+        for name in ("force_switch", "torque_switch", "payload_switch"):
+            setattr(merged, name, _merge_switch(mask, getattr(new, name), getattr(old, name), B, dev, dt))
+        if new.payload_mass is not None or old.payload_mass is not None:
+            merged.payload_mass = pick(new.payload_mass, old.payload_mass, torch.zeros(B, device=dev, dtype=dt))
+            merged.payload_offset = pick(new.payload_offset, old.payload_offset, zero3)
+        if self._latency is not None or new.latency_steps is not None:
+            if self._latency is None:
+                raise ValueError("this QuadSim has no latency buffer: construct it with max_latency_steps ≥ the "
+                                 "largest latency reset will install")
+            lat = torch.zeros(B, device=dev, dtype=torch.long) if new.latency_steps is None else new.latency_steps
+            lat = lat.to(dev, torch.long).clamp(0, self._buf_len - 1)
+            self._latency = merge_envs(mask, lat, self._latency)
+            merged.latency_steps = self._latency
+        self.disturbances = merged
+        if refresh:
+            self._refresh_loaded_model()
 
     def _mask(self, env_ids: Tensor | None) -> Tensor:
         return env_mask(env_ids, self.batch_size, self.device)
@@ -242,3 +435,43 @@ class QuadSim:
         dx = derivatives(m, *s.as_tuple(), clip_command(m, self.last_command), self._wind, force, torque, self.terms)
         g = torch.tensor((0.0, 0.0, -GRAVITY), dtype=self.dtype, device=self.device)
         return quat_rotate_inverse(s.quat, dx.vel - g)
+
+
+def _merge_switch(mask: Tensor, new: Tensor | None, old: Tensor | None, B: int, dev, dt) -> Tensor | None:
+    """Per-env on/off schedule: `new` rows where mask, else `old`; None (always on) becomes one switch at −inf,
+    and both are padded with +inf (unused) slots to the same width."""
+    if new is None and old is None:
+        return None
+    always = torch.full((B, 1), -float("inf"), device=dev, dtype=dt)
+    a = always if new is None else new.to(dev, dt)
+    b = always if old is None else old.to(dev, dt)
+    K = max(a.shape[1], b.shape[1])
+    a = torch.nn.functional.pad(a, (0, K - a.shape[1]), value=float("inf"))
+    b = torch.nn.functional.pad(b, (0, K - b.shape[1]), value=float("inf"))
+    return torch.where(mask[:, None], a, b)
+
+
+def _check_shapes(state: QuadState, B: int) -> None:
+    """Shape check of a whole-batch reset state (reads no values: no host sync)."""
+    for name in ("pos", "vel", "quat", "omega", "rotor"):
+        t = getattr(state, name)
+        width = 4 if name in ("quat", "rotor") else 3
+        if not isinstance(t, Tensor) or tuple(t.shape) != (B, width) or not t.is_floating_point():
+            got = tuple(t.shape) if isinstance(t, Tensor) else type(t).__name__
+            raise ValueError(f"reset state field {name!r} must be a floating tensor of shape ({B}, {width}), got {got}")
+
+
+def _is_index(env_ids) -> bool:
+    return isinstance(env_ids, Tensor) and not env_ids.dtype.is_floating_point and env_ids.dtype != torch.bool
+
+
+def _batch_of(x) -> int:
+    """Leading size of a QuadState, QuadParams or Disturbances (the first tensor field of the latter)."""
+    if isinstance(x, (QuadState, QuadParams)):
+        return x.batch_size
+    for name in ("force", "torque", "payload_mass", "latency_steps", "force_switch", "torque_switch",
+                 "payload_switch"):
+        v = getattr(x, name, None)
+        if isinstance(v, Tensor):
+            return v.shape[0]
+    return -1

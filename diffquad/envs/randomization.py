@@ -1,0 +1,188 @@
+"""Domain randomisation for the RL task: a scaled vehicle family and the disturbances drawn on reset.
+
+Every range lives here once (vehicle family) or in the scenario configs it reuses (`diffquad.scenarios`:
+payload, rotor effectiveness, external force and torque are drawn by those scenario classes, with their own
+ranges or overrides given here). All draws come from one `torch.Generator`, are float64 and batched over the
+envs, and make no host sync, so they can run inside the step loop for the envs that finish.
+
+Vehicle family (size scale s = (m / m_base)^(1/3), the "scaled uncertainty" laws of
+`diffquad.scenarios.uncertainty`: arm ∝ s, inertia ∝ s⁵, linear drag ∝ s², κ = k_τ/k_t ∝ s^kappa_exponent),
+with the thrust coefficient fixed by a sampled thrust-to-weight ratio instead of the exp(4.73 c) law (that law
+gives T/W < 1 for small c, i.e. vehicles that cannot fly):
+    m ~ logU(mass) kg,  arm = l_base s (1 + U(±arm_noise)),  J_ii = J_base,ii s⁵ (1 + U(±inertia_noise)),
+    ω_max = ω_base s^omega_max_exponent (1 + U(±omega_max_noise)),  T/W ~ U(thrust_to_weight),
+    k_t = T/W · m g / (4 ω_max²),  κ = κ_base s^kappa_exponent (1 + U(±kappa_noise)),  τ_m ~ logU(tau_motor),
+    planar drag k_d = m · U(drag_per_mass) (per axis), rotor drag k_d,rotor = m · U(rotor_drag_rate) / (4 ω_hover),
+    k_z,rotor = 1.5 k_d,rotor (RotorPy's Hummingbird ratio ≈ 2, Crazyflie ≈ 0.74).
+With the defaults (base `large_quad`, 0.75 kg) this spans ≈ 0.025–1.2 kg, arms ≈ 0.05–0.2 m, ω_max ≈ 850–2900
+rad/s: the Crazyflie (0.03 kg, 2500 rad/s, τ_m 0.072 s) and 0.8 kg vehicles with τ_m 0.005 s are inside.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import torch
+from torch import Tensor
+
+from diffquad.core.constants import GRAVITY
+from diffquad.core.disturbance import Disturbances
+from diffquad.core.params import QuadParams
+from diffquad.core.vehicles import PRESETS
+from diffquad.scenarios import make_scenario
+from diffquad.scenarios.base import uniform
+
+_F64 = torch.float64
+Range = tuple[float, float]
+
+
+def _log_uniform(g: torch.Generator, shape: tuple[int, ...], r: Range) -> Tensor:
+    return torch.exp(uniform(g, shape, math.log(r[0]), math.log(r[1])))
+
+
+def _noise(g: torch.Generator, shape: tuple[int, ...], half_width: float) -> Tensor:
+    return 1.0 + uniform(g, shape, -half_width, half_width)
+
+
+@lru_cache(maxsize=None)
+def base_values(name: str) -> dict[str, float | tuple[float, ...]]:
+    """Scalars of preset `name` the family scales from (read once: no host sync in the step loop)."""
+    p = QuadParams.preset(name, dtype=_F64)
+    return {"mass": float(p.mass), "arm_length": float(p.arm_length), "beta": float(p.beta),
+            "inertia": tuple(p.inertia[0].diagonal().tolist()), "omega_max": float(p.omega_max),
+            "kappa": float(p.k_torque / p.k_thrust)}
+
+
+def _check_range(name: str, r: Range, positive: bool = False) -> None:
+    lo, hi = r
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi and (lo > 0 if positive else lo >= 0)):
+        raise ValueError(f"{name} must be a (low, high) pair with {'0 <' if positive else '0 ≤'} low ≤ high, got {r!r}")
+
+
+@dataclass(frozen=True)
+class VehicleFamily:
+    """Ranges of the scaled vehicle family (see the module docstring; units SI, noises are half-widths)."""
+
+    base: str = "large_quad"
+    mass: Range = (0.025, 1.2)
+    arm_noise: float = 0.1
+    inertia_noise: float = 0.2
+    omega_max_exponent: float = -0.85
+    omega_max_noise: float = 0.2
+    thrust_to_weight: Range = (2.0, 5.0)
+    kappa_exponent: float = -0.8
+    kappa_noise: float = 0.3
+    tau_motor: Range = (0.005, 0.08)
+    drag_per_mass: Range = (0.0, 1.2)
+    rotor_drag_rate: Range = (0.0, 0.6)
+
+    def __post_init__(self) -> None:
+        if self.base not in PRESETS:
+            raise ValueError(f"unknown base vehicle {self.base!r}; allowed: {sorted(PRESETS)}")
+        for name in ("mass", "thrust_to_weight", "tau_motor"):
+            _check_range(f"VehicleFamily.{name}", getattr(self, name), positive=True)
+        for name in ("drag_per_mass", "rotor_drag_rate"):
+            _check_range(f"VehicleFamily.{name}", getattr(self, name))
+        if self.thrust_to_weight[0] <= 1.0:
+            raise ValueError(f"VehicleFamily.thrust_to_weight must stay above 1, got {self.thrust_to_weight!r}")
+        for name in ("arm_noise", "inertia_noise", "omega_max_noise", "kappa_noise"):
+            v = getattr(self, name)
+            if not 0 <= v < 1:
+                raise ValueError(f"VehicleFamily.{name} must be in [0, 1), got {v!r}")
+
+    def sample(self, n: int, g: torch.Generator, device, dtype) -> QuadParams:
+        """`n` vehicles (no validation, no host sync; valid by construction)."""
+        base = base_values(self.base)
+        m = _log_uniform(g, (n,), self.mass)
+        s = (m / base["mass"]) ** (1.0 / 3.0)
+        arm = base["arm_length"] * s * _noise(g, (n,), self.arm_noise)
+        J_base = torch.tensor(base["inertia"], dtype=_F64, device=g.device)
+        J = torch.diag_embed(J_base * (s**5)[:, None] * _noise(g, (n, 3), self.inertia_noise))
+        w_max = base["omega_max"] * s**self.omega_max_exponent * _noise(g, (n,), self.omega_max_noise)
+        tw = uniform(g, (n,), *self.thrust_to_weight)
+        k_t = tw * m * GRAVITY / (4.0 * w_max**2)
+        kappa = base["kappa"] * s**self.kappa_exponent * _noise(g, (n,), self.kappa_noise)
+        tau = _log_uniform(g, (n,), self.tau_motor)
+        drag = m[:, None] * uniform(g, (n, 3), *self.drag_per_mass)
+        w_hover = torch.sqrt(m * GRAVITY / (4.0 * k_t))
+        kd_rotor = m * uniform(g, (n,), *self.rotor_drag_rate) / (4.0 * w_hover)
+        rotor_drag = torch.stack((kd_rotor, kd_rotor, 1.5 * kd_rotor), -1)
+        zeros = torch.zeros(n, dtype=_F64, device=g.device)
+        fields = {
+            "mass": m, "inertia": J, "arm_length": arm, "beta": torch.full((n,), base["beta"], dtype=_F64, device=g.device), "k_thrust": k_t,
+            "k_torque": kappa * k_t, "tau_motor": tau, "omega_min": zeros, "omega_max": w_max, "drag": drag,
+            "k_h": zeros, "rotor_drag": rotor_drag, "k_flap": zeros, "drag_quad": torch.zeros(n, 3, dtype=_F64,
+                                                                                               device=g.device),
+            "rotor_lift": zeros, "motor_eff": torch.ones(n, 4, dtype=_F64, device=g.device),
+            "com": torch.zeros(n, 3, dtype=_F64, device=g.device),
+        }
+        return QuadParams(**{k: v.to(device=device, dtype=dtype) for k, v in fields.items()})
+
+
+@dataclass(frozen=True)
+class DisturbanceMix:
+    """Which disturbances an episode gets, each drawn by its scenario class (`diffquad.scenarios`).
+
+    payload_prob: share of envs carrying the payload scenario's point mass, attached for the whole episode
+    (its mass ratio and offset ranges); rotoreff_delta: the rotor-effectiveness scenario's δ for every env;
+    force_prob / torque_prob: share of envs with a constant external force / torque for the whole episode,
+    magnitude drawn by the force / torque scenario with `force_per_weight` (N per N of weight) and
+    `torque_per_weight_arm` (N m per N m of m·g·arm) as its magnitude range; latency_steps: inclusive integer
+    range of actuation delay (control periods); motor_noise_std: rad/s per period (batch-wide).
+    """
+
+    payload_prob: float = 0.3
+    rotoreff_delta: float = 0.3
+    force_prob: float = 0.3
+    force_per_weight: Range = (0.0, 0.15)
+    torque_prob: float = 0.3
+    torque_per_weight_arm: Range = (0.0, 0.05)
+    latency_steps: tuple[int, int] = (0, 2)
+    motor_noise_std: float = 20.0
+    payload_overrides: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("payload_prob", "force_prob", "torque_prob"):
+            v = getattr(self, name)
+            if not 0 <= v <= 1:
+                raise ValueError(f"DisturbanceMix.{name} must be in [0, 1], got {v!r}")
+        lo, hi = self.latency_steps
+        if not (isinstance(lo, int) and isinstance(hi, int) and 0 <= lo <= hi):
+            raise ValueError(f"DisturbanceMix.latency_steps must be integers 0 ≤ low ≤ high, got {self.latency_steps!r}")
+        if not (0 <= self.motor_noise_std < math.inf):
+            raise ValueError(f"DisturbanceMix.motor_noise_std must be finite and ≥ 0, got {self.motor_noise_std!r}")
+        # building the scenarios validates their overrides once
+        self.scenarios()
+
+    def scenarios(self) -> dict:
+        return {
+            "payload": make_scenario("payload", **self.payload_overrides),
+            "rotoreff": make_scenario("rotoreff", delta=self.rotoreff_delta),
+            "force": make_scenario("force", magnitude=self.force_per_weight),
+            "torque": make_scenario("torque", magnitude=self.torque_per_weight_arm),
+        }
+
+    def sample(self, vehicles: QuadParams, g: torch.Generator, dt: float) -> tuple[QuadParams, Disturbances]:
+        """The true vehicles with rotor effectiveness applied, and their `Disturbances` (no host sync)."""
+        n, dev, dtype = vehicles.batch_size, vehicles.device, vehicles.dtype
+        sc = self.scenarios()
+        kw = {"device": dev, "dtype": dtype}
+        true = sc["rotoreff"].sample(n, g, **kw).true_params(vehicles)
+        pay = sc["payload"].sample(n, g, **kw).disturbances(true, dt)
+        on = lambda p: (torch.rand((n,), generator=g, device=g.device, dtype=_F64) < p).to(dev, dtype)
+        weight = true.mass * GRAVITY
+        force = sc["force"].sample(n, g, **kw).disturbances(true, dt).force * (weight * on(self.force_prob))[:, None]
+        torque = sc["torque"].sample(n, g, **kw).disturbances(true, dt).torque
+        torque = torque * (weight * true.arm_length * on(self.torque_prob))[:, None]
+        lo, hi = self.latency_steps
+        latency = torch.randint(lo, hi + 1, (n,), generator=g, device=g.device).to(dev)
+        d = Disturbances(
+            force=force, torque=torque, payload_mass=pay.payload_mass * on(self.payload_prob),
+            payload_offset=pay.payload_offset, latency_steps=latency, motor_noise_std=float(self.motor_noise_std),
+        )
+        return true, d
+
+
+__all__ = ["DisturbanceMix", "VehicleFamily"]

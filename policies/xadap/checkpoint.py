@@ -1,0 +1,77 @@
+"""The xadap checkpoint file (`xadap.pt`): the deployable policy with its normaliser, and how it was made.
+
+Format: a `torch.save` dict {"format": "diffquad-xadap", "version": 1, "architecture": {history, head_hidden,
+state_hidden}, "outer_loop": TiltPrioritizedLoop fields, "dt": control period (s), "state_dict": the
+`XAdapPolicy` weights, "meta": free-form training facts}. `load_policy` refuses anything else with a
+ValueError naming the file and what is wrong (missing file, not a torch file, another format or version,
+weights that do not fit the architecture).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from policies.xadap.network import XAdapPolicy
+from policies.xadap.outer_loop import TiltPrioritizedLoop
+
+FORMAT = "diffquad-xadap"
+VERSION = 1
+#: the shipped, trained policy
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "xadap.pt"
+
+
+def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPrioritizedLoop, dt: float,
+                meta: dict[str, Any] | None = None) -> Path:
+    """Write `policy` (weights on the CPU) to `path` (parent folders are created)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    head = tuple(m.out_features for m in policy.head if isinstance(m, torch.nn.Linear))[:-1]
+    state = tuple(m.out_features for m in policy.state_encoder if isinstance(m, torch.nn.Linear))[:-1]
+    blob = {
+        "format": FORMAT, "version": VERSION,
+        "architecture": {"history": policy.history, "head_hidden": list(head), "state_hidden": list(state)},
+        "outer_loop": dataclasses.asdict(outer), "dt": float(dt),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
+        "meta": dict(meta or {}),
+    }
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(blob, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_policy(path: str | os.PathLike | None = None) -> tuple[XAdapPolicy, TiltPrioritizedLoop, dict[str, Any]]:
+    """(policy in eval mode on the CPU, its outer loop, the whole file dict) from `path` (None: the shipped one)."""
+    path = Path(DEFAULT_CHECKPOINT if path is None else path)
+    if not path.is_file():
+        raise ValueError(f"xadap checkpoint {str(path)!r} does not exist")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
+        raise ValueError(f"xadap checkpoint {str(path)!r} is not a readable torch file ({type(e).__name__}: {e})") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        what = blob.get("format", "no 'format' key") if isinstance(blob, dict) else type(blob).__name__
+        hint = " (an rsl-rl runner checkpoint? export it with train/xadap.py)" if isinstance(blob, dict) and \
+            "actor_state_dict" in blob else ""
+        raise ValueError(f"xadap checkpoint {str(path)!r} is not a {FORMAT!r} file (got {what!r}){hint}")
+    if blob.get("version") != VERSION:
+        raise ValueError(f"xadap checkpoint {str(path)!r} has version {blob.get('version')!r}; this code reads {VERSION}")
+    try:
+        arch = blob["architecture"]
+        policy = XAdapPolicy(history=int(arch["history"]), head_hidden=tuple(arch["head_hidden"]),
+                             state_hidden=tuple(arch["state_hidden"]))
+        policy.load_state_dict(blob["state_dict"])
+        outer = TiltPrioritizedLoop(**{k: tuple(v) if isinstance(v, list) else v for k, v in blob["outer_loop"].items()})
+        float(blob["dt"])
+    except (KeyError, TypeError, RuntimeError, ValueError) as e:
+        raise ValueError(f"xadap checkpoint {str(path)!r} does not match the xadap architecture: {e}") from None
+    policy.eval()
+    return policy, outer, blob
+
+
+__all__ = ["DEFAULT_CHECKPOINT", "FORMAT", "VERSION", "load_policy", "save_policy"]

@@ -1,0 +1,131 @@
+"""The xadap networks (pure torch; no rsl-rl needed at deployment).
+
+Architecture (after the deployed original of Zhang et al., T-RO 2025, sized for a 2-core CPU budget):
+  state encoder  12 normalised observations → 128 → 128 → 8, tanh (as the original);
+  latent z (8)   phase 1: privileged encoder 26 → 64 → 8, tanh (the true vehicle and disturbances);
+                 phase 2 / deployed: `AdaptationEncoder` of the last `history` observations (RMA's
+                 state-history encoder as in the original: per step Linear 12→C + tanh, Conv1d C channels
+                 (kernel 8 stride 4, 5/1, 5/1, LeakyReLU), flatten, Linear → 8, tanh), with C = 16 channels
+                 over 50 steps (0.5 s) instead of 32 over 100 (1 s): 8× cheaper per step, so the deployed
+                 policy costs about as much as the classical controllers in the evaluation loop;
+  head           [state code (8), z (8)] → 128 → 128 → 4 (collective, roll, pitch, yaw), tanh hidden layers,
+                 linear output mixed into per-rotor actions and clipped to [−1, 1] (`mix_actions`; the original:
+                 256 → 256 → 4 rotor actions → tanh; 128-wide layers halve the PPO update cost here, and the
+                 fixed mixer decouples the exploration noise of the four axes).
+The observation normaliser is (x − μ)/(σ + 0.01) with μ, σ from PPO's running statistics (rsl-rl's
+`EmpiricalNormalization`), frozen after training; the history entries are normalised the same way.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from diffquad.envs.task import MIX, NUM_ACTIONS, OBS_DIM, PRIV_DIM, apply_mix
+
+LATENT_DIM = 8
+NORM_EPS = 1e-2
+
+
+def mlp(sizes: list[int], out_tanh: bool = False) -> nn.Sequential:
+    """Linear layers with tanh between them (and after the last one if `out_tanh`)."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2 or out_tanh:
+            layers.append(nn.Tanh())
+    return nn.Sequential(*layers)
+
+
+def state_encoder(hidden: tuple[int, ...] = (128, 128)) -> nn.Sequential:
+    return mlp([OBS_DIM, *hidden, LATENT_DIM], out_tanh=True)
+
+
+def priv_encoder(hidden: tuple[int, ...] = (64,)) -> nn.Sequential:
+    return mlp([PRIV_DIM, *hidden, LATENT_DIM], out_tanh=True)
+
+
+class Normalizer(nn.Module):
+    """Fixed (x − mean)/(std + 0.01) over the last dimension."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+        self.eps = NORM_EPS
+
+    def forward(self, x: Tensor) -> Tensor:
+        return (x - self.mean) / (self.std + self.eps)
+
+
+class AdaptationEncoder(nn.Module):
+    """History [B, H, 12] (normalised, oldest first) → latent [B, 8]."""
+
+    def __init__(self, history: int = 50, channels: int = 16) -> None:
+        super().__init__()
+        length = ((history - 8) // 4 + 1) - 8
+        if history < 8 or length < 1:
+            raise ValueError(f"history must be ≥ 40 steps for the conv stack, got {history}")
+        self.history = history
+        self.embed = nn.Sequential(nn.Linear(OBS_DIM, channels), nn.Tanh())
+        self.conv = nn.Sequential(
+            nn.Conv1d(channels, channels, 8, stride=4), nn.LeakyReLU(),
+            nn.Conv1d(channels, channels, 5, stride=1), nn.LeakyReLU(),
+            nn.Conv1d(channels, channels, 5, stride=1), nn.LeakyReLU(),
+        )
+        self.out = nn.Sequential(nn.Linear(channels * length, LATENT_DIM), nn.Tanh())
+
+    def forward(self, hist: Tensor) -> Tensor:
+        h = self.embed(hist).transpose(1, 2)  # [B, C, H]
+        return self.out(self.conv(h).flatten(1))
+
+
+class XAdapPolicy(nn.Module):
+    """The deployed policy: (observation [B,12], history [B,H,12]) → action [B,4] in [−1, 1], deterministic."""
+
+    def __init__(self, history: int = 50, head_hidden: tuple[int, ...] = (128, 128),
+                 state_hidden: tuple[int, ...] = (128, 128)) -> None:
+        super().__init__()
+        self.history = history
+        self.normalizer = Normalizer(OBS_DIM)
+        self.state_encoder = state_encoder(state_hidden)
+        self.adaptation = AdaptationEncoder(history)
+        self.head = mlp([2 * LATENT_DIM, *head_hidden, NUM_ACTIONS])
+        self.register_buffer("mix", torch.tensor(MIX), persistent=False)
+
+    def latent(self, hist: Tensor) -> Tensor:
+        return self.adaptation(self.normalizer(hist))
+
+    def output(self, obs: Tensor, z: Tensor) -> Tensor:
+        """The head's output u [B,4] = (collective, roll, pitch, yaw) for latent z (what `QuadTask.step` takes)."""
+        return self.head(torch.cat((self.state_encoder(self.normalizer(obs)), z), -1))
+
+    def forward(self, obs: Tensor, hist: Tensor) -> Tensor:
+        """Per-rotor actions a [B,4] in [−1, 1] (`mix_actions` of the head's output)."""
+        return apply_mix(self.output(obs, self.latent(hist)), self.mix)
+
+
+class StatefulXAdap(nn.Module):
+    """TorchScript-friendly wrapper that keeps the history inside: `forward(obs [B,12])` appends obs to the
+    history (zeros before the first call or after `reset()`) and returns the action [B,4]."""
+
+    def __init__(self, policy: XAdapPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+        self.history_len = policy.history
+        self.obs_dim = OBS_DIM
+        self.hist = torch.zeros(0, policy.history, OBS_DIM)
+
+    @torch.jit.export
+    def reset(self) -> None:
+        self.hist = torch.zeros(0, self.history_len, self.obs_dim)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        if self.hist.shape[0] != obs.shape[0]:
+            self.hist = torch.zeros(obs.shape[0], self.history_len, self.obs_dim, dtype=obs.dtype, device=obs.device)
+        self.hist = torch.cat((self.hist[:, 1:], obs.unsqueeze(1)), 1)
+        return self.policy(obs, self.hist)
+
+
+__all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "StatefulXAdap", "XAdapPolicy", "mlp",
+           "priv_encoder", "state_encoder"]

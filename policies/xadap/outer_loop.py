@@ -1,0 +1,77 @@
+"""Tilt-prioritised position controller: the outer loop of `xadap` (facts of the deployed original, issue 10).
+
+World z up, gravity (0, 0, −g), quaternions (w, x, y, z) body → world. From the reference flat outputs and
+the state, at the outer-loop rate (50 Hz in the original):
+
+    a = ẍ_d + k_p∘(x_d − x) + k_d∘(v_d − v) + g e3                  proper acceleration command (m/s², world)
+    a_z ≥ min_vertical (0.5 g),  ‖a‖ ≤ max_acc (20 m/s²: the horizontal part is scaled down first)
+    thrust_cmd = ‖a‖                                                 mass-normalised collective thrust (m/s²)
+    R_des = [x_d, y_d, z_d],  z_d = a/‖a‖,  y_d ∥ z_d × (cos ψ_d, sin ψ_d, 0),  x_d = y_d × z_d
+    q_e = q⁻¹ ⊗ q_des (body frame, w ≥ 0) = q_tilt ⊗ q_yaw           tilt first, then yaw about body z
+    Ω_cmd,xy = (2/τ_rp) (w x − y z, w y + x z) / √(w² + z²),   Ω_cmd,z = (2/τ_yaw) z / √(w² + z²)
+
+(the reduced-attitude split of Brescianini & D'Andrea, "Tilt-prioritized quadrocopter attitude control",
+IEEE TCST 2020). Gains k_p (5, 5, 30) 1/s², k_d (4, 4, 9) 1/s, τ_rp 0.05 s, τ_yaw 1 s. It needs no vehicle
+parameters (everything is per unit mass), so the same loop serves every vehicle. No host syncs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from diffquad.core.constants import GRAVITY
+from diffquad.core.rotation import quat_conj, quat_mul, rotmat_to_quat
+from diffquad.core.state import QuadState
+
+
+@dataclass(frozen=True)
+class TiltPrioritizedLoop:
+    """Callable (state [B], ref FlatRef [B]) → (thrust_cmd [B] m/s², rate_cmd [B,3] rad/s body)."""
+
+    kp: tuple[float, float, float] = (5.0, 5.0, 30.0)
+    kd: tuple[float, float, float] = (4.0, 4.0, 9.0)
+    tau_rp: float = 0.05
+    tau_yaw: float = 1.0
+    max_acc: float = 20.0
+    min_vertical: float = 0.5 * GRAVITY
+
+    def __post_init__(self) -> None:
+        for name in ("tau_rp", "tau_yaw", "max_acc", "min_vertical"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0):
+                raise ValueError(f"TiltPrioritizedLoop.{name} must be a positive number, got {v!r}")
+        if self.min_vertical >= self.max_acc:
+            raise ValueError("TiltPrioritizedLoop.min_vertical must be below max_acc")
+
+    def __call__(self, state: QuadState, ref) -> tuple[Tensor, Tensor]:
+        dev, dt = state.pos.device, state.pos.dtype
+        kp = torch.tensor(self.kp, device=dev, dtype=dt)
+        kd = torch.tensor(self.kd, device=dev, dtype=dt)
+        a = ref.acc + kp * (ref.pos - state.pos) + kd * (ref.vel - state.vel)
+        az = (a[:, 2] + GRAVITY).clamp(self.min_vertical, self.max_acc)
+        h = a[:, :2]
+        h_max = torch.sqrt((self.max_acc**2 - az**2).clamp_min(0.0))
+        h_norm = h.norm(dim=-1)
+        h = h * (h_max / h_norm.clamp_min(1e-9)).clamp(max=1.0)[:, None]
+        a = torch.cat((h, az[:, None]), -1)
+        thrust = a.norm(dim=-1)
+        z_d = a / thrust[:, None]
+        yaw = ref.yaw
+        x_c = torch.stack((torch.cos(yaw), torch.sin(yaw), torch.zeros_like(yaw)), -1)
+        y_d = torch.linalg.cross(z_d, x_c, dim=-1)
+        y_d = y_d / y_d.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        x_d = torch.linalg.cross(y_d, z_d, dim=-1)
+        q_des = rotmat_to_quat(torch.stack((x_d, y_d, z_d), -1))
+        q_e = quat_mul(quat_conj(state.quat), q_des)
+        q_e = q_e * torch.where(q_e[:, :1] < 0, -1.0, 1.0).to(dt)
+        w, x, y, z = q_e.unbind(-1)
+        c = torch.sqrt(w * w + z * z).clamp_min(1e-9)
+        rates = torch.stack((2.0 / self.tau_rp * (w * x - y * z) / c, 2.0 / self.tau_rp * (w * y + x * z) / c,
+                             2.0 / self.tau_yaw * z / c), -1)
+        return thrust, rates
+
+
+__all__ = ["TiltPrioritizedLoop"]

@@ -1,0 +1,240 @@
+"""Training of xadap: phase 1 PPO with the privileged latent (rsl-rl), phase 2 the adaptation module.
+
+Layout of an output folder DIR:
+  DIR/phase1/   rsl-rl runner checkpoints `model_<it>.pt` and TensorBoard logs (reward terms as
+                `Episode/reward/<term>`, tracking errors `Episode/error/<name>`, `Perf/total_fps` = env-steps/s)
+  DIR/phase2/   `adaptation.pt` (resumable state) and TensorBoard logs (`adaptation/loss`,
+                `adaptation/position_error`, `perf/env_steps_per_s`)
+  DIR/xadap.pt  the deployable policy (same format as the shipped `policies/checkpoints/xadap.pt`)
+  DIR/summary.json  iterations, env-steps, env-steps/s and wall time per phase
+Phase 1 (PPO): actor = `XAdapActor` on groups policy+priv, critic MLP on policy+priv+critic. Phase 2 (RMA):
+the adaptation encoder regresses the phase-1 latent from the last `history` observations on the student's
+own rollouts (the student acts: DAgger-style), everything else frozen. Both resume from their files.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import glob
+import json
+import os
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from diffquad.envs.task import QuadTask, TaskConfig
+from policies.xadap.checkpoint import save_policy
+from policies.xadap.outer_loop import TiltPrioritizedLoop
+
+
+#: initial output bias of the actor: the hover action of a vehicle with thrust-to-weight ≈ 3.3
+HOVER_ACTION_GUESS = -0.4
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Defaults of `python train/xadap.py` (the documented reproduce command uses them)."""
+
+    num_envs: int = 2048
+    iterations: int = 600
+    steps_per_env: int = 16
+    adaptation_steps: int = 1500
+    adaptation_envs: int = 512
+    adaptation_batch: int = 256
+    adaptation_lr: float = 1e-3
+    history: int = 50
+    seed: int = 0
+    device: str = "cpu"
+    save_interval: int = 50
+    learning_rate: float = 1e-3
+    init_std: float = 0.1
+    entropy_coef: float = 0.002
+
+    def __post_init__(self) -> None:
+        for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
+                     "adaptation_batch", "save_interval"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
+
+
+def ppo_config(cfg: TrainConfig) -> dict:
+    """The rsl-rl OnPolicyRunner configuration (a fresh dict: the runner mutates it)."""
+    return {
+        "num_steps_per_env": cfg.steps_per_env,
+        "save_interval": cfg.save_interval,
+        "obs_groups": {"actor": ["policy", "priv"], "critic": ["policy", "priv", "critic"]},
+        "actor": {
+            "class_name": "policies.xadap.actor:XAdapActor", "hidden_dims": [128, 128], "activation": "tanh",
+            "obs_normalization": True,
+            "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": cfg.init_std, "std_type": "log"},
+        },
+        "critic": {"class_name": "MLPModel", "hidden_dims": [128, 128], "activation": "tanh",
+                   "obs_normalization": True},
+        "algorithm": {
+            "class_name": "PPO", "learning_rate": cfg.learning_rate, "num_learning_epochs": 5, "num_mini_batches": 4,
+            "gamma": 0.99, "lam": 0.95, "entropy_coef": cfg.entropy_coef, "clip_param": 0.2, "desired_kl": 0.01,
+            "schedule": "adaptive", "max_grad_norm": 1.0, "value_loss_coef": 1.0, "use_clipped_value_loss": True,
+        },
+        "logger": "tensorboard",
+        "check_for_nan": True,
+    }
+
+
+def task_config(cfg: TrainConfig, num_envs: int, history: int = 0, seed_offset: int = 0) -> TaskConfig:
+    return TaskConfig(num_envs=num_envs, history=history, seed=cfg.seed + seed_offset, device=cfg.device)
+
+
+def latest_runner_checkpoint(folder: str | os.PathLike) -> Path | None:
+    """The `model_<it>.pt` with the largest it in `folder` (None if there is none)."""
+    best, best_it = None, -1
+    for f in glob.glob(os.path.join(str(folder), "model_*.pt")):
+        m = re.search(r"model_(\d+)\.pt$", f)
+        if m and int(m.group(1)) > best_it:
+            best, best_it = Path(f), int(m.group(1))
+    return best
+
+
+def _make_runner(cfg: TrainConfig, log_dir: str | None, num_envs: int | None = None):
+    from rsl_rl.runners import OnPolicyRunner
+
+    from diffquad.envs.rsl_rl_env import RslRlVecEnv
+
+    torch.manual_seed(cfg.seed)
+    env = RslRlVecEnv(QuadTask(task_config(cfg, num_envs or cfg.num_envs), TiltPrioritizedLoop()))
+    runner = OnPolicyRunner(env, copy.deepcopy(ppo_config(cfg)), log_dir=log_dir, device=cfg.device)
+    with torch.no_grad():  # collective near hover of a mid-range vehicle (a = 2/(T/W) − 1 ≈ −0.4), not at 0
+        runner.alg.actor.mlp[-1].bias.zero_()
+        runner.alg.actor.mlp[-1].bias[0] = HOVER_ACTION_GUESS
+    return runner
+
+
+def train_phase1(cfg: TrainConfig, out: Path, resume: bool = False, log=print) -> dict:
+    """PPO to `cfg.iterations` total iterations (continuing the latest checkpoint with `resume`)."""
+    folder = out / "phase1"
+    folder.mkdir(parents=True, exist_ok=True)
+    runner = _make_runner(cfg, str(folder))
+    done = 0
+    last = latest_runner_checkpoint(folder) if resume else None
+    if last is not None:
+        runner.load(str(last))
+        done = runner.current_learning_iteration + 1
+        log(f"phase 1: resumed {last.name} at iteration {done}")
+    todo = max(cfg.iterations - done, 0)
+    t0 = time.time()
+    if todo:
+        runner.learn(todo, init_at_random_ep_len=(done == 0))
+    wall = time.time() - t0
+    steps = todo * cfg.steps_per_env * cfg.num_envs
+    return {"iterations": todo, "total_iterations": cfg.iterations, "env_steps": steps, "wall_s": round(wall, 1),
+            "env_steps_per_s": round(steps / wall, 1) if wall > 0 else None, "num_envs": cfg.num_envs}
+
+
+def load_phase1_actor(cfg: TrainConfig, out: Path):
+    """The trained phase-1 actor (eval mode) from the latest runner checkpoint in out/phase1."""
+    last = latest_runner_checkpoint(out / "phase1")
+    if last is None:
+        raise ValueError(f"no phase-1 checkpoint (model_<it>.pt) in {str(out / 'phase1')!r}: run phase 1 first")
+    runner = _make_runner(cfg, None, num_envs=8)
+    runner.load(str(last))
+    actor = runner.alg.actor
+    actor.eval()
+    return actor, last
+
+
+def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
+    """Adaptation module by latent regression; returns (policy, stats)."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    actor, source = load_phase1_actor(cfg, out)
+    policy = actor.to_policy(cfg.history)
+    for p in policy.parameters():
+        p.requires_grad_(False)
+    for p in policy.adaptation.parameters():
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(policy.adaptation.parameters(), lr=cfg.adaptation_lr)
+    folder = out / "phase2"
+    folder.mkdir(parents=True, exist_ok=True)
+    state_file = folder / "adaptation.pt"
+    start = 0
+    if resume and state_file.is_file():
+        st = torch.load(state_file, map_location="cpu", weights_only=True)
+        policy.adaptation.load_state_dict(st["adaptation"])
+        opt.load_state_dict(st["optimizer"])
+        start = int(st["step"])
+        log(f"phase 2: resumed at step {start}")
+    torch.manual_seed(cfg.seed + 7)
+    task = QuadTask(task_config(cfg, cfg.adaptation_envs, cfg.history, seed_offset=start + 1000),
+                    TiltPrioritizedLoop())
+    writer = SummaryWriter(str(folder), flush_secs=10)
+    B, H = task.num_envs, cfg.history
+    t0, loss_avg = time.time(), None
+    for step in range(start, cfg.adaptation_steps):
+        obs = task.observations()
+        hist = obs["history"].view(B, H, -1)
+        with torch.no_grad():
+            target = actor.priv_latent(obs)
+            z_all = policy.latent(hist)
+        sub = torch.randperm(B)[: cfg.adaptation_batch]
+        loss = torch.nn.functional.mse_loss(policy.latent(hist[sub]), target[sub])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        with torch.no_grad():  # the student acts with its own latent (DAgger-style)
+            task.step(policy.output(obs["policy"], z_all))
+        if step % 50 == 0 or step == cfg.adaptation_steps - 1:
+            lv = float(loss.detach())
+            loss_avg = lv if loss_avg is None else 0.8 * loss_avg + 0.2 * lv
+            pos = float(task.last_errors["position_error"].nan_to_num(0.0).mean())
+            rate = (step + 1 - start) * B / max(time.time() - t0, 1e-9)
+            writer.add_scalar("adaptation/loss", lv, step)
+            writer.add_scalar("adaptation/position_error", pos, step)
+            writer.add_scalar("perf/env_steps_per_s", rate, step)
+            log(f"phase 2: step {step + 1}/{cfg.adaptation_steps}  latent MSE {lv:.4f}  position error {pos:.3f} m"
+                f"  {rate:,.0f} env-steps/s")
+        if (step + 1) % 500 == 0 or step == cfg.adaptation_steps - 1:
+            torch.save({"adaptation": policy.adaptation.state_dict(), "optimizer": opt.state_dict(),
+                        "step": step + 1}, state_file)
+    writer.close()
+    wall = time.time() - t0
+    steps = (cfg.adaptation_steps - start) * B
+    policy.eval()
+    for p in policy.parameters():
+        p.requires_grad_(False)
+    stats = {"steps": cfg.adaptation_steps - start, "env_steps": steps, "wall_s": round(wall, 1),
+             "env_steps_per_s": round(steps / wall, 1) if wall > 0 else None, "num_envs": B,
+             "final_latent_mse": loss_avg, "phase1_checkpoint": source.name}
+    return policy, stats
+
+
+def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), resume: bool = False,
+          export_to: Path | None = None, log=print) -> dict:
+    """Run the requested phases into `out` and write out/xadap.pt (after phase 2) and out/summary.json."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary_file = out / "summary.json"
+    summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
+    summary["config"] = dataclasses.asdict(cfg)
+    if "1" in phases:
+        summary["phase1"] = train_phase1(cfg, out, resume, log)
+        summary_file.write_text(json.dumps(summary, indent=2))
+    if "2" in phases:
+        policy, summary["phase2"] = train_phase2(cfg, out, resume, log)
+        meta = {"seed": cfg.seed, "phase1": summary.get("phase1"), "phase2": summary["phase2"],
+                "config": dataclasses.asdict(cfg)}
+        dt = TaskConfig().dt
+        save_policy(out / "xadap.pt", policy, TiltPrioritizedLoop(), dt, meta)
+        log(f"wrote {out / 'xadap.pt'}")
+        if export_to is not None:
+            save_policy(export_to, policy, TiltPrioritizedLoop(), dt, meta)
+            log(f"wrote {export_to}")
+        summary_file.write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+__all__ = ["TrainConfig", "latest_runner_checkpoint", "load_phase1_actor", "ppo_config", "train", "train_phase1",
+           "train_phase2"]

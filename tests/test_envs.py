@@ -1,0 +1,104 @@
+"""RL environments: the task, the rsl-rl VecEnv and the torchrl adapter (tiny batches)."""
+
+import pytest
+import torch
+
+from diffquad.envs import QuadTask, TaskConfig
+from diffquad.envs.task import CRITIC_DIM, OBS_DIM, PRIV_DIM, action_to_rotor_speeds, rotor_speeds_to_action
+from policies.xadap.outer_loop import TiltPrioritizedLoop
+
+
+def small_task(n=6, **kw):
+    return QuadTask(TaskConfig(num_envs=n, trajectory_pool=8, **kw), TiltPrioritizedLoop())
+
+
+def test_vec_env_steps_with_the_right_shapes():
+    from diffquad.envs import RslRlVecEnv
+
+    env = RslRlVecEnv(small_task())
+    obs = env.get_observations()
+    assert obs.batch_size == torch.Size([6])
+    assert obs["policy"].shape == (6, OBS_DIM) and obs["priv"].shape == (6, PRIV_DIM)
+    assert obs["critic"].shape == (6, CRITIC_DIM)
+    obs, rew, done, extras = env.step(torch.zeros(6, env.num_actions))
+    assert rew.shape == (6,) and done.shape == (6,) and done.dtype == torch.bool
+    assert extras["time_outs"].shape == (6,)
+    assert set(extras["log"]) >= {"reward/rate", "reward/position", "error/position_error"}
+    assert env.episode_length_buf.tolist() == [1] * 6
+    assert torch.isfinite(obs["policy"]).all()
+
+
+def test_only_finished_envs_are_reset_and_re_randomised():
+    task = small_task()
+    for _ in range(3):
+        task.step(task.prev_action)
+    priv, steps, pos = task.priv.clone(), task.episode_length_buf.clone(), task.sim.state.pos.clone()
+    mass = task.sim.params.mass.clone()
+    # push env 2 far from its reference: the next step terminates and resets it
+    s = task.sim.state
+    s.pos[2] += 10.0
+    _, _, terminated, _ = task.step(task.prev_action)
+    assert terminated.tolist() == [False, False, True, False, False, False]
+    keep = [0, 1, 3, 4, 5]
+    assert task.episode_length_buf[2] == 0 and (task.episode_length_buf[keep] == steps[keep] + 1).all()
+    torch.testing.assert_close(task.priv[keep], priv[keep])
+    torch.testing.assert_close(task.sim.params.mass[keep], mass[keep])
+    assert task.sim.params.mass[2] != mass[2] and not torch.equal(task.priv[2], priv[2])
+    assert task.sim.state.pos[2].abs().max() < 1.0 and (task.sim.state.pos[keep] - pos[keep]).abs().max() < 0.5
+
+
+def test_truncation_at_the_episode_length_and_history_layout():
+    task = small_task(n=3, episode_s=0.05, history=16)
+    hist = task.observations()["history"].view(3, 16, OBS_DIM)
+    assert (hist[:, :-1] == 0).all() and torch.equal(hist[:, -1], task.observations()["policy"])
+    truncated = None
+    for _ in range(5):
+        _, _, terminated, truncated = task.step(task.prev_action)
+    assert (truncated | terminated).all() and (task.episode_length_buf == 0).all()
+
+
+def test_action_mapping_is_thrust_linear_and_invertible():
+    w_max = torch.tensor([1000.0, 2500.0])
+    a = torch.tensor([[-1.0, 0.0, 0.5, 1.0], [-0.3, 0.2, 0.9, 2.0]])
+    w = action_to_rotor_speeds(a, w_max)
+    assert w[0].tolist() == pytest.approx([0.0, 1000 * 0.5**0.5, 1000 * 0.75**0.5, 1000.0])
+    torch.testing.assert_close(rotor_speeds_to_action(w, w_max), a.clamp(-1, 1))
+
+
+def test_torchrl_adapter_passes_check_env_specs():
+    pytest.importorskip("torchrl")
+    from torchrl.envs.utils import check_env_specs
+
+    from diffquad.envs import TorchRLEnv
+
+    env = TorchRLEnv(TaskConfig(num_envs=4, trajectory_pool=8), TiltPrioritizedLoop())
+    check_env_specs(env)
+    td = env.rollout(4, break_when_any_done=False)
+    assert td["next", "policy"].shape == (4, 4, OBS_DIM) and td["next", "reward"].shape == (4, 4, 1)
+
+
+def test_torchrl_partial_reset_touches_only_masked_envs():
+    pytest.importorskip("torchrl")
+    from tensordict import TensorDict
+
+    from diffquad.envs import TorchRLEnv
+
+    env = TorchRLEnv(TaskConfig(num_envs=4, trajectory_pool=8), TiltPrioritizedLoop())
+    env.reset()
+    env.step(TensorDict({"action": torch.zeros(4, 4)}, batch_size=[4]))
+    mass = env.task.sim.params.mass.clone()
+    mask = torch.tensor([[True], [False], [False], [False]])
+    env.reset(TensorDict({"_reset": mask}, batch_size=[4]))
+    assert env.task.episode_length_buf.tolist() == [0, 1, 1, 1]
+    torch.testing.assert_close(env.task.sim.params.mass[1:], mass[1:])
+
+
+def test_bad_task_config_is_a_clear_error():
+    with pytest.raises(ValueError, match="num_envs"):
+        TaskConfig(num_envs=0)
+    with pytest.raises(ValueError, match="commander"):
+        QuadTask(TaskConfig(num_envs=2, trajectory_pool=4), commander=None)
+    from diffquad.envs import VehicleFamily
+
+    with pytest.raises(ValueError, match="thrust_to_weight"):
+        VehicleFamily(thrust_to_weight=(0.5, 2.0))

@@ -1,0 +1,116 @@
+"""xadap: training smoke test, checkpoint round trip, TorchScript export, errors, and the shipped policy's flights."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from diffquad import QuadParams, QuadSim
+from diffquad.control.registry import make_controller
+from diffquad.evaluation.closed_loop import fly
+from diffquad.trajectories import make_trajectory
+from policies.xadap.checkpoint import DEFAULT_CHECKPOINT, load_policy, save_policy
+from policies.xadap.network import XAdapPolicy
+from policies.xadap.outer_loop import TiltPrioritizedLoop
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def random_policy(seed=0, history=48):
+    torch.manual_seed(seed)
+    pol = XAdapPolicy(history=history)
+    pol.normalizer.std.fill_(2.0)
+    return pol.eval()
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
+    pol = random_policy()
+    f = save_policy(tmp_path / "x.pt", pol, TiltPrioritizedLoop(), 0.01, {"note": "test"})
+    back, outer, blob = load_policy(f)
+    obs, hist = torch.randn(5, 12), torch.randn(5, 48, 12)
+    torch.testing.assert_close(back(obs, hist), pol(obs, hist), rtol=0, atol=0)
+    assert outer == TiltPrioritizedLoop() and blob["meta"]["note"] == "test"
+
+
+def test_wrong_checkpoints_are_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        load_policy(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_text("not a torch file")
+    with pytest.raises(ValueError, match="not a readable torch file"):
+        load_policy(tmp_path / "junk.pt")
+    torch.save({"actor_state_dict": {}}, tmp_path / "runner.pt")
+    with pytest.raises(ValueError, match="rsl-rl runner checkpoint"):
+        load_policy(tmp_path / "runner.pt")
+    f = save_policy(tmp_path / "x.pt", random_policy(), TiltPrioritizedLoop(), 0.01)
+    blob = torch.load(f, weights_only=True)
+    blob["architecture"]["head_hidden"] = [64, 64]
+    torch.save(blob, tmp_path / "mismatch.pt")
+    with pytest.raises(ValueError, match="does not match"):
+        load_policy(tmp_path / "mismatch.pt")
+    with pytest.raises(ValueError, match="control period"):
+        make_controller("xadap", dt=0.02, checkpoint=f)
+
+
+def test_exported_torchscript_equals_eager(tmp_path):
+    from policies.xadap import XAdapController, export_torchscript
+
+    f = save_policy(tmp_path / "x.pt", random_policy(1), TiltPrioritizedLoop(), 0.01)
+    ts = torch.jit.load(export_torchscript(tmp_path / "x.ts", f))
+    pol, _, _ = load_policy(f)
+    hist = torch.zeros(3, 48, 12)
+    for _ in range(25):
+        obs = torch.randn(3, 12)
+        hist = torch.cat((hist[:, 1:], obs[:, None]), 1)
+        torch.testing.assert_close(ts(obs), pol(obs, hist), rtol=1e-6, atol=1e-6)
+    assert isinstance(XAdapController(checkpoint=f), XAdapController)
+
+
+def test_eval_cli_checkpoint_flag_errors(tmp_path):
+    run = [sys.executable, str(ROOT / "eval" / "run.py"), "--num_trials", "2", "--duration", "0.1",
+           "--out", str(tmp_path / "r"), "--no_progress"]
+    bad = subprocess.run(run + ["--controller", "xadap", "--checkpoint", str(tmp_path / "nope.pt")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "does not exist" in bad.stderr
+    geo = subprocess.run(run + ["--controller", "geo", "--checkpoint", str(DEFAULT_CHECKPOINT)],
+                         capture_output=True, text=True)
+    assert geo.returncode == 2 and "learned controller" in geo.stderr
+
+
+def test_short_deterministic_training_raises_the_mean_reward(tmp_path):
+    pytest.importorskip("rsl_rl")
+    from policies.xadap.training import TrainConfig, _make_runner
+
+    cfg = TrainConfig(num_envs=64, iterations=25, steps_per_env=16, seed=3)
+    runner = _make_runner(cfg, None)
+    task = runner.env.task
+    means = []
+
+    def collect():
+        with torch.inference_mode():
+            obs, total = runner.env.get_observations(), 0.0
+            for _ in range(150):  # long enough to include the early crashes of an untrained policy
+                obs, r, _, _ = runner.env.step(runner.alg.actor(obs))
+                total += float(r.mean())
+        means.append(total / 150)
+
+    collect()
+    runner.learn(cfg.iterations)
+    task.reset()
+    collect()
+    assert means[1] > means[0] + 0.05, means
+
+
+@pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
+@pytest.mark.parametrize("trajectory, rmse_max", [("hover", 0.05), ("circle", 0.15)])
+def test_shipped_checkpoint_flies_hover_and_circle(trajectory, rmse_max):
+    B = 4
+    p = QuadParams.large_quad(batch=B)
+    ctrl = make_controller("xadap")
+    traj = make_trajectory(trajectory, B, duration=5.0)
+    rec = fly(QuadSim(p), ctrl, traj, p, 5.0)
+    err = (rec.pos - rec.pos_des).norm(dim=-1)
+    assert not rec.diverged.any() and float(err.max()) < 0.5
+    rmse = float(err.pow(2).mean(0).sqrt().max())
+    assert rmse < rmse_max, rmse

@@ -1,0 +1,70 @@
+"""Train the xadap policy: phase 1 PPO with the privileged latent, phase 2 the adaptation module.
+
+    python train/xadap.py                      # both phases, defaults (docs/xadap.md), into runs/xadap-<time>/
+    python train/xadap.py --phase 1 --out runs/a   # PPO only;   --phase 2 --out runs/a: adaptation only
+    python train/xadap.py --resume --out runs/a    # continue an interrupted run
+Writes DIR/xadap.pt (deployable, same format as policies/checkpoints/xadap.pt) beside the rsl-rl checkpoints
+and TensorBoard logs; --export_to FILE also writes the policy there (e.g. policies/checkpoints/xadap.pt).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def main(argv: list[str] | None = None) -> int:
+    from policies.xadap.training import TrainConfig
+
+    d = TrainConfig()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--num_envs", type=int, default=d.num_envs, help="parallel envs in phase 1 (PPO)")
+    ap.add_argument("--iterations", type=int, default=d.iterations, help="PPO iterations (total, with --resume)")
+    ap.add_argument("--adaptation_steps", type=int, default=d.adaptation_steps, help="phase-2 env steps")
+    ap.add_argument("--adaptation_envs", type=int, default=d.adaptation_envs, help="parallel envs in phase 2")
+    ap.add_argument("--device", default=d.device, help="cpu, cuda, cuda:0, ...")
+    ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--phase", choices=("1", "2", "both"), default="both")
+    ap.add_argument("--resume", action="store_true", help="continue the run in --out")
+    ap.add_argument("--out", default=None, help="output folder (default: runs/xadap-<date-time>)")
+    ap.add_argument("--export_to", default=None, help="also write the deployable policy to this file")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest on a busy 2-core box)")
+    a = ap.parse_args(argv)
+    try:
+        cfg = TrainConfig(num_envs=a.num_envs, iterations=a.iterations, adaptation_steps=a.adaptation_steps,
+                          adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device)
+    except ValueError as e:
+        ap.error(str(e))
+    if a.device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            ap.error(f"--device {a.device}: CUDA is not available here")
+    if a.resume and a.out is None:
+        ap.error("--resume needs --out (the run folder to continue)")
+    import torch
+
+    torch.set_num_threads(max(1, a.threads))
+    out = Path(a.out) if a.out else Path("runs") / time.strftime("xadap-%Y%m%d-%H%M%S")
+    phases = ("1", "2") if a.phase == "both" else (a.phase,)
+    from policies.xadap.training import train
+
+    try:
+        summary = train(cfg, out, phases, resume=a.resume, export_to=Path(a.export_to) if a.export_to else None)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for k in ("phase1", "phase2"):
+        if k in summary:
+            print(k, summary[k])
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    sys.exit(main())
