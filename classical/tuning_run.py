@@ -117,6 +117,22 @@ def setting_values(opts: TuneOptions) -> dict[str, Any]:
     return _settings().get_setting(opts.setting).as_dict()
 
 
+def resolved(opts: TuneOptions):
+    """The run values `eval/run.py --setting <setting> --experiment <experiment> --trajectory <trajectory>`
+    would use (`diffquad.evaluation.resolve.resolve`, no other flag given): the same vehicles, trajectory
+    sampler, motor noise, initial rotor speeds, scenario variants and controller options."""
+    from types import SimpleNamespace
+
+    from diffquad.control.registry import registered
+    from diffquad.evaluation.resolve import resolve
+
+    flags = SimpleNamespace(experiment=opts.experiment, trajectory=opts.trajectory, vehicle=None,
+                            reference_vehicle=None, motor_noise=None, delay_margin=False, when2fail=False,
+                            gains=None, seed=None, fail_threshold=None, max_intensity=None, intensity_step=None,
+                            e_th=None, serial=False, workers=1)
+    return resolve(flags, _settings().get_setting(opts.setting), [opts.controller], list(registered()))
+
+
 def initial_gains(opts: TuneOptions) -> tuple[Gains, str]:
     """The starting gains (before `init_scale`) and where they came from: `init` a built-in gain-set name or a
     gains file; None: the setting's gain set."""
@@ -133,13 +149,12 @@ def initial_gains(opts: TuneOptions) -> tuple[Gains, str]:
 
 
 def trial_options(opts: TuneOptions) -> dict[str, Any]:
-    """`make_trials` keyword arguments of the setting that the trial sampler takes (vehicle, motor noise),
-    plus device."""
-    s = setting_values(opts)
-    kw: dict[str, Any] = {"vehicle": s["vehicle"], "device": opts.device}
-    if s["motor_noise"]:
-        kw["motor_noise"] = float(s["motor_noise"])
-    return kw
+    """`make_trials` keyword arguments of the resolved setting (everything but experiment, trajectory, number
+    of trials, seed and duration), plus the device."""
+    r = resolved(opts)
+    return {"vehicle": r.vehicle, "reference_vehicle": r.reference_vehicle, "motor_noise": r.motor_noise,
+            "motor_noise_clip": r.motor_noise_clip, "initial_rotors": r.initial_rotors,
+            "scenario_options": dict(r.scenario_options), "device": opts.device}
 
 
 def output_paths(opts: TuneOptions) -> dict[str, Path]:
@@ -162,11 +177,11 @@ def output_paths(opts: TuneOptions) -> dict[str, Path]:
 
 
 def build_problem(opts: TuneOptions, base: Gains) -> tuple[Problem, TrialStream]:
-    s = setting_values(opts)
-    stream = TrialStream(opts.experiment, opts.trajectory, opts.batch, opts.seed, opts.horizon,
+    r = resolved(opts)
+    stream = TrialStream(opts.experiment, r.trajectory, opts.batch, opts.seed, opts.horizon,
                          opts.heldout_trials, HELDOUT_DURATION, trial_options(opts))
     space = tuning.gain_space(opts.controller, opts.tune)
-    ctrl_kw = dict(s.get("controller_options", {}).get(opts.controller, {}))
+    ctrl_kw = dict(r.controller_options.get(opts.controller, {}))
     build = tuning.make_builder(opts.controller, base, device=opts.device, **ctrl_kw)
     problem = Problem(space, build, stream, stream.heldout(),
                       loss=LossConfig(heading_weight=opts.heading_weight, effort_weight=opts.effort_weight),
@@ -219,7 +234,7 @@ def make_record(opts: TuneOptions, res: SearchResult, problem: Problem, source: 
     factors = [r["backward_factor"] for r in res.history if "backward_factor" in r]
     return {
         "options": dataclasses.asdict(opts),
-        "setting": setting_values(opts),
+        "setting": resolved(opts).record(),
         "init_source": source,
         "start_gains": base.to_dict(),
         "best_gains": best.to_dict(),
