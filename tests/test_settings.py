@@ -20,7 +20,7 @@ DOCUMENTED = {
                                       "l1geo": {"measured_input": False, "heading": "projection"},
                                       "indi-a": {"outer_loop": "se3", "filtered": "rotor_speeds",
                                                  "heading": "projection"},
-                                      "mpc": {"solve_rate_hz": 20.0}, "l1mpc": {"solve_rate_hz": 20.0}},
+                                      "mpc": {"solve_rate_hz": 20.0}, "l1mpc": {"solve_rate_hz": 20.0, "measured_input": False}},
                   scenario_options={"wind": {"variant": "aqb"}, "force": {"variant": "octant"},
                                     "torque": {"variant": "octant"}, "rotoreff": {"max_delta": 0.6},
                                     "payload": {"max_ratio": 2.0}},

@@ -421,7 +421,9 @@ class MPCController:
 
 class L1MPCController(MPCController):
     """`mpc` + `L1Augmentation` (Tao et al. 2024): the MPC's thrust/moment command plus the L1 correction of
-    the matched uncertainty, updated at every control call (the MPC re-solves at `solve_rate_hz`)."""
+    the matched uncertainty, updated at every control call (the MPC re-solves at `solve_rate_hz`).
+    `measured_input` (default True): the L1 predictor is driven by the measured rotor speeds' wrench; False:
+    by the commanded total, as the paper's code does (`classical.l1geo.L1Augmentation`)."""
 
     name = "l1mpc"
     registry_order: ClassVar[int] = 70
@@ -430,11 +432,11 @@ class L1MPCController(MPCController):
     def __init__(self, gains: L1MPCGains | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  config: MPCConfig | None = None, workers: int = 1, solve_rate_hz: float = 50.0,
                  mp_context: str = "spawn", worker_timeout: float = 120.0, warm_start: str = "shift",
-                 l1: L1Config | None = None) -> None:
+                 l1: L1Config | None = None, measured_input: bool = True) -> None:
         super().__init__(gains, dt, device, dtype, config=config, workers=workers, solve_rate_hz=solve_rate_hz,
                          mp_context=mp_context, worker_timeout=worker_timeout, warm_start=warm_start)
         l1_cfg = l1 if l1 is not None else (self.gains.l1_config() if self.gains is not None else None)
-        self.l1 = L1Augmentation(l1_cfg, dt, device, dtype)
+        self.l1 = L1Augmentation(l1_cfg, dt, device, dtype, measured_input=measured_input)
         self._reference: QuadParams | None = None
 
     def reset(self, reference_params: QuadParams, env_ids=None) -> None:

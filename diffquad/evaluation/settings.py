@@ -151,7 +151,7 @@ SETTINGS: dict[str, Setting] = {
             "l1geo": {"measured_input": False, "heading": "projection"},
             "indi-a": {"outer_loop": "se3", "filtered": "rotor_speeds", "heading": "projection"},
             "mpc": {"solve_rate_hz": 20.0},
-            "l1mpc": {"solve_rate_hz": 20.0},
+            "l1mpc": {"solve_rate_hz": 20.0, "measured_input": False},
         },
         scenario_options={
             "wind": {"variant": "aqb"},
