@@ -130,7 +130,8 @@ class DisturbanceMix:
     force_prob / torque_prob: share of envs with a constant external force / torque for the whole episode,
     magnitude drawn by the force / torque scenario with `force_per_weight` (N per N of weight) and
     `torque_per_weight_arm` (N m per N m of m·g·arm) as its magnitude range; latency_steps: inclusive integer
-    range of actuation delay (control periods); motor_noise_std: rad/s per period (batch-wide).
+    range of actuation delay (control periods); motor_noise_std: rad/s per period (batch-wide; 50 and clipped
+    to the motor range as in the paper's code).
     """
 
     payload_prob: float = 0.3
@@ -140,7 +141,8 @@ class DisturbanceMix:
     torque_prob: float = 0.3
     torque_per_weight_arm: Range = (0.0, 0.05)
     latency_steps: tuple[int, int] = (0, 2)
-    motor_noise_std: float = 20.0
+    motor_noise_std: float = 50.0
+    motor_noise_clip: bool = True
     payload_overrides: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -181,6 +183,7 @@ class DisturbanceMix:
         d = Disturbances(
             force=force, torque=torque, payload_mass=pay.payload_mass * on(self.payload_prob),
             payload_offset=pay.payload_offset, latency_steps=latency, motor_noise_std=float(self.motor_noise_std),
+            motor_noise_clip=bool(self.motor_noise_clip),
         )
         return true, d
 

@@ -143,6 +143,7 @@ class TaskConfig:
     init_tilt: float = 0.3
     init_yaw: float = 0.3
     init_rate: float = 0.5
+    zero_rotor_share: float = 0.25
     max_pos_error: float = 2.0
     seed: int = 0
     device: str = "cpu"
@@ -161,8 +162,9 @@ class TaskConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 < v < math.inf):
                 raise ValueError(f"TaskConfig.{name} must be a positive number, got {v!r}")
-        if not 0 <= self.hover_share <= 1:
-            raise ValueError(f"TaskConfig.hover_share must be in [0, 1], got {self.hover_share!r}")
+        for name in ("hover_share", "zero_rotor_share"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"TaskConfig.{name} must be in [0, 1], got {getattr(self, name)!r}")
 
     @property
     def max_episode_length(self) -> int:
@@ -220,8 +222,9 @@ class QuadTask:
         q_tilt = quat_from_axis_angle(tilt_axis, u((n,), c.init_tilt))
         q_yaw = quat_from_axis_angle(torch.tensor((0.0, 0.0, 1.0), device=self.device).expand(n, 3),
                                      u((n,), c.init_yaw))
+        spinning = (torch.rand((n,), generator=g, device=self.device) >= c.zero_rotor_share).to(self.dtype)
         return QuadState.unchecked(u((n, 3), c.init_pos), u((n, 3), c.init_vel), quat_mul(q_yaw, q_tilt),
-                                   u((n, 3), c.init_rate), true.hover_rotor_speeds())
+                                   u((n, 3), c.init_rate), true.hover_rotor_speeds() * spinning[:, None])
 
     def _reset_envs(self, mask: Tensor | None) -> None:
         """Re-randomise and restart the envs in `mask` (None: all). On a GPU every env is drawn and merged

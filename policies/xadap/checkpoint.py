@@ -1,7 +1,8 @@
 """The xadap checkpoint file (`xadap.pt`): the deployable policy with its normaliser, and how it was made.
 
 Format: a `torch.save` dict {"format": "diffquad-xadap", "version": 1, "architecture": {history, head_hidden,
-state_hidden}, "outer_loop": TiltPrioritizedLoop fields, "dt": control period (s), "state_dict": the
+state_hidden, channels}, "outer_loop": TiltPrioritizedLoop fields, "dt": control period (s), "latent_every":
+the adaptation latent's refresh period (control periods), "state_dict": the
 `XAdapPolicy` weights, "meta": free-form training facts}. `load_policy` refuses anything else with a
 ValueError naming the file and what is wrong (missing file, not a torch file, another format or version,
 weights that do not fit the architecture).
@@ -26,7 +27,7 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "x
 
 
 def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPrioritizedLoop, dt: float,
-                meta: dict[str, Any] | None = None) -> Path:
+                meta: dict[str, Any] | None = None, latent_every: int = 1) -> Path:
     """Write `policy` (weights on the CPU) to `path` (parent folders are created)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -34,8 +35,9 @@ def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPriorit
     state = tuple(m.out_features for m in policy.state_encoder if isinstance(m, torch.nn.Linear))[:-1]
     blob = {
         "format": FORMAT, "version": VERSION,
-        "architecture": {"history": policy.history, "head_hidden": list(head), "state_hidden": list(state)},
-        "outer_loop": dataclasses.asdict(outer), "dt": float(dt),
+        "architecture": {"history": policy.history, "head_hidden": list(head), "state_hidden": list(state),
+                         "channels": policy.channels},
+        "outer_loop": dataclasses.asdict(outer), "dt": float(dt), "latent_every": int(latent_every),
         "state_dict": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
         "meta": dict(meta or {}),
     }
@@ -64,7 +66,7 @@ def load_policy(path: str | os.PathLike | None = None) -> tuple[XAdapPolicy, Til
     try:
         arch = blob["architecture"]
         policy = XAdapPolicy(history=int(arch["history"]), head_hidden=tuple(arch["head_hidden"]),
-                             state_hidden=tuple(arch["state_hidden"]))
+                             state_hidden=tuple(arch["state_hidden"]), channels=int(arch["channels"]))
         policy.load_state_dict(blob["state_dict"])
         outer = TiltPrioritizedLoop(**{k: tuple(v) if isinstance(v, list) else v for k, v in blob["outer_loop"].items()})
         float(blob["dt"])

@@ -3,7 +3,9 @@
 Per control period (dt = the checkpoint's, 0.01 s): the tilt-prioritised outer loop turns the reference into
 a mass-normalised thrust and body-rate command (held for `outer_every` periods: 50 Hz as in the original);
 the specific force along body z goes through the 30 Hz Butterworth; the 12 observations
-(`diffquad.envs.task.policy_observation`) are appended to the 100-step history; the policy's action becomes
+(`diffquad.envs.task.policy_observation`) are appended to the history; the adaptation latent is recomputed
+from the history every `latent_every` periods (the checkpoint's; the whole batch at once, so a partial reset
+of some envs does not change the schedule) and held in between; the policy's action becomes
 rotor speeds ω = ω_max sqrt((a + 1)/2) with ω_max of the reference model (the only vehicle parameter it uses:
 everything else is adapted from the history). Output level: rotor speeds. Batched, any device; the network
 runs in float32 and the command is returned in the reference model's dtype. No host syncs per step.
@@ -26,6 +28,7 @@ from diffquad.envs.task import (
     OBS_DIM,
     TaskConfig,
     action_to_rotor_speeds,
+    apply_mix,
     policy_observation,
     rotor_speeds_to_action,
 )
@@ -51,6 +54,7 @@ class XAdapController:
             raise ValueError(f"xadap runs at the control period it was trained for ({blob['dt']} s), got dt={dt!r}")
         self.dt = float(dt)
         self.outer_every = TaskConfig().command_every if outer_every is None else int(outer_every)
+        self.latent_every = int(blob.get("latent_every", 1))
         self.device, self.dtype = torch.device(device), dtype
         self.policy.to(self.device)
         self.history_len = self.policy.history
@@ -73,6 +77,7 @@ class XAdapController:
             self.k = torch.zeros(B, dtype=torch.long, device=p.device)
             self.fresh = torch.ones(B, dtype=torch.bool, device=p.device)
             self.filter = ButterworthLowPass(TaskConfig().accel_cutoff_hz, self.dt, p.device, torch.float32)
+            self.latent, self.k_all = None, 0
             self.dtype = p.dtype
             return
         mask = env_mask(env_ids, B, p.device)
@@ -104,7 +109,10 @@ class XAdapController:
         x = policy_observation(state32.omega, accel_z, self.rate_cmd, self.thrust_cmd, self.prev_action)
         self.history = torch.cat((self.history[:, 1:], x[:, None]), 1)
         with torch.no_grad():
-            a = self.policy(x, self.history)
+            if self.latent is None or bool(self.k_all % self.latent_every == 0):
+                self.latent = self.policy.latent(self.history)  # the vehicle estimate: refreshed every few periods
+            a = apply_mix(self.policy.output(x, self.latent), self.policy.mix)
+        self.k_all += 1
         self.prev_action = a
         self.k = self.k + 1
         return Command(rotor_speeds=action_to_rotor_speeds(a, self.omega_max).to(self.dtype))
@@ -123,8 +131,8 @@ def export_torchscript(path: str | os.PathLike, checkpoint: str | os.PathLike | 
     the 12 observations [B,12] each period, `reset()` between episodes). Returns the path written."""
     from policies.xadap.network import StatefulXAdap
 
-    policy, _, _ = load_policy(checkpoint)
-    scripted = torch.jit.script(StatefulXAdap(policy.cpu()))
+    policy, _, blob = load_policy(checkpoint)
+    scripted = torch.jit.script(StatefulXAdap(policy.cpu(), int(blob.get("latent_every", 1))))
     scripted.save(str(path))
     return str(path)
 

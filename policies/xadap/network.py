@@ -84,12 +84,12 @@ class XAdapPolicy(nn.Module):
     """The deployed policy: (observation [B,12], history [B,H,12]) → action [B,4] in [−1, 1], deterministic."""
 
     def __init__(self, history: int = 50, head_hidden: tuple[int, ...] = (128, 128),
-                 state_hidden: tuple[int, ...] = (128, 128)) -> None:
+                 state_hidden: tuple[int, ...] = (128, 128), channels: int = 16) -> None:
         super().__init__()
-        self.history = history
+        self.history, self.channels = history, channels
         self.normalizer = Normalizer(OBS_DIM)
         self.state_encoder = state_encoder(state_hidden)
-        self.adaptation = AdaptationEncoder(history)
+        self.adaptation = AdaptationEncoder(history, channels)
         self.head = mlp([2 * LATENT_DIM, *head_hidden, NUM_ACTIONS])
         self.register_buffer("mix", torch.tensor(MIX), persistent=False)
 
@@ -107,24 +107,33 @@ class XAdapPolicy(nn.Module):
 
 class StatefulXAdap(nn.Module):
     """TorchScript-friendly wrapper that keeps the history inside: `forward(obs [B,12])` appends obs to the
-    history (zeros before the first call or after `reset()`) and returns the action [B,4]."""
+    history (zeros before the first call or after `reset()`), refreshes the latent every `latent_every` calls
+    (the first call included) and returns the action [B,4] — what `XAdapController` computes."""
 
-    def __init__(self, policy: XAdapPolicy) -> None:
+    def __init__(self, policy: XAdapPolicy, latent_every: int = 1) -> None:
         super().__init__()
         self.policy = policy
         self.history_len = policy.history
         self.obs_dim = OBS_DIM
+        self.latent_every = int(latent_every)
         self.hist = torch.zeros(0, policy.history, OBS_DIM)
+        self.z = torch.zeros(0, 8)
+        self.calls = 0
 
     @torch.jit.export
     def reset(self) -> None:
         self.hist = torch.zeros(0, self.history_len, self.obs_dim)
+        self.calls = 0
 
     def forward(self, obs: Tensor) -> Tensor:
         if self.hist.shape[0] != obs.shape[0]:
             self.hist = torch.zeros(obs.shape[0], self.history_len, self.obs_dim, dtype=obs.dtype, device=obs.device)
+            self.calls = 0
         self.hist = torch.cat((self.hist[:, 1:], obs.unsqueeze(1)), 1)
-        return self.policy(obs, self.hist)
+        if self.calls % self.latent_every == 0:
+            self.z = self.policy.latent(self.hist)
+        self.calls += 1
+        return apply_mix(self.policy.output(obs, self.z), self.policy.mix)
 
 
 __all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "StatefulXAdap", "XAdapPolicy", "mlp",

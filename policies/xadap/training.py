@@ -47,6 +47,7 @@ class TrainConfig:
     adaptation_batch: int = 256
     adaptation_lr: float = 1e-3
     history: int = 50
+    latent_every: int = 5
     seed: int = 0
     device: str = "cpu"
     save_interval: int = 50
@@ -56,7 +57,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
-                     "adaptation_batch", "save_interval"):
+                     "adaptation_batch", "save_interval", "latent_every", "history"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
@@ -99,13 +100,14 @@ def latest_runner_checkpoint(folder: str | os.PathLike) -> Path | None:
     return best
 
 
-def _make_runner(cfg: TrainConfig, log_dir: str | None, num_envs: int | None = None):
+def _make_runner(cfg: TrainConfig, log_dir: str | None, num_envs: int | None = None, task: TaskConfig | None = None):
+    """An rsl-rl OnPolicyRunner on the xadap task (`task`: another task config, e.g. for tests)."""
     from rsl_rl.runners import OnPolicyRunner
 
     from diffquad.envs.rsl_rl_env import RslRlVecEnv
 
     torch.manual_seed(cfg.seed)
-    env = RslRlVecEnv(QuadTask(task_config(cfg, num_envs or cfg.num_envs), TiltPrioritizedLoop()))
+    env = RslRlVecEnv(QuadTask(task or task_config(cfg, num_envs or cfg.num_envs), TiltPrioritizedLoop()))
     runner = OnPolicyRunner(env, copy.deepcopy(ppo_config(cfg)), log_dir=log_dir, device=cfg.device)
     with torch.no_grad():  # collective near hover of a mid-range vehicle (a = 2/(T/W) − 1 ≈ −0.4), not at 0
         runner.alg.actor.mlp[-1].bias.zero_()
@@ -172,13 +174,14 @@ def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
                     TiltPrioritizedLoop())
     writer = SummaryWriter(str(folder), flush_secs=10)
     B, H = task.num_envs, cfg.history
-    t0, loss_avg = time.time(), None
+    t0, loss_avg, z_all = time.time(), None, None
     for step in range(start, cfg.adaptation_steps):
         obs = task.observations()
         hist = obs["history"].view(B, H, -1)
         with torch.no_grad():
             target = actor.priv_latent(obs)
-            z_all = policy.latent(hist)
+            if z_all is None or step % cfg.latent_every == 0:  # refreshed as often as the deployed controller does
+                z_all = policy.latent(hist)
         sub = torch.randperm(B)[: cfg.adaptation_batch]
         loss = torch.nn.functional.mse_loss(policy.latent(hist[sub]), target[sub])
         opt.zero_grad()
@@ -227,10 +230,10 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
         meta = {"seed": cfg.seed, "phase1": summary.get("phase1"), "phase2": summary["phase2"],
                 "config": dataclasses.asdict(cfg)}
         dt = TaskConfig().dt
-        save_policy(out / "xadap.pt", policy, TiltPrioritizedLoop(), dt, meta)
+        save_policy(out / "xadap.pt", policy, TiltPrioritizedLoop(), dt, meta, cfg.latent_every)
         log(f"wrote {out / 'xadap.pt'}")
         if export_to is not None:
-            save_policy(export_to, policy, TiltPrioritizedLoop(), dt, meta)
+            save_policy(export_to, policy, TiltPrioritizedLoop(), dt, meta, cfg.latent_every)
             log(f"wrote {export_to}")
         summary_file.write_text(json.dumps(summary, indent=2))
     return summary
