@@ -52,6 +52,7 @@ from classical.gains import Gains, as_gains, gain
 from diffquad.control.controller import THRUST_MOMENTS, Command, Observation
 from diffquad.control.flatness import thrust_vector_attitude
 from diffquad.core.batch import env_mask, merge_envs
+from diffquad.core.checks import check_dt
 from diffquad.core.constants import GRAVITY
 from diffquad.core.params import QuadParams
 from diffquad.core.rotation import mtv, mv, quat_to_rotmat, vee
@@ -132,9 +133,7 @@ class ThrustMomentLimiter:
     def __init__(self, reference: QuadParams, min_thrust_ratio: float = 0.05, air_mode: bool = True) -> None:
         self.air_mode = bool(air_mode)
         self.G_inv = reference.allocation_matrix_inv()  # [B,4,4]
-        kt = reference.k_thrust[:, None] * reference.motor_eff
-        self.u_min = kt * reference.omega_min[:, None] ** 2
-        self.u_max = kt * reference.omega_max[:, None] ** 2
+        self.u_min, self.u_max = reference.rotor_thrust_limits()
         f_max = self.u_max.sum(-1)
         self.f_lo = torch.maximum(self.u_min.sum(-1), min_thrust_ratio * f_max)
         self.f_hi = 0.999 * f_max
@@ -220,8 +219,7 @@ class GeoController:
     def __init__(self, gains: GeoGains | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  drag_feedforward: bool = True, saturation: bool = True, min_thrust_ratio: float = 0.05,
                  air_mode: bool = True, heading: str = "zyx") -> None:
-        if not (isinstance(dt, (int, float)) and dt > 0):
-            raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        check_dt(dt)
         if heading not in HEADINGS:
             raise ValueError(f"heading must be one of {HEADINGS}, got {heading!r}")
         self.heading = heading

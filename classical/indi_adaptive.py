@@ -81,6 +81,7 @@ from classical.geo import GeoController, GeoGains
 from diffquad.control.controller import ROTOR_SPEEDS, Command, Observation
 from diffquad.control.filters import ButterworthLowPass
 from diffquad.core.batch import env_mask, merge_envs
+from diffquad.core.checks import check_dt
 from diffquad.core.dynamics import inv3
 from diffquad.core.params import QuadParams
 from diffquad.core.rotation import mtv, mv, quat_conj, quat_mul, quat_to_rotmat, rotmat_to_quat
@@ -183,8 +184,7 @@ class INDIAdaptiveController:
     def __init__(self, gains: INDIAdaptiveGains | None = None, dt: float = 0.01, device="cpu",
                  dtype=torch.float32, min_thrust_ratio: float = 0.05, air_mode: bool = True,
                  outer_loop: str = "geo", filtered: str = "all", heading: str = "zyx") -> None:
-        if not (isinstance(dt, (int, float)) and dt > 0):
-            raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        check_dt(dt)
         if outer_loop not in OUTER_LOOPS:
             raise ValueError(f"outer_loop must be one of {OUTER_LOOPS}, got {outer_loop!r}")
         if filtered not in FILTERED_SIGNALS:

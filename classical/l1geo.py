@@ -52,6 +52,7 @@ from classical.gains import Gains, as_gains, gain
 from classical.geo import GeoController, GeoGains
 from diffquad.control.controller import Command, Observation
 from diffquad.core.batch import env_mask, merge_envs
+from diffquad.core.checks import check_dt
 from diffquad.core.constants import GRAVITY
 from diffquad.core.params import QuadParams
 from diffquad.core.rotation import mtv, mv, quat_to_rotmat
@@ -98,8 +99,7 @@ class L1Augmentation:
 
     def __init__(self, config: L1Config | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  limiter=None, measured_input: bool = True):
-        if not (isinstance(dt, (int, float)) and dt > 0):
-            raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+        check_dt(dt)
         self.config = as_gains(L1Config, config)
         self.limiter = limiter
         self.measured_input = bool(measured_input)
