@@ -172,6 +172,7 @@ class ThrustMomentLimiter:
 
 
 HEADINGS = ("zyx", "projection")
+_E3 = torch.tensor((0.0, 0.0, 1.0))
 
 
 def projection_heading(F: Tensor, F_dot: Tensor, F_ddot: Tensor, yaw: Tensor, yaw_rate: Tensor,
@@ -208,7 +209,10 @@ class GeoController:
     the reference model's device and dtype. `drag_feedforward`: add the reference model's linear drag
     feed-forward (default True). `saturation`: pass the output through `ThrustMomentLimiter` (default True;
     `outer_loop` / `attitude_moments` are never limited) with `min_thrust_ratio` and `air_mode`. `heading`:
-    "zyx" (default) or "projection" (Lee's b1c, as the paper's code; module docstring).
+    "zyx" (default) or "projection" (Lee's b1c, as the paper's code; module docstring). `feedback_derivatives`
+    (default False): Ω_c, Ω̇_c from the full Ḟ, F̈ of Lee et al. including the feedback terms, Ḟ = m (x⃛_d −
+    k_x e_v − k_v ė_v), F̈ = m (x⁗_d − k_x ė_v − k_v ë_v), with the model's ė_v = f b3/m − g e3 − ẍ_d and
+    ë_v = ḟ b3/m + f ḃ3/m − x⃛_d, ḃ3 = R (Ω × e3) (as the paper's code); by default only the feed-forward.
     """
 
     name = "geo"
@@ -218,11 +222,12 @@ class GeoController:
 
     def __init__(self, gains: GeoGains | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  drag_feedforward: bool = True, saturation: bool = True, min_thrust_ratio: float = 0.05,
-                 air_mode: bool = True, heading: str = "zyx") -> None:
+                 air_mode: bool = True, heading: str = "zyx", feedback_derivatives: bool = False) -> None:
         check_dt(dt)
         if heading not in HEADINGS:
             raise ValueError(f"heading must be one of {HEADINGS}, got {heading!r}")
         self.heading = heading
+        self.feedback_derivatives = bool(feedback_derivatives)
         self.gains = as_gains(self.gains_class, gains).to(device=device, dtype=dtype)
         self.dt = float(dt)
         self.device = torch.device(device)
@@ -283,6 +288,15 @@ class GeoController:
         F = m * (ref.acc + ge3 - g.kx * e_x - g.kv * e_v)
         F_dot = m * ref.jerk
         F_ddot = m * ref.snap
+        if self.feedback_derivatives:  # Lee et al.'s Ḟ, F̈ with the feedback terms (the model's ė_v, ë_v)
+            b3 = R[..., :, 2]
+            f = (F * b3).sum(-1, keepdim=True)
+            b3_dot = mv(R, torch.linalg.cross(s.omega, torch.zeros_like(b3) + _E3.to(b3), dim=-1))
+            ev_dot = f / m * b3 - ge3 - ref.acc
+            F_dot = m * (ref.jerk - g.kx * e_v - g.kv * ev_dot)
+            f_dot = (F_dot * b3).sum(-1, keepdim=True) + (F * b3_dot).sum(-1, keepdim=True)
+            ev_ddot = f_dot / m * b3 + f / m * b3_dot - ref.jerk
+            F_ddot = m * (ref.snap - g.kx * ev_dot - g.kv * ev_ddot)
         if self.drag_feedforward:
             F = F + self._drag_world(R, ref.vel)
             F_dot = F_dot + self._drag_world(R, ref.acc)

@@ -50,7 +50,8 @@ def test_setting_values_and_explicit_overrides(cli, tmp_path, capsys):
     assert d["setting"] == "paper" and d["seed"] == 42 and d["vehicle"] == "aqb_quad"
     assert (r["vehicle"], r["reference_vehicle"], r["trajectory"], r["motor_noise"], r["gains_source"]) == \
         ("aqb_quad", "aqb_quad", "primitive", 50.0, "paper")
-    assert r["controller_options"]["geo"] == {"heading": "projection"} and d["setting_values"]["gains"] == "paper"
+    assert r["controller_options"]["geo"] == {"heading": "projection", "feedback_derivatives": True}
+    assert d["setting_values"]["gains"] == "paper"
     d = _run(cli, tmp_path, "over", *short, "--vehicle", "large_quad", "--motor_noise", "0", "--trajectory", "hover",
              "--seed", "3", "--gains", "default")
     r = d["resolved"]
@@ -76,11 +77,12 @@ def test_serial_equals_stacked_with_motor_noise_and_save_trials(cli, tmp_path, c
 
 
 def test_geo_paper_regression_band(cli, tmp_path, capsys):
-    """geo in `paper`, no disturbance, 10 primitives of seed 42 (measured 0.048 m / 0.40 deg when written;
-    100 trials: docs/reproduction.md)."""
+    """geo in `paper`, no disturbance, 10 primitives of seed 42 (measured 0.058 m / 0.33 deg when written;
+    100 trials: docs/reproduction.md). The band is ±20 %: a change of the setting's physics, gains or
+    controller options moves it out (e.g. no motor noise: 0.04 m; ZYX heading: 0.2 deg)."""
     d = _run(cli, tmp_path, "geo10", "--controller", "geo", "--num_trials", "10")
     s = d["controllers"]["geo"]
     assert s["success_rate"] == 1.0
-    assert 0.036 < s["pos_rmse_mean"] < 0.060
-    assert 0.25 < s["heading_err_mean_deg"] < 0.60
+    assert 0.046 < s["pos_rmse_mean"] < 0.070
+    assert 0.26 < s["heading_err_mean_deg"] < 0.40
     capsys.readouterr()

@@ -146,9 +146,9 @@ SETTINGS: dict[str, Setting] = {
         circle_ramp_s=0.0,
         delay_margin_motor_noise=True,
         controller_options={
-            "geo": {"heading": "projection"},
-            "geo-a": {"force_along_thrust": True, "heading": "projection"},
-            "l1geo": {"measured_input": False, "heading": "projection"},
+            "geo": {"heading": "projection", "feedback_derivatives": True},
+            "geo-a": {"force_along_thrust": True, "heading": "projection", "feedback_derivatives": True},
+            "l1geo": {"measured_input": False, "heading": "projection", "feedback_derivatives": True},
             "indi-a": {"outer_loop": "se3", "filtered": "rotor_speeds", "heading": "projection"},
             "mpc": {"solve_rate_hz": 20.0},
             "l1mpc": {"solve_rate_hz": 20.0, "measured_input": False},
