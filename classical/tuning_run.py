@@ -30,7 +30,7 @@ from diffquad.optim import GradConfig, LossConfig, Problem, SearchConfig, TrialS
 from diffquad.optim.methods import GRADIENT_METHODS, METHODS, SearchResult
 from diffquad.optim.report import TensorBoardLog, clean_rows, plot_history, write_json
 
-#: the held-out trials are always flown over the evaluation's trial length
+#: default length (s) of the held-out trials: the evaluation's trial length
 HELDOUT_DURATION = 5.0
 
 
@@ -59,6 +59,7 @@ class TuneOptions:
     batch: int = 64
     horizon: float = 5.0
     heldout_trials: int = 64
+    heldout_duration: float = HELDOUT_DURATION
     eval_every: int = 5
     seed: int = 0
     init: str | None = None
@@ -94,7 +95,7 @@ def check(opts: TuneOptions) -> None:
         v = getattr(opts, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
-    for name in ("horizon", "init_scale"):
+    for name in ("horizon", "init_scale", "heldout_duration"):
         v = getattr(opts, name)
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
@@ -179,7 +180,7 @@ def output_paths(opts: TuneOptions) -> dict[str, Path]:
 def build_problem(opts: TuneOptions, base: Gains) -> tuple[Problem, TrialStream]:
     r = resolved(opts)
     stream = TrialStream(opts.experiment, r.trajectory, opts.batch, opts.seed, opts.horizon,
-                         opts.heldout_trials, HELDOUT_DURATION, trial_options(opts))
+                         opts.heldout_trials, opts.heldout_duration, trial_options(opts))
     space = tuning.gain_space(opts.controller, opts.tune)
     ctrl_kw = dict(r.controller_options.get(opts.controller, {}))
     build = tuning.make_builder(opts.controller, base, device=opts.device, **ctrl_kw)
@@ -239,7 +240,7 @@ def make_record(opts: TuneOptions, res: SearchResult, problem: Problem, source: 
         "start_gains": base.to_dict(),
         "best_gains": best.to_dict(),
         "space": problem.space.describe(),
-        "heldout": {"trials": opts.heldout_trials, "duration": HELDOUT_DURATION, "start": _score(res.start),
+        "heldout": {"trials": opts.heldout_trials, "duration": opts.heldout_duration, "start": _score(res.start),
                     "best": _score(res.best)},
         "improvement": (res.start.loss / res.best.loss) if res.best.loss > 0 else None,
         "budget": {"env_seconds_charged": res.env_seconds, "limit": opts.budget, "stopped": res.stopped,

@@ -94,6 +94,7 @@ def test_gradient_matches_central_difference_float64():
         assert g[i].item() == pytest.approx(fd, rel=2e-4, abs=1e-12), i
 
 
+@pytest.mark.slow
 def test_gradients_finite_over_the_longest_default_horizon():
     from classical.tuning_run import TuneOptions, build_problem, initial_gains
 

@@ -42,9 +42,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budget", type=_none_or_float, default=D.budget, metavar="ENV_S",
                    help="budget in simulated env-seconds (envs × s; backward charged as its forward-equivalent "
                         "cost); 'none' for no limit")
-    p.add_argument("--batch", type=int, default=D.batch, help="training trials per iteration (fresh each iteration)")
+    p.add_argument("--batch", type=int, default=D.batch,
+                   help="training trials per iteration (fresh each iteration)")
     p.add_argument("--horizon", type=float, default=D.horizon, help="training flight length (s)")
     p.add_argument("--heldout_trials", type=int, default=D.heldout_trials, help="held-out trials")
+    p.add_argument("--heldout_duration", type=float, default=D.heldout_duration, help="held-out trial length (s)")
     p.add_argument("--eval_every", type=int, default=D.eval_every, help="held-out scoring every N iterations")
     p.add_argument("--seed", type=int, default=D.seed, help="seed of the training / held-out streams and draws")
     p.add_argument("--init", default=None, metavar="NAME|FILE.json",
@@ -61,9 +63,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="truncated back-propagation window (s; 'none': whole flight)")
     p.add_argument("--popsize", type=int, default=None, help="cmaes / random: candidates per iteration")
     p.add_argument("--sigma", type=float, default=D.sigma, help="cmaes: initial step in log-gain units")
-    p.add_argument("--heading_weight", type=float, default=D.heading_weight, help="loss weight on yaw error² (m²/rad²)")
-    p.add_argument("--effort_weight", type=float, default=D.effort_weight, help="loss weight on control effort (m²)")
-    p.add_argument("--out", default=None, metavar="gains.json", help="gains file (default: a new folder under runs/)")
+    p.add_argument("--heading_weight", type=float, default=D.heading_weight,
+                   help="loss weight on yaw error² (m²/rad²)")
+    p.add_argument("--effort_weight", type=float, default=D.effort_weight,
+                   help="loss weight on control effort (m²)")
+    p.add_argument("--out", default=None, metavar="gains.json",
+                   help="gains file (default: a new folder under runs/)")
     p.add_argument("--device", default=D.device, help="torch device")
     p.add_argument("--no_tensorboard", action="store_true", help="no TensorBoard log")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
@@ -73,12 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
 def options(a: argparse.Namespace) -> TuneOptions:
     return TuneOptions(
         controller=a.controller, experiment=a.experiment, trajectory=a.trajectory, setting=a.setting,
-        iterations=a.iterations, budget=a.budget, batch=a.batch, horizon=a.horizon, heldout_trials=a.heldout_trials,
-        eval_every=a.eval_every, seed=a.seed, init=a.init, init_scale=a.init_scale, method=a.method, lr=a.lr,
-        clip=a.clip, grad_decay=a.grad_decay, window=a.window, popsize=a.popsize, sigma=a.sigma,
-        heading_weight=a.heading_weight, effort_weight=a.effort_weight,
-        tune=None if a.tune is None else tuple(a.tune), out=a.out, device=a.device, progress=not a.no_progress,
-        tensorboard=not a.no_tensorboard)
+        iterations=a.iterations, budget=a.budget, batch=a.batch, horizon=a.horizon,
+        heldout_trials=a.heldout_trials, heldout_duration=a.heldout_duration, eval_every=a.eval_every, seed=a.seed, init=a.init,
+        init_scale=a.init_scale, method=a.method, lr=a.lr, clip=a.clip, grad_decay=a.grad_decay,
+        window=a.window, popsize=a.popsize, sigma=a.sigma, heading_weight=a.heading_weight,
+        effort_weight=a.effort_weight, tune=None if a.tune is None else tuple(a.tune), out=a.out,
+        device=a.device, progress=not a.no_progress, tensorboard=not a.no_tensorboard)
 
 
 def main(argv: list[str] | None = None) -> int:
