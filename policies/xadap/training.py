@@ -124,7 +124,8 @@ def train_phase1(cfg: TrainConfig, out: Path, resume: bool = False, log=print) -
     last = latest_runner_checkpoint(folder) if resume else None
     if last is not None:
         runner.load(str(last))
-        done = runner.current_learning_iteration + 1
+        done = runner.current_learning_iteration + 1  # model_<it>.pt is saved after iteration it
+        runner.current_learning_iteration = done
         log(f"phase 1: resumed {last.name} at iteration {done}")
     todo = max(cfg.iterations - done, 0)
     t0 = time.time()
