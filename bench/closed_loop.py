@@ -16,7 +16,7 @@ import time
 
 import torch
 
-from classical.registry import make_controller
+from diffquad.control.registry import make_controller
 from diffquad import QuadParams, QuadSim
 from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import make_trajectory

@@ -109,13 +109,17 @@ def privileged_vector(true: QuadParams, d: Disturbances) -> Tensor:
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """Reward terms per step: alive; rate · exp(−‖Ω − Ω_cmd‖ / rate_scale) (rad/s); thrust · exp(−|f_z −
+    """Reward terms per step: alive; rate · exp(−‖Ω − Ω_cmd‖ / rate_scale) (rad/s); yaw_rate · exp(−|Ω_z −
+    Ω_z,cmd| / yaw_rate_scale) (the yaw rate is small next to the roll/pitch rates in the norm; without this term
+    the heading drifts); thrust · exp(−|f_z −
     thrust_cmd| / thrust_scale) (m/s²); position · exp(−‖p − p_ref‖ / position_scale) (m); − smooth · ‖a −
     a_prev‖²; − crash on termination."""
 
     alive: float = 0.2
     rate: float = 0.4
     rate_scale: float = 6.0
+    yaw_rate: float = 0.15
+    yaw_rate_scale: float = 0.5
     thrust: float = 0.2
     thrust_scale: float = 6.0
     position: float = 0.2
@@ -314,6 +318,7 @@ class QuadTask:
         s = sim.state
         ref = self.traj(sim.t)
         e_rate = (s.omega - self.rate_cmd).norm(dim=-1)
+        e_yaw = (s.omega[:, 2] - self.rate_cmd[:, 2]).abs()
         e_thrust = (sim.specific_force()[:, 2] - self.thrust_cmd).abs()
         e_pos = (s.pos - ref.pos).norm(dim=-1)
         upright = quat_to_rotmat(s.quat)[:, 2, 2]
@@ -323,6 +328,7 @@ class QuadTask:
         terms = {
             "alive": torch.full_like(e_pos, w.alive),
             "rate": w.rate * torch.exp(-e_rate.nan_to_num(1e3) / w.rate_scale),
+            "yaw_rate": w.yaw_rate * torch.exp(-e_yaw.nan_to_num(1e3) / w.yaw_rate_scale),
             "thrust": w.thrust * torch.exp(-e_thrust.nan_to_num(1e3) / w.thrust_scale),
             "position": w.position * torch.exp(-e_pos.nan_to_num(1e3) / w.position_scale),
             "smooth": -w.smooth * ((a - self.prev_action) ** 2).sum(-1),
@@ -330,7 +336,8 @@ class QuadTask:
         }
         reward = sum(terms.values())
         self.last_reward_terms = terms
-        self.last_errors = {"rate_error": e_rate, "thrust_error": e_thrust, "position_error": e_pos}
+        self.last_errors = {"rate_error": e_rate, "yaw_rate_error": e_yaw, "thrust_error": e_thrust,
+                            "position_error": e_pos}
         self.prev_action = a
         if self.auto_reset:
             self._reset_envs(terminated | truncated)

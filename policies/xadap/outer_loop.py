@@ -11,7 +11,8 @@ the state, at the outer-loop rate (50 Hz in the original):
     Ω_cmd,xy = (2/τ_rp) (w x − y z, w y + x z) / √(w² + z²),   Ω_cmd,z = (2/τ_yaw) z / √(w² + z²)
 
 (the reduced-attitude split of Brescianini & D'Andrea, "Tilt-prioritized quadrocopter attitude control",
-IEEE TCST 2020). Gains k_p (5, 5, 30) 1/s², k_d (4, 4, 9) 1/s, τ_rp 0.05 s, τ_yaw 1 s. It needs no vehicle
+IEEE TCST 2020). Gains k_p (5, 5, 30) 1/s², k_d (4, 4, 9) 1/s, τ_rp 0.05 s as the original; τ_yaw 0.3 s
+instead of its 1 s (with 1 s our policy's small yaw-rate bias left ≈ 26° of heading error). It needs no vehicle
 parameters (everything is per unit mass), so the same loop serves every vehicle. No host syncs.
 """
 
@@ -34,7 +35,7 @@ class TiltPrioritizedLoop:
     kp: tuple[float, float, float] = (5.0, 5.0, 30.0)
     kd: tuple[float, float, float] = (4.0, 4.0, 9.0)
     tau_rp: float = 0.05
-    tau_yaw: float = 1.0
+    tau_yaw: float = 0.3
     max_acc: float = 20.0
     min_vertical: float = 0.5 * GRAVITY
 
