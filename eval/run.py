@@ -40,11 +40,20 @@ def scenario_flags() -> dict[str, tuple[str, object]]:
     return {o.flag: (name, o) for name, cls in SCENARIO_CLASSES.items() for o in cls.cli_options}
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows a flag's default, except an unset one (None: the setting decides, and the help text says so)."""
+
+    def _get_help_string(self, action):
+        if action.default is None:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="eval/run.py",
         description="Evaluate robust/adaptive quadrotor controllers in the diffquad simulator.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     p.add_argument("--controller", nargs="+", required=True, metavar="NAME",
                    help="controller name(s), or 'all' for every available controller")
