@@ -46,3 +46,14 @@ def steady(rec, env, axis, last=0.5):
     """Mean error of `env` along `axis` over the last `last` seconds (the steady state)."""
     k = round(last / DT)
     return float((rec.pos[-k:, env, axis] - rec.pos_des[-k:, env, axis]).mean())
+
+
+def assert_nominal_flights(rec):
+    """The assertions every geometric-family controller meets on `scenario_flight`: no divergence, hover
+    within 1 mm for 5 s, the 1 m step overshoots < 10 % and settles within 2 cm after 3 s, circle RMSE < 1 cm."""
+    assert not rec.diverged.any()
+    n5 = round(5.0 / DT) + 1
+    assert float(rec.pos[:n5, 0].norm(dim=-1).max()) < 1e-3
+    assert float(rec.pos[:, 3, 0].max()) < 1.10
+    assert float((rec.pos[int(3.0 / DT):, 3] - torch.tensor([1.0, 0.0, 0.0])).norm(dim=-1).max()) < 0.02
+    assert circle_rmse(rec, 4) < 0.01

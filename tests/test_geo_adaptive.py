@@ -3,7 +3,7 @@ projection bounds and per-env reset."""
 
 import pytest
 import torch
-from flights import DT, GEO_OFFSET, circle_rmse, scenario_flight, steady
+from flights import DT, GEO_OFFSET, assert_nominal_flights, circle_rmse, scenario_flight, steady
 
 from classical.geo_adaptive import GeoAdaptiveController, GeoAdaptiveGains
 from diffquad import Disturbances, QuadParams, QuadSim
@@ -20,12 +20,7 @@ def flight():
 
 def test_scenarios(flight):
     _, rec = flight
-    assert not rec.diverged.any()
-    n5 = round(5.0 / DT) + 1
-    assert float(rec.pos[:n5, 0].norm(dim=-1).max()) < 1e-3
-    assert float(rec.pos[:, 3, 0].max()) < 1.10  # step overshoot < 10 % (measured ≈ 0)
-    assert float((rec.pos[int(3.0 / DT):, 3] - torch.tensor([1.0, 0.0, 0.0])).norm(dim=-1).max()) < 0.02
-    assert circle_rmse(rec, 4) < 0.01
+    assert_nominal_flights(rec)
 
 
 def test_constant_force_is_rejected(flight):

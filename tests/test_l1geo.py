@@ -2,7 +2,7 @@
 
 import pytest
 import torch
-from flights import DT, GEO_OFFSET, circle_rmse, scenario_flight, steady
+from flights import DT, GEO_OFFSET, assert_nominal_flights, circle_rmse, scenario_flight, steady
 
 from classical.geo import GeoController
 from classical.l1geo import L1Augmentation, L1Config, L1GeoController
@@ -20,12 +20,7 @@ def flight():
 
 def test_scenarios(flight):
     _, rec = flight
-    assert not rec.diverged.any()
-    n5 = round(5.0 / DT) + 1
-    assert float(rec.pos[:n5, 0].norm(dim=-1).max()) < 1e-3
-    assert float(rec.pos[:, 3, 0].max()) < 1.10
-    assert float((rec.pos[int(3.0 / DT):, 3] - torch.tensor([1.0, 0.0, 0.0])).norm(dim=-1).max()) < 0.02
-    assert circle_rmse(rec, 4) < 0.01
+    assert_nominal_flights(rec)
 
 
 def test_matched_force_cancelled_unmatched_not(flight):
