@@ -4,16 +4,14 @@ files. Most cases call `main(argv)` in process (a subprocess costs a torch impor
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+from cli_scripts import ROOT, exit_code, load_script
 
-ROOT = Path(__file__).resolve().parents[1]
 RUN = ROOT / "eval" / "run.py"
 
 pytest.importorskip("diffquad.control.registry")
@@ -21,16 +19,10 @@ pytest.importorskip("diffquad.control.registry")
 
 @pytest.fixture(scope="module")
 def cli():
-    spec = importlib.util.spec_from_file_location("eval_run", RUN)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("eval_run", "eval/run.py")
 
 
-def _exit_code(cli, argv, capsys) -> tuple[int, str]:
-    with pytest.raises(SystemExit) as e:
-        cli.main(argv)
-    return e.value.code, capsys.readouterr().err
+_exit_code = exit_code
 
 
 BAD = [

@@ -4,28 +4,19 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-RUN = Path(__file__).resolve().parents[1] / "eval" / "run.py"
+from cli_scripts import exit_code, load_script
 
 
 @pytest.fixture(scope="module")
 def cli():
-    spec = importlib.util.spec_from_file_location("eval_run_paper", RUN)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("eval_run_paper", "eval/run.py")
 
 
-def _exit(cli, argv, capsys) -> tuple[int, str]:
-    with pytest.raises(SystemExit) as e:
-        cli.main(argv)
-    return e.value.code, capsys.readouterr().err
+_exit = exit_code
 
 
 def _run(cli, tmp_path, name, *argv) -> dict:
