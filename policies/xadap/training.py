@@ -40,7 +40,7 @@ class TrainConfig:
     """Defaults of `python train/xadap.py` (the documented reproduce command uses them)."""
 
     num_envs: int = 2048
-    iterations: int = 600
+    iterations: int = 850
     steps_per_env: int = 16
     adaptation_steps: int = 1500
     adaptation_envs: int = 512
