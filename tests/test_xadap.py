@@ -108,11 +108,10 @@ def test_short_training_is_deterministic_and_updates_the_policy():
 
 @pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
 @pytest.mark.parametrize("vehicle, trajectory, rmse_max", [("large_quad", "hover", 0.03), ("aqb_quad", "hover", 0.03),
-                                                            ("aqb_quad", "circle", 0.12)])
+                                                            ("aqb_quad", "circle", 0.08), ("large_quad", "circle", 0.1)])
 def test_shipped_checkpoint_flies_hover_and_circle(vehicle, trajectory, rmse_max):
-    """Measured: hover 0.011 m (large_quad), circle 0.075 m on the paper's vehicle. (On large_quad the circle
-    lags by ≈ 0.26 m: its 0.83 1/s planar drag at 2.5 m/s needs a position error through the outer loop's
-    k_p = 5, which has no drag feed-forward or integral; see docs/xadap.md.)"""
+    """Measured (2 m circle at 0.2 Hz from rest, no ramp): circle 0.049 m on the paper's vehicle, 0.058 m on
+    large_quad (0.23 m without the controller's drag compensation)."""
     B = 4
     p = QuadParams.preset(vehicle, batch=B)
     ctrl = make_controller("xadap")

@@ -2,7 +2,8 @@
 
 Format: a `torch.save` dict {"format": "diffquad-xadap", "version": 1, "architecture": {history, head_hidden,
 state_hidden, channels}, "outer_loop": TiltPrioritizedLoop fields, "dt": control period (s), "latent_every":
-the adaptation latent's refresh period (control periods), "state_dict": the
+the adaptation latent's refresh period (control periods), "drag_compensation": whether the deployed outer loop
+cancels the accelerometer's in-plane specific force (`XAdapController`), "state_dict": the
 `XAdapPolicy` weights, "meta": free-form training facts}. `load_policy` refuses anything else with a
 ValueError naming the file and what is wrong (missing file, not a torch file, another format or version,
 weights that do not fit the architecture).
@@ -27,7 +28,7 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "x
 
 
 def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPrioritizedLoop, dt: float,
-                meta: dict[str, Any] | None = None, latent_every: int = 1) -> Path:
+                meta: dict[str, Any] | None = None, latent_every: int = 1, drag_compensation: bool = True) -> Path:
     """Write `policy` (weights on the CPU) to `path` (parent folders are created)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -38,6 +39,7 @@ def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPriorit
         "architecture": {"history": policy.history, "head_hidden": list(head), "state_hidden": list(state),
                          "channels": policy.channels},
         "outer_loop": dataclasses.asdict(outer), "dt": float(dt), "latent_every": int(latent_every),
+        "drag_compensation": bool(drag_compensation),
         "state_dict": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
         "meta": dict(meta or {}),
     }

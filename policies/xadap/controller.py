@@ -20,10 +20,14 @@ import torch
 from torch import Tensor
 
 from diffquad.control.controller import ROTOR_SPEEDS, Command, Observation
-from diffquad.control.filters import ButterworthLowPass
+from diffquad.control.filters import ButterworthLowPass, FirstOrderLowPass
 from diffquad.core.batch import env_mask
 from diffquad.core.params import QuadParams
+from diffquad.core.rotation import quat_rotate
 from diffquad.core.state import QuadState
+
+#: cut-off of the in-plane specific-force low-pass used by `drag_compensation` (Hz)
+DRAG_FILTER_HZ = 5.0
 from diffquad.envs.task import (
     OBS_DIM,
     TaskConfig,
@@ -37,7 +41,11 @@ from policies.xadap.checkpoint import load_policy
 
 class XAdapController:
     """Learned adaptive controller. checkpoint: an `xadap.pt` file (None: the shipped policy); gains: not
-    used (must be None: the policy has none); dt must equal the checkpoint's control period."""
+    used (must be None: the policy has none); dt must equal the checkpoint's control period;
+    drag_compensation (None: the checkpoint's choice): subtract the in-plane specific force the accelerometer
+    measures (drag, external force; rotated to world axes, 5 Hz first-order low-pass) from the outer loop's
+    acceleration command — the tilt-prioritised loop has no drag model, and on a draggy vehicle it otherwise
+    lags a 2.5 m/s circle by ≈ 0.26 m."""
 
     name = "xadap"
     registry_order: ClassVar[int] = 50
@@ -45,7 +53,8 @@ class XAdapController:
     accepts_checkpoint: ClassVar[bool] = True
 
     def __init__(self, gains=None, dt: float = 0.01, device="cpu", dtype=torch.float32,
-                 checkpoint: str | os.PathLike | None = None, outer_every: int | None = None) -> None:
+                 checkpoint: str | os.PathLike | None = None, outer_every: int | None = None,
+                 drag_compensation: bool | None = None) -> None:
         if gains is not None:
             raise ValueError("xadap has no gains (it is a learned policy); pass checkpoint=FILE to change it")
         self.policy, self.outer, blob = load_policy(checkpoint)
@@ -55,6 +64,8 @@ class XAdapController:
         self.dt = float(dt)
         self.outer_every = TaskConfig().command_every if outer_every is None else int(outer_every)
         self.latent_every = int(blob.get("latent_every", 1))
+        self.drag_compensation = bool(blob.get("drag_compensation", False)) if drag_compensation is None \
+            else bool(drag_compensation)
         self.device, self.dtype = torch.device(device), dtype
         self.policy.to(self.device)
         self.history_len = self.policy.history
@@ -78,6 +89,7 @@ class XAdapController:
             self.fresh = torch.ones(B, dtype=torch.bool, device=p.device)
             self.filter = ButterworthLowPass(TaskConfig().accel_cutoff_hz, self.dt, p.device, torch.float32)
             self.latent, self.k_all = None, 0
+            self.dist_filter = FirstOrderLowPass(DRAG_FILTER_HZ, self.dt, p.device, torch.float32)
             self.dtype = p.dtype
             return
         mask = env_mask(env_ids, B, p.device)
@@ -98,7 +110,12 @@ class XAdapController:
         s = obs.state
         state32 = s if s.pos.dtype == f32 else QuadState.unchecked(*(t.to(f32) for t in s.as_tuple()))
         ref32 = _ref_to(ref, f32)
-        thrust, rates = self.outer(state32, ref32)
+        dist = None
+        if self.drag_compensation:  # the accelerometer's in-plane specific force (drag, external force), world axes
+            f = obs.specific_force.to(f32)
+            f_xy = torch.cat((f[:, :2], torch.zeros_like(f[:, 2:])), -1)
+            dist = self.dist_filter(quat_rotate(state32.quat, f_xy))
+        thrust, rates = self.outer(state32, ref32, dist)
         update = ((self.k % self.outer_every) == 0) | self.fresh
         self.thrust_cmd = torch.where(update, thrust, self.thrust_cmd)
         self.rate_cmd = torch.where(update[:, None], rates, self.rate_cmd)

@@ -47,11 +47,14 @@ class TiltPrioritizedLoop:
         if self.min_vertical >= self.max_acc:
             raise ValueError("TiltPrioritizedLoop.min_vertical must be below max_acc")
 
-    def __call__(self, state: QuadState, ref) -> tuple[Tensor, Tensor]:
+    def __call__(self, state: QuadState, ref, disturbance: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """disturbance [B,3] (m/s², world): an estimate of the non-thrust specific force to cancel (None: 0)."""
         dev, dt = state.pos.device, state.pos.dtype
         kp = torch.tensor(self.kp, device=dev, dtype=dt)
         kd = torch.tensor(self.kd, device=dev, dtype=dt)
         a = ref.acc + kp * (ref.pos - state.pos) + kd * (ref.vel - state.vel)
+        if disturbance is not None:
+            a = a - disturbance
         az = (a[:, 2] + GRAVITY).clamp(self.min_vertical, self.max_acc)
         h = a[:, :2]
         h_max = torch.sqrt((self.max_acc**2 - az**2).clamp_min(0.0))
