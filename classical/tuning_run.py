@@ -55,7 +55,7 @@ class TuneOptions:
     trajectory: str = "random"
     setting: str | None = None
     iterations: int = 1000
-    budget: float | None = 80000.0
+    budget: float | None = 40000.0
     batch: int = 64
     horizon: float = 5.0
     heldout_trials: int = 64
