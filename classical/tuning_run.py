@@ -206,8 +206,10 @@ def run(opts: TuneOptions) -> dict[str, Any]:
     if opts.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=opts.iterations, desc=f"tune {opts.controller} ({opts.method})", unit="it",
-                   dynamic_ncols=True, mininterval=1.0)
+        # the budget (env-s), not the iteration cap, is what ends a default run: the bar counts it
+        total, unit = (opts.budget, "env-s") if opts.budget is not None else (opts.iterations, "it")
+        bar = tqdm(total=total, desc=f"tune {opts.controller} ({opts.method})", unit=unit, dynamic_ncols=True,
+                   mininterval=1.0, bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} {unit} [{elapsed}<{remaining}{postfix}]")
     t0 = time.perf_counter()
     try:
         res = search(problem, z0, cfg, on_row=None if tb is None else tb.log, progress=bar)

@@ -169,8 +169,9 @@ class _Random:
 def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[[dict], None] | None = None,
            progress=None) -> SearchResult:
     """Optimise `problem` from z0 [D] with `cfg.method` (see the module docstring). `on_row(row)` is called
-    after every history row (e.g. TensorBoard logging); `progress` an optional tqdm-like bar (one tick per
-    iteration)."""
+    after every history row (e.g. TensorBoard logging); `progress` an optional tqdm-like bar, advanced by the
+    env-seconds charged when `cfg.budget` is set (its total should then be the budget), else one tick per
+    iteration."""
     t_start = time.perf_counter()
     z0 = problem.space.project(z0.detach().double().cpu())
     start = problem.score(z0)
@@ -207,7 +208,7 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
         if on_row is not None:
             on_row(row)
         if progress is not None:
-            progress.update(1)
+            progress.update(min(cost, cfg.budget - (spent - cost)) if cfg.budget is not None else 1)
             progress.set_postfix(train=f"{train_loss:.3g}", best=f"{best.loss:.3g}", refresh=False)
         if out_of_budget:
             stopped = "budget"
