@@ -46,7 +46,6 @@ from __future__ import annotations
 import multiprocessing as mp
 import warnings
 import weakref
-from types import SimpleNamespace
 from typing import Any, ClassVar, Self
 
 import numpy as np
@@ -59,7 +58,7 @@ from classical.l1geo import L1Augmentation, L1Config
 from classical.mpc.config import MPCConfig
 from classical.mpc.gains import L1MPCGains, MPCGains
 from classical.mpc.model import NU, NX, PARAM_INDEX, pack_params
-from classical.mpc.references import FLAT_NAMES, horizon_references, stack_refs, taylor_refs
+from classical.mpc.references import horizon_references, stack_refs, taylor_refs
 from classical.mpc.shard import Shard
 from classical.mpc.workers import Worker, close_workers
 from diffquad.control.controller import THRUST_MOMENTS, Command, Observation
@@ -291,7 +290,7 @@ class MPCController:
                 self._warn("traj", f"MPC: sampling the trajectory failed ({exc!r}); extrapolating ref instead")
                 stages = None
         if stages is None:
-            cpu_ref = SimpleNamespace(**{n: getattr(ref, n).detach().cpu() for n in FLAT_NAMES})
+            cpu_ref = ref.map(lambda t: t.detach().cpu())
             stages = taylor_refs(cpu_ref, taus)
         quat = obs.state.quat.detach().to("cpu", torch.float64)
         return horizon_references(stages, self._mass, self._inertia, self._drag, self._G_inv, self._u_lo,

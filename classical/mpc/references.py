@@ -11,16 +11,19 @@ u_ref = G⁻¹ [T, J Ω̇ + Ω × JΩ], clipped to the rotor thrust bounds.
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 from torch import Tensor
 
 from diffquad.control.flatness import thrust_vector_attitude
 from diffquad.core.constants import GRAVITY
 from diffquad.core.rotation import rotmat_to_quat
+from diffquad.trajectories import FlatRef
 
 __all__ = ["FLAT_NAMES", "horizon_references", "stack_refs", "taylor_refs"]
 
-FLAT_NAMES = ("pos", "vel", "acc", "jerk", "snap", "yaw", "yaw_rate", "yaw_acc")  # fields of a flat reference
+FLAT_NAMES = tuple(f.name for f in dataclasses.fields(FlatRef))  # pos … yaw_acc
 
 
 def stack_refs(refs: list) -> dict[str, Tensor]:

@@ -262,7 +262,7 @@ class QuadSim:
 
     def _replace_disturbance_rows(self, ids: Tensor, sub: QuadParams, new: Disturbances, put) -> None:
         """Disturbances of the envs `ids` from `new` (given for those envs only); see `_replace_disturbances`."""
-        B, n, dev, dt = self.batch_size, ids.numel(), self.device, self.dtype
+        B, dev = self.batch_size, self.device
         full = Disturbances(wind=new.wind, motor_noise_std=new.motor_noise_std, motor_noise_clip=new.motor_noise_clip)
         mask = torch.zeros(B, dtype=torch.bool, device=dev).index_fill(0, ids, True)
 

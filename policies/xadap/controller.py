@@ -17,7 +17,6 @@ import os
 from typing import ClassVar
 
 import torch
-from torch import Tensor
 
 from diffquad.control.controller import ROTOR_SPEEDS, Command, Observation
 from diffquad.control.filters import ButterworthLowPass, FirstOrderLowPass
@@ -136,11 +135,10 @@ class XAdapController:
 
 
 def _ref_to(ref, dtype):
-    """The reference flat outputs in `dtype` (a FlatRef-like object with tensor fields)."""
+    """The reference flat outputs (a `FlatRef`) in `dtype`."""
     if ref.pos.dtype == dtype:
         return ref
-    fields = {k: getattr(ref, k).to(dtype) for k in ("pos", "vel", "acc", "jerk", "snap", "yaw", "yaw_rate", "yaw_acc")}
-    return type(ref)(**fields)
+    return ref.map(lambda t: t.to(dtype))
 
 
 def export_torchscript(path: str | os.PathLike, checkpoint: str | os.PathLike | None = None) -> str:

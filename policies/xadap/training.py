@@ -30,7 +30,6 @@ from diffquad.envs.task import QuadTask, TaskConfig
 from policies.xadap.checkpoint import save_policy
 from policies.xadap.outer_loop import TiltPrioritizedLoop
 
-
 #: initial output bias of the actor: the hover action of a vehicle with thrust-to-weight ≈ 3.3
 HOVER_ACTION_GUESS = -0.4
 
