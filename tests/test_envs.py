@@ -102,3 +102,73 @@ def test_bad_task_config_is_a_clear_error():
 
     with pytest.raises(ValueError, match="thrust_to_weight"):
         VehicleFamily(thrust_to_weight=(0.5, 2.0))
+
+
+def test_vehicle_family_ranges_and_the_vehicles_outside_them():
+    """The family's draws lie inside its own ranges; the paper's vehicle and large_quad are inside; the
+    Crazyflie lies outside the scaled laws (arm 0.75, inertia_xy 0.65 of the scaled base, T/W 1.95), as do the
+    2-kg heavy_quad (mass only) and the Hummingbird (T/W ≈ 10, inertia 1.5×); a wider family takes the
+    Crazyflie in."""
+    from diffquad import QuadParams
+    from diffquad.envs.randomization import VehicleFamily
+
+    fam = VehicleFamily()
+    drawn = fam.sample(512, torch.Generator().manual_seed(0), "cpu", torch.float64)
+    assert fam.violations(drawn) == []
+    for name in ("aqb_quad", "large_quad"):
+        assert fam.violations(QuadParams.preset(name, dtype=torch.float64)) == [], name
+    cf = fam.violations(QuadParams.preset("crazyflie", dtype=torch.float64))
+    assert [v.split(" ")[0] for v in cf] == ["arm", "inertia", "thrust-to-weight"], cf
+    assert fam.violations(QuadParams.preset("heavy_quad", dtype=torch.float64)) == [
+        "mass (kg) [2.0] outside [0.025, 1.2]"]
+    hb = fam.violations(QuadParams.preset("hummingbird", dtype=torch.float64))
+    assert any(v.startswith("thrust-to-weight") for v in hb) and any(v.startswith("inertia") for v in hb)
+    wide = VehicleFamily(arm_noise=0.3, inertia_noise=0.4, thrust_to_weight=(1.8, 5.0))
+    assert wide.violations(QuadParams.preset("crazyflie", dtype=torch.float64)) == []
+
+
+def test_episode_wind_is_redrawn_for_reset_envs_only_and_reaches_the_simulator():
+    from diffquad.envs.randomization import DisturbanceMix, EpisodeWind
+
+    g = torch.Generator().manual_seed(0)
+    w = EpisodeWind(2000, 0.5, g, "cpu", torch.float32)
+    speed = w.velocity.norm(dim=-1)
+    assert w.velocity[:, 2].abs().max() == 0 and float(speed.max()) <= 3.0 + 1e-5  # the wind scenario's range
+    assert 0.4 < float((speed > 0).float().mean()) < 0.6
+    before = w.velocity.clone()
+    w.reset(torch.tensor([3, 7]))
+    keep = torch.ones(2000, dtype=torch.bool)
+    keep[[3, 7]] = False
+    assert torch.equal(w.velocity[keep], before[keep])
+    mask = torch.zeros(2000, dtype=torch.bool)
+    mask[:1000] = True
+    w.reset(mask)
+    assert torch.equal(w.velocity[1000:], before[1000:]) and not torch.equal(w.velocity[:1000], before[:1000])
+    with pytest.raises(ValueError, match="prob"):
+        EpisodeWind(4, 1.5, g, "cpu", torch.float32)
+
+    task = small_task(disturbances=DisturbanceMix(wind_prob=1.0))
+    task.step(task.prev_action)
+    torch.testing.assert_close(task.sim.wind, task.wind.velocity)
+    torch.testing.assert_close(task.priv[:, -3:], task.wind.velocity)  # the privileged vector carries it
+    wind = task.wind.velocity.clone()
+    task.sim.state.pos[2] += 10.0  # terminates env 2: only its wind is re-drawn
+    task.step(task.prev_action)
+    keep = [0, 1, 3, 4, 5]
+    torch.testing.assert_close(task.wind.velocity[keep], wind[keep])
+    assert not torch.equal(task.wind.velocity[2], wind[2])
+    torch.testing.assert_close(task.priv[:, -3:], task.wind.velocity)
+
+
+def test_random_rate_commands_replace_the_outer_loop_at_the_episode_start():
+    task = small_task(n=64, rate_command_share=0.5, rate_command_s=0.05)
+    on = task.random_command.clone()
+    assert 0 < int(on.sum()) < 64
+    torch.testing.assert_close(task.rate_cmd[on], task.random_rates[on])
+    torch.testing.assert_close(task.thrust_cmd[on], task.random_thrust[on])
+    lim = 2.0 * torch.tensor(TaskConfig().rate_command_std)
+    assert (task.random_rates.abs() <= lim + 1e-6).all()
+    assert not torch.isclose(task.rate_cmd[~on], task.random_rates[~on]).all(-1).any()
+    for _ in range(6):  # past 0.05 s every env flies the outer loop's command
+        task.step(task.prev_action)
+    assert not torch.isclose(task.rate_cmd, task.random_rates).all(-1).any()

@@ -53,6 +53,23 @@ PRESETS: dict[str, dict[str, Any]] = {
         "drag_quad": [0.0, 0.0, 0.0],
         "rotor_lift": 0.0,
     },
+    # A 2 kg vehicle outside xadap's training family (mass 0.025-1.2 kg, `diffquad.envs.randomization`), built
+    # from large_quad by the family's own scaling laws at s = (2 / 0.75)^(1/3) = 1.3867: arm 0.166 s, inertia
+    # J_large_quad s^5, omega_max 1000 s^-0.85, thrust-to-weight 3 (sets k_thrust), kappa = k_torque/k_thrust
+    # 0.0140 s^-0.8, linear drag 0.62 s^2 (the scaled-uncertainty laws), tau_m 0.03 s (larger rotors).
+    "heavy_quad": {
+        "mass": 2.0,
+        "inertia": [0.0241, 0.02564, 0.03795],
+        "arm_length": 0.2302,
+        "beta": math.radians(45.0),
+        "k_thrust": 2.5653e-05,
+        "k_torque": 2.7659e-07,
+        "tau_motor": 0.03,
+        "omega_min": 0.0,
+        "omega_max": 757.37,
+        "drag": [1.1923, 1.1923, 1.1923],
+        "k_h": 0.0,
+    },
     # RotorPy 3.0.0 crazyflie_params.py: d = 0.043 m at ±45°, k_eta 2.3e-8, k_m 7.8e-10, k_d 10.2506e-7,
     # k_z 7.553e-7, k_h 0, k_flap 0, c_D 0, tau_m 0.072 s, omega in [0, 2500] rad/s.
     "crazyflie": {

@@ -15,7 +15,11 @@ gives T/W < 1 for small c, i.e. vehicles that cannot fly):
     planar drag k_d = m · U(drag_per_mass) (per axis), rotor drag k_d,rotor = m · U(rotor_drag_rate) / (4 ω_hover),
     k_z,rotor = 1.5 k_d,rotor (RotorPy's Hummingbird ratio ≈ 2, Crazyflie ≈ 0.74).
 With the defaults (base `large_quad`, 0.75 kg) this spans ≈ 0.025–1.2 kg, arms ≈ 0.05–0.2 m, ω_max ≈ 850–2900
-rad/s: the Crazyflie (0.03 kg, 2500 rad/s, τ_m 0.072 s) and 0.8 kg vehicles with τ_m 0.005 s are inside.
+rad/s; the paper's 0.83 kg vehicle with τ_m 0.005 s is inside. The Crazyflie (0.03 kg, arm 0.043 m, 2500 rad/s,
+T/W 1.95, τ_m 0.072 s) has the family's mass but lies off its laws (arm 0.75 and inertia_xy 0.65 of the scaled
+base, T/W below 2); `VehicleFamily(arm_noise=0.3, inertia_noise=0.4, thrust_to_weight=(1.8, 5))` takes it in
+(trained and measured: it tracked worse, docs/xadap.md). `VehicleFamily.violations` lists what of a vehicle
+lies outside; tests/test_envs.py checks the presets.
 """
 
 from __future__ import annotations
@@ -92,6 +96,39 @@ class VehicleFamily:
             if not 0 <= v < 1:
                 raise ValueError(f"VehicleFamily.{name} must be in [0, 1), got {v!r}")
 
+    def violations(self, vehicle: QuadParams) -> list[str]:
+        """Which quantities of each vehicle of `vehicle` lie outside this family (one line each, empty: the
+        vehicle could have been drawn). Compares the same scaled laws `sample` draws from."""
+        base = base_values(self.base)
+        p = vehicle.to(dtype=_F64)
+        m = p.mass
+        s = (m / base["mass"]) ** (1.0 / 3.0)
+        J = p.inertia.diagonal(dim1=-2, dim2=-1)
+        J_base = torch.tensor(base["inertia"], dtype=_F64, device=m.device)
+        w_hover = torch.sqrt(m * GRAVITY / (4.0 * p.k_thrust))
+        checks = [  # (name, value [B,...], low, high)
+            ("mass (kg)", m, *self.mass),
+            ("arm / scaled base arm", p.arm_length / (base["arm_length"] * s), 1 - self.arm_noise, 1 + self.arm_noise),
+            ("inertia / scaled base inertia", J / (J_base * (s**5)[:, None]), 1 - self.inertia_noise,
+             1 + self.inertia_noise),
+            ("omega_max / scaled base omega_max", p.omega_max / (base["omega_max"] * s**self.omega_max_exponent),
+             1 - self.omega_max_noise, 1 + self.omega_max_noise),
+            ("thrust-to-weight", 4.0 * p.k_thrust * p.omega_max**2 / (m * GRAVITY), *self.thrust_to_weight),
+            ("kappa / scaled base kappa", p.k_torque / p.k_thrust / (base["kappa"] * s**self.kappa_exponent),
+             1 - self.kappa_noise, 1 + self.kappa_noise),
+            ("tau_motor (s)", p.tau_motor, *self.tau_motor),
+            ("planar drag / mass (1/s)", p.drag / m[:, None], *self.drag_per_mass),
+            ("rotor drag rate 4 k_d w_hover / m (1/s)", 4.0 * p.rotor_drag[:, 0] * w_hover / m, *self.rotor_drag_rate),
+        ]
+        out = []
+        tol = 1e-9
+        for name, v, lo, hi in checks:
+            bad = (v < lo - tol) | (v > hi + tol)
+            if bool(bad.any()):
+                vals = [round(x, 4) for x in v[bad].reshape(-1).tolist()]
+                out.append(f"{name} {vals} outside [{lo:g}, {hi:g}]")
+        return out
+
     def sample(self, n: int, g: torch.Generator, device, dtype) -> QuadParams:
         """`n` vehicles (no validation, no host sync; valid by construction)."""
         base = base_values(self.base)
@@ -121,6 +158,50 @@ class VehicleFamily:
         return QuadParams(**{k: v.to(device=device, dtype=dtype) for k, v in fields.items()})
 
 
+class EpisodeWind:
+    """`WindModel` for training: a steady horizontal wind per env, re-drawn whenever the env is reset.
+
+    A share `prob` of the envs gets wind of a speed drawn from `mean_speed` (m/s; the `wind` scenario's
+    normal-mode range unless given) blowing toward a uniform azimuth; the others get none. `step(dt)` returns
+    the wind [B,3] (m/s, world); `reset(env_ids)` re-draws the given envs (an index tensor: only those rows
+    are drawn; a bool mask: every row is drawn and merged with `torch.where`, no host sync; None: all).
+    The Dryden gusts of the evaluation's wind are not modelled here (their filter constants depend on the
+    mean speed, fixed per model at construction)."""
+
+    def __init__(self, batch: int, prob: float, generator: torch.Generator, device, dtype,
+                 mean_speed: Range | None = None) -> None:
+        self.batch_size, self.prob, self.generator = int(batch), float(prob), generator
+        self.mean_speed = tuple(make_scenario("wind").config.mean_speed) if mean_speed is None else mean_speed
+        _check_range("EpisodeWind.mean_speed", self.mean_speed)
+        if not 0 <= self.prob <= 1:
+            raise ValueError(f"EpisodeWind.prob must be in [0, 1], got {prob!r}")
+        self.device, self.dtype = torch.device(device), dtype
+        self.velocity = torch.zeros(self.batch_size, 3, device=self.device, dtype=dtype)
+        self.reset(None)
+
+    def _draw(self, n: int) -> Tensor:
+        g = self.generator
+        speed = uniform(g, (n,), *self.mean_speed)
+        speed = speed * (torch.rand((n,), generator=g, device=g.device, dtype=_F64) < self.prob)
+        psi = uniform(g, (n,), 0.0, 2.0 * math.pi)
+        v = torch.stack((speed * torch.cos(psi), speed * torch.sin(psi), torch.zeros_like(speed)), -1)
+        return v.to(self.device, self.dtype)
+
+    def reset(self, env_ids: Tensor | None = None) -> None:
+        if env_ids is None:
+            self.velocity = self._draw(self.batch_size)
+            return
+        ids = torch.as_tensor(env_ids, device=self.device)
+        if ids.dtype == torch.bool:
+            self.velocity = torch.where(ids[:, None], self._draw(self.batch_size), self.velocity)
+        else:
+            ids = ids.long().reshape(-1)
+            self.velocity = self.velocity.index_copy(0, ids, self._draw(ids.numel()))
+
+    def step(self, dt: float) -> Tensor:
+        return self.velocity
+
+
 @dataclass(frozen=True)
 class DisturbanceMix:
     """Which disturbances an episode gets, each drawn by its scenario class (`diffquad.scenarios`).
@@ -130,11 +211,13 @@ class DisturbanceMix:
     force_prob / torque_prob: share of envs with a constant external force / torque for the whole episode,
     magnitude drawn by the force / torque scenario with `force_per_weight` (N per N of weight) and
     `torque_per_weight_arm` (N m per N m of m·g·arm) as its magnitude range; latency_steps: inclusive integer
-    range of actuation delay (control periods); motor_noise_std: rad/s per period (batch-wide; 50 and clipped
+    range of actuation delay (control periods); wind_prob: share of envs with a steady wind (`EpisodeWind`,
+    the wind scenario's mean-speed range, re-drawn per episode; installed by the task); motor_noise_std: rad/s per period (batch-wide; 50 and clipped
     to the motor range as in the paper's code).
     """
 
     payload_prob: float = 0.3
+    wind_prob: float = 0.0
     rotoreff_delta: float = 0.3
     force_prob: float = 0.3
     force_per_weight: Range = (0.0, 0.15)
@@ -146,7 +229,7 @@ class DisturbanceMix:
     payload_overrides: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for name in ("payload_prob", "force_prob", "torque_prob"):
+        for name in ("payload_prob", "wind_prob", "force_prob", "torque_prob"):
             v = getattr(self, name)
             if not 0 <= v <= 1:
                 raise ValueError(f"DisturbanceMix.{name} must be in [0, 1], got {v!r}")
@@ -188,4 +271,4 @@ class DisturbanceMix:
         return true, d
 
 
-__all__ = ["DisturbanceMix", "VehicleFamily"]
+__all__ = ["DisturbanceMix", "EpisodeWind", "VehicleFamily"]

@@ -12,7 +12,7 @@ Observation groups (`observations()`, each [B, d]):
   "policy" (12): body rates Ω (3, rad/s), specific force along body z through a 2nd-order Butterworth at
       `accel_cutoff_hz` (1, m/s²), commanded body rates (3), commanded mass-normalised thrust (1), previous
       action (4) — `policy_observation` is the one builder (the deployed controller uses it too);
-  "priv" (26): the true vehicle and disturbances (see `privileged_vector`), for the critic and the phase-1
+  "priv" (29): the true vehicle and disturbances (see `privileged_vector`), for the critic and the phase-1
       latent;
   "critic" (13): position and velocity error to the reference (6), body z axis in world (3), rotor speeds /
       ω_max (4);
@@ -39,12 +39,12 @@ from diffquad.core.params import QuadParams, attach_point_mass
 from diffquad.core.rotation import quat_from_axis_angle, quat_mul, quat_to_rotmat
 from diffquad.core.sim import QuadSim
 from diffquad.core.state import QuadState
-from diffquad.envs.randomization import DisturbanceMix, VehicleFamily
+from diffquad.envs.randomization import DisturbanceMix, EpisodeWind, VehicleFamily
 from diffquad.scenarios.base import unit_vectors
 from diffquad.trajectories import FlatRef, RandomPrimitives
 
 OBS_DIM = 12
-PRIV_DIM = 26
+PRIV_DIM = 29
 CRITIC_DIM = 13
 NUM_ACTIONS = 4
 
@@ -85,11 +85,12 @@ def policy_observation(omega: Tensor, accel_z: Tensor, rate_cmd: Tensor, thrust_
     return torch.cat((omega, accel_z[:, None], rate_cmd, thrust_cmd[:, None], prev_action), -1)
 
 
-def privileged_vector(true: QuadParams, d: Disturbances) -> Tensor:
-    """[B,26] what the vehicle really is (payload attached): log mass, log arm, log inertia diagonal (3), COM /
+def privileged_vector(true: QuadParams, d: Disturbances, wind: Tensor | None = None) -> Tensor:
+    """[B,29] what the vehicle really is (payload attached): log mass, log arm, log inertia diagonal (3), COM /
     arm (3), log κ = k_τ/k_t, log k_t, log ω_max, log τ_m, motor effectiveness (4), log thrust-to-weight,
     latency (periods), external force / weight (3, world), external torque / (weight · arm) (3, body),
-    linear drag / mass (1, x axis, 1/s), rotor drag rate 4 k_d ω_hover / m (1, 1/s)."""
+    linear drag / mass (1, x axis, 1/s), rotor drag rate 4 k_d ω_hover / m (1, 1/s), steady wind velocity
+    `wind` [B,3] (m/s, world; None: no wind)."""
     p = attach_point_mass(true, d.payload_mass, d.payload_offset) if d.payload_mass is not None else true
     weight = p.mass * GRAVITY
     zeros3 = torch.zeros_like(p.com)
@@ -103,6 +104,7 @@ def privileged_vector(true: QuadParams, d: Disturbances) -> Tensor:
         p.omega_max.log()[:, None], p.tau_motor.log()[:, None], p.motor_eff, (p.max_thrust() / weight).log()[:, None],
         lat[:, None], force / weight[:, None], torque / (weight * p.arm_length)[:, None],
         (p.drag[:, 0] / p.mass)[:, None], (4 * p.rotor_drag[:, 0] * w_hover / p.mass)[:, None],
+        wind if wind is not None else zeros3,
     ]
     return torch.cat(cols, -1)
 
@@ -131,7 +133,12 @@ class RewardWeights:
 @dataclass(frozen=True)
 class TaskConfig:
     """Task settings (SI units). substeps: RK4 substeps per period (2 = 5 ms at 100 Hz, h = τ_m for the
-    fastest motors of the family: a training-speed choice; evaluation uses the simulator's default rule)."""
+    fastest motors of the family: a training-speed choice; evaluation uses the simulator's default rule).
+    rate_command_*: in a share of the episodes the first `rate_command_s` seconds fly a random constant
+    command instead of the outer loop's — body rates ~ N(0, rate_command_std) rad/s (clipped to ±2σ: at most ≈ 80° of tilt) and a
+    mass-normalised thrust ~ N(mean, std) m/s² (clipped to [0.5 g, 1.5 g]); the statistics are those implied
+    by the original xadap's observation normaliser — so the policy tracks rate and thrust commands beyond
+    what trajectory following asks for, and learns to recover when the outer loop takes over."""
 
     num_envs: int = 1024
     dt: float = 0.01
@@ -148,6 +155,10 @@ class TaskConfig:
     init_yaw: float = 0.3
     init_rate: float = 0.5
     zero_rotor_share: float = 0.25
+    rate_command_share: float = 0.0
+    rate_command_s: float = 0.25
+    rate_command_std: tuple[float, float, float] = (2.8, 2.8, 1.3)
+    rate_command_thrust: tuple[float, float] = (10.5, 3.0)
     max_pos_error: float = 2.0
     seed: int = 0
     device: str = "cpu"
@@ -166,7 +177,10 @@ class TaskConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 < v < math.inf):
                 raise ValueError(f"TaskConfig.{name} must be a positive number, got {v!r}")
-        for name in ("hover_share", "zero_rotor_share"):
+        if not (0 <= self.rate_command_s < math.inf and all(v >= 0 for v in self.rate_command_std)
+                and self.rate_command_thrust[1] >= 0):
+            raise ValueError("TaskConfig.rate_command_s and the rate_command standard deviations must be ≥ 0")
+        for name in ("hover_share", "zero_rotor_share", "rate_command_share"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"TaskConfig.{name} must be in [0, 1], got {getattr(self, name)!r}")
 
@@ -194,6 +208,8 @@ class QuadTask:
         noise_gen = torch.Generator(self.device).manual_seed(config.seed + 1)
         pool_gen = torch.Generator().manual_seed(config.seed + 2)
         true, dist = self._draw(B)
+        self.wind = EpisodeWind(B, config.disturbances.wind_prob, self.generator, self.device, self.dtype)
+        dist.wind = self.wind
         self.sim = QuadSim(true, dt=config.dt, substeps=config.substeps, disturbances=dist, generator=noise_gen,
                            max_latency_steps=config.disturbances.latency_steps[1])
         self.pool = RandomPrimitives(config.trajectory_pool, generator=pool_gen,
@@ -203,6 +219,8 @@ class QuadTask:
         self.accel_filter = ButterworthLowPass(config.accel_cutoff_hz, config.dt, self.device, self.dtype)
         z = lambda *s: torch.zeros(B, *s, device=self.device, dtype=self.dtype)
         self.priv, self.prev_action, self.thrust_cmd, self.rate_cmd = z(PRIV_DIM), z(NUM_ACTIONS), z(), z(3)
+        self.random_thrust, self.random_rates = z(), z(3)
+        self.random_command = torch.zeros(B, dtype=torch.bool, device=self.device)
         self.history = z(config.history, OBS_DIM) if config.history else None
         self.episode_length_buf = torch.zeros(B, dtype=torch.long, device=self.device)
         self.last_reward_terms: dict[str, Tensor] = {}
@@ -261,7 +279,17 @@ class QuadTask:
         self.traj.n_seg = put(self.traj.n_seg, self.pool.n_seg[idx])
         loaded_dist = dist if sel is None or sel.dtype != torch.bool else self.sim.disturbances
         loaded_true = true if sel is None or sel.dtype != torch.bool else self.sim.params
-        self.priv = put(self.priv, privileged_vector(loaded_true, loaded_dist))
+        wind = self.wind.velocity if sel is None or sel.dtype == torch.bool else self.wind.velocity[sel]
+        self.priv = put(self.priv, privileged_vector(loaded_true, loaded_dist, wind))
+        c = self.cfg
+        self.random_command = put(self.random_command,
+                                  torch.rand((n,), generator=g, device=self.device) < c.rate_command_share)
+        std = torch.tensor(c.rate_command_std, device=self.device, dtype=self.dtype)
+        rates = torch.randn((n, 3), generator=g, device=self.device).to(self.dtype).clamp(-2.0, 2.0) * std
+        thrust = c.rate_command_thrust[0] + c.rate_command_thrust[1] * torch.randn(
+            (n,), generator=g, device=self.device).to(self.dtype)
+        self.random_rates = put(self.random_rates, rates)
+        self.random_thrust = put(self.random_thrust, thrust.clamp(0.5 * GRAVITY, 1.5 * GRAVITY))
         omega_max = true.omega_max if sel is None or sel.dtype != torch.bool else self.sim.params.omega_max
         self.prev_action = put(self.prev_action, rotor_speeds_to_action(start.rotor, omega_max))
         self.episode_length_buf = put(self.episode_length_buf, torch.zeros(n, dtype=torch.long, device=self.device))
@@ -290,6 +318,9 @@ class QuadTask:
         s = sim.state
         ref = self.traj(sim.t)
         thrust, rates = self.commander(s, ref)
+        random = self.random_command & (self.episode_length_buf * c.dt < c.rate_command_s)
+        thrust = torch.where(random, self.random_thrust, thrust)
+        rates = torch.where(random[:, None], self.random_rates, rates)
         update = ((self.episode_length_buf % c.command_every) == 0) | self._fresh
         self.thrust_cmd = torch.where(update, thrust, self.thrust_cmd)
         self.rate_cmd = torch.where(update[:, None], rates, self.rate_cmd)
