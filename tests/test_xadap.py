@@ -72,6 +72,40 @@ def test_exported_torchscript_equals_eager(tmp_path):
     assert isinstance(XAdapController(checkpoint=f), XAdapController)
 
 
+def test_controller_history_matches_the_policy_on_the_full_history(tmp_path):
+    """The controller's ring buffer of embeddings gives the latent of `XAdapPolicy.latent` on the plain
+    history (oldest first, zeros before the start), through a partial reset of one env."""
+    from diffquad.control.controller import Observation
+    from diffquad.core.state import QuadState
+
+    f = save_policy(tmp_path / "x.pt", random_policy(2), TiltPrioritizedLoop(), 0.01, latent_every=2)
+    B = 3
+    p = QuadParams.preset("large_quad", batch=B)
+    ctrl = make_controller("xadap", checkpoint=f)
+    ctrl.reset(p)
+    pol = ctrl.policy
+    seen = []
+    embed = pol.embed
+    pol.embed = lambda x: (seen.append(x.clone()), embed(x))[1]
+    hist = torch.zeros(B, 48, 12)
+    traj = make_trajectory("circle", B, duration=2.0)
+    g = torch.Generator().manual_seed(0)
+    for k in range(60):
+        if k == 30:
+            ctrl.reset(p, env_ids=torch.tensor([1]))
+            hist[1] = 0.0
+        s = QuadState.hover(p)
+        s = QuadState.unchecked(s.pos + 0.1 * torch.randn(B, 3, generator=g), s.vel, s.quat,
+                                0.3 * torch.randn(B, 3, generator=g), s.rotor)
+        t = torch.full((B,), 0.01 * k)
+        obs = Observation(state=s, specific_force=torch.randn(B, 3, generator=g) + torch.tensor([0, 0, 9.8]),
+                          rotor_speeds=s.rotor, t=t)
+        ctrl(obs, traj(t))
+        hist = torch.cat((hist[:, 1:], seen[-1][:, None]), 1)
+        if k % 2 == 0:
+            torch.testing.assert_close(ctrl.latent, pol.latent(hist), rtol=1e-5, atol=1e-5)
+
+
 def test_eval_cli_checkpoint_flag_errors(tmp_path):
     run = [sys.executable, str(ROOT / "eval" / "run.py"), "--num_trials", "2", "--duration", "0.1",
            "--out", str(tmp_path / "r"), "--no_progress"]
@@ -106,6 +140,42 @@ def test_short_training_is_deterministic_and_updates_the_policy():
     assert any(not torch.equal(init_a[k], a[k]) for k in a if k.startswith("mlp"))
 
 
+def test_short_training_raises_the_mean_reward():
+    """20 PPO iterations of 128 envs × 16 steps (seed 0) on an easy variant of the task (hover from up to 0.5 rad
+    of tilt and 1.5 rad/s, mid-size vehicles, no disturbance) raise the return of the deterministic policy on a
+    fixed set of 256 evaluation episodes (2 s; the return of an episode stops at its termination). Measured:
+    24 → 93 (8 iterations: 24 → 34)."""
+    pytest.importorskip("rsl_rl")
+    from tensordict import TensorDict
+
+    from diffquad.envs import QuadTask, TaskConfig
+    from diffquad.envs.randomization import DisturbanceMix, VehicleFamily
+    from policies.xadap.training import TrainConfig, _make_runner
+
+    easy = dict(vehicles=VehicleFamily(mass=(0.5, 0.8), tau_motor=(0.02, 0.03)),
+                disturbances=DisturbanceMix(payload_prob=0, wind_prob=0, force_prob=0, torque_prob=0,
+                                            rotoreff_delta=0, latency_steps=(0, 0), motor_noise_std=0),
+                rate_command_share=0.0, hover_share=1.0, episode_s=2.0, init_tilt=0.5, init_rate=1.5,
+                trajectory_pool=8)
+
+    def mean_return(actor) -> float:
+        task = QuadTask(TaskConfig(num_envs=256, seed=123, **easy), TiltPrioritizedLoop(), auto_reset=False)
+        obs, total, alive = task.observations(), 0.0, torch.ones(256)
+        for _ in range(200):
+            with torch.no_grad():
+                obs, r, term, _ = task.step(actor(TensorDict(dict(obs), batch_size=[256])))
+            total += float((r * alive).sum())
+            alive = alive * (~term).float()
+        return total / 256
+
+    cfg = TrainConfig(num_envs=128, steps_per_env=16, seed=0, init_std=0.3)
+    runner = _make_runner(cfg, None, task=TaskConfig(num_envs=128, seed=0, **easy))
+    before = mean_return(runner.alg.actor)
+    runner.learn(20)
+    after = mean_return(runner.alg.actor)
+    assert after > 2.0 * before, (before, after)
+
+
 @pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
 @pytest.mark.parametrize("vehicle, trajectory, rmse_max", [("large_quad", "hover", 0.03), ("aqb_quad", "hover", 0.03),
                                                             ("aqb_quad", "circle", 0.08), ("large_quad", "circle", 0.1)])
@@ -121,3 +191,55 @@ def test_shipped_checkpoint_flies_hover_and_circle(vehicle, trajectory, rmse_max
     assert not rec.diverged.any() and float(err.max()) < 0.5
     rmse = float(err.pow(2).mean(0).sqrt().max())
     assert rmse < rmse_max, rmse
+
+
+def test_outer_loop_rate_feedforward_is_the_flatness_body_rate():
+    """On the reference (state = reference position, velocity and desired attitude) the feedback terms vanish
+    and the commanded rates are the reference's own body rates: their norm is the flatness result
+    `thrust_and_body_rate` (an independent formula), and without feed-forward they are zero."""
+    from diffquad.core.rotation import rotmat_to_quat
+    from diffquad.core.state import QuadState
+    from diffquad.trajectories.base import thrust_and_body_rate
+
+    B = 5
+    traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    ref = traj(torch.linspace(0.5, 4.0, B, dtype=torch.float64))
+    f = ref.acc + torch.tensor([0.0, 0.0, 9.81], dtype=torch.float64)
+    z = f / f.norm(dim=-1, keepdim=True)
+    xc = torch.stack((torch.cos(ref.yaw), torch.sin(ref.yaw), torch.zeros_like(ref.yaw)), -1)
+    y = torch.linalg.cross(z, xc, dim=-1)
+    y = y / y.norm(dim=-1, keepdim=True)
+    x = torch.linalg.cross(y, z, dim=-1)
+    q = rotmat_to_quat(torch.stack((x, y, z), -1))
+    s = QuadState.unchecked(ref.pos, ref.vel, q, torch.zeros(B, 3, dtype=torch.float64),
+                            torch.zeros(B, 4, dtype=torch.float64))
+    thrust, rates = TiltPrioritizedLoop()(s, ref)
+    t_ref, w_ref = thrust_and_body_rate(ref.acc, ref.jerk, ref.yaw_rate)
+    torch.testing.assert_close(thrust, t_ref, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(rates.norm(dim=-1), w_ref, rtol=1e-6, atol=1e-9)
+    assert float(w_ref.min()) > 0.05
+    _, fb = TiltPrioritizedLoop(rate_feedforward=False)(s, ref)
+    torch.testing.assert_close(fb, torch.zeros_like(fb), rtol=0, atol=1e-9)
+
+
+@pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
+def test_integral_action_removes_the_steady_offset_of_a_constant_force():
+    """Hover against a constant sideways force of 0.1 weight: the PD outer loop leaves an offset; with the
+    integral gain it is driven out (final error measured after 6 s)."""
+    from diffquad.core.disturbance import Disturbances
+
+    B = 2
+    p = QuadParams.preset("large_quad", batch=B)
+    force = torch.tensor([[0.1, 0.0, 0.0]]).expand(B, 3) * float(p.mass[0]) * 9.81
+
+    def final_error(ki):
+        sim = QuadSim(p, disturbances=Disturbances(force=force.clone()))
+        ctrl = make_controller("xadap", integral_gain=ki, drag_compensation=False)
+        rec = fly(sim, ctrl, make_trajectory("hover", B, duration=6.0), p, 6.0)
+        assert not rec.diverged.any()
+        return float((rec.pos[-50:] - rec.pos_des[-50:]).norm(dim=-1).mean())
+
+    without, with_ki = final_error((0.0, 0.0, 0.0)), final_error((4.0, 4.0, 20.0))
+    assert without > 0.05 and with_ki < 0.3 * without, (without, with_ki)
+    with pytest.raises(ValueError, match="integral_gain"):
+        make_controller("xadap", integral_gain=(1.0, -1.0, 0.0))

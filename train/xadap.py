@@ -33,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true", help="continue the run in --out")
     ap.add_argument("--out", default=None, help="output folder (default: runs/xadap-<date-time>)")
     ap.add_argument("--export_to", default=None, help="also write the deployable policy to this file")
-    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1 is fastest on a busy 2-core box)")
+    ap.add_argument("--threads", type=int, default=min(os.cpu_count() or 1, 8),
+                    help="torch CPU threads (default: every core, at most 8; 1 is fastest on a busy box)")
     a = ap.parse_args(argv)
     try:
         cfg = TrainConfig(num_envs=a.num_envs, iterations=a.iterations, adaptation_steps=a.adaptation_steps,

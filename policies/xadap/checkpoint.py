@@ -3,7 +3,8 @@
 Format: a `torch.save` dict {"format": "diffquad-xadap", "version": 1, "architecture": {history, head_hidden,
 state_hidden, channels}, "outer_loop": TiltPrioritizedLoop fields, "dt": control period (s), "latent_every":
 the adaptation latent's refresh period (control periods), "drag_compensation": whether the deployed outer loop
-cancels the accelerometer's in-plane specific force (`XAdapController`), "state_dict": the
+cancels the accelerometer's in-plane specific force (`XAdapController`), "integral_gain": the outer loop's
+integral action (3 gains, 1/s³; absent: none), "state_dict": the
 `XAdapPolicy` weights, "meta": free-form training facts}. `load_policy` refuses anything else with a
 ValueError naming the file and what is wrong (missing file, not a torch file, another format or version,
 weights that do not fit the architecture).
@@ -23,12 +24,16 @@ from policies.xadap.outer_loop import TiltPrioritizedLoop
 
 FORMAT = "diffquad-xadap"
 VERSION = 1
+#: integral gain (1/s³, world x, y, z) of the deployed outer loop written into new checkpoints (files without
+#: the key fly without integral action); Routh-Hurwitz with the loop's k_p, k_d: k_i < k_p k_d (20, 270)
+DEFAULT_INTEGRAL_GAIN = (4.0, 4.0, 20.0)
 #: the shipped, trained policy
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "xadap.pt"
 
 
 def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPrioritizedLoop, dt: float,
-                meta: dict[str, Any] | None = None, latent_every: int = 1, drag_compensation: bool = True) -> Path:
+                meta: dict[str, Any] | None = None, latent_every: int = 1, drag_compensation: bool = True,
+                integral_gain: tuple[float, float, float] = DEFAULT_INTEGRAL_GAIN) -> Path:
     """Write `policy` (weights on the CPU) to `path` (parent folders are created)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -39,7 +44,7 @@ def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPriorit
         "architecture": {"history": policy.history, "head_hidden": list(head), "state_hidden": list(state),
                          "channels": policy.channels},
         "outer_loop": dataclasses.asdict(outer), "dt": float(dt), "latent_every": int(latent_every),
-        "drag_compensation": bool(drag_compensation),
+        "drag_compensation": bool(drag_compensation), "integral_gain": [float(v) for v in integral_gain],
         "state_dict": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
         "meta": dict(meta or {}),
     }

@@ -3,7 +3,9 @@
 Per control period (dt = the checkpoint's, 0.01 s): the tilt-prioritised outer loop turns the reference into
 a mass-normalised thrust and body-rate command (held for `outer_every` periods: 50 Hz as in the original);
 the specific force along body z goes through the 30 Hz Butterworth; the 12 observations
-(`diffquad.envs.task.policy_observation`) are appended to the history; the adaptation latent is recomputed
+(`diffquad.envs.task.policy_observation`) are appended to the history (kept as the adaptation encoder's
+per-step embeddings in a ring buffer of twice the history length, each observation embedded once, so that a
+step copies no history and a refresh embeds nothing); the adaptation latent is recomputed
 from the history every `latent_every` periods (the checkpoint's; the whole batch at once, so a partial reset
 of some envs does not change the schedule) and held in between; the policy's action becomes
 rotor speeds ω = ω_max sqrt((a + 1)/2) with ω_max of the reference model (the only vehicle parameter it uses:
@@ -27,6 +29,8 @@ from diffquad.core.state import QuadState
 
 #: cut-off of the in-plane specific-force low-pass used by `drag_compensation` (Hz)
 DRAG_FILTER_HZ = 5.0
+#: anti-windup: the integral term's acceleration is clipped to ± this per axis (m/s²)
+MAX_INTEGRAL_ACC = 3.0
 from diffquad.envs.task import (
     OBS_DIM,
     TaskConfig,
@@ -44,7 +48,9 @@ class XAdapController:
     drag_compensation (None: the checkpoint's choice): subtract the in-plane specific force the accelerometer
     measures (drag, external force; rotated to world axes, 5 Hz first-order low-pass) from the outer loop's
     acceleration command — the tilt-prioritised loop has no drag model, and on a draggy vehicle it otherwise
-    lags a 2.5 m/s circle by ≈ 0.26 m."""
+    lags a 2.5 m/s circle by ≈ 0.26 m; integral_gain (None: the checkpoint's) k_i (1/s³, world axes): the
+    outer loop also cancels k_i ∫(x_d − x) dt (each axis clipped to ± `MAX_INTEGRAL_ACC`), which removes the
+    steady offset a constant force or a vehicle the policy misjudges leaves behind a PD loop."""
 
     name = "xadap"
     registry_order: ClassVar[int] = 50
@@ -53,7 +59,7 @@ class XAdapController:
 
     def __init__(self, gains=None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  checkpoint: str | os.PathLike | None = None, outer_every: int | None = None,
-                 drag_compensation: bool | None = None) -> None:
+                 drag_compensation: bool | None = None, integral_gain=None) -> None:
         if gains is not None:
             raise ValueError("xadap has no gains (it is a learned policy); pass checkpoint=FILE to change it")
         self.policy, self.outer, blob = load_policy(checkpoint)
@@ -65,6 +71,13 @@ class XAdapController:
         self.latent_every = int(blob.get("latent_every", 1))
         self.drag_compensation = bool(blob.get("drag_compensation", False)) if drag_compensation is None \
             else bool(drag_compensation)
+        ki = blob.get("integral_gain", (0.0, 0.0, 0.0)) if integral_gain is None else integral_gain
+        try:
+            self.integral_gain = tuple(float(v) for v in ki)
+        except (TypeError, ValueError):
+            raise ValueError(f"xadap integral_gain must be three numbers ≥ 0 (1/s³), got {ki!r}") from None
+        if len(self.integral_gain) != 3 or not all(0 <= v < float("inf") for v in self.integral_gain):
+            raise ValueError(f"xadap integral_gain must be three numbers ≥ 0 (1/s³), got {ki!r}")
         self.device, self.dtype = torch.device(device), dtype
         self.policy.to(self.device)
         self.history_len = self.policy.history
@@ -80,7 +93,14 @@ class XAdapController:
             self.batch_size = B
             f32 = {"device": p.device, "dtype": torch.float32}
             self.omega_max = p.omega_max.to(**f32)
-            self.history = torch.zeros(B, self.history_len, OBS_DIM, **f32)
+            with torch.no_grad():  # the embedding of a zero observation: what an empty history slot holds
+                self.empty_slot = self.policy.embed(torch.zeros(1, OBS_DIM, **f32))[0]
+            H = self.history_len
+            # ring buffer [B, 2H, C]: slot i and i + H hold the same step, so the window (oldest first) is the
+            # view [:, pos : pos + H], with pos the slot the next step overwrites (time-major per env: a write
+            # is B contiguous rows of C values)
+            self.ring = self.empty_slot[None, None, :].expand(B, 2 * H, -1).contiguous()
+            self.pos = 0
             self.prev_action = torch.zeros(B, 4, **f32)
             self.thrust_cmd = torch.zeros(B, **f32)
             self.rate_cmd = torch.zeros(B, 3, **f32)
@@ -89,12 +109,15 @@ class XAdapController:
             self.filter = ButterworthLowPass(TaskConfig().accel_cutoff_hz, self.dt, p.device, torch.float32)
             self.latent, self.k_all = None, 0
             self.dist_filter = FirstOrderLowPass(DRAG_FILTER_HZ, self.dt, p.device, torch.float32)
+            self.ki = torch.tensor(self.integral_gain, **f32)
+            self.pos_integral = torch.zeros(B, 3, **f32)  # ∫(x_d − x) dt, m s
             self.dtype = p.dtype
             return
         mask = env_mask(env_ids, B, p.device)
         self.omega_max = torch.where(mask, p.omega_max.to(torch.float32), self.omega_max)
-        self.history = torch.where(mask[:, None, None], torch.zeros_like(self.history), self.history)
+        self.ring = torch.where(mask[:, None, None], self.empty_slot[None, None, :], self.ring)
         self.k = torch.where(mask, torch.zeros_like(self.k), self.k)
+        self.pos_integral = torch.where(mask[:, None], torch.zeros_like(self.pos_integral), self.pos_integral)
         self.fresh = self.fresh | mask
         self.filter.reset(mask)
 
@@ -114,6 +137,12 @@ class XAdapController:
             f = obs.specific_force.to(f32)
             f_xy = torch.cat((f[:, :2], torch.zeros_like(f[:, 2:])), -1)
             dist = self.dist_filter(quat_rotate(state32.quat, f_xy))
+        if any(self.integral_gain):  # integral action: removes the steady offset a misfit vehicle leaves
+            self.pos_integral = self.pos_integral + self.dt * (ref32.pos - state32.pos)
+            lim = MAX_INTEGRAL_ACC / self.ki.clamp_min(1e-9)
+            self.pos_integral = torch.maximum(torch.minimum(self.pos_integral, lim), -lim)
+            i_acc = self.ki * self.pos_integral
+            dist = -i_acc if dist is None else dist - i_acc
         thrust, rates = self.outer(state32, ref32, dist)
         update = ((self.k % self.outer_every) == 0) | self.fresh
         self.thrust_cmd = torch.where(update, thrust, self.thrust_cmd)
@@ -123,10 +152,15 @@ class XAdapController:
         self.fresh = torch.zeros_like(self.fresh)
         accel_z = self.filter(obs.specific_force[:, 2:3].to(f32))[:, 0]
         x = policy_observation(state32.omega, accel_z, self.rate_cmd, self.thrust_cmd, self.prev_action)
-        self.history = torch.cat((self.history[:, 1:], x[:, None]), 1)
+        H, pos = self.history_len, self.pos
         with torch.no_grad():
+            e = self.policy.embed(x)
+            self.ring[:, pos] = e
+            self.ring[:, pos + H] = e
+            self.pos = pos = (pos + 1) % H
             if self.latent is None or bool(self.k_all % self.latent_every == 0):
-                self.latent = self.policy.latent(self.history)  # the vehicle estimate: refreshed every few periods
+                # the vehicle estimate from the last H steps, oldest first: refreshed every few periods
+                self.latent = self.policy.adaptation.from_embedded(self.ring[:, pos:pos + H].transpose(1, 2))
             a = apply_mix(self.policy.output(x, self.latent), self.policy.mix)
         self.k_all += 1
         self.prev_action = a

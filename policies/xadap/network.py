@@ -76,8 +76,13 @@ class AdaptationEncoder(nn.Module):
         self.out = nn.Sequential(nn.Linear(channels * length, LATENT_DIM), nn.Tanh())
 
     def forward(self, hist: Tensor) -> Tensor:
-        h = self.embed(hist).transpose(1, 2)  # [B, C, H]
-        return self.out(self.conv(h).flatten(1))
+        return self.from_embedded(self.embed(hist).transpose(1, 2))
+
+    def from_embedded(self, e: Tensor) -> Tensor:
+        """Latent [B, 8] from the per-step embeddings e [B, C, H] (oldest first): `forward` without the
+        per-step linear + tanh, which acts on each step alone, so a controller can embed each observation
+        once when it enters the history instead of re-embedding the whole history at every refresh."""
+        return self.out(self.conv(e).flatten(1))
 
 
 class XAdapPolicy(nn.Module):
@@ -95,6 +100,10 @@ class XAdapPolicy(nn.Module):
 
     def latent(self, hist: Tensor) -> Tensor:
         return self.adaptation(self.normalizer(hist))
+
+    def embed(self, obs: Tensor) -> Tensor:
+        """The adaptation encoder's per-step embedding [..., C] of raw observations [..., 12]."""
+        return self.adaptation.embed(self.normalizer(obs))
 
     def output(self, obs: Tensor, z: Tensor) -> Tensor:
         """The head's output u [B,4] = (collective, roll, pitch, yaw) for latent z (what `QuadTask.step` takes)."""

@@ -11,7 +11,12 @@ the state, at the outer-loop rate (50 Hz in the original):
     Ω_cmd,xy = (2/τ_rp) (w x − y z, w y + x z) / √(w² + z²),   Ω_cmd,z = (2/τ_yaw) z / √(w² + z²)
 
 (the reduced-attitude split of Brescianini & D'Andrea, "Tilt-prioritized quadrocopter attitude control",
-IEEE TCST 2020). Gains k_p (5, 5, 30) 1/s², k_d (4, 4, 9) 1/s, τ_rp 0.05 s as the original; τ_yaw 0.3 s
+IEEE TCST 2020). With `rate_feedforward` (our addition; the original's loop is feedback only) the body rates
+of the reference's own motion are added, the differential-flatness feed-forward of Mellinger & Kumar (ICRA
+2011): h = (j_d − (z_d·j_d) z_d)/‖a‖, Ω_ff = Rᵀ R_des (−h·y_d, h·x_d, ψ̇_d z_d·e3), with j_d the reference jerk.
+Without it the commanded tilt lags the reference by the attitude time constant plus the inner loop's, which
+on a circle of radius r and angular rate w leaves an acceleration error ≈ τ r w³ (≈ 0.1 m of position error
+for a Crazyflie with τ_m 0.07 s on the 2 m, 0.2 Hz circle). Gains k_p (5, 5, 30) 1/s², k_d (4, 4, 9) 1/s, τ_rp 0.05 s as the original; τ_yaw 0.3 s
 instead of its 1 s (with 1 s our policy's small yaw-rate bias left ≈ 26° of heading error). It needs no vehicle
 parameters (everything is per unit mass), so the same loop serves every vehicle. No host syncs.
 """
@@ -24,7 +29,7 @@ import torch
 from torch import Tensor
 
 from diffquad.core.constants import GRAVITY
-from diffquad.core.rotation import quat_conj, quat_mul, rotmat_to_quat
+from diffquad.core.rotation import quat_conj, quat_mul, quat_rotate_inverse, rotmat_to_quat
 from diffquad.core.state import QuadState
 
 
@@ -38,6 +43,7 @@ class TiltPrioritizedLoop:
     tau_yaw: float = 0.3
     max_acc: float = 20.0
     min_vertical: float = 0.5 * GRAVITY
+    rate_feedforward: bool = True
 
     def __post_init__(self) -> None:
         for name in ("tau_rp", "tau_yaw", "max_acc", "min_vertical"):
@@ -75,6 +81,12 @@ class TiltPrioritizedLoop:
         c = torch.sqrt(w * w + z * z).clamp_min(1e-9)
         rates = torch.stack((2.0 / self.tau_rp * (w * x - y * z) / c, 2.0 / self.tau_rp * (w * y + x * z) / c,
                              2.0 / self.tau_yaw * z / c), -1)
+        if self.rate_feedforward:
+            h = ref.jerk - (ref.jerk * z_d).sum(-1, keepdim=True) * z_d
+            h = h / thrust[:, None]
+            w_ff = (-(h * y_d).sum(-1, keepdim=True) * x_d + (h * x_d).sum(-1, keepdim=True) * y_d
+                    + (ref.yaw_rate * z_d[:, 2])[:, None] * z_d)  # world axes
+            rates = rates + quat_rotate_inverse(state.quat, w_ff)
         return thrust, rates
 
 

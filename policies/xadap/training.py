@@ -39,7 +39,7 @@ class TrainConfig:
     """Defaults of `python train/xadap.py` (the documented reproduce command uses them)."""
 
     num_envs: int = 2048
-    iterations: int = 850
+    iterations: int = 500
     steps_per_env: int = 16
     adaptation_steps: int = 1500
     adaptation_envs: int = 512
@@ -53,6 +53,9 @@ class TrainConfig:
     learning_rate: float = 1e-3
     init_std: float = 0.1
     entropy_coef: float = 0.002
+    head_hidden: tuple[int, ...] = (128, 128)
+    state_hidden: tuple[int, ...] = (128, 128)
+    critic_hidden: tuple[int, ...] = (128, 128)
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
@@ -62,6 +65,10 @@ class TrainConfig:
                 raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
 
 
+#: the TrainConfig fields that fix the network shapes (a resumed run or a phase-2 run keeps the run's own)
+ARCHITECTURE_FIELDS = ("head_hidden", "state_hidden", "critic_hidden")
+
+
 def ppo_config(cfg: TrainConfig) -> dict:
     """The rsl-rl OnPolicyRunner configuration (a fresh dict: the runner mutates it)."""
     return {
@@ -69,11 +76,12 @@ def ppo_config(cfg: TrainConfig) -> dict:
         "save_interval": cfg.save_interval,
         "obs_groups": {"actor": ["policy", "priv"], "critic": ["policy", "priv", "critic"]},
         "actor": {
-            "class_name": "policies.xadap.actor:XAdapActor", "hidden_dims": [128, 128], "activation": "tanh",
+            "class_name": "policies.xadap.actor:XAdapActor", "hidden_dims": list(cfg.head_hidden),
+            "state_hidden": list(cfg.state_hidden), "activation": "tanh",
             "obs_normalization": True,
             "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": cfg.init_std, "std_type": "log"},
         },
-        "critic": {"class_name": "MLPModel", "hidden_dims": [128, 128], "activation": "tanh",
+        "critic": {"class_name": "MLPModel", "hidden_dims": list(cfg.critic_hidden), "activation": "tanh",
                    "obs_normalization": True},
         "algorithm": {
             "class_name": "PPO", "learning_rate": cfg.learning_rate, "num_learning_epochs": 5, "num_mini_batches": 4,
@@ -221,6 +229,11 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     out.mkdir(parents=True, exist_ok=True)
     summary_file = out / "summary.json"
     summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
+    if summary.get("config") and (resume or "1" not in phases):  # continue with the run's own network sizes
+        sizes = {k: tuple(summary["config"][k]) for k in ARCHITECTURE_FIELDS if k in summary["config"]}
+        if any(getattr(cfg, k) != v for k, v in sizes.items()):
+            log(f"using the network sizes of the run in {str(out)!r}: {sizes}")
+            cfg = dataclasses.replace(cfg, **sizes)
     summary["config"] = dataclasses.asdict(cfg)
     if "1" in phases:
         summary["phase1"] = train_phase1(cfg, out, resume, log)
