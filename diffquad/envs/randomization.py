@@ -96,29 +96,36 @@ class VehicleFamily:
             if not 0 <= v < 1:
                 raise ValueError(f"VehicleFamily.{name} must be in [0, 1), got {v!r}")
 
+    def scaled_laws(self, m: Tensor) -> dict[str, Tensor]:
+        """The noise-free law values at masses m [B] (kg, float64): arm [B] m, inertia diagonal [B,3] kg m²,
+        omega_max [B] rad/s, kappa = k_τ/k_t [B] m — what `sample` multiplies by (1 ± noise)."""
+        base = base_values(self.base)
+        s = (m / base["mass"]) ** (1.0 / 3.0)
+        J_base = torch.tensor(base["inertia"], dtype=_F64, device=m.device)
+        return {"arm": base["arm_length"] * s, "inertia": J_base * (s**5)[:, None],
+                "omega_max": base["omega_max"] * s**self.omega_max_exponent,
+                "kappa": base["kappa"] * s**self.kappa_exponent}
+
     def violations(self, vehicle: QuadParams) -> list[str]:
         """Which quantities of each vehicle of `vehicle` lie outside this family (one line each, empty: the
         vehicle could have been drawn). Compares the same scaled laws `sample` draws from."""
-        base = base_values(self.base)
         p = vehicle.to(dtype=_F64)
         m = p.mass
-        s = (m / base["mass"]) ** (1.0 / 3.0)
-        J = p.inertia.diagonal(dim1=-2, dim2=-1)
-        J_base = torch.tensor(base["inertia"], dtype=_F64, device=m.device)
-        w_hover = torch.sqrt(m * GRAVITY / (4.0 * p.k_thrust))
+        law = self.scaled_laws(m)
         checks = [  # (name, value [B,...], low, high)
             ("mass (kg)", m, *self.mass),
-            ("arm / scaled base arm", p.arm_length / (base["arm_length"] * s), 1 - self.arm_noise, 1 + self.arm_noise),
-            ("inertia / scaled base inertia", J / (J_base * (s**5)[:, None]), 1 - self.inertia_noise,
-             1 + self.inertia_noise),
-            ("omega_max / scaled base omega_max", p.omega_max / (base["omega_max"] * s**self.omega_max_exponent),
+            ("arm / scaled base arm", p.arm_length / law["arm"], 1 - self.arm_noise, 1 + self.arm_noise),
+            ("inertia / scaled base inertia", p.inertia.diagonal(dim1=-2, dim2=-1) / law["inertia"],
+             1 - self.inertia_noise, 1 + self.inertia_noise),
+            ("omega_max / scaled base omega_max", p.omega_max / law["omega_max"],
              1 - self.omega_max_noise, 1 + self.omega_max_noise),
-            ("thrust-to-weight", 4.0 * p.k_thrust * p.omega_max**2 / (m * GRAVITY), *self.thrust_to_weight),
-            ("kappa / scaled base kappa", p.k_torque / p.k_thrust / (base["kappa"] * s**self.kappa_exponent),
+            ("thrust-to-weight", p.max_thrust() / (m * GRAVITY), *self.thrust_to_weight),
+            ("kappa / scaled base kappa", p.k_torque / p.k_thrust / law["kappa"],
              1 - self.kappa_noise, 1 + self.kappa_noise),
             ("tau_motor (s)", p.tau_motor, *self.tau_motor),
             ("planar drag / mass (1/s)", p.drag / m[:, None], *self.drag_per_mass),
-            ("rotor drag rate 4 k_d w_hover / m (1/s)", 4.0 * p.rotor_drag[:, 0] * w_hover / m, *self.rotor_drag_rate),
+            ("rotor drag rate 4 k_d w_hover / m (1/s)", 4.0 * p.rotor_drag[:, 0] * p.hover_omega() / m,
+             *self.rotor_drag_rate),
         ]
         out = []
         tol = 1e-9
@@ -133,14 +140,13 @@ class VehicleFamily:
         """`n` vehicles (no validation, no host sync; valid by construction)."""
         base = base_values(self.base)
         m = _log_uniform(g, (n,), self.mass)
-        s = (m / base["mass"]) ** (1.0 / 3.0)
-        arm = base["arm_length"] * s * _noise(g, (n,), self.arm_noise)
-        J_base = torch.tensor(base["inertia"], dtype=_F64, device=g.device)
-        J = torch.diag_embed(J_base * (s**5)[:, None] * _noise(g, (n, 3), self.inertia_noise))
-        w_max = base["omega_max"] * s**self.omega_max_exponent * _noise(g, (n,), self.omega_max_noise)
+        law = self.scaled_laws(m)
+        arm = law["arm"] * _noise(g, (n,), self.arm_noise)
+        J = torch.diag_embed(law["inertia"] * _noise(g, (n, 3), self.inertia_noise))
+        w_max = law["omega_max"] * _noise(g, (n,), self.omega_max_noise)
         tw = uniform(g, (n,), *self.thrust_to_weight)
         k_t = tw * m * GRAVITY / (4.0 * w_max**2)
-        kappa = base["kappa"] * s**self.kappa_exponent * _noise(g, (n,), self.kappa_noise)
+        kappa = law["kappa"] * _noise(g, (n,), self.kappa_noise)
         tau = _log_uniform(g, (n,), self.tau_motor)
         drag = m[:, None] * uniform(g, (n, 3), *self.drag_per_mass)
         w_hover = torch.sqrt(m * GRAVITY / (4.0 * k_t))
@@ -212,8 +218,8 @@ class DisturbanceMix:
     magnitude drawn by the force / torque scenario with `force_per_weight` (N per N of weight) and
     `torque_per_weight_arm` (N m per N m of m·g·arm) as its magnitude range; latency_steps: inclusive integer
     range of actuation delay (control periods); wind_prob: share of envs with a steady wind (`EpisodeWind`,
-    the wind scenario's mean-speed range, re-drawn per episode; installed by the task); motor_noise_std: rad/s per period (batch-wide; 50 and clipped
-    to the motor range as in the paper's code).
+    the wind scenario's mean-speed range, re-drawn per episode; installed by the task); motor_noise_std: rad/s
+    per period (batch-wide; 50 and clipped to the motor range as in the paper's code).
     """
 
     payload_prob: float = 0.3

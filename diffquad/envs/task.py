@@ -135,8 +135,8 @@ class TaskConfig:
     """Task settings (SI units). substeps: RK4 substeps per period (2 = 5 ms at 100 Hz, h = τ_m for the
     fastest motors of the family: a training-speed choice; evaluation uses the simulator's default rule).
     rate_command_*: in a share of the episodes the first `rate_command_s` seconds fly a random constant
-    command instead of the outer loop's — body rates ~ N(0, rate_command_std) rad/s (clipped to ±2σ: at most ≈ 80° of tilt) and a
-    mass-normalised thrust ~ N(mean, std) m/s² (clipped to [0.5 g, 1.5 g]); the statistics are those implied
+    command instead of the outer loop's — body rates ~ N(0, rate_command_std) rad/s (clipped to ±2σ: at most
+    ≈ 80° of tilt) and a mass-normalised thrust ~ N(mean, std) m/s² (clipped to [0.5 g, 1.5 g]); the statistics are those implied
     by the original xadap's observation normaliser — so the policy tracks rate and thrust commands beyond
     what trajectory following asks for, and learns to recover when the outer loop takes over."""
 
@@ -318,9 +318,10 @@ class QuadTask:
         s = sim.state
         ref = self.traj(sim.t)
         thrust, rates = self.commander(s, ref)
-        random = self.random_command & (self.episode_length_buf * c.dt < c.rate_command_s)
-        thrust = torch.where(random, self.random_thrust, thrust)
-        rates = torch.where(random[:, None], self.random_rates, rates)
+        if c.rate_command_share > 0:  # a config constant: no per-step work when the random commands are off
+            random = self.random_command & (self.episode_length_buf * c.dt < c.rate_command_s)
+            thrust = torch.where(random, self.random_thrust, thrust)
+            rates = torch.where(random[:, None], self.random_rates, rates)
         update = ((self.episode_length_buf % c.command_every) == 0) | self._fresh
         self.thrust_cmd = torch.where(update, thrust, self.thrust_cmd)
         self.rate_cmd = torch.where(update[:, None], rates, self.rate_cmd)

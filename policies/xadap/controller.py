@@ -27,10 +27,6 @@ from diffquad.core.params import QuadParams
 from diffquad.core.rotation import quat_rotate
 from diffquad.core.state import QuadState
 
-#: cut-off of the in-plane specific-force low-pass used by `drag_compensation` (Hz)
-DRAG_FILTER_HZ = 5.0
-#: anti-windup: the integral term's acceleration is clipped to ± this per axis (m/s²)
-MAX_INTEGRAL_ACC = 3.0
 from diffquad.envs.task import (
     OBS_DIM,
     TaskConfig,
@@ -40,6 +36,11 @@ from diffquad.envs.task import (
     rotor_speeds_to_action,
 )
 from policies.xadap.checkpoint import load_policy
+
+#: cut-off of the in-plane specific-force low-pass used by `drag_compensation` (Hz)
+DRAG_FILTER_HZ = 5.0
+#: anti-windup: the integral term's acceleration is clipped to ± this per axis (m/s²)
+MAX_INTEGRAL_ACC = 3.0
 
 
 class XAdapController:
@@ -110,6 +111,7 @@ class XAdapController:
             self.latent, self.k_all = None, 0
             self.dist_filter = FirstOrderLowPass(DRAG_FILTER_HZ, self.dt, p.device, torch.float32)
             self.ki = torch.tensor(self.integral_gain, **f32)
+            self.integral_limit = MAX_INTEGRAL_ACC / self.ki.clamp_min(1e-9)  # anti-windup bound on ∫e, m s
             self.pos_integral = torch.zeros(B, 3, **f32)  # ∫(x_d − x) dt, m s
             self.dtype = p.dtype
             return
@@ -138,9 +140,8 @@ class XAdapController:
             f_xy = torch.cat((f[:, :2], torch.zeros_like(f[:, 2:])), -1)
             dist = self.dist_filter(quat_rotate(state32.quat, f_xy))
         if any(self.integral_gain):  # integral action: removes the steady offset a misfit vehicle leaves
-            self.pos_integral = self.pos_integral + self.dt * (ref32.pos - state32.pos)
-            lim = MAX_INTEGRAL_ACC / self.ki.clamp_min(1e-9)
-            self.pos_integral = torch.maximum(torch.minimum(self.pos_integral, lim), -lim)
+            lim = self.integral_limit
+            self.pos_integral = (self.pos_integral + self.dt * (ref32.pos - state32.pos)).clamp(-lim, lim)
             i_acc = self.ki * self.pos_integral
             dist = -i_acc if dist is None else dist - i_acc
         thrust, rates = self.outer(state32, ref32, dist)

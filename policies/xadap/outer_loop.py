@@ -13,12 +13,13 @@ the state, at the outer-loop rate (50 Hz in the original):
 (the reduced-attitude split of Brescianini & D'Andrea, "Tilt-prioritized quadrocopter attitude control",
 IEEE TCST 2020). With `rate_feedforward` (our addition; the original's loop is feedback only) the body rates
 of the reference's own motion are added, the differential-flatness feed-forward of Mellinger & Kumar (ICRA
-2011): h = (j_d − (z_d·j_d) z_d)/‖a‖, Ω_ff = Rᵀ R_des (−h·y_d, h·x_d, ψ̇_d z_d·e3), with j_d the reference jerk.
-Without it the commanded tilt lags the reference by the attitude time constant plus the inner loop's, which
+2011): h = (j_d − (z_d·j_d) z_d)/‖a‖, Ω_ff = Rᵀ R_des (−h·y_d, h·x_d, ψ̇_d z_d·e3), with j_d the reference
+jerk. Without it the commanded tilt lags the reference by the attitude time constant plus the inner loop's, which
 on a circle of radius r and angular rate w leaves an acceleration error ≈ τ r w³ (≈ 0.1 m of position error
-for a Crazyflie with τ_m 0.07 s on the 2 m, 0.2 Hz circle). Gains k_p (5, 5, 30) 1/s², k_d (4, 4, 9) 1/s, τ_rp 0.05 s as the original; τ_yaw 0.3 s
-instead of its 1 s (with 1 s our policy's small yaw-rate bias left ≈ 26° of heading error). It needs no vehicle
-parameters (everything is per unit mass), so the same loop serves every vehicle. No host syncs.
+for a Crazyflie with τ_m 0.07 s on the 2 m, 0.2 Hz circle). Gains k_p (5, 5, 30) 1/s², k_d (4, 4, 9) 1/s,
+τ_rp 0.05 s as the original; τ_yaw 0.3 s instead of its 1 s (with 1 s our policy's small yaw-rate bias left
+≈ 26° of heading error). It needs no vehicle parameters (everything is per unit mass), so the same loop serves
+every vehicle. No host syncs.
 """
 
 from __future__ import annotations
