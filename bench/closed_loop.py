@@ -4,7 +4,7 @@ Env-steps per second of `diffquad.evaluation.closed_loop.fly` on the paper's veh
 (no disturbance, float32, eager, default substeps), and the ratio to the open-loop simulator measured in the
 same run at the same batch size; the controller's own cost per env-step is 1/closed-loop − 1/open-loop
 (controller + sensors + allocation), also as a multiple of the first controller's. Each figure is the fastest
-of `--repeats` timings (a shared machine only ever slows a run down).
+of `--repeats` timings, taken in turns (a shared machine only ever slows a run down).
 
     python bench/closed_loop.py                       # B = 4096, 1 thread, geo geo-a l1geo indi-a
     python bench/closed_loop.py --batch 100 4096 --threads 1 2 --controllers geo indi-a
@@ -65,16 +65,21 @@ def main() -> None:
     for n in args.threads:
         torch.set_num_threads(n)
         for B in args.batch:
-            ol = max(open_loop(B, max(5, int(round(args.duration / 0.01)))) for _ in range(args.repeats))
-            base = None
+            # the repeats are interleaved (open loop, each controller, again ...): a load that comes and goes
+            # slows every configuration alike instead of the one that happened to run then
+            best = {}
+            for _ in range(args.repeats):
+                best["open"] = max(best.get("open", 0.0), open_loop(B, max(5, int(round(args.duration / 0.01)))))
+                for name in args.controllers:
+                    cl = closed_loop(name, B, args.duration, args.checkpoint if name == "xadap" else None)
+                    best[name] = max(best.get(name, 0.0), cl)
+            ol, base = best["open"], None
             for name in args.controllers:
-                cl = max(closed_loop(name, B, args.duration, args.checkpoint if name == "xadap" else None)
-                         for _ in range(args.repeats))
+                cl = best[name]
                 cost = 1e6 * (1.0 / cl - 1.0 / ol)  # controller + sensors + allocation, per env-step
                 base = cost if base is None else base
                 print(f"| {n} | {B} | {name} | {cl:.3g} | {ol:.3g} | {cl / ol:.2f} | {cost:.2f} | {cost / base:.2f} |",
                       flush=True)
-
 
 if __name__ == "__main__":
     main()

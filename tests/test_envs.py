@@ -160,6 +160,26 @@ def test_episode_wind_is_redrawn_for_reset_envs_only_and_reaches_the_simulator()
     torch.testing.assert_close(task.priv[:, -3:], task.wind.velocity)
 
 
+def test_per_episode_motor_noise_gain_is_redrawn_for_reset_envs_only():
+    from diffquad.envs.randomization import DisturbanceMix
+
+    assert small_task().noise_gain is None and small_task().sim.motor_noise_gain is None  # default: no draw
+    task = small_task(n=400, disturbances=DisturbanceMix(motor_noise_gain=(0.5, 1.6)))
+    gain = task.noise_gain.clone()
+    assert task.sim.motor_noise_gain is task.noise_gain
+    assert 0.5 <= float(gain.min()) and float(gain.max()) <= 1.6 and float(gain.max() - gain.min()) > 0.9
+    task.step(task.prev_action)
+    task.sim.state.pos[2] += 10.0  # terminates env 2: only its gain is re-drawn
+    task.step(task.prev_action)
+    keep = torch.ones(400, dtype=torch.bool)
+    keep[2] = False
+    done = ~torch.isclose(task.noise_gain, gain)
+    assert bool(done[2]) and not bool(done[keep & (task.episode_length_buf > 0)].any())
+    assert task.sim.motor_noise_gain is task.noise_gain
+    with pytest.raises(ValueError, match="motor_noise_gain"):
+        DisturbanceMix(motor_noise_gain=(1.0, 0.5))
+
+
 def test_random_rate_commands_replace_the_outer_loop_at_the_episode_start():
     task = small_task(n=64, rate_command_share=0.5, rate_command_s=0.05)
     on = task.random_command.clone()

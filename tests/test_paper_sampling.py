@@ -99,3 +99,23 @@ def test_motor_noise_clipped_to_the_motor_range():
     # E[max(0, N(0, σ²))] = σ / √(2π)
     assert abs(float(clipped.mean()) - 50 / math.sqrt(2 * math.pi)) < 1.0
     torch.testing.assert_close(clipped, raw.clamp_min(0.0))
+
+
+def test_per_env_motor_noise_gain_scales_each_envs_noise():
+    """`QuadSim.motor_noise_gain` multiplies the same draws per env: gain 0 is noise-free, gain 2 is twice gain 1."""
+    p = QuadParams.large_quad(batch=3, dtype=torch.float64)
+    hover = QuadState.hover(p)
+
+    def one_step(gain):
+        sim = QuadSim(p, dt=0.01, disturbances=Disturbances(motor_noise_std=50.0), generator=_gen(5))
+        sim.motor_noise_gain = gain
+        sim.state = hover
+        sim.step(hover.rotor)
+        return sim.state.rotor - hover.rotor  # the command holds hover: what is left is the noise
+
+    plain = one_step(None)
+    scaled = one_step(torch.tensor([0.0, 1.0, 2.0], dtype=torch.float64))
+    assert float(scaled[0].abs().max()) < 1e-9
+    torch.testing.assert_close(scaled[1], plain[1])
+    torch.testing.assert_close(scaled[2], 2 * plain[2])
+    assert float(plain.abs().min()) > 0

@@ -386,6 +386,9 @@ class QuadSim:
     #: the motor noise of the batch is `noise_tiles` copies of the noise of its first B / noise_tiles envs
     #: (a stack of K controllers on the same trials: each sees the noise of an unstacked run of the trials)
     noise_tiles: int = 1
+    #: per-env multiplier [B] of `motor_noise_std` (None: 1 for every env); set by a caller that draws a noise
+    #: level per episode (the xadap training task), kept across `reset` (the caller owns it)
+    motor_noise_gain: Tensor | None = None
 
     def step(self, command: Tensor) -> QuadState:
         """Apply rotor-speed command [B,4] (rad/s; delayed by the latency buffer, clipped, held for dt) and
@@ -408,6 +411,8 @@ class QuadSim:
             )
             if self.noise_tiles > 1:
                 noise = noise.repeat(self.noise_tiles, 1)
+            if self.motor_noise_gain is not None:
+                noise = noise * self.motor_noise_gain[:, None]
         x, self.diverged = self._period(m, self.state.flat(), cmd, self.dt, self.substeps, self._wind, force,
                                         torque, self.terms, noise, self.diverged, d.motor_noise_clip)
         self.state = QuadState.from_flat(x)

@@ -219,7 +219,9 @@ class DisturbanceMix:
     `torque_per_weight_arm` (N m per N m of m·g·arm) as its magnitude range; latency_steps: inclusive integer
     range of actuation delay (control periods); wind_prob: share of envs with a steady wind (`EpisodeWind`,
     the wind scenario's mean-speed range, re-drawn per episode; installed by the task); motor_noise_std: rad/s
-    per period (batch-wide; 50 and clipped to the motor range as in the paper's code).
+    per period (50 and clipped to the motor range as in the paper's code); motor_noise_gain: range of a per-env
+    multiplier of it, drawn uniformly per episode by the task (default (1, 1): every env at motor_noise_std,
+    and nothing drawn).
     """
 
     payload_prob: float = 0.3
@@ -232,6 +234,7 @@ class DisturbanceMix:
     latency_steps: tuple[int, int] = (0, 2)
     motor_noise_std: float = 50.0
     motor_noise_clip: bool = True
+    motor_noise_gain: Range = (1.0, 1.0)
     payload_overrides: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -244,6 +247,9 @@ class DisturbanceMix:
             raise ValueError(f"DisturbanceMix.latency_steps must be integers 0 ≤ low ≤ high, got {self.latency_steps!r}")
         if not (0 <= self.motor_noise_std < math.inf):
             raise ValueError(f"DisturbanceMix.motor_noise_std must be finite and ≥ 0, got {self.motor_noise_std!r}")
+        lo, hi = self.motor_noise_gain
+        if not (0 <= lo <= hi < math.inf):
+            raise ValueError(f"DisturbanceMix.motor_noise_gain must be a range 0 ≤ low ≤ high, got {self.motor_noise_gain!r}")
         # building the scenarios validates their overrides once
         self.scenarios()
 

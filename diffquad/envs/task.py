@@ -221,6 +221,8 @@ class QuadTask:
         self.priv, self.prev_action, self.thrust_cmd, self.rate_cmd = z(PRIV_DIM), z(NUM_ACTIONS), z(), z(3)
         self.random_thrust, self.random_rates = z(), z(3)
         self.random_command = torch.zeros(B, dtype=torch.bool, device=self.device)
+        # per-env motor-noise multiplier, drawn per episode only when the mix asks for a range (not (1, 1))
+        self.noise_gain = z() if tuple(config.disturbances.motor_noise_gain) != (1.0, 1.0) else None
         self.history = z(config.history, OBS_DIM) if config.history else None
         self.episode_length_buf = torch.zeros(B, dtype=torch.long, device=self.device)
         self.last_reward_terms: dict[str, Tensor] = {}
@@ -290,6 +292,11 @@ class QuadTask:
             (n,), generator=g, device=self.device).to(self.dtype)
         self.random_rates = put(self.random_rates, rates)
         self.random_thrust = put(self.random_thrust, thrust.clamp(0.5 * GRAVITY, 1.5 * GRAVITY))
+        if self.noise_gain is not None:  # drawn last: the draws above stay those of a run without it
+            lo, hi = c.disturbances.motor_noise_gain
+            gain = lo + (hi - lo) * torch.rand((n,), generator=g, device=self.device).to(self.dtype)
+            self.noise_gain = put(self.noise_gain, gain)
+            self.sim.motor_noise_gain = self.noise_gain
         omega_max = true.omega_max if sel is None or sel.dtype != torch.bool else self.sim.params.omega_max
         self.prev_action = put(self.prev_action, rotor_speeds_to_action(start.rotor, omega_max))
         self.episode_length_buf = put(self.episode_length_buf, torch.zeros(n, dtype=torch.long, device=self.device))

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from diffquad.envs.randomization import DisturbanceMix
 from diffquad.envs.task import QuadTask, TaskConfig
 from policies.xadap.checkpoint import save_policy
 from policies.xadap.outer_loop import TiltPrioritizedLoop
@@ -56,6 +57,8 @@ class TrainConfig:
     head_hidden: tuple[int, ...] = (128, 128)
     state_hidden: tuple[int, ...] = (128, 128)
     critic_hidden: tuple[int, ...] = (128, 128)
+    #: per-episode multiplier range of the 50 rad/s motor noise (`DisturbanceMix.motor_noise_gain`)
+    motor_noise_gain: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
@@ -63,10 +66,11 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
+        DisturbanceMix(motor_noise_gain=tuple(self.motor_noise_gain))  # validates the range
 
 
-#: the TrainConfig fields that fix the network shapes (a resumed run or a phase-2 run keeps the run's own)
-ARCHITECTURE_FIELDS = ("head_hidden", "state_hidden", "critic_hidden")
+#: the TrainConfig fields that fix the network shapes and the task (a resumed or a phase-2 run keeps the run's own)
+ARCHITECTURE_FIELDS = ("head_hidden", "state_hidden", "critic_hidden", "motor_noise_gain")
 
 
 def ppo_config(cfg: TrainConfig) -> dict:
@@ -94,7 +98,8 @@ def ppo_config(cfg: TrainConfig) -> dict:
 
 
 def task_config(cfg: TrainConfig, num_envs: int, history: int = 0, seed_offset: int = 0) -> TaskConfig:
-    return TaskConfig(num_envs=num_envs, history=history, seed=cfg.seed + seed_offset, device=cfg.device)
+    return TaskConfig(num_envs=num_envs, history=history, seed=cfg.seed + seed_offset, device=cfg.device,
+                      disturbances=DisturbanceMix(motor_noise_gain=tuple(cfg.motor_noise_gain)))
 
 
 def latest_runner_checkpoint(folder: str | os.PathLike) -> Path | None:
@@ -232,7 +237,7 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     if summary.get("config") and (resume or "1" not in phases):  # continue with the run's own network sizes
         sizes = {k: tuple(summary["config"][k]) for k in ARCHITECTURE_FIELDS if k in summary["config"]}
         if any(getattr(cfg, k) != v for k, v in sizes.items()):
-            log(f"using the network sizes of the run in {str(out)!r}: {sizes}")
+            log(f"using the network sizes and task of the run in {str(out)!r}: {sizes}")
             cfg = dataclasses.replace(cfg, **sizes)
     summary["config"] = dataclasses.asdict(cfg)
     if "1" in phases:
