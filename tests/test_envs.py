@@ -163,8 +163,10 @@ def test_episode_wind_is_redrawn_for_reset_envs_only_and_reaches_the_simulator()
 def test_per_episode_motor_noise_gain_is_redrawn_for_reset_envs_only():
     from diffquad.envs.randomization import DisturbanceMix
 
-    assert small_task().noise_gain is None and small_task().sim.motor_noise_gain is None  # default: no draw
-    task = small_task(n=400, disturbances=DisturbanceMix(motor_noise_gain=(0.5, 1.6)))
+    fixed = small_task(disturbances=DisturbanceMix(motor_noise_gain=(1.0, 1.0)))
+    assert fixed.noise_gain is None and fixed.sim.motor_noise_gain is None  # (1, 1): nothing drawn
+    assert DisturbanceMix().motor_noise_gain == (0.5, 1.6)  # the training default
+    task = small_task(n=400)
     gain = task.noise_gain.clone()
     assert task.sim.motor_noise_gain is task.noise_gain
     assert 0.5 <= float(gain.min()) and float(gain.max()) <= 1.6 and float(gain.max() - gain.min()) > 0.9

@@ -220,8 +220,9 @@ class DisturbanceMix:
     range of actuation delay (control periods); wind_prob: share of envs with a steady wind (`EpisodeWind`,
     the wind scenario's mean-speed range, re-drawn per episode; installed by the task); motor_noise_std: rad/s
     per period (50 and clipped to the motor range as in the paper's code); motor_noise_gain: range of a per-env
-    multiplier of it, drawn uniformly per episode by the task (default (1, 1): every env at motor_noise_std,
-    and nothing drawn).
+    multiplier of it, drawn uniformly per episode by the task (0.5–1.6: 25–80 rad/s, so that the policy meets
+    the paper's 50 rad/s on vehicles whose hover speed is low or whose motors are slow with margin to spare;
+    (1, 1): every env at motor_noise_std, and nothing drawn).
     """
 
     payload_prob: float = 0.3
@@ -234,7 +235,7 @@ class DisturbanceMix:
     latency_steps: tuple[int, int] = (0, 2)
     motor_noise_std: float = 50.0
     motor_noise_clip: bool = True
-    motor_noise_gain: Range = (1.0, 1.0)
+    motor_noise_gain: Range = (0.5, 1.6)
     payload_overrides: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:

@@ -57,8 +57,8 @@ class TrainConfig:
     head_hidden: tuple[int, ...] = (128, 128)
     state_hidden: tuple[int, ...] = (128, 128)
     critic_hidden: tuple[int, ...] = (128, 128)
-    #: per-episode multiplier range of the 50 rad/s motor noise (`DisturbanceMix.motor_noise_gain`)
-    motor_noise_gain: tuple[float, float] = (1.0, 1.0)
+    #: per-episode multiplier range of the 50 rad/s motor noise (default: `DisturbanceMix`'s)
+    motor_noise_gain: tuple[float, float] = DisturbanceMix.motor_noise_gain
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
