@@ -81,5 +81,6 @@ def main() -> None:
                 print(f"| {n} | {B} | {name} | {cl:.3g} | {ol:.3g} | {cl / ol:.2f} | {cost:.2f} | {cost / base:.2f} |",
                       flush=True)
 
+
 if __name__ == "__main__":
     main()

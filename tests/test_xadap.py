@@ -243,3 +243,22 @@ def test_integral_action_removes_the_steady_offset_of_a_constant_force():
     assert without > 0.05 and with_ki < 0.3 * without, (without, with_ki)
     with pytest.raises(ValueError, match="integral_gain"):
         make_controller("xadap", integral_gain=(1.0, -1.0, 0.0))
+
+
+def test_a_continued_run_keeps_its_own_network_sizes_and_task():
+    """--resume / phase 2 alone take the sizes and the motor-noise gain from the run's summary.json config
+    (JSON lists); a run older than the gain (no key) trained without it and continues without it."""
+    import dataclasses
+    import json
+
+    from policies.xadap.training import TrainConfig, continued_config
+
+    cfg = TrainConfig()
+    saved = json.loads(json.dumps(dataclasses.asdict(TrainConfig(head_hidden=(64, 64), motor_noise_gain=(0.2, 2.0),
+                                                                 iterations=7))))
+    got = continued_config(cfg, saved)
+    assert (got.head_hidden, got.motor_noise_gain, got.state_hidden) == ((64, 64), (0.2, 2.0), (128, 128))
+    assert got.iterations == cfg.iterations  # not a run field: the command line's
+    del saved["motor_noise_gain"]
+    assert continued_config(cfg, saved).motor_noise_gain == (1.0, 1.0)
+    assert continued_config(cfg, dataclasses.asdict(cfg)) == cfg

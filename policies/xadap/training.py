@@ -69,8 +69,15 @@ class TrainConfig:
         DisturbanceMix(motor_noise_gain=tuple(self.motor_noise_gain))  # validates the range
 
 
-#: the TrainConfig fields that fix the network shapes and the task (a resumed or a phase-2 run keeps the run's own)
-ARCHITECTURE_FIELDS = ("head_hidden", "state_hidden", "critic_hidden", "motor_noise_gain")
+#: the TrainConfig fields a continued run (--resume, or phase 2 alone) takes from the run's summary.json: the
+#: network shapes and the task; a field the summary lacks (a run older than the field) has the value given here
+RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "motor_noise_gain": (1.0, 1.0)}
+
+
+def continued_config(cfg: TrainConfig, saved: dict) -> TrainConfig:
+    """`cfg` with the `RUN_FIELDS` of a run's saved config (its summary.json "config"); None = keep cfg's."""
+    kept = {k: saved[k] if k in saved else old for k, old in RUN_FIELDS.items()}
+    return dataclasses.replace(cfg, **{k: tuple(v) for k, v in kept.items() if v is not None})
 
 
 def ppo_config(cfg: TrainConfig) -> dict:
@@ -234,11 +241,12 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     out.mkdir(parents=True, exist_ok=True)
     summary_file = out / "summary.json"
     summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
-    if summary.get("config") and (resume or "1" not in phases):  # continue with the run's own network sizes
-        sizes = {k: tuple(summary["config"][k]) for k in ARCHITECTURE_FIELDS if k in summary["config"]}
-        if any(getattr(cfg, k) != v for k, v in sizes.items()):
-            log(f"using the network sizes and task of the run in {str(out)!r}: {sizes}")
-            cfg = dataclasses.replace(cfg, **sizes)
+    if summary.get("config") and (resume or "1" not in phases):  # continue with the run's own sizes and task
+        run_cfg = continued_config(cfg, summary["config"])
+        if run_cfg != cfg:
+            log(f"using the network sizes and task of the run in {str(out)!r}: "
+                f"{ {k: getattr(run_cfg, k) for k in RUN_FIELDS} }")
+            cfg = run_cfg
     summary["config"] = dataclasses.asdict(cfg)
     if "1" in phases:
         summary["phase1"] = train_phase1(cfg, out, resume, log)
@@ -257,5 +265,5 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     return summary
 
 
-__all__ = ["TrainConfig", "latest_runner_checkpoint", "load_phase1_actor", "ppo_config", "train", "train_phase1",
-           "train_phase2"]
+__all__ = ["RUN_FIELDS", "TrainConfig", "continued_config", "latest_runner_checkpoint", "load_phase1_actor",
+           "ppo_config", "train", "train_phase1", "train_phase2"]
