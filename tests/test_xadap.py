@@ -262,3 +262,25 @@ def test_a_continued_run_keeps_its_own_network_sizes_and_task():
     del saved["motor_noise_gain"]
     assert continued_config(cfg, saved).motor_noise_gain == (1.0, 1.0)
     assert continued_config(cfg, dataclasses.asdict(cfg)) == cfg
+
+
+def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):
+    """Phase 2 resumes its encoder only when it regressed the latent of today's latest phase-1 checkpoint (after
+    phase 1 went on it starts afresh); a fresh phase 1 into a folder with checkpoints is refused (phase 2 would
+    take the other run's latest checkpoint)."""
+    pytest.importorskip("rsl_rl")
+    from policies.xadap.training import TrainConfig, train
+
+    small = dict(num_envs=16, steps_per_env=4, adaptation_envs=8, adaptation_batch=4, seed=5)
+    quiet = lambda *a: None
+    s = train(TrainConfig(iterations=1, adaptation_steps=3, **small), tmp_path, log=quiet)
+    assert (s["phase2"]["steps"], s["phase2"]["phase1_checkpoint"]) == (3, "model_0.pt")
+    st = torch.load(tmp_path / "phase2" / "adaptation.pt", weights_only=True)
+    assert (st["step"], st["phase1_checkpoint"]) == (3, "model_0.pt")
+    s = train(TrainConfig(iterations=2, adaptation_steps=5, **small), tmp_path, resume=True, log=quiet)
+    assert s["phase1"]["iterations"] == 1
+    assert (s["phase2"]["steps"], s["phase2"]["phase1_checkpoint"]) == (5, "model_1.pt")  # afresh, all 5 steps
+    s = train(TrainConfig(iterations=2, adaptation_steps=7, **small), tmp_path, ("2",), resume=True, log=quiet)
+    assert s["phase2"]["steps"] == 2  # the same phase-1 checkpoint: steps 5 and 6 only
+    with pytest.raises(ValueError, match=r"model_1\.pt of an earlier run.*--resume"):
+        train(TrainConfig(iterations=1, adaptation_steps=3, **small), tmp_path, ("1",), log=quiet)

@@ -138,9 +138,12 @@ def train_phase1(cfg: TrainConfig, out: Path, resume: bool = False, log=print) -
     """PPO to `cfg.iterations` total iterations (continuing the latest checkpoint with `resume`)."""
     folder = out / "phase1"
     folder.mkdir(parents=True, exist_ok=True)
+    last = latest_runner_checkpoint(folder)
+    if last is not None and not resume:  # phase 2 takes the latest checkpoint: two runs must not share a folder
+        raise ValueError(f"{str(folder)!r} already holds {last.name} of an earlier run: continue it with --resume, "
+                         "or train into a new --out")
     runner = _make_runner(cfg, str(folder))
     done = 0
-    last = latest_runner_checkpoint(folder) if resume else None
     if last is not None:
         runner.load(str(last))
         done = runner.current_learning_iteration + 1  # model_<it>.pt is saved after iteration it
@@ -185,10 +188,15 @@ def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
     start = 0
     if resume and state_file.is_file():
         st = torch.load(state_file, map_location="cpu", weights_only=True)
-        policy.adaptation.load_state_dict(st["adaptation"])
-        opt.load_state_dict(st["optimizer"])
-        start = int(st["step"])
-        log(f"phase 2: resumed at step {start}")
+        if st.get("phase1_checkpoint") == source.name:
+            policy.adaptation.load_state_dict(st["adaptation"])
+            opt.load_state_dict(st["optimizer"])
+            start = int(st["step"])
+            log(f"phase 2: resumed at step {start}")
+        else:  # phase 1 went on since: that encoder regressed another actor's latent
+            log(f"phase 2: {state_file.name} was trained on the latent of "
+                f"{st.get('phase1_checkpoint') or 'an unrecorded phase-1 checkpoint'}, phase 1 is now at "
+                f"{source.name}: phase 2 starts afresh")
     torch.manual_seed(cfg.seed + 7)
     task = QuadTask(task_config(cfg, cfg.adaptation_envs, cfg.history, seed_offset=start + 1000),
                     TiltPrioritizedLoop())
@@ -221,7 +229,7 @@ def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
                 f"  {rate:,.0f} env-steps/s")
         if (step + 1) % 500 == 0 or step == cfg.adaptation_steps - 1:
             torch.save({"adaptation": policy.adaptation.state_dict(), "optimizer": opt.state_dict(),
-                        "step": step + 1}, state_file)
+                        "step": step + 1, "phase1_checkpoint": source.name}, state_file)
     writer.close()
     wall = time.time() - t0
     steps = (cfg.adaptation_steps - start) * B
