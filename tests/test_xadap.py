@@ -284,3 +284,36 @@ def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):
     assert s["phase2"]["steps"] == 2  # the same phase-1 checkpoint: steps 5 and 6 only
     with pytest.raises(ValueError, match=r"model_1\.pt of an earlier run.*--resume"):
         train(TrainConfig(iterations=1, adaptation_steps=3, **small), tmp_path, ("1",), log=quiet)
+
+
+def test_torchrun_processes_get_their_own_gpu_and_rank_zero_alone_writes(tmp_path, monkeypatch):
+    """Under torchrun (WORLD_SIZE > 1) rsl-rl trains one CUDA device per process: --device cuda becomes
+    cuda:<LOCAL_RANK>, a CPU device is a clear error (here, without a GPU, the CLI exits 2 before any work); a
+    worker rank trains phase 1 and writes no summary or policy; loading the phase-1 actor (phase 2, rank 0 alone)
+    does not join the process group."""
+    pytest.importorskip("rsl_rl")
+    from policies.xadap.training import TrainConfig, distributed_device, load_phase1_actor, train
+
+    assert distributed_device("cpu", {}) == ("cpu", 0, 1)
+    env = {"WORLD_SIZE": "4", "RANK": "5", "LOCAL_RANK": "1"}
+    assert distributed_device("cuda", env) == ("cuda:1", 5, 4)
+    assert distributed_device("cuda:1", env) == ("cuda:1", 5, 4)
+    for bad in ("cpu", "cuda:0"):
+        with pytest.raises(ValueError, match=r"torchrun \(WORLD_SIZE=4\).*cuda:1"):
+            distributed_device(bad, env)
+    cli = subprocess.run([sys.executable, str(ROOT / "train" / "xadap.py"), "--out", str(tmp_path / "cli")],
+                         capture_output=True, text=True, env={**__import__("os").environ, "WORLD_SIZE": "2"})
+    assert cli.returncode == 2 and "--device 'cpu' under torchrun" in cli.stderr
+    assert not (tmp_path / "cli").exists()
+
+    cfg = TrainConfig(num_envs=16, steps_per_env=4, iterations=1, adaptation_steps=2, adaptation_envs=8,
+                      adaptation_batch=4, seed=5)
+    from policies.xadap.training import RANK_SEED_STRIDE, _make_runner
+
+    seeds = [_make_runner(cfg, None, rank=r).env.task.cfg.seed for r in (0, 3)]
+    assert seeds == [5, 5 + 3 * RANK_SEED_STRIDE]  # each rank draws its own vehicles and disturbances
+    assert train(cfg, tmp_path / "w", rank=1, world_size=2, log=lambda *a: None) == {}
+    assert not (tmp_path / "w" / "summary.json").exists() and not (tmp_path / "w" / "xadap.pt").exists()
+    monkeypatch.setenv("WORLD_SIZE", "2")  # a CPU runner would refuse to join: the loader must stay alone
+    actor, source = load_phase1_actor(cfg, tmp_path / "w")
+    assert source.name == "model_0.pt" and not actor.training

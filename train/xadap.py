@@ -3,6 +3,7 @@
     python train/xadap.py                      # both phases, defaults (docs/xadap.md), into runs/xadap-<time>/
     python train/xadap.py --phase 1 --out runs/a   # PPO only;   --phase 2 --out runs/a: adaptation only
     python train/xadap.py --resume --out runs/a    # continue an interrupted run
+    torchrun --nproc_per_node=4 train/xadap.py --device cuda --out runs/a   # PPO on 4 GPUs (--num_envs each)
 Writes DIR/xadap.pt (deployable, same format as policies/checkpoints/xadap.pt) beside the rsl-rl checkpoints
 and TensorBoard logs; --export_to FILE also writes the policy there (e.g. policies/checkpoints/xadap.pt).
 """
@@ -44,13 +45,25 @@ def main(argv: list[str] | None = None) -> int:
                           motor_noise_gain=tuple(a.motor_noise_gain))
     except ValueError as e:
         ap.error(str(e))
-    if a.device.startswith("cuda"):
+    from policies.xadap.training import distributed_device
+
+    try:  # under torchrun: one GPU per process (--num_envs per process), rank 0 writes and runs phase 2
+        device, rank, world = distributed_device(a.device)
+    except ValueError as e:
+        ap.error(str(e))
+    if device != a.device:
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, device=device)
+    if device.startswith("cuda"):
         import torch
 
         if not torch.cuda.is_available():
-            ap.error(f"--device {a.device}: CUDA is not available here")
+            ap.error(f"--device {device}: CUDA is not available here")
     if a.resume and a.out is None:
         ap.error("--resume needs --out (the run folder to continue)")
+    if world > 1 and a.out is None:
+        ap.error(f"under torchrun (WORLD_SIZE={world}) give --out: every process must name the same folder")
     import torch
 
     torch.set_num_threads(max(1, a.threads))
@@ -59,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     from policies.xadap.training import train
 
     try:
-        summary = train(cfg, out, phases, resume=a.resume, export_to=Path(a.export_to) if a.export_to else None)
+        summary = train(cfg, out, phases, resume=a.resume, export_to=Path(a.export_to) if a.export_to else None,
+                        rank=rank, world_size=world)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

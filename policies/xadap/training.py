@@ -14,6 +14,7 @@ own rollouts (the student acts: DAgger-style), everything else frozen. Both resu
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import glob
@@ -109,6 +110,27 @@ def task_config(cfg: TrainConfig, num_envs: int, history: int = 0, seed_offset: 
                       disturbances=DisturbanceMix(motor_noise_gain=tuple(cfg.motor_noise_gain)))
 
 
+def distributed_device(device: str, environ=None) -> tuple[str, int, int]:
+    """(device, global rank, world size) of this process. Alone: `device` unchanged, rank 0 of 1. Under torchrun
+    (WORLD_SIZE > 1) rsl-rl trains one GPU per process over NCCL, so the device must be "cuda" or
+    "cuda:<LOCAL_RANK>" and becomes the latter; anything else is a ValueError that says so."""
+    env = os.environ if environ is None else environ
+    world = int(env.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return device, 0, 1
+    rank, local = int(env.get("RANK", "0")), int(env.get("LOCAL_RANK", "0"))
+    own = f"cuda:{local}"
+    if device not in ("cuda", own):
+        raise ValueError(f"--device {device!r} under torchrun (WORLD_SIZE={world}): every process trains on its own "
+                         f"GPU (this one: {own}), so give --device cuda; rsl-rl's multi-process training runs over "
+                         "NCCL, on CUDA only")
+    return own, rank, world
+
+
+#: seed offset of each torchrun rank's task (rank r draws its vehicles and disturbances from seed + r · this)
+RANK_SEED_STRIDE = 1009
+
+
 def latest_runner_checkpoint(folder: str | os.PathLike) -> Path | None:
     """The `model_<it>.pt` with the largest it in `folder` (None if there is none)."""
     best, best_it = None, -1
@@ -119,14 +141,17 @@ def latest_runner_checkpoint(folder: str | os.PathLike) -> Path | None:
     return best
 
 
-def _make_runner(cfg: TrainConfig, log_dir: str | None, num_envs: int | None = None, task: TaskConfig | None = None):
-    """An rsl-rl OnPolicyRunner on the xadap task (`task`: another task config, e.g. for tests)."""
+def _make_runner(cfg: TrainConfig, log_dir: str | None, num_envs: int | None = None, task: TaskConfig | None = None,
+                 rank: int = 0):
+    """An rsl-rl OnPolicyRunner on the xadap task (`task`: another task config, e.g. for tests). The networks
+    start from `cfg.seed` on every rank; the task of rank r from seed + r · RANK_SEED_STRIDE."""
     from rsl_rl.runners import OnPolicyRunner
 
     from diffquad.envs.rsl_rl_env import RslRlVecEnv
 
     torch.manual_seed(cfg.seed)
-    env = RslRlVecEnv(QuadTask(task or task_config(cfg, num_envs or cfg.num_envs), TiltPrioritizedLoop()))
+    task = task or task_config(cfg, num_envs or cfg.num_envs, seed_offset=rank * RANK_SEED_STRIDE)
+    env = RslRlVecEnv(QuadTask(task, TiltPrioritizedLoop()))
     runner = OnPolicyRunner(env, copy.deepcopy(ppo_config(cfg)), log_dir=log_dir, device=cfg.device)
     with torch.no_grad():  # collective near hover of a mid-range vehicle (a = 2/(T/W) − 1 ≈ −0.4), not at 0
         runner.alg.actor.mlp[-1].bias.zero_()
@@ -134,15 +159,18 @@ def _make_runner(cfg: TrainConfig, log_dir: str | None, num_envs: int | None = N
     return runner
 
 
-def train_phase1(cfg: TrainConfig, out: Path, resume: bool = False, log=print) -> dict:
-    """PPO to `cfg.iterations` total iterations (continuing the latest checkpoint with `resume`)."""
+def train_phase1(cfg: TrainConfig, out: Path, resume: bool = False, log=print, rank: int = 0,
+                 world_size: int = 1) -> dict:
+    """PPO to `cfg.iterations` total iterations (continuing the latest checkpoint with `resume`); `rank`: this
+    process's torchrun rank of `world_size` (rsl-rl averages the gradients and lets rank 0 alone write; the
+    env-steps counted are every process's)."""
     folder = out / "phase1"
     folder.mkdir(parents=True, exist_ok=True)
     last = latest_runner_checkpoint(folder)
     if last is not None and not resume:  # phase 2 takes the latest checkpoint: two runs must not share a folder
         raise ValueError(f"{str(folder)!r} already holds {last.name} of an earlier run: continue it with --resume, "
                          "or train into a new --out")
-    runner = _make_runner(cfg, str(folder))
+    runner = _make_runner(cfg, str(folder), rank=rank)
     done = 0
     if last is not None:
         runner.load(str(last))
@@ -154,9 +182,24 @@ def train_phase1(cfg: TrainConfig, out: Path, resume: bool = False, log=print) -
     if todo:
         runner.learn(todo, init_at_random_ep_len=(done == 0))
     wall = time.time() - t0
-    steps = todo * cfg.steps_per_env * cfg.num_envs
+    if world_size > 1 and torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()  # phase 2 runs on rank 0 alone
+    steps = todo * cfg.steps_per_env * cfg.num_envs * world_size
     return {"iterations": todo, "total_iterations": cfg.iterations, "env_steps": steps, "wall_s": round(wall, 1),
-            "env_steps_per_s": round(steps / wall, 1) if wall > 0 else None, "num_envs": cfg.num_envs}
+            "env_steps_per_s": round(steps / wall, 1) if wall > 0 else None, "num_envs": cfg.num_envs,
+            "processes": world_size}
+
+
+@contextlib.contextmanager
+def _one_process():
+    """rsl-rl's runner joins torchrun's process group when WORLD_SIZE > 1: loading the phase-1 actor (and phase 2,
+    which rank 0 runs alone) must not."""
+    saved = os.environ.pop("WORLD_SIZE", None)
+    try:
+        yield
+    finally:
+        if saved is not None:
+            os.environ["WORLD_SIZE"] = saved
 
 
 def load_phase1_actor(cfg: TrainConfig, out: Path):
@@ -164,7 +207,8 @@ def load_phase1_actor(cfg: TrainConfig, out: Path):
     last = latest_runner_checkpoint(out / "phase1")
     if last is None:
         raise ValueError(f"no phase-1 checkpoint (model_<it>.pt) in {str(out / 'phase1')!r}: run phase 1 first")
-    runner = _make_runner(cfg, None, num_envs=8)
+    with _one_process():
+        runner = _make_runner(cfg, None, num_envs=8)
     runner.load(str(last))
     actor = runner.alg.actor
     actor.eval()
@@ -243,8 +287,11 @@ def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
 
 
 def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), resume: bool = False,
-          export_to: Path | None = None, log=print) -> dict:
-    """Run the requested phases into `out` and write out/xadap.pt (after phase 2) and out/summary.json."""
+          export_to: Path | None = None, log=print, rank: int = 0, world_size: int = 1) -> dict:
+    """Run the requested phases into `out` and write out/xadap.pt (after phase 2) and out/summary.json.
+
+    rank > 0 (a torchrun worker): phase 1 only, writing nothing (rank 0 writes, then runs phase 2 alone); returns {}.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary_file = out / "summary.json"
@@ -255,9 +302,13 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
             log(f"using the network sizes and task of the run in {str(out)!r}: "
                 f"{ {k: getattr(run_cfg, k) for k in RUN_FIELDS} }")
             cfg = run_cfg
+    if rank:  # read-only above: the same sizes and task as rank 0
+        if "1" in phases:
+            train_phase1(cfg, out, resume, log, rank, world_size)
+        return {}
     summary["config"] = dataclasses.asdict(cfg)
     if "1" in phases:
-        summary["phase1"] = train_phase1(cfg, out, resume, log)
+        summary["phase1"] = train_phase1(cfg, out, resume, log, rank, world_size)
         summary_file.write_text(json.dumps(summary, indent=2))
     if "2" in phases:
         policy, summary["phase2"] = train_phase2(cfg, out, resume, log)
@@ -273,5 +324,5 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     return summary
 
 
-__all__ = ["RUN_FIELDS", "TrainConfig", "continued_config", "latest_runner_checkpoint", "load_phase1_actor",
+__all__ = ["RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device", "latest_runner_checkpoint", "load_phase1_actor",
            "ppo_config", "train", "train_phase1", "train_phase2"]
