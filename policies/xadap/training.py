@@ -324,5 +324,5 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     return summary
 
 
-__all__ = ["RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device", "latest_runner_checkpoint", "load_phase1_actor",
-           "ppo_config", "train", "train_phase1", "train_phase2"]
+__all__ = ["RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device",
+           "latest_runner_checkpoint", "load_phase1_actor", "ppo_config", "train", "train_phase1", "train_phase2"]
