@@ -1,5 +1,6 @@
 """xadap: training smoke test, checkpoint round trip, TorchScript export, errors, and the shipped policy's flights."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -302,7 +303,7 @@ def test_torchrun_processes_get_their_own_gpu_and_rank_zero_alone_writes(tmp_pat
         with pytest.raises(ValueError, match=r"torchrun \(WORLD_SIZE=4\).*cuda:1"):
             distributed_device(bad, env)
     cli = subprocess.run([sys.executable, str(ROOT / "train" / "xadap.py"), "--out", str(tmp_path / "cli")],
-                         capture_output=True, text=True, env={**__import__("os").environ, "WORLD_SIZE": "2"})
+                         capture_output=True, text=True, env={**os.environ, "WORLD_SIZE": "2"})
     assert cli.returncode == 2 and "--device 'cpu' under torchrun" in cli.stderr
     assert not (tmp_path / "cli").exists()
 
