@@ -103,20 +103,34 @@ def quat_to_rotmat(q: Tensor) -> Tensor:
     return flat.unflatten(-1, (3, 3))
 
 
+# Eager CPU kernels for an elementwise product broadcast across two tiny inner dimensions (M [...,3,3] · v
+# [...,1,3], or the outer product a [...,3,1] · b [...,1,3]) take a scalar loop, ≈ 8 ns per element on the
+# 2-core VM: at B = 1024 the old elementwise `mv` took 172 µs against 46 µs for a batched matrix product, and
+# `cross` as a bilinear form 586 µs against 85 µs for `torch.linalg.cross` (B = 100: 26 → 20 µs, 85 → 12 µs;
+# bench/sim_throughput.py has the effect on whole steps). Under torch.compile the elementwise forms stay:
+# there the compiler fuses them into the surrounding kernel, where a library call would break the fusion.
+
+
 def mv(M: Tensor, v: Tensor) -> Tensor:
-    """M v for batched 3×3 matrices [...,3,3] and vectors [...,3] (elementwise: no batched-matmul launch)."""
-    return (M * v.unsqueeze(-2)).sum(-1)
+    """M v for batched 3×3 matrices [...,3,3] and vectors [...,3] (broadcasting)."""
+    if torch.compiler.is_compiling():
+        return (M * v.unsqueeze(-2)).sum(-1)
+    return (M @ v.unsqueeze(-1)).squeeze(-1)
 
 
 def mtv(M: Tensor, v: Tensor) -> Tensor:
     """Mᵀ v for [...,3,3] and [...,3] (e.g. world → body with M = R)."""
-    return (M * v.unsqueeze(-1)).sum(-2)
+    if torch.compiler.is_compiling():
+        return (M * v.unsqueeze(-1)).sum(-2)
+    return (M.mT @ v.unsqueeze(-1)).squeeze(-1)
 
 
 def cross(a: Tensor, b: Tensor) -> Tensor:
-    """a × b for [...,3] vectors (broadcasting), as one matrix product of the products a_i b_j."""
+    """a × b for [...,3] vectors (broadcasting)."""
     a, b = torch.broadcast_tensors(a, b)
-    return _bilinear(a, b, _CROSS_COLS, "cross", _CROSS_C)
+    if torch.compiler.is_compiling():
+        return _bilinear(a, b, _CROSS_COLS, "cross", _CROSS_C)
+    return torch.linalg.cross(a, b, dim=-1)
 
 
 def rotmat_to_quat(R: Tensor) -> Tensor:
