@@ -40,7 +40,8 @@ HOVER_ACTION_GUESS = -0.4
 class TrainConfig:
     """Defaults of `python train/xadap.py` (the documented reproduce command uses them)."""
 
-    num_envs: int = 2048
+    #: 1024 envs reach the no-disturbance bar in as many iterations as 2048 (docs/xadap.md) at ≈ 2/3 the time
+    num_envs: int = 1024
     iterations: int = 500
     steps_per_env: int = 16
     adaptation_steps: int = 1500
