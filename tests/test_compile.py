@@ -7,9 +7,12 @@ from diffquad import Disturbances, QuadParams, QuadSim
 
 
 @pytest.mark.slow
-def test_compiled_sim_matches_eager():
+@pytest.mark.parametrize("vehicle", ["hummingbird", "large_quad"])
+def test_compiled_sim_matches_eager(vehicle):
+    """hummingbird: rotor aero and parasitic drag on (per-hub cross products); large_quad: without rotor aero, the
+    thrusts and moments as the wrench matrix times ω² — both have an eager and a compiled form (core.rotation)."""
     B = 8
-    p = QuadParams.hummingbird(batch=B)  # rotor aero and parasitic drag on
+    p = getattr(QuadParams, vehicle)(batch=B)
     gen = torch.Generator().manual_seed(0)
     f = 0.2 * torch.randn(B, 3, generator=gen)
     d = Disturbances(force=f, latency_steps=torch.arange(B) % 3)

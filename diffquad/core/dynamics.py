@@ -157,10 +157,7 @@ def body_wrench(
         planar = planar - speed * m.drag_quad * air_com_b
     if not terms.rotor_aero:
         # thrusts along body z only: (T, τ) = G diag(k_eff k_t) ω² (eqs. 5–6), one small matrix product
-        if torch.compiler.is_compiling():  # fusible elementwise form (see diffquad.core.rotation.mv)
-            tw = (m.wrench_matrix * (rotor * rotor)[:, None, :]).sum(-1)
-        else:  # a batched matrix product: 2.4-2.7x faster eager at B = 1024-4096 than the broadcast product
-            tw = (m.wrench_matrix @ (rotor * rotor).unsqueeze(-1)).squeeze(-1)
+        tw = mv(m.wrench_matrix, rotor * rotor)
         return Wrench(planar + tw[:, :1] * e_z, tw[:, 1:])
     air_origin = air_com_b - cross(omega, m.com)
     v_hub = air_origin[:, None, :] + cross(omega[:, None, :], m.hub)  # [B,4,3]

@@ -112,7 +112,7 @@ def quat_to_rotmat(q: Tensor) -> Tensor:
 
 
 def mv(M: Tensor, v: Tensor) -> Tensor:
-    """M v for batched 3×3 matrices [...,3,3] and vectors [...,3] (broadcasting)."""
+    """M v for batched matrices [...,n,m] (3×3 rotations, the 4×4 wrench matrix) and vectors [...,m] (broadcasting)."""
     if torch.compiler.is_compiling():
         return (M * v.unsqueeze(-2)).sum(-1)
     return (M @ v.unsqueeze(-1)).squeeze(-1)
