@@ -16,10 +16,16 @@ of the reference's own motion are added, the differential-flatness feed-forward 
 2011): h = (j_d − (z_d·j_d) z_d)/‖a‖, Ω_ff = Rᵀ R_des (−h·y_d, h·x_d, ψ̇_d z_d·e3), with j_d the reference
 jerk. Without it the commanded tilt lags the reference by the attitude time constant plus the inner loop's, which
 on a circle of radius r and angular rate w leaves an acceleration error ≈ τ r w³ (≈ 0.1 m of position error
-for a Crazyflie with τ_m 0.07 s on the 2 m, 0.2 Hz circle). Gains k_p (5, 5, 30) 1/s², k_d (4, 4, 9) 1/s,
-τ_rp 0.05 s as the original; τ_yaw 0.3 s instead of its 1 s (with 1 s our policy's small yaw-rate bias left
-≈ 26° of heading error). It needs no vehicle parameters (everything is per unit mass), so the same loop serves
-every vehicle. No host syncs.
+for a Crazyflie with τ_m 0.07 s on the 2 m, 0.2 Hz circle). Gains k_d (4, 4, 9) 1/s and τ_rp 0.05 s as the
+original; τ_yaw 0.3 s instead of its 1 s (with 1 s our policy's small yaw-rate bias left ≈ 26° of heading
+error). k_p (5, 5, 30) 1/s² as the original: the training's commands use it. The trained policy flies with
+`DEPLOYED_KP` (8, 8, 30) instead (train/xadap.py writes it into the checkpoint): the learned inner loop leaves
+a small acceleration error δa (on the clean Crazyflie circle its thrust ran 5.6 % over the command), and on a
+circle of angular rate w the PD loop turns it into a position error |δa| / |k_p − w² + i k_d w|, so 5 → 8
+shrinks that error 1.3×; measured on four trained policies it cut the RMSE by 20–25 % (docs/xadap.md). k_d stays,
+since the velocity feedback carries the motor noise (k_d 5 raised the heavy quad's noisy circle error); the
+commands stay at 5 in training, since the one run trained with 8 missed the heading bar (2.8°). It needs no
+vehicle parameters (everything is per unit mass), so the same loop serves every vehicle. No host syncs.
 """
 
 from __future__ import annotations
@@ -91,4 +97,13 @@ class TiltPrioritizedLoop:
         return thrust, rates
 
 
-__all__ = ["TiltPrioritizedLoop"]
+#: the x, y, z position gains (1/s²) a trained policy flies with (see the module docstring)
+DEPLOYED_KP = (8.0, 8.0, 30.0)
+
+
+def deployed_loop() -> TiltPrioritizedLoop:
+    """The outer loop a trained policy flies with: the training's loop with `DEPLOYED_KP`."""
+    return TiltPrioritizedLoop(kp=DEPLOYED_KP)
+
+
+__all__ = ["DEPLOYED_KP", "TiltPrioritizedLoop", "deployed_loop"]

@@ -30,7 +30,7 @@ import torch
 from diffquad.envs.randomization import DisturbanceMix
 from diffquad.envs.task import QuadTask, TaskConfig
 from policies.xadap.checkpoint import save_policy
-from policies.xadap.outer_loop import TiltPrioritizedLoop
+from policies.xadap.outer_loop import TiltPrioritizedLoop, deployed_loop
 
 #: initial output bias of the actor: the hover action of a vehicle with thrust-to-weight ≈ 3.3
 HOVER_ACTION_GUESS = -0.4
@@ -316,10 +316,10 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
         meta = {"seed": cfg.seed, "phase1": summary.get("phase1"), "phase2": summary["phase2"],
                 "config": dataclasses.asdict(cfg)}
         dt = TaskConfig().dt
-        save_policy(out / "xadap.pt", policy, TiltPrioritizedLoop(), dt, meta, cfg.latent_every)
+        save_policy(out / "xadap.pt", policy, deployed_loop(), dt, meta, cfg.latent_every)
         log(f"wrote {out / 'xadap.pt'}")
         if export_to is not None:
-            save_policy(export_to, policy, TiltPrioritizedLoop(), dt, meta, cfg.latent_every)
+            save_policy(export_to, policy, deployed_loop(), dt, meta, cfg.latent_every)
             log(f"wrote {export_to}")
         summary_file.write_text(json.dumps(summary, indent=2))
     return summary
