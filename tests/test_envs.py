@@ -127,6 +127,57 @@ def test_vehicle_family_ranges_and_the_vehicles_outside_them():
     assert wide.violations(QuadParams.preset("crazyflie", dtype=torch.float64)) == []
 
 
+def test_episode_wind_gusts_have_the_dryden_spread_and_correlation_and_follow_resets():
+    """Stationary Dryden gusts on the windy envs only: per-axis std = σ (σ_w/σ_u from the spec's ratio), one-step
+    correlation of u = exp(−dt V / L_u) (first-order filter, exact discretisation), re-drawn rows only."""
+    import math
+
+    from diffquad.envs.randomization import EpisodeWind
+    from diffquad.scenarios import dryden_low_altitude
+
+    B, dt = 4000, 0.01
+    w = EpisodeWind(B, 0.5, torch.Generator().manual_seed(3), "cpu", torch.float64, mean_speed=(2.0, 2.0),
+                    gusts=True, dt=dt, gust_generator=torch.Generator().manual_seed(4))
+    windy = w.velocity.norm(dim=-1) > 0
+    assert 0.45 < float(windy.double().mean()) < 0.55
+    L_u, _, _, ratio_w = dryden_low_altitude(2.0)
+    psi = torch.atan2(w.velocity[:, 1], w.velocity[:, 0])
+    along = torch.stack((torch.cos(psi), torch.sin(psi), torch.zeros_like(psi)), -1)
+    steps = [w.step(dt) - w.velocity for _ in range(60)]
+    g = torch.stack(steps)  # [T,B,3] gusts, world
+    assert g[:, ~windy].abs().max() == 0  # no mean wind, no gusts
+    sigma = w._sigma[windy, 0]
+    assert float(sigma.min()) >= 0.25 and float(sigma.max()) <= 0.5  # the wind scenario's gust_std range
+    u = (g[:, windy] * along[windy]).sum(-1) / sigma  # normalised along-wind gust
+    wz = g[:, windy, 2] / (sigma * ratio_w)
+    assert abs(float(u.pow(2).mean()) - 1) < 0.05 and abs(float(wz.pow(2).mean()) - 1) < 0.05
+    rho = float((u[1:] * u[:-1]).mean() / u.pow(2).mean())
+    assert abs(rho - math.exp(-dt * 2.0 / L_u)) < 0.01
+    before = {k: getattr(w, k).clone() for k in ("velocity", "_sigma", "_zu", "_z2", "_c0")}
+    w.reset(torch.tensor([5, 9]))
+    keep = torch.ones(B, dtype=torch.bool)
+    keep[[5, 9]] = False
+    for k, v in before.items():
+        assert torch.equal(getattr(w, k)[keep], v[keep]), k
+    with pytest.raises(ValueError, match="dt"):
+        EpisodeWind(4, 1.0, torch.Generator(), "cpu", torch.float32, gusts=True)
+    with pytest.raises(ValueError, match="dt"):
+        EpisodeWind(4, 1.0, torch.Generator(), "cpu", torch.float32, gusts=True, dt=0.01).step(0.02)
+
+
+def test_task_wind_gusts_reach_the_simulator_and_the_privileged_vector_keeps_the_mean():
+    from diffquad.envs.randomization import DisturbanceMix
+
+    task = small_task(disturbances=DisturbanceMix(wind_prob=1.0, wind_gusts=True))
+    task.step(task.prev_action)
+    gust = task.sim.wind - task.wind.velocity
+    assert float(gust.norm(dim=-1).min()) > 0  # every env windy, every env gusty
+    torch.testing.assert_close(task.priv[:, -3:], task.wind.velocity)
+    first = task.sim.wind.clone()
+    task.step(task.prev_action)
+    assert not torch.equal(task.sim.wind, first)  # the gusts move from one period to the next
+
+
 def test_episode_wind_is_redrawn_for_reset_envs_only_and_reaches_the_simulator():
     from diffquad.envs.randomization import DisturbanceMix, EpisodeWind
 

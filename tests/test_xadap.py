@@ -262,6 +262,14 @@ def test_a_continued_run_keeps_its_own_network_sizes_and_task():
     assert got.iterations == cfg.iterations  # not a run field: the command line's
     del saved["motor_noise_gain"]
     assert continued_config(cfg, saved).motor_noise_gain == (1.0, 1.0)
+    windy = json.loads(json.dumps(dataclasses.asdict(TrainConfig(wind_prob=0.3, wind_gusts=True))))
+    got = continued_config(cfg, windy)
+    assert (got.wind_prob, got.wind_gusts) == (0.3, True)
+    assert got.disturbance_mix().wind_gusts and got.disturbance_mix().wind_prob == 0.3
+    with pytest.raises(ValueError, match="wind_prob"):
+        TrainConfig(wind_gusts=True)  # gusts without any wind
+    del windy["wind_prob"], windy["wind_gusts"]  # a run older than the wind fields trained without wind
+    assert (continued_config(cfg, windy).wind_prob, continued_config(cfg, windy).wind_gusts) == (0.0, False)
     assert continued_config(cfg, dataclasses.asdict(cfg)) == cfg
 
 

@@ -36,13 +36,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--export_to", default=None, help="also write the deployable policy to this file")
     ap.add_argument("--motor_noise_gain", type=float, nargs=2, default=d.motor_noise_gain, metavar=("LO", "HI"),
                     help="per-episode multiplier range of the training's 50 rad/s motor noise")
+    ap.add_argument("--wind_prob", type=float, default=d.wind_prob,
+                    help="share of training episodes with a horizontal mean wind (0-3 m/s)")
+    ap.add_argument("--wind_gusts", action="store_true", default=d.wind_gusts,
+                    help="give that wind the evaluation's Dryden gusts")
     ap.add_argument("--threads", type=int, default=min(os.cpu_count() or 1, 8),
                     help="torch CPU threads (default: every core, at most 8; 1 is fastest on a busy box)")
     a = ap.parse_args(argv)
     try:
         cfg = TrainConfig(num_envs=a.num_envs, iterations=a.iterations, adaptation_steps=a.adaptation_steps,
                           adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
-                          motor_noise_gain=tuple(a.motor_noise_gain))
+                          motor_noise_gain=tuple(a.motor_noise_gain), wind_prob=a.wind_prob,
+                          wind_gusts=a.wind_gusts)
     except ValueError as e:
         ap.error(str(e))
     from policies.xadap.training import distributed_device

@@ -37,6 +37,7 @@ from diffquad.core.params import QuadParams
 from diffquad.core.vehicles import PRESETS
 from diffquad.scenarios import make_scenario
 from diffquad.scenarios.base import uniform
+from diffquad.scenarios.wind import dryden_advance, dryden_coefficients, dryden_low_altitude, dryden_output
 
 _F64 = torch.float64
 Range = tuple[float, float]
@@ -165,47 +166,95 @@ class VehicleFamily:
 
 
 class EpisodeWind:
-    """`WindModel` for training: a steady horizontal wind per env, re-drawn whenever the env is reset.
+    """`WindModel` for training: a horizontal mean wind per env, with Dryden gusts on request, re-drawn
+    whenever the env is reset.
 
     A share `prob` of the envs gets wind of a speed drawn from `mean_speed` (m/s; the `wind` scenario's
-    normal-mode range unless given) blowing toward a uniform azimuth; the others get none. `step(dt)` returns
-    the wind [B,3] (m/s, world); `reset(env_ids)` re-draws the given envs (an index tensor: only those rows
-    are drawn; a bool mask: every row is drawn and merged with `torch.where`, no host sync; None: all).
-    The Dryden gusts of the evaluation's wind are not modelled here (their filter constants depend on the
-    mean speed, fixed per model at construction)."""
+    normal-mode range unless given) blowing toward a uniform azimuth; the others get none. With `gusts` the
+    windy envs also get the wind scenario's Dryden turbulence (`diffquad.scenarios.wind`: gust std drawn from
+    its `gust_std` range, its altitude and minimum airspeed; the filters' time constants follow each episode's
+    mean speed, states start stationary) at the control period `dt`, driven by `gust_generator`. `step(dt)`
+    returns the wind [B,3] (m/s, world) of the coming period; `velocity` [B,3] is the mean wind (what the
+    privileged vector carries: the gusts cannot be known ahead). `reset(env_ids)` re-draws the given envs (an
+    index tensor: only those rows are drawn; a bool mask: every row is drawn and merged with `torch.where`, no
+    host sync; None: all). Without gusts no draw is made per step and the draws on reset are the same as before
+    gusts existed."""
 
     def __init__(self, batch: int, prob: float, generator: torch.Generator, device, dtype,
-                 mean_speed: Range | None = None) -> None:
+                 mean_speed: Range | None = None, gusts: bool = False, dt: float | None = None,
+                 gust_generator: torch.Generator | None = None) -> None:
         self.batch_size, self.prob, self.generator = int(batch), float(prob), generator
-        self.mean_speed = tuple(make_scenario("wind").config.mean_speed) if mean_speed is None else mean_speed
+        wind_cfg = make_scenario("wind").config
+        self.mean_speed = tuple(wind_cfg.mean_speed) if mean_speed is None else mean_speed
         _check_range("EpisodeWind.mean_speed", self.mean_speed)
         if not 0 <= self.prob <= 1:
             raise ValueError(f"EpisodeWind.prob must be in [0, 1], got {prob!r}")
+        self.gusts = bool(gusts)
+        if self.gusts and not (isinstance(dt, (int, float)) and 0 < dt < math.inf):
+            raise ValueError(f"EpisodeWind with gusts needs the control period dt > 0 (s), got {dt!r}")
+        self.dt = None if dt is None else float(dt)
+        self.gust_std, self.altitude, self.min_airspeed = tuple(wind_cfg.gust_std), wind_cfg.altitude, \
+            wind_cfg.min_airspeed
         self.device, self.dtype = torch.device(device), dtype
+        self.gust_generator = gust_generator if gust_generator is not None else generator
         self.velocity = torch.zeros(self.batch_size, 3, device=self.device, dtype=dtype)
         self.reset(None)
 
-    def _draw(self, n: int) -> Tensor:
+    def _draw(self, n: int) -> dict[str, Tensor]:
+        """Fresh draws for n envs: mean wind [n,3], and with gusts the Dryden parts (frame [n,3,3], sigma
+        [n,3], coefficients, stationary states)."""
         g = self.generator
         speed = uniform(g, (n,), *self.mean_speed)
         speed = speed * (torch.rand((n,), generator=g, device=g.device, dtype=_F64) < self.prob)
         psi = uniform(g, (n,), 0.0, 2.0 * math.pi)
-        v = torch.stack((speed * torch.cos(psi), speed * torch.sin(psi), torch.zeros_like(speed)), -1)
-        return v.to(self.device, self.dtype)
+        c, s, zero = torch.cos(psi), torch.sin(psi), torch.zeros_like(psi)
+        out = {"velocity": torch.stack((speed * c, speed * s, zero), -1).to(self.device, self.dtype)}
+        if not self.gusts:
+            return out
+        gust = uniform(g, (n,), *self.gust_std) * (speed > 0)  # no mean wind, no gusts
+        L_u, L_v, L_w, ratio_w = dryden_low_altitude(self.altitude)
+        V = speed.clamp_min(self.min_airspeed)
+        T = torch.stack((L_u / V, L_v / V, L_w / V), -1).to(self.device)
+        one = torch.ones_like(c)
+        frame = torch.stack((torch.stack((c, s, zero), -1), torch.stack((-s, c, zero), -1),
+                             torch.stack((zero, zero, one), -1)), -1)
+        coeffs = dryden_coefficients(T, self.dt, self.dtype)
+        gg = self.gust_generator
+        kw = {"generator": gg, "device": gg.device}
+        out.update(frame=frame.to(self.device, self.dtype),
+                   sigma=torch.stack((gust, gust, gust * ratio_w), -1).to(self.device, self.dtype),
+                   zu=torch.randn((n,), **kw).to(self.device, self.dtype),
+                   z2=(0.5 * torch.randn((n, 2, 2), **kw)).to(self.device, self.dtype),
+                   **{f"c{i}": v for i, v in enumerate(coeffs)})
+        return out
 
     def reset(self, env_ids: Tensor | None = None) -> None:
         if env_ids is None:
-            self.velocity = self._draw(self.batch_size)
+            for k, v in self._draw(self.batch_size).items():
+                setattr(self, "_" + k if k != "velocity" else k, v)
             return
         ids = torch.as_tensor(env_ids, device=self.device)
         if ids.dtype == torch.bool:
-            self.velocity = torch.where(ids[:, None], self._draw(self.batch_size), self.velocity)
+            new = self._draw(self.batch_size)
+            put = lambda old, v: torch.where(ids.reshape(-1, *([1] * (v.dim() - 1))), v, old)
         else:
             ids = ids.long().reshape(-1)
-            self.velocity = self.velocity.index_copy(0, ids, self._draw(ids.numel()))
+            new = self._draw(ids.numel())
+            put = lambda old, v: old.index_copy(0, ids, v)
+        for k, v in new.items():
+            name = "_" + k if k != "velocity" else k
+            setattr(self, name, put(getattr(self, name), v))
 
     def step(self, dt: float) -> Tensor:
-        return self.velocity
+        if not self.gusts:
+            return self.velocity
+        if abs(float(dt) - self.dt) > 1e-12:
+            raise ValueError(f"EpisodeWind was built for dt = {self.dt} s, stepped with {dt!r}")
+        wind = self.velocity + (self._frame @ dryden_output(self._zu, self._z2, self._sigma)[:, :, None]).squeeze(-1)
+        xi = torch.randn((self.batch_size, 5), generator=self.gust_generator, device=self.gust_generator.device)
+        coeffs = tuple(getattr(self, f"_c{i}") for i in range(9))
+        self._zu, self._z2 = dryden_advance(self._zu, self._z2, coeffs, xi.to(self.device, self.dtype))
+        return wind
 
 
 @dataclass(frozen=True)
@@ -217,8 +266,9 @@ class DisturbanceMix:
     force_prob / torque_prob: share of envs with a constant external force / torque for the whole episode,
     magnitude drawn by the force / torque scenario with `force_per_weight` (N per N of weight) and
     `torque_per_weight_arm` (N m per N m of m·g·arm) as its magnitude range; latency_steps: inclusive integer
-    range of actuation delay (control periods); wind_prob: share of envs with a steady wind (`EpisodeWind`,
-    the wind scenario's mean-speed range, re-drawn per episode; installed by the task); motor_noise_std: rad/s
+    range of actuation delay (control periods); wind_prob: share of envs with a horizontal mean wind
+    (`EpisodeWind`, the wind scenario's mean-speed range, re-drawn per episode; installed by the task);
+    wind_gusts: whether that wind carries the wind scenario's Dryden gusts; motor_noise_std: rad/s
     per period (50 and clipped to the motor range as in the paper's code); motor_noise_gain: range of a per-env
     multiplier of it, drawn uniformly per episode by the task (0.5–1.6: 25–80 rad/s, so that the policy meets
     the paper's 50 rad/s on vehicles whose hover speed is low or whose motors are slow with margin to spare;
@@ -227,6 +277,7 @@ class DisturbanceMix:
 
     payload_prob: float = 0.3
     wind_prob: float = 0.0
+    wind_gusts: bool = False
     rotoreff_delta: float = 0.3
     force_prob: float = 0.3
     force_per_weight: Range = (0.0, 0.15)

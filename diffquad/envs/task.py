@@ -208,7 +208,9 @@ class QuadTask:
         noise_gen = torch.Generator(self.device).manual_seed(config.seed + 1)
         pool_gen = torch.Generator().manual_seed(config.seed + 2)
         true, dist = self._draw(B)
-        self.wind = EpisodeWind(B, config.disturbances.wind_prob, self.generator, self.device, self.dtype)
+        self.wind = EpisodeWind(B, config.disturbances.wind_prob, self.generator, self.device, self.dtype,
+                                gusts=config.disturbances.wind_gusts, dt=config.dt,
+                                gust_generator=torch.Generator(self.device).manual_seed(config.seed + 3))
         dist.wind = self.wind
         self.sim = QuadSim(true, dt=config.dt, substeps=config.substeps, disturbances=dist, generator=noise_gen,
                            max_latency_steps=config.disturbances.latency_steps[1])

@@ -76,6 +76,42 @@ def dryden_low_altitude(altitude_m: float) -> tuple[float, float, float, float]:
     return L_uv, L_uv, h * FT, k**0.4
 
 
+def dryden_coefficients(time_constants: Tensor, dt: float, dtype: torch.dtype) -> tuple[Tensor, ...]:
+    """Exact discrete coefficients of the Dryden filters at period dt (s) for time constants [B,3] (T_u, T_v,
+    T_w in s, float64): (a_u, b_u, Φ11, Φ12, Φ21, Φ22, L11, L21, L22) in `dtype`, the u ones [B], the
+    second-order ones [B,2] for (v, w); L is the Cholesky factor of the process noise Q (module docstring)."""
+    r_u = dt / time_constants[:, 0]
+    a_u = torch.exp(-r_u)
+    b_u = torch.sqrt(-torch.expm1(-2.0 * r_u))
+    r = dt / time_constants[:, 1:]  # [B,2]
+    e = torch.exp(-r)
+    p11, p12, p21, p22 = e * (1 + r), e * r, -e * r, e * (1 - r)
+    q11 = 0.25 * torch.special.gammainc(torch.full_like(r, 3.0), 2.0 * r)
+    q12 = 0.5 * r * r * torch.exp(-2.0 * r)
+    q22 = 0.25 * (1.0 - torch.exp(-2.0 * r) * (1.0 - 2.0 * r + 2.0 * r * r))
+    l11 = torch.sqrt(q11)
+    l21 = torch.where(l11 > 0, q12 / l11.clamp_min(1e-300), torch.zeros_like(l11))
+    l22 = torch.sqrt((q22 - l21 * l21).clamp_min(0.0))
+    return tuple(x.to(dtype) for x in (a_u, b_u, p11, p12, p21, p22, l11, l21, l22))
+
+
+def dryden_output(zu: Tensor, z2: Tensor, sigma: Tensor) -> Tensor:
+    """Turbulence (u, v, w) [B,3] m/s of the normalised filter states zu [B], z2 [B,2,2] ([env, (v, w),
+    state]) with standard deviations sigma [B,3] m/s."""
+    vw = z2[..., 0] + _SQRT3 * z2[..., 1]
+    return sigma * torch.cat((zu[:, None], vw), -1)
+
+
+def dryden_advance(zu: Tensor, z2: Tensor, coeffs: tuple[Tensor, ...], xi: Tensor) -> tuple[Tensor, Tensor]:
+    """The filter states one period on: (zu [B], z2 [B,2,2]) driven by the unit normal draws xi [B,5]."""
+    a_u, b_u, p11, p12, p21, p22, l11, l21, l22 = coeffs
+    z1, z2_ = z2[..., 0], z2[..., 1]
+    n1, n2 = xi[:, 1:3], xi[:, 3:5]
+    zu = a_u * zu + b_u * xi[:, 0]
+    z2 = torch.stack((p11 * z1 + p12 * z2_ + l11 * n1, p21 * z1 + p22 * z2_ + l21 * n1 + l22 * n2), -1)
+    return zu, z2
+
+
 class DrydenWind:
     """Batched mean wind + Dryden turbulence, a `WindModel` (`reset(env_ids)`, `step(dt) -> [B,3]`).
 
@@ -129,26 +165,11 @@ class DrydenWind:
 
     # ------------------------------------------------------------------ filters
     def _coeffs(self, dt: float) -> tuple[Tensor, ...]:
-        """Exact discrete coefficients for period dt: (a_u, b_u, Φ11, Φ12, Φ21, Φ22, L11, L21, L22), the u
-        ones [B], the second-order ones [B,2] for (v, w)."""
+        """`dryden_coefficients` of this model's time constants at period dt, cached per dt."""
         hit = self._cache.get(dt)
-        if hit is not None:
-            return hit
-        r_u = dt / self._T64[:, 0]
-        a_u = torch.exp(-r_u)
-        b_u = torch.sqrt(-torch.expm1(-2.0 * r_u))
-        r = dt / self._T64[:, 1:]  # [B,2]
-        e = torch.exp(-r)
-        p11, p12, p21, p22 = e * (1 + r), e * r, -e * r, e * (1 - r)
-        q11 = 0.25 * torch.special.gammainc(torch.full_like(r, 3.0), 2.0 * r)
-        q12 = 0.5 * r * r * torch.exp(-2.0 * r)
-        q22 = 0.25 * (1.0 - torch.exp(-2.0 * r) * (1.0 - 2.0 * r + 2.0 * r * r))
-        l11 = torch.sqrt(q11)
-        l21 = torch.where(l11 > 0, q12 / l11.clamp_min(1e-300), torch.zeros_like(l11))
-        l22 = torch.sqrt((q22 - l21 * l21).clamp_min(0.0))
-        out = tuple(x.to(self.dtype) for x in (a_u, b_u, p11, p12, p21, p22, l11, l21, l22))
-        self._cache[dt] = out
-        return out
+        if hit is None:
+            hit = self._cache[dt] = dryden_coefficients(self._T64, dt, self.dtype)
+        return hit
 
     def reset(self, env_ids: Tensor | None = None) -> None:
         """Draw the filter states of the given envs (index tensor or bool mask; None: all) from the
@@ -167,21 +188,15 @@ class DrydenWind:
 
     def gust(self) -> Tensor:
         """Current turbulence (u, v, w) [B,3] m/s in the mean-wind frame."""
-        z1, z2 = self._z2[..., 0], self._z2[..., 1]
-        vw = z1 + _SQRT3 * z2
-        return self.sigma * torch.cat((self._zu[:, None], vw), -1)
+        return dryden_output(self._zu, self._z2, self.sigma)
 
     def step(self, dt: float) -> Tensor:
         """Wind velocity [B,3] (m/s, world) for the coming period of length dt (s); advances the filters."""
         if not self.turbulence:
             return self.mean
-        a_u, b_u, p11, p12, p21, p22, l11, l21, l22 = self._coeffs(float(dt))
         wind = self.mean + (self._frame @ self.gust()[:, :, None]).squeeze(-1)
         xi = torch.randn((self.batch_size, 5), generator=self.generator, device=self.device, dtype=self.dtype)
-        z1, z2 = self._z2[..., 0], self._z2[..., 1]
-        n1, n2 = xi[:, 1:3], xi[:, 3:5]
-        self._zu = a_u * self._zu + b_u * xi[:, 0]
-        self._z2 = torch.stack((p11 * z1 + p12 * z2 + l11 * n1, p21 * z1 + p22 * z2 + l21 * n1 + l22 * n2), -1)
+        self._zu, self._z2 = dryden_advance(self._zu, self._z2, self._coeffs(float(dt)), xi)
         return wind
 
 

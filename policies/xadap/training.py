@@ -61,6 +61,10 @@ class TrainConfig:
     critic_hidden: tuple[int, ...] = (128, 128)
     #: per-episode multiplier range of the 50 rad/s motor noise (default: `DisturbanceMix`'s)
     motor_noise_gain: tuple[float, float] = DisturbanceMix.motor_noise_gain
+    #: share of episodes with a steady horizontal wind, and whether it carries Dryden gusts (`EpisodeWind`;
+    #: off by default: wind in training cost precision at this budget, docs/xadap.md)
+    wind_prob: float = DisturbanceMix.wind_prob
+    wind_gusts: bool = DisturbanceMix.wind_gusts
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
@@ -68,18 +72,28 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
-        DisturbanceMix(motor_noise_gain=tuple(self.motor_noise_gain))  # validates the range
+        self.disturbance_mix()  # validates the ranges
+        if self.wind_gusts and not self.wind_prob > 0:
+            raise ValueError(f"wind_gusts gives the training's wind gusts, but wind_prob is {self.wind_prob!r}: "
+                             "no episode has wind (give wind_prob > 0, e.g. --wind_prob 0.3)")
+
+    def disturbance_mix(self) -> DisturbanceMix:
+        """The training task's `DisturbanceMix`: its defaults with this config's noise and wind fields."""
+        return DisturbanceMix(motor_noise_gain=tuple(self.motor_noise_gain), wind_prob=float(self.wind_prob),
+                              wind_gusts=bool(self.wind_gusts))
 
 
 #: the TrainConfig fields a continued run (--resume, or phase 2 alone) takes from the run's summary.json: the
 #: network shapes and the task; a field the summary lacks (a run older than the field) has the value given here
-RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "motor_noise_gain": (1.0, 1.0)}
+RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "motor_noise_gain": (1.0, 1.0),
+              "wind_prob": 0.0, "wind_gusts": False}
 
 
 def continued_config(cfg: TrainConfig, saved: dict) -> TrainConfig:
     """`cfg` with the `RUN_FIELDS` of a run's saved config (its summary.json "config"); None = keep cfg's."""
     kept = {k: saved[k] if k in saved else old for k, old in RUN_FIELDS.items()}
-    return dataclasses.replace(cfg, **{k: tuple(v) for k, v in kept.items() if v is not None})
+    return dataclasses.replace(cfg, **{k: tuple(v) if isinstance(v, (list, tuple)) else v
+                                       for k, v in kept.items() if v is not None})
 
 
 def ppo_config(cfg: TrainConfig) -> dict:
@@ -108,7 +122,7 @@ def ppo_config(cfg: TrainConfig) -> dict:
 
 def task_config(cfg: TrainConfig, num_envs: int, history: int = 0, seed_offset: int = 0) -> TaskConfig:
     return TaskConfig(num_envs=num_envs, history=history, seed=cfg.seed + seed_offset, device=cfg.device,
-                      disturbances=DisturbanceMix(motor_noise_gain=tuple(cfg.motor_noise_gain)))
+                      disturbances=cfg.disturbance_mix())
 
 
 def distributed_device(device: str, environ=None) -> tuple[str, int, int]:
