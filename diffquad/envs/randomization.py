@@ -37,7 +37,9 @@ from diffquad.core.params import QuadParams
 from diffquad.core.vehicles import PRESETS
 from diffquad.scenarios import make_scenario
 from diffquad.scenarios.base import uniform
-from diffquad.scenarios.wind import dryden_advance, dryden_coefficients, dryden_low_altitude, dryden_output
+from diffquad.scenarios.wind import (
+    dryden_advance, dryden_coefficients, dryden_low_altitude, dryden_output, dryden_time_constants, mean_wind_frame,
+)
 
 _F64 = torch.float64
 Range = tuple[float, float]
@@ -207,17 +209,13 @@ class EpisodeWind:
         speed = uniform(g, (n,), *self.mean_speed)
         speed = speed * (torch.rand((n,), generator=g, device=g.device, dtype=_F64) < self.prob)
         psi = uniform(g, (n,), 0.0, 2.0 * math.pi)
-        c, s, zero = torch.cos(psi), torch.sin(psi), torch.zeros_like(psi)
-        out = {"velocity": torch.stack((speed * c, speed * s, zero), -1).to(self.device, self.dtype)}
+        frame = mean_wind_frame(psi)
+        out = {"velocity": (speed[:, None] * frame[..., 0]).to(self.device, self.dtype)}
         if not self.gusts:
             return out
         gust = uniform(g, (n,), *self.gust_std) * (speed > 0)  # no mean wind, no gusts
-        L_u, L_v, L_w, ratio_w = dryden_low_altitude(self.altitude)
-        V = speed.clamp_min(self.min_airspeed)
-        T = torch.stack((L_u / V, L_v / V, L_w / V), -1).to(self.device)
-        one = torch.ones_like(c)
-        frame = torch.stack((torch.stack((c, s, zero), -1), torch.stack((-s, c, zero), -1),
-                             torch.stack((zero, zero, one), -1)), -1)
+        ratio_w = dryden_low_altitude(self.altitude)[3]
+        T = dryden_time_constants(speed, self.altitude, self.min_airspeed).to(self.device)
         coeffs = dryden_coefficients(T, self.dt, self.dtype)
         gg = self.gust_generator
         kw = {"generator": gg, "device": gg.device}

@@ -76,6 +76,23 @@ def dryden_low_altitude(altitude_m: float) -> tuple[float, float, float, float]:
     return L_uv, L_uv, h * FT, k**0.4
 
 
+def mean_wind_frame(azimuth: Tensor) -> Tensor:
+    """[B,3,3] columns e_u, e_v, e_w of the mean-wind frame in world axes for azimuths [B] (rad, from world x):
+    u along the mean wind, v horizontal 90° to its left, w up."""
+    c, s = torch.cos(azimuth), torch.sin(azimuth)
+    zero, one = torch.zeros_like(c), torch.ones_like(c)
+    return torch.stack((torch.stack((c, s, zero), -1), torch.stack((-s, c, zero), -1),
+                        torch.stack((zero, zero, one), -1)), -1)
+
+
+def dryden_time_constants(mean_speed: Tensor, altitude: float, min_airspeed: float) -> Tensor:
+    """[B,3] T_u, T_v, T_w (s) = L / V of the low-altitude scales at `altitude` (m), V = max(mean_speed [B]
+    m/s, min_airspeed); in mean_speed's dtype (float64 for `dryden_coefficients`)."""
+    L_u, L_v, L_w, _ = dryden_low_altitude(altitude)
+    V = mean_speed.clamp_min(min_airspeed)
+    return torch.stack((L_u / V, L_v / V, L_w / V), -1)
+
+
 def dryden_coefficients(time_constants: Tensor, dt: float, dtype: torch.dtype) -> tuple[Tensor, ...]:
     """Exact discrete coefficients of the Dryden filters at period dt (s) for time constants [B,3] (T_u, T_v,
     T_w in s, float64): (a_u, b_u, Φ11, Φ12, Φ21, Φ22, L11, L21, L22) in `dtype`, the u ones [B], the
@@ -145,15 +162,12 @@ class DrydenWind:
             raise ValueError(f"mean_speed, azimuth and gust_std must all have shape ({B},)")
         L_u, L_v, L_w, ratio_w = dryden_low_altitude(float(altitude))
         V = speed.clamp_min(float(min_airspeed))
-        c, s = torch.cos(psi), torch.sin(psi)
-        zero, one = torch.zeros_like(c), torch.ones_like(c)
-        # columns: e_u, e_v, e_w in world axes  [B,3,3]
-        self._frame = torch.stack((torch.stack((c, s, zero), -1), torch.stack((-s, c, zero), -1),
-                                   torch.stack((zero, zero, one), -1)), -1).to(dtype)
-        self.mean = (speed[:, None] * torch.stack((c, s, zero), -1)).to(dtype)  # [B,3] m/s world
+        frame = mean_wind_frame(psi)  # float64
+        self._frame = frame.to(dtype)
+        self.mean = (speed[:, None] * frame[..., 0]).to(dtype)  # [B,3] m/s world
         self.airspeed = V.to(dtype)
         self.sigma = torch.stack((gust, gust, gust * ratio_w), -1).to(dtype)  # [B,3] m/s (u, v, w)
-        self._T64 = torch.stack((L_u / V, L_v / V, L_w / V), -1)  # [B,3] s, float64
+        self._T64 = dryden_time_constants(speed, float(altitude), float(min_airspeed))  # [B,3] s, float64
         self.time_constants = self._T64.to(dtype)
         self.length_scales = (L_u, L_v, L_w)
         self.generator = torch.Generator(device=device)

@@ -61,7 +61,7 @@ class TrainConfig:
     critic_hidden: tuple[int, ...] = (128, 128)
     #: per-episode multiplier range of the 50 rad/s motor noise (default: `DisturbanceMix`'s)
     motor_noise_gain: tuple[float, float] = DisturbanceMix.motor_noise_gain
-    #: share of episodes with a steady horizontal wind, and whether it carries Dryden gusts (`EpisodeWind`;
+    #: share of episodes with a horizontal mean wind, and whether it carries Dryden gusts (`EpisodeWind`;
     #: off by default: wind in training cost precision at this budget, docs/xadap.md)
     wind_prob: float = DisturbanceMix.wind_prob
     wind_gusts: bool = DisturbanceMix.wind_gusts
