@@ -38,7 +38,7 @@ from diffquad.core.vehicles import PRESETS
 from diffquad.scenarios import make_scenario
 from diffquad.scenarios.base import uniform
 from diffquad.scenarios.wind import (
-    dryden_advance, dryden_coefficients, dryden_low_altitude, dryden_output, dryden_time_constants, mean_wind_frame,
+    dryden_advance, dryden_coefficients, dryden_output, dryden_sigma, dryden_time_constants, mean_wind_frame,
 )
 
 _F64 = torch.float64
@@ -214,13 +214,12 @@ class EpisodeWind:
         if not self.gusts:
             return out
         gust = uniform(g, (n,), *self.gust_std) * (speed > 0)  # no mean wind, no gusts
-        ratio_w = dryden_low_altitude(self.altitude)[3]
         T = dryden_time_constants(speed, self.altitude, self.min_airspeed).to(self.device)
         coeffs = dryden_coefficients(T, self.dt, self.dtype)
         gg = self.gust_generator
         kw = {"generator": gg, "device": gg.device}
         out.update(frame=frame.to(self.device, self.dtype),
-                   sigma=torch.stack((gust, gust, gust * ratio_w), -1).to(self.device, self.dtype),
+                   sigma=dryden_sigma(gust, self.altitude).to(self.device, self.dtype),
                    zu=torch.randn((n,), **kw).to(self.device, self.dtype),
                    z2=(0.5 * torch.randn((n, 2, 2), **kw)).to(self.device, self.dtype),
                    **{f"c{i}": v for i, v in enumerate(coeffs)})

@@ -93,6 +93,13 @@ def dryden_time_constants(mean_speed: Tensor, altitude: float, min_airspeed: flo
     return torch.stack((L_u / V, L_v / V, L_w / V), -1)
 
 
+def dryden_sigma(gust_std: Tensor, altitude: float) -> Tensor:
+    """[B,3] standard deviations (σ_u, σ_v, σ_w) m/s: σ_u = σ_v = gust_std [B], σ_w from the spec's ratio at
+    `altitude` (m)."""
+    ratio_w = dryden_low_altitude(altitude)[3]
+    return torch.stack((gust_std, gust_std, gust_std * ratio_w), -1)
+
+
 def dryden_coefficients(time_constants: Tensor, dt: float, dtype: torch.dtype) -> tuple[Tensor, ...]:
     """Exact discrete coefficients of the Dryden filters at period dt (s) for time constants [B,3] (T_u, T_v,
     T_w in s, float64): (a_u, b_u, Φ11, Φ12, Φ21, Φ22, L11, L21, L22) in `dtype`, the u ones [B], the
@@ -160,13 +167,13 @@ class DrydenWind:
         self.batch_size = B = speed.shape[0]
         if psi.shape[0] != B or gust.shape[0] != B:
             raise ValueError(f"mean_speed, azimuth and gust_std must all have shape ({B},)")
-        L_u, L_v, L_w, ratio_w = dryden_low_altitude(float(altitude))
+        L_u, L_v, L_w, _ = dryden_low_altitude(float(altitude))
         V = speed.clamp_min(float(min_airspeed))
         frame = mean_wind_frame(psi)  # float64
         self._frame = frame.to(dtype)
         self.mean = (speed[:, None] * frame[..., 0]).to(dtype)  # [B,3] m/s world
         self.airspeed = V.to(dtype)
-        self.sigma = torch.stack((gust, gust, gust * ratio_w), -1).to(dtype)  # [B,3] m/s (u, v, w)
+        self.sigma = dryden_sigma(gust, float(altitude)).to(dtype)  # [B,3] m/s (u, v, w)
         self._T64 = dryden_time_constants(speed, float(altitude), float(min_airspeed))  # [B,3] s, float64
         self.time_constants = self._T64.to(dtype)
         self.length_scales = (L_u, L_v, L_w)
