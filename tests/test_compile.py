@@ -26,3 +26,47 @@ def test_compiled_sim_matches_eager(vehicle):
         fast.step(c)
     torch.testing.assert_close(fast.state.flat(), eager.state.flat(), rtol=1e-5, atol=1e-5)
     assert fast.diverged.tolist() == eager.diverged.tolist() == [i == 3 for i in range(B)]
+
+
+def test_a_failing_compile_falls_back_to_eager_with_a_warning(monkeypatch):
+    """Where torch.compile cannot build (no C++ compiler, no Triton) the simulator warns once, naming the error,
+    and steps eagerly: the same numbers as an eager simulator, bit for bit."""
+    calls = []
+
+    def broken_compile(fn, **kwargs):
+        def compiled(*args, **kw):
+            calls.append(1)
+            raise RuntimeError("InvalidCxxCompiler: no working C++ compiler found")
+        return compiled
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    B = 4
+    p = QuadParams.large_quad(batch=B)
+    eager, fallback = QuadSim(p), QuadSim(p, compile=True)
+    cmd = p.hover_rotor_speeds() * 1.01
+    with pytest.warns(RuntimeWarning, match="torch.compile of the simulator failed .*InvalidCxxCompiler"):
+        fallback.step(cmd)
+    eager.step(cmd)
+    for _ in range(3):
+        eager.step(cmd)
+        fallback.step(cmd)
+    assert calls == [1]  # tried once, then eager for good
+    assert torch.equal(fallback.state.flat(), eager.state.flat())
+
+
+def test_training_compiles_phase_one_only():
+    """`train/xadap.py` steps phase 1's simulator compiled by default (`TrainConfig.compile_sim`), and a task
+    config carries the choice to its simulator (eager unless asked)."""
+    pytest.importorskip("rsl_rl")
+    from diffquad.envs.task import QuadTask, TaskConfig
+    from policies.xadap.outer_loop import TiltPrioritizedLoop
+    from policies.xadap.training import TrainConfig, _make_runner, task_config
+
+    assert TrainConfig().compile_sim is True and TaskConfig().compile is False
+    assert task_config(TrainConfig(), 8).compile is False  # phase 2's task
+    runner = _make_runner(TrainConfig(num_envs=8), None)  # builds, does not step: nothing compiles yet
+    assert runner.env.task.cfg.compile is True
+    from diffquad.core.sim import control_period
+
+    assert runner.env.task.sim._period is not control_period
+    assert QuadTask(TaskConfig(num_envs=8), TiltPrioritizedLoop()).sim._period is control_period

@@ -125,7 +125,7 @@ def test_short_training_is_deterministic_and_updates_the_policy():
     pytest.importorskip("rsl_rl")
     from policies.xadap.training import TrainConfig, _make_runner
 
-    cfg = TrainConfig(num_envs=32, iterations=2, steps_per_env=8, seed=3)
+    cfg = TrainConfig(num_envs=32, iterations=2, steps_per_env=8, seed=3, compile_sim=False)
 
     def run():
         runner = _make_runner(cfg, None)
@@ -280,7 +280,7 @@ def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):
     pytest.importorskip("rsl_rl")
     from policies.xadap.training import TrainConfig, train
 
-    small = dict(num_envs=16, steps_per_env=4, adaptation_envs=8, adaptation_batch=4, seed=5)
+    small = dict(num_envs=16, steps_per_env=4, adaptation_envs=8, adaptation_batch=4, seed=5, compile_sim=False)
     quiet = lambda *a: None
     s = train(TrainConfig(iterations=1, adaptation_steps=3, **small), tmp_path, log=quiet)
     assert (s["phase2"]["steps"], s["phase2"]["phase1_checkpoint"]) == (3, "model_0.pt")
@@ -320,7 +320,7 @@ def test_torchrun_processes_get_their_own_gpu_and_rank_zero_alone_writes(tmp_pat
     assert not (tmp_path / "cli").exists()
 
     cfg = TrainConfig(num_envs=16, steps_per_env=4, iterations=1, adaptation_steps=2, adaptation_envs=8,
-                      adaptation_batch=4, seed=5)
+                      adaptation_batch=4, seed=5, compile_sim=False)
     from policies.xadap.training import RANK_SEED_STRIDE, _make_runner
 
     seeds = [_make_runner(cfg, None, rank=r).env.task.cfg.seed for r in (0, 3)]

@@ -7,6 +7,8 @@ finite state and flagged in `diverged`, and the rest of the batch keeps running.
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from torch import Tensor
 
@@ -58,13 +60,37 @@ def control_period(
     return torch.where(ok[:, None], new, x), diverged | ~finite
 
 
+def compiled_or_eager(fn):
+    """`fn` through `torch.compile` (one full graph, static shapes), or `fn` itself where compiling fails: the
+    first call compiles, and if that raises (no C++ compiler for the CPU backend, no Triton on a GPU, ...) it
+    warns once, naming the error, and every call runs `fn` eagerly. A failure of a later recompile is raised."""
+    compiled = torch.compile(fn, fullgraph=True, dynamic=False)
+    chosen = []
+
+    def period(*args, **kwargs):
+        if chosen:
+            return chosen[0](*args, **kwargs)
+        try:
+            out = compiled(*args, **kwargs)
+        except Exception as e:  # noqa: BLE001 - any backend failure; a genuine error reappears in eager below
+            msg = str(e).strip().splitlines()[0][:200] if str(e).strip() else ""
+            warnings.warn(f"torch.compile of the simulator failed ({type(e).__name__}: {msg}); running it eagerly",
+                          RuntimeWarning, stacklevel=3)
+            chosen.append(fn)
+            return fn(*args, **kwargs)
+        chosen.append(compiled)
+        return out
+
+    return period
+
+
 class QuadSim:
     """Batched simulator of `params.batch_size` vehicles.
 
     params: the true vehicle(s) (payload excluded: it comes from `disturbances`); dt: control period (s);
     substeps: RK4 substeps per period (default: `default_substeps`); disturbances: what to apply;
     generator: a `torch.Generator` for motor noise; compile: run the per-period integration through
-    `torch.compile` (fast path; the first step compiles for 10–60 s, once per batch size and term set; torch
+    `torch.compile` (fast path, eager where compiling fails; the first step compiles for 10–60 s, once per batch size and term set; torch
     keeps at most 8 versions per function, so reset with `torch._dynamo.reset()` when sweeping many batch
     sizes in one process); all_terms: evaluate every term of
     the dynamics even where the vehicle's coefficients are zero (default: only the groups it has, exact);
@@ -97,7 +123,7 @@ class QuadSim:
         self.params = params
         self.generator = generator
         self.all_terms = all_terms
-        self._period = torch.compile(control_period, fullgraph=True, dynamic=False) if compile else control_period
+        self._period = compiled_or_eager(control_period) if compile else control_period
         if max_latency_steps is not None and (isinstance(max_latency_steps, bool) or
                                               not isinstance(max_latency_steps, int) or max_latency_steps < 0):
             raise ValueError(f"max_latency_steps must be an integer ≥ 0 or None, got {max_latency_steps!r}")

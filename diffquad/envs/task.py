@@ -138,7 +138,8 @@ class TaskConfig:
     command instead of the outer loop's — body rates ~ N(0, rate_command_std) rad/s (clipped to ±2σ: at most
     ≈ 80° of tilt) and a mass-normalised thrust ~ N(mean, std) m/s² (clipped to [0.5 g, 1.5 g]); the statistics are those implied
     by the original xadap's observation normaliser — so the policy tracks rate and thrust commands beyond
-    what trajectory following asks for, and learns to recover when the outer loop takes over."""
+    what trajectory following asks for, and learns to recover when the outer loop takes over. compile: step the
+    simulator through `torch.compile` (`QuadSim(compile=True)`; eager where compiling fails)."""
 
     num_envs: int = 1024
     dt: float = 0.01
@@ -162,6 +163,7 @@ class TaskConfig:
     max_pos_error: float = 2.0
     seed: int = 0
     device: str = "cpu"
+    compile: bool = False
     vehicles: VehicleFamily = field(default_factory=VehicleFamily)
     disturbances: DisturbanceMix = field(default_factory=DisturbanceMix)
     rewards: RewardWeights = field(default_factory=RewardWeights)
@@ -213,7 +215,7 @@ class QuadTask:
                                 gust_generator=torch.Generator(self.device).manual_seed(config.seed + 3))
         dist.wind = self.wind
         self.sim = QuadSim(true, dt=config.dt, substeps=config.substeps, disturbances=dist, generator=noise_gen,
-                           max_latency_steps=config.disturbances.latency_steps[1])
+                           compile=config.compile, max_latency_steps=config.disturbances.latency_steps[1])
         self.pool = RandomPrimitives(config.trajectory_pool, generator=pool_gen,
                                      duration=max(config.episode_s, 5.0)).to(
             self.device, self.dtype)

@@ -65,6 +65,10 @@ class TrainConfig:
     #: off by default: wind in training cost precision at this budget, docs/xadap.md)
     wind_prob: float = DisturbanceMix.wind_prob
     wind_gusts: bool = DisturbanceMix.wind_gusts
+    #: step phase 1's simulator through torch.compile (`QuadSim(compile=True)`, eager where compiling fails): a
+    #: PPO iteration at 1024 envs 2.08 -> 1.77 s on 2 cores, for 139 s of compiling with a fresh cache (29 s
+    #: warm); phase 2's shorter run stays eager (docs/xadap.md, "Training runs", run I)
+    compile_sim: bool = True
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
@@ -120,9 +124,10 @@ def ppo_config(cfg: TrainConfig) -> dict:
     }
 
 
-def task_config(cfg: TrainConfig, num_envs: int, history: int = 0, seed_offset: int = 0) -> TaskConfig:
+def task_config(cfg: TrainConfig, num_envs: int, history: int = 0, seed_offset: int = 0,
+                compile: bool = False) -> TaskConfig:
     return TaskConfig(num_envs=num_envs, history=history, seed=cfg.seed + seed_offset, device=cfg.device,
-                      disturbances=cfg.disturbance_mix())
+                      disturbances=cfg.disturbance_mix(), compile=compile)
 
 
 def distributed_device(device: str, environ=None) -> tuple[str, int, int]:
@@ -165,7 +170,8 @@ def _make_runner(cfg: TrainConfig, log_dir: str | None, num_envs: int | None = N
     from diffquad.envs.rsl_rl_env import RslRlVecEnv
 
     torch.manual_seed(cfg.seed)
-    task = task or task_config(cfg, num_envs or cfg.num_envs, seed_offset=rank * RANK_SEED_STRIDE)
+    task = task or task_config(cfg, num_envs or cfg.num_envs, seed_offset=rank * RANK_SEED_STRIDE,
+                               compile=cfg.compile_sim)
     env = RslRlVecEnv(QuadTask(task, TiltPrioritizedLoop()))
     runner = OnPolicyRunner(env, copy.deepcopy(ppo_config(cfg)), log_dir=log_dir, device=cfg.device)
     with torch.no_grad():  # collective near hover of a mid-range vehicle (a = 2/(T/W) − 1 ≈ −0.4), not at 0
@@ -223,7 +229,7 @@ def load_phase1_actor(cfg: TrainConfig, out: Path):
     if last is None:
         raise ValueError(f"no phase-1 checkpoint (model_<it>.pt) in {str(out / 'phase1')!r}: run phase 1 first")
     with _one_process():
-        runner = _make_runner(cfg, None, num_envs=8)
+        runner = _make_runner(dataclasses.replace(cfg, compile_sim=False), None, num_envs=8)  # only loads
     runner.load(str(last))
     actor = runner.alg.actor
     actor.eval()
