@@ -65,20 +65,21 @@ def compiled_or_eager(fn):
     first call compiles, and if that raises (no C++ compiler for the CPU backend, no Triton on a GPU, ...) it
     warns once, naming the error, and every call runs `fn` eagerly. A failure of a later recompile is raised."""
     compiled = torch.compile(fn, fullgraph=True, dynamic=False)
-    chosen = []
+    chosen = None  # the function every call after the first runs
 
     def period(*args, **kwargs):
-        if chosen:
-            return chosen[0](*args, **kwargs)
+        nonlocal chosen
+        if chosen is not None:
+            return chosen(*args, **kwargs)
         try:
             out = compiled(*args, **kwargs)
         except Exception as e:  # noqa: BLE001 - any backend failure; a genuine error reappears in eager below
-            msg = str(e).strip().splitlines()[0][:200] if str(e).strip() else ""
-            warnings.warn(f"torch.compile of the simulator failed ({type(e).__name__}: {msg}); running it eagerly",
-                          RuntimeWarning, stacklevel=3)
-            chosen.append(fn)
+            first_line = (str(e).strip().splitlines() or [""])[0][:200]
+            warnings.warn(f"torch.compile of the simulator failed ({type(e).__name__}: {first_line}); running it "
+                          "eagerly", RuntimeWarning, stacklevel=3)
+            chosen = fn
             return fn(*args, **kwargs)
-        chosen.append(compiled)
+        chosen = compiled
         return out
 
     return period
@@ -90,9 +91,9 @@ class QuadSim:
     params: the true vehicle(s) (payload excluded: it comes from `disturbances`); dt: control period (s);
     substeps: RK4 substeps per period (default: `default_substeps`); disturbances: what to apply;
     generator: a `torch.Generator` for motor noise; compile: run the per-period integration through
-    `torch.compile` (fast path, eager where compiling fails; the first step compiles for 10–60 s, once per batch size and term set; torch
-    keeps at most 8 versions per function, so reset with `torch._dynamo.reset()` when sweeping many batch
-    sizes in one process); all_terms: evaluate every term of
+    `torch.compile` (fast path, eager where compiling fails: `compiled_or_eager`; the first step compiles for
+    10–60 s, once per batch size and term set; torch keeps at most 8 versions per function, so reset with
+    `torch._dynamo.reset()` when sweeping many batch sizes in one process); all_terms: evaluate every term of
     the dynamics even where the vehicle's coefficients are zero (default: only the groups it has, exact);
     max_latency_steps: length of the latency ring buffer minus one (default: the largest latency of the
     initial disturbances). The term set and the buffer length are fixed at construction (and by

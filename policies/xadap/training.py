@@ -229,7 +229,8 @@ def load_phase1_actor(cfg: TrainConfig, out: Path):
     if last is None:
         raise ValueError(f"no phase-1 checkpoint (model_<it>.pt) in {str(out / 'phase1')!r}: run phase 1 first")
     with _one_process():
-        runner = _make_runner(dataclasses.replace(cfg, compile_sim=False), None, num_envs=8)  # only loads
+        # a runner to load weights into: its task is never stepped, so it needs no compiled simulator
+        runner = _make_runner(dataclasses.replace(cfg, compile_sim=False), None, num_envs=8)
     runner.load(str(last))
     actor = runner.alg.actor
     actor.eval()
