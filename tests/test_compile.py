@@ -28,6 +28,37 @@ def test_compiled_sim_matches_eager(vehicle):
     assert fast.diverged.tolist() == eager.diverged.tolist() == [i == 3 for i in range(B)]
 
 
+@pytest.mark.parametrize("substeps", [1, 2, 3])
+def test_substep_period_is_the_control_period_bit_for_bit(substeps):
+    """The compiled path's period (`substep_period`: one masked substep per call, the noise in the last one)
+    gives eagerly the very bits of `control_period`, with clipped motor noise, a command beyond the motor
+    range and an env that goes non-finite (frozen at its period-start state and flagged) or was flagged."""
+    from diffquad.core.dynamics import ALL_TERMS, vehicle_model
+    from diffquad.core.sim import control_period, masked_substep, substep_period
+    from diffquad.core.state import QuadState
+
+    B = 6
+    p = QuadParams.hummingbird(batch=B)
+    m = vehicle_model(p)
+    gen = torch.Generator().manual_seed(1)
+    x = QuadState.hover(p).flat()
+    x = x + 0.05 * torch.randn(x.shape, generator=gen) * (torch.arange(17) < 13)
+    x[:, 6:10] = x[:, 6:10] / x[:, 6:10].norm(dim=-1, keepdim=True)
+    cmd = p.hover_rotor_speeds() * (1 + 0.3 * torch.randn(B, 4, generator=gen))
+    cmd[0] = 1e5  # beyond ω_max: clipped
+    cmd[2] = float("nan")  # goes non-finite
+    noise = 400.0 * torch.randn(B, 4, generator=gen)  # large enough to hit the clip
+    wind, force, torque = (0.3 * torch.randn(B, 3, generator=gen) for _ in range(3))
+    diverged = torch.tensor([False, False, False, True, False, False])
+    period = substep_period(masked_substep)
+    for rn, clip in ((noise, True), (noise, False), (None, False)):
+        ref = control_period(m, x, cmd, 0.01, substeps, wind, force, torque, ALL_TERMS, rn, diverged, clip)
+        got = period(m, x, cmd, 0.01, substeps, wind, force, torque, ALL_TERMS, rn, diverged, clip)
+        assert torch.equal(got[0], ref[0]) and torch.equal(got[1], ref[1])
+        assert got[1].tolist() == [False, False, True, True, False, False]
+        assert torch.equal(got[0][2:4], x[2:4])
+
+
 def test_a_failing_compile_falls_back_to_eager_with_a_warning(monkeypatch):
     """Where torch.compile cannot build (no C++ compiler, no Triton) the simulator warns once, naming the error,
     and steps eagerly: the same numbers as an eager simulator, bit for bit."""

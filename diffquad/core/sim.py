@@ -25,7 +25,7 @@ from diffquad.core.dynamics import (
     terms_for,
     vehicle_model,
 )
-from diffquad.core.integrator import advance, clip_command, default_substeps
+from diffquad.core.integrator import advance, clip_command, default_substeps, rk4_substep
 from diffquad.core.params import QuadParams, attach_point_mass
 from diffquad.core.rotation import quat_rotate_inverse
 from diffquad.core.state import QuadState
@@ -48,8 +48,16 @@ def control_period(
     """One control period of the flat state [B,17] with divergence masking: an env whose new state is not
     finite keeps its old state and is flagged (sticky). `rotor_noise` [B,4] rad/s is added to the rotor
     speeds after the step (then clipped to the motor range if `noise_clip`). Returns (new state, new diverged
-    flags). The whole function compiles as one graph."""
-    new = advance(m, x, cmd, dt, substeps, wind, force, torque, terms)
+    flags). The eager path; `QuadSim(compile=True)` runs the same period as `substep_period`."""
+    return _end_of_period(m, x, advance(m, x, cmd, dt, substeps, wind, force, torque, terms), rotor_noise,
+                          diverged, noise_clip)
+
+
+def _end_of_period(m: VehicleModel, x0: Tensor, new: Tensor, rotor_noise: Tensor | None, diverged: Tensor,
+                   noise_clip: bool) -> tuple[Tensor, Tensor]:
+    """The period's tail: `rotor_noise` added to the rotor speeds of `new` (clipped to the motor range if
+    `noise_clip`), then an env whose state is not finite (or already flagged) goes back to its period-start
+    state `x0` and is flagged."""
     if rotor_noise is not None:
         noisy = new[:, 13:] + rotor_noise
         if noise_clip:  # the rotor speeds stay within the motor range (as the paper's simulator does)
@@ -57,7 +65,48 @@ def control_period(
         new = torch.cat((new[:, :13], noisy), -1)
     finite = torch.isfinite(new).all(-1)
     ok = finite & ~diverged
-    return torch.where(ok[:, None], new, x), diverged | ~finite
+    return torch.where(ok[:, None], new, x0), diverged | ~finite
+
+
+def masked_substep(
+    m: VehicleModel,
+    x0: Tensor,
+    x: Tensor,
+    cmd: Tensor,
+    h: float,
+    wind: Tensor,
+    force: Tensor,
+    torque: Tensor,
+    terms: Terms,
+    rotor_noise: Tensor | None,
+    diverged: Tensor,
+    noise_clip: bool,
+) -> tuple[Tensor, Tensor]:
+    """One RK4 substep (h s) from `x` of the period that started at `x0`, with the command clipped and the
+    period's tail (`_end_of_period`). The unit `QuadSim(compile=True)` compiles: one graph, reused by every
+    substep of a period (`substep_period`)."""
+    return _end_of_period(m, x0, rk4_substep(m, x, clip_command(m, cmd), h, wind, force, torque, terms),
+                          rotor_noise, diverged, noise_clip)
+
+
+def substep_period(substep=masked_substep):
+    """`control_period` computed as `substeps` calls of `substep` (`masked_substep`, typically compiled): the
+    motor noise goes into the last one (the others get zeros, which leave the state as it is), and every
+    call masks a non-finite env back to the period-start state. Mathematically the same period (eagerly the
+    same bits: tests/test_compile.py); compiled, one substep's graph serves every substep, so a period of n
+    substeps compiles about n times faster than as one graph (n = 2 in training: 76 s against 145 s on a
+    fresh cache, 2 CPU threads) and costs ≈ 0.7 ms more at 1024 envs (5.2 against 4.6 ms)."""
+
+    def period(m, x, cmd, dt, substeps, wind, force, torque, terms, rotor_noise, diverged, noise_clip=False):
+        h = dt / substeps
+        quiet = None if rotor_noise is None or substeps == 1 else torch.zeros_like(rotor_noise)
+        new = x
+        for i in range(substeps):
+            noise = rotor_noise if i == substeps - 1 else quiet
+            new, diverged = substep(m, x, new, cmd, h, wind, force, torque, terms, noise, diverged, noise_clip)
+        return new, diverged
+
+    return period
 
 
 def compiled_or_eager(fn):
@@ -90,9 +139,10 @@ class QuadSim:
 
     params: the true vehicle(s) (payload excluded: it comes from `disturbances`); dt: control period (s);
     substeps: RK4 substeps per period (default: `default_substeps`); disturbances: what to apply;
-    generator: a `torch.Generator` for motor noise; compile: run the per-period integration through
-    `torch.compile` (fast path, eager where compiling fails: `compiled_or_eager`; the first step compiles for
-    10–60 s, once per batch size and term set; torch keeps at most 8 versions per function, so reset with
+    generator: a `torch.Generator` for motor noise; compile: run each RK4 substep of a period (with the
+    period's noise and divergence masking: `substep_period`) through `torch.compile` (fast path, eager where
+    compiling fails: `compiled_or_eager`; the first step compiles for 10–80 s, once per batch size and term
+    set; torch keeps at most 8 versions per function, so reset with
     `torch._dynamo.reset()` when sweeping many batch sizes in one process); all_terms: evaluate every term of
     the dynamics even where the vehicle's coefficients are zero (default: only the groups it has, exact);
     max_latency_steps: length of the latency ring buffer minus one (default: the largest latency of the
@@ -124,7 +174,7 @@ class QuadSim:
         self.params = params
         self.generator = generator
         self.all_terms = all_terms
-        self._period = compiled_or_eager(control_period) if compile else control_period
+        self._period = substep_period(compiled_or_eager(masked_substep)) if compile else control_period
         if max_latency_steps is not None and (isinstance(max_latency_steps, bool) or
                                               not isinstance(max_latency_steps, int) or max_latency_steps < 0):
             raise ValueError(f"max_latency_steps must be an integer ≥ 0 or None, got {max_latency_steps!r}")
