@@ -16,7 +16,10 @@ def test_compiled_sim_matches_eager(vehicle):
     gen = torch.Generator().manual_seed(0)
     f = 0.2 * torch.randn(B, 3, generator=gen)
     d = Disturbances(force=f, latency_steps=torch.arange(B) % 3)
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
     eager, fast = QuadSim(p, disturbances=d), QuadSim(p, disturbances=d, compile=True)
+    assert fast.substeps >= 2  # the substeps share one graph
     cmd = p.hover_rotor_speeds() * (1 + 0.05 * torch.rand(B, 4, generator=gen))
     bad = cmd.clone()
     bad[3] = float("nan")
@@ -26,6 +29,7 @@ def test_compiled_sim_matches_eager(vehicle):
         fast.step(c)
     torch.testing.assert_close(fast.state.flat(), eager.state.flat(), rtol=1e-5, atol=1e-5)
     assert fast.diverged.tolist() == eager.diverged.tolist() == [i == 3 for i in range(B)]
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1  # no recompile, e.g. on aliased inputs
 
 
 @pytest.mark.parametrize("substeps", [1, 2, 3])

@@ -100,7 +100,9 @@ def substep_period(substep=masked_substep):
     def period(m, x, cmd, dt, substeps, wind, force, torque, terms, rotor_noise, diverged, noise_clip=False):
         h = dt / substeps
         quiet = None if rotor_noise is None or substeps == 1 else torch.zeros_like(rotor_noise)
-        new = x
+        # torch.compile specialises on aliased inputs: with x0 and x the same tensor the first substep would
+        # be a graph of its own, so the substeps start from a copy (one [B,17] copy per period)
+        new = x if substeps == 1 else x.clone()
         for i in range(substeps):
             noise = rotor_noise if i == substeps - 1 else quiet
             new, diverged = substep(m, x, new, cmd, h, wind, force, torque, terms, noise, diverged, noise_clip)
