@@ -93,9 +93,9 @@ def substep_period(substep=masked_substep):
     """`control_period` computed as `substeps` calls of `substep` (`masked_substep`, typically compiled): the
     motor noise goes into the last one (the others get zeros, which leave the state as it is), and every
     call masks a non-finite env back to the period-start state. Mathematically the same period (eagerly the
-    same bits: tests/test_compile.py); compiled, one substep's graph serves every substep, so a period of n
-    substeps compiles about n times faster than as one graph (n = 2 in training: 76 s against 145 s on a
-    fresh cache, 2 CPU threads) and costs ≈ 0.7 ms more at 1024 envs (5.2 against 4.6 ms)."""
+    same bits: tests/test_compile.py); compiled, one substep's graph serves every substep, so the training's
+    2-substep period compiles in 82 s instead of 139 s as one graph (fresh cache, 2 CPU threads; runs J and I
+    in docs/xadap.md) and costs ≈ 0.4 ms more at 1024 envs (7.2 against 6.8 ms), the same bits either way."""
 
     def period(m, x, cmd, dt, substeps, wind, force, torque, terms, rotor_noise, diverged, noise_clip=False):
         h = dt / substeps
@@ -118,7 +118,7 @@ def compiled_or_eager(fn):
     compiled = torch.compile(fn, fullgraph=True, dynamic=False)
     chosen = None  # the function every call after the first runs
 
-    def period(*args, **kwargs):
+    def call(*args, **kwargs):
         nonlocal chosen
         if chosen is not None:
             return chosen(*args, **kwargs)
@@ -133,7 +133,7 @@ def compiled_or_eager(fn):
         chosen = compiled
         return out
 
-    return period
+    return call
 
 
 class QuadSim:
@@ -144,9 +144,9 @@ class QuadSim:
     generator: a `torch.Generator` for motor noise; compile: run each RK4 substep of a period (with the
     period's noise and divergence masking: `substep_period`) through `torch.compile` (fast path, eager where
     compiling fails: `compiled_or_eager`; the first step compiles for 10–80 s, once per batch size and term
-    set; torch keeps at most 8 versions per function, so reset with
-    `torch._dynamo.reset()` when sweeping many batch sizes in one process); all_terms: evaluate every term of
-    the dynamics even where the vehicle's coefficients are zero (default: only the groups it has, exact);
+    set; torch keeps at most 8 versions per function, so reset with `torch._dynamo.reset()` when sweeping many
+    batch sizes in one process); all_terms: evaluate every term of the dynamics even where the vehicle's
+    coefficients are zero (default: only the groups it has, exact);
     max_latency_steps: length of the latency ring buffer minus one (default: the largest latency of the
     initial disturbances). The term set and the buffer length are fixed at construction (and by
     `set_disturbances`): `reset(env_ids, params=..., disturbances=...)` swaps vehicles and disturbances of some

@@ -66,8 +66,8 @@ class TrainConfig:
     wind_prob: float = DisturbanceMix.wind_prob
     wind_gusts: bool = DisturbanceMix.wind_gusts
     #: step phase 1's simulator through torch.compile (`QuadSim(compile=True)`, eager where compiling fails): a
-    #: PPO iteration at 1024 envs 2.08 -> 1.77 s on 2 cores, for 139 s of compiling with a fresh cache (29 s
-    #: warm); phase 2's shorter run stays eager (docs/xadap.md, "Training runs", run I)
+    #: PPO iteration at 1024 envs 2.08 -> 1.73-1.77 s on 2 cores, for 82 s of compiling with a fresh cache;
+    #: phase 2's shorter run stays eager (docs/xadap.md, "Training runs", runs I and J)
     compile_sim: bool = True
 
     def __post_init__(self) -> None:
