@@ -330,3 +330,121 @@ def test_torchrun_processes_get_their_own_gpu_and_rank_zero_alone_writes(tmp_pat
     monkeypatch.setenv("WORLD_SIZE", "2")  # a CPU runner would refuse to join: the loader must stay alone
     actor, source = load_phase1_actor(cfg, tmp_path / "w")
     assert source.name == "model_0.pt" and not actor.training
+
+
+def test_rate_jitter_ignores_smooth_rates_and_measures_white_noise():
+    """The jitter (RMS second difference of the roll/pitch rate) of a rate ramp is 0; of white noise of std σ
+    per axis it tends to √12 σ (variance (1 + 4 + 1) σ² per axis, two axes); it reads 0 for the first two
+    periods after a reset, and a partial reset forgets only the reset envs."""
+    from policies.xadap.controller import RateJitter
+
+    B, n, sigma = 3, 3000, 0.1
+    g = torch.Generator().manual_seed(0)
+    j = RateJitter(B, 0.01, 0.3, "cpu")
+    steps = torch.zeros(B, dtype=torch.long)
+    ramp = torch.tensor([0.5, -2.0, 1.0])
+    avg = torch.zeros(B)  # time average of the moving mean square, after it has settled
+    for k in range(n):
+        w = torch.zeros(B, 3)
+        w[0] = ramp * k * 0.01                       # smooth: constant angular acceleration
+        w[1, :2] = sigma * torch.randn(2, generator=g)  # white rate noise on roll and pitch
+        w[2, 2] = sigma * torch.randn(1, generator=g)   # yaw noise only: not counted
+        out = j.update(w, steps)
+        if k < 2:
+            assert float(out.abs().max()) == 0.0
+        if k >= 500:
+            avg += out**2 / (n - 500)
+        steps = steps + 1
+    assert float(out[0]) < 1e-4 and float(out[2]) == 0.0
+    assert abs(float(avg[1]) / (12 * sigma**2) - 1) < 0.05, float(avg[1])
+    j.reset(torch.tensor([False, True, False]))
+    assert float(j.mean_square[1]) == 0.0 and float(j.mean_square[0]) > 0.0
+
+
+def test_scheduled_tau_rp_is_the_loop_between_its_band_ends():
+    """τ_rp at or below the band's low end, tau_rp_jittery at or above its high end, linear between; a per-env
+    τ_rp given to the loop equals a loop built with that τ_rp; no schedule: None; bad fields are errors."""
+    from dataclasses import replace
+
+    from diffquad.core.state import QuadState
+
+    loop = TiltPrioritizedLoop(tau_rp=0.05, tau_rp_jittery=0.08, jitter_band=(0.2, 0.3))
+    tau = loop.scheduled_tau_rp(torch.tensor([0.0, 0.2, 0.25, 0.3, 1.0]))
+    torch.testing.assert_close(tau, torch.tensor([0.05, 0.05, 0.065, 0.08, 0.08]))
+    assert TiltPrioritizedLoop().scheduled_tau_rp(torch.tensor([1.0])) is None
+    B = 4
+    traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(1))
+    ref = traj(torch.full((B,), 1.5))
+    q = torch.nn.functional.normalize(torch.randn(B, 4, generator=torch.Generator().manual_seed(2)), dim=-1)
+    s = QuadState.unchecked(ref.pos + 0.3, ref.vel, q, torch.zeros(B, 3), torch.zeros(B, 4))
+    per_env = torch.tensor([0.05, 0.06, 0.07, 0.08])
+    _, rates = loop(s, ref, tau_rp=per_env)
+    for i, t in enumerate(per_env.tolist()):
+        _, r_i = replace(loop, tau_rp=t)(s, ref)
+        torch.testing.assert_close(rates[i], r_i[i])
+    for bad in ({"tau_rp_jittery": -0.1}, {"jitter_band": (0.3, 0.2)}, {"jitter_time_constant": 0.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            TiltPrioritizedLoop(**bad)
+
+
+def test_training_writes_the_fixed_loop_and_the_schedule_can_be_switched_per_controller(tmp_path):
+    """train/xadap.py's loop (`deployed_loop()`) has no schedule (its band is measured per policy);
+    `jitter_schedule=True` gives a file without one the shipped file's schedule, False removes it."""
+    from policies.xadap.outer_loop import DEPLOYED_TAU_RP_JITTERY, deployed_loop
+
+    assert deployed_loop().tau_rp_jittery is None
+    assert deployed_loop(jitter_schedule=True).tau_rp_jittery == DEPLOYED_TAU_RP_JITTERY
+    f = save_policy(tmp_path / "x.pt", random_policy(), deployed_loop(), 0.01)
+    assert make_controller("xadap", checkpoint=f).outer.tau_rp_jittery is None
+    assert make_controller("xadap", checkpoint=f, jitter_schedule=True).outer.tau_rp_jittery == DEPLOYED_TAU_RP_JITTERY
+    g = save_policy(tmp_path / "y.pt", random_policy(), deployed_loop(jitter_schedule=True), 0.01)
+    assert make_controller("xadap", checkpoint=g).outer == deployed_loop(jitter_schedule=True)
+    assert make_controller("xadap", checkpoint=g, jitter_schedule=False).outer == deployed_loop()
+
+
+def test_training_writes_the_fixed_loop_and_the_schedule_can_be_switched_per_controller(tmp_path):
+    """train/xadap.py's loop (`deployed_loop()`) has no schedule (its band is measured per policy);
+    `jitter_schedule=True` gives a file without one the shipped file's schedule, False removes it."""
+    from policies.xadap.outer_loop import DEPLOYED_TAU_RP_JITTERY, deployed_loop
+
+    assert deployed_loop().tau_rp_jittery is None
+    assert deployed_loop(jitter_schedule=True).tau_rp_jittery == DEPLOYED_TAU_RP_JITTERY
+    f = save_policy(tmp_path / "x.pt", random_policy(), deployed_loop(), 0.01)
+    assert make_controller("xadap", checkpoint=f).outer.tau_rp_jittery is None
+    assert make_controller("xadap", checkpoint=f, jitter_schedule=True).outer.tau_rp_jittery == DEPLOYED_TAU_RP_JITTERY
+    g = save_policy(tmp_path / "y.pt", random_policy(), deployed_loop(jitter_schedule=True), 0.01)
+    assert make_controller("xadap", checkpoint=g).outer == deployed_loop(jitter_schedule=True)
+    assert make_controller("xadap", checkpoint=g, jitter_schedule=False).outer == deployed_loop()
+
+
+@pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
+def test_shipped_policy_softens_its_attitude_loop_only_under_strong_motor_noise():
+    """The Crazyflie under the paper's 50 rad/s motor noise raises the jitter past the band's high end (τ_rp at
+    the jittery end), the noise-free Crazyflie leaves it at the loop's τ_rp; `jitter_schedule=False` flies
+    a fixed τ_rp (the schedule changes the noisy flight, not the calm one)."""
+    from diffquad.core.disturbance import Disturbances
+
+    B, T = 4, 1.5
+    p = QuadParams.preset("crazyflie", batch=B)
+
+    def flight(noise, **kw):
+        ctrl = make_controller("xadap", **kw)
+        sim = QuadSim(p, disturbances=Disturbances(motor_noise_std=noise), generator=torch.Generator().manual_seed(3))
+        rec = fly(sim, ctrl, make_trajectory("hover", B, duration=T), p, T)
+        assert not rec.diverged.any()
+        return ctrl, rec
+
+    ctrl, noisy = flight(50.0)
+    lo, hi = ctrl.outer.jitter_band
+    jitter = ctrl.jitter.mean_square.sqrt()
+    assert ctrl.outer.tau_rp_jittery is not None and bool((jitter > hi).all()), jitter  # the shipped file has it
+    ctrl, calm = flight(0.0)
+    jitter = ctrl.jitter.mean_square.sqrt()
+    assert bool((jitter < lo).all()), jitter
+    torch.testing.assert_close(ctrl.outer.scheduled_tau_rp(jitter), torch.full((B,), ctrl.outer.tau_rp))
+    _, calm_fixed = flight(0.0, jitter_schedule=False)
+    torch.testing.assert_close(calm.pos, calm_fixed.pos)
+    _, noisy_fixed = flight(50.0, jitter_schedule=False)
+    assert float((noisy.pos - noisy_fixed.pos).abs().max()) > 1e-3
+    with pytest.raises(ValueError, match="jitter_schedule"):
+        make_controller("xadap", jitter_schedule="yes")

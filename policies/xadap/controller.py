@@ -9,12 +9,16 @@ step copies no history and a refresh embeds nothing); the adaptation latent is r
 from the history every `latent_every` periods (the checkpoint's; the whole batch at once, so a partial reset
 of some envs does not change the schedule) and held in between; the policy's action becomes
 rotor speeds ω = ω_max sqrt((a + 1)/2) with ω_max of the reference model (the only vehicle parameter it uses:
-everything else is adapted from the history). Output level: rotor speeds. Batched, any device; the network
+everything else is adapted from the history). Where the checkpoint's outer loop has the rate-jitter schedule
+(`TiltPrioritizedLoop.tau_rp_jittery`), its roll/pitch time constant follows each env's `RateJitter`.
+Output level: rotor speeds. Batched, any device; the network
 runs in float32 and the command is returned in the reference model's dtype. No host syncs per step.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 from typing import ClassVar
 
@@ -36,6 +40,7 @@ from diffquad.envs.task import (
     rotor_speeds_to_action,
 )
 from policies.xadap.checkpoint import load_policy
+from policies.xadap.outer_loop import DEPLOYED_TAU_RP_JITTERY
 
 #: cut-off of the in-plane specific-force low-pass used by `drag_compensation` (Hz)
 DRAG_FILTER_HZ = 5.0
@@ -51,7 +56,10 @@ class XAdapController:
     acceleration command — the tilt-prioritised loop has no drag model, and on a draggy vehicle it otherwise
     lags a 2.5 m/s circle by ≈ 0.26 m; integral_gain (None: the checkpoint's) k_i (1/s³, world axes): the
     outer loop also cancels k_i ∫(x_d − x) dt (each axis clipped to ± `MAX_INTEGRAL_ACC`), which removes the
-    steady offset a constant force or a vehicle the policy misjudges leaves behind a PD loop."""
+    steady offset a constant force or a vehicle the policy misjudges leaves behind a PD loop; jitter_schedule
+    (None: the checkpoint's outer loop; False: a fixed τ_rp; True: the deployed schedule where the file has
+    none): soften the roll/pitch time constant with the measured rate jitter (`RateJitter`,
+    `TiltPrioritizedLoop.scheduled_tau_rp`)."""
 
     name = "xadap"
     registry_order: ClassVar[int] = 50
@@ -60,10 +68,17 @@ class XAdapController:
 
     def __init__(self, gains=None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  checkpoint: str | os.PathLike | None = None, outer_every: int | None = None,
-                 drag_compensation: bool | None = None, integral_gain=None) -> None:
+                 drag_compensation: bool | None = None, integral_gain=None,
+                 jitter_schedule: bool | None = None) -> None:
         if gains is not None:
             raise ValueError("xadap has no gains (it is a learned policy); pass checkpoint=FILE to change it")
         self.policy, self.outer, blob = load_policy(checkpoint)
+        if jitter_schedule is not None and not isinstance(jitter_schedule, bool):
+            raise ValueError(f"xadap jitter_schedule must be None (the checkpoint's), True or False, got {jitter_schedule!r}")
+        if jitter_schedule is False:
+            self.outer = dataclasses.replace(self.outer, tau_rp_jittery=None)
+        elif jitter_schedule and self.outer.tau_rp_jittery is None:
+            self.outer = dataclasses.replace(self.outer, tau_rp_jittery=DEPLOYED_TAU_RP_JITTERY)
         self.checkpoint = checkpoint
         if not (isinstance(dt, (int, float)) and abs(float(dt) - float(blob["dt"])) < 1e-9):
             raise ValueError(f"xadap runs at the control period it was trained for ({blob['dt']} s), got dt={dt!r}")
@@ -113,6 +128,7 @@ class XAdapController:
             self.ki = torch.tensor(self.integral_gain, **f32)
             self.integral_limit = MAX_INTEGRAL_ACC / self.ki.clamp_min(1e-9)  # anti-windup bound on ∫e, m s
             self.pos_integral = torch.zeros(B, 3, **f32)  # ∫(x_d − x) dt, m s
+            self.jitter = RateJitter(B, self.dt, self.outer.jitter_time_constant, p.device)
             self.dtype = p.dtype
             return
         mask = env_mask(env_ids, B, p.device)
@@ -120,6 +136,7 @@ class XAdapController:
         self.ring = torch.where(mask[:, None, None], self.empty_slot[None, None, :], self.ring)
         self.k = torch.where(mask, torch.zeros_like(self.k), self.k)
         self.pos_integral = torch.where(mask[:, None], torch.zeros_like(self.pos_integral), self.pos_integral)
+        self.jitter.reset(mask)
         self.fresh = self.fresh | mask
         self.filter.reset(mask)
 
@@ -144,7 +161,10 @@ class XAdapController:
             self.pos_integral = (self.pos_integral + self.dt * (ref32.pos - state32.pos)).clamp(-lim, lim)
             i_acc = self.ki * self.pos_integral
             dist = -i_acc if dist is None else dist - i_acc
-        thrust, rates = self.outer(state32, ref32, dist)
+        tau_rp = None  # the loop's fixed roll/pitch time constant unless it is scheduled on the rate jitter
+        if self.outer.tau_rp_jittery is not None:
+            tau_rp = self.outer.scheduled_tau_rp(self.jitter.update(state32.omega, self.k))
+        thrust, rates = self.outer(state32, ref32, dist, tau_rp)
         update = ((self.k % self.outer_every) == 0) | self.fresh
         self.thrust_cmd = torch.where(update, thrust, self.thrust_cmd)
         self.rate_cmd = torch.where(update[:, None], rates, self.rate_cmd)
@@ -167,6 +187,36 @@ class XAdapController:
         self.prev_action = a
         self.k = self.k + 1
         return Command(rotor_speeds=action_to_rotor_speeds(a, self.omega_max).to(self.dtype))
+
+
+class RateJitter:
+    """Per-env RMS second difference of the roll/pitch body rate over one control period (rad/s): an
+    exponential moving average (time constant `time_constant` s) of ‖Ω_xy,k − 2 Ω_xy,k−1 + Ω_xy,k−2‖², from
+    the third period after an env's reset on (0 before). Smooth manoeuvres barely move it; rotor-speed noise
+    that the motors' lag carries over several periods does (measured with the shipped policy, after the first
+    second: 0.003–0.05 rad/s on `clean` flights, 0.16–0.24 on the paper's vehicle and the heavy quad under the
+    `paper` motor noise, 0.29–0.37 on the Crazyflie under it). It drives the roll/pitch time-constant
+    schedule of `TiltPrioritizedLoop.scheduled_tau_rp`. No host syncs."""
+
+    def __init__(self, batch: int, dt: float, time_constant: float, device) -> None:
+        f32 = {"device": device, "dtype": torch.float32}
+        self.alpha = 1.0 - math.exp(-dt / time_constant)
+        self.last = torch.zeros(batch, 2, **f32)
+        self.before_last = torch.zeros(batch, 2, **f32)
+        self.mean_square = torch.zeros(batch, **f32)
+
+    def reset(self, mask: torch.Tensor) -> None:
+        """Forget the envs of the bool mask [B] (their jitter reads 0 again)."""
+        self.mean_square = torch.where(mask, torch.zeros_like(self.mean_square), self.mean_square)
+
+    def update(self, omega: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+        """Take body rates omega [B,3] (rad/s) at the envs' period index `steps` [B] (0 at reset); the jitter [B]."""
+        w = omega[:, :2].clone()
+        d2 = w - 2.0 * self.last + self.before_last
+        new = self.mean_square.lerp(d2.square().sum(-1), self.alpha)
+        self.mean_square = torch.where(steps >= 2, new, self.mean_square)
+        self.before_last, self.last = self.last, w
+        return self.mean_square.sqrt()
 
 
 def _ref_to(ref, dtype):

@@ -26,6 +26,19 @@ shrinks that error 1.3×; measured on four trained policies it cut the RMSE by 2
 since the velocity feedback carries the motor noise (k_d 5 raised the heavy quad's noisy circle error); the
 commands stay at 5 in training, since the one run trained with 8 missed the heading bar (2.8°). It needs no
 vehicle parameters (everything is per unit mass), so the same loop serves every vehicle. No host syncs.
+
+Rate-jitter schedule (our addition, on the shipped policy's loop; `tau_rp_jittery` None turns it off, as in
+training's commands and in the loop train/xadap.py writes): the loop softens τ_rp from 0.05 s towards
+`DEPLOYED_TAU_RP_JITTERY` (0.08 s) as the measured rate jitter (`policies.xadap.controller.RateJitter`, rad/s)
+rises through `jitter_band`. Under the `paper` motor
+noise the Crazyflie's 72-ms motors let the rotor-speed noise build up, its tilt spikes past 60° and the stiff
+attitude loop loses it (circle: 96 % success); a fixed softer τ_rp saves those flights but its attitude lag
+costs every clean flight (τ_rp 0.07 s: `clean` no disturbance 0.037 → 0.052 m). The jitter tells the two
+apart (after the first second: ≤ 0.05 rad/s clean, 0.16–0.24 on the paper's vehicle and the heavy quad under
+the noise, 0.29–0.37 on the Crazyflie under it, all with the shipped policy), so the band (0.22, 0.30) rad/s
+leaves every clean flight and nearly every noisy flight of the paper's vehicle at 0.05 s. The jitter includes
+the policy's own: the default command's policy (run I) dithers on the Hummingbird (0.20–0.33 rad/s under the
+noise), where this band softens its loop and costs accuracy, so the band belongs to a policy (docs/xadap.md).
 """
 
 from __future__ import annotations
@@ -51,17 +64,39 @@ class TiltPrioritizedLoop:
     max_acc: float = 20.0
     min_vertical: float = 0.5 * GRAVITY
     rate_feedforward: bool = True
+    tau_rp_jittery: float | None = None
+    jitter_band: tuple[float, float] = (0.22, 0.30)
+    jitter_time_constant: float = 0.3
 
     def __post_init__(self) -> None:
-        for name in ("tau_rp", "tau_yaw", "max_acc", "min_vertical"):
+        for name in ("tau_rp", "tau_yaw", "max_acc", "min_vertical", "jitter_time_constant"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v > 0):
                 raise ValueError(f"TiltPrioritizedLoop.{name} must be a positive number, got {v!r}")
         if self.min_vertical >= self.max_acc:
             raise ValueError("TiltPrioritizedLoop.min_vertical must be below max_acc")
+        v = self.tau_rp_jittery
+        if v is not None and not (isinstance(v, (int, float)) and v > 0):
+            raise ValueError(f"TiltPrioritizedLoop.tau_rp_jittery must be None or a positive number, got {v!r}")
+        lo, hi = self.jitter_band
+        if not (0 <= lo < hi < float("inf")):
+            raise ValueError(f"TiltPrioritizedLoop.jitter_band must be (low, high) with 0 ≤ low < high, "
+                             f"got {self.jitter_band!r}")
 
-    def __call__(self, state: QuadState, ref, disturbance: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """disturbance [B,3] (m/s², world): an estimate of the non-thrust specific force to cancel (None: 0)."""
+    def scheduled_tau_rp(self, jitter: Tensor) -> Tensor | None:
+        """Roll/pitch time constant [B] (s) at the measured rate jitter [B] (rad/s, `RateJitter`): tau_rp at or
+        below jitter_band's low end, tau_rp_jittery at or above its high end, linear between. None when the
+        loop has no schedule (tau_rp_jittery None)."""
+        if self.tau_rp_jittery is None:
+            return None
+        lo, hi = self.jitter_band
+        f = ((jitter - lo) / (hi - lo)).clamp(0.0, 1.0)
+        return self.tau_rp + (self.tau_rp_jittery - self.tau_rp) * f
+
+    def __call__(self, state: QuadState, ref, disturbance: Tensor | None = None,
+                 tau_rp: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """disturbance [B,3] (m/s², world): an estimate of the non-thrust specific force to cancel (None: 0);
+        tau_rp [B] (s): a per-env roll/pitch time constant (e.g. `scheduled_tau_rp`; None: the field's)."""
         dev, dt = state.pos.device, state.pos.dtype
         kp = torch.tensor(self.kp, device=dev, dtype=dt)
         kd = torch.tensor(self.kd, device=dev, dtype=dt)
@@ -86,8 +121,8 @@ class TiltPrioritizedLoop:
         q_e = q_e * torch.where(q_e[:, :1] < 0, -1.0, 1.0).to(dt)
         w, x, y, z = q_e.unbind(-1)
         c = torch.sqrt(w * w + z * z).clamp_min(1e-9)
-        rates = torch.stack((2.0 / self.tau_rp * (w * x - y * z) / c, 2.0 / self.tau_rp * (w * y + x * z) / c,
-                             2.0 / self.tau_yaw * z / c), -1)
+        k_rp = 2.0 / (self.tau_rp if tau_rp is None else tau_rp)
+        rates = torch.stack((k_rp * (w * x - y * z) / c, k_rp * (w * y + x * z) / c, 2.0 / self.tau_yaw * z / c), -1)
         if self.rate_feedforward:
             h = ref.jerk - (ref.jerk * z_d).sum(-1, keepdim=True) * z_d
             h = h / thrust[:, None]
@@ -99,11 +134,15 @@ class TiltPrioritizedLoop:
 
 #: the x, y, z position gains (1/s²) a trained policy flies with (see the module docstring)
 DEPLOYED_KP = (8.0, 8.0, 30.0)
+#: the roll/pitch time constant (s) of the shipped policy's loop under strong rate jitter (module docstring)
+DEPLOYED_TAU_RP_JITTERY = 0.08
 
 
-def deployed_loop() -> TiltPrioritizedLoop:
-    """The outer loop a trained policy flies with: the training's loop with `DEPLOYED_KP`."""
-    return TiltPrioritizedLoop(kp=DEPLOYED_KP)
+def deployed_loop(jitter_schedule: bool = False) -> TiltPrioritizedLoop:
+    """The outer loop a trained policy flies with: the training's loop with `DEPLOYED_KP`; with
+    `jitter_schedule` also the rate-jitter schedule of τ_rp up to `DEPLOYED_TAU_RP_JITTERY` over the default
+    `jitter_band` (measured for the shipped policy; train/xadap.py writes the loop without it)."""
+    return TiltPrioritizedLoop(kp=DEPLOYED_KP, tau_rp_jittery=DEPLOYED_TAU_RP_JITTERY if jitter_schedule else None)
 
 
-__all__ = ["DEPLOYED_KP", "TiltPrioritizedLoop", "deployed_loop"]
+__all__ = ["DEPLOYED_KP", "DEPLOYED_TAU_RP_JITTERY", "TiltPrioritizedLoop", "deployed_loop"]
