@@ -402,21 +402,6 @@ def test_training_writes_the_fixed_loop_and_the_schedule_can_be_switched_per_con
     assert make_controller("xadap", checkpoint=g, jitter_schedule=False).outer == deployed_loop()
 
 
-def test_training_writes_the_fixed_loop_and_the_schedule_can_be_switched_per_controller(tmp_path):
-    """train/xadap.py's loop (`deployed_loop()`) has no schedule (its band is measured per policy);
-    `jitter_schedule=True` gives a file without one the shipped file's schedule, False removes it."""
-    from policies.xadap.outer_loop import DEPLOYED_TAU_RP_JITTERY, deployed_loop
-
-    assert deployed_loop().tau_rp_jittery is None
-    assert deployed_loop(jitter_schedule=True).tau_rp_jittery == DEPLOYED_TAU_RP_JITTERY
-    f = save_policy(tmp_path / "x.pt", random_policy(), deployed_loop(), 0.01)
-    assert make_controller("xadap", checkpoint=f).outer.tau_rp_jittery is None
-    assert make_controller("xadap", checkpoint=f, jitter_schedule=True).outer.tau_rp_jittery == DEPLOYED_TAU_RP_JITTERY
-    g = save_policy(tmp_path / "y.pt", random_policy(), deployed_loop(jitter_schedule=True), 0.01)
-    assert make_controller("xadap", checkpoint=g).outer == deployed_loop(jitter_schedule=True)
-    assert make_controller("xadap", checkpoint=g, jitter_schedule=False).outer == deployed_loop()
-
-
 @pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
 def test_shipped_policy_softens_its_attitude_loop_only_under_strong_motor_noise():
     """The Crazyflie under the paper's 50 rad/s motor noise raises the jitter past the band's high end (τ_rp at
