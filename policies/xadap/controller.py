@@ -10,9 +10,9 @@ from the history every `latent_every` periods (the checkpoint's; the whole batch
 of some envs does not change the schedule) and held in between; the policy's action becomes
 rotor speeds ω = ω_max sqrt((a + 1)/2) with ω_max of the reference model (the only vehicle parameter it uses:
 everything else is adapted from the history). Where the checkpoint's outer loop has the rate-jitter schedule
-(`TiltPrioritizedLoop.tau_rp_jittery`), its roll/pitch time constant follows each env's `RateJitter`.
-Output level: rotor speeds. Batched, any device; the network
-runs in float32 and the command is returned in the reference model's dtype. No host syncs per step.
+(`TiltPrioritizedLoop.tau_rp_jittery`), its roll/pitch time constant follows each env's `RateJitter`. Output
+level: rotor speeds. Batched, any device; the network runs in float32 and the command is returned in the
+reference model's dtype. No host syncs per step.
 """
 
 from __future__ import annotations
@@ -57,9 +57,9 @@ class XAdapController:
     lags a 2.5 m/s circle by ≈ 0.26 m; integral_gain (None: the checkpoint's) k_i (1/s³, world axes): the
     outer loop also cancels k_i ∫(x_d − x) dt (each axis clipped to ± `MAX_INTEGRAL_ACC`), which removes the
     steady offset a constant force or a vehicle the policy misjudges leaves behind a PD loop; jitter_schedule
-    (None: the checkpoint's outer loop; False: a fixed τ_rp; True: the deployed schedule where the file has
-    none): soften the roll/pitch time constant with the measured rate jitter (`RateJitter`,
-    `TiltPrioritizedLoop.scheduled_tau_rp`)."""
+    (None: the checkpoint's outer loop; False: a fixed τ_rp; True: where the file has no schedule, the shipped
+    file's, `DEPLOYED_TAU_RP_JITTERY` over the default band): soften the roll/pitch time constant with the
+    measured rate jitter (`RateJitter`, `TiltPrioritizedLoop.scheduled_tau_rp`)."""
 
     name = "xadap"
     registry_order: ClassVar[int] = 50
@@ -194,9 +194,10 @@ class RateJitter:
     exponential moving average (time constant `time_constant` s) of ‖Ω_xy,k − 2 Ω_xy,k−1 + Ω_xy,k−2‖², from
     the third period after an env's reset on (0 before). Smooth manoeuvres barely move it; rotor-speed noise
     that the motors' lag carries over several periods does (measured with the shipped policy, after the first
-    second: 0.003–0.05 rad/s on `clean` flights, 0.16–0.24 on the paper's vehicle and the heavy quad under the
-    `paper` motor noise, 0.29–0.37 on the Crazyflie under it). It drives the roll/pitch time-constant
-    schedule of `TiltPrioritizedLoop.scheduled_tau_rp`. No host syncs."""
+    second, 5th–95th percentile: 0.003–0.05 rad/s on `clean` random flights, 0.08–0.17 on the clean Crazyflie
+    circle, 0.16–0.24 on the paper's vehicle, the heavy quad and the Hummingbird under the `paper` motor noise,
+    0.29–0.37 on the Crazyflie under it). It drives the roll/pitch time-constant schedule of
+    `TiltPrioritizedLoop.scheduled_tau_rp`. No host syncs."""
 
     def __init__(self, batch: int, dt: float, time_constant: float, device) -> None:
         f32 = {"device": device, "dtype": torch.float32}

@@ -29,16 +29,17 @@ vehicle parameters (everything is per unit mass), so the same loop serves every 
 
 Rate-jitter schedule (our addition, on the shipped policy's loop; `tau_rp_jittery` None turns it off, as in
 training's commands and in the loop train/xadap.py writes): the loop softens τ_rp from 0.05 s towards
-`DEPLOYED_TAU_RP_JITTERY` (0.08 s) as the measured rate jitter (`policies.xadap.controller.RateJitter`, rad/s)
-rises through `jitter_band`. Under the `paper` motor
-noise the Crazyflie's 72-ms motors let the rotor-speed noise build up, its tilt spikes past 60° and the stiff
-attitude loop loses it (circle: 96 % success); a fixed softer τ_rp saves those flights but its attitude lag
-costs every clean flight (τ_rp 0.07 s: `clean` no disturbance 0.037 → 0.052 m). The jitter tells the two
-apart (after the first second: ≤ 0.05 rad/s clean, 0.16–0.24 on the paper's vehicle and the heavy quad under
-the noise, 0.29–0.37 on the Crazyflie under it, all with the shipped policy), so the band (0.22, 0.30) rad/s
-leaves every clean flight and nearly every noisy flight of the paper's vehicle at 0.05 s. The jitter includes
-the policy's own: the default command's policy (run I) dithers on the Hummingbird (0.20–0.33 rad/s under the
-noise), where this band softens its loop and costs accuracy, so the band belongs to a policy (docs/xadap.md).
+`DEPLOYED_TAU_RP_JITTERY` (0.08 s) as the measured rate jitter (`policies.xadap.controller.RateJitter`,
+rad/s) rises through `jitter_band`. Under the `paper` motor noise the Crazyflie's 72-ms motors let the
+rotor-speed noise build up, its tilt spikes past 60° and the stiff attitude loop loses it (circle: 96 %
+success); a fixed softer τ_rp saves those flights but its attitude lag costs every clean flight (τ_rp 0.07 s:
+`clean` no disturbance 0.037 → 0.052 m). The jitter tells the two apart (with the shipped policy, after the
+first second: ≤ 0.05 rad/s on `clean` random flights, ≤ 0.17 on the clean Crazyflie circle, 0.16–0.24 on the
+paper's vehicle, the heavy quad and the Hummingbird under the noise, 0.29–0.37 on the Crazyflie under it), so
+the band (0.22, 0.30) rad/s leaves every clean flight and nearly every noisy flight of the paper's vehicle at
+0.05 s. The jitter includes the policy's own: the default command's policy (run I) dithers on the Hummingbird
+(0.20–0.33 rad/s under the noise), where this band softens its loop and costs accuracy, so the band belongs to
+a policy (docs/xadap.md).
 """
 
 from __future__ import annotations
