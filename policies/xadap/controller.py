@@ -193,10 +193,8 @@ class RateJitter:
     """Per-env RMS second difference of the roll/pitch body rate over one control period (rad/s): an
     exponential moving average (time constant `time_constant` s) of ‖Ω_xy,k − 2 Ω_xy,k−1 + Ω_xy,k−2‖², from
     the third period after an env's reset on (0 before). Smooth manoeuvres barely move it; rotor-speed noise
-    that the motors' lag carries over several periods does (measured with the shipped policy, after the first
-    second, 5th–95th percentile: 0.003–0.05 rad/s on `clean` random flights, 0.08–0.17 on the clean Crazyflie
-    circle, 0.16–0.24 on the paper's vehicle, the heavy quad and the Hummingbird under the `paper` motor noise,
-    0.29–0.37 on the Crazyflie under it). It drives the roll/pitch time-constant schedule of
+    that the motors' lag carries over several periods does (the figures measured per case are in
+    `policies.xadap.outer_loop`'s docstring). It drives the roll/pitch time-constant schedule of
     `TiltPrioritizedLoop.scheduled_tau_rp`. No host syncs."""
 
     def __init__(self, batch: int, dt: float, time_constant: float, device) -> None:
