@@ -64,6 +64,7 @@ def test_serial_equals_stacked_with_motor_noise_and_save_trials(cli, tmp_path, c
         assert abs(a["pos_rmse_mean"] - b["pos_rmse_mean"]) < 1e-6 and a["pos_rmse_mean"] > 0
     z = np.load(tmp_path / "stacked" / "trials.npz")
     assert z["geo/pos"].shape == (51, 3, 3) and z["l1geo/rotor"].shape == (51, 3, 4) and z["geo/diverged"].dtype == bool
+    assert z["geo/omega"].shape == (51, 3, 3) and np.isfinite(z["geo/omega"]).all() and np.abs(z["geo/omega"]).max() > 0
     capsys.readouterr()
 
 

@@ -24,14 +24,16 @@ from diffquad.core.sim import QuadSim
 class Recording:
     """Time series of a batched flight, sampled at every control instant k = 0..T (T+1 samples; the state
     before the first command first). pos/vel/pos_des [T+1,B,3] m, m/s world; yaw/yaw_des [T+1,B] rad;
-    quat [T+1,B,4]; rotor [T+1,B,4] rad/s; command [T,B,4] rad/s (as sent, before latency);
-    wind [T,B,3] m/s; diverged [B] (state went non-finite); t [T+1] s; stats: the controller's per-env
-    counters [B] (`controller.trial_stats()`, e.g. MPC solves and failures), empty if it has none."""
+    quat [T+1,B,4]; omega [T+1,B,3] rad/s body; rotor [T+1,B,4] rad/s; command [T,B,4] rad/s (as sent,
+    before latency); wind [T,B,3] m/s; diverged [B] (state went non-finite); t [T+1] s; stats: the
+    controller's per-env counters [B] (`controller.trial_stats()`, e.g. MPC solves and failures), empty if it
+    has none."""
 
     t: Tensor
     pos: Tensor
     vel: Tensor
     quat: Tensor
+    omega: Tensor
     rotor: Tensor
     pos_des: Tensor
     yaw: Tensor
@@ -76,13 +78,13 @@ def fly(
         controller.set_trajectory(getattr(trajectory, "traj", trajectory))
     alloc = Allocator(reference)
     n = int(round(duration / sim.dt))
-    series: dict[str, list[Tensor]] = {k: [] for k in ("pos", "vel", "quat", "rotor", "pos_des", "yaw", "yaw_des",
-                                                        "command", "wind")}
+    series: dict[str, list[Tensor]] = {k: [] for k in ("pos", "vel", "quat", "omega", "rotor", "pos_des", "yaw",
+                                                        "yaw_des", "command", "wind")}
 
     def sample(ref) -> None:
         s = sim.state
-        for k, v in (("pos", s.pos), ("vel", s.vel), ("quat", s.quat), ("rotor", s.rotor), ("pos_des", ref.pos),
-                     ("yaw", yaw_from_quat(s.quat)), ("yaw_des", ref.yaw)):
+        for k, v in (("pos", s.pos), ("vel", s.vel), ("quat", s.quat), ("omega", s.omega), ("rotor", s.rotor),
+                     ("pos_des", ref.pos), ("yaw", yaw_from_quat(s.quat)), ("yaw_des", ref.yaw)):
             if record or not series[k]:
                 series[k].append(v)
             else:

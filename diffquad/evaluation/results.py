@@ -173,7 +173,7 @@ def write_summary(out_dir: str | os.PathLike, result, extra: dict[str, Any] | No
 
 
 #: `write_trials_npz` arrays of each recording (see `closed_loop.Recording`)
-NPZ_FIELDS = ("t", "pos", "vel", "quat", "rotor", "pos_des", "yaw", "yaw_des", "command", "wind", "diverged")
+NPZ_FIELDS = ("t", "pos", "vel", "quat", "omega", "rotor", "pos_des", "yaw", "yaw_des", "command", "wind", "diverged")
 
 
 def write_trials_npz(out_dir: str | os.PathLike, recordings: dict[str, Any]) -> Path:
