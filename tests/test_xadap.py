@@ -181,8 +181,9 @@ def test_short_training_raises_the_mean_reward():
 @pytest.mark.parametrize("vehicle, trajectory, rmse_max", [("large_quad", "hover", 0.03), ("aqb_quad", "hover", 0.03),
                                                             ("aqb_quad", "circle", 0.08), ("large_quad", "circle", 0.1)])
 def test_shipped_checkpoint_flies_hover_and_circle(vehicle, trajectory, rmse_max):
-    """Measured (2 m circle at 0.2 Hz from rest, no ramp): circle 0.049 m on the paper's vehicle, 0.058 m on
-    large_quad (0.23 m without the controller's drag compensation)."""
+    """Measured with the shipped file (2 m circle at 0.2 Hz from rest, no ramp): hover 0.012-0.013 m, circle
+    0.033 m on the paper's vehicle, 0.056 m on large_quad (an earlier policy: 0.23 m there without the
+    controller's drag compensation)."""
     B = 4
     p = QuadParams.preset(vehicle, batch=B)
     ctrl = make_controller("xadap")
@@ -400,6 +401,8 @@ def test_training_writes_the_fixed_loop_and_the_schedule_can_be_switched_per_con
     g = save_policy(tmp_path / "y.pt", random_policy(), deployed_loop(jitter_schedule=True), 0.01)
     assert make_controller("xadap", checkpoint=g).outer == deployed_loop(jitter_schedule=True)
     assert make_controller("xadap", checkpoint=g, jitter_schedule=False).outer == deployed_loop()
+    if DEFAULT_CHECKPOINT.is_file():  # the default band is the shipped policy's own
+        assert load_policy(DEFAULT_CHECKPOINT)[1] == deployed_loop(jitter_schedule=True)
 
 
 @pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")

@@ -58,7 +58,8 @@ class XAdapController:
     outer loop also cancels k_i ∫(x_d − x) dt (each axis clipped to ± `MAX_INTEGRAL_ACC`), which removes the
     steady offset a constant force or a vehicle the policy misjudges leaves behind a PD loop; jitter_schedule
     (None: the checkpoint's outer loop; False: a fixed τ_rp; True: where the file has no schedule, the shipped
-    file's, `DEPLOYED_TAU_RP_JITTERY` over the default band): soften the roll/pitch time constant with the
+    file's, `DEPLOYED_TAU_RP_JITTERY` over the default band; a band of the policy's own:
+    train/jitter_band.py): soften the roll/pitch time constant with the
     measured rate jitter (`RateJitter`, `TiltPrioritizedLoop.scheduled_tau_rp`)."""
 
     name = "xadap"

@@ -31,15 +31,17 @@ Rate-jitter schedule (our addition, on the shipped policy's loop; `tau_rp_jitter
 training's commands and in the loop train/xadap.py writes): the loop softens τ_rp from 0.05 s towards
 `DEPLOYED_TAU_RP_JITTERY` (0.08 s) as the measured rate jitter (`policies.xadap.controller.RateJitter`,
 rad/s) rises through `jitter_band`. Under the `paper` motor noise the Crazyflie's 72-ms motors let the
-rotor-speed noise build up, its tilt spikes past 60° and the stiff attitude loop loses it (circle: 96 %
-success); a fixed softer τ_rp saves those flights but its attitude lag costs every clean flight (τ_rp 0.07 s:
-`clean` no disturbance 0.037 → 0.052 m). The jitter tells the two apart (with the shipped policy, after the
-first second: ≤ 0.05 rad/s on `clean` random flights, ≤ 0.17 on the clean Crazyflie circle, 0.16–0.24 on the
-paper's vehicle, the heavy quad and the Hummingbird under the noise, 0.29–0.37 on the Crazyflie under it), so
-the band (0.22, 0.30) rad/s leaves every clean flight and nearly every noisy flight of the paper's vehicle at
-0.05 s. The jitter includes the policy's own: the default command's policy (run I) dithers on the Hummingbird
-(0.20–0.33 rad/s under the noise), where this band softens its loop and costs accuracy, so the band belongs to
-a policy (docs/xadap.md).
+rotor-speed noise build up, its tilt spikes past 60° and the stiff attitude loop loses it (the shipped policy
+with a fixed τ_rp: circle 99 % success, 0.30 m; K, the file before it: 96 %); a fixed softer τ_rp saves those
+flights but its attitude lag costs every clean flight (K, τ_rp 0.07 s: `clean` no disturbance 0.037 → 0.052 m).
+The jitter tells the two apart (with the shipped policy, after the first second, 5th–95th percentile: 0.003–0.05
+rad/s on `clean` random flights, 0.16–0.21 on the paper's vehicle and 0.19–0.24 on the heavy quad under the
+noise, 0.29–0.38 on the Crazyflie under it), so the band leaves those clean and calm noisy flights at 0.05 s.
+The band is read off the policy's own calm flights (`policies.xadap.jitter_band`, train/jitter_band.py): the
+default (0.21, 0.29) rad/s is the shipped policy's. The jitter includes the policy's own dither: the shipped
+policy's on the Hummingbird (0.26–0.36 rad/s under the noise, 0.22–0.29 without) and on the clean Crazyflie
+circle (0.12–0.23) enters the band, where it costs the Hummingbird 0.041 → 0.046 m; the default command's
+policy (run I), which tracks the Hummingbird less well, loses more there (docs/xadap.md).
 """
 
 from __future__ import annotations
@@ -66,7 +68,7 @@ class TiltPrioritizedLoop:
     min_vertical: float = 0.5 * GRAVITY
     rate_feedforward: bool = True
     tau_rp_jittery: float | None = None
-    jitter_band: tuple[float, float] = (0.22, 0.30)
+    jitter_band: tuple[float, float] = (0.21, 0.29)
     jitter_time_constant: float = 0.3
 
     def __post_init__(self) -> None:
