@@ -117,8 +117,9 @@ def test_vehicle_family_ranges_and_the_vehicles_outside_them():
     assert fam.violations(drawn) == []
     for name in ("aqb_quad", "large_quad"):
         assert fam.violations(QuadParams.preset(name, dtype=torch.float64)) == [], name
-    cf = fam.violations(QuadParams.preset("crazyflie", dtype=torch.float64))
-    assert [v.split(" ")[0] for v in cf] == ["arm", "inertia", "thrust-to-weight"], cf
+    for name in ("crazyflie", "aqb_crazyflie"):  # the two differ in tau_m and drag only, inside the family
+        cf = fam.violations(QuadParams.preset(name, dtype=torch.float64))
+        assert [v.split(" ")[0] for v in cf] == ["arm", "inertia", "thrust-to-weight"], (name, cf)
     assert fam.violations(QuadParams.preset("heavy_quad", dtype=torch.float64)) == [
         "mass (kg) [2.0] outside [0.025, 1.2]"]
     hb = fam.violations(QuadParams.preset("hummingbird", dtype=torch.float64))

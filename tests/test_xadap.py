@@ -406,6 +406,25 @@ def test_training_writes_the_fixed_loop_and_the_schedule_can_be_switched_per_con
 
 
 @pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
+def test_shipped_checkpoint_flies_the_paper_simulators_crazyflie_circle_under_its_motor_noise():
+    """The Crazyflie of the paper's simulator (5-ms motors) under that file's 100 rad/s motor noise, clipped to
+    the motor range: measured 0.032 m in 100 trials of `eval/run.py --vehicle aqb_crazyflie --trajectory circle
+    --motor_noise 100` (geo 0.256 m); RotorPy 3.0.0's 72-ms motors under the same kind of noise are the bar's
+    hard case (docs/xadap.md)."""
+    from diffquad.core.disturbance import Disturbances
+
+    B = 4
+    p = QuadParams.preset("aqb_crazyflie", batch=B)
+    sim = QuadSim(p, disturbances=Disturbances(motor_noise_std=100.0, motor_noise_clip=True),
+                  generator=torch.Generator().manual_seed(5))
+    rec = fly(sim, make_controller("xadap"), make_trajectory("circle", B, duration=5.0), p, 5.0)
+    err = (rec.pos - rec.pos_des).norm(dim=-1)
+    assert not rec.diverged.any() and float(err.max()) < 0.15, float(err.max())
+    rmse = float(err.pow(2).mean(0).sqrt().max())
+    assert rmse < 0.06, rmse
+
+
+@pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
 def test_shipped_policy_softens_its_attitude_loop_only_under_strong_motor_noise():
     """The Crazyflie under the paper's 50 rad/s motor noise raises the jitter past the band's high end (τ_rp at
     the jittery end), the noise-free Crazyflie leaves it at the loop's τ_rp; `jitter_schedule=False` flies

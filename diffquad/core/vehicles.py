@@ -106,4 +106,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 
+# The Crazyflie of the paper's simulator fork (github Dz298/rotorpy, vehicles/crazyflie_params.py): RotorPy's
+# Crazyflie above but with 5-ms motors (tau_m 0.005 s; RotorPy 3.0.0: 0.072 s) and parasitic drag
+# c_D (0.5e-2, 0.5e-2, 1e-2) N/(m/s)² (RotorPy 3.0.0: 0; the fork's file has no cd1_x, so its simulator applies
+# this quadratic drag). That file also sets motor_noise_std 100 rad/s, a vehicle property there and a setting
+# here (`--motor_noise 100`). Everything else as "crazyflie".
+PRESETS["aqb_crazyflie"] = {**PRESETS["crazyflie"], "tau_motor": 0.005, "drag_quad": [0.5e-2, 0.5e-2, 1e-2]}
+
 VEHICLES = tuple(PRESETS)
