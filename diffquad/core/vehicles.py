@@ -6,6 +6,7 @@ numbers only. Units SI; inertia about the body-frame origin in body axes (kg m²
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Any
 
@@ -111,6 +112,6 @@ PRESETS: dict[str, dict[str, Any]] = {
 # c_D (0.5e-2, 0.5e-2, 1e-2) N/(m/s)² (RotorPy 3.0.0: 0; the fork's file has no cd1_x, so its simulator applies
 # this quadratic drag). That file also sets motor_noise_std 100 rad/s, a vehicle property there and a setting
 # here (`--motor_noise 100`). Everything else as "crazyflie".
-PRESETS["aqb_crazyflie"] = {**PRESETS["crazyflie"], "tau_motor": 0.005, "drag_quad": [0.5e-2, 0.5e-2, 1e-2]}
+PRESETS["aqb_crazyflie"] = {**copy.deepcopy(PRESETS["crazyflie"]), "tau_motor": 0.005, "drag_quad": [0.5e-2, 0.5e-2, 1e-2]}
 
 VEHICLES = tuple(PRESETS)
