@@ -54,6 +54,14 @@ def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPriorit
     return path
 
 
+def deployment_settings(blob: dict[str, Any]) -> dict[str, Any]:
+    """The deployment settings of a loaded file, as `save_policy` keywords: latent_every, drag_compensation,
+    integral_gain (where an older file lacks a key: 1 period, off, no integral action)."""
+    return {"latent_every": int(blob.get("latent_every", 1)),
+            "drag_compensation": bool(blob.get("drag_compensation", False)),
+            "integral_gain": tuple(float(v) for v in blob.get("integral_gain", (0.0, 0.0, 0.0)))}
+
+
 def load_policy(path: str | os.PathLike | None = None) -> tuple[XAdapPolicy, TiltPrioritizedLoop, dict[str, Any]]:
     """(policy in eval mode on the CPU, its outer loop, the whole file dict) from `path` (None: the shipped one)."""
     path = Path(DEFAULT_CHECKPOINT if path is None else path)
@@ -83,4 +91,4 @@ def load_policy(path: str | os.PathLike | None = None) -> tuple[XAdapPolicy, Til
     return policy, outer, blob
 
 
-__all__ = ["DEFAULT_CHECKPOINT", "FORMAT", "VERSION", "load_policy", "save_policy"]
+__all__ = ["DEFAULT_CHECKPOINT", "FORMAT", "VERSION", "deployment_settings", "load_policy", "save_policy"]

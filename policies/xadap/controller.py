@@ -39,7 +39,7 @@ from diffquad.envs.task import (
     policy_observation,
     rotor_speeds_to_action,
 )
-from policies.xadap.checkpoint import load_policy
+from policies.xadap.checkpoint import deployment_settings, load_policy
 from policies.xadap.outer_loop import DEPLOYED_TAU_RP_JITTERY
 
 #: cut-off of the in-plane specific-force low-pass used by `drag_compensation` (Hz)
@@ -85,10 +85,10 @@ class XAdapController:
             raise ValueError(f"xadap runs at the control period it was trained for ({blob['dt']} s), got dt={dt!r}")
         self.dt = float(dt)
         self.outer_every = TaskConfig().command_every if outer_every is None else int(outer_every)
-        self.latent_every = int(blob.get("latent_every", 1))
-        self.drag_compensation = bool(blob.get("drag_compensation", False)) if drag_compensation is None \
-            else bool(drag_compensation)
-        ki = blob.get("integral_gain", (0.0, 0.0, 0.0)) if integral_gain is None else integral_gain
+        saved = deployment_settings(blob)
+        self.latent_every = saved["latent_every"]
+        self.drag_compensation = saved["drag_compensation"] if drag_compensation is None else bool(drag_compensation)
+        ki = saved["integral_gain"] if integral_gain is None else integral_gain
         try:
             self.integral_gain = tuple(float(v) for v in ki)
         except (TypeError, ValueError):
@@ -232,7 +232,7 @@ def export_torchscript(path: str | os.PathLike, checkpoint: str | os.PathLike | 
     from policies.xadap.network import StatefulXAdap
 
     policy, _, blob = load_policy(checkpoint)
-    scripted = torch.jit.script(StatefulXAdap(policy.cpu(), int(blob.get("latent_every", 1))))
+    scripted = torch.jit.script(StatefulXAdap(policy.cpu(), deployment_settings(blob)["latent_every"]))
     scripted.save(str(path))
     return str(path)
 

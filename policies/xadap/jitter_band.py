@@ -26,7 +26,7 @@ from torch import Tensor
 
 from diffquad.evaluation import harness
 from diffquad.evaluation.settings import get_setting
-from policies.xadap.checkpoint import load_policy, save_policy
+from policies.xadap.checkpoint import deployment_settings, load_policy, save_policy
 from policies.xadap.controller import RateJitter, XAdapController
 from policies.xadap.outer_loop import DEPLOYED_TAU_RP_JITTERY
 
@@ -85,10 +85,7 @@ def write_scheduled(checkpoint: str | os.PathLike, out: str | os.PathLike, band:
         "band": list(outer.jitter_band), "tau_rp_jittery": outer.tau_rp_jittery, "rule":
         f"{CALM_PERCENTILE:g}th percentile of the paper setting's no-disturbance jitter after {SETTLE_S:g} s, "
         f"rounded to 0.01, + {BAND_WIDTH:g} rad/s (policies.xadap.jitter_band)", "note": note}}
-    # the file's other deployment settings as `XAdapController` reads them (its defaults where a key is missing)
-    return save_policy(out, policy, outer, float(blob["dt"]), meta, latent_every=int(blob.get("latent_every", 1)),
-                       drag_compensation=bool(blob.get("drag_compensation", False)),
-                       integral_gain=tuple(float(v) for v in blob.get("integral_gain", (0.0, 0.0, 0.0))))
+    return save_policy(out, policy, outer, float(blob["dt"]), meta, **deployment_settings(blob))
 
 
 __all__ = ["BAND_WIDTH", "CALM_PERCENTILE", "SETTLE_S", "band_from_calm", "calm_jitter", "jitter_series",
