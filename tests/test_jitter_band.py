@@ -23,7 +23,7 @@ def test_jitter_of_a_recording_is_what_the_controller_measured_in_flight():
     jitter the deployed controller computed from its own observations (two paths through the same flight)."""
     B, T = 3, 0.6
     p = QuadParams.preset("crazyflie", batch=B)
-    ctrl = make_controller("xadap")
+    ctrl = make_controller("xadap", jitter_schedule=True)  # the controller measures the jitter for its schedule
     sim = QuadSim(p, disturbances=Disturbances(motor_noise_std=50.0), generator=torch.Generator().manual_seed(1))
     rec = fly(sim, ctrl, make_trajectory("hover", B, duration=T), p, T)
     series = jb.jitter_series(rec.omega, 0.01, ctrl.outer.jitter_time_constant)
@@ -43,12 +43,12 @@ def test_band_from_calm_is_the_percentile_plus_the_width():
 
 
 def test_calm_jitter_of_the_shipped_policy_sits_at_its_band(tmp_path):
-    """On 8 calm flights the shipped policy's jitter lies in the range measured on 100 (p5-p99 0.16-0.23 rad/s),
-    below its band's top; the scheduled copy keeps the weights and carries the band."""
+    """On 8 calm flights the shipped policy's jitter (with its rate damping) lies in the range measured on 100
+    (p5-p99 0.31-0.46 rad/s); the scheduled copy keeps the weights and carries the band."""
     samples = jb.calm_jitter(num_trials=8)
     assert samples.numel() == 8 * 401  # 501 samples of a 5-s flight, the first second left out
     q = torch.quantile(samples.double(), torch.tensor([0.05, 0.95], dtype=torch.float64))
-    assert 0.12 < float(q[0]) < float(q[1]) < 0.26, q
+    assert 0.25 < float(q[0]) < float(q[1]) < 0.5, q
     out = jb.write_scheduled(DEFAULT_CHECKPOINT, tmp_path / "s.pt", (0.2, 0.28), 0.07, note="test")
     pol, outer, blob = load_policy(out)
     ref, _, _ = load_policy(DEFAULT_CHECKPOINT)
@@ -78,5 +78,5 @@ def test_cli_writes_a_scheduled_copy(tmp_path):
     assert "band: (" in r.stdout and "p95" in r.stdout
     _, outer, blob = load_policy(tmp_path / "s.pt")
     lo, hi = outer.jitter_band
-    assert outer.tau_rp_jittery == 0.08 and abs(hi - lo - jb.BAND_WIDTH) < 1e-9 and 0.1 < lo < 0.3
+    assert outer.tau_rp_jittery == 0.08 and abs(hi - lo - jb.BAND_WIDTH) < 1e-9 and 0.1 < lo < 0.6
     assert "train/jitter_band.py" in blob["meta"]["jitter_band"]["note"]

@@ -59,16 +59,23 @@ def test_exported_torchscript_equals_eager(tmp_path):
 
     from diffquad.envs.task import apply_mix
 
-    f = save_policy(tmp_path / "x.pt", random_policy(1), TiltPrioritizedLoop(), 0.01, latent_every=3)
+    c = 2.5  # rate damping: the policy sees Ω_cmd − c (Ω_k − Ω_k−1), no change on the first call
+    f = save_policy(tmp_path / "x.pt", random_policy(1), TiltPrioritizedLoop(), 0.01, latent_every=3,
+                    rate_damping=c)
     ts = torch.jit.load(export_torchscript(tmp_path / "x.ts", f))
     pol, _, _ = load_policy(f)
     hist = torch.zeros(3, 48, 12)
+    prev = None
     for k in range(25):
-        obs = torch.randn(3, 12)
+        raw = torch.randn(3, 12)
+        obs = raw.clone()
+        if prev is not None:
+            obs[:, 4:7] -= c * (raw[:, :3] - prev)
+        prev = raw[:, :3]
         hist = torch.cat((hist[:, 1:], obs[:, None]), 1)
         if k % 3 == 0:
             z = pol.latent(hist)
-        torch.testing.assert_close(ts(obs), apply_mix(pol.output(obs, z), pol.mix), rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(ts(raw), apply_mix(pol.output(obs, z), pol.mix), rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(pol(obs, hist), apply_mix(pol.output(obs, pol.latent(hist)), pol.mix))
     assert isinstance(XAdapController(checkpoint=f), XAdapController)
 
@@ -105,6 +112,64 @@ def test_controller_history_matches_the_policy_on_the_full_history(tmp_path):
         hist = torch.cat((hist[:, 1:], seen[-1][:, None]), 1)
         if k % 2 == 0:
             torch.testing.assert_close(ctrl.latent, pol.latent(hist), rtol=1e-5, atol=1e-5)
+
+
+def test_rate_damping_gives_the_policy_the_damped_rate_command(tmp_path):
+    """With rate_damping c the policy (and its history) sees the observation of an undamped controller with the
+    rate command Ω_cmd − c (Ω_k − Ω_k−1), computed here from the body rates fed in; the first period after a
+    reset, of every env or of one, sees no rate change. An older file without the key flies undamped; a
+    rewritten copy changes that setting only."""
+    from diffquad.control.controller import Observation
+    from diffquad.core.state import QuadState
+    from policies.xadap.checkpoint import deployment_settings, rewrite_deployment
+
+    f = save_policy(tmp_path / "x.pt", random_policy(3), TiltPrioritizedLoop(), 0.01, rate_damping=0.0)
+    B, c = 3, 3.0
+    p = QuadParams.preset("large_quad", batch=B)
+    seen = {}
+    ctrls = {}
+    for name, damping in (("plain", 0.0), ("damped", c)):
+        ctrl = make_controller("xadap", checkpoint=f, rate_damping=damping)
+        ctrl.reset(p)
+        embed, log = ctrl.policy.embed, seen.setdefault(name, [])
+        ctrl.policy.embed = lambda x, embed=embed, log=log: (log.append(x.clone()), embed(x))[1]
+        ctrls[name] = ctrl
+    traj = make_trajectory("circle", B, duration=1.0)
+    g = torch.Generator().manual_seed(1)
+    omegas, prev = [], None
+    for k in range(12):
+        if k == 6:
+            for ctrl in ctrls.values():
+                ctrl.reset(p, env_ids=torch.tensor([1]))
+        s = QuadState.hover(p)
+        s = QuadState.unchecked(s.pos, s.vel, s.quat, torch.randn(B, 3, generator=g), s.rotor)
+        t = torch.full((B,), 0.01 * k)
+        obs = Observation(state=s, specific_force=torch.tensor([[0.0, 0.0, 9.8]]).expand(B, 3), rotor_speeds=s.rotor,
+                          t=t)
+        for ctrl in ctrls.values():
+            ctrl(obs, traj(t))
+        change = torch.zeros(B, 3) if prev is None else s.omega - prev
+        if k == 6:
+            change[1] = 0.0
+        expected = seen["plain"][-1][:, :8].clone()  # the last 4 columns: each controller's own previous action
+        expected[:, 4:7] -= c * change
+        torch.testing.assert_close(seen["damped"][-1][:, :8], expected)
+        prev = s.omega
+    assert float((seen["damped"][-1] - seen["plain"][-1]).abs().max()) > 0.1
+    blob = torch.load(f, weights_only=True)
+    del blob["rate_damping"]
+    torch.save(blob, tmp_path / "old.pt")
+    assert make_controller("xadap", checkpoint=tmp_path / "old.pt").rate_damping == 0.0
+    g2 = rewrite_deployment(tmp_path / "old.pt", tmp_path / "new.pt", note="test", rate_damping=4.0)
+    new = torch.load(g2, weights_only=True)
+    assert deployment_settings(new) == {**deployment_settings(blob), "rate_damping": 4.0}
+    assert all(torch.equal(new["state_dict"][k], v) for k, v in blob["state_dict"].items())
+    assert new["meta"]["deployment_rewrites"][-1]["change"] == {"rate_damping": {"from": 0.0, "to": 4.0}}
+    with pytest.raises(ValueError, match="unknown deployment setting"):
+        rewrite_deployment(f, tmp_path / "bad.pt", rate_dampng=4.0)
+    for bad in (-1.0, float("nan"), "4"):
+        with pytest.raises(ValueError, match="rate_damping"):
+            make_controller("xadap", checkpoint=f, rate_damping=bad)
 
 
 def test_eval_cli_checkpoint_flag_errors(tmp_path):
@@ -401,8 +466,8 @@ def test_training_writes_the_fixed_loop_and_the_schedule_can_be_switched_per_con
     g = save_policy(tmp_path / "y.pt", random_policy(), deployed_loop(jitter_schedule=True), 0.01)
     assert make_controller("xadap", checkpoint=g).outer == deployed_loop(jitter_schedule=True)
     assert make_controller("xadap", checkpoint=g, jitter_schedule=False).outer == deployed_loop()
-    if DEFAULT_CHECKPOINT.is_file():  # the default band is the shipped policy's own
-        assert load_policy(DEFAULT_CHECKPOINT)[1] == deployed_loop(jitter_schedule=True)
+    if DEFAULT_CHECKPOINT.is_file():  # the shipped file flies a fixed τ_rp (its rate damping replaces the schedule)
+        assert load_policy(DEFAULT_CHECKPOINT)[1] == deployed_loop()
 
 
 @pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
@@ -426,16 +491,17 @@ def test_shipped_checkpoint_flies_the_paper_simulators_crazyflie_circle_under_it
 
 @pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
 def test_shipped_policy_softens_its_attitude_loop_only_under_strong_motor_noise():
-    """The Crazyflie under the paper's 50 rad/s motor noise raises the jitter past the band's high end (τ_rp at
-    the jittery end), the noise-free Crazyflie leaves it at the loop's τ_rp; `jitter_schedule=False` flies
-    a fixed τ_rp (the schedule changes the noisy flight, not the calm one)."""
+    """The shipped weights flown as they were before the rate damping (`rate_damping=0`) with the schedule of
+    their band (`jitter_schedule=True`): the Crazyflie under the paper's 50 rad/s motor noise raises the jitter
+    past the band's high end (τ_rp at the jittery end), the noise-free Crazyflie leaves it at the loop's τ_rp;
+    `jitter_schedule=False` flies a fixed τ_rp (the schedule changes the noisy flight, not the calm one)."""
     from diffquad.core.disturbance import Disturbances
 
     B, T = 4, 1.5
     p = QuadParams.preset("crazyflie", batch=B)
 
-    def flight(noise, **kw):
-        ctrl = make_controller("xadap", **kw)
+    def flight(noise, jitter_schedule=True):
+        ctrl = make_controller("xadap", rate_damping=0.0, jitter_schedule=jitter_schedule)
         sim = QuadSim(p, disturbances=Disturbances(motor_noise_std=noise), generator=torch.Generator().manual_seed(3))
         rec = fly(sim, ctrl, make_trajectory("hover", B, duration=T), p, T)
         assert not rec.diverged.any()
@@ -444,7 +510,7 @@ def test_shipped_policy_softens_its_attitude_loop_only_under_strong_motor_noise(
     ctrl, noisy = flight(50.0)
     lo, hi = ctrl.outer.jitter_band
     jitter = ctrl.jitter.mean_square.sqrt()
-    assert ctrl.outer.tau_rp_jittery is not None and bool((jitter > hi).all()), jitter  # the shipped file has it
+    assert ctrl.outer.tau_rp_jittery is not None and bool((jitter > hi).all()), jitter
     ctrl, calm = flight(0.0)
     jitter = ctrl.jitter.mean_square.sqrt()
     assert bool((jitter < lo).all()), jitter
@@ -455,3 +521,27 @@ def test_shipped_policy_softens_its_attitude_loop_only_under_strong_motor_noise(
     assert float((noisy.pos - noisy_fixed.pos).abs().max()) > 1e-3
     with pytest.raises(ValueError, match="jitter_schedule"):
         make_controller("xadap", jitter_schedule="yes")
+
+
+@pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
+def test_shipped_rate_damping_steadies_the_crazyflie_under_the_paper_motor_noise():
+    """RotorPy's Crazyflie (72-ms motors) under the paper's 50 rad/s motor noise, circle: the shipped file's rate
+    damping (c = 4) against the same weights undamped. 100 trials of `eval/run.py --vehicle crazyflie
+    --trajectory circle` gave 0.074 m (100 %) against 0.300 m (99 %, `rate_damping=0`)."""
+    from diffquad.core.disturbance import Disturbances
+
+    B, T = 6, 5.0
+    p = QuadParams.preset("crazyflie", batch=B)
+
+    def rmse(**kw):
+        sim = QuadSim(p, disturbances=Disturbances(motor_noise_std=50.0, motor_noise_clip=True),
+                      generator=torch.Generator().manual_seed(11))
+        rec = fly(sim, make_controller("xadap", **kw), make_trajectory("circle", B, duration=T), p, T)
+        err = (rec.pos - rec.pos_des).norm(dim=-1).nan_to_num(10.0).clamp_max(10.0)
+        return rec.diverged, err.pow(2).mean(0).sqrt()
+
+    assert make_controller("xadap").rate_damping == 4.0
+    diverged, damped = rmse()
+    _, undamped = rmse(rate_damping=0.0)
+    assert not diverged.any() and float(damped.max()) < 0.12, damped
+    assert float(damped.mean()) < 0.6 * float(undamped.mean()), (damped, undamped)

@@ -79,6 +79,11 @@ def rotor_speeds_to_action(rotor: Tensor, omega_max: Tensor) -> Tensor:
     return (2.0 * (rotor / omega_max[:, None]) ** 2 - 1.0).clamp(-1.0, 1.0)
 
 
+#: where `policy_observation` puts the body rates Ω (3 columns from here) and the commanded body rates Ω_cmd
+OBS_RATES_AT = 0
+OBS_RATE_CMD_AT = 4
+
+
 def policy_observation(omega: Tensor, accel_z: Tensor, rate_cmd: Tensor, thrust_cmd: Tensor,
                        prev_action: Tensor) -> Tensor:
     """The 12 policy inputs [B,12]: Ω (3), filtered specific force z (1), Ω_cmd (3), thrust_cmd (1), a_prev (4)."""
@@ -389,5 +394,5 @@ class QuadTask:
 
 __all__ = [
     "CRITIC_DIM", "NUM_ACTIONS", "OBS_DIM", "PRIV_DIM", "QuadTask", "RewardWeights", "TaskConfig",
-    "MIX", "action_to_rotor_speeds", "apply_mix", "mix_actions", "policy_observation", "privileged_vector", "rotor_speeds_to_action",
+    "MIX", "OBS_RATES_AT", "OBS_RATE_CMD_AT", "action_to_rotor_speeds", "apply_mix", "mix_actions", "policy_observation", "privileged_vector", "rotor_speeds_to_action",
 ]

@@ -4,7 +4,8 @@ Format: a `torch.save` dict {"format": "diffquad-xadap", "version": 1, "architec
 state_hidden, channels}, "outer_loop": TiltPrioritizedLoop fields, "dt": control period (s), "latent_every":
 the adaptation latent's refresh period (control periods), "drag_compensation": whether the deployed outer loop
 cancels the accelerometer's in-plane specific force (`XAdapController`), "integral_gain": the outer loop's
-integral action (3 gains, 1/s³; absent: none), "state_dict": the
+integral action (3 gains, 1/s³; absent: none), "rate_damping": the rate-damping term c of the policy's rate
+command (control periods, `policies.xadap.network.damp_rate_command`; absent: 0), "state_dict": the
 `XAdapPolicy` weights, "meta": free-form training facts}. `load_policy` refuses anything else with a
 ValueError naming the file and what is wrong (missing file, not a torch file, another format or version,
 weights that do not fit the architecture).
@@ -27,14 +28,18 @@ VERSION = 1
 #: integral gain (1/s³, world x, y, z) of the deployed outer loop written into new checkpoints (files without
 #: the key fly without integral action); Routh-Hurwitz with the loop's k_p, k_d: k_i < k_p k_d (20, 270)
 DEFAULT_INTEGRAL_GAIN = (4.0, 4.0, 20.0)
+#: rate damping c (control periods) written into new checkpoints (files without the key fly with 0): the policy
+#: sees Ω_cmd − c (Ω_k − Ω_k−1); c = 4 (a 40 ms lead) was measured on the shipped policy (docs/xadap.md)
+DEFAULT_RATE_DAMPING = 4.0
 #: the shipped, trained policy
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "xadap.pt"
 
 
 def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPrioritizedLoop, dt: float,
                 meta: dict[str, Any] | None = None, latent_every: int = 1, drag_compensation: bool = True,
-                integral_gain: tuple[float, float, float] = DEFAULT_INTEGRAL_GAIN) -> Path:
-    """Write `policy` (weights on the CPU) to `path` (parent folders are created)."""
+                integral_gain: tuple[float, float, float] = DEFAULT_INTEGRAL_GAIN,
+                rate_damping: float = DEFAULT_RATE_DAMPING) -> Path:
+    """Write `policy` (weights on the CPU) to `path` (parent folders are created; the file appears whole)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     head = tuple(m.out_features for m in policy.head if isinstance(m, torch.nn.Linear))[:-1]
@@ -45,6 +50,7 @@ def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPriorit
                          "channels": policy.channels},
         "outer_loop": dataclasses.asdict(outer), "dt": float(dt), "latent_every": int(latent_every),
         "drag_compensation": bool(drag_compensation), "integral_gain": [float(v) for v in integral_gain],
+        "rate_damping": float(rate_damping),
         "state_dict": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
         "meta": dict(meta or {}),
     }
@@ -56,10 +62,35 @@ def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPriorit
 
 def deployment_settings(blob: dict[str, Any]) -> dict[str, Any]:
     """The deployment settings of a loaded file, as `save_policy` keywords: latent_every, drag_compensation,
-    integral_gain (where an older file lacks a key: 1 period, off, no integral action)."""
+    integral_gain, rate_damping (where an older file lacks a key: 1 period, off, no integral action, 0)."""
     return {"latent_every": int(blob.get("latent_every", 1)),
             "drag_compensation": bool(blob.get("drag_compensation", False)),
-            "integral_gain": tuple(float(v) for v in blob.get("integral_gain", (0.0, 0.0, 0.0)))}
+            "integral_gain": tuple(float(v) for v in blob.get("integral_gain", (0.0, 0.0, 0.0))),
+            "rate_damping": float(blob.get("rate_damping", 0.0))}
+
+
+def rewrite_deployment(checkpoint: str | os.PathLike, out: str | os.PathLike, note: str = "",
+                       outer: TiltPrioritizedLoop | None = None, **settings: Any) -> Path:
+    """A copy of `checkpoint` at `out` with the deployment settings in `settings` (`save_policy` keywords:
+    latent_every, drag_compensation, integral_gain, rate_damping) replaced, and the outer loop by `outer`
+    where given; the weights unchanged; `meta.deployment_rewrites` records each change with `note`."""
+    unknown = sorted(set(settings) - {"latent_every", "drag_compensation", "integral_gain", "rate_damping"})
+    if unknown:
+        raise ValueError(f"unknown deployment setting(s) {unknown}; allowed: latent_every, drag_compensation, "
+                         "integral_gain, rate_damping")
+    policy, loop, blob = load_policy(checkpoint)
+    old = deployment_settings(blob)
+    new = {**old, **settings}
+    change = {k: {"from": _jsonable(old[k]), "to": _jsonable(new[k])} for k in settings}
+    if outer is not None and outer != loop:
+        change["outer_loop"] = {"from": dataclasses.asdict(loop), "to": dataclasses.asdict(outer)}
+    meta = dict(blob.get("meta", {}))
+    meta["deployment_rewrites"] = [*meta.get("deployment_rewrites", []), {"change": change, "note": note}]
+    return save_policy(out, policy, loop if outer is None else outer, float(blob["dt"]), meta, **new)
+
+
+def _jsonable(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v
 
 
 def load_policy(path: str | os.PathLike | None = None) -> tuple[XAdapPolicy, TiltPrioritizedLoop, dict[str, Any]]:
@@ -91,4 +122,5 @@ def load_policy(path: str | os.PathLike | None = None) -> tuple[XAdapPolicy, Til
     return policy, outer, blob
 
 
-__all__ = ["DEFAULT_CHECKPOINT", "FORMAT", "VERSION", "deployment_settings", "load_policy", "save_policy"]
+__all__ = ["DEFAULT_CHECKPOINT", "DEFAULT_RATE_DAMPING", "FORMAT", "VERSION", "deployment_settings", "load_policy",
+           "rewrite_deployment", "save_policy"]

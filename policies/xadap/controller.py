@@ -3,7 +3,8 @@
 Per control period (dt = the checkpoint's, 0.01 s): the tilt-prioritised outer loop turns the reference into
 a mass-normalised thrust and body-rate command (held for `outer_every` periods: 50 Hz as in the original);
 the specific force along body z goes through the 30 Hz Butterworth; the 12 observations
-(`diffquad.envs.task.policy_observation`) are appended to the history (kept as the adaptation encoder's
+(`diffquad.envs.task.policy_observation`), their rate command damped by the checkpoint's `rate_damping`
+(`policies.xadap.network.damp_rate_command`), are appended to the history (kept as the adaptation encoder's
 per-step embeddings in a ring buffer of twice the history length, each observation embedded once, so that a
 step copies no history and a refresh embeds nothing); the adaptation latent is recomputed
 from the history every `latent_every` periods (the checkpoint's; the whole batch at once, so a partial reset
@@ -40,6 +41,7 @@ from diffquad.envs.task import (
     rotor_speeds_to_action,
 )
 from policies.xadap.checkpoint import deployment_settings, load_policy
+from policies.xadap.network import damp_rate_command
 from policies.xadap.outer_loop import DEPLOYED_TAU_RP_JITTERY
 
 #: cut-off of the in-plane specific-force low-pass used by `drag_compensation` (Hz)
@@ -60,7 +62,10 @@ class XAdapController:
     (None: the checkpoint's outer loop; False: a fixed τ_rp; True: where the file has no schedule, the shipped
     file's, `DEPLOYED_TAU_RP_JITTERY` over the default band; a band of the policy's own:
     train/jitter_band.py): soften the roll/pitch time constant with the
-    measured rate jitter (`RateJitter`, `TiltPrioritizedLoop.scheduled_tau_rp`)."""
+    measured rate jitter (`RateJitter`, `TiltPrioritizedLoop.scheduled_tau_rp`); rate_damping (None: the
+    checkpoint's; a number c ≥ 0 of control periods): the policy is given the rate command Ω_cmd − c (Ω_k −
+    Ω_k−1), a derivative term on the body rate it does not observe (`damp_rate_command`; the first period after
+    a reset sees no rate change)."""
 
     name = "xadap"
     registry_order: ClassVar[int] = 50
@@ -70,7 +75,7 @@ class XAdapController:
     def __init__(self, gains=None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  checkpoint: str | os.PathLike | None = None, outer_every: int | None = None,
                  drag_compensation: bool | None = None, integral_gain=None,
-                 jitter_schedule: bool | None = None) -> None:
+                 jitter_schedule: bool | None = None, rate_damping: float | None = None) -> None:
         if gains is not None:
             raise ValueError("xadap has no gains (it is a learned policy); pass checkpoint=FILE to change it")
         self.policy, self.outer, blob = load_policy(checkpoint)
@@ -95,6 +100,10 @@ class XAdapController:
             raise ValueError(f"xadap integral_gain must be three numbers ≥ 0 (1/s³), got {ki!r}") from None
         if len(self.integral_gain) != 3 or not all(0 <= v < float("inf") for v in self.integral_gain):
             raise ValueError(f"xadap integral_gain must be three numbers ≥ 0 (1/s³), got {ki!r}")
+        c = saved["rate_damping"] if rate_damping is None else rate_damping
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0 <= c < float("inf"):
+            raise ValueError(f"xadap rate_damping must be a number ≥ 0 (control periods), got {c!r}")
+        self.rate_damping = float(c)
         self.device, self.dtype = torch.device(device), dtype
         self.policy.to(self.device)
         self.history_len = self.policy.history
@@ -119,6 +128,7 @@ class XAdapController:
             self.ring = self.empty_slot[None, None, :].expand(B, 2 * H, -1).contiguous()
             self.pos = 0
             self.prev_action = torch.zeros(B, 4, **f32)
+            self.prev_omega = torch.zeros(B, 3, **f32)
             self.thrust_cmd = torch.zeros(B, **f32)
             self.rate_cmd = torch.zeros(B, 3, **f32)
             self.k = torch.zeros(B, dtype=torch.long, device=p.device)
@@ -171,9 +181,13 @@ class XAdapController:
         self.rate_cmd = torch.where(update[:, None], rates, self.rate_cmd)
         a0 = rotor_speeds_to_action(obs.rotor_speeds.to(f32), self.omega_max)
         self.prev_action = torch.where(self.fresh[:, None], a0, self.prev_action)
-        self.fresh = torch.zeros_like(self.fresh)
         accel_z = self.filter(obs.specific_force[:, 2:3].to(f32))[:, 0]
         x = policy_observation(state32.omega, accel_z, self.rate_cmd, self.thrust_cmd, self.prev_action)
+        if self.rate_damping:
+            omega = state32.omega.clone()
+            x = damp_rate_command(x, torch.where(self.fresh[:, None], omega, self.prev_omega), self.rate_damping)
+            self.prev_omega = omega
+        self.fresh = torch.zeros_like(self.fresh)
         H, pos = self.history_len, self.pos
         with torch.no_grad():
             e = self.policy.embed(x)
@@ -227,12 +241,14 @@ def _ref_to(ref, dtype):
 
 
 def export_torchscript(path: str | os.PathLike, checkpoint: str | os.PathLike | None = None) -> str:
-    """TorchScript file of the policy with the normaliser and the history inside (`StatefulXAdap`: call it with
-    the 12 observations [B,12] each period, `reset()` between episodes). Returns the path written."""
+    """TorchScript file of the policy with the normaliser, the rate damping and the history inside
+    (`StatefulXAdap`: call it with the 12 observations [B,12] each period, `reset()` between episodes).
+    Returns the path written."""
     from policies.xadap.network import StatefulXAdap
 
     policy, _, blob = load_policy(checkpoint)
-    scripted = torch.jit.script(StatefulXAdap(policy.cpu(), deployment_settings(blob)["latent_every"]))
+    settings = deployment_settings(blob)
+    scripted = torch.jit.script(StatefulXAdap(policy.cpu(), settings["latent_every"], settings["rate_damping"]))
     scripted.save(str(path))
     return str(path)
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from diffquad.envs.task import MIX, NUM_ACTIONS, OBS_DIM, PRIV_DIM, apply_mix
+from diffquad.envs.task import MIX, NUM_ACTIONS, OBS_DIM, OBS_RATE_CMD_AT, OBS_RATES_AT, PRIV_DIM, apply_mix
 
 LATENT_DIM = 8
 NORM_EPS = 1e-2
@@ -85,6 +85,21 @@ class AdaptationEncoder(nn.Module):
         return self.out(self.conv(e).flatten(1))
 
 
+def damp_rate_command(obs: Tensor, prev_omega: Tensor, damping: float, rates_at: int = OBS_RATES_AT,
+                      cmd_at: int = OBS_RATE_CMD_AT) -> Tensor:
+    """Observations [B,12] whose commanded body rates are Ω_cmd − c (Ω − Ω_prev), with c = `damping`
+    (control periods, ≥ 0) and prev_omega [B,3] the previous period's body rates (rad/s, body axes).
+
+    The deployed rate-damping term (`XAdapController`, the checkpoint's `rate_damping`): the policy sees body
+    rates but no rate derivative, so its learned rate loop acts on Ω_cmd − Ω alone; the difference adds
+    c · dt · dΩ/dt, a derivative (phase-lead) term of c periods, which on slow motors (τ_m 72 ms) damps the
+    attitude jitter that rotor-speed noise drives (docs/xadap.md). c = 0 returns `obs` itself."""
+    if damping == 0.0:
+        return obs
+    cmd = obs[:, cmd_at:cmd_at + 3] - damping * (obs[:, rates_at:rates_at + 3] - prev_omega)
+    return torch.cat((obs[:, :cmd_at], cmd, obs[:, cmd_at + 3:]), -1)
+
+
 class XAdapPolicy(nn.Module):
     """The deployed policy: (observation [B,12], history [B,H,12]) → action [B,4] in [−1, 1], deterministic."""
 
@@ -115,17 +130,21 @@ class XAdapPolicy(nn.Module):
 
 
 class StatefulXAdap(nn.Module):
-    """TorchScript-friendly wrapper that keeps the history inside: `forward(obs [B,12])` appends obs to the
+    """TorchScript-friendly wrapper that keeps the history inside: `forward(obs [B,12])` applies the rate
+    damping (`damp_rate_command`; the first call after a reset sees no rate change), appends the result to the
     history (zeros before the first call or after `reset()`), refreshes the latent every `latent_every` calls
     (the first call included) and returns the action [B,4] — what `XAdapController` computes."""
 
-    def __init__(self, policy: XAdapPolicy, latent_every: int = 1) -> None:
+    def __init__(self, policy: XAdapPolicy, latent_every: int = 1, rate_damping: float = 0.0) -> None:
         super().__init__()
         self.policy = policy
         self.history_len = policy.history
         self.obs_dim = OBS_DIM
         self.latent_every = int(latent_every)
+        self.rate_damping = float(rate_damping)
+        self.rates_at = OBS_RATES_AT
         self.hist = torch.zeros(0, policy.history, OBS_DIM)
+        self.prev_omega = torch.zeros(0, 3)
         self.z = torch.zeros(0, 8)
         self.calls = 0
 
@@ -135,15 +154,19 @@ class StatefulXAdap(nn.Module):
         self.calls = 0
 
     def forward(self, obs: Tensor) -> Tensor:
+        omega = obs[:, self.rates_at:self.rates_at + 3].clone()
         if self.hist.shape[0] != obs.shape[0]:
             self.hist = torch.zeros(obs.shape[0], self.history_len, self.obs_dim, dtype=obs.dtype, device=obs.device)
+            self.prev_omega = omega
             self.calls = 0
-        self.hist = torch.cat((self.hist[:, 1:], obs.unsqueeze(1)), 1)
+        x = damp_rate_command(obs, self.prev_omega, self.rate_damping)
+        self.prev_omega = omega
+        self.hist = torch.cat((self.hist[:, 1:], x.unsqueeze(1)), 1)
         if self.calls % self.latent_every == 0:
             self.z = self.policy.latent(self.hist)
         self.calls += 1
-        return apply_mix(self.policy.output(obs, self.z), self.policy.mix)
+        return apply_mix(self.policy.output(x, self.z), self.policy.mix)
 
 
-__all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "StatefulXAdap", "XAdapPolicy", "mlp",
+__all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "StatefulXAdap", "XAdapPolicy", "damp_rate_command", "mlp",
            "priv_encoder", "state_encoder"]
