@@ -44,7 +44,7 @@ def test_band_from_calm_is_the_percentile_plus_the_width():
 
 def test_calm_jitter_of_the_shipped_policy_sits_at_its_band(tmp_path):
     """On 8 calm flights the shipped policy's jitter (with its rate damping) lies in the range measured on 100
-    (p5-p99 0.31-0.46 rad/s); the scheduled copy keeps the weights and carries the band."""
+    (p5-p99 0.32-0.47 rad/s); the scheduled copy keeps the weights and carries the band."""
     samples = jb.calm_jitter(num_trials=8)
     assert samples.numel() == 8 * 401  # 501 samples of a 5-s flight, the first second left out
     q = torch.quantile(samples.double(), torch.tensor([0.05, 0.95], dtype=torch.float64))

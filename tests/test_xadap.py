@@ -59,7 +59,7 @@ def test_exported_torchscript_equals_eager(tmp_path):
 
     from diffquad.envs.task import apply_mix
 
-    c = 2.5  # rate damping: the policy sees Ω_cmd − c (Ω_k − Ω_k−1), no change on the first call
+    c = 2.5  # rate damping: the policy sees Ω_cmd,xy − c (Ω_k − Ω_k−1)_xy, no change on the first call
     f = save_policy(tmp_path / "x.pt", random_policy(1), TiltPrioritizedLoop(), 0.01, latent_every=3,
                     rate_damping=c)
     ts = torch.jit.load(export_torchscript(tmp_path / "x.ts", f))
@@ -70,7 +70,7 @@ def test_exported_torchscript_equals_eager(tmp_path):
         raw = torch.randn(3, 12)
         obs = raw.clone()
         if prev is not None:
-            obs[:, 4:7] -= c * (raw[:, :3] - prev)
+            obs[:, 4:6] -= c * (raw[:, :2] - prev[:, :2])
         prev = raw[:, :3]
         hist = torch.cat((hist[:, 1:], obs[:, None]), 1)
         if k % 3 == 0:
@@ -116,8 +116,8 @@ def test_controller_history_matches_the_policy_on_the_full_history(tmp_path):
 
 def test_rate_damping_gives_the_policy_the_damped_rate_command(tmp_path):
     """With rate_damping c the policy (and its history) sees the observation of an undamped controller with the
-    rate command Ω_cmd − c (Ω_k − Ω_k−1), computed here from the body rates fed in; the first period after a
-    reset, of every env or of one, sees no rate change. An older file without the key flies undamped; a
+    roll/pitch rate command Ω_cmd − c (Ω_k − Ω_k−1) (yaw unchanged), computed here from the body rates fed in;
+    the first period after a reset, of every env or of one, sees no rate change. An older file without the key flies undamped; a
     rewritten copy changes that setting only."""
     from diffquad.control.controller import Observation
     from diffquad.core.state import QuadState
@@ -152,7 +152,7 @@ def test_rate_damping_gives_the_policy_the_damped_rate_command(tmp_path):
         if k == 6:
             change[1] = 0.0
         expected = seen["plain"][-1][:, :8].clone()  # the last 4 columns: each controller's own previous action
-        expected[:, 4:7] -= c * change
+        expected[:, 4:6] -= c * change[:, :2]
         torch.testing.assert_close(seen["damped"][-1][:, :8], expected)
         prev = s.omega
     assert float((seen["damped"][-1] - seen["plain"][-1]).abs().max()) > 0.1
@@ -473,7 +473,7 @@ def test_training_writes_the_fixed_loop_and_the_schedule_can_be_switched_per_con
 @pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
 def test_shipped_checkpoint_flies_the_paper_simulators_crazyflie_circle_under_its_motor_noise():
     """The Crazyflie of the paper's simulator (5-ms motors) under that file's 100 rad/s motor noise, clipped to
-    the motor range: measured 0.032 m in 100 trials of `eval/run.py --vehicle aqb_crazyflie --trajectory circle
+    the motor range: measured 0.029 m in 100 trials of `eval/run.py --vehicle aqb_crazyflie --trajectory circle
     --motor_noise 100` (geo 0.256 m); RotorPy 3.0.0's 72-ms motors under the same kind of noise are the bar's
     hard case (docs/xadap.md)."""
     from diffquad.core.disturbance import Disturbances

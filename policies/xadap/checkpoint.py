@@ -29,7 +29,8 @@ VERSION = 1
 #: the key fly without integral action); Routh-Hurwitz with the loop's k_p, k_d: k_i < k_p k_d (20, 270)
 DEFAULT_INTEGRAL_GAIN = (4.0, 4.0, 20.0)
 #: rate damping c (control periods) written into new checkpoints (files without the key fly with 0): the policy
-#: sees Ω_cmd − c (Ω_k − Ω_k−1); c = 4 (a 40 ms lead) was measured on the shipped policy (docs/xadap.md)
+#: sees the roll/pitch rate command Ω_cmd − c (Ω_k − Ω_k−1); c = 4 (a 40 ms lead) was measured on the shipped
+#: policy (docs/xadap.md)
 DEFAULT_RATE_DAMPING = 4.0
 #: the shipped, trained policy
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "xadap.pt"

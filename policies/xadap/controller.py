@@ -63,9 +63,9 @@ class XAdapController:
     file's, `DEPLOYED_TAU_RP_JITTERY` over the default band; a band of the policy's own:
     train/jitter_band.py): soften the roll/pitch time constant with the
     measured rate jitter (`RateJitter`, `TiltPrioritizedLoop.scheduled_tau_rp`); rate_damping (None: the
-    checkpoint's; a number c ≥ 0 of control periods): the policy is given the rate command Ω_cmd − c (Ω_k −
-    Ω_k−1), a derivative term on the body rate it does not observe (`damp_rate_command`; the first period after
-    a reset sees no rate change)."""
+    checkpoint's; a number c ≥ 0 of control periods): the policy is given the roll/pitch rate command Ω_cmd −
+    c (Ω_k − Ω_k−1), a derivative term on the body rate it does not observe (`damp_rate_command`; the first
+    period after a reset sees no rate change)."""
 
     name = "xadap"
     registry_order: ClassVar[int] = 50

@@ -6,9 +6,12 @@ the band belongs to a policy. The rule here reads it off the policy's *calm refe
 setting's own vehicle under the `paper` motor noise, no disturbance (the paper's Table II case, a vehicle inside
 the training family): the band's low end is the `CALM_PERCENTILE` percentile of the jitter there after the
 first `SETTLE_S` seconds, rounded to 0.01 rad/s, and its high end `BAND_WIDTH` above. Jitter beyond what the
-policy shows on that vehicle under that noise is what the schedule answers. The shipped file's band
-(0.21, 0.29) rad/s is this rule applied to the shipped policy (95th percentile 0.212 rad/s); on K, the file
-shipped before, whose band (0.22, 0.30) was chosen by hand from the quality bar's flights, it gives the same.
+policy shows on that vehicle under that noise is what the schedule answers. L's band (0.21, 0.29) rad/s (L:
+the file shipped before the current one, with the same weights, undamped) is this rule applied to L (95th
+percentile 0.212 rad/s); on K, the file before L, whose band (0.22, 0.30) was chosen by hand from the quality
+bar's flights, it gives the same. The calm flights are flown with the file's rate damping
+(`policies.xadap.network.damp_rate_command`), which raises this high-frequency jitter: the shipped file reads
+(0.45, 0.53) rad/s (95th percentile 0.446); it flies without the schedule, which the damping replaces (docs/xadap.md).
 
 No flight of the quality bar's other cases enters the rule. It does not make every policy fit a schedule: a
 policy that dithers on an out-of-family vehicle as much as a noisy one jitters (the Hummingbird, docs/xadap.md)

@@ -87,17 +87,20 @@ class AdaptationEncoder(nn.Module):
 
 def damp_rate_command(obs: Tensor, prev_omega: Tensor, damping: float, rates_at: int = OBS_RATES_AT,
                       cmd_at: int = OBS_RATE_CMD_AT) -> Tensor:
-    """Observations [B,12] whose commanded body rates are Ω_cmd − c (Ω − Ω_prev), with c = `damping`
-    (control periods, ≥ 0) and prev_omega [B,3] the previous period's body rates (rad/s, body axes).
+    """Observations [B,12] whose commanded roll and pitch rates are Ω_cmd − c (Ω − Ω_prev) (x, y body axes;
+    the yaw-rate command unchanged), with c = `damping` (control periods, ≥ 0) and prev_omega [B,3] the
+    previous period's body rates (rad/s, body axes).
 
     The deployed rate-damping term (`XAdapController`, the checkpoint's `rate_damping`): the policy sees body
     rates but no rate derivative, so its learned rate loop acts on Ω_cmd − Ω alone; the difference adds
     c · dt · dΩ/dt, a derivative (phase-lead) term of c periods, which on slow motors (τ_m 72 ms) damps the
-    attitude jitter that rotor-speed noise drives (docs/xadap.md). c = 0 returns `obs` itself."""
+    tilt jitter that rotor-speed noise drives. On yaw it only amplified the noise into heading error (the
+    5-ms-motor Crazyflie under motor noise: 2° → 11°), so yaw is left out (docs/xadap.md). c = 0 returns `obs`
+    itself."""
     if damping == 0.0:
         return obs
-    cmd = obs[:, cmd_at:cmd_at + 3] - damping * (obs[:, rates_at:rates_at + 3] - prev_omega)
-    return torch.cat((obs[:, :cmd_at], cmd, obs[:, cmd_at + 3:]), -1)
+    cmd = obs[:, cmd_at:cmd_at + 2] - damping * (obs[:, rates_at:rates_at + 2] - prev_omega[:, :2])
+    return torch.cat((obs[:, :cmd_at], cmd, obs[:, cmd_at + 2:]), -1)
 
 
 class XAdapPolicy(nn.Module):

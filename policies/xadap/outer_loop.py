@@ -27,19 +27,20 @@ since the velocity feedback carries the motor noise (k_d 5 raised the heavy quad
 commands stay at 5 in training, since the one run trained with 8 missed the heading bar (2.8°). It needs no
 vehicle parameters (everything is per unit mass), so the same loop serves every vehicle. No host syncs.
 
-Rate-jitter schedule (our addition, on the shipped policy's loop; `tau_rp_jittery` None turns it off, as in
-training's commands and in the loop train/xadap.py writes): the loop softens τ_rp from 0.05 s towards
+Rate-jitter schedule (our addition, on the loop of L, the file shipped before the current one, whose weights the
+shipped file keeps; the shipped file replaces it by the rate damping of `policies.xadap.network.damp_rate_command`;
+`tau_rp_jittery` None turns it off, as in training's commands, in the loop train/xadap.py writes and in the
+shipped file): the loop softens τ_rp from 0.05 s towards
 `DEPLOYED_TAU_RP_JITTERY` (0.08 s) as the measured rate jitter (`policies.xadap.controller.RateJitter`,
 rad/s) rises through `jitter_band`. Under the `paper` motor noise the Crazyflie's 72-ms motors let the
-rotor-speed noise build up, its tilt spikes past 60° and the stiff attitude loop loses it (the shipped policy
+rotor-speed noise build up, its tilt spikes past 60° and the stiff attitude loop loses it (L's weights undamped
 with a fixed τ_rp: circle 99 % success, 0.30 m; K, the file before it: 96 %); a fixed softer τ_rp saves those
 flights but its attitude lag costs every clean flight (K, τ_rp 0.07 s: `clean` no disturbance 0.037 → 0.052 m).
-The jitter tells the two apart (with the shipped policy, after the first second, 5th–95th percentile: 0.003–0.05
+The jitter tells the two apart (with L's weights undamped, after the first second, 5th–95th percentile: 0.003–0.05
 rad/s on `clean` random flights, 0.16–0.21 on the paper's vehicle and 0.19–0.24 on the heavy quad under the
 noise, 0.29–0.38 on the Crazyflie under it), so the band leaves those clean and calm noisy flights at 0.05 s.
 The band is read off the policy's own calm flights (`policies.xadap.jitter_band`, train/jitter_band.py): the
-default (0.21, 0.29) rad/s is the shipped policy's. The jitter includes the policy's own dither: the shipped
-policy's on the Hummingbird (0.26–0.36 rad/s under the noise, 0.22–0.29 without) and on the clean Crazyflie
+default (0.21, 0.29) rad/s is L's. The jitter includes the policy's own dither: L's on the Hummingbird (0.26–0.36 rad/s under the noise, 0.22–0.29 without) and on the clean Crazyflie
 circle (0.12–0.23) enters the band, where it costs the Hummingbird 0.041 → 0.046 m; the default command's
 policy (run I), which tracks the Hummingbird less well, loses more there (docs/xadap.md).
 """
@@ -137,14 +138,14 @@ class TiltPrioritizedLoop:
 
 #: the x, y, z position gains (1/s²) a trained policy flies with (see the module docstring)
 DEPLOYED_KP = (8.0, 8.0, 30.0)
-#: the roll/pitch time constant (s) of the shipped policy's loop under strong rate jitter (module docstring)
+#: the roll/pitch time constant (s) of L's loop under strong rate jitter (module docstring)
 DEPLOYED_TAU_RP_JITTERY = 0.08
 
 
 def deployed_loop(jitter_schedule: bool = False) -> TiltPrioritizedLoop:
     """The outer loop a trained policy flies with: the training's loop with `DEPLOYED_KP`; with
     `jitter_schedule` also the rate-jitter schedule of τ_rp up to `DEPLOYED_TAU_RP_JITTERY` over the default
-    `jitter_band` (measured for the shipped policy; train/xadap.py writes the loop without it)."""
+    `jitter_band` (measured for L, whose weights the shipped file keeps; train/xadap.py writes the loop without it)."""
     return TiltPrioritizedLoop(kp=DEPLOYED_KP, tau_rp_jittery=DEPLOYED_TAU_RP_JITTERY if jitter_schedule else None)
 
 
