@@ -352,8 +352,11 @@ def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):
     assert (s["phase2"]["steps"], s["phase2"]["phase1_checkpoint"]) == (3, "model_0.pt")
     from policies.xadap.outer_loop import DEPLOYED_KP
 
-    _, outer, _ = load_policy(tmp_path / "xadap.pt")  # trained on the original's k_p, flies with DEPLOYED_KP
+    _, outer, blob = load_policy(tmp_path / "xadap.pt")  # trained on the original's k_p, flies with DEPLOYED_KP
     assert outer.kp == DEPLOYED_KP != TiltPrioritizedLoop().kp == (5.0, 5.0, 30.0)
+    from policies.xadap.checkpoint import DEFAULT_RATE_DAMPING
+
+    assert blob["rate_damping"] == DEFAULT_RATE_DAMPING == 4.0 and outer.tau_rp_jittery is None  # as shipped
     st = torch.load(tmp_path / "phase2" / "adaptation.pt", weights_only=True)
     assert (st["step"], st["phase1_checkpoint"]) == (3, "model_0.pt")
     s = train(TrainConfig(iterations=2, adaptation_steps=5, **small), tmp_path, resume=True, log=quiet)
