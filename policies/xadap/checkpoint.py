@@ -75,10 +75,10 @@ def rewrite_deployment(checkpoint: str | os.PathLike, out: str | os.PathLike, no
     """A copy of `checkpoint` at `out` with the deployment settings in `settings` (`save_policy` keywords:
     latent_every, drag_compensation, integral_gain, rate_damping) replaced, and the outer loop by `outer`
     where given; the weights unchanged; `meta.deployment_rewrites` records each change with `note`."""
-    unknown = sorted(set(settings) - {"latent_every", "drag_compensation", "integral_gain", "rate_damping"})
+    allowed = list(deployment_settings({}))
+    unknown = sorted(set(settings) - set(allowed))
     if unknown:
-        raise ValueError(f"unknown deployment setting(s) {unknown}; allowed: latent_every, drag_compensation, "
-                         "integral_gain, rate_damping")
+        raise ValueError(f"unknown deployment setting(s) {unknown}; allowed: {', '.join(allowed)}")
     policy, loop, blob = load_policy(checkpoint)
     old = deployment_settings(blob)
     new = {**old, **settings}
