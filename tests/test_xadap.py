@@ -337,6 +337,19 @@ def test_a_continued_run_keeps_its_own_network_sizes_and_task():
     del windy["wind_prob"], windy["wind_gusts"]  # a run older than the wind fields trained without wind
     assert (continued_config(cfg, windy).wind_prob, continued_config(cfg, windy).wind_gusts) == (0.0, False)
     assert continued_config(cfg, dataclasses.asdict(cfg)) == cfg
+    assert continued_config(cfg, dataclasses.asdict(TrainConfig(rate_damping=4.0))).rate_damping == cfg.rate_damping
+    for bad in (-1.0, float("nan"), float("inf"), True, "4"):
+        with pytest.raises(ValueError, match=r"rate_damping must be a finite number ≥ 0.*got"):
+            TrainConfig(rate_damping=bad)
+
+
+def test_train_cli_refuses_a_bad_rate_damping(capsys):
+    """`python train/xadap.py --rate_damping -1` exits 2 naming the option and the allowed range, before any
+    training."""
+    from cli_scripts import exit_code, load_script
+
+    code, err = exit_code(load_script("train_xadap", "train/xadap.py"), ["--rate_damping", "-1"], capsys)
+    assert code == 2 and "rate_damping must be a finite number ≥ 0" in err and "-1.0" in err
 
 
 def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):
@@ -356,14 +369,17 @@ def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):
     assert outer.kp == DEPLOYED_KP != TiltPrioritizedLoop().kp == (5.0, 5.0, 30.0)
     from policies.xadap.checkpoint import DEFAULT_RATE_DAMPING
 
-    assert blob["rate_damping"] == DEFAULT_RATE_DAMPING == 4.0 and outer.tau_rp_jittery is None  # as shipped
+    # the default command's c (the shipped file carries its own 4) and, as shipped, no schedule
+    assert blob["rate_damping"] == DEFAULT_RATE_DAMPING == 2.0 and outer.tau_rp_jittery is None
     st = torch.load(tmp_path / "phase2" / "adaptation.pt", weights_only=True)
     assert (st["step"], st["phase1_checkpoint"]) == (3, "model_0.pt")
     s = train(TrainConfig(iterations=2, adaptation_steps=5, **small), tmp_path, resume=True, log=quiet)
     assert s["phase1"]["iterations"] == 1
     assert (s["phase2"]["steps"], s["phase2"]["phase1_checkpoint"]) == (5, "model_1.pt")  # afresh, all 5 steps
-    s = train(TrainConfig(iterations=2, adaptation_steps=7, **small), tmp_path, ("2",), resume=True, log=quiet)
+    s = train(TrainConfig(iterations=2, adaptation_steps=7, rate_damping=0.5, **small), tmp_path, ("2",),
+              resume=True, log=quiet)
     assert s["phase2"]["steps"] == 2  # the same phase-1 checkpoint: steps 5 and 6 only
+    assert load_policy(tmp_path / "xadap.pt")[2]["rate_damping"] == 0.5  # the command's, not the run's
     with pytest.raises(ValueError, match=r"model_1\.pt of an earlier run.*--resume"):
         train(TrainConfig(iterations=1, adaptation_steps=3, **small), tmp_path, ("1",), log=quiet)
 
@@ -530,7 +546,7 @@ def test_shipped_policy_softens_its_attitude_loop_only_under_strong_motor_noise(
 def test_shipped_rate_damping_steadies_the_crazyflie_under_the_paper_motor_noise():
     """RotorPy's Crazyflie (72-ms motors) under the paper's 50 rad/s motor noise, circle: the shipped file's rate
     damping (c = 4) against the same weights undamped. 100 trials of `eval/run.py --vehicle crazyflie
-    --trajectory circle` gave 0.074 m (100 %) against 0.300 m (99 %, `rate_damping=0`)."""
+    --trajectory circle` gave 0.079 m (100 %) against 0.300 m (99 %, `rate_damping=0`)."""
     from diffquad.core.disturbance import Disturbances
 
     B, T = 6, 5.0

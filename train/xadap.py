@@ -42,6 +42,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="give that wind the evaluation's Dryden gusts")
     ap.add_argument("--compile_sim", action=argparse.BooleanOptionalAction, default=d.compile_sim,
                     help="step phase 1's simulator through torch.compile (default: on; eager where it fails)")
+    ap.add_argument("--rate_damping", type=float, default=d.rate_damping, metavar="C",
+                    help="roll/pitch rate damping written into DIR/xadap.pt (control periods; the shipped file: 4)")
     ap.add_argument("--threads", type=int, default=min(os.cpu_count() or 1, 8),
                     help="torch CPU threads (default: every core, at most 8; 1 is fastest on a busy box)")
     a = ap.parse_args(argv)
@@ -49,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = TrainConfig(num_envs=a.num_envs, iterations=a.iterations, adaptation_steps=a.adaptation_steps,
                           adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
                           motor_noise_gain=tuple(a.motor_noise_gain), wind_prob=a.wind_prob,
-                          wind_gusts=a.wind_gusts, compile_sim=a.compile_sim)
+                          wind_gusts=a.wind_gusts, compile_sim=a.compile_sim,
+                          rate_damping=a.rate_damping)
     except ValueError as e:
         ap.error(str(e))
     from policies.xadap.training import distributed_device

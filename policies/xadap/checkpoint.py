@@ -20,7 +20,7 @@ from typing import Any
 
 import torch
 
-from policies.xadap.network import XAdapPolicy
+from policies.xadap.network import XAdapPolicy, check_rate_damping
 from policies.xadap.outer_loop import TiltPrioritizedLoop
 
 FORMAT = "diffquad-xadap"
@@ -29,9 +29,10 @@ VERSION = 1
 #: the key fly without integral action); Routh-Hurwitz with the loop's k_p, k_d: k_i < k_p k_d (20, 270)
 DEFAULT_INTEGRAL_GAIN = (4.0, 4.0, 20.0)
 #: rate damping c (control periods) written into new checkpoints (files without the key fly with 0): the policy
-#: sees the roll/pitch rate command Ω_cmd − c (Ω_k − Ω_k−1); c = 4 (a 40 ms lead) was measured on the shipped
-#: policy (docs/xadap.md)
-DEFAULT_RATE_DAMPING = 4.0
+#: sees the roll/pitch rate command Ω_cmd − c (Ω_k − Ω_k−1). The best c belongs to the weights: the shipped file
+#: carries 4 (measured on its weights); 2 is what every policy of the default command measured so far flies within
+#: the no-disturbance heading bar with (at 4 one of them gave 2.29°; docs/xadap.md, "Rate damping")
+DEFAULT_RATE_DAMPING = 2.0
 #: the shipped, trained policy
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "xadap.pt"
 
@@ -51,7 +52,7 @@ def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPriorit
                          "channels": policy.channels},
         "outer_loop": dataclasses.asdict(outer), "dt": float(dt), "latent_every": int(latent_every),
         "drag_compensation": bool(drag_compensation), "integral_gain": [float(v) for v in integral_gain],
-        "rate_damping": float(rate_damping),
+        "rate_damping": check_rate_damping(rate_damping),
         "state_dict": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
         "meta": dict(meta or {}),
     }

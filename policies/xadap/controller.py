@@ -41,7 +41,7 @@ from diffquad.envs.task import (
     rotor_speeds_to_action,
 )
 from policies.xadap.checkpoint import deployment_settings, load_policy
-from policies.xadap.network import damp_rate_command
+from policies.xadap.network import check_rate_damping, damp_rate_command
 from policies.xadap.outer_loop import DEPLOYED_TAU_RP_JITTERY
 
 #: cut-off of the in-plane specific-force low-pass used by `drag_compensation` (Hz)
@@ -101,9 +101,7 @@ class XAdapController:
         if len(self.integral_gain) != 3 or not all(0 <= v < float("inf") for v in self.integral_gain):
             raise ValueError(f"xadap integral_gain must be three numbers ≥ 0 (1/s³), got {ki!r}")
         c = saved["rate_damping"] if rate_damping is None else rate_damping
-        if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0 <= c < float("inf"):
-            raise ValueError(f"xadap rate_damping must be a number ≥ 0 (control periods), got {c!r}")
-        self.rate_damping = float(c)
+        self.rate_damping = check_rate_damping(c, "xadap rate_damping")
         self.device, self.dtype = torch.device(device), dtype
         self.policy.to(self.device)
         self.history_len = self.policy.history

@@ -85,6 +85,14 @@ class AdaptationEncoder(nn.Module):
         return self.out(self.conv(e).flatten(1))
 
 
+def check_rate_damping(c: object, name: str = "rate_damping") -> float:
+    """`c` as a float if it is a rate damping `damp_rate_command` takes (a finite number ≥ 0, control
+    periods); otherwise a ValueError naming `name` and the value."""
+    if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0.0 <= c < float("inf"):
+        raise ValueError(f"{name} must be a finite number ≥ 0 (control periods), got {c!r}")
+    return float(c)
+
+
 def damp_rate_command(obs: Tensor, prev_omega: Tensor, damping: float, rates_at: int = OBS_RATES_AT,
                       cmd_at: int = OBS_RATE_CMD_AT) -> Tensor:
     """Observations [B,12] whose commanded roll and pitch rates are Ω_cmd − c (Ω − Ω_prev) (x, y body axes;
@@ -171,5 +179,5 @@ class StatefulXAdap(nn.Module):
         return apply_mix(self.policy.output(x, self.z), self.policy.mix)
 
 
-__all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "StatefulXAdap", "XAdapPolicy", "damp_rate_command", "mlp",
+__all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "StatefulXAdap", "XAdapPolicy", "check_rate_damping", "damp_rate_command", "mlp",
            "priv_encoder", "state_encoder"]

@@ -29,7 +29,8 @@ import torch
 
 from diffquad.envs.randomization import DisturbanceMix
 from diffquad.envs.task import QuadTask, TaskConfig
-from policies.xadap.checkpoint import save_policy
+from policies.xadap.checkpoint import DEFAULT_RATE_DAMPING, save_policy
+from policies.xadap.network import check_rate_damping
 from policies.xadap.outer_loop import TiltPrioritizedLoop, deployed_loop
 
 #: initial output bias of the actor: the hover action of a vehicle with thrust-to-weight ≈ 3.3
@@ -69,6 +70,9 @@ class TrainConfig:
     #: PPO iteration at 1024 envs 2.08 -> 1.73-1.77 s on 2 cores, for 82 s of compiling with a fresh cache;
     #: phase 2's shorter run stays eager (docs/xadap.md, "Training runs", runs I and J)
     compile_sim: bool = True
+    #: the rate damping c written into DIR/xadap.pt (a deployment setting: `damp_rate_command`; training flies
+    #: without it)
+    rate_damping: float = DEFAULT_RATE_DAMPING
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
@@ -76,6 +80,7 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
+        check_rate_damping(self.rate_damping)
         self.disturbance_mix()  # validates the ranges
         if self.wind_gusts and not self.wind_prob > 0:
             raise ValueError(f"wind_gusts gives the training's wind gusts, but wind_prob is {self.wind_prob!r}: "
@@ -337,10 +342,12 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
         meta = {"seed": cfg.seed, "phase1": summary.get("phase1"), "phase2": summary["phase2"],
                 "config": dataclasses.asdict(cfg)}
         dt = TaskConfig().dt
-        save_policy(out / "xadap.pt", policy, deployed_loop(), dt, meta, cfg.latent_every)
+        save_policy(out / "xadap.pt", policy, deployed_loop(), dt, meta, cfg.latent_every,
+                    rate_damping=cfg.rate_damping)
         log(f"wrote {out / 'xadap.pt'}")
         if export_to is not None:
-            save_policy(export_to, policy, deployed_loop(), dt, meta, cfg.latent_every)
+            save_policy(export_to, policy, deployed_loop(), dt, meta, cfg.latent_every,
+                        rate_damping=cfg.rate_damping)
             log(f"wrote {export_to}")
         summary_file.write_text(json.dumps(summary, indent=2))
     return summary
