@@ -167,9 +167,13 @@ def test_rate_damping_gives_the_policy_the_damped_rate_command(tmp_path):
     assert new["meta"]["deployment_rewrites"][-1]["change"] == {"rate_damping": {"from": 0.0, "to": 4.0}}
     with pytest.raises(ValueError, match="unknown deployment setting"):
         rewrite_deployment(f, tmp_path / "bad.pt", rate_dampng=4.0)
+    from policies.xadap.network import StatefulXAdap
+
     for bad in (-1.0, float("nan"), "4"):
         with pytest.raises(ValueError, match="rate_damping"):
             make_controller("xadap", checkpoint=f, rate_damping=bad)
+        with pytest.raises(ValueError, match="rate_damping"):  # the exported wrapper refuses it too
+            StatefulXAdap(load_policy(f)[0], 1, bad)
 
 
 def test_eval_cli_checkpoint_flag_errors(tmp_path):

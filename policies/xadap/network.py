@@ -152,7 +152,7 @@ class StatefulXAdap(nn.Module):
         self.history_len = policy.history
         self.obs_dim = OBS_DIM
         self.latent_every = int(latent_every)
-        self.rate_damping = float(rate_damping)
+        self.rate_damping = check_rate_damping(rate_damping)
         self.rates_at = OBS_RATES_AT
         self.hist = torch.zeros(0, policy.history, OBS_DIM)
         self.prev_omega = torch.zeros(0, 3)
