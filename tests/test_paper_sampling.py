@@ -102,13 +102,13 @@ def test_motor_noise_clipped_to_the_motor_range():
 
 
 def test_per_env_motor_noise_gain_scales_each_envs_noise():
-    """`QuadSim.motor_noise_gain` multiplies the same draws per env: gain 0 is noise-free, gain 2 is twice gain 1."""
+    """`QuadSim.set_motor_noise_gain` multiplies the same draws per env: gain 0 is noise-free, gain 2 is twice gain 1."""
     p = QuadParams.large_quad(batch=3, dtype=torch.float64)
     hover = QuadState.hover(p)
 
     def one_step(gain):
         sim = QuadSim(p, dt=0.01, disturbances=Disturbances(motor_noise_std=50.0), generator=_gen(5))
-        sim.motor_noise_gain = gain
+        sim.set_motor_noise_gain(gain)
         sim.state = hover
         sim.step(hover.rotor)
         return sim.state.rotor - hover.rotor  # the command holds hover: what is left is the noise

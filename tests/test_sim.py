@@ -142,6 +142,19 @@ def test_bad_state_is_a_clear_error():
         QuadState(pos=z, vel=z, quat=q, omega=torch.zeros(3, 3), rotor=r)
 
 
+class _SteadyWind:
+    """A steady wind [B,3] (m/s, world): a `WindModel` whose every period blows `v`."""
+
+    def __init__(self, v: torch.Tensor) -> None:
+        self.v, self.batch_size = v, v.shape[0]
+
+    def reset(self, env_ids=None) -> None:
+        pass
+
+    def step(self, dt: float) -> torch.Tensor:
+        return self.v
+
+
 def test_reduced_terms_are_exact_for_vehicles_without_them():
     """The fast path (only the groups a vehicle has) equals evaluating every term."""
     from diffquad.core.dynamics import ALL_TERMS, terms_for
@@ -150,11 +163,10 @@ def test_reduced_terms_are_exact_for_vehicles_without_them():
     assert terms_for(p) == type(ALL_TERMS)(com=False, rotor_aero=False, parasitic=False)
     assert terms_for(QuadParams.hummingbird(dtype=F64)).rotor_aero
     gen = torch.Generator().manual_seed(3)
-    wind = torch.randn(3, 3, generator=gen, dtype=F64)
-    fast, full = QuadSim(p), QuadSim(p, all_terms=True)
+    wind = _SteadyWind(torch.randn(3, 3, generator=gen, dtype=F64))
+    fast, full = (QuadSim(p, disturbances=Disturbances(wind=wind), all_terms=a) for a in (False, True))
     for _ in range(30):
         cmd = p.hover_rotor_speeds() * (1 + 0.2 * torch.rand(3, 4, generator=gen, dtype=F64))
-        fast._wind = full._wind = wind
         fast.step(cmd)
         full.step(cmd)
     torch.testing.assert_close(fast.state.flat(), full.state.flat(), rtol=1e-12, atol=1e-12)
@@ -192,7 +204,7 @@ def test_reset_swaps_vehicle_and_disturbances_of_some_envs_only():
     assert sim.params.mass.tolist() == pytest.approx([0.75, 1.5, 0.75, 0.75])
     assert sim.inputs()[0][:, 2].tolist() == pytest.approx([0.0, 5.0, 0.0, 0.0])
     assert sim.model().inv_mass[:, 0].tolist() == pytest.approx([1 / 0.75, 1 / 1.6, 1 / 0.75, 1 / 0.75])
-    assert sim._latency.tolist() == [0, 2, 0, 0]
+    assert sim.disturbances.latency_steps.tolist() == [0, 2, 0, 0]
     # the reset env hovers at its own (heavier) hover speed
     torch.testing.assert_close(sim.state.rotor[1], heavy.hover_rotor_speeds()[1])
     with pytest.raises(ValueError, match="wind"):

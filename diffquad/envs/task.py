@@ -305,7 +305,7 @@ class QuadTask:
             lo, hi = c.disturbances.motor_noise_gain
             gain = lo + (hi - lo) * torch.rand((n,), generator=g, device=self.device).to(self.dtype)
             self.noise_gain = put(self.noise_gain, gain)
-            self.sim.motor_noise_gain = self.noise_gain
+            self.sim.set_motor_noise_gain(self.noise_gain)
         omega_max = true.omega_max if sel is None or sel.dtype != torch.bool else self.sim.params.omega_max
         self.prev_action = put(self.prev_action, rotor_speeds_to_action(start.rotor, omega_max))
         self.episode_length_buf = put(self.episode_length_buf, torch.zeros(n, dtype=torch.long, device=self.device))

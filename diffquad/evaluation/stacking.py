@@ -132,11 +132,14 @@ class ConcatTrajectory:
         return FlatRef.cat(refs)
 
 
-def make_sim(true_params: QuadParams, dt: float, d: Disturbances, seed: int, init: QuadState | None) -> QuadSim:
-    """A fresh simulator of the trials, its motor-noise generator on the run's "sim" seed stream."""
+def make_sim(true_params: QuadParams, dt: float, d: Disturbances, seed: int, init: QuadState | None,
+             sim_class: type[QuadSim] = QuadSim, **options) -> QuadSim:
+    """A fresh simulator of trials (vehicles `true_params` [B], disturbances `d`), its motor-noise generator
+    on the run's "sim" seed stream (`derive_seed(seed, "sim")`), reset to `init` (None: hover at the origin).
+    `sim_class` (a `QuadSim` subclass) and `options` (its further constructor arguments) choose the kind."""
     g = torch.Generator(device=true_params.device)
     g.manual_seed(derive_seed(seed, "sim"))
-    sim = QuadSim(true_params, dt, disturbances=d, generator=g)
+    sim = sim_class(true_params, dt, disturbances=d, generator=g, **options)
     sim.reset(state=init)
     return sim
 
@@ -172,9 +175,9 @@ def fly_controllers(
     d0 = disturbances()
     if stack and len(names) > 1:
         K = len(names)
+        # noise_tiles: every controller sees the motor noise of an unstacked flight
         sim = make_sim(true_params.repeat(K), dt, d0.repeat(K), seed,
-                       None if init_state is None else init_state.map(lambda t: repeat_envs(t, K)))
-        sim.noise_tiles = K  # every controller sees the motor noise of an unstacked flight
+                       None if init_state is None else init_state.map(lambda t: repeat_envs(t, K)), noise_tiles=K)
         stacked = StackedController([ctrls[n] for n in names], B)
         try:
             rec = fly(sim, stacked, TiledTrajectory(trajectory, K, progress), reference_params.repeat(K), duration)
