@@ -13,12 +13,12 @@ from diffquad.core.sim import QuadSim
 from diffquad.core.state import QuadState
 
 
-def make_sim(B=2, dtype=torch.float64):
+def hover_sim(B=2, dtype=torch.float64):
     return QuadSim(QuadParams.large_quad(batch=B, dtype=dtype), dt=0.01)
 
 
 def test_hover_specific_force_is_g_up():
-    sim = make_sim()
+    sim = hover_sim()
     obs = observe(sim)
     want = torch.tensor([0.0, 0.0, GRAVITY], dtype=torch.float64).expand(2, 3)
     assert torch.allclose(obs.specific_force, want, atol=1e-4)
@@ -29,7 +29,7 @@ def test_hover_specific_force_is_g_up():
 
 
 def test_free_fall_reads_zero():
-    sim = make_sim()
+    sim = hover_sim()
     s = sim.state
     sim.reset(state=QuadState(s.pos, s.vel, s.quat, s.omega, torch.zeros_like(s.rotor)))
     assert observe(sim).specific_force.abs().max().item() < 1e-12  # at rest, rotors off: exactly 0
@@ -43,7 +43,7 @@ def test_free_fall_reads_zero():
 
 
 def test_tilted_hover_thrust_stays_on_body_z():
-    sim = make_sim()
+    sim = hover_sim()
     s = sim.state
     axis = torch.tensor([[1.0, 0.0, 0.0], [0.6, 0.8, 0.0]], dtype=torch.float64)
     q = quat_from_axis_angle(axis, torch.tensor([0.5, -1.0], dtype=torch.float64))
@@ -54,7 +54,7 @@ def test_tilted_hover_thrust_stays_on_body_z():
 
 
 def test_noise_off_by_default_and_reproducible():
-    sim = make_sim(B=3)
+    sim = hover_sim(B=3)
     clean = observe(sim, SensorNoise())
     assert torch.equal(clean.specific_force, sim.specific_force())
     noise = SensorNoise(accel=0.1, gyro=0.01, rotor=5.0)

@@ -6,9 +6,18 @@ that turns parameter values into a `Flight` (gain tuning: `classical.tuning`; se
 from diffquad.optim.methods import GRADIENT_METHODS, METHODS, SearchConfig, SearchResult, search
 from diffquad.optim.params import Affine, Log, Logit, Param, ParamSpace
 from diffquad.optim.problem import Problem
-from diffquad.optim.rollout import Flight, GradConfig, LossConfig, Score, env_losses, rollout, rollout_loss
+from diffquad.optim.rollout import (
+    Flight,
+    GradConfig,
+    LossConfig,
+    Score,
+    env_losses,
+    flight_loss,
+    flight_sim,
+    fly_flight,
+)
 from diffquad.optim.streams import TrialStream, stream_seed
 
 __all__ = ["GRADIENT_METHODS", "METHODS", "Affine", "Flight", "GradConfig", "Log", "Logit", "LossConfig",
            "Param", "ParamSpace", "Problem", "Score", "SearchConfig", "SearchResult", "TrialStream", "env_losses",
-           "rollout", "rollout_loss", "search", "stream_seed"]
+           "flight_loss", "flight_sim", "fly_flight", "search", "stream_seed"]

@@ -23,7 +23,7 @@ from torch import Tensor
 
 from diffquad.evaluation.harness import Trials, fly_controllers, score
 from diffquad.optim.params import ParamSpace
-from diffquad.optim.rollout import Flight, GradConfig, LossConfig, Score, env_losses, rollout
+from diffquad.optim.rollout import Flight, GradConfig, LossConfig, Score, env_losses, fly_flight
 
 Build = Callable[[dict[str, Tensor], Trials], Flight]
 
@@ -65,7 +65,7 @@ class Problem:
         zl = z.detach().clone().requires_grad_(True)
         t0 = time.process_time()
         flight = self.build(self.values(zl), trials)
-        rec = rollout(flight, self.grad_cfg)
+        rec = fly_flight(flight, self.grad_cfg)
         loss = env_losses(rec, trials.reference_params, self.loss_cfg).mean()
         t1 = time.process_time()
         (g,) = torch.autograd.grad(loss, zl, allow_unused=True)
@@ -88,7 +88,7 @@ class Problem:
                 trajectory=trials.trajectory, dt=trials.dt, duration=flights[0].horizon, seed=trials.seed,
                 init_state=trials.init_state, stack=True)
             return [recs[str(i)] for i in range(len(flights))], cost
-        return [rollout(f) for f in flights], cost
+        return [fly_flight(f) for f in flights], cost
 
     def losses(self, zs: Sequence[Tensor], trials: Trials) -> tuple[list[float], float]:
         """The loss (m²) of every z on the same trials, and the env-seconds it cost."""

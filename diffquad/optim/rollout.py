@@ -37,7 +37,8 @@ from diffquad.control.controller import Controller
 from diffquad.core.disturbance import Disturbances
 from diffquad.core.sim import QuadSim
 from diffquad.evaluation.closed_loop import Recording, fly
-from diffquad.evaluation.harness import E_MAX, Trials, derive_seed
+from diffquad.evaluation.harness import E_MAX, Trials
+from diffquad.evaluation.stacking import make_sim
 
 
 @dataclass(frozen=True)
@@ -123,21 +124,17 @@ class ShapedGradSim(QuadSim):
         return self.state
 
 
-def make_sim(flight: Flight, grad: GradConfig | None = None) -> QuadSim:
-    """The simulator of a flight: the trials' vehicles and disturbances, motor noise seeded like the harness's
-    (`derive_seed(seed, "sim")`), reset to the trials' initial state."""
+def flight_sim(flight: Flight, grad: GradConfig | None = None) -> QuadSim:
+    """The simulator of a flight (`diffquad.evaluation.stacking.make_sim`: the trials' vehicles and
+    disturbances, motor noise seeded like the harness's, reset to the trials' initial state); a
+    `ShapedGradSim` when `grad` is given."""
     tr = flight.trials
-    g = torch.Generator(device=tr.true_params.device)
-    g.manual_seed(derive_seed(tr.seed, "sim"))
     d = flight.disturbances if flight.disturbances is not None else tr.disturbances()
     if grad is None:
-        sim = QuadSim(tr.true_params, tr.dt, disturbances=d, generator=g)
-    else:
-        steps = None if grad.window is None else max(1, round(grad.window / tr.dt))
-        sim = ShapedGradSim(tr.true_params, tr.dt, disturbances=d, generator=g, decay=grad.decay,
-                            window_steps=steps)
-    sim.reset(state=tr.init_state)
-    return sim
+        return make_sim(tr.true_params, tr.dt, d, tr.seed, tr.init_state)
+    steps = None if grad.window is None else max(1, round(grad.window / tr.dt))
+    return make_sim(tr.true_params, tr.dt, d, tr.seed, tr.init_state, ShapedGradSim, decay=grad.decay,
+                    window_steps=steps)
 
 
 def env_losses(rec: Recording, reference, cfg: LossConfig) -> Tensor:
@@ -157,16 +154,16 @@ def env_losses(rec: Recording, reference, cfg: LossConfig) -> Tensor:
     return torch.where(lost, torch.full_like(loss, cfg.e_max ** 2), loss)
 
 
-def rollout(flight: Flight, grad: GradConfig | None = None) -> Recording:
+def fly_flight(flight: Flight, grad: GradConfig | None = None) -> Recording:
     """Fly `flight` (differentiably when grad mode is on; `grad` shapes the state gradient)."""
-    sim = make_sim(flight, grad)
+    sim = flight_sim(flight, grad)
     return fly(sim, flight.controller, flight.trials.trajectory, flight.trials.reference_params, flight.horizon)
 
 
-def rollout_loss(flight: Flight, cfg: LossConfig | None = None, grad: GradConfig | None = None
-                 ) -> tuple[Tensor, Recording]:
+def flight_loss(flight: Flight, cfg: LossConfig | None = None, grad: GradConfig | None = None
+                ) -> tuple[Tensor, Recording]:
     """The batch loss (scalar tensor, m²) of one flight (default `LossConfig()`) and its recording."""
-    rec = rollout(flight, grad)
+    rec = fly_flight(flight, grad)
     return env_losses(rec, flight.trials.reference_params, cfg or LossConfig()).mean(), rec
 
 
@@ -182,5 +179,5 @@ class Score:
     per_env: list[float] = field(default_factory=list)
 
 
-__all__ = ["Flight", "GradConfig", "LossConfig", "Score", "ShapedGradSim", "env_losses", "make_sim", "rollout",
-           "rollout_loss"]
+__all__ = ["Flight", "GradConfig", "LossConfig", "Score", "ShapedGradSim", "env_losses", "flight_loss", "flight_sim",
+           "fly_flight"]
