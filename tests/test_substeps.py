@@ -1,4 +1,4 @@
-"""The default RK4 substeps give closed-loop metrics within 1 % of a 4× finer step (DESIGN.md §3)."""
+"""The default RK4 substeps give closed-loop metrics within 1 % of a 4× finer step (`diffquad.core.integrator.default_substeps`)."""
 
 import torch
 

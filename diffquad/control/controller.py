@@ -1,4 +1,4 @@
-"""The controller protocol every controller (classical, MPC, learned) implements (DESIGN.md §5).
+"""The controller protocol every controller (classical, MPC, learned) implements (docs/extending.md: a new controller).
 
 A controller is batched over B envs. `reset(reference_params, env_ids)` (re)initialises it with the
 **reference** model it is built on (possibly perturbed by model uncertainty, never the true vehicle) for all

@@ -1,7 +1,7 @@
 """What `QuadSim` applies at run time: the per-env disturbance inputs and their on/off schedules.
 
 Scenario classes (`diffquad.scenarios`) sample these; the simulator only consumes them, so no scenario is
-coded twice (DESIGN.md §4). Frames: force in world axes at the COM (N), torque in body axes (N m), wind
+coded twice (docs/architecture.md). Frames: force in world axes at the COM (N), torque in body axes (N m), wind
 velocity in world axes (m/s), payload offset in body axes from the body-frame origin (m).
 """
 

@@ -13,7 +13,7 @@ with local airspeed v_i = v_a,origin + Ω × r_i (body axes):
     translational lift ΔT_i = k_h,rotor (v_i,x² + v_i,y²), parasitic drag D = −‖v_a‖ diag(c_D) v_a.
 
 A payload shifts the COM by c (body axes). The rigid body is integrated about the COM, where gravity has no
-moment (DESIGN.md §4); the state keeps the body-frame origin, so v_c = v + R(Ω × c) and
+moment; the state keeps the body-frame origin, so v_c = v + R(Ω × c) and
     a_origin = a_c − R(Ω̇ × c + Ω × (Ω × c)).
 `Terms` switches groups of terms off where a vehicle has none of them (a static choice made once at set-up,
 compile-friendly); with every group on, zero coefficients give exactly zero. No host syncs in the RHS.

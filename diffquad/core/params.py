@@ -1,7 +1,7 @@
 """Vehicle parameters: the `QuadParams` dataclass of batched tensors and its derived quantities (the preset
 tables live in `diffquad.core.vehicles`).
 
-Every field carries a leading batch dimension B so that each env can fly its own vehicle (DESIGN.md §3).
+Every field carries a leading batch dimension B so that each env can fly its own vehicle.
 Units are SI; vectors are in body axes (x forward, y left, z up). Rotors are in X configuration: rotor 1
 front-left (+x,+y), 2 front-right (+x,−y), 3 back-right (−x,−y), 4 back-left (−x,+y), each at distance
 `arm_length` from the body origin and angle `beta` from the body x axis; yaw reaction signs (+, −, +, −).
@@ -207,7 +207,8 @@ class QuadParams:
     def large_quad(cls, batch: int = 1, device=None, dtype=None) -> "QuadParams":
         """The paper's 'large quadrotor' (Table I; from Zhang et al., T-RO 2025, 'A learning-based quadcopter
         controller with extreme adaptation'). Rotor drag and flapping are 0 on purpose: the identified planar
-        drag already holds the vehicle's total linear drag (DESIGN.md §3)."""
+        drag already holds the vehicle's total linear drag, and RotorPy's rotor drag on top would count it twice
+        (the terms stay available and tested)."""
         return cls.from_dict(PRESETS["large_quad"], batch=batch, device=device, dtype=dtype)
 
     @classmethod

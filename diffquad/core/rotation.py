@@ -1,6 +1,6 @@
 """Rotation formulas: the one place for quaternions, rotation matrices and hat maps.
 
-Conventions (DESIGN.md §3): quaternions are (w, x, y, z), Hamilton product, and rotate body-frame vectors into
+Conventions (the project's, README.md "Using the simulator"): quaternions are (w, x, y, z), Hamilton product, and rotate body-frame vectors into
 the world frame: v_world = R(q) v_body. All functions are batched over any leading dimensions and differentiable.
 """
 

@@ -1,4 +1,4 @@
-"""`QuadState`: the batched simulator state (DESIGN.md §3).
+"""`QuadState`: the batched simulator state.
 
 pos [B,3] m and vel [B,3] m/s of the body-frame origin in the world frame (z up); quat [B,4] (w, x, y, z),
 body → world; omega [B,3] rad/s body rates in the body frame; rotor [B,4] rad/s rotor speeds.

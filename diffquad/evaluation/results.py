@@ -3,7 +3,7 @@ the printed tables.
 
 Every file is written atomically (to a temporary file in the same folder, then `os.replace`), so a reader sees
 a whole file or none. JSON holds plain numbers; NaN/inf become null. Timings are not written, so the same
-seed gives byte-identical files. Schemas (DESIGN.md §6; extra keys may be added, these never change):
+seed gives byte-identical files. Schemas (docs/eval.md, "Output files"; extra keys may be added, these never change):
 
 summary.json      {"experiment", "trajectory", "intensity", "num_trials", "seed",
                    "controllers": {NAME: {"pos_rmse_mean", "pos_rmse_std", "heading_err_mean_deg",

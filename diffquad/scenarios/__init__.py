@@ -1,4 +1,4 @@
-"""Disturbance and uncertainty scenarios of the evaluation suite (DESIGN.md §4).
+"""Disturbance and uncertainty scenarios of the evaluation suite (docs/eval.md, docs/extending.md).
 
 `make_scenario(name, **config_overrides)` builds one of `SCENARIOS`; `scenario.sample(B, generator,
 intensity)` draws a `ScenarioSample` whose `true_params`, `reference_params`, `disturbances` and `describe`

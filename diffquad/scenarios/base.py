@@ -1,4 +1,4 @@
-"""Scenario base classes, shared samplers and the undisturbed "no" scenario (DESIGN.md §4).
+"""Scenario base classes, shared samplers and the undisturbed "no" scenario (docs/extending.md: a new scenario).
 
 A `Scenario` draws a `ScenarioSample` for B envs at once from a `torch.Generator`. Every draw is made in
 float64 on the generator's device and then cast, so one seed gives the same sample for any target

@@ -2,7 +2,7 @@
 when2fail `IntensitySpec` and `build_config` (field overrides).
 
 Each scenario's own config dataclass (its normal-mode ranges) lives in that scenario's module, beside the
-scenario class that says what a when2fail intensity means (DESIGN.md §4). The normal-mode ranges follow Zhang
+scenario class that says what a when2fail intensity means (`Scenario.intensity_spec`). The normal-mode ranges follow Zhang
 et al., "A Simulation Evaluation Suite for Robust Adaptive Quadcopter Control" (2025) and its code
 (AdaptiveQuadBench); deviations are noted at the field. Units are SI.
 """
