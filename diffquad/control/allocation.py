@@ -47,8 +47,3 @@ class Allocator:
         for k, v in vars(self).items():
             setattr(sub, k, v[env_ids])
         return sub
-
-
-def allocate(reference: QuadParams, thrust: Tensor, moments: Tensor) -> Tensor:
-    """One-off allocation (builds an `Allocator`; in loops build it once)."""
-    return Allocator(reference)(thrust, moments)

@@ -179,11 +179,6 @@ def quat_derivative(q: Tensor, omega: Tensor) -> Tensor:
     return _bilinear(q, omega, _QDOT_COLS, "qdot", _QDOT_C)
 
 
-def quat_normalize(q: Tensor) -> Tensor:
-    """q / ‖q‖."""
-    return q / torch.linalg.vector_norm(q, dim=-1, keepdim=True)
-
-
 def quat_conj(q: Tensor) -> Tensor:
     """Conjugate (inverse of a unit quaternion)."""
     return q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
@@ -209,13 +204,6 @@ def quat_from_axis_angle(axis: Tensor, angle: Tensor) -> Tensor:
     """Unit quaternion of a rotation by `angle` [...] rad about unit `axis` [...,3]."""
     half = 0.5 * angle.unsqueeze(-1)
     return torch.cat((torch.cos(half), torch.sin(half) * axis), -1)
-
-
-def quat_from_yaw(yaw: Tensor) -> Tensor:
-    """Quaternion of a rotation by `yaw` [...] rad about world z."""
-    half = 0.5 * yaw
-    zero = torch.zeros_like(yaw)
-    return torch.stack((torch.cos(half), zero, zero, torch.sin(half)), -1)
 
 
 def yaw_from_quat(q: Tensor) -> Tensor:

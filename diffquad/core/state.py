@@ -14,7 +14,6 @@ from torch import Tensor
 
 STATE_FIELDS = ("pos", "vel", "quat", "omega", "rotor")
 _WIDTHS = {"pos": 3, "vel": 3, "quat": 4, "omega": 3, "rotor": 4}
-STATE_DIM = sum(_WIDTHS.values())
 
 
 @dataclass(eq=False)

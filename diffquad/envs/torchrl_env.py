@@ -1,6 +1,6 @@
 """torchrl `EnvBase` adapter of `QuadTask` (imports torchrl; optional).
 
-Specs (batch [N]): observation "policy" [N,12], "priv" [N,26], "critic" [N,13] (and "history" when the task
+Specs (batch [N]): observation "policy" [N,12], "priv" [N,29], "critic" [N,13] (and "history" when the task
 keeps one), action [N,4] bounded in [−1, 1], reward [N,1], done/terminated/truncated [N,1] bool. The task does
 not reset finished envs itself here: torchrl's "_reset" mask does (`QuadTask.reset_envs`), so the step after
 a done still shows the terminal observation. Seeds: `_set_seed` rebuilds the task's generator.

@@ -190,10 +190,6 @@ SETTINGS: dict[str, Setting] = {
 DEFAULT_SETTING = "paper"
 
 
-def setting_names() -> list[str]:
-    return list(SETTINGS)
-
-
 def get_setting(name: str | Setting | None = None) -> Setting:
     """The setting `name` (None: `DEFAULT_SETTING`; a `Setting` is returned as is). Unknown name →
     `ValueError` listing the allowed names."""
@@ -206,4 +202,4 @@ def get_setting(name: str | Setting | None = None) -> Setting:
     return SETTINGS[name]
 
 
-__all__ = ["DEFAULT_SETTING", "SETTINGS", "Setting", "get_setting", "setting_names"]
+__all__ = ["DEFAULT_SETTING", "SETTINGS", "Setting", "get_setting"]

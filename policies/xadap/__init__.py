@@ -1,6 +1,6 @@
 """xadap: a learned adaptive low-level controller (PPO with a privileged latent, then an RMA adaptation
-module from a 1-s history), after Zhang, Loquercio, Tang, Wang, Malik, Mueller, "A learning-based quadcopter
-controller with extreme adaptation" (IEEE T-RO 2025). See docs/xadap.md.
+module from a 0.5-s history: 50 periods), after Zhang, Loquercio, Tang, Wang, Malik, Mueller, "A
+learning-based quadcopter controller with extreme adaptation" (IEEE T-RO 2025). See docs/xadap.md.
 
 Modules: `outer_loop` (tilt-prioritised position controller), `network` (the torch networks), `controller`
 (`XAdapController`, registered as "xadap"), `checkpoint` (file format), `training` (phases 1 and 2; needs

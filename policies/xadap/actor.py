@@ -1,6 +1,6 @@
 """The phase-1 actor as an rsl-rl model (imports rsl_rl: training only).
 
-`XAdapActor` subclasses rsl-rl's `MLPModel`: its input groups are "policy" (12) and "priv" (26), normalised
+`XAdapActor` subclasses rsl-rl's `MLPModel`: its input groups are "policy" (12) and "priv" (29), normalised
 together by the runner's `EmpiricalNormalization`; `get_latent` returns [state code (8), privileged latent
 (8)] and the MLPModel's own MLP is the head. `to_policy` copies the parts into a deployable `XAdapPolicy`.
 """

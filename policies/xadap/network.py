@@ -2,7 +2,7 @@
 
 Architecture (after the deployed original of Zhang et al., T-RO 2025, sized for a 2-core CPU budget):
   state encoder  12 normalised observations → 128 → 128 → 8, tanh (as the original);
-  latent z (8)   phase 1: privileged encoder 26 → 64 → 8, tanh (the true vehicle and disturbances);
+  latent z (8)   phase 1: privileged encoder 29 → 64 → 8, tanh (the true vehicle and disturbances);
                  phase 2 / deployed: `AdaptationEncoder` of the last `history` observations (RMA's
                  state-history encoder as in the original: per step Linear 12→C + tanh, Conv1d C channels
                  (kernel 8 stride 4, 5/1, 5/1, LeakyReLU), flatten, Linear → 8, tanh), with C = 16 channels
