@@ -78,12 +78,35 @@ def run_sequence(cfg: MPCConfig, n_hover: int, n_circle: int, n_recover: int, se
     t_build = time.perf_counter()
     mpc = MPCSolver(cfg)
     t_build = time.perf_counter() - t_build
-    N, dt = cfg.intervals, cfg.horizon / cfg.intervals
     prm = MPCSolver.pack_params(**LARGE_QUAD)
     plant_prm = prm.copy()
     plant_prm[0] *= 1.1
     plant_prm[8:11] *= 1.2
-    plant = rk4_function(5)
+    plant = (rk4_function(5), plant_prm)
+    wall, cpu, iters, ok, err = _track(mpc, cfg, prm, plant, n_hover, n_circle)
+    rec_ok, rec_final = _recoveries(mpc, cfg, prm, plant, n_recover, seed)
+    wall_ms, cpu_ms = 1e3 * np.array(wall[1:]), 1e3 * np.array(cpu[1:])  # skip the first (cold) solve
+    return {
+        "codegen": mpc.library_path is not None,
+        "median": np.median(wall_ms),
+        "p95": np.percentile(wall_ms, 95),
+        "cpu_median": np.median(cpu_ms),
+        "cpu_p95": np.percentile(cpu_ms, 95),
+        "iters": np.median(iters[1:]),
+        "success": np.mean(ok),
+        "rmse": float(np.sqrt(np.mean(np.square(err)))),
+        "rec_success": np.mean(rec_ok) if rec_ok else float("nan"),
+        "rec_final": np.median(rec_final) if rec_final else float("nan"),
+        "build": t_build,
+    }
+
+
+def _track(mpc: MPCSolver, cfg: MPCConfig, prm, plant, n_hover: int, n_circle: int) -> tuple[list, ...]:
+    """The timed sequence: `n_hover` intervals of hover from a 0.4-m offset, then `n_circle` of the circle.
+    `plant` is (RK4 function, the plant's parameters). Returns per solve: wall time (s), thread CPU time (s),
+    iterations, success, and the position error (m) of each circle interval."""
+    N, dt = cfg.intervals, cfg.horizon / cfg.intervals
+    step, plant_prm = plant
     m, kd = LARGE_QUAD["mass"], LARGE_QUAD["drag"][0]
     t_hover = n_hover * dt
     x = flat_reference(0.0, t_hover, m, kd)[0]
@@ -103,13 +126,21 @@ def run_sequence(cfg: MPCConfig, n_hover: int, n_circle: int, n_recover: int, se
         ok.append(res.success)
         if i >= n_hover:
             err.append(np.linalg.norm(x[0:3] - x_ref[0, 0:3]))
-        x = np.asarray(plant(x, res.u0, plant_prm, dt)).reshape(-1)
-    # recoveries: offset up to 2 m, velocity up to 2 m/s, tilt up to 60°, any yaw, rates up to 3 rad/s
+        x = np.asarray(step(x, res.u0, plant_prm, dt)).reshape(-1)
+    return wall, cpu, iters, ok, err
+
+
+def _recoveries(mpc: MPCSolver, cfg: MPCConfig, prm, plant, n_recover: int, seed: int) -> tuple[list, list]:
+    """`n_recover` flights of 1 s to a hover reference from random states (offset up to 2 m, velocity up to
+    2 m/s, tilt up to 60°, any yaw, rates up to 3 rad/s). Returns every solve's success and each flight's
+    final distance (m) from the hover point."""
+    N, dt = cfg.intervals, cfg.horizon / cfg.intervals
+    step, plant_prm = plant
     rng = np.random.default_rng(seed)
     hover = np.zeros(NX_)
     hover[6] = 1.0
     x_ref = np.tile(hover, (N + 1, 1))
-    u_ref = np.full((N, 4), m * GRAVITY / 4)
+    u_ref = np.full((N, 4), LARGE_QUAD["mass"] * GRAVITY / 4)
     rec_ok, rec_final = [], []
     for _ in range(n_recover):
         x = hover.copy()
@@ -125,22 +156,9 @@ def run_sequence(cfg: MPCConfig, n_hover: int, n_circle: int, n_recover: int, se
             res = mpc.solve(x, x_ref, u_ref, prm, warm)
             warm = res.warm
             rec_ok.append(res.success)
-            x = np.asarray(plant(x, res.u0, plant_prm, dt)).reshape(-1)
+            x = np.asarray(step(x, res.u0, plant_prm, dt)).reshape(-1)
         rec_final.append(np.linalg.norm(x[0:3]))
-    wall_ms, cpu_ms = 1e3 * np.array(wall[1:]), 1e3 * np.array(cpu[1:])  # skip the first (cold) solve
-    return {
-        "codegen": mpc.library_path is not None,
-        "median": np.median(wall_ms),
-        "p95": np.percentile(wall_ms, 95),
-        "cpu_median": np.median(cpu_ms),
-        "cpu_p95": np.percentile(cpu_ms, 95),
-        "iters": np.median(iters[1:]),
-        "success": np.mean(ok),
-        "rmse": float(np.sqrt(np.mean(np.square(err)))),
-        "rec_success": np.mean(rec_ok) if rec_ok else float("nan"),
-        "rec_final": np.median(rec_final) if rec_final else float("nan"),
-        "build": t_build,
-    }
+    return rec_ok, rec_final
 
 
 def main(argv=None):
