@@ -1,8 +1,9 @@
 """`QuadSim`: the stateful batched simulator around the functional core.
 
 It holds the batch state, a per-env clock, the disturbance schedules, the latency ring buffer and a per-env
-divergence flag. The step loop has no host syncs: an env whose state goes non-finite is frozen at its last
-finite state and flagged in `diverged`, and the rest of the batch keeps running.
+divergence flag (the records and their partial resets: `diffquad.core.sim_rows`), and steps them. The step
+loop has no host syncs: an env whose state goes non-finite is frozen at its last finite state and flagged in
+`diverged`, and the rest of the batch keeps running.
 """
 
 from __future__ import annotations
