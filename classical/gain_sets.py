@@ -1,9 +1,6 @@
-"""Built-in named gain sets: set name → controller name → gains mapping (as `Gains.from_json` reads it).
+"""The numbers of the classical controllers' ``paper`` gain set (each class declares `gain_sets = {"paper":
+PAPER[...]}`; the ``default`` set, every gains class's field defaults tuned for `large_quad`, needs no table).
 
-Sets:
-
-* ``default`` — today's defaults of every controller (each gains class's field defaults; an empty mapping
-  means exactly those). Tuned for `large_quad` (see each gains class's docstring).
 * ``paper`` — the hand-tuned gains of the paper's code (github valmik/AdaptiveQuadBench, aqb/controller/*.py,
   and RotorPy's SE3Control in its fork Dz298/rotorpy, controllers/quadrotor_control.py), converted to this
   project's units. They are absolute gains there, for the vehicle the code flies (`aqb_quad`: m = 0.826 kg,
@@ -43,12 +40,12 @@ Sets:
   l1mpc (L1_ModelPredictiveControl): mpc's weights plus the L1 values of l1geo (as_v = as_w = 1,
       w_thrust_lp = w_moment1 = w_moment2 = 500).
 
-`GAIN_SETS` is plain data; `gain_set(set, controller)` returns a copy for one controller.
+`PAPER` is plain data (controller → gains mapping, as `Gains.from_json` reads it); the registry hands out
+copies (`diffquad.control.registry.info(name).gain_set("paper")`).
 """
 
 from __future__ import annotations
 
-import copy
 import math
 from typing import Any
 
@@ -80,33 +77,16 @@ _L1 = {"as_v": [1.0, 1.0, 1.0], "as_w": [1.0, 1.0, 1.0], "w_moment1": [500.0] * 
 _MPC = {"w_pos": [10.0] * 3, "w_vel": [10.0] * 3, "w_att": [0.1] * 3, "w_rate": [0.01] * 3,
         "w_thrust": [0.01] * 4, "terminal_scale": 1.0}
 
-#: set name → controller → gains mapping (`Gains.from_json` input; missing gains take the class defaults)
-GAIN_SETS: dict[str, dict[str, dict[str, Any]]] = {
-    "default": {name: {} for name in ("geo", "geo-a", "l1geo", "indi-a", "mpc", "l1mpc")},
-    "paper": {
-        "geo": dict(_GEO),
-        "geo-a": {**_GEO, "gamma_x": [_r(1.0 / _M)] * 3, "c_x": _r(_C1), "bound_x": [2.0] * 3,
-                  "gamma_R": _per_inertia(0.1), "c_R": _r(_C2), "bound_R": [2.0] * 3},
-        "l1geo": {**_GEO, **_L1, "w_thrust": 500.0},
-        "indi-a": {"kx": [6.5, 6.5, 15.0], "kv": [4.0, 4.0, 9.0], "kR": [544.0] * 3, "kw": [46.64] * 3,
-                   "filter_cutoff": 30.0, "lms_rate": [1e-5] * 4},
-        "mpc": dict(_MPC),
-        "l1mpc": {**_MPC, **_L1, "w_thrust_lp": 500.0},
-    },
+#: controller → its gains mapping in the ``paper`` set (`Gains.from_json` input)
+PAPER: dict[str, dict[str, Any]] = {
+    "geo": dict(_GEO),
+    "geo-a": {**_GEO, "gamma_x": [_r(1.0 / _M)] * 3, "c_x": _r(_C1), "bound_x": [2.0] * 3,
+              "gamma_R": _per_inertia(0.1), "c_R": _r(_C2), "bound_R": [2.0] * 3},
+    "l1geo": {**_GEO, **_L1, "w_thrust": 500.0},
+    "indi-a": {"kx": [6.5, 6.5, 15.0], "kv": [4.0, 4.0, 9.0], "kR": [544.0] * 3, "kw": [46.64] * 3,
+               "filter_cutoff": 30.0, "lms_rate": [1e-5] * 4},
+    "mpc": dict(_MPC),
+    "l1mpc": {**_MPC, **_L1, "w_thrust_lp": 500.0},
 }
 
-
-def gain_set_names() -> list[str]:
-    """The built-in set names."""
-    return list(GAIN_SETS)
-
-
-def gain_set(set_name: str, controller: str) -> dict[str, Any]:
-    """A copy of the gains mapping of `controller` in set `set_name` ({} where the set keeps the defaults).
-    Unknown set → `ValueError` listing the sets; a controller the set does not name → {} (its defaults)."""
-    if set_name not in GAIN_SETS:
-        raise ValueError(f"unknown gain set {set_name!r}; allowed: {', '.join(GAIN_SETS)}")
-    return copy.deepcopy(GAIN_SETS[set_name].get(controller, {}))
-
-
-__all__ = ["GAIN_SETS", "gain_set", "gain_set_names"]
+__all__ = ["PAPER"]

@@ -48,9 +48,10 @@ from typing import ClassVar, NamedTuple
 import torch
 from torch import Tensor
 
-from classical.gains import Gains, as_gains, gain
+from classical.gain_sets import PAPER
 from diffquad.control.controller import THRUST_MOMENTS, Command, Observation
 from diffquad.control.flatness import thrust_vector_attitude
+from diffquad.control.gains import Gains, as_gains, gain
 from diffquad.core.batch import env_mask, merge_envs
 from diffquad.core.checks import check_dt
 from diffquad.core.constants import GRAVITY
@@ -90,6 +91,10 @@ class GeoGains(Gains):
         "kR": "attitude gain per unit inertia, 1/s^2, body axes",
         "kw": "body-rate gain per unit inertia, 1/s, body axes",
     }
+
+
+#: the feedback gains a tuner moves by default (the subclasses add their own)
+GEO_TUNED = ("kx", "kv", "kR", "kw")
 
 
 class OuterLoop(NamedTuple):
@@ -219,6 +224,9 @@ class GeoController:
     registry_order: ClassVar[int] = 10
     output_level = THRUST_MOMENTS
     gains_class: ClassVar[type[Gains]] = GeoGains
+    gain_sets: ClassVar[dict[str, dict]] = {"paper": PAPER["geo"]}
+    option_sets: ClassVar[dict[str, dict]] = {"paper": {"heading": "projection", "feedback_derivatives": True}}
+    tuned_gains: ClassVar[tuple[str, ...]] = GEO_TUNED
 
     def __init__(self, gains: GeoGains | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  drag_feedforward: bool = True, saturation: bool = True, min_thrust_ratio: float = 0.05,

@@ -45,9 +45,10 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
-from classical.gains import Gains, gain
-from classical.geo import GeoController, GeoGains
+from classical.gain_sets import PAPER
+from classical.geo import GEO_TUNED, GeoController, GeoGains
 from diffquad.control.controller import Command, Observation
+from diffquad.control.gains import Gains, gain
 from diffquad.core.batch import merge_envs
 from diffquad.core.rotation import mv, quat_to_rotmat
 
@@ -97,6 +98,10 @@ class GeoAdaptiveController(GeoController):
     name = "geo-a"
     registry_order: ClassVar[int] = 20
     gains_class: ClassVar[type[Gains]] = GeoAdaptiveGains
+    gain_sets: ClassVar[dict[str, dict]] = {"paper": PAPER["geo-a"]}
+    option_sets: ClassVar[dict[str, dict]] = {
+        "paper": {"force_along_thrust": True, "heading": "projection", "feedback_derivatives": True}}
+    tuned_gains: ClassVar[tuple[str, ...]] = (*GEO_TUNED, "gamma_x", "c_x", "gamma_R", "c_R")
 
     def __init__(self, gains: GeoAdaptiveGains | None = None, dt: float = 0.01, device="cpu",
                  dtype=torch.float32, force_along_thrust: bool = False, **options) -> None:

@@ -76,15 +76,17 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
-from classical.gains import as_gains, gain
-from classical.geo import GeoController, GeoGains
+from classical.gain_sets import PAPER
+from classical.geo import GEO_TUNED, GeoController, GeoGains
 from diffquad.control.controller import ROTOR_SPEEDS, Command, Observation
 from diffquad.control.filters import ButterworthLowPass
+from diffquad.control.gains import as_gains, gain
 from diffquad.core.batch import env_mask, merge_envs
 from diffquad.core.checks import check_dt
 from diffquad.core.dynamics import inv3
 from diffquad.core.params import QuadParams
 from diffquad.core.rotation import mtv, mv, quat_conj, quat_mul, quat_to_rotmat, rotmat_to_quat
+from diffquad.optim.params import Logit
 
 
 @dataclass(eq=False)
@@ -180,6 +182,12 @@ class INDIAdaptiveController:
     registry_order: ClassVar[int] = 40
     output_level = ROTOR_SPEEDS
     gains_class: ClassVar[type] = INDIAdaptiveGains
+    gain_sets: ClassVar[dict[str, dict]] = {"paper": PAPER["indi-a"]}
+    option_sets: ClassVar[dict[str, dict]] = {
+        "paper": {"outer_loop": "se3", "filtered": "rotor_speeds", "heading": "projection"}}
+    #: geo's feedback gains plus the LMS rates (a rate in (0, 1): tuned through a logit)
+    tuned_gains: ClassVar[tuple[str, ...]] = (*GEO_TUNED, "lms_rate")
+    gain_transforms: ClassVar[dict[str, Logit]] = {"lms_rate": Logit(0.0, 1.0)}
 
     def __init__(self, gains: INDIAdaptiveGains | None = None, dt: float = 0.01, device="cpu",
                  dtype=torch.float32, min_thrust_ratio: float = 0.05, air_mode: bool = True,

@@ -48,9 +48,10 @@ from typing import ClassVar
 import torch
 from torch import Tensor
 
-from classical.gains import Gains, as_gains, gain
-from classical.geo import GeoController, GeoGains
+from classical.gain_sets import PAPER
+from classical.geo import GEO_TUNED, GeoController, GeoGains
 from diffquad.control.controller import Command, Observation
+from diffquad.control.gains import Gains, as_gains, gain
 from diffquad.core.batch import env_mask, merge_envs
 from diffquad.core.checks import check_dt
 from diffquad.core.constants import GRAVITY
@@ -233,6 +234,11 @@ class L1GeoController(GeoController):
     name = "l1geo"
     registry_order: ClassVar[int] = 30
     gains_class: ClassVar[type[Gains]] = L1GeoGains
+    gain_sets: ClassVar[dict[str, dict]] = {"paper": PAPER["l1geo"]}
+    option_sets: ClassVar[dict[str, dict]] = {
+        "paper": {"measured_input": False, "heading": "projection", "feedback_derivatives": True}}
+    #: geo's feedback gains plus the predictor's Hurwitz poles (1/s); the low-pass bandwidths stay fixed
+    tuned_gains: ClassVar[tuple[str, ...]] = (*GEO_TUNED, "as_v", "as_w")
 
     def __init__(self, gains: L1GeoGains | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  measured_input: bool = True, **options) -> None:

@@ -27,7 +27,7 @@ import torch
 from diffquad.core.vehicles import VEHICLES
 from diffquad.evaluation import harness, results
 from diffquad.evaluation.config import RunConfig, check_float
-from diffquad.evaluation.resolve import Resolved, ResolveError, resolve
+from diffquad.evaluation.resolve import Overrides, Resolved, ResolveError, resolve
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS, get_setting
 from diffquad.scenarios import INTENSITY, SCENARIO_CLASSES, SCENARIOS, make_scenario, when2fail_defaults
 from diffquad.trajectories import TRAJECTORIES
@@ -180,6 +180,15 @@ def scenario_options(a) -> dict:
     return {k: v for k, v in vals.items() if v is not None}
 
 
+def overrides(a) -> Overrides:
+    """The values the flags set over the setting (None: unset)."""
+    return Overrides(experiment=a.experiment, trajectory=a.trajectory, vehicle=a.vehicle,
+                     reference_vehicle=a.reference_vehicle, motor_noise=a.motor_noise, gains=a.gains, seed=a.seed,
+                     fail_threshold=a.fail_threshold, max_intensity=a.max_intensity,
+                     intensity_step=a.intensity_step, e_th=a.e_th, serial=a.serial, workers=a.workers,
+                     mode="delay_margin" if a.delay_margin else "when2fail" if a.when2fail else "normal")
+
+
 def run_config(parser, a, r: Resolved, device) -> RunConfig:
     """The run's `RunConfig` (every value validated there) from the resolved values `r`, plus the sweep values
     of the chosen mode checked with the harness's own rules — all before any controller is built. Errors name
@@ -188,10 +197,8 @@ def run_config(parser, a, r: Resolved, device) -> RunConfig:
     options = {**r.scenario_options, **scenario_options(a)}  # the scenario's own flags win
     try:
         scenario = make_scenario(exp, **options)
-        cfg = RunConfig(experiment=exp, trajectory=r.trajectory, num_trials=a.num_trials, seed=r.seed,
-                        intensity=a.intensity, vehicle=r.vehicle, reference_vehicle=r.reference_vehicle,
-                        duration=a.duration, motor_noise=r.motor_noise, motor_noise_clip=r.motor_noise_clip,
-                        initial_rotors=r.initial_rotors, stack=r.stack, device=device, scenario_options=options)
+        cfg = r.run_config(num_trials=a.num_trials, intensity=a.intensity, duration=a.duration, device=device,
+                           scenario_options=options)
         if a.when2fail:
             sweep(cfg, r)
             thr = check_float("fail_threshold", r.fail_threshold)
@@ -223,9 +230,9 @@ def make_factories(parser, names, r: Resolved, device, dt: float, checkpoint: st
     Gains and constructor options come from the resolved setting `r`."""
     reg = _registry()
     factories = {}
-    learned = [n for n in names if getattr(reg.controller_class(n), "accepts_checkpoint", False)]
+    learned = [n for n in names if reg.info(n).accepts_checkpoint]
     if checkpoint is not None and not learned:
-        parser.error(f"--checkpoint needs a learned controller (one of: {', '.join(learned_names(reg))}); "
+        parser.error(f"--checkpoint needs a learned controller (one of: {', '.join(reg.learned_controllers())}); "
                      f"got --controller {' '.join(names)}")
     for n in names:
         kw = dict(gains=r.gains.get(n) or None, dt=dt, device=device, dtype=torch.float32, workers=r.workers,
@@ -238,15 +245,6 @@ def make_factories(parser, names, r: Resolved, device, dt: float, checkpoint: st
             parser.error(f"controller {n!r}: cannot build it with the gains of {r.gains_source!r}: {e}")
         factories[n] = lambda kw=kw, n=n: reg.make_controller(n, **kw)
     return factories
-
-
-def learned_names(reg) -> list[str]:
-    """Registered controllers that take a `checkpoint` (learned policies)."""
-    out = []
-    for n in reg.available_controllers():
-        if getattr(reg.controller_class(n), "accepts_checkpoint", False):
-            out.append(n)
-    return out
 
 
 def output_dir(a, label: str) -> tuple[Path, bool]:
@@ -331,9 +329,9 @@ def main(argv: list[str] | None = None) -> int:
     names = resolve_controllers(parser, a.controller)
     setting = get_setting(a.setting)
     try:
-        r = resolve(a, setting, names, list(_registry().registered()))
+        r = resolve(setting, names, overrides(a))
     except ResolveError as e:
-        parser.error(str(e))
+        parser.error(re.sub(r"^([a-z_]+) must", r"--\1 must", str(e)))
     print(f"setting {setting.name!r}: vehicle {r.vehicle}, gains {r.gains_source}, trajectory {r.trajectory}, "
           f"motor noise {r.motor_noise:g} rad/s, seed {r.seed}", file=sys.stderr)
     cfg = run_config(parser, a, r, device)

@@ -1,12 +1,16 @@
 """Named settings and built-in gain sets resolve to their documented values."""
 
+import dataclasses
+
 import pytest
 import torch
 
-from classical.gain_sets import GAIN_SETS, gain_set, gain_set_names
-from diffquad.control.registry import controller_class
+from diffquad.control.registry import controller_class, gain_set_names, info
 from diffquad.core.vehicles import PRESETS
+from diffquad.evaluation.resolve import ResolveError, resolve
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS, Setting, get_setting
+
+CLASSICAL = ("geo", "geo-a", "l1geo", "indi-a", "mpc", "l1mpc")
 
 # docs/eval.md, "Settings": every value of both settings
 DOCUMENTED = {
@@ -14,15 +18,7 @@ DOCUMENTED = {
                   motor_noise_clip=True, trajectory="primitive", initial_rotors="zero", seed=42,
                   when2fail_fresh_draws=True, when2fail_stop="at_or_below", fail_threshold=0.0, max_intensity=10.0,
                   intensity_step=1.0, e_th=1.0, hover_offset=0.0, circle_ramp_s=0.0,
-                  delay_margin_motor_noise=True,
-                  controller_options={"geo": {"heading": "projection", "feedback_derivatives": True},
-                                      "geo-a": {"force_along_thrust": True, "heading": "projection",
-                                                "feedback_derivatives": True},
-                                      "l1geo": {"measured_input": False, "heading": "projection",
-                                                "feedback_derivatives": True},
-                                      "indi-a": {"outer_loop": "se3", "filtered": "rotor_speeds",
-                                                 "heading": "projection"},
-                                      "mpc": {"solve_rate_hz": 20.0}, "l1mpc": {"solve_rate_hz": 20.0, "measured_input": False}},
+                  delay_margin_motor_noise=True, options="paper",
                   scenario_options={"wind": {"variant": "aqb"}, "force": {"variant": "octant"},
                                     "torque": {"variant": "octant"}, "rotoreff": {"max_delta": 0.6},
                                     "payload": {"max_ratio": 2.0}},
@@ -31,9 +27,17 @@ DOCUMENTED = {
                   motor_noise_clip=False, trajectory="random", initial_rotors="hover", seed=42,
                   when2fail_fresh_draws=False, when2fail_stop="below", fail_threshold=0.1, max_intensity=None,
                   intensity_step=None, e_th=0.5, hover_offset=0.2, circle_ramp_s=1.5,
-                  delay_margin_motor_noise=False, controller_options={}, scenario_options={},
+                  delay_margin_motor_noise=False, options="default", scenario_options={},
                   when2fail_options={}),
 }
+
+
+# docs/eval.md, "Settings": the controller options of the `paper` option set (declared by each class)
+PAPER_OPTIONS = {"geo": {"heading": "projection", "feedback_derivatives": True},
+                 "geo-a": {"force_along_thrust": True, "heading": "projection", "feedback_derivatives": True},
+                 "l1geo": {"measured_input": False, "heading": "projection", "feedback_derivatives": True},
+                 "indi-a": {"outer_loop": "se3", "filtered": "rotor_speeds", "heading": "projection"},
+                 "mpc": {"solve_rate_hz": 20.0}, "l1mpc": {"solve_rate_hz": 20.0, "measured_input": False}}
 
 
 @pytest.mark.parametrize("name", sorted(DOCUMENTED))
@@ -41,7 +45,10 @@ def test_setting_resolves_to_documented_values(name):
     d = get_setting(name).as_dict()
     for k, v in DOCUMENTED[name].items():
         assert d[k] == v, k
-    assert d["vehicle"] in PRESETS and d["reference_vehicle"] in PRESETS and d["gains"] in GAIN_SETS
+    assert d["vehicle"] in PRESETS and d["reference_vehicle"] in PRESETS and d["gains"] in gain_set_names()
+    r = resolve(name, CLASSICAL)
+    expected = PAPER_OPTIONS if name == "paper" else {n: {} for n in CLASSICAL}
+    assert {n: dict(o) for n, o in r.controller_options.items()} == expected
 
 
 def test_default_setting_and_lookup():
@@ -52,10 +59,19 @@ def test_default_setting_and_lookup():
 
 
 def test_explicit_values_override_the_setting():
-    r = get_setting("paper").resolve(vehicle="large_quad", motor_noise=0.0, trajectory=None)
-    assert r["vehicle"] == "large_quad" and r["motor_noise"] == 0.0 and r["trajectory"] == "primitive"
-    with pytest.raises(ValueError, match="unknown setting field"):
-        get_setting("paper").resolve(bogus=1)
+    r = resolve("paper", vehicle="large_quad", motor_noise=0.0, trajectory=None)
+    assert r.vehicle == "large_quad" and r.motor_noise == 0.0 and r.trajectory == "primitive"
+    assert r.reference_vehicle == "large_quad" and r.seed == 42
+    with pytest.raises(ResolveError, match="unknown override"):
+        resolve("paper", bogus=1)
+    with pytest.raises(ResolveError, match="unknown vehicle 'zeppelin'; allowed: "):
+        resolve("paper", vehicle="zeppelin")
+    with pytest.raises(ResolveError, match="allowed: paper, clean"):
+        resolve("bogus")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        r.seed = 3
+    with pytest.raises(TypeError):
+        r.scenario_options["variant"] = "x"
 
 
 def test_setting_is_frozen_and_validated():
@@ -63,7 +79,9 @@ def test_setting_is_frozen_and_validated():
     with pytest.raises(Exception):
         s.vehicle = "x"
     with pytest.raises(TypeError):
-        s.controller_options["l1geo"]["measured_input"] = True
+        s.scenario_options["wind"]["variant"] = "uniform"
+    with pytest.raises(TypeError):
+        info("l1geo").option_sets["paper"]["measured_input"] = True
     with pytest.raises(ValueError, match="when2fail_stop must be one of"):
         Setting(**{**s.as_dict(), "when2fail_stop": "bogus"})
     assert s.scenario_options_for("uncertainty") == {}
@@ -72,25 +90,27 @@ def test_setting_is_frozen_and_validated():
 
 def test_gain_sets_load_for_every_controller():
     assert gain_set_names() == ["default", "paper"]
-    for set_name, table in GAIN_SETS.items():
-        for ctrl, values in table.items():
-            cls = controller_class(ctrl).gains_class
-            g = cls.from_json(gain_set(set_name, ctrl))
+    for ctrl in CLASSICAL:
+        i = info(ctrl)
+        assert list(i.gain_sets) == ["default", "paper"] and i.gains_class is controller_class(ctrl).gains_class
+        for set_name in i.gain_sets:
+            g = i.gains_class.from_json(i.gain_set(set_name))
             if set_name == "default":
-                for k, v in cls().items():
+                for k, v in i.gains_class().items():
                     torch.testing.assert_close(getattr(g, k), v)
-    with pytest.raises(ValueError, match="allowed: default, paper"):
-        gain_set("bogus", "geo")
+        assert i.gain_set("paper") and i.gain_set("paper") is not i.gain_sets["paper"]  # a copy
+    with pytest.raises(ResolveError, match="allowed sets: default, paper"):
+        resolve("paper", ["geo"], gains="bogus")
 
 
 def test_paper_gains_are_the_original_absolute_gains():
     """kx·m, kv·m, kR·J_ii, kw·J_ii of the `paper` geo set are the original's (5,5,10), (4,4,8), 0.3, 0.03."""
     p = PRESETS["aqb_quad"]
-    g = gain_set("paper", "geo")
+    g = info("geo").gain_set("paper")
     m, J = p["mass"], p["inertia"]
     assert [round(k * m, 4) for k in g["kx"]] == [5.0, 5.0, 10.0]
     assert [round(k * m, 4) for k in g["kv"]] == [4.0, 4.0, 8.0]
     assert [round(k * j, 5) for k, j in zip(g["kR"], J)] == [0.3] * 3
     assert [round(k * j, 6) for k, j in zip(g["kw"], J)] == [0.03] * 3
-    ga = gain_set("paper", "geo-a")
+    ga = info("geo-a").gain_set("paper")
     assert round(ga["gamma_x"][0] * m, 4) == 1.0 and round(ga["c_x"], 3) == 2.46 and round(ga["c_R"], 2) == 6.33

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from classical import tuning
+from diffquad.optim import gains as tuning
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""diffquad.optim + classical.tuning: parameter transforms, gradients of the rollout loss (one step lowers the
+"""diffquad.optim (gains, tune): parameter transforms, gradients of the rollout loss (one step lowers the
 loss, agreement with a central finite difference in float64, finite over the longest default horizon), the
 gradient shaping, and every method under the budget. Tiny batches and short horizons."""
 
@@ -9,7 +9,6 @@ import math
 import pytest
 import torch
 
-from classical import tuning
 from classical.geo import GeoGains
 from diffquad.evaluation.harness import make_trials
 from diffquad.optim import (
@@ -24,12 +23,13 @@ from diffquad.optim import (
     TrialStream,
     search,
 )
+from diffquad.optim import gains as tuning
 
 
 def _problem(batch=3, horizon=1.0, dtype=torch.float32, scale=1.0, grad=None, experiment="no", loss=None,
              trajectory="random"):
     stream = TrialStream(experiment, trajectory, batch, 0, horizon, batch, horizon, {"dtype": dtype})
-    base = tuning.scaled(GeoGains(), tuning.TUNED["geo"], scale) if scale != 1 else GeoGains()
+    base = tuning.scaled("geo", GeoGains(), tuning.tuned_names("geo"), scale) if scale != 1 else GeoGains()
     space = tuning.gain_space("geo")
     prob = Problem(space, tuning.make_builder("geo", base, dtype=dtype), stream, stream.heldout(), loss=loss,
                    grad=grad, dtype=dtype)
@@ -66,6 +66,9 @@ def test_tuned_gain_lists():
         tuning.tuned_names("geo", ["kx", "nope"])
     with pytest.raises(ValueError, match="allowed: geo"):
         tuning.check_controller("pid")
+    assert tuning.tuned_names("indi-a")[-1] == "lms_rate" and isinstance(tuning.transform("indi-a", "lms_rate"),
+                                                                            Logit)
+    assert tuning.transform("geo", "kx") == tuning.LOG_BOUNDS
 
 
 # ---------------------------------------------------------------------- gradients
@@ -96,12 +99,12 @@ def test_gradient_matches_central_difference_float64():
 
 @pytest.mark.slow
 def test_gradients_finite_over_the_longest_default_horizon():
-    from classical.tuning_run import TuneOptions, build_problem, initial_gains
+    from diffquad.optim.tune import TuneOptions, build_problem, initial_gains
 
     opts = TuneOptions(batch=2, heldout_trials=1)  # the default setting, horizon 5 s, wind-free
     base, _ = initial_gains(opts)
     prob, stream = build_problem(opts, base)
-    z0 = prob.space.encode({n: getattr(base, n) for n in tuning.TUNED["geo"]})
+    z0 = prob.space.encode({n: getattr(base, n) for n in tuning.tuned_names("geo")})
     trials = stream(1)
     assert trials.duration == opts.horizon == 5.0
     r = prob.loss_grad(z0, trials)

@@ -14,10 +14,9 @@ import json
 import os
 import sys
 
-from classical import tuning
-from classical.tuning_run import TuneOptions, check, run
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS
 from diffquad.optim.methods import METHODS
+from diffquad.optim.tune import TuneOptions, check, run
 from diffquad.scenarios import SCENARIOS
 from diffquad.trajectories import TRAJECTORIES
 
@@ -31,8 +30,9 @@ def _none_or_float(text: str) -> float | None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train/tune_gains.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--controller", required=True, help=f"one of {', '.join(tuning.TUNED)} "
-                   f"({', '.join(tuning.GRADIENT_FREE_ONLY)}: gradient-free methods only)")
+    p.add_argument("--controller", required=True,
+                   help="a registered controller whose class declares tunable gains (docs/tuning.md; one that "
+                        "cannot be differentiated, e.g. mpc: gradient-free methods only)")
     p.add_argument("--experiment", choices=tuple(SCENARIOS), default=D.experiment, help="disturbance scenario")
     p.add_argument("--trajectory", choices=TRAJECTORIES, default=D.trajectory, help="reference trajectory")
     p.add_argument("--setting", choices=tuple(SETTINGS), default=DEFAULT_SETTING,

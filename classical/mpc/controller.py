@@ -52,7 +52,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from classical.gains import Gains, as_gains
+from classical.gain_sets import PAPER
 from classical.geo import ThrustMomentLimiter
 from classical.l1geo import L1Augmentation, L1Config
 from classical.mpc.config import MPCConfig
@@ -62,6 +62,7 @@ from classical.mpc.references import horizon_references, stack_refs, taylor_refs
 from classical.mpc.shard import Shard
 from classical.mpc.workers import Worker, close_workers
 from diffquad.control.controller import THRUST_MOMENTS, Command, Observation
+from diffquad.control.gains import Gains, as_gains
 from diffquad.core.batch import env_mask
 from diffquad.core.constants import GRAVITY
 from diffquad.core.params import QuadParams
@@ -71,6 +72,9 @@ __all__ = ["L1MPCController", "MPCController"]
 _WARM_STARTS = ("shift", "unshifted", "cold")
 _DUE = np.iinfo(np.int64).max // 4  # "calls since the last solve" of an env that must solve at its next call
 _U_MIN, _U_MAX = PARAM_INDEX["u_min"], PARAM_INDEX["u_max"]
+
+#: the weights a tuner moves by default
+MPC_TUNED = ("w_pos", "w_vel", "w_att", "w_rate")
 
 
 class MPCController:
@@ -98,6 +102,12 @@ class MPCController:
     accepts_workers: ClassVar[bool] = True
     output_level = THRUST_MOMENTS
     gains_class: ClassVar[type[Gains]] = MPCGains
+    gain_sets: ClassVar[dict[str, dict]] = {"paper": PAPER["mpc"]}
+    option_sets: ClassVar[dict[str, dict]] = {"paper": {"solve_rate_hz": 20.0}}
+    #: the state weights; w_thrust and terminal_scale stay fixed
+    tuned_gains: ClassVar[tuple[str, ...]] = MPC_TUNED
+    #: an optimisation solver inside: gradient-free tuning only
+    differentiable: ClassVar[bool] = False
 
     def __init__(self, gains: MPCGains | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  config: MPCConfig | None = None, workers: int = 1, solve_rate_hz: float = 50.0,
@@ -427,6 +437,9 @@ class L1MPCController(MPCController):
     name = "l1mpc"
     registry_order: ClassVar[int] = 70
     gains_class: ClassVar[type[Gains]] = L1MPCGains
+    gain_sets: ClassVar[dict[str, dict]] = {"paper": PAPER["l1mpc"]}
+    option_sets: ClassVar[dict[str, dict]] = {"paper": {"solve_rate_hz": 20.0, "measured_input": False}}
+    tuned_gains: ClassVar[tuple[str, ...]] = (*MPC_TUNED, "as_v", "as_w")
 
     def __init__(self, gains: L1MPCGains | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  config: MPCConfig | None = None, workers: int = 1, solve_rate_hz: float = 50.0,

@@ -15,9 +15,9 @@ from typing import Any, ClassVar
 
 from torch import Tensor
 
-from classical.gains import Gains, gain
 from classical.l1geo import L1Config
 from classical.mpc.config import MPCConfig
+from diffquad.control.gains import Gains, gain
 
 __all__ = ["L1MPCGains", "MPCGains"]
 

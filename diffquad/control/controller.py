@@ -1,4 +1,4 @@
-"""The controller protocol every controller (classical, MPC, learned) implements (DESIGN.md §5).
+"""The controller protocol every controller (classical, MPC, learned) implements.
 
 A controller is batched over B envs. `reset(reference_params, env_ids)` (re)initialises it with the
 **reference** model it is built on (possibly perturbed by model uncertainty, never the true vehicle) for all
@@ -51,7 +51,17 @@ class Command:
 @runtime_checkable
 class Controller(Protocol):
     """Batched controller. Attributes: `name` (registry name), `output_level` (one of OUTPUT_LEVELS),
-    `dt` (control period, s)."""
+    `dt` (control period, s). Constructor: `(gains=None, dt=0.01, device="cpu", dtype=torch.float32,
+    **options)`.
+
+    What the class declares about itself (all optional; `diffquad.control.registry.info` reads them):
+    `gains_class` (its `diffquad.control.gains.Gains` subclass); `gain_sets` (set name → gains mapping, e.g.
+    {"paper": {...}}; "default" is always the class defaults); `option_sets` (set name → constructor keyword
+    arguments; a setting names the set it flies, e.g. "paper"); `tuned_gains` (the gains tuned by default) and
+    `gain_transforms` (gain → transform of `diffquad.optim.params` where log space is wrong, e.g.
+    `Logit(0, 1)`); `differentiable` (default True; False: gradient-free tuning only); `accepts_workers`,
+    `accepts_checkpoint` (it takes `workers=` / `checkpoint=`); `registry_order` (place in `--controller
+    all`)."""
 
     name: str
     output_level: str

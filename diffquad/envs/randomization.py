@@ -31,14 +31,19 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
-from diffquad.core.constants import GRAVITY
+from diffquad.core.constants import GRAVITY, PAPER_MOTOR_NOISE
 from diffquad.core.disturbance import Disturbances
 from diffquad.core.params import QuadParams
 from diffquad.core.vehicles import PRESETS
 from diffquad.scenarios import make_scenario
 from diffquad.scenarios.base import uniform
 from diffquad.scenarios.wind import (
-    dryden_advance, dryden_coefficients, dryden_output, dryden_sigma, dryden_time_constants, mean_wind_frame,
+    dryden_advance,
+    dryden_coefficients,
+    dryden_output,
+    dryden_sigma,
+    dryden_time_constants,
+    mean_wind_frame,
 )
 
 _F64 = torch.float64
@@ -281,7 +286,7 @@ class DisturbanceMix:
     torque_prob: float = 0.3
     torque_per_weight_arm: Range = (0.0, 0.05)
     latency_steps: tuple[int, int] = (0, 2)
-    motor_noise_std: float = 50.0
+    motor_noise_std: float = PAPER_MOTOR_NOISE
     motor_noise_clip: bool = True
     motor_noise_gain: Range = (0.5, 1.6)
     payload_overrides: dict = field(default_factory=dict)

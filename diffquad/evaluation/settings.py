@@ -11,15 +11,18 @@ conventions. Two exist:
   no motor noise, the random primitive chain, uniform-direction force/torque, stationary horizontal Dryden
   wind): every value resolves to the behaviour of that time exactly.
 
-Every explicit CLI flag overrides its value in the setting (`Setting.resolve`). docs/eval.md tabulates every
-value of both settings; the results files record `as_dict()` of the setting and the resolved values.
+A setting names no controller: what "paper" means for one is declared by its class. Explicit values override
+the setting's (`diffquad.evaluation.resolve.resolve`). docs/eval.md tabulates every value of both settings; the
+results files record `as_dict()` of the setting and the resolved values.
 
 Field meanings (units SI):
   vehicle            true-vehicle preset (`diffquad.core.vehicles.PRESETS`)
   reference_vehicle  preset the controllers are built on: what the designer knew (for `paper` the same
                      preset: no controller reads its rotor-drag terms, so the rotor drag stays unmodelled)
-  gains              built-in gain set (`classical.gain_sets`)
-  controller_options controller name → constructor keyword arguments (design choices of the original)
+  gains              gain set every controller flies (a name each controller class declares in its
+                     `gain_sets`; "default": the gains classes' defaults; a controller lacking the set flies those)
+  options            constructor option set every controller is built with (a name in each class's
+                     `option_sets`, e.g. "paper": the original's design choices; "default": none)
   motor_noise        std of the Gaussian noise added to the rotor speeds every control period, rad/s
   motor_noise_clip   clip the noisy rotor speeds to [omega_min, omega_max] (the original does)
   trajectory         what the trajectory name "random" means: "primitive" (one min-jerk primitive, the paper's
@@ -47,6 +50,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
+
+from diffquad.core.constants import PAPER_MOTOR_NOISE
 
 #: which sampler the trajectory name "random" means
 RANDOM_SAMPLERS = ("primitive", "random")
@@ -81,7 +86,7 @@ class Setting:
     hover_offset: float
     circle_ramp_s: float
     delay_margin_motor_noise: bool
-    controller_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    options: str = "default"
     scenario_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     when2fail_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
@@ -91,7 +96,10 @@ class Setting:
             if getattr(self, fname) not in allowed:
                 raise ValueError(f"Setting {self.name!r}: {fname} must be one of {allowed}, "
                                  f"got {getattr(self, fname)!r}")
-        for name in ("controller_options", "scenario_options", "when2fail_options"):
+        for name in ("gains", "options"):
+            if not isinstance(getattr(self, name), str) or not getattr(self, name):
+                raise ValueError(f"Setting {self.name!r}: {name} must name a set, got {getattr(self, name)!r}")
+        for name in ("scenario_options", "when2fail_options"):
             object.__setattr__(self, name, _frozen(getattr(self, name)))
 
     def scenario_options_for(self, experiment: str, when2fail: bool = False) -> dict[str, Any]:
@@ -101,25 +109,11 @@ class Setting:
             out.update(self.when2fail_options.get(experiment, {}))
         return out
 
-    def options_for(self, controller: str) -> dict[str, Any]:
-        """Constructor keyword arguments of `controller` in this setting ({} if none)."""
-        return dict(self.controller_options.get(controller, {}))
-
     def as_dict(self) -> dict[str, Any]:
         """Plain JSON-able values of every field."""
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        for name in ("controller_options", "scenario_options", "when2fail_options"):
+        for name in ("scenario_options", "when2fail_options"):
             out[name] = {k: dict(v) for k, v in getattr(self, name).items()}
-        return out
-
-    def resolve(self, **explicit: Any) -> dict[str, Any]:
-        """Every field's value with the explicit ones (not None) taking precedence; unknown names →
-        `ValueError`. Returns a plain dict (as `as_dict`)."""
-        out = self.as_dict()
-        unknown = set(explicit) - set(out)
-        if unknown:
-            raise ValueError(f"unknown setting field(s) {sorted(unknown)}; allowed: {sorted(out)}")
-        out.update({k: v for k, v in explicit.items() if v is not None})
         return out
 
 
@@ -131,7 +125,7 @@ SETTINGS: dict[str, Setting] = {
         vehicle="aqb_quad",
         reference_vehicle="aqb_quad",
         gains="paper",
-        motor_noise=50.0,
+        motor_noise=PAPER_MOTOR_NOISE,
         motor_noise_clip=True,
         trajectory="primitive",
         initial_rotors="zero",
@@ -145,14 +139,7 @@ SETTINGS: dict[str, Setting] = {
         hover_offset=0.0,
         circle_ramp_s=0.0,
         delay_margin_motor_noise=True,
-        controller_options={
-            "geo": {"heading": "projection", "feedback_derivatives": True},
-            "geo-a": {"force_along_thrust": True, "heading": "projection", "feedback_derivatives": True},
-            "l1geo": {"measured_input": False, "heading": "projection", "feedback_derivatives": True},
-            "indi-a": {"outer_loop": "se3", "filtered": "rotor_speeds", "heading": "projection"},
-            "mpc": {"solve_rate_hz": 20.0},
-            "l1mpc": {"solve_rate_hz": 20.0, "measured_input": False},
-        },
+        options="paper",
         scenario_options={
             "wind": {"variant": "aqb"},
             "force": {"variant": "octant"},
@@ -182,11 +169,11 @@ SETTINGS: dict[str, Setting] = {
         hover_offset=0.2,
         circle_ramp_s=1.5,
         delay_margin_motor_noise=False,
-        controller_options={},
+        options="default",
     ),
 }
 
-#: the setting a run uses unless told otherwise
+#: the setting a run uses unless told otherwise (the CLIs and `diffquad.evaluation.resolve.resolve`)
 DEFAULT_SETTING = "paper"
 
 

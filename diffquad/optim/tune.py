@@ -1,7 +1,9 @@
-"""One gain-tuning run (what `train/tune_gains.py` does), importable: options → problem → search → files.
+"""One gain-tuning run of any registered controller (what `train/tune_gains.py` does): options → problem → search
+→ files.
 
 `TuneOptions` holds the run's choices (validated in `check`, `ValueError` naming the bad value and what is
-allowed); `run(opts)` tunes and writes, beside the gains file `gains.json`:
+allowed); the setting is resolved once (`diffquad.evaluation.resolve.resolve`, as `eval/run.py --setting S
+--experiment E --trajectory T` would); `run(opts)` tunes and writes, beside the gains file `gains.json`:
 
 * `gains.tune.json`: the options, the resolved setting values, the parameter space, the start / best held-out
   scores, the budget spent (env-seconds charged, held-out env-seconds, wall s) and the whole history;
@@ -24,31 +26,25 @@ from typing import Any
 
 import torch
 
-from classical import tuning
-from classical.gains import Gains
-from diffquad.optim import GradConfig, LossConfig, Problem, SearchConfig, TrialStream, search
-from diffquad.optim.methods import GRADIENT_METHODS, METHODS, SearchResult
+from diffquad.control import registry
+from diffquad.control.gains import Gains
+from diffquad.evaluation.resolve import Resolved, resolve
+from diffquad.evaluation.settings import get_setting
+from diffquad.optim import gains as tuning
+from diffquad.optim.methods import GRADIENT_METHODS, METHODS, SearchConfig, SearchResult, search
+from diffquad.optim.problem import Problem
 from diffquad.optim.report import TensorBoardLog, clean_rows, plot_history, write_json
+from diffquad.optim.rollout import GradConfig, LossConfig
+from diffquad.optim.streams import TrialStream
 
 #: default length (s) of the held-out trials: the evaluation's trial length
 HELDOUT_DURATION = 5.0
 
 
-def _settings():
-    from diffquad.evaluation import settings
-
-    return settings
-
-
-def _gain_sets():
-    from classical import gain_sets
-
-    return gain_sets
-
-
 @dataclass
 class TuneOptions:
-    """See `train/tune_gains.py --help` for every field (units: horizon / window s, budget env-seconds)."""
+    """See `train/tune_gains.py --help` for every field (units: horizon / window s, budget env-seconds).
+    `setting` None: `DEFAULT_SETTING`, as in the CLI."""
 
     controller: str = "geo"
     experiment: str = "no"
@@ -82,15 +78,15 @@ class TuneOptions:
 
 def check(opts: TuneOptions) -> None:
     """Validate names and numbers (`ValueError` naming the value and what is allowed)."""
-    tuning.check_controller(opts.controller)
+    info = tuning.check_controller(opts.controller)
     if opts.method not in METHODS:
         raise ValueError(f"unknown method {opts.method!r}; allowed: {', '.join(METHODS)}")
-    if opts.method in GRADIENT_METHODS and opts.controller in tuning.GRADIENT_FREE_ONLY:
-        grad_ok = [c for c in tuning.TUNED if c not in tuning.GRADIENT_FREE_ONLY]
+    if opts.method in GRADIENT_METHODS and not info.differentiable:
+        grad_ok = [c for c in registry.tunable_controllers() if registry.info(c).differentiable]
         free = [m for m in METHODS if m not in GRADIENT_METHODS]
         raise ValueError(f"controller {opts.controller!r} cannot be differentiated: use --method "
                          f"{' or '.join(free)}; --method {opts.method} works with {', '.join(grad_ok)}")
-    _settings().get_setting(opts.setting)
+    get_setting(opts.setting)
     for name in ("batch", "heldout_trials", "iterations", "eval_every"):
         v = getattr(opts, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -113,46 +109,32 @@ def search_config(opts: TuneOptions) -> SearchConfig:
                         sigma=opts.sigma, seed=opts.seed)
 
 
-def setting_values(opts: TuneOptions) -> dict[str, Any]:
-    """The setting's values (`Setting.as_dict`)."""
-    return _settings().get_setting(opts.setting).as_dict()
+def resolved(opts: TuneOptions) -> Resolved:
+    """The run values `eval/run.py --setting <setting> --experiment <experiment> --trajectory <trajectory>
+    --controller <controller>` would use (no other flag given): the same vehicles, trajectory sampler, motor
+    noise, initial rotor speeds, scenario variants, gain set and controller options."""
+    return resolve(opts.setting, [opts.controller], experiment=opts.experiment, trajectory=opts.trajectory)
 
 
-def resolved(opts: TuneOptions):
-    """The run values `eval/run.py --setting <setting> --experiment <experiment> --trajectory <trajectory>`
-    would use (`diffquad.evaluation.resolve.resolve`, no other flag given): the same vehicles, trajectory
-    sampler, motor noise, initial rotor speeds, scenario variants and controller options."""
-    from types import SimpleNamespace
-
-    from diffquad.control.registry import registered
-    from diffquad.evaluation.resolve import resolve
-
-    flags = SimpleNamespace(experiment=opts.experiment, trajectory=opts.trajectory, vehicle=None,
-                            reference_vehicle=None, motor_noise=None, delay_margin=False, when2fail=False,
-                            gains=None, seed=None, fail_threshold=None, max_intensity=None, intensity_step=None,
-                            e_th=None, serial=False, workers=1)
-    return resolve(flags, _settings().get_setting(opts.setting), [opts.controller], list(registered()))
-
-
-def initial_gains(opts: TuneOptions) -> tuple[Gains, str]:
-    """The starting gains (before `init_scale`) and where they came from: `init` a built-in gain-set name or a
-    gains file; None: the setting's gain set."""
-    sets = _gain_sets()
-    src = opts.init if opts.init is not None else setting_values(opts)["gains"]
-    if src in sets.gain_set_names():
-        return tuning.parse_gains(opts.controller, sets.gain_set(src, opts.controller)), f"gain set {src!r}"
+def initial_gains(opts: TuneOptions, r: Resolved | None = None) -> tuple[Gains, str]:
+    """The starting gains (before `init_scale`) and where they came from: `init` a gain-set name the controller
+    declares or a gains file; None: the setting's gain set (`r`: the resolved run, default `resolved(opts)`)."""
+    r = resolved(opts) if r is None else r
+    sets = registry.gain_set_names([opts.controller])
+    src = opts.init if opts.init is not None else r.gains_source
+    if opts.init is None or src in sets:
+        return tuning.parse_gains(opts.controller, registry.info(opts.controller).gain_set(src)), \
+            f"gain set {src!r}"
     if not (str(src).lower().endswith(".json") or Path(str(src)).is_file()):
-        raise ValueError(f"--init {src!r} is neither a gain set ({', '.join(sets.gain_set_names())}) nor a "
-                         f"gains file (.json)")
+        raise ValueError(f"--init {src!r} is neither a gain set ({', '.join(sets)}) nor a gains file (.json)")
     if not Path(str(src)).is_file():
         raise ValueError(f"--init: no such gains file {str(src)!r}")
     return tuning.parse_gains(opts.controller, str(src)), f"file {str(src)!r}"
 
 
-def trial_options(opts: TuneOptions) -> dict[str, Any]:
-    """`make_trials` keyword arguments of the resolved setting (everything but experiment, trajectory, number
+def trial_options(opts: TuneOptions, r: Resolved) -> dict[str, Any]:
+    """`make_trials` keyword arguments of the resolved run `r` (everything but experiment, trajectory, number
     of trials, seed and duration), plus the device."""
-    r = resolved(opts)
     return {"vehicle": r.vehicle, "reference_vehicle": r.reference_vehicle, "motor_noise": r.motor_noise,
             "motor_noise_clip": r.motor_noise_clip, "initial_rotors": r.initial_rotors,
             "scenario_options": dict(r.scenario_options), "device": opts.device}
@@ -177,10 +159,12 @@ def output_paths(opts: TuneOptions) -> dict[str, Path]:
             "tensorboard": gains.with_name(stem + "_tb")}
 
 
-def build_problem(opts: TuneOptions, base: Gains) -> tuple[Problem, TrialStream]:
-    r = resolved(opts)
+def build_problem(opts: TuneOptions, base: Gains, r: Resolved | None = None) -> tuple[Problem, TrialStream]:
+    """The tuning problem of `opts` from the starting gains `base` (`r`: the resolved run, default
+    `resolved(opts)`) and its training-trial stream."""
+    r = resolved(opts) if r is None else r
     stream = TrialStream(opts.experiment, r.trajectory, opts.batch, opts.seed, opts.horizon,
-                         opts.heldout_trials, opts.heldout_duration, trial_options(opts))
+                         opts.heldout_trials, opts.heldout_duration, trial_options(opts, r))
     space = tuning.gain_space(opts.controller, opts.tune)
     ctrl_kw = dict(r.controller_options.get(opts.controller, {}))
     build = tuning.make_builder(opts.controller, base, device=opts.device, **ctrl_kw)
@@ -194,11 +178,13 @@ def run(opts: TuneOptions) -> dict[str, Any]:
     """Tune (see the module docstring); returns the record written to `gains.tune.json` (plus "paths")."""
     check(opts)
     torch.set_default_dtype(torch.float32)
-    start_gains, source = initial_gains(opts)
+    r = resolved(opts)
+    start_gains, source = initial_gains(opts, r)
     names = tuning.tuned_names(opts.controller, opts.tune)
-    base = tuning.scaled(start_gains, names, opts.init_scale) if opts.init_scale != 1 else start_gains
+    base = tuning.scaled(opts.controller, start_gains, names, opts.init_scale) if opts.init_scale != 1 \
+        else start_gains
     paths = output_paths(opts)
-    problem, _ = build_problem(opts, base)
+    problem, _ = build_problem(opts, base, r)
     z0 = problem.space.encode({n: getattr(base, n) for n in names})
     cfg = search_config(opts)
     tb = TensorBoardLog(paths["tensorboard"]) if opts.tensorboard else None
@@ -220,7 +206,7 @@ def run(opts: TuneOptions) -> dict[str, Any]:
             tb.close()
     best = tuning.gains_with(base, problem.space.to_lists(res.best_z))
     tuning.write_gains_file(paths["gains"], opts.controller, best)
-    record = make_record(opts, res, problem, source, base, best, time.perf_counter() - t0)
+    record = make_record(opts, r, res, problem, source, base, best, time.perf_counter() - t0)
     write_json(paths["record"], record)
     plot_history({opts.method: res.history}, paths["plot"],
                  f"{opts.controller} · {opts.experiment} · {opts.trajectory} · batch {opts.batch} · seed {opts.seed}")
@@ -232,12 +218,12 @@ def _score(s) -> dict[str, Any]:
     return {"loss": s.loss, "rmse": s.rmse, "success_rate": s.success_rate}
 
 
-def make_record(opts: TuneOptions, res: SearchResult, problem: Problem, source: str, base: Gains, best: Gains,
-                wall_s: float) -> dict[str, Any]:
+def make_record(opts: TuneOptions, r: Resolved, res: SearchResult, problem: Problem, source: str, base: Gains,
+                best: Gains, wall_s: float) -> dict[str, Any]:
     factors = [r["backward_factor"] for r in res.history if "backward_factor" in r]
     return {
         "options": dataclasses.asdict(opts),
-        "setting": resolved(opts).record(),
+        "setting": r.record(),
         "init_source": source,
         "start_gains": base.to_dict(),
         "best_gains": best.to_dict(),
@@ -252,5 +238,5 @@ def make_record(opts: TuneOptions, res: SearchResult, problem: Problem, source: 
     }
 
 
-__all__ = ["HELDOUT_DURATION", "TuneOptions", "build_problem", "check", "initial_gains", "output_paths", "run",
-           "setting_values", "trial_options"]
+__all__ = ["HELDOUT_DURATION", "TuneOptions", "build_problem", "check", "initial_gains", "output_paths",
+           "resolved", "run", "trial_options"]
