@@ -65,12 +65,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(flag, type=o.type, choices=o.choices, default=None, metavar=o.metavar, help=o.help)
     p.add_argument("--trajectory", choices=TRAJECTORIES, default=None,
                    help="reference trajectory (default and 'random': the setting's sampler)")
-    p.add_argument("--num_trials", type=int, default=100, help="trials per controller (one batch)")
+    p.add_argument("--num_trials", type=int, default=RunConfig.num_trials, help="trials per controller (one batch)")
     p.add_argument("--seed", type=int, default=None,
                    help="seed of the trials (same seed: identical results; default: the setting's, 42)")
     p.add_argument("--intensity", type=float, default=None,
                    help="run the normal mode at this when2fail intensity instead of the normal-mode ranges")
-    p.add_argument("--duration", type=float, default=5.0, help="trial length (s)")
+    p.add_argument("--duration", type=float, default=RunConfig.duration, help="trial length (s)")
     p.add_argument("--motor_noise", type=float, default=None, metavar="RAD_S",
                    help="std of Gaussian noise added to the rotor speeds every period (default: the setting's)")
     p.add_argument("--vis", action="store_true", help="plot one rollout (trial 0) of every controller")

@@ -21,12 +21,15 @@ import torch
 
 from diffquad.core.vehicles import VEHICLES
 from diffquad.evaluation.metrics import E_MAX
+from diffquad.evaluation.settings import INITIAL_ROTORS, SETTINGS
 from diffquad.scenarios import SCENARIO_CLASSES
 from diffquad.trajectories import TRAJECTORIES
 
 _STREAMS = {"trajectory": 1, "scenario": 2, "sim": 3}
-#: `RunConfig.initial_rotors` choices
-INITIAL_ROTORS = ("hover", "zero")
+#: the setting whose values are `RunConfig`'s defaults (the Python API's; the CLIs and `resolve` default to
+#: `settings.DEFAULT_SETTING`)
+API_SETTING = "clean"
+_API = SETTINGS[API_SETTING]
 
 
 class InputError(ValueError):
@@ -86,24 +89,25 @@ class RunConfig:
     `motor_noise_clip`: clip the noisy speeds to the motor range), failure threshold `e_max` (m), on `device`
     / `dtype`; `stack`: fly all controllers in one batch. `reference_vehicle`: the preset the controllers'
     reference model is built from (None: `vehicle`; the scenario's model perturbations apply to it);
-    `initial_rotors`: "hover" (rotors start at hover speed) or "zero" (at 0 rad/s). The defaults are the
-    `clean` setting's (`diffquad.evaluation.settings`); `eval/run.py` resolves its `--setting` into these.
+    `initial_rotors`: "hover" (rotors start at hover speed) or "zero" (at 0 rad/s). The defaults are read from
+    the `API_SETTING` ("clean") setting (`diffquad.evaluation.settings`); `diffquad.evaluation.resolve`
+    turns any setting and overrides into these (`Resolved.run_config`).
 
     Validated at construction (`InputError`); use `RunConfig.build(base, **fields)` to start from keyword
     arguments, where names that are not fields go to `scenario_options`."""
 
     experiment: str = "no"
-    trajectory: str = "random"
+    trajectory: str = _API.trajectory
     num_trials: int = 100
-    seed: int = 0
+    seed: int = _API.seed
     intensity: float | None = None
-    vehicle: str = "large_quad"
+    vehicle: str = _API.vehicle
     dt: float = 0.01
     duration: float = 5.0
-    motor_noise: float = 0.0
-    motor_noise_clip: bool = False
+    motor_noise: float = _API.motor_noise
+    motor_noise_clip: bool = _API.motor_noise_clip
     reference_vehicle: str | None = None
-    initial_rotors: str = "hover"
+    initial_rotors: str = _API.initial_rotors
     e_max: float = E_MAX
     stack: bool = True
     device: torch.device | str = "cpu"
@@ -151,6 +155,7 @@ class RunConfig:
 
 
 __all__ = [
+    "API_SETTING",
     "InputError",
     "RunConfig",
     "check_choice",

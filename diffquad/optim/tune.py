@@ -28,6 +28,7 @@ import torch
 
 from diffquad.control import registry
 from diffquad.control.gains import Gains
+from diffquad.evaluation.config import RunConfig
 from diffquad.evaluation.resolve import Resolved, resolve
 from diffquad.evaluation.settings import get_setting
 from diffquad.optim import gains as tuning
@@ -38,7 +39,7 @@ from diffquad.optim.rollout import GradConfig, LossConfig
 from diffquad.optim.streams import TrialStream
 
 #: default length (s) of the held-out trials: the evaluation's trial length
-HELDOUT_DURATION = 5.0
+HELDOUT_DURATION = RunConfig.duration
 
 
 @dataclass
