@@ -2,12 +2,12 @@
 
 The mechanism lives here and names no controller. Controllers are declared by the packages that hold them, as
 entry points of the group `diffquad.controllers` in `pyproject.toml` (`geo = "classical.geo:GeoController"`), and
-`register()` adds more at run time (tests, user code). Everything else about a controller is declared by its
-class (`diffquad.control.controller.Controller` lists the class attributes) and read here through `info(name)`:
-its gains class, its built-in gain sets, its per-setting constructor option sets, which gains are tuned and
-how, and its capabilities (`registry_order` places it in `--controller all`, entry points being unordered, ties
-by name; `accepts_workers`: it receives `workers=`; `accepts_checkpoint`: a learned controller that takes
-`checkpoint=`; `differentiable`: its closed loop can be differentiated).
+`register()` adds more at run time (tests, user code). Everything else about a controller is declared by
+its class (`diffquad.control.controller.Controller` lists the class attributes) and read here through
+`info(name)`: its gains class, its built-in gain sets, its per-setting constructor option sets, which gains
+are tuned and how, and its capabilities (`registry_order` places it in `--controller all`, entry points being
+unordered, ties by name; `accepts_workers`: it receives `workers=`; `accepts_checkpoint`: a learned
+controller that takes `checkpoint=`; `differentiable`: its closed loop can be differentiated).
 
 A name whose module (or one of its dependencies) cannot be imported is simply not available.
 """
@@ -107,8 +107,8 @@ class ControllerInfo:
     keyword arguments (a setting names a set, e.g. "paper"; "default" → {} always); tuned_gains: the gains a
     tuner moves unless told otherwise (empty: not tunable); gain_transforms: gain → `diffquad.optim.params`
     transform for gains not tuned in log space (e.g. a rate in (0, 1): `Logit(0, 1)`); differentiable: its
-    closed loop can be differentiated (False: gradient-free tuning only); accepts_workers / accepts_checkpoint:
-    it takes `workers=` / `checkpoint=`; order: its `registry_order`."""
+    closed loop can be differentiated (False: gradient-free tuning only); accepts_workers /
+    accepts_checkpoint: it takes `workers=` / `checkpoint=`; order: its `registry_order`."""
 
     name: str
     cls: type

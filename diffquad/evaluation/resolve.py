@@ -2,7 +2,8 @@
 
 `resolve(setting, controllers, **overrides)` is the one resolver: evaluation (`eval/run.py`), gain tuning
 (`diffquad.optim.tune`) and the Python API call it. Every override defaults to "unset" (None); `resolve` takes
-the setting's value for each unset one, so an explicit value always wins. Rules beyond "override, else setting":
+the setting's value for each unset one, so an explicit value always wins. Rules beyond "override, else
+setting":
 
 * `trajectory="random"` (or unset) means the setting's sampler ("primitive" in `paper`, "chain" in `clean`);
   every other name is taken as is.
@@ -47,8 +48,8 @@ class ResolveError(ValueError):
 @dataclass(frozen=True)
 class Overrides:
     """What a caller sets over a setting (None: the setting's value). `mode`: "normal", "when2fail" or
-    "delay_margin"; `serial`: no stacked batch, no worker processes; `workers`: worker processes of controllers
-    that take them."""
+    "delay_margin"; `serial`: no stacked batch, no worker processes; `workers`: worker processes of
+    controllers that take them."""
 
     experiment: str | None = None
     trajectory: str | None = None
@@ -146,7 +147,8 @@ class Resolved:
         return RunConfig(experiment=self.experiment, trajectory=self.trajectory, seed=self.seed,
                          vehicle=self.vehicle, reference_vehicle=self.reference_vehicle,
                          motor_noise=self.motor_noise, motor_noise_clip=self.motor_noise_clip,
-                         initial_rotors=self.initial_rotors, stack=self.stack, scenario_options=scen, **fields_)
+                         initial_rotors=self.initial_rotors, stack=self.stack, scenario_options=scen,
+                         **fields_)
 
 
 def load_gains_file(path: str, registered: Sequence[str]) -> dict[str, dict]:

@@ -1,10 +1,13 @@
-"""A registered controller's gains as an optimisation problem: which gains, in which space, and the gains file.
+"""A registered controller's gains as an optimisation problem: which gains, in which space; the gains file.
 
 What is tuned is declared by the controller class (`diffquad.control.registry.info`): `tuned_gains` (the gains
-a tuner moves unless told otherwise; docs/tuning.md tabulates them), `gain_transforms` (a gain tuned in another
-space than log, e.g. a rate in (0, 1) through `Logit(0, 1)`) and `differentiable` (False: gradient-free methods
-only). Every other gain keeps its starting value; `tuned=` selects others; a gain that may be 0 must start > 0
+a tuner moves unless told otherwise; docs/tuning.md tabulates them), `gain_transforms` (a gain tuned in
+another space than log, e.g. a rate in (0, 1) through `Logit(0, 1)`) and `differentiable` (False:
+gradient-free methods only). Every other gain keeps its starting value; `tuned=` selects others; a gain that may be 0 must start > 0
 to be tuned in log space. Log-space gains are kept inside `LOG_BOUNDS` by projection.
+
+Every function takes the controller as its registry name or as the `ControllerInfo` that `check_controller`
+returns (look it up once, pass it on).
 
 The gains file (`write_gains_file`) is exactly what `eval/run.py --gains` reads: `{"<controller>": {gain:
 value, ...}}` with every gain of the controller (tuned and fixed).
@@ -30,9 +33,15 @@ from diffquad.optim.rollout import Flight
 LOG_BOUNDS = Log(1e-3, 1e5)
 
 
-def check_controller(name: str) -> registry.ControllerInfo:
-    """What controller `name` declares, if it can be tuned (a gains class and default tuned gains), else
+Controller = str | registry.ControllerInfo
+
+
+def check_controller(ctl: Controller) -> registry.ControllerInfo:
+    """What controller `ctl` declares, if it can be tuned (a gains class and default tuned gains), else
     `ValueError` listing the allowed names."""
+    if isinstance(ctl, registry.ControllerInfo) and ctl.tuned_gains:
+        return ctl
+    name = ctl.name if isinstance(ctl, registry.ControllerInfo) else ctl
     try:
         info = registry.info(name)
     except (ValueError, ImportError):
@@ -43,19 +52,20 @@ def check_controller(name: str) -> registry.ControllerInfo:
     return info
 
 
-def gains_class(name: str) -> type[Gains]:
-    return check_controller(name).gains_class
+def gains_class(ctl: Controller) -> type[Gains]:
+    return check_controller(ctl).gains_class
 
 
-def transform(name: str, gain_name: str):
-    """The transform of gain `gain_name` of controller `name` (`LOG_BOUNDS` unless the class declares one)."""
-    return check_controller(name).gain_transforms.get(gain_name, LOG_BOUNDS)
+def transform(ctl: Controller, gain_name: str):
+    """The transform of gain `gain_name` of controller `ctl` (`LOG_BOUNDS` unless the class declares one)."""
+    return check_controller(ctl).gain_transforms.get(gain_name, LOG_BOUNDS)
 
 
-def parse_gains(name: str, data: Any) -> Gains:
-    """`name`'s gains from a mapping / JSON text / path. Accepts the gains file format (`{"<name>": {...}}`),
+def parse_gains(ctl: Controller, data: Any) -> Gains:
+    """`ctl`'s gains from a mapping / JSON text / path. Accepts the gains file format (`{"<name>": {...}}`),
     the `Gains.to_json` format and a plain gains mapping. Unknown or invalid gains → `ValueError`."""
-    cls = gains_class(name)
+    info = check_controller(ctl)
+    name, cls = info.name, info.gains_class
     if isinstance(data, (str, os.PathLike)):
         text = str(data)
         if not text.lstrip().startswith("{"):
@@ -78,47 +88,50 @@ def parse_gains(name: str, data: Any) -> Gains:
     return cls.from_json(dict(data))
 
 
-def tuned_names(name: str, tuned: Sequence[str] | None = None) -> tuple[str, ...]:
-    """The gains tuned for `name` (default: its class's `tuned_gains`); unknown names → `ValueError`."""
-    info = check_controller(name)
+def tuned_names(ctl: Controller, tuned: Sequence[str] | None = None) -> tuple[str, ...]:
+    """The gains tuned for `ctl` (default: its class's `tuned_gains`); unknown names → `ValueError`."""
+    info = check_controller(ctl)
     names = tuple(info.tuned_gains if tuned is None else tuned)
     bad = [n for n in names if n not in info.gains_class.SHAPES]
     if bad or not names:
-        raise ValueError(f"cannot tune {bad or 'nothing'} of {name!r}; its gains: "
+        raise ValueError(f"cannot tune {bad or 'nothing'} of {info.name!r}; its gains: "
                          f"{', '.join(info.gains_class.SHAPES)}")
     return names
 
 
-def gain_space(name: str, tuned: Sequence[str] | None = None) -> ParamSpace:
-    """The parameter space of `name`'s tuned gains (shapes from the gains class, transforms as declared)."""
-    cls = gains_class(name)
-    return ParamSpace([Param(n, cls.SHAPES[n], transform(name, n)) for n in tuned_names(name, tuned)])
+def gain_space(ctl: Controller, tuned: Sequence[str] | None = None) -> ParamSpace:
+    """The parameter space of `ctl`'s tuned gains (shapes from the gains class, transforms as declared)."""
+    info = check_controller(ctl)
+    shapes = info.gains_class.SHAPES
+    return ParamSpace([Param(n, shapes[n], transform(info, n)) for n in tuned_names(info, tuned)])
 
 
-def scaled(name: str, gains: Gains, names: Sequence[str], factor: float) -> Gains:
-    """A copy of controller `name`'s `gains` with the gains `names` multiplied by `factor` (> 0);
+def scaled(ctl: Controller, gains: Gains, names: Sequence[str], factor: float) -> Gains:
+    """A copy of controller `ctl`'s `gains` with the gains `names` multiplied by `factor` (> 0);
     Logit-transformed gains are scaled and kept below their upper bound."""
     if not (factor > 0):
         raise ValueError(f"init_scale must be > 0, got {factor!r}")
+    info = check_controller(ctl)
     changes = {}
     for n in names:
         v = getattr(gains, n).detach() * factor
-        t = transform(name, n)
+        t = transform(info, n)
         if isinstance(t, Logit):
             v = v.clamp(max=t.lo + 0.999 * (t.hi - t.lo))
         changes[n] = v
     return gains.replace(**changes)
 
 
-def make_builder(name: str, base: Gains, device="cpu", dtype=torch.float32, **controller_kw: Any):
-    """build(values, trials) → `Flight` of a fresh `name` controller with `base` gains, the tuned ones replaced
+def make_builder(ctl: Controller, base: Gains, device="cpu", dtype=torch.float32, **controller_kw: Any):
+    """build(values, trials) → `Flight` of a fresh `ctl` controller with `base` gains, the tuned ones replaced
     by `values` (tensors keep their graph)."""
-    cls = gains_class(name)
+    info = check_controller(ctl)
+    if info.accepts_workers:
+        controller_kw.setdefault("workers", 1)
 
     def build(values: Mapping[str, Tensor], trials) -> Flight:
-        gains = cls._unchecked({**base.as_dict(), **values})
-        ctrl = registry.make_controller(name, gains=gains, dt=trials.dt, device=device, dtype=dtype,
-                                        **controller_kw)
+        gains = info.gains_class._unchecked({**base.as_dict(), **values})
+        ctrl = info.cls(gains=gains, dt=trials.dt, device=device, dtype=dtype, **controller_kw)
         return Flight(controller=ctrl, trials=trials)
 
     return build
@@ -129,19 +142,19 @@ def gains_with(base: Gains, values: Mapping[str, Any]) -> Gains:
     return base.replace(**{k: torch.as_tensor(v, dtype=torch.float64).detach() for k, v in values.items()})
 
 
-def gains_file_dict(name: str, gains: Gains) -> dict[str, dict]:
+def gains_file_dict(ctl: Controller, gains: Gains) -> dict[str, dict]:
     """`{"<name>": {gain: value}}`: the format `eval/run.py --gains` reads."""
-    return {name: gains.to_dict()}
+    return {ctl.name if isinstance(ctl, registry.ControllerInfo) else ctl: gains.to_dict()}
 
 
-def write_gains_file(path: str | os.PathLike, name: str, gains: Gains) -> Path:
+def write_gains_file(path: str | os.PathLike, ctl: Controller, gains: Gains) -> Path:
     """Write the gains file atomically; refuses to overwrite (`FileExistsError`)."""
     path = Path(path)
     if path.exists():
         raise FileExistsError(f"{path} exists; tuning never overwrites a gains file")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(gains_file_dict(name, gains), indent=2) + "\n")
+    tmp.write_text(json.dumps(gains_file_dict(ctl, gains), indent=2) + "\n")
     os.replace(tmp, path)
     return path
 

@@ -1,5 +1,5 @@
-"""One gain-tuning run of any registered controller (what `train/tune_gains.py` does): options → problem → search
-→ files.
+"""One gain-tuning run of any registered controller (what `train/tune_gains.py` does): options → problem →
+search → files.
 
 `TuneOptions` holds the run's choices (validated in `check`, `ValueError` naming the bad value and what is
 allowed); the setting is resolved once (`diffquad.evaluation.resolve.resolve`, as `eval/run.py --setting S
@@ -28,6 +28,7 @@ import torch
 
 from diffquad.control import registry
 from diffquad.control.gains import Gains
+from diffquad.control.registry import ControllerInfo
 from diffquad.evaluation.config import RunConfig
 from diffquad.evaluation.resolve import Resolved, resolve
 from diffquad.evaluation.settings import get_setting
@@ -77,8 +78,9 @@ class TuneOptions:
     tensorboard: bool = True
 
 
-def check(opts: TuneOptions) -> None:
-    """Validate names and numbers (`ValueError` naming the value and what is allowed)."""
+def check(opts: TuneOptions) -> ControllerInfo:
+    """Validate names and numbers (`ValueError` naming the value and what is allowed); returns what the
+    controller declares (`diffquad.control.registry.info`), looked up once for the whole run."""
     info = tuning.check_controller(opts.controller)
     if opts.method not in METHODS:
         raise ValueError(f"unknown method {opts.method!r}; allowed: {', '.join(METHODS)}")
@@ -98,10 +100,11 @@ def check(opts: TuneOptions) -> None:
             raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
     if opts.seed < 0:
         raise ValueError(f"seed must be ≥ 0, got {opts.seed}")
-    tuning.tuned_names(opts.controller, opts.tune)
+    tuning.tuned_names(info, opts.tune)
     GradConfig(decay=opts.grad_decay, window=opts.window)
     LossConfig(heading_weight=opts.heading_weight, effort_weight=opts.effort_weight)
     search_config(opts)
+    return info
 
 
 def search_config(opts: TuneOptions) -> SearchConfig:
@@ -117,20 +120,22 @@ def resolved(opts: TuneOptions) -> Resolved:
     return resolve(opts.setting, [opts.controller], experiment=opts.experiment, trajectory=opts.trajectory)
 
 
-def initial_gains(opts: TuneOptions, r: Resolved | None = None) -> tuple[Gains, str]:
-    """The starting gains (before `init_scale`) and where they came from: `init` a gain-set name the controller
-    declares or a gains file; None: the setting's gain set (`r`: the resolved run, default `resolved(opts)`)."""
+def initial_gains(opts: TuneOptions, r: Resolved | None = None, info: ControllerInfo | None = None
+                  ) -> tuple[Gains, str]:
+    """The starting gains (before `init_scale`) and where they came from: `init` a gain-set name the
+    controller declares or a gains file; None: the setting's gain set (`r`: the resolved run, default `resolved(opts)`;
+    `info`: the controller's, default looked up)."""
     r = resolved(opts) if r is None else r
-    sets = registry.gain_set_names([opts.controller])
+    info = tuning.check_controller(opts.controller) if info is None else info
+    sets = list(info.gain_sets)
     src = opts.init if opts.init is not None else r.gains_source
     if opts.init is None or src in sets:
-        return tuning.parse_gains(opts.controller, registry.info(opts.controller).gain_set(src)), \
-            f"gain set {src!r}"
+        return tuning.parse_gains(info, info.gain_set(src)), f"gain set {src!r}"
     if not (str(src).lower().endswith(".json") or Path(str(src)).is_file()):
         raise ValueError(f"--init {src!r} is neither a gain set ({', '.join(sets)}) nor a gains file (.json)")
     if not Path(str(src)).is_file():
         raise ValueError(f"--init: no such gains file {str(src)!r}")
-    return tuning.parse_gains(opts.controller, str(src)), f"file {str(src)!r}"
+    return tuning.parse_gains(info, str(src)), f"file {str(src)!r}"
 
 
 def trial_options(opts: TuneOptions, r: Resolved) -> dict[str, Any]:
@@ -160,15 +165,16 @@ def output_paths(opts: TuneOptions) -> dict[str, Path]:
             "tensorboard": gains.with_name(stem + "_tb")}
 
 
-def build_problem(opts: TuneOptions, base: Gains, r: Resolved | None = None) -> tuple[Problem, TrialStream]:
+def build_problem(opts: TuneOptions, base: Gains, r: Resolved | None = None,
+                  info: ControllerInfo | None = None) -> tuple[Problem, TrialStream]:
     """The tuning problem of `opts` from the starting gains `base` (`r`: the resolved run, default
-    `resolved(opts)`) and its training-trial stream."""
+    `resolved(opts)`; `info`: the controller's, default looked up) and its training-trial stream."""
     r = resolved(opts) if r is None else r
+    info = tuning.check_controller(opts.controller) if info is None else info
     stream = TrialStream(opts.experiment, r.trajectory, opts.batch, opts.seed, opts.horizon,
                          opts.heldout_trials, opts.heldout_duration, trial_options(opts, r))
-    space = tuning.gain_space(opts.controller, opts.tune)
-    ctrl_kw = dict(r.controller_options.get(opts.controller, {}))
-    build = tuning.make_builder(opts.controller, base, device=opts.device, **ctrl_kw)
+    space = tuning.gain_space(info, opts.tune)
+    build = tuning.make_builder(info, base, device=opts.device, **r.controller_options[info.name])
     problem = Problem(space, build, stream, stream.heldout(),
                       loss=LossConfig(heading_weight=opts.heading_weight, effort_weight=opts.effort_weight),
                       grad=GradConfig(decay=opts.grad_decay, window=opts.window))
@@ -177,15 +183,14 @@ def build_problem(opts: TuneOptions, base: Gains, r: Resolved | None = None) -> 
 
 def run(opts: TuneOptions) -> dict[str, Any]:
     """Tune (see the module docstring); returns the record written to `gains.tune.json` (plus "paths")."""
-    check(opts)
+    info = check(opts)
     torch.set_default_dtype(torch.float32)
     r = resolved(opts)
-    start_gains, source = initial_gains(opts, r)
-    names = tuning.tuned_names(opts.controller, opts.tune)
-    base = tuning.scaled(opts.controller, start_gains, names, opts.init_scale) if opts.init_scale != 1 \
-        else start_gains
+    start_gains, source = initial_gains(opts, r, info)
+    names = tuning.tuned_names(info, opts.tune)
+    base = tuning.scaled(info, start_gains, names, opts.init_scale) if opts.init_scale != 1 else start_gains
     paths = output_paths(opts)
-    problem, _ = build_problem(opts, base, r)
+    problem, _ = build_problem(opts, base, r, info)
     z0 = problem.space.encode({n: getattr(base, n) for n in names})
     cfg = search_config(opts)
     tb = TensorBoardLog(paths["tensorboard"]) if opts.tensorboard else None
@@ -206,7 +211,7 @@ def run(opts: TuneOptions) -> dict[str, Any]:
         if tb is not None:
             tb.close()
     best = tuning.gains_with(base, problem.space.to_lists(res.best_z))
-    tuning.write_gains_file(paths["gains"], opts.controller, best)
+    tuning.write_gains_file(paths["gains"], info, best)
     record = make_record(opts, r, res, problem, source, base, best, time.perf_counter() - t0)
     write_json(paths["record"], record)
     plot_history({opts.method: res.history}, paths["plot"],
