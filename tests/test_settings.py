@@ -114,3 +114,28 @@ def test_paper_gains_are_the_original_absolute_gains():
     assert [round(k * j, 6) for k, j in zip(g["kw"], J)] == [0.03] * 3
     ga = info("geo-a").gain_set("paper")
     assert round(ga["gamma_x"][0] * m, 4) == 1.0 and round(ga["c_x"], 3) == 2.46 and round(ga["c_R"], 2) == 6.33
+
+
+def test_one_record_and_one_default_per_value():
+    from diffquad.envs.randomization import DisturbanceMix
+    from diffquad.evaluation.config import API_SETTING, RunConfig
+    from diffquad.evaluation.resolve import Overrides
+
+    assert resolve("paper", mode="delay_margin").motor_noise == 50.0  # paper flies the delay margin noisy
+    assert resolve("clean", mode="delay_margin", motor_noise=None).motor_noise == 0.0
+    assert resolve("paper", overrides=Overrides(seed=3, vehicle="large_quad"), seed=4).seed == 4  # kw wins
+    assert resolve(overrides=Overrides(vehicle="large_quad")).setting is SETTINGS[DEFAULT_SETTING]
+    with pytest.raises(ResolveError, match="unknown mode 'bogus'"):
+        resolve("paper", mode="bogus")
+    # the API's RunConfig defaults are one setting's values, and resolve() hands the same record to RunConfig
+    api, default = resolve(API_SETTING).run_config(), RunConfig()
+    for name in ("experiment", "trajectory", "seed", "vehicle", "motor_noise", "motor_noise_clip", "initial_rotors"):
+        assert getattr(api, name) == getattr(default, name), name
+    assert default.seed == SETTINGS[API_SETTING].seed == 42
+    r = resolve("paper", ["geo"], experiment="wind")
+    cfg = r.run_config(num_trials=3, duration=0.5, scenario_options={"mean_speed": (0.0, 2.0)})
+    assert (cfg.vehicle, cfg.seed, cfg.motor_noise, cfg.initial_rotors, cfg.num_trials) == ("aqb_quad", 42, 50.0,
+                                                                                           "zero", 3)
+    assert cfg.scenario_options == {"variant": "aqb", "mean_speed": (0.0, 2.0)}
+    # the paper's motor noise is one number, shared by the setting and the training-time randomisation
+    assert DisturbanceMix().motor_noise_std == SETTINGS["paper"].motor_noise

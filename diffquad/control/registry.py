@@ -186,10 +186,10 @@ def make_controller(name: str, *, gains: Any = None, dt: float = 0.01, device="c
     """Instantiate controller `name` with `gains` (None: defaults; a gains object, a dict, a JSON path or
     string: the class parses it), control period `dt` (s), `device`, `dtype`, `workers` (passed only to classes
     with `accepts_workers`) and any extra keyword arguments of its constructor."""
-    cls = controller_class(name)
-    if info(name).accepts_workers:
+    i = info(name)
+    if i.accepts_workers:
         kw["workers"] = workers
-    return cls(gains=gains, dt=dt, device=device, dtype=dtype, **kw)
+    return i.cls(gains=gains, dt=dt, device=device, dtype=dtype, **kw)
 
 
 __all__ = [

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from diffquad.evaluation import harness
-from diffquad.evaluation.settings import get_setting
+from diffquad.evaluation.resolve import resolve
 from policies.xadap.checkpoint import deployment_settings, load_policy, save_policy
 from policies.xadap.controller import RateJitter, XAdapController
 from policies.xadap.outer_loop import DEPLOYED_TAU_RP_JITTERY
@@ -56,12 +56,7 @@ def calm_jitter(checkpoint: str | os.PathLike | None = None, num_trials: int = 1
                 device: str | torch.device = "cpu") -> Tensor:
     """Jitter samples (flat, rad/s) of the policy in `checkpoint` (None: the shipped one), flown with a fixed
     τ_rp on the calm reference case (`paper`, no disturbance; `seed` None: the setting's), after `SETTLE_S`."""
-    s = get_setting("paper")
-    cfg = harness.RunConfig(experiment="no", trajectory=s.trajectory, num_trials=num_trials,
-                            seed=s.seed if seed is None else seed, vehicle=s.vehicle,
-                            reference_vehicle=s.reference_vehicle, motor_noise=s.motor_noise,
-                            motor_noise_clip=s.motor_noise_clip, initial_rotors=s.initial_rotors, device=device,
-                            scenario_options=s.scenario_options_for("no"))
+    cfg = resolve("paper", experiment="no", seed=seed).run_config(num_trials=num_trials, device=device)
     ctrl = XAdapController(checkpoint=checkpoint, jitter_schedule=False, device=device, dt=cfg.dt)
     res = harness.evaluate({"xadap": ctrl}, cfg)
     rec = res.controllers["xadap"].recording
