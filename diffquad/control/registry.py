@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import importlib
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -46,9 +47,22 @@ def unregister(name: str) -> None:
     _runtime.pop(name, None)
 
 
+_installed: tuple[tuple[str, ...], dict[str, str]] | None = None
+
+
+def _entry_points() -> dict[str, str]:
+    """The installed entry points of `ENTRY_POINT_GROUP`, read again whenever `sys.path` changed (scanning the
+    installed distributions costs ~10 ms, and a run asks many times)."""
+    global _installed
+    key = tuple(sys.path)
+    if _installed is None or _installed[0] != key:
+        _installed = key, {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    return _installed[1]
+
+
 def registered() -> dict[str, str | type]:
     """Every declared name → target: the installed entry points, then runtime registrations (which win)."""
-    table: dict[str, str | type] = {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    table: dict[str, str | type] = dict(_entry_points())
     table.update(_runtime)
     return table
 

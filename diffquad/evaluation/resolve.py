@@ -171,23 +171,20 @@ def load_gains_file(path: str, registered: Sequence[str]) -> dict[str, dict]:
     return data
 
 
-def _gain_set(set_name: str, name: str) -> dict[str, Any]:
-    return registry.info(name).gain_set(set_name)
-
-
 def resolve_gains(spec: str | None, setting: Setting, names: Sequence[str],
                   registered: Sequence[str] | None = None) -> tuple[str, dict[str, dict]]:
     """(source, {controller: gains}) for `gains=spec` (None: the setting's set). `registered`: the names a gains
     file may hold (default: every registered controller)."""
-    known = registry.gain_set_names(list(names))
+    infos = {n: registry.info(n) for n in names}
+    known = list(dict.fromkeys(s for i in infos.values() for s in i.gain_sets)) or [registry.DEFAULT_SET]
     if spec is None or spec in known or spec == setting.gains:
         set_name = setting.gains if spec is None else spec
-        return set_name, {n: _gain_set(set_name, n) for n in names}
+        return set_name, {n: infos[n].gain_set(set_name) for n in names}
     if not Path(spec).is_file():
         raise ResolveError(f"--gains: no such file {spec!r}, and no built-in gain set of that name; allowed "
                            f"sets: {', '.join(known)}")
     data = load_gains_file(spec, list(registry.registered()) if registered is None else registered)
-    return spec, {n: data[n] if n in data else _gain_set(setting.gains, n) for n in names}
+    return spec, {n: data[n] if n in data else infos[n].gain_set(setting.gains) for n in names}
 
 
 def _pick(explicit, default):
@@ -208,11 +205,10 @@ def resolve(setting: str | Setting | None = None, controllers: Sequence[str] = (
     except ValueError as e:
         raise ResolveError(str(e)) from None
     names = list(dict.fromkeys(controllers))
-    for n in names:
-        try:
-            registry.controller_class(n)
-        except (ValueError, ImportError) as e:
-            raise ResolveError(str(e)) from None
+    try:
+        infos = {n: registry.info(n) for n in names}
+    except (ValueError, ImportError) as e:
+        raise ResolveError(str(e)) from None
     exp = o.experiment or "no"
     delay_margin = o.mode == "delay_margin"
     noise = o.motor_noise
@@ -226,7 +222,7 @@ def resolve(setting: str | Setting | None = None, controllers: Sequence[str] = (
         trajectory=setting.trajectory if o.trajectory in (None, "random") else o.trajectory,
         seed=_pick(o.seed, setting.seed), motor_noise=noise, motor_noise_clip=setting.motor_noise_clip,
         initial_rotors=setting.initial_rotors, gains_source=source, gains=gains,
-        controller_options={n: registry.info(n).options(setting.options) for n in names},
+        controller_options={n: infos[n].options(setting.options) for n in names},
         scenario_options=setting.scenario_options_for(exp, when2fail=o.mode == "when2fail"),
         fail_threshold=_pick(o.fail_threshold, setting.fail_threshold), when2fail_stop=setting.when2fail_stop,
         when2fail_fresh_draws=setting.when2fail_fresh_draws,
