@@ -94,6 +94,7 @@ def test_training_compiles_phase_one_only():
     config carries the choice to its simulator (eager unless asked)."""
     pytest.importorskip("rsl_rl")
     from diffquad.envs.task import QuadTask, TaskConfig
+    from policies.xadap.step import task_spec
     from policies.xadap.outer_loop import TiltPrioritizedLoop
     from policies.xadap.training import TrainConfig, _make_runner, task_config
 
@@ -104,4 +105,4 @@ def test_training_compiles_phase_one_only():
     from diffquad.core.sim import control_period
 
     assert runner.env.task.sim._period is not control_period
-    assert QuadTask(TaskConfig(num_envs=8), TiltPrioritizedLoop()).sim._period is control_period
+    assert QuadTask(TaskConfig(num_envs=8), task_spec(TiltPrioritizedLoop())).sim._period is control_period

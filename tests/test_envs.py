@@ -4,12 +4,14 @@ import pytest
 import torch
 
 from diffquad.envs import QuadTask, TaskConfig
-from diffquad.envs.task import CRITIC_DIM, OBS_DIM, PRIV_DIM, action_to_rotor_speeds, rotor_speeds_to_action
+from diffquad.envs.task import CRITIC_DIM, action_to_rotor_speeds, rotor_speeds_to_action
+from policies.xadap.interface import OBS_DIM, PRIV_DIM
 from policies.xadap.outer_loop import TiltPrioritizedLoop
+from policies.xadap.step import CommandConfig, task_spec
 
 
-def small_task(n=6, **kw):
-    return QuadTask(TaskConfig(num_envs=n, trajectory_pool=8, **kw), TiltPrioritizedLoop())
+def small_task(n=6, commands=None, **kw):
+    return QuadTask(TaskConfig(num_envs=n, trajectory_pool=8, **kw), task_spec(TiltPrioritizedLoop(), commands))
 
 
 def test_vec_env_steps_with_the_right_shapes():
@@ -71,7 +73,7 @@ def test_torchrl_adapter_passes_check_env_specs():
 
     from diffquad.envs import TorchRLEnv
 
-    env = TorchRLEnv(TaskConfig(num_envs=4, trajectory_pool=8), TiltPrioritizedLoop())
+    env = TorchRLEnv(TaskConfig(num_envs=4, trajectory_pool=8), task_spec())
     check_env_specs(env)
     td = env.rollout(4, break_when_any_done=False)
     assert td["next", "policy"].shape == (4, 4, OBS_DIM) and td["next", "reward"].shape == (4, 4, 1)
@@ -83,7 +85,7 @@ def test_torchrl_partial_reset_touches_only_masked_envs():
 
     from diffquad.envs import TorchRLEnv
 
-    env = TorchRLEnv(TaskConfig(num_envs=4, trajectory_pool=8), TiltPrioritizedLoop())
+    env = TorchRLEnv(TaskConfig(num_envs=4, trajectory_pool=8), task_spec())
     env.reset()
     env.step(TensorDict({"action": torch.zeros(4, 4)}, batch_size=[4]))
     mass = env.task.sim.params.mass.clone()
@@ -96,8 +98,10 @@ def test_torchrl_partial_reset_touches_only_masked_envs():
 def test_bad_task_config_is_a_clear_error():
     with pytest.raises(ValueError, match="num_envs"):
         TaskConfig(num_envs=0)
+    with pytest.raises(ValueError, match="PolicySpec"):
+        QuadTask(TaskConfig(num_envs=2, trajectory_pool=4), TiltPrioritizedLoop())
     with pytest.raises(ValueError, match="commander"):
-        QuadTask(TaskConfig(num_envs=2, trajectory_pool=4), commander=None)
+        task_spec(commander=1.0)
     from diffquad.envs import VehicleFamily
 
     with pytest.raises(ValueError, match="thrust_to_weight"):
@@ -235,14 +239,15 @@ def test_per_episode_motor_noise_gain_is_redrawn_for_reset_envs_only():
 
 
 def test_random_rate_commands_replace_the_outer_loop_at_the_episode_start():
-    task = small_task(n=64, rate_command_share=0.5, rate_command_s=0.05)
-    on = task.random_command.clone()
+    task = small_task(n=64, commands=CommandConfig(rate_command_share=0.5, rate_command_s=0.05))
+    obs = task.observer
+    on = obs.random_command.clone()
     assert 0 < int(on.sum()) < 64
-    torch.testing.assert_close(task.rate_cmd[on], task.random_rates[on])
-    torch.testing.assert_close(task.thrust_cmd[on], task.random_thrust[on])
-    lim = 2.0 * torch.tensor(TaskConfig().rate_command_std)
-    assert (task.random_rates.abs() <= lim + 1e-6).all()
-    assert not torch.isclose(task.rate_cmd[~on], task.random_rates[~on]).all(-1).any()
+    torch.testing.assert_close(obs.rate_cmd[on], obs.random_rates[on])
+    torch.testing.assert_close(obs.thrust_cmd[on], obs.random_thrust[on])
+    lim = 2.0 * torch.tensor(CommandConfig().rate_command_std)
+    assert (obs.random_rates.abs() <= lim + 1e-6).all()
+    assert not torch.isclose(obs.rate_cmd[~on], obs.random_rates[~on]).all(-1).any()
     for _ in range(6):  # past 0.05 s every env flies the outer loop's command
         task.step(task.prev_action)
-    assert not torch.isclose(task.rate_cmd, task.random_rates).all(-1).any()
+    assert not torch.isclose(obs.rate_cmd, obs.random_rates).all(-1).any()

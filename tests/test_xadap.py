@@ -57,7 +57,7 @@ def test_wrong_checkpoints_are_clear_errors(tmp_path):
 def test_exported_torchscript_equals_eager(tmp_path):
     from policies.xadap import XAdapController, export_torchscript
 
-    from diffquad.envs.task import apply_mix
+    from policies.xadap.interface import apply_mix
 
     c = 2.5  # rate damping: the policy sees Ω_cmd,xy − c (Ω_k − Ω_k−1)_xy, no change on the first call
     f = save_policy(tmp_path / "x.pt", random_policy(1), TiltPrioritizedLoop(), 0.01, latent_every=3,
@@ -167,13 +167,13 @@ def test_rate_damping_gives_the_policy_the_damped_rate_command(tmp_path):
     assert new["meta"]["deployment_rewrites"][-1]["change"] == {"rate_damping": {"from": 0.0, "to": 4.0}}
     with pytest.raises(ValueError, match="unknown deployment setting"):
         rewrite_deployment(f, tmp_path / "bad.pt", rate_dampng=4.0)
-    from policies.xadap.network import StatefulXAdap
+    from policies.xadap.step import XAdapStep
 
     for bad in (-1.0, float("nan"), "4"):
         with pytest.raises(ValueError, match="rate_damping"):
             make_controller("xadap", checkpoint=f, rate_damping=bad)
         with pytest.raises(ValueError, match="rate_damping"):  # the exported wrapper refuses it too
-            StatefulXAdap(load_policy(f)[0], 1, bad)
+            XAdapStep(load_policy(f)[0], 1, bad)
 
 
 def test_eval_cli_checkpoint_flag_errors(tmp_path):
@@ -220,16 +220,17 @@ def test_short_training_raises_the_mean_reward():
 
     from diffquad.envs import QuadTask, TaskConfig
     from diffquad.envs.randomization import DisturbanceMix, VehicleFamily
+    from policies.xadap.step import task_spec
     from policies.xadap.training import TrainConfig, _make_runner
 
     easy = dict(vehicles=VehicleFamily(mass=(0.5, 0.8), tau_motor=(0.02, 0.03)),
                 disturbances=DisturbanceMix(payload_prob=0, wind_prob=0, force_prob=0, torque_prob=0,
                                             rotoreff_delta=0, latency_steps=(0, 0), motor_noise_std=0),
-                rate_command_share=0.0, hover_share=1.0, episode_s=2.0, init_tilt=0.5, init_rate=1.5,
+                hover_share=1.0, episode_s=2.0, init_tilt=0.5, init_rate=1.5,
                 trajectory_pool=8)
 
     def mean_return(actor) -> float:
-        task = QuadTask(TaskConfig(num_envs=256, seed=123, **easy), TiltPrioritizedLoop(), auto_reset=False)
+        task = QuadTask(TaskConfig(num_envs=256, seed=123, **easy), task_spec(), auto_reset=False)
         obs, total, alive = task.observations(), 0.0, torch.ones(256)
         for _ in range(200):
             with torch.no_grad():

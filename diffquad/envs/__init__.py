@@ -1,5 +1,6 @@
 """RL environments over `QuadSim`: a framework-free task (`QuadTask`: randomisation on reset, observation
-groups, reward terms, termination) and thin adapters for rsl-rl (`RslRlVecEnv`) and torchrl (`TorchRLEnv`).
+groups, reward terms, termination) of any policy described by a `PolicySpec`, and thin adapters for rsl-rl
+(`RslRlVecEnv`) and torchrl (`TorchRLEnv`).
 
 The adapters import their frameworks lazily, so `import diffquad.envs` stays light.
 """
@@ -7,6 +8,7 @@ The adapters import their frameworks lazily, so `import diffquad.envs` stays lig
 from __future__ import annotations
 
 from diffquad.envs.randomization import DisturbanceMix, VehicleFamily
+from diffquad.envs.spec import PolicySpec
 from diffquad.envs.task import QuadTask, RewardWeights, TaskConfig
 
 _LAZY = {"RslRlVecEnv": "diffquad.envs.rsl_rl_env", "TorchRLEnv": "diffquad.envs.torchrl_env"}
@@ -20,4 +22,4 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'diffquad.envs' has no attribute {name!r}")
 
 
-__all__ = ["DisturbanceMix", "QuadTask", "RewardWeights", "RslRlVecEnv", "TaskConfig", "TorchRLEnv", "VehicleFamily"]
+__all__ = ["DisturbanceMix", "PolicySpec", "QuadTask", "RewardWeights", "RslRlVecEnv", "TaskConfig", "TorchRLEnv", "VehicleFamily"]

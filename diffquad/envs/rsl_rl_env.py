@@ -1,7 +1,7 @@
 """rsl-rl `VecEnv` adapter of `QuadTask` (imports rsl_rl and tensordict; load it only for training).
 
-Observation groups become TensorDict entries ("policy", "priv", "critic", and "history" when the task keeps
-one); `extras["time_outs"]` marks truncations (bootstrapped by PPO), `extras["log"]` holds the mean of every
+Observation groups become TensorDict entries ("policy", "critic", and "priv" and "history" when the task
+has them); `extras["time_outs"]` marks truncations (bootstrapped by PPO), `extras["log"]` holds the mean of every
 reward term and tracking error of the step (logged by the runner as `Episode/<name>`; tensors, so no sync).
 """
 
@@ -11,7 +11,7 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from diffquad.envs.task import NUM_ACTIONS, QuadTask
+from diffquad.envs.task import QuadTask
 
 
 class RslRlVecEnv(VecEnv):
@@ -22,7 +22,7 @@ class RslRlVecEnv(VecEnv):
             raise ValueError(f"task must be a QuadTask, got {type(task).__name__}")
         self.task = task
         self.num_envs = task.num_envs
-        self.num_actions = NUM_ACTIONS
+        self.num_actions = task.num_actions
         self.max_episode_length = task.max_episode_length
         self.device = task.device
         self.cfg = {"task": repr(task.cfg)}

@@ -1,7 +1,7 @@
 """torchrl `EnvBase` adapter of `QuadTask` (imports torchrl; optional).
 
-Specs (batch [N]): observation "policy" [N,12], "priv" [N,26], "critic" [N,13] (and "history" when the task
-keeps one), action [N,4] bounded in [−1, 1], reward [N,1], done/terminated/truncated [N,1] bool. The task does
+Specs (batch [N]): one observation entry per group of the task ("policy", "critic", and "priv" and "history"
+where the task has them; xadap's: [N,12], [N,13], [N,29]), action [N, num_actions] bounded in [−1, 1], reward [N,1], done/terminated/truncated [N,1] bool. The task does
 not reset finished envs itself here: torchrl's "_reset" mask does (`QuadTask.reset_envs`), so the step after
 a done still shows the terminal observation. Seeds: `_set_seed` rebuilds the task's generator.
 """
@@ -13,14 +13,15 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from diffquad.envs.task import NUM_ACTIONS, QuadTask, TaskConfig
+from diffquad.envs.spec import PolicySpec
+from diffquad.envs.task import QuadTask, TaskConfig
 
 
 class TorchRLEnv(EnvBase):
-    """torchrl view of a `QuadTask` built from `config` and `commander` (auto-reset off)."""
+    """torchrl view of a `QuadTask` built from `config` and the policy's `spec` (auto-reset off)."""
 
-    def __init__(self, config: TaskConfig, commander) -> None:
-        task = QuadTask(config, commander, auto_reset=False)
+    def __init__(self, config: TaskConfig, spec: PolicySpec) -> None:
+        task = QuadTask(config, spec, auto_reset=False)
         super().__init__(device=task.device, batch_size=torch.Size([task.num_envs]))
         self.task = task
         N = task.num_envs
@@ -29,7 +30,7 @@ class TorchRLEnv(EnvBase):
             {k: Unbounded(shape=(N, v.shape[-1]), dtype=torch.float32, device=self.device) for k, v in obs.items()},
             shape=(N,),
         )
-        self.action_spec = Bounded(low=-1.0, high=1.0, shape=(N, NUM_ACTIONS), dtype=torch.float32, device=self.device)
+        self.action_spec = Bounded(low=-1.0, high=1.0, shape=(N, task.num_actions), dtype=torch.float32, device=self.device)
         self.reward_spec = Unbounded(shape=(N, 1), dtype=torch.float32, device=self.device)
         self.done_spec = Composite(
             {k: Unbounded(shape=(N, 1), dtype=torch.bool, device=self.device)

@@ -11,7 +11,7 @@ import torch
 from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 
-from diffquad.envs.task import OBS_DIM
+from policies.xadap.interface import OBS_DIM
 from policies.xadap.network import LATENT_DIM, XAdapPolicy, priv_encoder, state_encoder
 
 

@@ -1,16 +1,14 @@
 """`XAdapController`: the deployed xadap controller (outer loop + learned rotor-speed policy with history).
 
 Per control period (dt = the checkpoint's, 0.01 s): the tilt-prioritised outer loop turns the reference into
-a mass-normalised thrust and body-rate command (held for `outer_every` periods: 50 Hz as in the original);
-the specific force along body z goes through the 30 Hz Butterworth; the 12 observations
-(`diffquad.envs.task.policy_observation`), their rate command damped by the checkpoint's `rate_damping`
-(`policies.xadap.network.damp_rate_command`), are appended to the history (kept as the adaptation encoder's
-per-step embeddings in a ring buffer of twice the history length, each observation embedded once, so that a
-step copies no history and a refresh embeds nothing); the adaptation latent is recomputed
-from the history every `latent_every` periods (the checkpoint's; the whole batch at once, so a partial reset
-of some envs does not change the schedule) and held in between; the policy's action becomes
-rotor speeds ω = ω_max sqrt((a + 1)/2) with ω_max of the reference model (the only vehicle parameter it uses:
-everything else is adapted from the history). Where the checkpoint's outer loop has the rate-jitter schedule
+a mass-normalised thrust and body-rate command; the rest is xadap's one step (`policies.xadap.step`, the code
+training and the TorchScript export run too): the command held for `outer_every` periods (50 Hz as in the
+original), the specific force along body z through the 30 Hz Butterworth, the 12 observations, their rate
+command damped by the checkpoint's `rate_damping`, the history, the adaptation latent refreshed every
+`latent_every` periods (the checkpoint's; the whole batch at once, so a partial reset of some envs does not
+change the schedule), the head and the action mix; the action becomes rotor speeds ω = ω_max sqrt((a + 1)/2)
+with ω_max of the reference model (the only vehicle parameter it uses: everything else is adapted from the
+history). Where the checkpoint's outer loop has the rate-jitter schedule
 (`TiltPrioritizedLoop.tau_rp_jittery`), its roll/pitch time constant follows each env's `RateJitter`. Output
 level: rotor speeds. Batched, any device; the network runs in float32 and the command is returned in the
 reference model's dtype. No host syncs per step.
@@ -26,23 +24,17 @@ from typing import ClassVar
 import torch
 
 from diffquad.control.controller import ROTOR_SPEEDS, Command, Observation
-from diffquad.control.filters import ButterworthLowPass, FirstOrderLowPass
+from diffquad.control.filters import FirstOrderLowPass
 from diffquad.core.batch import env_mask
 from diffquad.core.params import QuadParams
 from diffquad.core.rotation import quat_rotate
 from diffquad.core.state import QuadState
-
-from diffquad.envs.task import (
-    OBS_DIM,
-    TaskConfig,
-    action_to_rotor_speeds,
-    apply_mix,
-    policy_observation,
-    rotor_speeds_to_action,
-)
+from diffquad.envs.task import action_to_rotor_speeds, rotor_speeds_to_action
 from policies.xadap.checkpoint import deployment_settings, load_policy
-from policies.xadap.network import check_rate_damping, damp_rate_command
+from policies.xadap.interface import COMMAND_EVERY
+from policies.xadap.network import check_rate_damping
 from policies.xadap.outer_loop import DEPLOYED_TAU_RP_JITTERY
+from policies.xadap.step import XAdapObservation, XAdapStep
 
 #: cut-off of the in-plane specific-force low-pass used by `drag_compensation` (Hz)
 DRAG_FILTER_HZ = 5.0
@@ -89,7 +81,7 @@ class XAdapController:
         if not (isinstance(dt, (int, float)) and abs(float(dt) - float(blob["dt"])) < 1e-9):
             raise ValueError(f"xadap runs at the control period it was trained for ({blob['dt']} s), got dt={dt!r}")
         self.dt = float(dt)
-        self.outer_every = TaskConfig().command_every if outer_every is None else int(outer_every)
+        self.outer_every = COMMAND_EVERY if outer_every is None else int(outer_every)
         saved = deployment_settings(blob)
         self.latent_every = saved["latent_every"]
         self.drag_compensation = saved["drag_compensation"] if drag_compensation is None else bool(drag_compensation)
@@ -103,7 +95,9 @@ class XAdapController:
         c = saved["rate_damping"] if rate_damping is None else rate_damping
         self.rate_damping = check_rate_damping(c, "xadap rate_damping")
         self.device, self.dtype = torch.device(device), dtype
+        self.policy.requires_grad_(False)  # inference builds no autograd graph (inputs that require grad still do)
         self.policy.to(self.device)
+        self.step = XAdapStep(self.policy, self.latent_every, self.rate_damping)
         self.history_len = self.policy.history
         self.batch_size: int | None = None
 
@@ -117,22 +111,11 @@ class XAdapController:
             self.batch_size = B
             f32 = {"device": p.device, "dtype": torch.float32}
             self.omega_max = p.omega_max.to(**f32)
-            with torch.no_grad():  # the embedding of a zero observation: what an empty history slot holds
-                self.empty_slot = self.policy.embed(torch.zeros(1, OBS_DIM, **f32))[0]
-            H = self.history_len
-            # ring buffer [B, 2H, C]: slot i and i + H hold the same step, so the window (oldest first) is the
-            # view [:, pos : pos + H], with pos the slot the next step overwrites (time-major per env: a write
-            # is B contiguous rows of C values)
-            self.ring = self.empty_slot[None, None, :].expand(B, 2 * H, -1).contiguous()
-            self.pos = 0
+            self.step.reset()
             self.prev_action = torch.zeros(B, 4, **f32)
-            self.prev_omega = torch.zeros(B, 3, **f32)
-            self.thrust_cmd = torch.zeros(B, **f32)
-            self.rate_cmd = torch.zeros(B, 3, **f32)
             self.k = torch.zeros(B, dtype=torch.long, device=p.device)
             self.fresh = torch.ones(B, dtype=torch.bool, device=p.device)
-            self.filter = ButterworthLowPass(TaskConfig().accel_cutoff_hz, self.dt, p.device, torch.float32)
-            self.latent, self.k_all = None, 0
+            self.observation = XAdapObservation(B, self.dt, p.device, torch.float32, self.outer_every)
             self.dist_filter = FirstOrderLowPass(DRAG_FILTER_HZ, self.dt, p.device, torch.float32)
             self.ki = torch.tensor(self.integral_gain, **f32)
             self.integral_limit = MAX_INTEGRAL_ACC / self.ki.clamp_min(1e-9)  # anti-windup bound on ∫e, m s
@@ -142,16 +125,20 @@ class XAdapController:
             return
         mask = env_mask(env_ids, B, p.device)
         self.omega_max = torch.where(mask, p.omega_max.to(torch.float32), self.omega_max)
-        self.ring = torch.where(mask[:, None, None], self.empty_slot[None, None, :], self.ring)
+        self.step.reset(mask)
         self.k = torch.where(mask, torch.zeros_like(self.k), self.k)
         self.pos_integral = torch.where(mask[:, None], torch.zeros_like(self.pos_integral), self.pos_integral)
         self.jitter.reset(mask)
         self.fresh = self.fresh | mask
-        self.filter.reset(mask)
 
     @property
     def policy_device(self) -> torch.device:
         return next(self.policy.parameters()).device
+
+    @property
+    def latent(self) -> torch.Tensor:
+        """The adaptation latent [B,8] the policy flies with now."""
+        return self.step.z
 
     def __call__(self, obs: Observation, ref) -> Command:
         if self.batch_size is None:
@@ -174,29 +161,12 @@ class XAdapController:
         if self.outer.tau_rp_jittery is not None:
             tau_rp = self.outer.scheduled_tau_rp(self.jitter.update(state32.omega, self.k))
         thrust, rates = self.outer(state32, ref32, dist, tau_rp)
-        update = ((self.k % self.outer_every) == 0) | self.fresh
-        self.thrust_cmd = torch.where(update, thrust, self.thrust_cmd)
-        self.rate_cmd = torch.where(update[:, None], rates, self.rate_cmd)
         a0 = rotor_speeds_to_action(obs.rotor_speeds.to(f32), self.omega_max)
         self.prev_action = torch.where(self.fresh[:, None], a0, self.prev_action)
-        accel_z = self.filter(obs.specific_force[:, 2:3].to(f32))[:, 0]
-        x = policy_observation(state32.omega, accel_z, self.rate_cmd, self.thrust_cmd, self.prev_action)
-        if self.rate_damping:
-            omega = state32.omega.clone()
-            x = damp_rate_command(x, torch.where(self.fresh[:, None], omega, self.prev_omega), self.rate_damping)
-            self.prev_omega = omega
+        x = self.observation(state32.omega, obs.specific_force.to(f32), thrust, rates, self.prev_action, self.k,
+                             self.fresh)
         self.fresh = torch.zeros_like(self.fresh)
-        H, pos = self.history_len, self.pos
-        with torch.no_grad():
-            e = self.policy.embed(x)
-            self.ring[:, pos] = e
-            self.ring[:, pos + H] = e
-            self.pos = pos = (pos + 1) % H
-            if self.latent is None or bool(self.k_all % self.latent_every == 0):
-                # the vehicle estimate from the last H steps, oldest first: refreshed every few periods
-                self.latent = self.policy.adaptation.from_embedded(self.ring[:, pos:pos + H].transpose(1, 2))
-            a = apply_mix(self.policy.output(x, self.latent), self.policy.mix)
-        self.k_all += 1
+        a = self.step(x)
         self.prev_action = a
         self.k = self.k + 1
         return Command(rotor_speeds=action_to_rotor_speeds(a, self.omega_max).to(self.dtype))
@@ -240,13 +210,11 @@ def _ref_to(ref, dtype):
 
 def export_torchscript(path: str | os.PathLike, checkpoint: str | os.PathLike | None = None) -> str:
     """TorchScript file of the policy with the normaliser, the rate damping and the history inside
-    (`StatefulXAdap`: call it with the 12 observations [B,12] each period, `reset()` between episodes).
+    (`policies.xadap.step.XAdapStep`, the step `XAdapController` runs: call it with the 12 observations [B,12] each period, `reset()` between episodes).
     Returns the path written."""
-    from policies.xadap.network import StatefulXAdap
-
     policy, _, blob = load_policy(checkpoint)
     settings = deployment_settings(blob)
-    scripted = torch.jit.script(StatefulXAdap(policy.cpu(), settings["latent_every"], settings["rate_damping"]))
+    scripted = torch.jit.script(XAdapStep(policy.cpu(), settings["latent_every"], settings["rate_damping"]))
     scripted.save(str(path))
     return str(path)
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from diffquad.envs.task import MIX, NUM_ACTIONS, OBS_DIM, OBS_RATE_CMD_AT, OBS_RATES_AT, PRIV_DIM, apply_mix
+from policies.xadap.interface import MIX, NUM_ACTIONS, OBS_DIM, OBS_RATE_CMD_AT, OBS_RATES_AT, PRIV_DIM, apply_mix
 
 LATENT_DIM = 8
 NORM_EPS = 1e-2
@@ -140,44 +140,5 @@ class XAdapPolicy(nn.Module):
         return apply_mix(self.output(obs, self.latent(hist)), self.mix)
 
 
-class StatefulXAdap(nn.Module):
-    """TorchScript-friendly wrapper that keeps the history inside: `forward(obs [B,12])` applies the rate
-    damping (`damp_rate_command`; the first call after a reset sees no rate change), appends the result to the
-    history (zeros before the first call or after `reset()`), refreshes the latent every `latent_every` calls
-    (the first call included) and returns the action [B,4] — what `XAdapController` computes."""
-
-    def __init__(self, policy: XAdapPolicy, latent_every: int = 1, rate_damping: float = 0.0) -> None:
-        super().__init__()
-        self.policy = policy
-        self.history_len = policy.history
-        self.obs_dim = OBS_DIM
-        self.latent_every = int(latent_every)
-        self.rate_damping = check_rate_damping(rate_damping)
-        self.rates_at = OBS_RATES_AT
-        self.hist = torch.zeros(0, policy.history, OBS_DIM)
-        self.prev_omega = torch.zeros(0, 3)
-        self.z = torch.zeros(0, 8)
-        self.calls = 0
-
-    @torch.jit.export
-    def reset(self) -> None:
-        self.hist = torch.zeros(0, self.history_len, self.obs_dim)
-        self.calls = 0
-
-    def forward(self, obs: Tensor) -> Tensor:
-        omega = obs[:, self.rates_at:self.rates_at + 3].clone()
-        if self.hist.shape[0] != obs.shape[0]:
-            self.hist = torch.zeros(obs.shape[0], self.history_len, self.obs_dim, dtype=obs.dtype, device=obs.device)
-            self.prev_omega = omega
-            self.calls = 0
-        x = damp_rate_command(obs, self.prev_omega, self.rate_damping)
-        self.prev_omega = omega
-        self.hist = torch.cat((self.hist[:, 1:], x.unsqueeze(1)), 1)
-        if self.calls % self.latent_every == 0:
-            self.z = self.policy.latent(self.hist)
-        self.calls += 1
-        return apply_mix(self.policy.output(x, self.z), self.policy.mix)
-
-
-__all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "StatefulXAdap", "XAdapPolicy", "check_rate_damping", "damp_rate_command", "mlp",
+__all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "XAdapPolicy", "check_rate_damping", "damp_rate_command", "mlp",
            "priv_encoder", "state_encoder"]

@@ -32,6 +32,7 @@ from diffquad.envs.task import QuadTask, TaskConfig
 from policies.xadap.checkpoint import DEFAULT_RATE_DAMPING, save_policy
 from policies.xadap.network import check_rate_damping
 from policies.xadap.outer_loop import TiltPrioritizedLoop, deployed_loop
+from policies.xadap.step import task_spec
 
 #: initial output bias of the actor: the hover action of a vehicle with thrust-to-weight ≈ 3.3
 HOVER_ACTION_GUESS = -0.4
@@ -177,7 +178,7 @@ def _make_runner(cfg: TrainConfig, log_dir: str | None, num_envs: int | None = N
     torch.manual_seed(cfg.seed)
     task = task or task_config(cfg, num_envs or cfg.num_envs, seed_offset=rank * RANK_SEED_STRIDE,
                                compile=cfg.compile_sim)
-    env = RslRlVecEnv(QuadTask(task, TiltPrioritizedLoop()))
+    env = RslRlVecEnv(QuadTask(task, task_spec(TiltPrioritizedLoop())))
     runner = OnPolicyRunner(env, copy.deepcopy(ppo_config(cfg)), log_dir=log_dir, device=cfg.device)
     with torch.no_grad():  # collective near hover of a mid-range vehicle (a = 2/(T/W) − 1 ≈ −0.4), not at 0
         runner.alg.actor.mlp[-1].bias.zero_()
@@ -270,7 +271,7 @@ def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
                 f"{source.name}: phase 2 starts afresh")
     torch.manual_seed(cfg.seed + 7)
     task = QuadTask(task_config(cfg, cfg.adaptation_envs, cfg.history, seed_offset=start + 1000),
-                    TiltPrioritizedLoop())
+                    task_spec(TiltPrioritizedLoop()))
     writer = SummaryWriter(str(folder), flush_secs=10)
     B, H = task.num_envs, cfg.history
     t0, loss_avg, z_all = time.time(), None, None

@@ -1,0 +1,241 @@
+"""The one definition of xadap's control step, shared by training, `XAdapController` and the TorchScript export.
+
+Per control period:
+  1. `XAdapObservation`: the outer loop's mass-normalised thrust and body-rate command is held for
+     `command_every` periods (refreshed on an env's first period after a reset), the specific force along body
+     z goes through the `ACCEL_CUTOFF_HZ` Butterworth, and the 12 observations are assembled
+     (`policy_observation`, with the previous per-rotor action). `QuadTask` builds its "policy" group with it
+     (through `task_spec`), `XAdapController` its policy input.
+  2. `XAdapStep` (an `nn.Module`, TorchScript-compatible: it is what `export_torchscript` scripts): the rate
+     damping of the checkpoint (`damp_rate_command`), the history (the adaptation encoder's per-step
+     embeddings, each observation embedded once, in a ring buffer of twice the history length), the latent
+     refreshed every `latent_every` calls (the whole batch together) and held between, the head and the action
+     mix → per-rotor actions a ∈ [−1, 1] (deterministic). ω = ω_max sqrt((a + 1)/2) gives rotor speeds
+     (`diffquad.envs.task.action_to_rotor_speeds`).
+Both are differentiable: nothing inside runs under `no_grad`, and when gradients flow (an input or a weight
+requires grad) the history is updated out of place; without them it is written in place (no copy per step),
+with the same values.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import torch
+from torch import Tensor, nn
+
+from diffquad.control.filters import ButterworthLowPass
+from diffquad.core.constants import GRAVITY
+from diffquad.envs.spec import PolicySpec
+from policies.xadap.interface import (
+    ACCEL_CUTOFF_HZ,
+    COMMAND_EVERY,
+    NUM_ACTIONS,
+    OBS_DIM,
+    OBS_RATES_AT,
+    PRIV_DIM,
+    apply_mix,
+    mix_actions,
+    policy_observation,
+    privileged_vector,
+)
+from policies.xadap.network import LATENT_DIM, XAdapPolicy, check_rate_damping, damp_rate_command
+
+
+class XAdapObservation:
+    """Stateful builder of the 12 observations of a batch of B envs (step 1 of the module docstring); dt: the
+    control period (s). `thrust_cmd` [B] (m/s²) and `rate_cmd` [B,3] (rad/s, body) are the held commands."""
+
+    def __init__(self, batch: int, dt: float, device=None, dtype=torch.float32, command_every: int = COMMAND_EVERY,
+                 accel_cutoff_hz: float = ACCEL_CUTOFF_HZ) -> None:
+        if isinstance(command_every, bool) or not isinstance(command_every, int) or command_every < 1:
+            raise ValueError(f"command_every must be an integer ≥ 1 (control periods), got {command_every!r}")
+        self.command_every = command_every
+        self.thrust_cmd = torch.zeros(batch, device=device, dtype=dtype)
+        self.rate_cmd = torch.zeros(batch, 3, device=device, dtype=dtype)
+        self.filter = ButterworthLowPass(accel_cutoff_hz, dt, device, dtype)
+
+    def __call__(self, omega: Tensor, specific_force: Tensor, thrust: Tensor, rates: Tensor, prev_action: Tensor,
+                 steps: Tensor, fresh: Tensor) -> Tensor:
+        """Observations [B,12] from the body rates omega [B,3] (rad/s), the specific force [B,3] (m/s², body),
+        the outer loop's command now (thrust [B] m/s², rates [B,3] rad/s), the previous per-rotor action [B,4],
+        each env's period index since its reset `steps` [B] and `fresh` [B] bool (its first period since a
+        reset: the command is taken and the filter starts at steady state)."""
+        update = ((steps % self.command_every) == 0) | fresh
+        self.thrust_cmd = torch.where(update, thrust, self.thrust_cmd)
+        self.rate_cmd = torch.where(update[:, None], rates, self.rate_cmd)
+        self.filter.reset(fresh)
+        accel_z = self.filter(specific_force[:, 2:3])[:, 0]
+        return policy_observation(omega, accel_z, self.rate_cmd, self.thrust_cmd, prev_action)
+
+
+class XAdapStep(nn.Module):
+    """Step 2 of the module docstring: `forward(obs [B,12])` → per-rotor actions a [B,4] in [−1, 1] (the head's
+    output u [B,4] stays in `u`, the latent [B,8] in `z`). `reset(mask)`: the envs of the bool mask [B] start
+    afresh (empty history, no rate change on their next call); `reset()`: every env, the latent schedule
+    included (a new batch size does the same). latent_every: the latent's refresh period (calls ≥ 1);
+    rate_damping: c ≥ 0 control periods (`damp_rate_command`)."""
+
+    def __init__(self, policy: XAdapPolicy, latent_every: int = 1, rate_damping: float = 0.0) -> None:
+        super().__init__()
+        if isinstance(latent_every, bool) or not isinstance(latent_every, int) or latent_every < 1:
+            raise ValueError(f"latent_every must be an integer ≥ 1 (control periods), got {latent_every!r}")
+        self.policy = policy
+        self.history_len = policy.history
+        self.latent_every = latent_every
+        self.rate_damping = check_rate_damping(rate_damping)
+        self.rates_at = OBS_RATES_AT
+        self.obs_dim = OBS_DIM
+        # ring [B, 2H, C]: slot i and i + H hold the same step, so the window (oldest first) is the view
+        # [:, pos : pos + H], with pos the slot the next step overwrites (time-major per env)
+        self.ring = torch.zeros(0, 2 * policy.history, policy.channels)
+        self.empty = torch.zeros(policy.channels)
+        self.pos = 0
+        self.calls = 0
+        self.prev_omega = torch.zeros(0, 3)
+        self.fresh = torch.zeros(0, dtype=torch.bool)
+        self.z = torch.zeros(0, LATENT_DIM)
+        self.u = torch.zeros(0, NUM_ACTIONS)
+
+    @torch.jit.export
+    def reset(self, mask: Optional[Tensor] = None) -> None:
+        if mask is None:
+            self.ring = torch.zeros(0, 2 * self.history_len, self.ring.shape[2])
+            self.calls = 0
+            return
+        if self.ring.shape[0] == mask.shape[0]:
+            self.ring = torch.where(mask[:, None, None], self.empty[None, None, :], self.ring)
+            self.fresh = self.fresh | mask
+
+    def forward(self, obs: Tensor) -> Tensor:
+        B, H = obs.shape[0], self.history_len
+        omega = obs[:, self.rates_at:self.rates_at + 3]
+        if self.ring.shape[0] != B or self.ring.dtype != obs.dtype or self.ring.device != obs.device:
+            # the embedding of a zero observation: what an empty history slot holds
+            self.empty = self.policy.embed(torch.zeros(1, self.obs_dim, dtype=obs.dtype, device=obs.device))[0]
+            self.ring = self.empty[None, None, :].expand(B, 2 * H, self.empty.shape[0]).contiguous()
+            self.pos = 0
+            self.calls = 0
+            self.fresh = torch.ones(B, dtype=torch.bool, device=obs.device)
+            self.prev_omega = omega
+        x = obs
+        if self.rate_damping != 0.0:
+            x = damp_rate_command(obs, torch.where(self.fresh[:, None], omega, self.prev_omega), self.rate_damping)
+        self.prev_omega = omega.clone()
+        self.fresh = torch.zeros_like(self.fresh)
+        e = self.policy.embed(x)
+        pos = self.pos
+        if e.requires_grad or self.ring.requires_grad:  # out of place: autograd keeps every step's window
+            slots = torch.tensor([pos, pos + H], device=obs.device)
+            self.ring = self.ring.index_copy(1, slots, e[:, None, :].expand(B, 2, e.shape[1]))
+        else:
+            self.ring[:, pos] = e
+            self.ring[:, pos + H] = e
+        self.pos = pos = (pos + 1) % H
+        if self.calls % self.latent_every == 0:
+            # the vehicle estimate from the last H steps, oldest first
+            self.z = self.policy.adaptation.from_embedded(self.ring[:, pos:pos + H].transpose(1, 2))
+        self.calls += 1
+        self.u = self.policy.output(x, self.z)
+        return apply_mix(self.u, self.policy.mix)
+
+
+Commander = Callable[..., tuple[Tensor, Tensor]]
+
+
+@dataclass(frozen=True)
+class CommandConfig:
+    """The commands xadap trains on. command_every: the outer loop's hold (control periods); accel_cutoff_hz:
+    the observation's specific-force low-pass (Hz). rate_command_*: in a share of the episodes the first
+    `rate_command_s` seconds fly a random constant command instead of the outer loop's — body rates ~ N(0,
+    rate_command_std) rad/s (clipped to ±2σ: at most ≈ 80° of tilt) and a mass-normalised thrust ~ N(mean,
+    std) m/s² (clipped to [0.5 g, 1.5 g]); the statistics are those implied by the original xadap's
+    observation normaliser — so the policy tracks rate and thrust commands beyond what trajectory following
+    asks for, and learns to recover when the outer loop takes over."""
+
+    command_every: int = COMMAND_EVERY
+    accel_cutoff_hz: float = ACCEL_CUTOFF_HZ
+    rate_command_share: float = 0.0
+    rate_command_s: float = 0.25
+    rate_command_std: tuple[float, float, float] = (2.8, 2.8, 1.3)
+    rate_command_thrust: tuple[float, float] = (10.5, 3.0)
+
+    def __post_init__(self) -> None:
+        v = self.command_every
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"CommandConfig.command_every must be an integer ≥ 1, got {v!r}")
+        if not (0 <= self.rate_command_s < math.inf and all(v >= 0 for v in self.rate_command_std)
+                and self.rate_command_thrust[1] >= 0):
+            raise ValueError("CommandConfig.rate_command_s and the rate_command standard deviations must be ≥ 0")
+        if not 0 <= self.rate_command_share <= 1:
+            raise ValueError(f"CommandConfig.rate_command_share must be in [0, 1], got {self.rate_command_share!r}")
+
+
+class TaskObserver:
+    """xadap's `Observer` of a `QuadTask`: the commander on the true state and the reference, the random
+    commands of `CommandConfig`, then `XAdapObservation`; the reward's tracking errors are those of the held
+    commands: ‖Ω − Ω_cmd‖, |Ω_z − Ω_z,cmd| (rad/s), |f_z − thrust_cmd| (m/s²)."""
+
+    def __init__(self, task, commander: Commander, config: CommandConfig) -> None:
+        B, dev, dt = task.num_envs, task.device, task.dtype
+        self.commander, self.cfg, self.dt = commander, config, task.cfg.dt
+        self.obs = XAdapObservation(B, task.cfg.dt, dev, dt, config.command_every, config.accel_cutoff_hz)
+        self.random_command = torch.zeros(B, dtype=torch.bool, device=dev)
+        self.random_thrust = torch.zeros(B, device=dev, dtype=dt)
+        self.random_rates = torch.zeros(B, 3, device=dev, dtype=dt)
+
+    @property
+    def thrust_cmd(self) -> Tensor:
+        return self.obs.thrust_cmd
+
+    @property
+    def rate_cmd(self) -> Tensor:
+        return self.obs.rate_cmd
+
+    def reset(self, put, n: int, g: torch.Generator) -> None:
+        c, dev, dt = self.cfg, self.random_rates.device, self.random_rates.dtype
+        self.random_command = put(self.random_command, torch.rand((n,), generator=g, device=dev) < c.rate_command_share)
+        std = torch.tensor(c.rate_command_std, device=dev, dtype=dt)
+        rates = torch.randn((n, 3), generator=g, device=dev).to(dt).clamp(-2.0, 2.0) * std
+        thrust = c.rate_command_thrust[0] + c.rate_command_thrust[1] * torch.randn((n,), generator=g, device=dev).to(dt)
+        self.random_rates = put(self.random_rates, rates)
+        self.random_thrust = put(self.random_thrust, thrust.clamp(0.5 * GRAVITY, 1.5 * GRAVITY))
+
+    def __call__(self, task, ref) -> Tensor:
+        s, c = task.sim.state, self.cfg
+        thrust, rates = self.commander(s, ref)
+        if c.rate_command_share > 0:  # a config constant: no per-step work when the random commands are off
+            random = self.random_command & (task.episode_length_buf * self.dt < c.rate_command_s)
+            thrust = torch.where(random, self.random_thrust, thrust)
+            rates = torch.where(random[:, None], self.random_rates, rates)
+        return self.obs(s.omega, task.sim.specific_force(), thrust, rates, task.prev_action, task.episode_length_buf,
+                        task.fresh)
+
+    def tracking_errors(self, task, specific_force: Tensor) -> dict[str, Tensor]:
+        omega = task.sim.state.omega
+        return {"rate_error": (omega - self.rate_cmd).norm(dim=-1),
+                "yaw_rate_error": (omega[:, 2] - self.rate_cmd[:, 2]).abs(),
+                "thrust_error": (specific_force[:, 2] - self.thrust_cmd).abs()}
+
+
+def task_spec(commander: Commander | None = None, commands: CommandConfig | None = None) -> PolicySpec:
+    """xadap's `PolicySpec` for `diffquad.envs.QuadTask`: 12 observations (`XAdapObservation` of the
+    `commander`'s commands; None: the training's `TiltPrioritizedLoop()`), 4 outputs mixed by `mix_actions`,
+    the 29-value `privileged_vector`."""
+    if commander is None:
+        from policies.xadap.outer_loop import TiltPrioritizedLoop
+
+        commander = TiltPrioritizedLoop()
+    if not callable(commander):
+        raise ValueError("commander must be callable: (QuadState, FlatRef) -> (thrust [B], rates [B,3])")
+    commands = CommandConfig() if commands is None else commands
+    if not isinstance(commands, CommandConfig):
+        raise ValueError(f"commands must be a CommandConfig, got {type(commands).__name__}")
+    return PolicySpec(obs_dim=OBS_DIM, num_actions=NUM_ACTIONS, action_map=mix_actions,
+                      observer=lambda task: TaskObserver(task, commander, commands), priv_dim=PRIV_DIM,
+                      privileged=privileged_vector)
+
+
+__all__ = ["CommandConfig", "TaskObserver", "XAdapObservation", "XAdapStep", "task_spec"]

@@ -1,0 +1,125 @@
+"""xadap's one step (policies.xadap.step): the training task and the deployed controller run the same code, and
+a flight of it is differentiable."""
+
+import torch
+
+from diffquad import QuadParams, QuadSim
+from diffquad.control.registry import make_controller
+from diffquad.control.sensors import observe
+from diffquad.core.state import QuadState
+from diffquad.envs import QuadTask, TaskConfig
+from diffquad.envs.task import action_to_rotor_speeds
+from diffquad.trajectories import make_trajectory
+from policies.xadap.checkpoint import DEFAULT_CHECKPOINT, load_policy, save_policy
+from policies.xadap.interface import OBS_DIM, mix_actions
+from policies.xadap.network import XAdapPolicy
+from policies.xadap.outer_loop import TiltPrioritizedLoop
+from policies.xadap.step import XAdapObservation, XAdapStep, task_spec
+
+
+def random_policy(seed=0, history=48):
+    torch.manual_seed(seed)
+    pol = XAdapPolicy(history=history)
+    pol.normalizer.std.fill_(2.0)
+    return pol.eval()
+
+
+def test_training_task_and_controller_give_identical_observations_histories_and_actions(tmp_path):
+    """The training task (phase 2: the student acts with `output(obs, latent(history))`, the latent refreshed every
+    `latent_every` steps) and `XAdapController` on the same flight (the controller flies the task's simulator,
+    with the task's commander; no deployment-only terms) see bit-identical observations and histories and give
+    bit-identical actions and rotor speeds, through the reset of one env inside a step (as in training)."""
+    H, B, every = 48, 4, 2
+    pol = random_policy(4, H)
+    f = save_policy(tmp_path / "x.pt", pol, TiltPrioritizedLoop(), 0.01, latent_every=every,
+                    drag_compensation=False, integral_gain=(0.0, 0.0, 0.0), rate_damping=0.0)
+    ctrl = make_controller("xadap", checkpoint=f)
+    task = QuadTask(TaskConfig(num_envs=B, history=H, trajectory_pool=8, seed=3), task_spec(ctrl.outer))
+    seen = []
+    ctrl.step.register_forward_pre_hook(lambda module, args: seen.append(args[0].clone()))
+    ctrl.reset(task.sim.params)
+    obs, z = task.observations(), None
+    done = torch.zeros(B, dtype=torch.bool)
+    for k in range(30):
+        if done.any():
+            ctrl.reset(task.sim.params, done)
+        cmd = ctrl(observe(task.sim), task.traj(task.sim.t))
+        assert torch.equal(seen[-1], obs["policy"])
+        hist = obs["history"].view(B, H, OBS_DIM)
+        ring, pos = ctrl.step.ring, ctrl.step.pos
+        assert torch.equal(ring[:, pos:pos + H], pol.embed(hist))  # the controller keeps the embedded history
+        with torch.no_grad():
+            if k % every == 0:
+                z = pol.latent(hist)
+            u = pol.output(obs["policy"], z)
+        assert torch.equal(ctrl.step.u, u) and torch.equal(ctrl.latent, z)
+        assert torch.equal(cmd.rotor_speeds, action_to_rotor_speeds(mix_actions(u), task.sim.params.omega_max))
+        if k == 17:  # env 1 far from its reference: the step terminates and resets it
+            task.sim.state.pos[1] += 10.0
+        obs, _, terminated, truncated = task.step(u)
+        done = terminated | truncated
+        assert k != 17 or bool(done[1])
+    assert float(seen[-1][:, 4:8].abs().max()) > 0.1  # the commands are not all zero
+
+
+def _flight(policy, mass, steps=20, rate_damping=2.0):
+    """RMSE (m) of a short hover of xadap's step (`XAdapObservation` + `XAdapStep`, float64) on a vehicle of
+    mass `mass` [1], from an offset start."""
+    f64 = torch.float64
+    p = QuadParams.preset("aqb_quad", batch=2, dtype=f64)
+    p = p.replace(mass=mass.expand(2))
+    sim = QuadSim(p)
+    sim.reset(state=QuadState.hover(p, pos=torch.tensor([0.1, -0.05, 0.05], dtype=f64).expand(2, 3)))
+    outer, traj = TiltPrioritizedLoop(), make_trajectory("hover", 2, dtype=f64)
+    build = XAdapObservation(2, 0.01, dtype=f64)
+    step = XAdapStep(policy, latent_every=3, rate_damping=rate_damping)
+    prev = torch.zeros(2, 4, dtype=f64)
+    fresh = torch.ones(2, dtype=torch.bool)
+    err = []
+    for k in range(steps):
+        s = sim.state
+        ref = traj(sim.t)
+        thrust, rates = outer(s, ref)
+        x = build(s.omega, sim.specific_force(), thrust, rates, prev, torch.full((2,), k), fresh)
+        fresh = torch.zeros_like(fresh)
+        prev = step(x)
+        sim.step(action_to_rotor_speeds(prev, p.omega_max))
+        err.append((sim.state.pos - ref.pos).pow(2).sum(-1))
+    return torch.stack(err).mean().sqrt()
+
+
+def test_gradient_through_an_xadap_flight_matches_finite_differences():
+    """d RMSE / d vehicle mass and d RMSE / d a policy weight through 20 periods of xadap's step (the shipped
+    weights where present) equal float64 central differences."""
+    pol = (load_policy()[0] if DEFAULT_CHECKPOINT.is_file() else random_policy(5)).double()
+    weight = pol.head[-1].bias
+    mass = torch.tensor([0.8], dtype=torch.float64, requires_grad=True)
+    loss = _flight(pol, mass)
+    g_mass, g_w = torch.autograd.grad(loss, (mass, weight))
+    eps = 1e-6
+    with torch.no_grad():
+        fd_mass = (_flight(pol, mass + eps) - _flight(pol, mass - eps)) / (2 * eps)
+        fd_w = torch.zeros(4, dtype=torch.float64)
+        for i in range(4):
+            weight[i] += eps
+            hi = _flight(pol, mass)
+            weight[i] -= 2 * eps
+            lo = _flight(pol, mass)
+            weight[i] += eps
+            fd_w[i] = (hi - lo) / (2 * eps)
+    assert float(g_mass.abs()) > 1e-4 and float(g_w.abs().max()) > 1e-4
+    torch.testing.assert_close(g_mass, fd_mass.reshape(1), rtol=1e-5, atol=1e-8)
+    torch.testing.assert_close(g_w, fd_w, rtol=1e-5, atol=1e-8)
+
+
+def test_the_step_writes_the_same_history_with_and_without_gradients():
+    """With gradients flowing the history is updated out of place; without, in place: the same values."""
+    pol = random_policy(6)
+    x = torch.randn(30, 3, OBS_DIM, generator=torch.Generator().manual_seed(0))
+    a_plain, a_grad = XAdapStep(pol, 2, 1.5), XAdapStep(pol, 2, 1.5)
+    for k in range(30):
+        with torch.no_grad():
+            out = a_plain(x[k])
+        out_g = a_grad(x[k].clone().requires_grad_())
+        assert out_g.requires_grad and torch.equal(out, out_g.detach())
+    assert torch.equal(a_plain.ring, a_grad.ring.detach())
