@@ -22,6 +22,7 @@ host syncs.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -36,7 +37,7 @@ from diffquad.core.state import QuadState
 from diffquad.envs.randomization import DisturbanceMix, EpisodeWind, VehicleFamily
 from diffquad.envs.spec import PolicySpec
 from diffquad.scenarios.base import unit_vectors
-from diffquad.trajectories import RandomPrimitives
+from diffquad.trajectories import FlatRef, RandomPrimitives
 
 CRITIC_DIM = 13
 
@@ -188,10 +189,11 @@ class QuadTask:
         return QuadState.unchecked(u((n, 3), c.init_pos), u((n, 3), c.init_vel), quat_mul(q_yaw, q_tilt),
                                    u((n, 3), c.init_rate), true.hover_rotor_speeds() * spinning[:, None])
 
-    def _reset_envs(self, mask: Tensor | None) -> None:
+    def _reset_envs(self, mask: Tensor | None) -> Tensor | None:
         """Re-randomise and restart the envs in `mask` (None: all). On a GPU every env is drawn and merged
         with `torch.where` (no host sync); on the CPU, where reading a value costs no device sync, only the
-        finished rows are drawn and scattered in (cost ∝ their number)."""
+        finished rows are drawn and scattered in (cost ∝ their number). Returns the rows restarted: None
+        (all), their indices (CPU) or the mask (GPU)."""
         B, g = self.num_envs, self.generator
         if mask is None:
             sel, n = None, B
@@ -199,7 +201,7 @@ class QuadTask:
             sel = mask.nonzero().squeeze(-1)
             n = sel.numel()
             if n == 0:
-                return
+                return sel
         else:
             sel, n = mask, B
 
@@ -238,6 +240,7 @@ class QuadTask:
         fresh = torch.ones(B, dtype=torch.bool, device=self.device) if sel is None else put(
             torch.zeros(B, dtype=torch.bool, device=self.device), torch.ones(n, dtype=torch.bool, device=self.device))
         self.fresh = fresh if sel is None else (self.fresh | fresh)
+        return sel
 
     def reset(self) -> dict[str, Tensor]:
         """Restart (and re-randomise) every env; returns the observations."""
@@ -250,13 +253,21 @@ class QuadTask:
         return self._observe()
 
     # ------------------------------------------------------------------ observation
-    def _observe(self) -> dict[str, Tensor]:
+    def _observe(self, after_step: tuple[FlatRef, Tensor, Tensor | None] | None = None) -> dict[str, Tensor]:
+        """after_step: (reference, rotation matrix, rows reset since) of `step`'s post-step state: only the rows
+        reset since (an index tensor: the CPU) are evaluated again."""
         sim = self.sim
         s = sim.state
-        ref = self.traj(sim.t)
+        if after_step is not None and after_step[2] is not None and after_step[2].dtype != torch.bool:
+            ref, R, sel = after_step
+            if sel.numel():
+                ref = _put_rows(ref, sel, self.traj[sel](sim.t[sel]))
+                R = R.index_copy(0, sel, quat_to_rotmat(s.quat[sel]))
+        else:
+            ref = self.traj(sim.t)
+            R = quat_to_rotmat(s.quat)
         obs = self.observer(self, ref)
         self.fresh = torch.zeros_like(self.fresh)
-        R = quat_to_rotmat(s.quat)
         critic = torch.cat((s.pos - ref.pos, s.vel - ref.vel, R[..., :, 2], s.rotor / sim.params.omega_max[:, None]), -1)
         out = {"policy": obs}
         if self.priv is not None:
@@ -283,7 +294,8 @@ class QuadTask:
         ref = self.traj(sim.t)
         errors = self.observer.tracking_errors(self, sim.specific_force())
         e_pos = (s.pos - ref.pos).norm(dim=-1)
-        upright = quat_to_rotmat(s.quat)[:, 2, 2]
+        R = quat_to_rotmat(s.quat)
+        upright = R[:, 2, 2]
         terminated = sim.diverged | (e_pos > self.cfg.max_pos_error) | (upright < 0) | ~torch.isfinite(e_pos)
         self.episode_length_buf = self.episode_length_buf + 1
         truncated = (self.episode_length_buf >= self.max_episode_length) & ~terminated
@@ -301,9 +313,17 @@ class QuadTask:
         self.last_reward_terms = terms
         self.last_errors = {**errors, "position_error": e_pos}
         self.prev_action = a
-        if self.auto_reset:
-            self._reset_envs(terminated | truncated)
-        return self._observe(), reward, terminated, truncated
+        reset = self._reset_envs(terminated | truncated) if self.auto_reset else s.pos.new_zeros(0, dtype=torch.long)
+        return self._observe((ref, R, reset)), reward, terminated, truncated
+
+
+def _put_rows(ref: FlatRef, sel: Tensor, new: FlatRef) -> FlatRef:
+    """`ref` with the rows `sel` (index tensor) replaced by those of `new`."""
+    out = {}
+    for f in dataclasses.fields(ref):
+        v = getattr(ref, f.name)
+        out[f.name] = v.index_copy(0, sel, getattr(new, f.name)) if isinstance(v, Tensor) else v
+    return dataclasses.replace(ref, **out)
 
 
 __all__ = ["CRITIC_DIM", "QuadTask", "RewardWeights", "TaskConfig", "action_to_rotor_speeds", "rotor_speeds_to_action"]

@@ -28,6 +28,7 @@ from torch import Tensor, nn
 
 from diffquad.control.filters import ButterworthLowPass
 from diffquad.core.constants import GRAVITY
+from diffquad.core.state import QuadState
 from diffquad.envs.spec import PolicySpec
 from policies.xadap.interface import (
     ACCEL_CUTOFF_HZ,
@@ -174,8 +175,9 @@ class CommandConfig:
 
 
 class TaskObserver:
-    """xadap's `Observer` of a `QuadTask`: the commander on the true state and the reference, the random
-    commands of `CommandConfig`, then `XAdapObservation`; the reward's tracking errors are those of the held
+    """xadap's `Observer` of a `QuadTask`: the commander on the true state and the reference (on the CPU only
+    for the envs whose held command is renewed this period), the random commands of `CommandConfig`, then
+    `XAdapObservation`; the reward's tracking errors are those of the held
     commands: ‖Ω − Ω_cmd‖, |Ω_z − Ω_z,cmd| (rad/s), |f_z − thrust_cmd| (m/s²)."""
 
     def __init__(self, task, commander: Commander, config: CommandConfig) -> None:
@@ -205,7 +207,14 @@ class TaskObserver:
 
     def __call__(self, task, ref) -> Tensor:
         s, c = task.sim.state, self.cfg
-        thrust, rates = self.commander(s, ref)
+        if s.pos.device.type == "cpu":  # the outer loop runs on the envs that take a new command only
+            held = self.obs
+            sel = (((task.episode_length_buf % c.command_every) == 0) | task.fresh).nonzero().squeeze(-1)
+            sub = QuadState.unchecked(*(t[sel] for t in s.as_tuple()))
+            t_new, r_new = self.commander(sub, ref[sel])
+            thrust, rates = held.thrust_cmd.index_copy(0, sel, t_new), held.rate_cmd.index_copy(0, sel, r_new)
+        else:  # no host sync on a GPU: every env, the hold picks
+            thrust, rates = self.commander(s, ref)
         if c.rate_command_share > 0:  # a config constant: no per-step work when the random commands are off
             random = self.random_command & (task.episode_length_buf * self.dt < c.rate_command_s)
             thrust = torch.where(random, self.random_thrust, thrust)
