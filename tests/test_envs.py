@@ -251,21 +251,3 @@ def test_random_rate_commands_replace_the_outer_loop_at_the_episode_start():
     for _ in range(6):  # past 0.05 s every env flies the outer loop's command
         task.step(task.prev_action)
     assert not torch.isclose(obs.rate_cmd, obs.random_rates).all(-1).any()
-
-
-def test_reset_pool_hands_out_pre_drawn_episodes_in_order():
-    """With reset_pool P, restarting envs take the next rows of P pre-drawn episodes (each flown once), and a new
-    pool is drawn when it runs short; a reset of every env draws afresh."""
-    task = small_task(n=6, reset_pool=4)
-    assert task._pool is None  # the first reset (every env) drew afresh
-    mass = []
-    for rows in ([1, 4], [0, 2], [3]):
-        mask = torch.zeros(6, dtype=torch.bool)
-        mask[rows] = True
-        task.reset_envs(mask)
-        mass.append(task.sim.params.mass[rows].clone())
-    pool_mass = task._pool[0].mass  # the second pool (the first served 4 rows: [1, 4] and [0, 2])
-    torch.testing.assert_close(mass[2], pool_mass[:1], rtol=0, atol=0)
-    assert not torch.equal(mass[0], mass[1])
-    with pytest.raises(ValueError, match="reset_pool"):
-        TaskConfig(reset_pool=-1)

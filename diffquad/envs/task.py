@@ -79,11 +79,7 @@ class TaskConfig:
     """Task settings (SI units). substeps: RK4 substeps per period (2 = 5 ms at 100 Hz, h = τ_m for the
     fastest motors of the family: a training-speed choice; evaluation uses the simulator's default rule).
     compile: step the simulator through `torch.compile` (`QuadSim(compile=True)`; eager where compiling
-    fails). reset_pool: 0 (default) draws the vehicle, disturbances and start state of every restarted env
-    when it restarts; P > 0 draws P episodes' worth at once and hands them out in order to the envs that
-    restart (each drawn episode is flown once, so the distribution is the same; the random stream, hence a
-    training's result, is not), paying the per-call cost of drawing (a few ms at any number of rows) once
-    per P restarts (docs/benchmarks.md, "Training step"). What the policy observes and how its commands are made is its spec's (`PolicySpec`)."""
+    fails). What the policy observes and how its commands are made is its spec's (`PolicySpec`)."""
 
     num_envs: int = 1024
     dt: float = 0.01
@@ -99,7 +95,6 @@ class TaskConfig:
     init_rate: float = 0.5
     zero_rotor_share: float = 0.25
     max_pos_error: float = 2.0
-    reset_pool: int = 0
     seed: int = 0
     device: str = "cpu"
     compile: bool = False
@@ -112,10 +107,8 @@ class TaskConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"TaskConfig.{name} must be an integer ≥ 1, got {v!r}")
-        for name in ("history", "reset_pool"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"TaskConfig.{name} must be an integer ≥ 0, got {v!r}")
+        if isinstance(self.history, bool) or not isinstance(self.history, int) or self.history < 0:
+            raise ValueError(f"TaskConfig.history must be an integer ≥ 0, got {self.history!r}")
         for name in ("dt", "episode_s", "max_pos_error"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 < v < math.inf):
@@ -173,8 +166,6 @@ class QuadTask:
         self.last_reward_terms: dict[str, Tensor] = {}
         self.last_errors: dict[str, Tensor] = {}
         self.observer = spec.observer(self)
-        self._pool: tuple[QuadParams, Disturbances, QuadState] | None = None
-        self._pool_next = 0
         self.reset()
 
     # ------------------------------------------------------------------ randomisation
@@ -182,21 +173,6 @@ class QuadTask:
         c = self.cfg
         vehicles = c.vehicles.sample(n, self.generator, self.device, self.dtype)
         return c.disturbances.sample(vehicles, self.generator, c.dt)
-
-    def _episodes(self, n: int, everyone: bool) -> tuple[QuadParams, Disturbances, QuadState]:
-        """Vehicles, disturbances and start states of n restarting envs: drawn now, or (`reset_pool` > 0, not
-        a reset of every env) the next n of the pool, drawn again when it runs short."""
-        P = self.cfg.reset_pool
-        if P == 0 or everyone:
-            true, dist = self._draw(n)
-            return true, dist, self._initial_state(true)
-        if self._pool is None or self._pool_next + n > self._pool[0].batch_size:
-            true, dist = self._draw(max(P, n))
-            self._pool, self._pool_next = (true, dist, self._initial_state(true)), 0
-        a, b = self._pool_next, self._pool_next + n
-        self._pool_next = b
-        true, dist, start = self._pool
-        return true[a:b], dist[a:b], QuadState.unchecked(*(t[a:b] for t in start.as_tuple()))
 
     def _initial_state(self, true: QuadParams) -> QuadState:
         c, n, g = self.cfg, true.batch_size, self.generator
@@ -236,7 +212,8 @@ class QuadTask:
                 return torch.where(sel.reshape(B, *([1] * (new.dim() - 1))), new, full)
             return full.index_copy(0, sel, new)
 
-        true, dist, start = self._episodes(n, sel is None)
+        true, dist = self._draw(n)
+        start = self._initial_state(true)
         self.sim.reset(sel, state=start, params=true, disturbances=dist)
         idx = torch.randint(self.pool.batch_size, (n,), generator=g, device=self.device)
         hover = torch.rand((n,), generator=g, device=self.device) < self.cfg.hover_share
