@@ -59,7 +59,8 @@ class RewardWeights:
     Ω_z,cmd| / yaw_rate_scale) (the yaw rate is small next to the roll/pitch rates in the norm; without this term
     the heading drifts); thrust · exp(−|f_z −
     thrust_cmd| / thrust_scale) (m/s²); position · exp(−‖p − p_ref‖ / position_scale) (m); − smooth · ‖a −
-    a_prev‖²; − crash on termination."""
+    a_prev‖²; − crash on termination. The rate, yaw-rate and thrust terms apply where the policy's observer
+    reports those tracking errors (`Observer.tracking_errors`; xadap's does, the example's does not)."""
 
     alive: float = 0.2
     rate: float = 0.4

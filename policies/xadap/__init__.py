@@ -2,7 +2,9 @@
 module from a 1-s history), after Zhang, Loquercio, Tang, Wang, Malik, Mueller, "A learning-based quadcopter
 controller with extreme adaptation" (IEEE T-RO 2025). See docs/xadap.md.
 
-Modules: `outer_loop` (tilt-prioritised position controller), `network` (the torch networks), `controller`
+Modules: `interface` (observation layout, action mix, privileged vector, sizes), `step` (the one control
+step: observation, history, latent, action; the task spec), `outer_loop` (tilt-prioritised position
+controller), `network` (the torch networks), `controller`
 (`XAdapController`, registered as "xadap"), `checkpoint` (file format), `training` (phases 1 and 2; needs
 rsl-rl), `actor` (the rsl-rl model of phase 1).
 """
