@@ -12,16 +12,9 @@ from diffquad.envs.task import action_to_rotor_speeds
 from diffquad.trajectories import make_trajectory
 from policies.xadap.checkpoint import DEFAULT_CHECKPOINT, load_policy, save_policy
 from policies.xadap.interface import OBS_DIM, mix_actions
-from policies.xadap.network import XAdapPolicy
 from policies.xadap.outer_loop import TiltPrioritizedLoop
 from policies.xadap.step import XAdapObservation, XAdapStep, task_spec
-
-
-def random_policy(seed=0, history=48):
-    torch.manual_seed(seed)
-    pol = XAdapPolicy(history=history)
-    pol.normalizer.std.fill_(2.0)
-    return pol.eval()
+from test_xadap import random_policy  # pytest puts tests/ on sys.path
 
 
 def test_training_task_and_controller_give_identical_observations_histories_and_actions(tmp_path):
