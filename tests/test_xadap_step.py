@@ -2,6 +2,7 @@
 a flight of it is differentiable."""
 
 import torch
+from test_xadap import random_policy  # pytest puts tests/ on sys.path
 
 from diffquad import QuadParams, QuadSim
 from diffquad.control.registry import make_controller
@@ -14,7 +15,6 @@ from policies.xadap.checkpoint import DEFAULT_CHECKPOINT, load_policy, save_poli
 from policies.xadap.interface import OBS_DIM, mix_actions
 from policies.xadap.outer_loop import TiltPrioritizedLoop
 from policies.xadap.step import XAdapObservation, XAdapStep, task_spec
-from test_xadap import random_policy  # pytest puts tests/ on sys.path
 
 
 def test_training_task_and_controller_give_identical_observations_histories_and_actions(tmp_path):
