@@ -15,10 +15,11 @@ import torch
 
 from classical.geo import GeoController
 from classical.indi_adaptive import INDIAdaptiveController, INDIAdaptiveGains, nominal_effectiveness
-from diffquad.control.controller import ROTOR_SPEEDS, Observation
-from diffquad.control.sensors import observe
+from diffquad.control.controller import ROTOR_SPEEDS
+from diffquad.control.sensors import SensorNoise, observe
 from diffquad.core.disturbance import Disturbances
 from diffquad.core.params import QuadParams
+from diffquad.core.rotation import quat_rotate_inverse
 from diffquad.core.sim import QuadSim
 from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import make_trajectory
@@ -121,15 +122,23 @@ def test_interface_and_registry():
 
 
 def test_saturates_at_reference_limits():
-    ref = QuadParams.large_quad(batch=1)
+    """A goal 50 m above drives every rotor to 0.999 of the reference's top thrust (the thrust priority's cap);
+    a commanded fall at 9 m/s² (0.8 m/s² of specific thrust, below the floor) gives the thrust floor,
+    `min_thrust_ratio` (0.05) of the top thrust: ω = ω_max √0.999 and ω_max √0.05 for large_quad's
+    ω_max = 1000 rad/s, ω_min = 0 (hand values from the limits, not the code). A goal 50 m below asks for a flip:
+    the roll/pitch pattern is scaled into the box, rotors at both ends of [10⁻³ ω_max, ω_max]."""
+    ref = QuadParams.large_quad(batch=3)
+    assert ref.omega_max.tolist() == [1000.0] * 3 and ref.omega_min.tolist() == [0.0] * 3
     sim = QuadSim(ref, dt=0.01)
     c = INDIAdaptiveController()
     c.reset(ref)
-    traj = make_trajectory("hover", 1)
-    far = traj(sim.t)
-    far.pos = torch.tensor([[0.0, 0.0, 50.0]])  # far above: thrust saturates
-    w = c(observe(sim), far).rotor_speeds
-    assert w.max().item() <= 1000.0 + 1e-3 and w.min().item() >= 0.0
+    goal = make_trajectory("hover", 3)(sim.t)
+    goal.pos = torch.tensor([[0.0, 0.0, 50.0], [0.0, 0.0, 0.0], [0.0, 0.0, -50.0]])
+    goal.acc = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, -9.0], [0.0, 0.0, 0.0]])
+    w = c(observe(sim), goal).rotor_speeds
+    assert torch.allclose(w[0], torch.full((4,), 1000.0 * math.sqrt(0.999)), rtol=1e-5)
+    assert torch.allclose(w[1], torch.full((4,), 1000.0 * math.sqrt(0.05)), rtol=1e-5)
+    assert w[2].max().item() == pytest.approx(1000.0, rel=1e-5) and w[2].min().item() == pytest.approx(1.0, rel=1e-3)
 
 
 def test_reset_subset_only():
@@ -160,19 +169,34 @@ def test_reset_subset_only():
 
 
 def test_float64_and_gradients():
+    """d loss / d gains of a 1 s float64 circle flight (rotor 1 at 80 %, so the adaptation is active) against
+    central finite differences along one direction per gain vector."""
     B = 2
     ref = QuadParams.large_quad(batch=B, dtype=torch.float64)
-    gains = INDIAdaptiveGains(kx=torch.tensor([25.0, 25.0, 25.0], dtype=torch.float64)).requires_grad_()
-    c = INDIAdaptiveController(gains, dtype=torch.float64)
-    sim = QuadSim(ref, dt=0.01)
+    eff = torch.ones(B, 4, dtype=torch.float64)
+    eff[1, 0] = 0.8
     traj = make_trajectory("circle", B, dtype=torch.float64)
-    rec = fly(sim, c, traj, ref, 2.0)
-    assert rec.pos.dtype == torch.float64 and c.G.dtype == torch.float64
-    loss = (rec.pos - rec.pos_des).pow(2).sum()
-    loss.backward()
-    for name in ("kx", "kv", "kR", "kw"):
-        g = getattr(gains, name).grad
-        assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0, name
+
+    def loss_of(gains):
+        c = INDIAdaptiveController(gains, dtype=torch.float64)
+        rec = fly(QuadSim(ref.replace(motor_eff=eff), dt=0.01), c, traj, ref, 1.0)
+        assert rec.pos.dtype == torch.float64 and c.G.dtype == torch.float64
+        return (rec.pos - rec.pos_des).pow(2).sum()
+
+    base = {"kx": [25.0, 25.0, 25.0], "kv": [9.0, 9.0, 9.0], "kR": [300.0, 300.0, 100.0], "kw": [30.0, 30.0, 18.0]}
+    gains = INDIAdaptiveGains(**{k: torch.tensor(v, dtype=torch.float64) for k, v in base.items()}).requires_grad_()
+    loss_of(gains).backward()
+    dirs = {"kx": [1.0, -0.5, 2.0], "kv": [0.3, 1.0, -1.0], "kR": [10.0, -5.0, 3.0], "kw": [1.0, 2.0, -1.0]}
+    for name, d in dirs.items():
+        d = torch.tensor(d, dtype=torch.float64)
+        analytic = (getattr(gains, name).grad * d).sum().item()
+        h = 1e-4
+        lp, lm = (loss_of(INDIAdaptiveGains(**{**{k: torch.tensor(v, dtype=torch.float64) for k, v in base.items()},
+                                               name: torch.tensor(base[name], dtype=torch.float64) + sgn * h * d}))
+                  for sgn in (1.0, -1.0))
+        fd = (lp - lm).item() / (2 * h)
+        assert analytic == pytest.approx(fd, rel=1e-4, abs=1e-10), name
+        assert abs(fd) > 1e-8, name  # the direction moves the loss at all
 
 
 def test_gains_json_round_trip_and_validation(tmp_path):
@@ -194,11 +218,54 @@ def test_gains_json_round_trip_and_validation(tmp_path):
     assert math.isclose(float(INDIAdaptiveGains().filter_cutoff), 20.0)
 
 
+class _Spy:
+    """Geo that keeps every observation `fly` hands it."""
+
+    output_level = GeoController.output_level
+
+    def __init__(self):
+        self.geo, self.seen = GeoController(), []
+
+    def reset(self, reference, env_ids=None):
+        self.geo.reset(reference, env_ids)
+
+    def __call__(self, obs, ref):
+        self.seen.append(obs)
+        return self.geo(obs, ref)
+
+
 def test_observation_from_fly_matches_sensors():
-    """`fly` builds the same observation as `diffquad.control.sensors.observe` without noise."""
-    ref = QuadParams.large_quad(batch=1)
-    sim = QuadSim(ref, dt=0.01)
-    sim.step(sim.state.rotor * 1.01)
-    o = observe(sim)
-    manual = Observation(sim.state, sim.specific_force(), sim.state.rotor, sim.t)
-    assert torch.equal(o.specific_force, manual.specific_force) and torch.equal(o.rotor_speeds, manual.rotor_speeds)
+    """What `fly` shows the controller at instant k: the recorded true state, the env time k·dt, the rotor
+    speeds, and an accelerometer reading equal to Rᵀ(a − g) with a the central difference of the recorded
+    velocity (independent of `specific_force`: second-order accurate, ≈ 1e-3 m/s² here); with sensor noise the
+    readings scatter around the truth with the requested standard deviations."""
+    ref = QuadParams.large_quad(batch=2)
+    spy = _Spy()
+    rec = fly(QuadSim(ref, dt=0.01), spy, make_trajectory("circle", 2, duration=1.0), ref, 1.0)
+    assert len(spy.seen) == 100
+    for k in (0, 37, 99):
+        o = spy.seen[k]
+        assert torch.equal(o.state.pos, rec.pos[k]) and torch.equal(o.state.quat, rec.quat[k])
+        assert torch.equal(o.rotor_speeds, rec.rotor[k]) and torch.equal(o.state.omega, rec.omega[k])
+        assert torch.allclose(o.t, torch.full((2,), 0.01 * k), atol=1e-6)
+    g = torch.tensor([0.0, 0.0, -9.81])
+    for k in range(1, 99):
+        acc = (rec.vel[k + 1] - rec.vel[k - 1]) / 0.02
+        f = quat_rotate_inverse(rec.quat[k], acc - g)
+        assert torch.allclose(spy.seen[k].specific_force, f, atol=0.02), k
+    noise = SensorNoise(accel=0.5, gyro=0.1, rotor=20.0)
+    noisy = _Spy()
+    rec = fly(QuadSim(ref, dt=0.01), noisy, make_trajectory("hover", 2), ref, 1.0, sensor_noise=noise,
+              sensor_generator=torch.Generator().manual_seed(3))
+    ks = range(1, 99)
+    acc = [(rec.vel[k + 1] - rec.vel[k - 1]) / 0.02 for k in ks]
+    errors = {
+        "accel": torch.stack([noisy.seen[k].specific_force - quat_rotate_inverse(rec.quat[k], a - g)
+                              for k, a in zip(ks, acc)]),
+        "gyro": torch.stack([noisy.seen[k].state.omega - rec.omega[k] for k in ks]),
+        "rotor": torch.stack([noisy.seen[k].rotor_speeds - rec.rotor[k] for k in ks]),
+    }
+    for name, e in errors.items():
+        std = getattr(noise, name)
+        assert abs(e.std().item() - std) < 0.1 * std and abs(e.mean().item()) < 0.1 * std, name
+    assert torch.equal(noisy.seen[5].state.pos, rec.pos[5])  # position is not a sensor: always the truth
