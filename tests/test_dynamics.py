@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from diffquad import GRAVITY, QuadParams, QuadState, attach_point_mass, rollout, step, vehicle_model
+from diffquad.core.sim import QuadSim
 from diffquad.core.dynamics import body_wrench, derivatives
 from diffquad.core.rotation import quat_from_axis_angle, quat_to_rotmat
 from diffquad.core.vehicles import PRESETS
@@ -182,9 +183,10 @@ def test_rotor_aero_terms_match_rotorpy_formulas():
 
 
 def test_rotor_aero_terms_match_installed_rotorpy():
-    """Same check against RotorPy itself when the `bench` extra is installed."""
-    multirotor = pytest.importorskip("rotorpy.vehicles.multirotor")
-    hb = pytest.importorskip("rotorpy.vehicles.hummingbird_params")
+    """Same check against RotorPy 3.0.0 itself (in the `dev` extra)."""
+    from rotorpy.vehicles import hummingbird_params as hb
+    from rotorpy.vehicles import multirotor
+
     qp = dict(hb.quad_params)
     qp["k_flap"] = 2e-4
     vehicle = multirotor.Multirotor(qp, aero=True)
@@ -198,6 +200,53 @@ def test_rotor_aero_terms_match_installed_rotorpy():
         Fr, Mr = vehicle.compute_body_wrench(omega[0].numpy(), rotor[0].numpy(), air[0].numpy())
         np.testing.assert_allclose(F[0].numpy(), Fr, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(M[0].numpy(), Mr, rtol=1e-9, atol=1e-12)
+
+
+def test_trajectory_matches_rotorpy_multirotor():
+    """One second of open-loop flight, QuadSim (float64) against RotorPy 3.0.0's `Multirotor.step` (aero on,
+    first-order motors, DOP853 at rtol 1e-12: the reference ODE solution): RotorPy's Hummingbird with flapping,
+    starting at 1.1 m/s and 0.23 rad/s, fed the same rotor-speed command sequence (hover ± 3 % sinusoids per
+    rotor, the vehicle tumbles and travels 4.5 m). Positions agree to 1e-7 m with the default 4 RK4 substeps
+    (measured 3.8e-8 m) and to 5e-9 m with 8 (2.1e-9 m): the error falls 16× per halving, RK4's h⁴, so the two
+    integrate the same equations; attitudes agree to 5e-7 (measured 2.1e-7), rotor speeds to 1e-2 rad/s (2.7e-3)."""
+    from rotorpy.vehicles import hummingbird_params as hb
+    from rotorpy.vehicles import multirotor
+
+    qp = {**hb.quad_params, "k_flap": 2e-4}
+    p = QuadParams.hummingbird(dtype=F64).replace(k_flap=torch.tensor([2e-4], dtype=F64))
+    w_h = p.hover_rotor_speeds()[0].numpy()
+    T, dt = 100, 0.01
+    t = np.arange(T)[:, None] * dt
+    cmd = w_h * (1 + 0.03 * np.sin(2 * np.pi * t * np.array([1.0, 1.3, 0.7, 1.1]) + np.arange(4)))
+    v0, w0 = np.array([1.0, -0.5, 0.3]), np.array([0.1, -0.2, 0.05])
+    s = {"x": np.zeros(3), "v": v0, "q": np.array([0.0, 0.0, 0.0, 1.0]), "w": w0, "wind": np.zeros(3),
+         "rotor_speeds": w_h.copy()}
+    vehicle = multirotor.Multirotor(qp, initial_state=s, aero=True,
+                                    integrator_kwargs={"method": "DOP853", "rtol": 1e-12, "atol": 1e-13})
+    ref = []
+    for k in range(T):
+        s = vehicle.step(s, {"cmd_motor_speeds": cmd[k]}, dt)
+        ref.append(np.concatenate([s["x"], s["q"][[3, 0, 1, 2]], s["rotor_speeds"]]))
+    ref = np.array(ref)
+    assert np.abs(ref[-1, :3]).max() > 4.0 and abs(ref[-1, 3]) < 0.2  # far from hover: a real test
+
+    def fly_quadsim(substeps):
+        sim = QuadSim(p, dt=dt, substeps=substeps)
+        sim.reset(state=QuadState(pos=torch.zeros(1, 3, dtype=F64), vel=torch.tensor(v0[None]),
+                                  quat=torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=F64), omega=torch.tensor(w0[None]),
+                                  rotor=torch.tensor(w_h[None])))
+        out = []
+        for k in range(T):
+            st = sim.step(torch.tensor(cmd[k : k + 1]))
+            out.append(torch.cat([st.pos, st.quat, st.rotor], -1)[0].numpy())
+        return np.array(out)
+
+    default = QuadSim(p, dt=dt).substeps
+    assert default == 4
+    err = {n: np.abs(fly_quadsim(n) - ref) for n in (default, 8)}
+    pos = {n: e[:, :3].max() for n, e in err.items()}
+    assert pos[4] < 1e-7 and pos[8] < 5e-9 and pos[4] / pos[8] > 10
+    assert err[4][:, 3:7].max() < 5e-7 and err[4][:, 7:].max() < 1e-2  # quaternion (w, x, y, z); rotor rad/s of ~1000
 
 
 def test_payload_zero_offset_equals_pure_mass_change():
