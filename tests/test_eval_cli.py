@@ -14,7 +14,6 @@ from cli_scripts import ROOT, exit_code, load_script
 
 RUN = ROOT / "eval" / "run.py"
 
-pytest.importorskip("diffquad.control.registry")
 
 
 @pytest.fixture(scope="module")

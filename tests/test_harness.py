@@ -60,7 +60,8 @@ class PD:
 
 @pytest.fixture(scope="module")
 def geo_pair():
-    registry = pytest.importorskip("diffquad.control.registry")
+    from diffquad.control import registry
+
     return {n: (lambda n=n: registry.make_controller(n)) for n in ("geo", "geo-a")}
 
 

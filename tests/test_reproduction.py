@@ -1,0 +1,111 @@
+"""The numbers `docs/reproduction.md` states for this project in the `paper` setting, at the smallest size that
+separates right from wrong: Table II (no disturbance) with 25 trials per controller, the delay margins, and
+that an evaluation command gives byte-identical files in fresh processes and with 1 or 2 threads."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+from cli_scripts import ROOT, load_script
+
+
+@pytest.fixture(scope="module")
+def cli():
+    return load_script("eval_run_reproduction", "eval/run.py")
+
+
+def _run(cli, out, *argv) -> None:
+    assert cli.main([*argv, "--no_progress", "--out", str(out)]) == 0
+
+
+#: docs/reproduction.md, "No disturbance (Table II)", this project's `paper` column (100 trials, seed 42):
+#: (RMSE mean m, RMSE std m, heading mean deg, heading std deg) over the trials; the stds from that run's
+#: summary.json (`python eval/run.py --controller geo geo-a l1geo indi-a --num_trials 100`)
+TABLE_II_PAPER = {
+    "geo": (0.055, 0.0162, 0.319, 0.142),
+    "geo-a": (0.052, 0.0162, 0.319, 0.122),
+    "l1geo": (0.045, 0.0168, 0.216, 0.159),
+    "indi-a": (0.028, 0.0079, 0.238, 0.163),
+}
+
+
+@pytest.mark.slow
+def test_table_ii_paper_row_and_ranking(cli, tmp_path, capsys):
+    """25 trials per controller (another draw than the 100 of the docs: the trials depend on the batch size)
+    must land within 3 standard errors of the documented 100-trial mean, 3 σ₁₀₀ / √25 (RMSE ±0.005–0.010 m,
+    heading ±0.07–0.10°); measured 0.059 / 0.056 / 0.048 / 0.029 m. Ranking of the docs, indi-a < l1geo < geo,
+    checked on the paired trials (every controller flies the same trajectories): the mean per-trial difference
+    must be negative by more than 3 of its standard errors (measured −0.019 ± 0.002 and −0.011 ± 0.001 m)."""
+    n = 25
+    _run(cli, tmp_path, "--controller", *TABLE_II_PAPER, "--experiment", "no", "--num_trials", str(n))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["setting"] == "paper" and summary["seed"] == 42 and summary["num_trials"] == n
+    for name, (rmse, rmse_std, head, head_std) in TABLE_II_PAPER.items():
+        s = summary["controllers"][name]
+        assert s["success_rate"] == 1.0, name
+        assert abs(s["pos_rmse_mean"] - rmse) < 3 * rmse_std / math.sqrt(n), (name, s["pos_rmse_mean"])
+        assert abs(s["heading_err_mean_deg"] - head) < 3 * head_std / math.sqrt(n), (name, s["heading_err_mean_deg"])
+    per = {}
+    lines = (tmp_path / "trials.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    ci, ri = header.index("controller"), header.index("pos_rmse")
+    for line in lines[1:]:
+        row = line.split(",")
+        per.setdefault(row[ci], []).append(float(row[ri]))
+    for better, worse in (("indi-a", "l1geo"), ("l1geo", "geo")):
+        d = [a - b for a, b in zip(per[better], per[worse])]
+        mean = sum(d) / n
+        se = math.sqrt(sum((x - mean) ** 2 for x in d) / (n - 1) / n)
+        assert mean < -3 * se, (better, worse, mean, se)
+    capsys.readouterr()
+
+
+#: docs/reproduction.md, "Delay margin", this project's `paper` row (e_th 1 m, motor noise 50 rad/s):
+#: per controller the (lowest, highest) margin over the five trajectories, s
+DELAY_MARGINS_PAPER = {"geo": (0.07, 0.07), "geo-a": (0.05, 0.05), "l1geo": (0.0, 0.0), "indi-a": (0.02, 0.03)}
+
+
+@pytest.mark.slow
+def test_delay_margins_paper(cli, tmp_path, capsys):
+    """The delay margins of the docs, each within one control period (0.01 s): geo 0.07 s on the circle (the
+    paper's Fig. 5: 0.06 s, so within a step of the paper too) and on every trajectory, geo-a 0.05 s, l1geo
+    0.00 s, indi-a 0.02–0.03 s. Delays up to 0.09 s: the first unstable delay of each is in the sweep."""
+    _run(cli, tmp_path, "--controller", *DELAY_MARGINS_PAPER, "--delay_margin", "--max_delay", "0.09")
+    data = json.loads((tmp_path / "delay_margin.json").read_text())
+    assert data["e_th"] == 1.0 and data["setting"] == "paper"
+    for name, (lo, hi) in DELAY_MARGINS_PAPER.items():
+        margins = data["controllers"][name]["margins"]
+        assert set(margins) == {"hover", "circle", "random_easy", "random_medium", "random_hard"}
+        for traj, m in margins.items():
+            assert lo - 0.01 - 1e-9 <= m <= hi + 0.01 + 1e-9, (name, traj, m)
+    assert data["controllers"]["geo"]["margins"]["circle"] == pytest.approx(0.07, abs=0.01 + 1e-9)
+    assert data["controllers"]["l1geo"]["margins"]["circle"] == 0.0  # no delay survived at all
+    assert max(data["controllers"]["l1geo"]["margins"].values()) <= 0.01
+    capsys.readouterr()
+
+
+def _eval_in_fresh_process(out, threads: int) -> tuple[bytes, bytes]:
+    cmd = [sys.executable, str(ROOT / "eval" / "run.py"), "--controller", "geo", "indi-a", "--experiment", "wind",
+           "--num_trials", "64", "--duration", "0.5", "--threads", str(threads), "--no_progress", "--out", str(out)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    env.pop("OMP_NUM_THREADS", None)
+    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return (out / "summary.json").read_bytes(), (out / "trials.csv").read_bytes()
+
+
+@pytest.mark.slow
+def test_same_command_byte_identical_across_processes_and_threads(tmp_path):
+    """docs/eval.md: same seed → byte-identical JSON and CSV. Three fresh processes (a new torch, new hash
+    seeds), two on one thread and one on two threads, 64 trials of the paper's wind with motor noise."""
+    runs = [_eval_in_fresh_process(tmp_path / f"run{k}", threads) for k, threads in enumerate((1, 1, 2))]
+    assert runs[0][0] == runs[1][0] and runs[0][1] == runs[1][1]
+    assert runs[0][0] == runs[2][0] and runs[0][1] == runs[2][1]
+    summary = json.loads(runs[0][0])
+    assert summary["num_trials"] == 64 and summary["resolved"]["motor_noise"] == 50.0
+    assert runs[0][1].count(b"\n") == 1 + 2 * 64
