@@ -181,12 +181,73 @@ def test_delay_margin_batched_equals_sequential():
     assert res.max_err["pd"]["hover"][0] == pytest.approx(harness.HOVER_OFFSET, abs=1e-5)  # starts 0.2 m off
 
 
+class VerticalPD:
+    """Altitude-only PD at thrust level, T = m (g − k_p z − k_d ż), zero moments: a level vehicle whose
+    vertical loop near hover is linear, z̈ = (δT − d_z ż)/m with the thrust following its command through the
+    motors' first-order lag (τ_m)."""
+
+    name = "vpd"
+    output_level = THRUST_MOMENTS
+    dt = 0.01
+
+    def __init__(self, kp, kd):
+        self.kp, self.kd = kp, kd
+
+    def reset(self, reference_params, env_ids=None):
+        self.m = reference_params.mass
+
+    def __call__(self, obs, ref):
+        s = obs.state
+        a = -self.kp * (s.pos[:, 2] - ref.pos[:, 2]) - self.kd * (s.vel[:, 2] - ref.vel[:, 2])
+        return Command(thrust=self.m * (GRAVITY + a), moments=torch.zeros_like(s.pos))
+
+
+def _linear_delay_margin(kp, kd, max_steps, dt=0.01, m=0.75, tau=0.01, drag=0.62):
+    """Largest delay (s) at which the linearised, exactly discretised (zero-order hold) vertical loop of
+    `VerticalPD` on large_quad is stable: spectral radius < 1 of the loop with d periods of pure delay.
+    State (z, ż, δT); numpy only, independent of the simulator."""
+    import numpy as np
+
+    A = np.array([[0.0, 1.0, 0.0], [0.0, -drag / m, 1.0 / m], [0.0, 0.0, -1.0 / tau]])
+    M = np.zeros((4, 4))
+    M[:3, :3], M[2, 3] = A * dt, dt / tau
+    E, term = np.eye(4), np.eye(4)
+    for n in range(1, 40):  # exp(M): ‖M‖ ≈ 1, the series converges to machine precision
+        term = term @ M / n
+        E = E + term
+    Phi, Gam, K = E[:3, :3], E[:3, 3], -m * np.array([kp, kd, 0.0])
+    margin = None
+    for d in range(max_steps + 1):
+        C = np.zeros((3 + d, 3 + d))
+        C[:3, :3] = Phi + (np.outer(Gam, K) if d == 0 else 0.0)
+        if d:
+            C[:3, 2 + d] = Gam  # the command of d periods ago acts now
+            C[3, :3] = K
+            for i in range(1, d):
+                C[3 + i, 2 + i] = 1.0
+        if max(abs(np.linalg.eigvals(C))) >= 1.0:
+            return margin if margin is not None else 0.0
+        margin = d * dt
+    return margin
+
+
 def test_delay_margin_known_values():
-    # a large delay destabilises the PD loop; a threshold below the 0.2 m start offset fails at once
-    res = harness.delay_margin({"pd": PD}, max_delay=0.3, e_th=0.5, duration=1.5, trajectories=("hover",))
-    k = res.first_fail["pd"]["hover"]
-    assert k is not None and 0 < k < len(res.delays)
-    assert res.margins["pd"]["hover"] == pytest.approx(res.delays[k - 1])
+    """The harness's delay margin of a loop whose margin is known in closed form: `VerticalPD` at two gain
+    pairs whose linearised discrete loops lose stability at 3 and 4 periods of delay (spectral radius
+    0.973 → 1.025 and 0.984 → 1.016), so margins 0.02 s and 0.03 s. A 3 mm start offset keeps the flight
+    linear (no thrust saturation), e_th 10 mm and 4 s let the unstable delays' growth cross the threshold."""
+    gains = {"a": (200.0, 40.0), "b": (150.0, 30.0)}
+    expect = {n: _linear_delay_margin(*g, max_steps=6) for n, g in gains.items()}
+    assert expect == {"a": 0.02, "b": 0.03}
+    res = harness.delay_margin({n: (lambda g=g: VerticalPD(*g)) for n, g in gains.items()}, max_delay=0.06,
+                               e_th=0.01, duration=4.0, trajectories=("hover",), hover_offset=0.003)
+    for n in gains:
+        assert res.margins[n]["hover"] == pytest.approx(expect[n]), n
+        k = round(expect[n] / 0.01)
+        errs = res.max_err[n]["hover"]
+        assert errs[: k + 1] == pytest.approx([0.003] * (k + 1), abs=1e-5)  # stable: the start offset is the max
+        assert res.first_fail[n]["hover"] == k + 1 and errs[-1] > 0.1  # unstable from d* + 1 on
+    # a threshold below the 0.2 m start offset fails at once; one above every error never does
     tight = harness.delay_margin({"pd": PD}, max_delay=0.02, e_th=0.1, duration=0.3, trajectories=("hover",))
     assert tight.margins["pd"]["hover"] == 0.0 and tight.first_fail["pd"]["hover"] == 0
     loose = harness.delay_margin({"pd": PD}, max_delay=0.02, e_th=100.0, duration=0.3, trajectories=("hover",))
