@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -43,6 +44,11 @@ def _exit(mod, argv, capsys) -> tuple[int, str]:
 
 
 def test_tiny_run_round_trips_through_eval_run(tune, evalrun, tmp_path, capsys):
+    """One Adam step (lr 0.05 in log-gain units) from the `paper` gain set: Adam's first step is ±lr in every
+    coordinate with a gradient (m̂/√v̂ = sign g), so each written gain is the start's × e^±0.05 when the step
+    improved the held-out loss (it does here: 3.69e-5 → 3.38e-5 m²), else the start's; the charged budget is
+    B·H·(1 + backward factor) = 2 · 0.5 s · (1 + f). `eval/run.py --gains` flies exactly the written gains:
+    its record names them, and its RMSE differs from the same run with the start's gain set."""
     out = tmp_path / "g" / "gains.json"
     assert tune.main(["--controller", "geo", "--out", str(out), *TINY]) == 0
     capsys.readouterr()
@@ -50,15 +56,35 @@ def test_tiny_run_round_trips_through_eval_run(tune, evalrun, tmp_path, capsys):
     assert list(data) == ["geo"] and set(data["geo"]) == {"kx", "kv", "kR", "kw"}
     rec = json.loads((tmp_path / "g" / "gains.tune.json").read_text())
     assert rec["best_gains"] == data["geo"] and rec["options"]["controller"] == "geo"
-    assert [r["iteration"] for r in rec["history"]] == [0, 1] and rec["budget"]["env_seconds_charged"] > 0
+    paper = {"kx": [6.05327, 6.05327, 12.1065], "kv": [4.84262, 4.84262, 9.68523], "kR": [63.8298, 60.0, 40.5405],
+             "kw": [6.38298, 6.0, 4.05405]}  # classical/gain_sets.py, the paper's code's absolute gains
+    for k, v in paper.items():
+        assert rec["start_gains"][k] == pytest.approx(v, rel=1e-5), k
+    hist = rec["history"]
+    assert [r["iteration"] for r in hist] == [0, 1]
+    assert hist[1]["heldout_loss"] < hist[0]["heldout_loss"]
+    for k, v in paper.items():
+        ratios = [math.log(b / a) for a, b in zip(v, data["geo"][k])]
+        assert all(abs(abs(r) - 0.05) < 1e-4 for r in ratios), (k, ratios)
+    f = rec["budget"]["mean_backward_factor"]
+    assert f > 0.2 and rec["budget"]["env_seconds_charged"] == pytest.approx(2 * 0.5 * (1 + f), rel=1e-9)
     assert (tmp_path / "g" / "gains.png").stat().st_size > 0
     assert any((tmp_path / "g" / "gains_tb").iterdir())
     back = tuning.parse_gains("geo", out).to_dict()
     assert all(back[k] == pytest.approx(v, rel=1e-6) for k, v in data["geo"].items())
-    res = tmp_path / "eval"
-    code = evalrun.main(["--controller", "geo", "--gains", str(out), "--num_trials", "2", "--duration", "0.5",
-                         "--trajectory", "circle", "--out", str(res), "--no_progress"])
-    assert code == 0 and (res / "summary.json").is_file()
+    runs = {}
+    for name, gains in (("tuned", str(out)), ("start", "paper")):
+        res = tmp_path / name
+        code = evalrun.main(["--controller", "geo", "--gains", gains, "--num_trials", "2", "--duration", "0.5",
+                             "--trajectory", "circle", "--out", str(res), "--no_progress"])
+        assert code == 0
+        runs[name] = json.loads((res / "summary.json").read_text())
+    used = runs["tuned"]["resolved"]["gains"]["geo"]
+    for k, v in data["geo"].items():
+        assert used[k] == pytest.approx(v, rel=1e-5), k
+    rmse = {n: r["controllers"]["geo"]["pos_rmse_mean"] for n, r in runs.items()}
+    assert rmse["tuned"] != pytest.approx(rmse["start"], rel=1e-4)
+    capsys.readouterr()
     # never overwrites
     code, err = _exit(tune, ["--controller", "geo", "--out", str(out), *TINY], capsys)
     assert code == 2 and "exists" in err
