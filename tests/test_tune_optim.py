@@ -109,33 +109,77 @@ def test_gradients_finite_over_the_longest_default_horizon():
 
 
 def test_gradient_decay_and_window_shape_the_gradient():
-    full, z0, stream = _problem(batch=2, horizon=0.8)
-    trials = stream(2)
-    g_full = full.loss_grad(z0, trials).grad
-    dec, _, _ = _problem(batch=2, horizon=0.8, grad=GradConfig(decay=0.5))
-    win, _, _ = _problem(batch=2, horizon=0.8, grad=GradConfig(window=0.1))
-    g_dec, g_win = dec.loss_grad(z0, trials).grad, win.loss_grad(z0, trials).grad
-    for g in (g_dec, g_win):
-        assert bool(torch.isfinite(g).all()) and not torch.allclose(g, g_full)
-    assert float(g_dec.norm()) < float(g_full.norm())
+    """Decay γ multiplies a loss term's sensitivity by γ per simulator step its path crosses, and every
+    gain-dependent term crosses at least one: over n periods g(γ) = Σ_{j=1..n} c_j γ^j, a polynomial with no
+    constant term, so g at n values of γ predicts g at another (n = 2, 3). A window as long as the flight is
+    the full gradient; a window of one period detaches every recorded sample (each starts a window): zero."""
+    def grad(periods, **shaping):
+        prob, z0, stream = _problem(batch=2, horizon=0.01 * periods, dtype=torch.float64, grad=GradConfig(**shaping))
+        return prob.loss_grad(z0, stream(2)).grad
+
+    for n in (2, 3):
+        gams = [2.0 ** -j for j in range(n + 1)]  # 1, ½, (¼), and the one predicted
+        g = {gam: grad(n, decay=gam) for gam in gams}
+        V = torch.tensor([[gam ** (j + 1) for j in range(n)] for gam in gams[:n]], dtype=torch.float64)
+        c = torch.linalg.solve(V, torch.stack([g[gam] for gam in gams[:n]]))
+        predicted = sum(c[j] * gams[n] ** (j + 1) for j in range(n))
+        scale = float(g[1.0].abs().max())
+        assert scale > 1e-6
+        torch.testing.assert_close(g[gams[n]], predicted, rtol=1e-6, atol=1e-8 * scale)
+    assert float((g[0.5] - 0.5 * g[1.0]).abs().max()) > 0.1 * scale  # over 3 periods γ², γ³ weigh in
+    full = grad(3)
+    assert torch.equal(grad(3, window=1.0), full)
+    assert torch.equal(grad(3, window=0.01), torch.zeros_like(full))
     with pytest.raises(ValueError, match="decay"):
         GradConfig(decay=1.5)
 
 
 def test_loss_weights_add_heading_and_effort_terms():
+    """The weighted loss against the module docstring's formula typed in with numpy on the flight's own
+    recording: mean_k min(‖e‖², 25) + w_h mean_k wrap(ψ − ψ_d)² + w_u mean_k mean_i ((u − ω_hover)/ω_max)²,
+    with large_quad's ω_hover = √(m g / 4 k_t) = 490.7 rad/s and ω_max = 1000 rad/s."""
+    import numpy as np
+
+    from diffquad.optim.rollout import rollout
+
     base, z0, stream = _problem(batch=2, horizon=0.5)
-    weighted, _, _ = _problem(batch=2, horizon=0.5, loss=LossConfig(heading_weight=10.0, effort_weight=10.0))
+    weighted, _, _ = _problem(batch=2, horizon=0.5,
+                              loss=LossConfig(heading_weight=10.0, effort_weight=10.0))
     trials = stream(1)
     (l0,), _ = base.losses([z0], trials)
     (l1,), _ = weighted.losses([z0], trials)
-    assert l1 > l0
+    with torch.no_grad():
+        rec = rollout(base.build(base.values(z0), trials))
+    e2 = ((rec.pos - rec.pos_des) ** 2).sum(-1).double().numpy()
+    d = (rec.yaw - rec.yaw_des).double().numpy()
+    u = rec.command.double().numpy()
+    w_hover = math.sqrt(0.75 * 9.81 / (4 * 7.64e-6))
+    pos = np.minimum(e2, 25.0).mean(0)
+    heading = (np.arctan2(np.sin(d), np.cos(d)) ** 2).mean(0)
+    effort = (((u - w_hover) / 1000.0) ** 2).mean(-1).mean(0)
+    assert float(heading.max()) > 1e-6 and float(effort.max()) > 1e-6
+    assert l0 == pytest.approx(float(pos.mean()), rel=1e-5)
+    assert l1 == pytest.approx(float((pos + 10.0 * heading + 10.0 * effort).mean()), rel=1e-5)
     with pytest.raises(ValueError, match="heading_weight"):
         LossConfig(heading_weight=-1.0)
 
 
 # ---------------------------------------------------------------------- methods and budget
+def _heldout_loss_by_hand(prob, z) -> float:
+    """Held-out loss of z from a fresh rollout, the loss formula typed in (e_max 5 m, no extra terms)."""
+    from diffquad.optim.rollout import rollout
+
+    with torch.no_grad():
+        rec = rollout(prob.build(prob.values(z), prob.heldout))
+    e2 = ((rec.pos - rec.pos_des) ** 2).sum(-1).double()
+    return float(e2.clamp(max=25.0).mean(0).mean())
+
+
 @pytest.mark.parametrize("method", ["adam", "cmaes", "random"])
 def test_methods_charge_the_budget_and_keep_the_best_heldout(method):
+    """Charged env-seconds per iteration by the docs' rule (candidates × B × H; Adam B·H·(1 + backward
+    factor)), the start and the kept best scored again by hand on a fresh rollout of the held-out trials, and
+    from gains at half the tuned values (a held-out loss well above the tuned gains') every method improves."""
     prob, z0, _ = _problem(batch=2, horizon=0.3, scale=0.5, trajectory="circle")
     cfg = SearchConfig(method=method, iterations=2, eval_every=1, popsize=3, seed=1)
     res = search(prob, z0, cfg)
@@ -143,11 +187,15 @@ def test_methods_charge_the_budget_and_keep_the_best_heldout(method):
     assert [r["iteration"] for r in rows] == [0, 1, 2]
     per_iter = rows[1]["env_seconds"]
     if method == "adam":
-        assert per_iter > 2 * 0.3  # forward plus the measured backward cost
+        assert per_iter == pytest.approx(2 * 0.3 * (1 + rows[1]["backward_factor"]), rel=1e-9)
+        assert rows[1]["backward_factor"] > 0.2
     else:
         assert per_iter == pytest.approx((3 if method == "cmaes" else 4) * 2 * 0.3)
-    assert res.best.loss == min(r["heldout_loss"] for r in rows)
-    assert res.best.loss <= res.start.loss
+    second = 2 * 0.3 * (1 + rows[2]["backward_factor"]) if method == "adam" else per_iter
+    assert res.env_seconds == pytest.approx(per_iter + second, rel=1e-9)  # cumulative
+    assert res.start.loss == pytest.approx(_heldout_loss_by_hand(prob, z0), rel=1e-5)
+    assert res.best.loss == pytest.approx(_heldout_loss_by_hand(prob, res.best_z), rel=1e-5)
+    assert res.best.loss < 0.95 * res.start.loss, (res.best.loss, res.start.loss)
 
 
 def test_budget_stops_the_search():

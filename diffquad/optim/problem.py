@@ -68,7 +68,8 @@ class Problem:
         rec = rollout(flight, self.grad_cfg)
         loss = env_losses(rec, trials.reference_params, self.loss_cfg).mean()
         t1 = time.process_time()
-        (g,) = torch.autograd.grad(loss, zl, allow_unused=True)
+        # a loss with no graph (e.g. a truncation window of one period detaches every sample): zero gradient
+        (g,) = torch.autograd.grad(loss, zl, allow_unused=True) if loss.requires_grad else (None,)
         t2 = time.process_time()
         g = torch.zeros_like(zl) if g is None else g
         return GradResult(float(loss.detach()), g.detach().double().cpu(), t1 - t0, t2 - t1, flight.env_seconds)
