@@ -174,16 +174,44 @@ def test_failures_are_counted_and_contained():
 @pytest.mark.parametrize("name", ["mpc", "l1mpc"])
 @pytest.mark.parametrize("traj_name", ["hover", "circle"])
 def test_tracking_exact_model(name, traj_name):
-    ctrl, _, rmse = _flight(name, traj_name, duration=4.0, start=(0.2, -0.1, 0.1) if traj_name == "hover" else None)
-    assert float(rmse.max()) < 0.1, rmse
+    """Exact model, trajectory given. Circle (r 2 m, 0.2 Hz): RMSE < 2 mm (measured 0.37 mm mpc, 0.45 mm
+    l1mpc; docs/mpc.md: 5.8–6.0 ± 2.4 mm on random trajectories up to 25 m/s²). Hover from a 0.245 m offset:
+    the RMSE is the transient's (measured 0.075 m for both), and the vehicle settles within 2 mm."""
+    ctrl, rec, rmse = _flight(name, traj_name, duration=4.0,
+                              start=(0.2, -0.1, 0.1) if traj_name == "hover" else None)
+    if traj_name == "circle":
+        assert float(rmse.max()) < 0.002, rmse
+    else:
+        assert 0.05 < float(rmse.max()) < 0.09, rmse
+        assert float((rec.pos[-1] - rec.pos_des[-1]).norm()) < 0.002
     st = ctrl.trial_stats()
     assert int(st["mpc_failures"].sum()) == 0 and st["mpc_solves"].tolist() == [200]
 
 
+class _NoTrajectory:
+    """The MPC without its `set_trajectory`, so `fly` cannot hand it the reference: it extrapolates."""
+
+    def __init__(self, ctrl):
+        self.ctrl, self.name, self.output_level, self.dt = ctrl, ctrl.name, ctrl.output_level, ctrl.dt
+
+    def reset(self, reference_params, env_ids=None):
+        self.ctrl.reset(reference_params, env_ids)
+
+    def __call__(self, obs, ref):
+        return self.ctrl(obs, ref)
+
+
 @pytest.mark.slow
 def test_circle_without_trajectory_extrapolates():
-    _, _, rmse = _flight("mpc", "circle", duration=4.0, give_traj=False)
-    assert float(rmse.max()) < 0.1, rmse
+    """Taylor extrapolation of the reference over the horizon (circle, exact model): RMSE 1.3 mm measured,
+    3.4× the 0.37 mm with the trajectory given (test_tracking_exact_model); bounds 0.8–5 mm."""
+    true = QuadParams.large_quad(1)
+    ctrl = make_controller("mpc", dt=DT)
+    assert not hasattr(_NoTrajectory(ctrl), "set_trajectory")
+    rec = fly(QuadSim(true, DT), _NoTrajectory(ctrl), make_trajectory("circle", 1), true, 4.0)
+    rmse = float(metrics.position_rmse(rec.pos, rec.pos_des).max())
+    assert 0.0008 < rmse < 0.005, rmse
+    assert ctrl.trial_stats()["mpc_failures"].tolist() == [0]
 
 
 @pytest.mark.slow
