@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from diffquad import QuadParams, QuadSim, schedule_active
+from diffquad import QuadParams, QuadSim, QuadState, schedule_active
 from diffquad.scenarios import SCENARIOS, SwitchConfig, make_scenario, sample_switch_times
 
 NOM = QuadParams.large_quad()
@@ -217,16 +217,92 @@ def test_no_scenario_is_nominal():
     assert s.describe() == {}
 
 
+def _drag_flight(accel, kappa, dt):
+    """Positions [T+1,B,3] of a level vehicle with ẍ = c_k − κ ẋ, c_k [T,B,3] constant over period k, from
+    rest: the exact solution period by period (numpy)."""
+    import numpy as np
+
+    c = np.asarray(accel, dtype=np.float64)
+    x, v, out = np.zeros(c.shape[1:]), np.zeros(c.shape[1:]), [np.zeros(c.shape[1:])]
+    e = math.exp(-kappa * dt)
+    for ck in c:
+        vinf = ck / kappa
+        x = x + vinf * dt + (v - vinf) * (1 - e) / kappa
+        v = vinf + (v - vinf) * e
+        out.append(x.copy())
+    return np.stack(out)
+
+
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_end_to_end_hover(name):
-    B, dt = 4, 0.01
+    """Every scenario, 5 s open loop (float64) at the nominal hover speeds, against what its disturbance does
+    to the Table I vehicle (m 0.75 kg, planar drag 0.62 kg/s on each axis: κ = 0.827 1/s), by hand:
+    no / latency (a constant command delayed is the same command) / uncertainty (only the controllers'
+    model changes): the vehicle stays put; force (world, at the COM, on and off per its schedule) and wind
+    (drag κ (w − v)): the exact per-period solution of ẍ = c − κẋ, the body staying level. Over the first
+    0.05 s after each disturbance starts (before the tilt it causes matters): rotor effectiveness, vertical
+    acceleration g (mean k_eff − 1) and roll/pitch acceleration J⁻¹ Σ r_i × T_i (T_i = k_eff,i m g / 4);
+    torque, ω = J⁻¹τ Δt; payload, vertical acceleration −g m_p / (m + m_p)."""
+    F64 = torch.float64
+    nom = QuadParams.large_quad(dtype=F64)
+    B, dt, T, W = 4, 0.01, 500, 5
     kw = {"mode": "scaled"} if name == "uncertainty" else {}
-    s = make_scenario(name, **kw).sample(B, gen(13))
-    true = s.true_params(NOM)
-    ref = s.reference_params(NOM)
+    s = make_scenario(name, **kw).sample(B, gen(13), dtype=F64)
+    true = s.true_params(nom)
+    ref = s.reference_params(nom)
     ref.validate()
-    sim = QuadSim(true, dt, disturbances=s.disturbances(NOM, dt))
-    hover = NOM.expand(B).hover_rotor_speeds()
-    for _ in range(200):
+    dist = s.disturbances(nom, dt)
+    sim = QuadSim(true, dt, disturbances=dist)
+    sim.reset(state=QuadState.hover(nom.expand(B)))  # rotors at the nominal hover speeds, as commanded
+    hover = nom.expand(B).hover_rotor_speeds()
+    pos, omega, wind = [sim.state.pos.clone()], [sim.state.omega.clone()], []
+    for _ in range(T):
         state = sim.step(hover)
-    assert state.pos.shape == (B, 3) and torch.isfinite(state.pos).all() and not sim.diverged.any()
+        pos.append(state.pos.clone())
+        omega.append(state.omega.clone())
+        wind.append(sim.wind.clone())
+    pos, omega, wind = torch.stack(pos), torch.stack(omega), torch.stack(wind)
+    assert torch.isfinite(pos).all() and not sim.diverged.any()
+    kappa, g, m = 0.62 / 0.75, 9.81, 0.75
+    J = torch.tensor([0.0047, 0.005, 0.0074], dtype=F64)
+    t0 = torch.arange(T, dtype=F64) * dt  # start of each period
+    rows = torch.arange(B)
+    if name in ("no", "latency", "uncertainty"):
+        assert float(pos.abs().max()) < 1e-9
+        if name == "uncertainty":
+            assert not torch.allclose(ref.mass, true.mass)  # the reference is what differs
+        return
+    d = s.describe()
+    if name in ("force", "wind"):
+        if name == "force":
+            on = schedule_active(dist.force_switch, t0[:, None].expand(T, B))  # [T,B]
+            c = d["force"][None] / m * on[..., None]
+        else:
+            c = kappa * wind
+        expect = torch.as_tensor(_drag_flight(c.numpy(), kappa, dt))
+        assert float(expect.abs().max()) > 0.05  # the disturbance moves the vehicle
+        torch.testing.assert_close(pos, expect, rtol=0, atol=1e-3 * float(expect.abs().max()))
+        return
+    if name == "rotoreff":
+        eff = d["k_eff"]  # [B,4]
+        a = g * (eff.mean(-1) - 1.0)
+        z = pos[W, :, 2]
+        torch.testing.assert_close(z, 0.5 * a * (W * dt) ** 2, rtol=0.03, atol=1e-7)
+        arm = 0.166 / math.sqrt(2)
+        x_i = torch.tensor([1.0, 1.0, -1.0, -1.0], dtype=F64) * arm
+        y_i = torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=F64) * arm
+        thrust = eff * m * g / 4
+        alpha = torch.stack(((thrust * y_i).sum(-1) / J[0], -(thrust * x_i).sum(-1) / J[1]), -1)
+        torch.testing.assert_close(omega[W, :, :2], alpha * W * dt, rtol=0.03, atol=1e-4)
+        return
+    t1 = d["switch_times"][:, 0]  # first switch of every env, s
+    k1 = torch.ceil(t1 / dt - 1e-9).long()  # first period that starts with the disturbance on
+    if name == "torque":
+        w = omega[k1 + W, rows] - omega[k1, rows]
+        expect = d["torque"] / J * W * dt
+        torch.testing.assert_close(w, expect, rtol=0.03, atol=0.03 * float(expect.abs().max()))
+    else:  # payload
+        mp = d["payload_mass_ratio"] * m
+        a = -g * mp / (m + mp)
+        dz = pos[k1 + W, rows, 2] - pos[k1, rows, 2] - (pos[k1, rows, 2] - pos[k1 - 1, rows, 2]) * W
+        torch.testing.assert_close(dz, 0.5 * a * (W * dt) ** 2, rtol=0.05, atol=1e-6)
