@@ -1,5 +1,6 @@
 """Gradients through the simulator: gradcheck (float64 finite differences) and long-horizon finiteness."""
 
+import pytest
 import torch
 
 from diffquad import QuadParams, QuadState, rollout
@@ -65,3 +66,41 @@ def test_gradients_finite_over_500_steps():
     loss.backward()
     assert torch.isfinite(cmd.grad).all() and torch.isfinite(mass.grad).all()
     assert cmd.grad.abs().sum() > 0 and mass.grad.abs().sum() > 0
+
+
+def _directional_check(controller, experiment, motor_noise=0.0, horizon=0.6):
+    """d loss / d z (autograd) of a tuning problem along a fixed direction against the central difference of
+    the float64 loss, and the loss it flies: a rollout through `experiment` (and motor noise), the same noise
+    and wind draws for every evaluation (the simulator is re-seeded per rollout)."""
+    import math
+
+    from classical import tuning
+    from diffquad.optim import Problem, TrialStream
+
+    make_kw = {"dtype": F64, "motor_noise": motor_noise}
+    stream = TrialStream(experiment, "random", 2, 0, horizon, 2, horizon, make_kw)
+    base = tuning.gains_class(controller)()
+    space = tuning.gain_space(controller)
+    prob = Problem(space, tuning.make_builder(controller, base, dtype=F64), stream, stream.heldout(), dtype=F64)
+    z0 = space.encode(base.as_dict())
+    trials = stream(1)
+    r = prob.loss_grad(z0, trials)
+    d = torch.randn(z0.shape, generator=torch.Generator().manual_seed(5), dtype=F64)
+    d = d / d.norm()
+    h = 1e-6  # l1geo's loss curves fast: h = 1e-5 is 1e-4 off, 1e-6 and 1e-7 agree with autograd to 1e-6
+    (lp, lm), _ = prob.losses([z0 + h * d, z0 - h * d], trials)
+    fd = (lp - lm) / (2 * h)
+    analytic = float((r.grad * d).sum())
+    assert math.isfinite(r.loss) and abs(fd) > 1e-9, (controller, experiment, fd)
+    assert analytic == pytest.approx(fd, rel=1e-4, abs=1e-12), (controller, experiment, analytic, fd)
+    return r
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller, experiment, noise", [("geo-a", "wind", 0.0), ("l1geo", "latency", 0.0),
+                                                           ("indi-a", "no", 20.0)])
+def test_controller_gradients_match_finite_differences_through_disturbances(controller, experiment, noise):
+    """The tuner's controllers other than geo (tests/test_tune_optim.py checks geo) against float64 central
+    differences, each through one disturbance the tuner offers: geo-a in Dryden wind, l1geo with 0.02 s of
+    actuation latency (backward through the latency buffer), indi-a with 20 rad/s motor noise."""
+    _directional_check(controller, experiment, noise, horizon=0.5)

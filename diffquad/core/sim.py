@@ -476,7 +476,10 @@ class QuadSim:
         cmd = command.to(self.device, self.dtype)
         if self._latency is not None:
             head = self.steps % self._buf_len
-            self._buf[head] = cmd  # ring buffer slot write (no new allocation)
+            if cmd.requires_grad or self._buf.requires_grad:  # in place would break backward through the delay
+                self._buf = self._buf.index_copy(0, torch.tensor([head], device=self.device), cmd[None])
+            else:
+                self._buf[head] = cmd  # ring buffer slot write (no new allocation)
             slot = (head - self._latency) % self._buf_len  # [B]
             cmd = self._buf.gather(0, slot[None, :, None].expand(1, -1, 4)).squeeze(0)
         m = self.model()
