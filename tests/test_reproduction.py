@@ -109,3 +109,37 @@ def test_same_command_byte_identical_across_processes_and_threads(tmp_path):
     summary = json.loads(runs[0][0])
     assert summary["num_trials"] == 64 and summary["resolved"]["motor_noise"] == 50.0
     assert runs[0][1].count(b"\n") == 1 + 2 * 64
+
+
+def test_aqb_quad_is_the_paper_codes_vehicle():
+    """`aqb_quad` against the vehicle file of the paper's code, github valmik/AdaptiveQuadBench at ee7df29,
+    aqb/quad_param/quadrotor.py (values typed in from it): mass 0.826 kg; Ixx, Iyy, Izz 0.0047, 0.005,
+    0.0074 kg m² (products 0); rotors at d = 0.166 m, ±45° (r1 front left, r2 front right, r3 back right, r4
+    back left), directions (1, −1, 1, −1), efficiencies 1; k_eta 7.64e-6, k_m 7.64e-6 · 0.0140; k_d 1.19e-4,
+    k_z 2.32e-4, k_flap 0; c_Dx/y/z 0; tau_m 0.005 s; rotor speeds [0, 1000] rad/s; motor_noise_std 50 rad/s
+    (here the `paper` setting's motor noise). Its planar drag 0.62 sits under keys cd1x/y/z that the
+    simulator fork does not read (it reads cd1_x), so none is applied: 0 here."""
+    import torch
+
+    from diffquad.core.params import QuadParams
+    from diffquad.evaluation.settings import get_setting
+
+    p = QuadParams.preset("aqb_quad", dtype=torch.float64)
+    scalar = {"mass": 0.826, "arm_length": 0.166, "k_thrust": 7.64e-6, "k_torque": 7.64e-6 * 0.0140,
+              "tau_motor": 0.005, "omega_min": 0.0, "omega_max": 1000.0, "k_flap": 0.0, "k_h": 0.0,
+              "rotor_lift": 0.0}
+    for name, v in scalar.items():
+        assert float(getattr(p, name)[0]) == pytest.approx(v, rel=1e-12, abs=1e-15), name
+    torch.testing.assert_close(p.inertia[0], torch.diag(torch.tensor([0.0047, 0.005, 0.0074], dtype=torch.float64)))
+    torch.testing.assert_close(p.rotor_drag[0], torch.tensor([1.19e-4, 1.19e-4, 2.32e-4], dtype=torch.float64))
+    for name in ("drag", "drag_quad", "com"):
+        assert float(getattr(p, name).abs().max()) == 0.0, name
+    assert p.motor_eff[0].tolist() == [1.0] * 4
+    s = 0.166 * math.sin(math.pi / 4)
+    hubs = torch.tensor([[s, s, 0.0], [s, -s, 0.0], [-s, -s, 0.0], [-s, s, 0.0]], dtype=torch.float64)
+    torch.testing.assert_close(p.rotor_positions()[0], hubs)
+    # the yaw row of the allocation matrix: rotor_directions (1, −1, 1, −1) · k_m / k_eta
+    G = p.allocation_matrix()[0]
+    assert torch.sign(G[3]).tolist() == [1.0, -1.0, 1.0, -1.0]
+    assert G[3, 0].item() == pytest.approx(0.0140, rel=1e-12)
+    assert get_setting("paper").motor_noise == 50.0 and get_setting("paper").vehicle == "aqb_quad"
