@@ -143,3 +143,27 @@ def test_aqb_quad_is_the_paper_codes_vehicle():
     assert torch.sign(G[3]).tolist() == [1.0, -1.0, 1.0, -1.0]
     assert G[3, 0].item() == pytest.approx(0.0140, rel=1e-12)
     assert get_setting("paper").motor_noise == 50.0 and get_setting("paper").vehicle == "aqb_quad"
+
+
+@pytest.mark.slow
+def test_tuner_lowers_heldout_rmse_on_fresh_trials(tmp_path, capsys):
+    """docs/tuning.md: tuning geo in `paper` lowers the RMSE of trials it never saw (default run: 0.058 →
+    0.014 m at `eval/run.py --seed 1000`). Small: 3 Adam steps (lr 0.2) on 2 trials of 1 s, then 8 fresh
+    trials of 2 s at seed 1000 with the written gains against the `paper` gains they started from
+    (measured 0.070 → 0.035 m with 4 steps on 1.5 s): at least 25 % lower."""
+    tune = load_script("tune_gains_reproduction", "train/tune_gains.py")
+    out = tmp_path / "gains.json"
+    assert tune.main(["--controller", "geo", "--out", str(out), "--iterations", "3", "--eval_every", "3",
+                      "--batch", "2", "--heldout_trials", "2", "--horizon", "1", "--heldout_duration", "1",
+                      "--lr", "0.2", "--no_progress"]) == 0
+    rec = json.loads((tmp_path / "gains.tune.json").read_text())
+    assert rec["heldout"]["best"]["rmse"] < rec["heldout"]["start"]["rmse"]
+    cli = load_script("eval_run_tuned", "eval/run.py")
+    rmse = {}
+    for name, gains in (("tuned", str(out)), ("paper", "paper")):
+        _run(cli, tmp_path / name, "--controller", "geo", "--gains", gains, "--seed", "1000", "--num_trials", "8",
+             "--duration", "2")
+        rmse[name] = json.loads((tmp_path / name / "summary.json").read_text())["controllers"]["geo"]["pos_rmse_mean"]
+    assert rmse["paper"] == pytest.approx(0.070, abs=0.005)  # the starting point, measured
+    assert rmse["tuned"] < 0.75 * rmse["paper"], rmse
+    capsys.readouterr()
