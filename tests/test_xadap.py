@@ -187,17 +187,23 @@ def test_eval_cli_checkpoint_flag_errors(tmp_path):
     assert geo.returncode == 2 and "learned controller" in geo.stderr
 
 
+@pytest.mark.slow
 def test_short_training_is_deterministic_and_updates_the_policy():
-    """Two short PPO runs with one seed give the same weights, different from the initial ones. (A measurable
-    rise of the mean reward needs ≈ 5 × 10⁵ samples on this task, minutes of CPU: see docs/xadap.md for the
-    training curve; it is not checked here.)"""
+    """Two short PPO runs with one seed on the default path (phase 1's simulator compiled, `TrainConfig()`'s
+    `compile_sim`) give the same weights, different from the initial ones. The first run compiles the
+    substep (≈ 30 s of CPU with a cold inductor cache), the second reuses it. (A measurable rise of the mean
+    reward needs ≈ 5 × 10⁵ samples on this task, minutes of CPU: see docs/xadap.md for the training curve;
+    it is not checked here.)"""
     pytest.importorskip("rsl_rl")
+    from diffquad.core.sim import control_period
     from policies.xadap.training import TrainConfig, _make_runner
 
-    cfg = TrainConfig(num_envs=32, iterations=2, steps_per_env=8, seed=3, compile_sim=False)
+    cfg = TrainConfig(num_envs=16, iterations=2, steps_per_env=4, seed=3)
+    assert cfg.compile_sim is True
 
     def run():
         runner = _make_runner(cfg, None)
+        assert runner.env.task.sim._period is not control_period  # the compiled period
         init = {k: v.clone() for k, v in runner.alg.actor.state_dict().items()}
         runner.learn(cfg.iterations)
         return init, runner.alg.actor.state_dict()
