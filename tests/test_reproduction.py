@@ -65,6 +65,40 @@ def test_table_ii_paper_row_and_ranking(cli, tmp_path, capsys):
     capsys.readouterr()
 
 
+#: docs/reproduction.md, the per-disturbance table's `paper` rows (100 trials, seed 42): controller →
+#: (RMSE mean m, RMSE std m, heading mean deg, heading std deg), the stds from that run's summary.json
+#: (`python eval/run.py --controller geo geo-a l1geo indi-a --experiment EXP --num_trials 100`); None: the
+#: controller fails every trial
+PER_DISTURBANCE_PAPER = {
+    "wind": {"geo": (0.137, 0.053, 0.38, 0.200), "geo-a": (0.136, 0.049, 0.38, 0.176),
+             "l1geo": (0.116, 0.044, 0.28, 0.192), "indi-a": (0.074, 0.027, 0.30, 0.195)},
+    "latency": {"geo": (0.055, 0.016, 0.34, 0.140), "geo-a": (0.052, 0.016, 0.37, 0.119), "l1geo": None,
+                "indi-a": (0.028, 0.008, 0.26, 0.161)},
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("experiment", list(PER_DISTURBANCE_PAPER))
+def test_per_disturbance_paper_rows(cli, tmp_path, capsys, experiment):
+    """Two rows of the per-disturbance table in `paper`, 20 trials per controller within 3 standard errors of
+    the 100-trial means (3 σ₁₀₀ / √20); in the latency experiment (0.02 s) l1geo fails every trial, as its
+    0.00-s delay margin predicts, and the others fly as without latency."""
+    n = 20
+    _run(cli, tmp_path, "--controller", *PER_DISTURBANCE_PAPER[experiment], "--experiment", experiment,
+         "--num_trials", str(n))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for name, row in PER_DISTURBANCE_PAPER[experiment].items():
+        s = summary["controllers"][name]
+        if row is None:
+            assert s["success_rate"] == 0.0 and s["pos_rmse_mean"] is None, (name, s)
+            continue
+        rmse, rmse_std, head, head_std = row
+        assert s["success_rate"] == 1.0, name
+        assert abs(s["pos_rmse_mean"] - rmse) < 3 * rmse_std / math.sqrt(n), (name, s["pos_rmse_mean"])
+        assert abs(s["heading_err_mean_deg"] - head) < 3 * head_std / math.sqrt(n), (name, s["heading_err_mean_deg"])
+    capsys.readouterr()
+
+
 #: docs/reproduction.md, "Delay margin", this project's `paper` row (e_th 1 m, motor noise 50 rad/s):
 #: per controller the (lowest, highest) margin over the five trajectories, s
 DELAY_MARGINS_PAPER = {"geo": (0.07, 0.07), "geo-a": (0.05, 0.05), "l1geo": (0.0, 0.0), "indi-a": (0.02, 0.03)}
