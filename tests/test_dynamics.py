@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from diffquad import GRAVITY, QuadParams, QuadState, attach_point_mass, rollout, step, vehicle_model
-from diffquad.core.sim import QuadSim
 from diffquad.core.dynamics import body_wrench, derivatives
 from diffquad.core.rotation import quat_from_axis_angle, quat_to_rotmat
+from diffquad.core.sim import QuadSim
 from diffquad.core.vehicles import PRESETS
 
 F64 = torch.float64

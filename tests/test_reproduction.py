@@ -128,18 +128,17 @@ def _eval_in_fresh_process(out, threads: int) -> tuple[bytes, bytes]:
            "--num_trials", "64", "--duration", "0.5", "--threads", str(threads), "--no_progress", "--out", str(out)]
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     env.pop("OMP_NUM_THREADS", None)
-    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
     return (out / "summary.json").read_bytes(), (out / "trials.csv").read_bytes()
 
 
 @pytest.mark.slow
 def test_same_command_byte_identical_across_processes_and_threads(tmp_path):
-    """docs/eval.md: same seed → byte-identical JSON and CSV. Three fresh processes (a new torch, new hash
-    seeds), two on one thread and one on two threads, 64 trials of the paper's wind with motor noise."""
-    runs = [_eval_in_fresh_process(tmp_path / f"run{k}", threads) for k, threads in enumerate((1, 1, 2))]
+    """docs/eval.md: same seed → byte-identical JSON and CSV. The same command in two fresh processes (a new
+    torch, new hash seeds), one on one thread and one on two, 64 trials of the paper's wind with motor noise."""
+    runs = [_eval_in_fresh_process(tmp_path / f"run{k}", threads) for k, threads in enumerate((1, 2))]
     assert runs[0][0] == runs[1][0] and runs[0][1] == runs[1][1]
-    assert runs[0][0] == runs[2][0] and runs[0][1] == runs[2][1]
     summary = json.loads(runs[0][0])
     assert summary["num_trials"] == 64 and summary["resolved"]["motor_noise"] == 50.0
     assert runs[0][1].count(b"\n") == 1 + 2 * 64

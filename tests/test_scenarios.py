@@ -235,7 +235,7 @@ def _drag_flight(accel, kappa, dt):
 
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_end_to_end_hover(name):
-    """Every scenario, 5 s open loop (float64) at the nominal hover speeds, against what its disturbance does
+    """Every scenario, open loop (float64; up to 5 s) at the nominal hover speeds, against what its disturbance does
     to the Table I vehicle (m 0.75 kg, planar drag 0.62 kg/s on each axis: κ = 0.827 1/s), by hand:
     no / latency (a constant command delayed is the same command) / uncertainty (only the controllers'
     model changes): the vehicle stays put; force (world, at the COM, on and off per its schedule) and wind
@@ -245,9 +245,14 @@ def test_end_to_end_hover(name):
     torque, ω = J⁻¹τ Δt; payload, vertical acceleration −g m_p / (m + m_p)."""
     F64 = torch.float64
     nom = QuadParams.large_quad(dtype=F64)
-    B, dt, T, W = 4, 0.01, 500, 5
+    B, dt, W = 4, 0.01, 5
     kw = {"mode": "scaled"} if name == "uncertainty" else {}
     s = make_scenario(name, **kw).sample(B, gen(13), dtype=F64)
+    d = s.describe()
+    # periods flown: to past each env's first switch (≤ 4.5 s) + W where the check needs it, else 1 s
+    T = {"force": 500, "wind": 200, "rotoreff": W + 1}.get(name, 100)
+    if name in ("torque", "payload"):
+        T = int(math.ceil(float(d["switch_times"][:, 0].max()) / dt)) + W + 2
     true = s.true_params(nom)
     ref = s.reference_params(nom)
     ref.validate()
@@ -272,7 +277,6 @@ def test_end_to_end_hover(name):
         if name == "uncertainty":
             assert not torch.allclose(ref.mass, true.mass)  # the reference is what differs
         return
-    d = s.describe()
     if name in ("force", "wind"):
         if name == "force":
             on = schedule_active(dist.force_switch, t0[:, None].expand(T, B))  # [T,B]
