@@ -92,7 +92,6 @@ def test_a_failing_compile_falls_back_to_eager_with_a_warning(monkeypatch):
 def test_training_compiles_phase_one_only():
     """`train/xadap.py` steps phase 1's simulator compiled by default (`TrainConfig.compile_sim`), and a task
     config carries the choice to its simulator (eager unless asked)."""
-    pytest.importorskip("rsl_rl")
     from diffquad.envs.task import QuadTask, TaskConfig
     from policies.xadap.outer_loop import TiltPrioritizedLoop
     from policies.xadap.training import TrainConfig, _make_runner, task_config

@@ -66,7 +66,6 @@ def test_action_mapping_is_thrust_linear_and_invertible():
 
 
 def test_torchrl_adapter_passes_check_env_specs():
-    pytest.importorskip("torchrl")
     from torchrl.envs.utils import check_env_specs
 
     from diffquad.envs import TorchRLEnv
@@ -78,7 +77,6 @@ def test_torchrl_adapter_passes_check_env_specs():
 
 
 def test_torchrl_partial_reset_touches_only_masked_envs():
-    pytest.importorskip("torchrl")
     from tensordict import TensorDict
 
     from diffquad.envs import TorchRLEnv

@@ -194,7 +194,6 @@ def test_short_training_is_deterministic_and_updates_the_policy():
     substep (≈ 30 s of CPU with a cold inductor cache), the second reuses it. (A measurable rise of the mean
     reward needs ≈ 5 × 10⁵ samples on this task, minutes of CPU: see docs/xadap.md for the training curve;
     it is not checked here.)"""
-    pytest.importorskip("rsl_rl")
     from diffquad.core.sim import control_period
     from policies.xadap.training import TrainConfig, _make_runner
 
@@ -221,7 +220,6 @@ def test_short_training_raises_the_mean_reward():
     of tilt and 1.5 rad/s, mid-size vehicles, no disturbance) raise the return of the deterministic policy on a
     fixed set of 256 evaluation episodes (2 s; the return of an episode stops at its termination). Measured:
     24 → 93 (8 iterations: 24 → 34)."""
-    pytest.importorskip("rsl_rl")
     from tensordict import TensorDict
 
     from diffquad.envs import QuadTask, TaskConfig
@@ -366,7 +364,6 @@ def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):
     """Phase 2 resumes its encoder only when it regressed the latent of today's latest phase-1 checkpoint (after
     phase 1 went on it starts afresh); a fresh phase 1 into a folder with checkpoints is refused (phase 2 would
     take the other run's latest checkpoint)."""
-    pytest.importorskip("rsl_rl")
     from policies.xadap.training import TrainConfig, train
 
     small = dict(num_envs=16, steps_per_env=4, adaptation_envs=8, adaptation_batch=4, seed=5, compile_sim=False)
@@ -399,7 +396,6 @@ def test_torchrun_processes_get_their_own_gpu_and_rank_zero_alone_writes(tmp_pat
     cuda:<LOCAL_RANK>, a CPU device is a clear error (here, without a GPU, the CLI exits 2 before any work); a
     worker rank trains phase 1 and writes no summary or policy; loading the phase-1 actor (phase 2, rank 0 alone)
     does not join the process group."""
-    pytest.importorskip("rsl_rl")
     from policies.xadap.training import TrainConfig, distributed_device, load_phase1_actor, train
 
     assert distributed_device("cpu", {}) == ("cpu", 0, 1)
