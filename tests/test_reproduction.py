@@ -1,6 +1,8 @@
-"""The numbers `docs/reproduction.md` states for this project in the `paper` setting, at the smallest size that
-separates right from wrong: Table II (no disturbance) with 25 trials per controller, the delay margins, and
-that an evaluation command gives byte-identical files in fresh processes and with 1 or 2 threads."""
+"""Claims of the docs, at the smallest size that separates right from wrong: `docs/reproduction.md`'s numbers
+for this project in the `paper` setting (Table II with 25 trials per controller and its ranking, two rows of
+the per-disturbance table, the delay margins), `aqb_quad` against the paper code's vehicle file, the tuner
+lowering the RMSE of fresh trials (docs/tuning.md), and byte-identical result files from one command in fresh
+processes on 1 or 2 threads (docs/eval.md)."""
 
 from __future__ import annotations
 
