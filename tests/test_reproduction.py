@@ -1,0 +1,204 @@
+"""Claims of the docs, at the smallest size that separates right from wrong: `docs/reproduction.md`'s numbers
+for this project in the `paper` setting (Table II with 25 trials per controller and its ranking, two rows of
+the per-disturbance table, the delay margins), `aqb_quad` against the paper code's vehicle file, the tuner
+lowering the RMSE of fresh trials (docs/tuning.md), and byte-identical result files from one command in fresh
+processes on 1 or 2 threads (docs/eval.md)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+from cli_scripts import ROOT, load_script
+
+
+@pytest.fixture(scope="module")
+def cli():
+    return load_script("eval_run_reproduction", "eval/run.py")
+
+
+def _run(cli, out, *argv) -> None:
+    assert cli.main([*argv, "--no_progress", "--out", str(out)]) == 0
+
+
+#: docs/reproduction.md, "No disturbance (Table II)", this project's `paper` column (100 trials, seed 42):
+#: (RMSE mean m, RMSE std m, heading mean deg, heading std deg) over the trials; the stds from that run's
+#: summary.json (`python eval/run.py --controller geo geo-a l1geo indi-a --num_trials 100`)
+TABLE_II_PAPER = {
+    "geo": (0.055, 0.0162, 0.319, 0.142),
+    "geo-a": (0.052, 0.0162, 0.319, 0.122),
+    "l1geo": (0.045, 0.0168, 0.216, 0.159),
+    "indi-a": (0.028, 0.0079, 0.238, 0.163),
+}
+
+
+@pytest.mark.slow
+def test_table_ii_paper_row_and_ranking(cli, tmp_path, capsys):
+    """25 trials per controller (another draw than the 100 of the docs: the trials depend on the batch size)
+    must land within 3 standard errors of the documented 100-trial mean, 3 σ₁₀₀ / √25 (RMSE ±0.005–0.010 m,
+    heading ±0.07–0.10°); measured 0.059 / 0.056 / 0.048 / 0.029 m. Ranking of the docs, indi-a < l1geo < geo,
+    checked on the paired trials (every controller flies the same trajectories): the mean per-trial difference
+    must be negative by more than 3 of its standard errors (measured −0.019 ± 0.002 and −0.011 ± 0.001 m)."""
+    n = 25
+    _run(cli, tmp_path, "--controller", *TABLE_II_PAPER, "--experiment", "no", "--num_trials", str(n))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["setting"] == "paper" and summary["seed"] == 42 and summary["num_trials"] == n
+    for name, (rmse, rmse_std, head, head_std) in TABLE_II_PAPER.items():
+        s = summary["controllers"][name]
+        assert s["success_rate"] == 1.0, name
+        assert abs(s["pos_rmse_mean"] - rmse) < 3 * rmse_std / math.sqrt(n), (name, s["pos_rmse_mean"])
+        assert abs(s["heading_err_mean_deg"] - head) < 3 * head_std / math.sqrt(n), (name, s["heading_err_mean_deg"])
+    per = {}
+    lines = (tmp_path / "trials.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    ci, ri = header.index("controller"), header.index("pos_rmse")
+    for line in lines[1:]:
+        row = line.split(",")
+        per.setdefault(row[ci], []).append(float(row[ri]))
+    for better, worse in (("indi-a", "l1geo"), ("l1geo", "geo")):
+        d = [a - b for a, b in zip(per[better], per[worse])]
+        mean = sum(d) / n
+        se = math.sqrt(sum((x - mean) ** 2 for x in d) / (n - 1) / n)
+        assert mean < -3 * se, (better, worse, mean, se)
+    capsys.readouterr()
+
+
+#: docs/reproduction.md, the per-disturbance table's `paper` rows (100 trials, seed 42): controller →
+#: (RMSE mean m, RMSE std m, heading mean deg, heading std deg), the stds from that run's summary.json
+#: (`python eval/run.py --controller geo geo-a l1geo indi-a --experiment EXP --num_trials 100`); None: the
+#: controller fails every trial
+PER_DISTURBANCE_PAPER = {
+    "wind": {"geo": (0.137, 0.053, 0.38, 0.200), "geo-a": (0.136, 0.049, 0.38, 0.176),
+             "l1geo": (0.116, 0.044, 0.28, 0.192), "indi-a": (0.074, 0.027, 0.30, 0.195)},
+    "latency": {"geo": (0.055, 0.016, 0.34, 0.140), "geo-a": (0.052, 0.016, 0.37, 0.119), "l1geo": None,
+                "indi-a": (0.028, 0.008, 0.26, 0.161)},
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("experiment", list(PER_DISTURBANCE_PAPER))
+def test_per_disturbance_paper_rows(cli, tmp_path, capsys, experiment):
+    """Two rows of the per-disturbance table in `paper`, 20 trials per controller within 3 standard errors of
+    the 100-trial means (3 σ₁₀₀ / √20); in the latency experiment (0.02 s) l1geo fails every trial, as its
+    0.00-s delay margin predicts, and the others fly as without latency."""
+    n = 20
+    _run(cli, tmp_path, "--controller", *PER_DISTURBANCE_PAPER[experiment], "--experiment", experiment,
+         "--num_trials", str(n))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for name, row in PER_DISTURBANCE_PAPER[experiment].items():
+        s = summary["controllers"][name]
+        if row is None:
+            assert s["success_rate"] == 0.0 and s["pos_rmse_mean"] is None, (name, s)
+            continue
+        rmse, rmse_std, head, head_std = row
+        assert s["success_rate"] == 1.0, name
+        assert abs(s["pos_rmse_mean"] - rmse) < 3 * rmse_std / math.sqrt(n), (name, s["pos_rmse_mean"])
+        assert abs(s["heading_err_mean_deg"] - head) < 3 * head_std / math.sqrt(n), (name, s["heading_err_mean_deg"])
+    capsys.readouterr()
+
+
+#: docs/reproduction.md, "Delay margin", this project's `paper` row (e_th 1 m, motor noise 50 rad/s):
+#: per controller the (lowest, highest) margin over the five trajectories, s
+DELAY_MARGINS_PAPER = {"geo": (0.07, 0.07), "geo-a": (0.05, 0.05), "l1geo": (0.0, 0.0), "indi-a": (0.02, 0.03)}
+
+
+@pytest.mark.slow
+def test_delay_margins_paper(cli, tmp_path, capsys):
+    """The delay margins of the docs, each within one control period (0.01 s): geo 0.07 s on the circle (the
+    paper's Fig. 5: 0.06 s, so within a step of the paper too) and on every trajectory, geo-a 0.05 s, l1geo
+    0.00 s, indi-a 0.02–0.03 s. Delays up to 0.09 s: the first unstable delay of each is in the sweep."""
+    _run(cli, tmp_path, "--controller", *DELAY_MARGINS_PAPER, "--delay_margin", "--max_delay", "0.09")
+    data = json.loads((tmp_path / "delay_margin.json").read_text())
+    assert data["e_th"] == 1.0 and data["setting"] == "paper"
+    for name, (lo, hi) in DELAY_MARGINS_PAPER.items():
+        margins = data["controllers"][name]["margins"]
+        assert set(margins) == {"hover", "circle", "random_easy", "random_medium", "random_hard"}
+        for traj, m in margins.items():
+            assert lo - 0.01 - 1e-9 <= m <= hi + 0.01 + 1e-9, (name, traj, m)
+    assert data["controllers"]["geo"]["margins"]["circle"] == pytest.approx(0.07, abs=0.01 + 1e-9)
+    assert data["controllers"]["l1geo"]["margins"]["circle"] == 0.0  # no delay survived at all
+    assert max(data["controllers"]["l1geo"]["margins"].values()) <= 0.01
+    capsys.readouterr()
+
+
+def _eval_in_fresh_process(out, threads: int) -> tuple[bytes, bytes]:
+    cmd = [sys.executable, str(ROOT / "eval" / "run.py"), "--controller", "geo", "indi-a", "--experiment", "wind",
+           "--num_trials", "64", "--duration", "0.5", "--threads", str(threads), "--no_progress", "--out", str(out)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    env.pop("OMP_NUM_THREADS", None)
+    done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return (out / "summary.json").read_bytes(), (out / "trials.csv").read_bytes()
+
+
+@pytest.mark.slow
+def test_same_command_byte_identical_across_processes_and_threads(tmp_path):
+    """docs/eval.md: same seed → byte-identical JSON and CSV. The same command in two fresh processes (a new
+    torch, new hash seeds), one on one thread and one on two, 64 trials of the paper's wind with motor noise."""
+    runs = [_eval_in_fresh_process(tmp_path / f"run{k}", threads) for k, threads in enumerate((1, 2))]
+    assert runs[0][0] == runs[1][0] and runs[0][1] == runs[1][1]
+    summary = json.loads(runs[0][0])
+    assert summary["num_trials"] == 64 and summary["resolved"]["motor_noise"] == 50.0
+    assert runs[0][1].count(b"\n") == 1 + 2 * 64
+
+
+def test_aqb_quad_is_the_paper_codes_vehicle():
+    """`aqb_quad` against the vehicle file of the paper's code, github valmik/AdaptiveQuadBench at ee7df29,
+    aqb/quad_param/quadrotor.py (values typed in from it): mass 0.826 kg; Ixx, Iyy, Izz 0.0047, 0.005,
+    0.0074 kg m² (products 0); rotors at d = 0.166 m, ±45° (r1 front left, r2 front right, r3 back right, r4
+    back left), directions (1, −1, 1, −1), efficiencies 1; k_eta 7.64e-6, k_m 7.64e-6 · 0.0140; k_d 1.19e-4,
+    k_z 2.32e-4, k_flap 0; c_Dx/y/z 0; tau_m 0.005 s; rotor speeds [0, 1000] rad/s; motor_noise_std 50 rad/s
+    (here the `paper` setting's motor noise). Its planar drag 0.62 sits under keys cd1x/y/z that the
+    simulator fork does not read (it reads cd1_x), so none is applied: 0 here."""
+    import torch
+
+    from diffquad.core.params import QuadParams
+    from diffquad.evaluation.settings import get_setting
+
+    p = QuadParams.preset("aqb_quad", dtype=torch.float64)
+    scalar = {"mass": 0.826, "arm_length": 0.166, "k_thrust": 7.64e-6, "k_torque": 7.64e-6 * 0.0140,
+              "tau_motor": 0.005, "omega_min": 0.0, "omega_max": 1000.0, "k_flap": 0.0, "k_h": 0.0,
+              "rotor_lift": 0.0}
+    for name, v in scalar.items():
+        assert float(getattr(p, name)[0]) == pytest.approx(v, rel=1e-12, abs=1e-15), name
+    torch.testing.assert_close(p.inertia[0], torch.diag(torch.tensor([0.0047, 0.005, 0.0074], dtype=torch.float64)))
+    torch.testing.assert_close(p.rotor_drag[0], torch.tensor([1.19e-4, 1.19e-4, 2.32e-4], dtype=torch.float64))
+    for name in ("drag", "drag_quad", "com"):
+        assert float(getattr(p, name).abs().max()) == 0.0, name
+    assert p.motor_eff[0].tolist() == [1.0] * 4
+    s = 0.166 * math.sin(math.pi / 4)
+    hubs = torch.tensor([[s, s, 0.0], [s, -s, 0.0], [-s, -s, 0.0], [-s, s, 0.0]], dtype=torch.float64)
+    torch.testing.assert_close(p.rotor_positions()[0], hubs)
+    # the yaw row of the allocation matrix: rotor_directions (1, −1, 1, −1) · k_m / k_eta
+    G = p.allocation_matrix()[0]
+    assert torch.sign(G[3]).tolist() == [1.0, -1.0, 1.0, -1.0]
+    assert G[3, 0].item() == pytest.approx(0.0140, rel=1e-12)
+    assert get_setting("paper").motor_noise == 50.0 and get_setting("paper").vehicle == "aqb_quad"
+
+
+@pytest.mark.slow
+def test_tuner_lowers_heldout_rmse_on_fresh_trials(tmp_path, capsys):
+    """docs/tuning.md: tuning geo in `paper` lowers the RMSE of trials it never saw (default run: 0.058 →
+    0.014 m at `eval/run.py --seed 1000`). Small: 3 Adam steps (lr 0.2) on 2 trials of 1 s, then 8 fresh
+    trials of 2 s at seed 1000 with the written gains against the `paper` gains they started from
+    (measured 0.070 → 0.035 m with 4 steps on 1.5 s): at least 25 % lower."""
+    tune = load_script("tune_gains_reproduction", "train/tune_gains.py")
+    out = tmp_path / "gains.json"
+    assert tune.main(["--controller", "geo", "--out", str(out), "--iterations", "3", "--eval_every", "3",
+                      "--batch", "2", "--heldout_trials", "2", "--horizon", "1", "--heldout_duration", "1",
+                      "--lr", "0.2", "--no_progress"]) == 0
+    rec = json.loads((tmp_path / "gains.tune.json").read_text())
+    assert rec["heldout"]["best"]["rmse"] < rec["heldout"]["start"]["rmse"]
+    cli = load_script("eval_run_tuned", "eval/run.py")
+    rmse = {}
+    for name, gains in (("tuned", str(out)), ("paper", "paper")):
+        _run(cli, tmp_path / name, "--controller", "geo", "--gains", gains, "--seed", "1000", "--num_trials", "8",
+             "--duration", "2")
+        rmse[name] = json.loads((tmp_path / name / "summary.json").read_text())["controllers"]["geo"]["pos_rmse_mean"]
+    assert rmse["paper"] == pytest.approx(0.070, abs=0.005)  # the starting point, measured
+    assert rmse["tuned"] < 0.75 * rmse["paper"], rmse
+    capsys.readouterr()
