@@ -6,8 +6,10 @@ Three modes (see docs/eval.md):
               when2fail.json, when2fail_trials.csv, when2fail_<experiment>.png
   --delay_margin  the largest control delay each controller survives on five trajectories:
               delay_margin.json, delay_margin.csv, delay_margin.png, delay_traces_<controller>.png
-Results go to --out (default: results/<timestamp>_<experiment> under the current directory). Bad input exits
-with status 2 and a message saying what is allowed. `--setting` (default "paper", the paper code's setup;
+Results go to --out (default: results/<timestamp>_<experiment> under the current directory), a folder the run
+owns (locked while it runs; a folder holding another run's files is refused). Bad input exits with status 2
+and one line saying what is allowed; Ctrl-C / SIGTERM exit 130 keeping what was finished (when2fail: the
+intensities flown). `--setting` (default "paper", the paper code's setup;
 "clean": this project's) supplies every value a flag leaves unset (`diffquad.evaluation.resolve`).
 """
 
@@ -25,7 +27,7 @@ from pathlib import Path
 import torch
 
 from diffquad.core.vehicles import VEHICLES
-from diffquad.evaluation import harness, results
+from diffquad.evaluation import harness, results, run_guard
 from diffquad.evaluation.config import RunConfig, check_float
 from diffquad.evaluation.resolve import Resolved, ResolveError, resolve
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS, get_setting
@@ -40,6 +42,12 @@ def scenario_flags() -> dict[str, tuple[str, object]]:
     return {o.flag: (name, o) for name, cls in SCENARIO_CLASSES.items() for o in cls.cli_options}
 
 
+#: the control period of every evaluation run (s)
+DT = 0.01
+#: --max_delay when not given (s)
+MAX_DELAY = 0.5
+
+
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Shows a flag's default, except an unset one (None: the setting decides, and the help text says so)."""
 
@@ -50,7 +58,7 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = run_guard.OneLineParser(
         prog="eval/run.py",
         description="Evaluate robust/adaptive quadrotor controllers in the diffquad simulator.",
         formatter_class=_HelpFormatter,
@@ -82,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="when2fail stops a controller once its success rate is below this (default: the "
                         "setting's; paper: at 0 %%)")
     p.add_argument("--delay_margin", action="store_true", help="find each controller's delay margin")
-    p.add_argument("--max_delay", type=float, default=0.5, help="largest delay tried (s)")
+    p.add_argument("--max_delay", type=float, default=None, help=f"largest delay tried (s; default {MAX_DELAY})")
     p.add_argument("--e_th", type=float, default=None,
                    help="delay-margin position error threshold (m; default: the setting's)")
     p.add_argument("--vehicle", choices=VEHICLES, default=None, help="vehicle preset (default: the setting's)")
@@ -139,17 +147,9 @@ def resolve_controllers(parser, names: list[str]) -> list[str]:
 
 def check_device(parser, spec: str) -> torch.device:
     try:
-        dev = torch.device(spec)
-    except (RuntimeError, ValueError, TypeError):
-        parser.error(f"--device: invalid device {spec!r}; allowed: cpu" + (", cuda" if torch.cuda.is_available() else ""))
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        parser.error(f"--device {spec}: CUDA is not available here; allowed: cpu")
-    try:
-        torch.empty(1, device=dev)
-    except (RuntimeError, AssertionError) as e:
-        parser.error(f"--device {spec}: not usable ({str(e).splitlines()[0]}); allowed: cpu"
-                     + (", cuda" if torch.cuda.is_available() else ""))
-    return dev
+        return run_guard.check_device(spec)
+    except run_guard.GuardError as e:
+        parser.error(str(e))
 
 
 def check_args(parser, a) -> None:
@@ -171,6 +171,31 @@ def check_args(parser, a) -> None:
         parser.error("--intensity is for a single run; --when2fail sweeps intensities itself")
     if a.save_trials and a.when2fail:
         parser.error("--save_trials writes the trials of the normal mode or of --delay_margin, not of --when2fail")
+    if a.intensity is not None and exp == "no":
+        parser.error("--intensity has no effect with --experiment no (no disturbance to scale); choose an "
+                     f"experiment: {', '.join(e for e in EXPERIMENTS if e != 'no')}")
+    if a.when2fail and exp == "no":
+        parser.error("--when2fail sweeps a disturbance's intensity: choose an --experiment "
+                     f"({', '.join(e for e in EXPERIMENTS if e != 'no')})")
+    for flag in ("max_intensity", "intensity_step", "fail_threshold"):
+        if getattr(a, flag) is not None and not a.when2fail:
+            parser.error(f"--{flag} only applies to --when2fail")
+    for flag in ("max_delay", "e_th"):
+        if getattr(a, flag) is not None and not a.delay_margin:
+            parser.error(f"--{flag} only applies to --delay_margin")
+    if a.vis and (a.when2fail or a.delay_margin):
+        parser.error("--vis plots a normal-mode rollout; --when2fail and --delay_margin draw their own figures")
+    if a.trajectory is not None and a.delay_margin:
+        parser.error("--trajectory has no effect with --delay_margin (it flies its own five trajectories)")
+    if a.serial and a.workers != 1:
+        parser.error("--workers has no effect with --serial (no worker processes)")
+    if not (a.duration == a.duration and a.duration >= DT):  # NaN fails too
+        parser.error(f"--duration must be at least one control period ({DT:g} s), got {a.duration:g}")
+    if a.out is not None:
+        try:
+            run_guard.probe_writable(a.out, "--out")
+        except run_guard.GuardError as e:
+            parser.error(str(e))
 
 
 def scenario_options(a) -> dict:
@@ -196,9 +221,9 @@ def run_config(parser, a, r: Resolved, device) -> RunConfig:
             sweep(cfg, r)
             thr = check_float("fail_threshold", r.fail_threshold)
             if thr > 1:
-                raise harness.InputError(f"fail_threshold is a success rate in [0, 1], got {r.fail_threshold}")
+                raise harness.InputError(f"--fail_threshold is a success rate in [0, 1], got {r.fail_threshold}")
         if a.delay_margin:
-            check_float("max_delay", a.max_delay)
+            check_float("max_delay", MAX_DELAY if a.max_delay is None else a.max_delay)
             check_float("e_th", r.e_th, strict=True)
     except ValueError as e:  # InputError, or a scenario option's own rule
         msg = re.sub(r"^([a-z_]+) must", r"--\1 must", str(e))
@@ -218,9 +243,10 @@ def sweep(cfg: RunConfig, r: Resolved) -> list[float]:
 
 
 def make_factories(parser, names, r: Resolved, device, dt: float, checkpoint: str | None = None) -> dict:
-    """name → zero-argument factory; builds each controller once now so bad gains fail before any flight.
-    `checkpoint` goes to the learned controllers (classes with `accepts_checkpoint`); without one → exit 2.
-    Gains and constructor options come from the resolved setting `r`."""
+    """name → zero-argument factory; builds each controller once now so bad gains or a bad checkpoint fail
+    before any flight. `checkpoint` goes to the learned controllers (classes with `accepts_checkpoint`);
+    without one → exit 2. Gains and constructor options come from the resolved setting `r`; `r.gains` then
+    holds every gain of each built controller (its gains class's fields), for the run record."""
     reg = _registry()
     factories = {}
     learned = [n for n in names if getattr(reg.controller_class(n), "accepts_checkpoint", False)]
@@ -233,11 +259,32 @@ def make_factories(parser, names, r: Resolved, device, dt: float, checkpoint: st
         if checkpoint is not None and n in learned:
             kw["checkpoint"] = checkpoint
         try:
-            reg.make_controller(n, **kw)
+            ctrl = reg.make_controller(n, **kw)
         except (ValueError, TypeError, KeyError) as e:
+            if n in learned:
+                where = f"--checkpoint {checkpoint!r}" if checkpoint is not None else f"controller {n!r}"
+                parser.error(f"{where}: {e}")
             parser.error(f"controller {n!r}: cannot build it with the gains of {r.gains_source!r}: {e}")
+        used = getattr(ctrl, "gains", None)
+        cls = getattr(type(ctrl), "gains_class", None)
+        if used is None and cls is not None:
+            used = cls()
+        if used is not None and hasattr(used, "to_dict"):
+            r.gains[n] = _rounded(used.to_dict())
+        close = getattr(ctrl, "close", None)
+        if callable(close):
+            close()
         factories[n] = lambda kw=kw, n=n: reg.make_controller(n, **kw)
     return factories
+
+
+def _rounded(x):
+    """Gains as recorded: float32 values at 7 significant digits (6.0533, not 6.053299903869629)."""
+    if isinstance(x, dict):
+        return {k: _rounded(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_rounded(v) for v in x]
+    return float(f"{x:.7g}") if isinstance(x, float) else x
 
 
 def learned_names(reg) -> list[str]:
@@ -249,24 +296,23 @@ def learned_names(reg) -> list[str]:
     return out
 
 
-def output_dir(a, label: str) -> tuple[Path, bool]:
-    """The results folder and whether this run created it."""
+def output_dir(a, label: str) -> tuple[Path, run_guard.RunLock, bool]:
+    """The results folder, its lock (held until the process ends) and whether this run created it. `--out`
+    must be new or empty (`run_guard.claim_folder`); the default is a fresh results/<timestamp>_<label>."""
     if a.out is not None:
-        out = Path(a.out)
-        if out.exists() and not out.is_dir():
-            raise ValueError(f"{a.out!r} exists and is not a folder")
-        existed = out.exists()
-        out.mkdir(parents=True, exist_ok=True)
-        return out, not existed
+        lock, created = run_guard.claim_folder(a.out, "--out")
+        return Path(a.out), lock, created
     base = Path.cwd() / "results"
+    run_guard.probe_writable(base, "the default results folder")
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     for i in range(1000):
         out = base / (f"{stamp}_{label}" + (f"_{i}" if i else ""))
         try:
             out.mkdir(parents=True, exist_ok=False)
-            return out, True
         except FileExistsError:
             continue
+        lock, _ = run_guard.claim_folder(out, "the results folder")
+        return out, lock, True
     raise ValueError(f"cannot create a new results folder under {base}")
 
 
@@ -300,13 +346,19 @@ def run_when2fail(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress
     print(results.format_when2fail(res))
     from diffquad.evaluation import plots
 
-    paths = results.write_when2fail(out, res, extra=r.record()) + plots.plot_when2fail(res, out)
+    paths = results.write_when2fail(out, res, extra=r.record())
+    if res.intensities:
+        paths += plots.plot_when2fail(res, out)
     print(f"({res.wall_s:.1f} s)", file=sys.stderr)
+    if res.interrupted:
+        raise run_guard.Interrupted(f"kept the {len(res.intensities)} intensities flown "
+                                    f"({', '.join(f'{x:g}' for x in res.intensities) or 'none'}) in "
+                                    f"{out / 'when2fail.json'} (\"partial\": true)")
     return paths
 
 
 def run_delay_margin(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress: bool) -> list[Path]:
-    res = harness.delay_margin(factories, cfg, max_delay=a.max_delay, e_th=r.e_th, hover_offset=r.hover_offset,
+    res = harness.delay_margin(factories, cfg, max_delay=MAX_DELAY if a.max_delay is None else a.max_delay, e_th=r.e_th, hover_offset=r.hover_offset,
                                circle_ramp_s=r.circle_ramp_s, progress=progress)
     print(results.format_delay_margin(res))
     from diffquad.evaluation import plots
@@ -337,23 +389,29 @@ def main(argv: list[str] | None = None) -> int:
     print(f"setting {setting.name!r}: vehicle {r.vehicle}, gains {r.gains_source}, trajectory {r.trajectory}, "
           f"motor noise {r.motor_noise:g} rad/s, seed {r.seed}", file=sys.stderr)
     cfg = run_config(parser, a, r, device)
-    factories = make_factories(parser, names, r, device, dt=0.01, checkpoint=a.checkpoint)
+    factories = make_factories(parser, names, r, device, dt=DT, checkpoint=a.checkpoint)
     label = "delay_margin" if a.delay_margin else (a.experiment or "no") + ("_when2fail" if a.when2fail else "")
     progress = not a.no_progress
     t0 = time.perf_counter()
     try:
-        out, created = output_dir(a, label)
+        out, lock, created = output_dir(a, label)
     except (ValueError, OSError) as e:
-        parser.error(f"--out: {e}")
+        parser.error(str(e) if isinstance(e, run_guard.GuardError) else f"--out: {e}")
     mode = run_delay_margin if a.delay_margin else run_when2fail if a.when2fail else run_normal
     try:
-        paths = mode(a, factories, cfg, r, out, progress)
+        with run_guard.handle_signals():
+            paths = mode(a, factories, cfg, r, out, progress)
     except harness.InputError as e:  # input the checks above could not see (e.g. infeasible trajectory limits)
-        if created and out.is_dir() and not any(out.iterdir()):
-            out.rmdir()
+        if created:
+            run_guard.remove_if_empty(out, lock)
         parser.error(str(e))
+    except KeyboardInterrupt as e:
+        if created and run_guard.remove_if_empty(out, lock):
+            return run_guard.exit_interrupted(parser.prog, e, f"nothing was finished; removed {out}")
+        return run_guard.exit_interrupted(parser.prog, e, f"nothing was finished; nothing written into {out}")
     print(f"results in {out}:", ", ".join(p.name for p in paths))
     print(f"total {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    lock.release()
     return 0
 
 

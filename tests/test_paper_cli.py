@@ -48,7 +48,9 @@ def test_setting_values_and_explicit_overrides(cli, tmp_path, capsys):
     r = d["resolved"]
     assert (r["vehicle"], r["reference_vehicle"], r["trajectory"], r["motor_noise"], r["seed"], r["gains_source"]) == \
         ("large_quad", "large_quad", "hover", 0.0, 3, "default")
-    assert r["gains"]["geo"] == {} and d["trajectory"] == "hover"
+    from classical.geo import GeoGains  # the record holds every gain used: here the class defaults
+
+    assert r["gains"]["geo"] == GeoGains().to_dict() and d["trajectory"] == "hover"
     d = _run(cli, tmp_path, "clean", "--setting", "clean", "--controller", "geo", "--num_trials", "1")
     assert (d["vehicle"], d["trajectory"], d["resolved"]["motor_noise"], d["seed"]) == ("large_quad", "random", 0.0, 42)
     capsys.readouterr()

@@ -178,13 +178,23 @@ class When2FailResult:
     wall_s: float = 0.0
     fresh_draws: bool = False
     stop_rule: str = "below"
+    #: the sweep was interrupted (SIGINT/SIGTERM): `intensities` holds the ones finished before
+    interrupted: bool = False
+
+
+#: most intensities one when2fail sweep may have (a finer grid is refused before anything is built)
+MAX_INTENSITIES = 1000
 
 
 def intensity_grid(max_intensity: float, intensity_step: float) -> list[float]:
-    """0, step, 2·step, … ≤ max_intensity (rounded to 12 digits)."""
+    """0, step, 2·step, … ≤ max_intensity (rounded to 12 digits); at most `MAX_INTENSITIES` of them."""
     mx = check_float("max_intensity", max_intensity)
     st = check_float("intensity_step", intensity_step, strict=True)
     n = math.floor(mx / st + 1e-9)
+    if n + 1 > MAX_INTENSITIES:
+        raise InputError(f"intensity_step must give at most MAX_INTENSITIES = {MAX_INTENSITIES} when2fail intensities; "
+                         f"max_intensity {mx:g} / intensity_step {st:g} gives {n + 1:.3g} (raise --intensity_step "
+                         "or lower --max_intensity)")
     return [round(i * st, 12) for i in range(n + 1)]
 
 
@@ -233,15 +243,20 @@ def when2fail(controllers: Mapping[str, ControllerSpec], config: RunConfig | Non
     curves: dict[str, list[dict[str, Any]]] = {n: [] for n in controllers}
     runs, tested = [], []
     bar = _progress(progress, 0, f"when2fail {cfg.experiment}")
+    interrupted = False
     for i, x in enumerate(allowed):
         if not active:
             break
-        trials = make_trials(cfg.replace(intensity=x), seed_offset=i + 1 if fresh_draws else 0)
-        if bar is not None:
-            bar.total = (bar.total or 0) + (1 if cfg.stack else len(active)) * steps_per_flight(cfg.duration, cfg.dt)
-            bar.set_description(f"when2fail {cfg.experiment} I={x:g}")
-            bar.refresh()
-        res = evaluate_trials(active, trials, bar, keep_recordings=False)
+        try:  # an interrupt keeps the intensities finished so far (the one in flight is dropped)
+            trials = make_trials(cfg.replace(intensity=x), seed_offset=i + 1 if fresh_draws else 0)
+            if bar is not None:
+                bar.total = (bar.total or 0) + (1 if cfg.stack else len(active)) * steps_per_flight(cfg.duration, cfg.dt)
+                bar.set_description(f"when2fail {cfg.experiment} I={x:g}")
+                bar.refresh()
+            res = evaluate_trials(active, trials, bar, keep_recordings=False)
+        except KeyboardInterrupt:
+            interrupted = True
+            break
         runs.append(res)
         tested.append(x)
         for n, r in res.controllers.items():
@@ -253,7 +268,7 @@ def when2fail(controllers: Mapping[str, ControllerSpec], config: RunConfig | Non
     return When2FailResult(experiment=cfg.experiment, trajectory=cfg.trajectory, num_trials=cfg.num_trials,
                            seed=cfg.seed, fail_threshold=thr, intensities=tested, curves=curves, runs=runs,
                            scenario_options=dict(cfg.scenario_options), wall_s=time.perf_counter() - t0,
-                           fresh_draws=bool(fresh_draws), stop_rule=stop_rule)
+                           fresh_draws=bool(fresh_draws), stop_rule=stop_rule, interrupted=interrupted)
 
 
 # ====================================================================== delay margin

@@ -8,7 +8,8 @@ setting's value for each unset one, so an explicit flag always wins. Rules beyon
 * `--reference_vehicle` unset: the explicit `--vehicle` if given (the designer knows the vehicle flown),
   else the setting's reference vehicle.
 * `--gains NAME` picks a built-in gain set (`classical.gain_sets`), `--gains FILE.json` per-controller gains
-  from a file; controllers the file does not name keep the setting's gain set.
+  from a file on top of the setting's gain set: gains the file does not name, and controllers it does not
+  name, keep the setting's values.
 * `--motor_noise` unset: the setting's noise; in `--delay_margin` only if the setting puts noise on the
   delay-margin flights.
 * `--serial`: no stacking of controllers in one batch and no controller worker processes.
@@ -83,7 +84,16 @@ def load_gains_file(path: str, registered: list[str]) -> dict[str, dict]:
             raise ResolveError(f"--gains: unknown controller {k!r} in {path!r}; allowed: {', '.join(registered)}")
         if not isinstance(v, dict):
             raise ResolveError(f"--gains: the gains of {k!r} must be a JSON object, got {type(v).__name__}")
+        for g, x in v.items():
+            if not _numeric(x):
+                raise ResolveError(f"--gains: {k}.{g} in {path!r} must be a number or a list of numbers, got {x!r}")
     return data
+
+
+def _numeric(x) -> bool:
+    if isinstance(x, list):
+        return bool(x) and all(_numeric(v) for v in x)
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
 def resolve_gains(spec: str | None, setting: Setting, names: list[str], registered: list[str]
@@ -96,7 +106,7 @@ def resolve_gains(spec: str | None, setting: Setting, names: list[str], register
         raise ResolveError(f"--gains: no such file {spec!r}, and no built-in gain set of that name; allowed "
                            f"sets: {', '.join(gain_set_names())}")
     data = load_gains_file(spec, registered)
-    return spec, {n: data[n] if n in data else gain_set(setting.gains, n) for n in names}
+    return spec, {n: {**gain_set(setting.gains, n), **data.get(n, {})} for n in names}
 
 
 def _pick(explicit, default):

@@ -8,7 +8,7 @@ seed gives byte-identical files. Schemas (DESIGN.md §6; extra keys may be added
 summary.json      {"experiment", "trajectory", "intensity", "num_trials", "seed",
                    "controllers": {NAME: {"pos_rmse_mean", "pos_rmse_std", "heading_err_mean_deg",
                                           "heading_err_std_deg", "success_rate", "n_trials", "n_failed"}}}
-when2fail.json    {"experiment", "intensities": [...],
+when2fail.json    {"experiment", "intensities": [...], ("partial": true where the sweep was interrupted)
                    "controllers": {NAME: [{"intensity", "success_rate", "pos_rmse_mean",
                                            "heading_err_mean_deg"}, ...]}}
 delay_margin.json {"e_th", "controllers": {NAME: {"margins": {TRAJECTORY: seconds}, "mean", "min"}}}
@@ -196,6 +196,8 @@ def write_trials_npz(out_dir: str | os.PathLike, recordings: dict[str, Any]) -> 
 def when2fail_dict(res) -> dict[str, Any]:
     extra = {"stop_rule": res.stop_rule, "fresh_draws": res.fresh_draws} if res.fresh_draws or \
         res.stop_rule != "below" else {}
+    if getattr(res, "interrupted", False):  # the sweep was cut short: `intensities` are the finished ones
+        extra["partial"] = True
     return {**extra,
         "experiment": res.experiment,
         "trajectory": res.trajectory,
