@@ -6,6 +6,8 @@
     torchrun --nproc_per_node=4 train/xadap.py --device cuda --out runs/a   # PPO on 4 GPUs (--num_envs each)
 Writes DIR/xadap.pt (deployable, same format as policies/checkpoints/xadap.pt) beside the rsl-rl checkpoints
 and TensorBoard logs; --export_to FILE also writes the policy there (e.g. policies/checkpoints/xadap.pt).
+The run folder is locked while the run lives (a second run into it exits 2). Ctrl-C / SIGTERM exit 130 after
+saving the current PPO iteration (or phase 2's state): --resume continues from there. Bad input exits 2.
 """
 
 from __future__ import annotations
@@ -19,11 +21,41 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
+def check_out(ap, a, world: int) -> Path:
+    """The run folder, checked before anything is built: writable, and with --resume an xadap run's folder."""
+    from diffquad.evaluation import run_guard
+
+    if a.resume and a.out is None:
+        ap.error("--resume needs --out (the run folder to continue)")
+    if world > 1 and a.out is None:
+        ap.error(f"under torchrun (WORLD_SIZE={world}) give --out: every process must name the same folder")
+    out = Path(a.out) if a.out is not None else Path("runs") / time.strftime("xadap-%Y%m%d-%H%M%S")
+    try:
+        run_guard.probe_writable(out, "--out")
+        if a.export_to is not None:
+            run_guard.probe_writable(a.export_to, "--export_to", folder=False)
+    except run_guard.GuardError as e:
+        ap.error(str(e))
+    if a.resume:
+        if not out.is_dir():
+            ap.error(f"--resume: {str(out)!r} does not exist; give the folder of the run to continue")
+        if not run_guard.folder_files(out):
+            ap.error(f"--resume: {str(out)!r} is empty: there is no run to continue (drop --resume to start one)")
+        if not run_guard.is_training_folder(out):
+            ap.error(f"--resume: {str(out)!r} holds no xadap training run (no phase1/, phase2/ or summary.json "
+                     "with a training config)")
+    if a.phase == "2" and not (out / "phase1").is_dir():
+        ap.error(f"--phase 2: {str(out)!r} holds no phase 1 (phase1/model_<it>.pt): run phase 1 first")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
+    from diffquad.evaluation import run_guard
     from policies.xadap.training import TrainConfig
 
     d = TrainConfig()
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = run_guard.OneLineParser(prog="train/xadap.py", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--num_envs", type=int, default=d.num_envs, help="parallel envs in phase 1 (PPO)")
     ap.add_argument("--iterations", type=int, default=d.iterations, help="PPO iterations (total, with --resume)")
     ap.add_argument("--adaptation_steps", type=int, default=d.adaptation_steps, help="phase-2 env steps")
@@ -65,28 +97,37 @@ def main(argv: list[str] | None = None) -> int:
         import dataclasses
 
         cfg = dataclasses.replace(cfg, device=device)
-    if device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            ap.error(f"--device {device}: CUDA is not available here")
-    if a.resume and a.out is None:
-        ap.error("--resume needs --out (the run folder to continue)")
-    if world > 1 and a.out is None:
-        ap.error(f"under torchrun (WORLD_SIZE={world}) give --out: every process must name the same folder")
+    try:
+        run_guard.check_device(device)
+    except run_guard.GuardError as e:
+        ap.error(str(e))
+    if a.threads < 1:
+        ap.error(f"--threads must be ≥ 1, got {a.threads}")
+    out = check_out(ap, a, world)
     import torch
 
-    torch.set_num_threads(max(1, a.threads))
-    out = Path(a.out) if a.out else Path("runs") / time.strftime("xadap-%Y%m%d-%H%M%S")
+    torch.set_num_threads(a.threads)
     phases = ("1", "2") if a.phase == "both" else (a.phase,)
     from policies.xadap.training import train
 
+    lock = None
+    if rank == 0:  # rank 0 alone writes the folder
+        try:
+            lock, _ = run_guard.claim_folder(out, "--out", allow_existing=run_guard.is_training_folder)
+        except run_guard.GuardError as e:
+            ap.error(str(e))
     try:
-        summary = train(cfg, out, phases, resume=a.resume, export_to=Path(a.export_to) if a.export_to else None,
-                        rank=rank, world_size=world)
+        with run_guard.handle_signals():
+            summary = train(cfg, out, phases, resume=a.resume, export_to=Path(a.export_to) if a.export_to else None,
+                            rank=rank, world_size=world)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"{ap.prog}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as e:
+        return run_guard.exit_interrupted(ap.prog, e, f"no iteration finished since the last checkpoint in {out}")
+    finally:
+        if lock is not None:
+            lock.release()
     for k in ("phase1", "phase2"):
         if k in summary:
             print(k, summary[k])

@@ -7,8 +7,8 @@ cancels the accelerometer's in-plane specific force (`XAdapController`), "integr
 integral action (3 gains, 1/s³; absent: none), "rate_damping": the rate-damping term c of the policy's rate
 command (control periods, `policies.xadap.network.damp_rate_command`; absent: 0), "state_dict": the
 `XAdapPolicy` weights, "meta": free-form training facts}. `load_policy` refuses anything else with a
-ValueError naming the file and what is wrong (missing file, not a torch file, another format or version,
-weights that do not fit the architecture).
+ValueError naming the file and what is wrong (missing file, a folder, not a torch file, the TorchScript
+export, another format or version, weights that do not fit the architecture, non-finite weights).
 """
 
 from __future__ import annotations
@@ -95,15 +95,34 @@ def _jsonable(v: Any) -> Any:
     return list(v) if isinstance(v, tuple) else v
 
 
+def _is_torchscript(path: Path) -> bool:
+    """Is `path` a TorchScript archive (a zip with a code/ folder or constants.pkl)?"""
+    import zipfile
+
+    if not zipfile.is_zipfile(path):
+        return False
+    try:
+        with zipfile.ZipFile(path) as z:
+            return any(n.split("/", 1)[-1].startswith(("code/", "constants.pkl")) for n in z.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
 def load_policy(path: str | os.PathLike | None = None) -> tuple[XAdapPolicy, TiltPrioritizedLoop, dict[str, Any]]:
     """(policy in eval mode on the CPU, its outer loop, the whole file dict) from `path` (None: the shipped one)."""
     path = Path(DEFAULT_CHECKPOINT if path is None else path)
+    if path.is_dir():
+        raise ValueError(f"xadap checkpoint {str(path)!r} is a folder; give its xadap.pt file")
     if not path.is_file():
         raise ValueError(f"xadap checkpoint {str(path)!r} does not exist")
+    if _is_torchscript(path):
+        raise ValueError(f"xadap checkpoint {str(path)!r} is a TorchScript export (for deployment outside this "
+                         "project); give the xadap.pt it was exported from")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
-        raise ValueError(f"xadap checkpoint {str(path)!r} is not a readable torch file ({type(e).__name__}: {e})") from None
+        raise ValueError(f"xadap checkpoint {str(path)!r} is not a readable torch file ({type(e).__name__}; "
+                         "give an xadap.pt written by train/xadap.py)") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         what = blob.get("format", "no 'format' key") if isinstance(blob, dict) else type(blob).__name__
         hint = " (an rsl-rl runner checkpoint? export it with train/xadap.py)" if isinstance(blob, dict) and \
@@ -120,6 +139,10 @@ def load_policy(path: str | os.PathLike | None = None) -> tuple[XAdapPolicy, Til
         float(blob["dt"])
     except (KeyError, TypeError, RuntimeError, ValueError) as e:
         raise ValueError(f"xadap checkpoint {str(path)!r} does not match the xadap architecture: {e}") from None
+    bad = [k for k, v in policy.state_dict().items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise ValueError(f"xadap checkpoint {str(path)!r} has non-finite (NaN/inf) weights in {', '.join(bad[:3])}"
+                         + (f" and {len(bad) - 3} more" if len(bad) > 3 else "") + ": the training diverged")
     policy.eval()
     return policy, outer, blob
 

@@ -9,7 +9,10 @@ Layout of an output folder DIR:
   DIR/summary.json  iterations, env-steps, env-steps/s and wall time per phase
 Phase 1 (PPO): actor = `XAdapActor` on groups policy+priv, critic MLP on policy+priv+critic. Phase 2 (RMA):
 the adaptation encoder regresses the phase-1 latent from the last `history` observations on the student's
-own rollouts (the student acts: DAgger-style), everything else frozen. Both resume from their files.
+own rollouts (the student acts: DAgger-style), everything else frozen. Both resume from their files, and
+both keep their progress on SIGINT/SIGTERM (`diffquad.evaluation.run_guard`): phase 1 finishes the PPO
+iteration in flight and writes `model_<it>.pt`, phase 2 writes `adaptation.pt` (then `Interrupted`). A
+checkpoint that cannot be read is named and the previous one is used. Every file is written atomically.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ from pathlib import Path
 
 import torch
 
+from diffquad.evaluation import run_guard
+from diffquad.evaluation.results import atomic_write_text
 from diffquad.envs.randomization import DisturbanceMix
 from diffquad.envs.task import QuadTask, TaskConfig
 from policies.xadap.checkpoint import DEFAULT_RATE_DAMPING, save_policy
@@ -156,14 +161,49 @@ def distributed_device(device: str, environ=None) -> tuple[str, int, int]:
 RANK_SEED_STRIDE = 1009
 
 
-def latest_runner_checkpoint(folder: str | os.PathLike) -> Path | None:
-    """The `model_<it>.pt` with the largest it in `folder` (None if there is none)."""
-    best, best_it = None, -1
+def runner_checkpoints(folder: str | os.PathLike) -> list[Path]:
+    """The `model_<it>.pt` files in `folder`, largest it first."""
+    found = []
     for f in glob.glob(os.path.join(str(folder), "model_*.pt")):
         m = re.search(r"model_(\d+)\.pt$", f)
-        if m and int(m.group(1)) > best_it:
-            best, best_it = Path(f), int(m.group(1))
-    return best
+        if m:
+            found.append((int(m.group(1)), Path(f)))
+    return [f for _, f in sorted(found, reverse=True)]
+
+
+def latest_runner_checkpoint(folder: str | os.PathLike) -> Path | None:
+    """The `model_<it>.pt` with the largest it in `folder` (None if there is none)."""
+    found = runner_checkpoints(folder)
+    return found[0] if found else None
+
+
+def load_latest(runner, folder: str | os.PathLike, log=print) -> Path | None:
+    """Load the newest readable `model_<it>.pt` of `folder` into `runner`; one that cannot be read (truncated,
+    empty, not a runner checkpoint) is named in a warning and the previous one is tried. None if the folder
+    has none; `ValueError` naming the files if none can be read."""
+    found = runner_checkpoints(folder)
+    for f in found:
+        try:
+            runner.load(str(f))
+            return f
+        except Exception as e:  # noqa: BLE001 - any unreadable file: fall back to the previous one
+            log(f"warning: cannot read {f} ({type(e).__name__}: {(str(e).splitlines() or [''])[0][:120]}); "
+                "using the previous checkpoint")
+    if found:
+        raise ValueError(f"no readable phase-1 checkpoint in {str(folder)!r} (tried {', '.join(f.name for f in found)})")
+    return None
+
+
+def _atomic_runner_save(runner):
+    """`runner.save` writing its file whole or not at all (rsl-rl's own save writes in place)."""
+    def save(path: str, infos: dict | None = None) -> None:
+        saved = runner.alg.save()
+        saved["iter"] = runner.current_learning_iteration
+        saved["infos"] = infos
+        run_guard.atomic_torch_save(saved, path)
+        runner.logger.save_model(path, runner.current_learning_iteration)
+
+    return save
 
 
 def _make_runner(cfg: TrainConfig, log_dir: str | None, num_envs: int | None = None, task: TaskConfig | None = None,
@@ -179,6 +219,7 @@ def _make_runner(cfg: TrainConfig, log_dir: str | None, num_envs: int | None = N
                                compile=cfg.compile_sim)
     env = RslRlVecEnv(QuadTask(task, TiltPrioritizedLoop()))
     runner = OnPolicyRunner(env, copy.deepcopy(ppo_config(cfg)), log_dir=log_dir, device=cfg.device)
+    runner.save = _atomic_runner_save(runner)
     with torch.no_grad():  # collective near hover of a mid-range vehicle (a = 2/(T/W) − 1 ≈ −0.4), not at 0
         runner.alg.actor.mlp[-1].bias.zero_()
         runner.alg.actor.mlp[-1].bias[0] = HOVER_ACTION_GUESS
@@ -199,14 +240,16 @@ def train_phase1(cfg: TrainConfig, out: Path, resume: bool = False, log=print, r
     runner = _make_runner(cfg, str(folder), rank=rank)
     done = 0
     if last is not None:
-        runner.load(str(last))
+        last = load_latest(runner, folder, log)
         done = runner.current_learning_iteration + 1  # model_<it>.pt is saved after iteration it
         runner.current_learning_iteration = done
         log(f"phase 1: resumed {last.name} at iteration {done}")
     todo = max(cfg.iterations - done, 0)
     t0 = time.time()
     if todo:
-        runner.learn(todo, init_at_random_ep_len=(done == 0))
+        _stop_after_iteration_on_signal(runner, folder, cfg.iterations, rank)
+        with run_guard.deferred():  # a signal ends the iteration in flight, then saves (see the hook)
+            runner.learn(todo, init_at_random_ep_len=(done == 0))
     wall = time.time() - t0
     if world_size > 1 and torch.distributed.is_initialized():
         torch.distributed.destroy_process_group()  # phase 2 runs on rank 0 alone
@@ -214,6 +257,27 @@ def train_phase1(cfg: TrainConfig, out: Path, resume: bool = False, log=print, r
     return {"iterations": todo, "total_iterations": cfg.iterations, "env_steps": steps, "wall_s": round(wall, 1),
             "env_steps_per_s": round(steps / wall, 1) if wall > 0 else None, "num_envs": cfg.num_envs,
             "processes": world_size}
+
+
+def _stop_after_iteration_on_signal(runner, folder: Path, total: int, rank: int) -> None:
+    """After every PPO iteration (rsl-rl logs it once the update is done), a pending SIGINT/SIGTERM saves
+    model_<it>.pt of that iteration (rank 0) and raises `run_guard.Interrupted`: --resume loses nothing."""
+    log_iteration = runner.logger.log
+
+    def log_then_check(*args, **kw):
+        log_iteration(*args, **kw)
+        if run_guard.requested() is None:
+            return
+        it = runner.current_learning_iteration
+        if rank:
+            raise run_guard.Interrupted(f"phase 1 stopped after iteration {it + 1} (rank {rank})")
+        path = folder / f"model_{it}.pt"
+        runner.save(str(path))
+        if runner.logger.writer is not None:
+            runner.logger.stop_logging_writer()
+        raise run_guard.Interrupted(f"phase 1 saved {path} (iteration {it + 1} of {total}); continue with --resume")
+
+    runner.logger.log = log_then_check
 
 
 @contextlib.contextmanager
@@ -230,13 +294,12 @@ def _one_process():
 
 def load_phase1_actor(cfg: TrainConfig, out: Path):
     """The trained phase-1 actor (eval mode) from the latest runner checkpoint in out/phase1."""
-    last = latest_runner_checkpoint(out / "phase1")
-    if last is None:
+    if latest_runner_checkpoint(out / "phase1") is None:
         raise ValueError(f"no phase-1 checkpoint (model_<it>.pt) in {str(out / 'phase1')!r}: run phase 1 first")
     with _one_process():
         # a runner to load weights into: its task is never stepped, so it needs no compiled simulator
         runner = _make_runner(dataclasses.replace(cfg, compile_sim=False), None, num_envs=8)
-    runner.load(str(last))
+    last = load_latest(runner, out / "phase1")
     actor = runner.alg.actor
     actor.eval()
     return actor, last
@@ -257,8 +320,15 @@ def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
     folder.mkdir(parents=True, exist_ok=True)
     state_file = folder / "adaptation.pt"
     start = 0
+    st = None
     if resume and state_file.is_file():
-        st = torch.load(state_file, map_location="cpu", weights_only=True)
+        try:
+            st = torch.load(state_file, map_location="cpu", weights_only=True)
+            st["step"], st["adaptation"], st["optimizer"]  # noqa: B018 - the keys a resume needs
+        except Exception as e:  # noqa: BLE001 - an unreadable state: start phase 2 afresh
+            log(f"warning: cannot read {state_file} ({type(e).__name__}); phase 2 starts afresh")
+            st = None
+    if st is not None:
         if st.get("phase1_checkpoint") == source.name:
             policy.adaptation.load_state_dict(st["adaptation"])
             opt.load_state_dict(st["optimizer"])
@@ -274,33 +344,42 @@ def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
     writer = SummaryWriter(str(folder), flush_secs=10)
     B, H = task.num_envs, cfg.history
     t0, loss_avg, z_all = time.time(), None, None
-    for step in range(start, cfg.adaptation_steps):
-        obs = task.observations()
-        hist = obs["history"].view(B, H, -1)
-        with torch.no_grad():
-            target = actor.priv_latent(obs)
-            if z_all is None or step % cfg.latent_every == 0:  # refreshed as often as the deployed controller does
-                z_all = policy.latent(hist)
-        sub = torch.randperm(B)[: cfg.adaptation_batch]
-        loss = torch.nn.functional.mse_loss(policy.latent(hist[sub]), target[sub])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        with torch.no_grad():  # the student acts with its own latent (DAgger-style)
-            task.step(policy.output(obs["policy"], z_all))
-        if step % 50 == 0 or step == cfg.adaptation_steps - 1:
-            lv = float(loss.detach())
-            loss_avg = lv if loss_avg is None else 0.8 * loss_avg + 0.2 * lv
-            pos = float(task.last_errors["position_error"].nan_to_num(0.0).mean())
-            rate = (step + 1 - start) * B / max(time.time() - t0, 1e-9)
-            writer.add_scalar("adaptation/loss", lv, step)
-            writer.add_scalar("adaptation/position_error", pos, step)
-            writer.add_scalar("perf/env_steps_per_s", rate, step)
-            log(f"phase 2: step {step + 1}/{cfg.adaptation_steps}  latent MSE {lv:.4f}  position error {pos:.3f} m"
-                f"  {rate:,.0f} env-steps/s")
-        if (step + 1) % 500 == 0 or step == cfg.adaptation_steps - 1:
-            torch.save({"adaptation": policy.adaptation.state_dict(), "optimizer": opt.state_dict(),
-                        "step": step + 1, "phase1_checkpoint": source.name}, state_file)
+    def save_state(done: int) -> None:
+        run_guard.atomic_torch_save({"adaptation": policy.adaptation.state_dict(), "optimizer": opt.state_dict(),
+                                     "step": done, "phase1_checkpoint": source.name}, state_file)
+
+    with run_guard.deferred():  # a signal ends the step in flight, then saves the state
+        for step in range(start, cfg.adaptation_steps):
+            obs = task.observations()
+            hist = obs["history"].view(B, H, -1)
+            with torch.no_grad():
+                target = actor.priv_latent(obs)
+                if z_all is None or step % cfg.latent_every == 0:  # refreshed as often as the deployed controller does
+                    z_all = policy.latent(hist)
+            sub = torch.randperm(B)[: cfg.adaptation_batch]
+            loss = torch.nn.functional.mse_loss(policy.latent(hist[sub]), target[sub])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            with torch.no_grad():  # the student acts with its own latent (DAgger-style)
+                task.step(policy.output(obs["policy"], z_all))
+            if step % 50 == 0 or step == cfg.adaptation_steps - 1:
+                lv = float(loss.detach())
+                loss_avg = lv if loss_avg is None else 0.8 * loss_avg + 0.2 * lv
+                pos = float(task.last_errors["position_error"].nan_to_num(0.0).mean())
+                rate = (step + 1 - start) * B / max(time.time() - t0, 1e-9)
+                writer.add_scalar("adaptation/loss", lv, step)
+                writer.add_scalar("adaptation/position_error", pos, step)
+                writer.add_scalar("perf/env_steps_per_s", rate, step)
+                log(f"phase 2: step {step + 1}/{cfg.adaptation_steps}  latent MSE {lv:.4f}  position error {pos:.3f} m"
+                    f"  {rate:,.0f} env-steps/s")
+            if (step + 1) % 500 == 0 or step == cfg.adaptation_steps - 1:
+                save_state(step + 1)
+            if run_guard.requested() is not None:
+                save_state(step + 1)
+                writer.close()
+                raise run_guard.Interrupted(f"phase 2 saved {state_file} (step {step + 1} of {cfg.adaptation_steps}); "
+                                            "continue with --resume")
     writer.close()
     wall = time.time() - t0
     steps = (cfg.adaptation_steps - start) * B
@@ -322,21 +401,31 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary_file = out / "summary.json"
-    summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
+    try:
+        summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{str(summary_file)!r} cannot be read ({type(e).__name__}): is {str(out)!r} an xadap "
+                         "run folder?") from None
     if summary.get("config") and (resume or "1" not in phases):  # continue with the run's own sizes and task
         run_cfg = continued_config(cfg, summary["config"])
         if run_cfg != cfg:
             log(f"using the network sizes and task of the run in {str(out)!r}: "
                 f"{ {k: getattr(run_cfg, k) for k in RUN_FIELDS} }")
             cfg = run_cfg
+    last = latest_runner_checkpoint(out / "phase1")
+    if "1" in phases and not resume and last is not None:  # before anything of that run is touched
+        raise ValueError(f"{str(out / 'phase1')!r} already holds {last.name} of an earlier run: continue it with "
+                         "--resume, or train into a new --out")
     if rank:  # read-only above: the same sizes and task as rank 0
         if "1" in phases:
             train_phase1(cfg, out, resume, log, rank, world_size)
         return {}
     summary["config"] = dataclasses.asdict(cfg)
+    write_summary = lambda: atomic_write_text(summary_file, json.dumps(summary, indent=2))  # noqa: E731
+    write_summary()  # the run's sizes and task first: an interrupted run resumes with them
     if "1" in phases:
         summary["phase1"] = train_phase1(cfg, out, resume, log, rank, world_size)
-        summary_file.write_text(json.dumps(summary, indent=2))
+        write_summary()
     if "2" in phases:
         policy, summary["phase2"] = train_phase2(cfg, out, resume, log)
         meta = {"seed": cfg.seed, "phase1": summary.get("phase1"), "phase2": summary["phase2"],
@@ -349,7 +438,7 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
             save_policy(export_to, policy, deployed_loop(), dt, meta, cfg.latent_every,
                         rate_damping=cfg.rate_damping)
             log(f"wrote {export_to}")
-        summary_file.write_text(json.dumps(summary, indent=2))
+        write_summary()
     return summary
 
 
