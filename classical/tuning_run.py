@@ -102,7 +102,10 @@ def check(opts: TuneOptions) -> None:
     if opts.seed < 0:
         raise ValueError(f"seed must be ≥ 0, got {opts.seed}")
     tuning.tuned_names(opts.controller, opts.tune)
-    GradConfig(decay=opts.grad_decay, window=opts.window)
+    try:
+        GradConfig(decay=opts.grad_decay, window=opts.window)
+    except ValueError as e:
+        raise ValueError(f"grad_decay / window: {e}") from None
     LossConfig(heading_weight=opts.heading_weight, effort_weight=opts.effort_weight)
     search_config(opts)
 
@@ -225,6 +228,11 @@ def run(opts: TuneOptions) -> dict[str, Any]:
     plot_history({opts.method: res.history}, paths["plot"],
                  f"{opts.controller} · {opts.experiment} · {opts.trajectory} · batch {opts.batch} · seed {opts.seed}")
     record["paths"] = {k: str(v) for k, v in paths.items()}
+    if res.stopped == "interrupted":  # the files above hold the best gains so far and the history
+        from diffquad.evaluation.run_guard import Interrupted
+
+        raise Interrupted(f"kept the best gains of {len(res.history) - 1} iterations in {paths['gains']} and the "
+                          f"history in {paths['record']}")
     return record
 
 

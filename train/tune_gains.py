@@ -4,7 +4,8 @@ Adam on the log-gains through batched differentiable rollouts (or the gradient-f
 / `random` under the same budget of simulated env-seconds), held-out trials from another seed stream scored
 every few iterations, the best held-out gains written to `--out` (default: a new folder under runs/) in the
 format `eval/run.py --gains` reads, with `<name>.tune.json` (settings, history), `<name>.png` (loss curves) and
-`<name>_tb/` (TensorBoard) beside it. See docs/tuning.md. Bad input exits with status 2.
+`<name>_tb/` (TensorBoard) beside it. See docs/tuning.md. Bad input exits with status 2 (one line, before the
+search starts); Ctrl-C / SIGTERM exit 130 after writing the best gains so far and the history.
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ import os
 import sys
 
 from classical import tuning
-from classical.tuning_run import TuneOptions, check, run
+from classical.tuning_run import TuneOptions, check, output_paths, run
+from diffquad.evaluation import run_guard
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS
 from diffquad.optim.methods import METHODS
 from diffquad.scenarios import SCENARIOS
@@ -28,8 +30,19 @@ def _none_or_float(text: str) -> float | None:
     return None if text.lower() in ("none", "off", "0") else float(text)
 
 
+_none_or_float.__name__ = "number or 'none'"  # argparse names the type in its error
+
+
+def _budget(text: str) -> float | None:
+    """--budget: env-seconds > 0, or 'none' / 'off' (no limit); 0 is refused (SearchConfig), not 'no limit'."""
+    return None if text.lower() in ("none", "off") else float(text)
+
+
+_budget.__name__ = "env-seconds or 'none'"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="train/tune_gains.py", description=__doc__.split("\n\n")[0],
+    p = run_guard.OneLineParser(prog="train/tune_gains.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--controller", required=True, help=f"one of {', '.join(tuning.TUNED)} "
                    f"({', '.join(tuning.GRADIENT_FREE_ONLY)}: gradient-free methods only)")
@@ -39,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="evaluation setting (vehicle, motor noise, starting gain set, controller options)")
     p.add_argument("--method", choices=METHODS, default=D.method, help="optimiser")
     p.add_argument("--iterations", type=int, default=D.iterations, help="maximum iterations")
-    p.add_argument("--budget", type=_none_or_float, default=D.budget, metavar="ENV_S",
+    p.add_argument("--budget", type=_budget, default=D.budget, metavar="ENV_S",
                    help="budget in simulated env-seconds (envs × s; backward charged as its forward-equivalent "
                         "cost); 'none' for no limit")
     p.add_argument("--batch", type=int, default=D.batch,
@@ -91,11 +104,29 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     a = parser.parse_args(argv)
     opts = options(a)
+    lock = None
     try:
+        run_guard.check_device(a.device)
+        if a.out is not None:
+            run_guard.probe_writable(a.out, "--out", folder=False)
         check(opts)
-        record = run(opts)
-    except (ValueError, FileExistsError) as e:
+        gains = output_paths(opts)["gains"]
+        run_guard.probe_writable(gains, "--out", folder=False)
+        gains.parent.mkdir(parents=True, exist_ok=True)
+        # one run per gains file: the lock beside it dies with the process; the file is checked again under it
+        lock = run_guard.RunLock(gains.with_name(f".{gains.name}.lock"), f"--out {str(gains)!r}").acquire()
+        if opts.out is None:
+            opts.out = str(gains)
+        with run_guard.handle_signals():
+            record = run(opts)
+    except (ValueError, FileExistsError, OSError) as e:
         parser.error(str(e))
+    except KeyboardInterrupt as e:
+        return run_guard.exit_interrupted(parser.prog, e, "interrupted before the starting gains were scored; "
+                                                          "nothing written")
+    finally:
+        if lock is not None:
+            lock.release(remove=True)
     h = record["heldout"]
     print(json.dumps({"gains": record["paths"]["gains"], "start": h["start"], "best": h["best"],
                       "budget": record["budget"]}, indent=2))

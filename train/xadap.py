@@ -31,7 +31,7 @@ def check_out(ap, a, world: int) -> Path:
         ap.error(f"under torchrun (WORLD_SIZE={world}) give --out: every process must name the same folder")
     out = Path(a.out) if a.out is not None else Path("runs") / time.strftime("xadap-%Y%m%d-%H%M%S")
     try:
-        run_guard.probe_writable(out, "--out")
+        run_guard.probe_writable(out if a.out is None else a.out, "--out")
         if a.export_to is not None:
             run_guard.probe_writable(a.export_to, "--export_to", folder=False)
     except run_guard.GuardError as e:
@@ -49,7 +49,7 @@ def check_out(ap, a, world: int) -> Path:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     from diffquad.evaluation import run_guard
     from policies.xadap.training import TrainConfig
 
@@ -78,6 +78,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="roll/pitch rate damping written into DIR/xadap.pt (control periods; the shipped file: 4)")
     ap.add_argument("--threads", type=int, default=min(os.cpu_count() or 1, 8),
                     help="torch CPU threads (default: every core, at most 8; 1 is fastest on a busy box)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    from diffquad.evaluation import run_guard
+    from policies.xadap.training import TrainConfig
+
+    ap = build_parser()
     a = ap.parse_args(argv)
     try:
         cfg = TrainConfig(num_envs=a.num_envs, iterations=a.iterations, adaptation_steps=a.adaptation_steps,

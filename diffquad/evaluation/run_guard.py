@@ -29,8 +29,6 @@ import threading
 from pathlib import Path
 from typing import Any, Iterator
 
-from diffquad.evaluation.results import atomic_write_bytes
-
 #: exit status of an interrupted run (128 + SIGINT, the shell's convention); bad input exits 2
 EXIT_INTERRUPTED = 130
 #: the lock file of a run folder (held with fcntl.flock while the run lives; it holds the owner's pid)
@@ -174,6 +172,7 @@ def claim_folder(path: str | os.PathLike, flag: str = "--out", *, allow_existing
     except OSError as e:
         raise GuardError(f"{flag} {str(folder)!r}: cannot create it ({e.strerror})") from None
     lock = RunLock(folder / LOCK_NAME, f"{flag} {str(folder)!r}")
+    had_lock_file = (folder / LOCK_NAME).exists()
     try:
         lock.acquire()
         files = folder_files(folder)
@@ -184,7 +183,7 @@ def claim_folder(path: str | os.PathLike, flag: str = "--out", *, allow_existing
                              "of its own: give a new --out")
     except BaseException:
         if lock.fd is not None:
-            lock.release(remove=created)
+            lock.release(remove=created or not had_lock_file)
         if created:
             remove_if_empty(folder)
         raise
@@ -207,6 +206,13 @@ def remove_if_empty(folder: Path, lock: RunLock | None = None) -> bool:
 
 
 # ---------------------------------------------------------------------- atomic files
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """`diffquad.evaluation.results.atomic_write_bytes` (temporary file in the same folder, fsync, os.replace)."""
+    from diffquad.evaluation.results import atomic_write_bytes as write
+
+    return write(path, data)
+
+
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
     """`torch.save(obj)` to `path`, whole or not at all."""
     import torch

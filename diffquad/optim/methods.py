@@ -171,7 +171,8 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
     """Optimise `problem` from z0 [D] with `cfg.method` (see the module docstring). `on_row(row)` is called
     after every history row (e.g. TensorBoard logging); `progress` an optional tqdm-like bar, advanced by the
     env-seconds charged when `cfg.budget` is set (its total should then be the budget), else one tick per
-    iteration."""
+    iteration. A KeyboardInterrupt (Ctrl-C, or SIGTERM through `diffquad.evaluation.run_guard`) after the start
+    was scored ends the search with what it has: `stopped` "interrupted", the best held-out point so far."""
     t_start = time.perf_counter()
     z0 = problem.space.project(z0.detach().double().cpu())
     start = problem.score(z0)
@@ -191,28 +192,31 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
     if on_row is not None:
         on_row(row0)
     stopped = "iterations"
-    for it in range(1, cfg.iterations + 1):
-        train_loss, cost, info = method.step(problem.train_trials(it))
-        spent += cost
-        out_of_budget = cfg.budget is not None and spent >= cfg.budget
-        row = {"iteration": it, "env_seconds": spent, "train_loss": train_loss, **info}
-        if it % cfg.eval_every == 0 or it == cfg.iterations or out_of_budget:
-            z = method.current()
-            s = problem.score(z)
-            held_s += s.env_seconds
-            row.update(heldout_loss=s.loss, heldout_rmse=s.rmse, heldout_success=s.success_rate)
-            if math.isfinite(s.loss) and s.loss < best.loss:
-                best_z, best = z.clone(), s
-        row["wall_s"] = time.perf_counter() - t_start
-        history.append(row)
-        if on_row is not None:
-            on_row(row)
-        if progress is not None:
-            progress.update(min(cost, cfg.budget - (spent - cost)) if cfg.budget is not None else 1)
-            progress.set_postfix(train=f"{train_loss:.3g}", best=f"{best.loss:.3g}", refresh=False)
-        if out_of_budget:
-            stopped = "budget"
-            break
+    try:  # an interrupt drops the iteration in flight and keeps everything before it
+        for it in range(1, cfg.iterations + 1):
+            train_loss, cost, info = method.step(problem.train_trials(it))
+            out_of_budget = cfg.budget is not None and spent + cost >= cfg.budget
+            row = {"iteration": it, "env_seconds": spent + cost, "train_loss": train_loss, **info}
+            if it % cfg.eval_every == 0 or it == cfg.iterations or out_of_budget:
+                z = method.current()
+                s = problem.score(z)
+                held_s += s.env_seconds
+                row.update(heldout_loss=s.loss, heldout_rmse=s.rmse, heldout_success=s.success_rate)
+                if math.isfinite(s.loss) and s.loss < best.loss:
+                    best_z, best = z.clone(), s
+            row["wall_s"] = time.perf_counter() - t_start
+            spent += cost
+            history.append(row)
+            if on_row is not None:
+                on_row(row)
+            if progress is not None:
+                progress.update(min(cost, cfg.budget - (spent - cost)) if cfg.budget is not None else 1)
+                progress.set_postfix(train=f"{train_loss:.3g}", best=f"{best.loss:.3g}", refresh=False)
+            if out_of_budget:
+                stopped = "budget"
+                break
+    except KeyboardInterrupt:
+        stopped = "interrupted"
     return SearchResult(best_z=best_z, best=best, start=start, final_z=method.current(), history=history,
                         env_seconds=spent, heldout_env_seconds=held_s, wall_s=time.perf_counter() - t_start,
                         stopped=stopped)

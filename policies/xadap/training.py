@@ -85,6 +85,8 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be an integer ≥ 0, got {self.seed!r}")
         check_rate_damping(self.rate_damping)
         self.disturbance_mix()  # validates the ranges
         if self.wind_gusts and not self.wind_prob > 0:
