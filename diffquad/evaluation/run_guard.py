@@ -22,6 +22,7 @@ import contextlib
 import errno
 import io
 import os
+import re
 import signal
 import sys
 import tempfile
@@ -41,10 +42,17 @@ class GuardError(ValueError):
 
 # ---------------------------------------------------------------------- one-line CLI errors
 class OneLineParser(argparse.ArgumentParser):
-    """Errors are `prog: error: message (see --help)` on one line (no usage dump), exit status 2."""
+    """Errors are `prog: error: message (see --help)` on one line (no usage dump), exit status 2. A library
+    message naming a field that is also a flag ("num_envs must …", "Config.wind_prob must …") names the flag."""
 
     def error(self, message: str):  # type: ignore[override]
-        text = " ".join(str(message).split())
+        flags = {s for a in self._actions for s in a.option_strings}
+
+        def flag(m: re.Match) -> str:
+            name = f"--{m.group(2)}"
+            return name if name in flags and not m.string[:m.start()].endswith("-") else m.group(0)
+
+        text = re.sub(r"\b([A-Z]\w*\.)?([a-z][a-z0-9_]*)(?= must\b)", flag, " ".join(str(message).split()))
         self.exit(2, f"{self.prog}: error: {text} (see --help)\n")
 
 
