@@ -46,6 +46,11 @@ def scenario_flags() -> dict[str, tuple[str, object]]:
 DT = 0.01
 #: --max_delay when not given (s)
 MAX_DELAY = 0.5
+#: memory of one simulated env per controller, excluding recordings (bytes; measured: geo + l1geo stacked,
+#: 2000 → 20000 trials of 0.5 s, peak RSS 318 → 850 MB, ≈ 15 KB per env and controller; rounded up)
+BYTES_PER_ENV = 16 * 1024
+#: memory of one recorded period of one env (bytes): 29 float32 (`results.NPZ_FIELDS`) and two copies
+BYTES_PER_RECORDED_STEP = 3 * 29 * 4
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -196,6 +201,39 @@ def check_args(parser, a) -> None:
             run_guard.probe_writable(a.out, "--out")
         except run_guard.GuardError as e:
             parser.error(str(e))
+
+
+def available_memory() -> int | None:
+    """MemAvailable of /proc/meminfo in bytes (None where unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_memory(parser, a, n_controllers: int, device) -> None:
+    """Refuse a CPU run whose batch could not fit in the memory available now (a rough lower bound:
+    `BYTES_PER_ENV`, plus `BYTES_PER_RECORDED_STEP` per period where trials are recorded)."""
+    free = available_memory()
+    if free is None or device.type != "cpu":
+        return
+    if a.delay_margin:
+        max_delay = MAX_DELAY if a.max_delay is None else a.max_delay
+        envs, what = (int(max_delay / DT) + 1) * len(harness.DELAY_TRAJECTORIES), f"--max_delay {max_delay:g}"
+    else:
+        envs, what = a.num_trials, f"--num_trials {a.num_trials}"
+    keep = (a.vis or a.save_trials) and not a.when2fail
+    per_env = BYTES_PER_ENV + (BYTES_PER_RECORDED_STEP * (int(a.duration / DT) + 1) if keep else 0)
+    need = envs * n_controllers * per_env
+    if need > free:
+        rec = f", recording {int(a.duration / DT) + 1} periods each" if keep else ""
+        parser.error(f"{what}: {envs} envs × {n_controllers} controller(s){rec} need about {need / 2**30:.3g} GiB; "
+                     f"{free / 2**30:.3g} GiB of memory is available: lower {what.split()[0]}"
+                     + (" or --duration" if keep else ""))
 
 
 def scenario_options(a) -> dict:
@@ -389,6 +427,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"setting {setting.name!r}: vehicle {r.vehicle}, gains {r.gains_source}, trajectory {r.trajectory}, "
           f"motor noise {r.motor_noise:g} rad/s, seed {r.seed}", file=sys.stderr)
     cfg = run_config(parser, a, r, device)
+    check_memory(parser, a, len(names), device)
     factories = make_factories(parser, names, r, device, dt=DT, checkpoint=a.checkpoint)
     label = "delay_margin" if a.delay_margin else (a.experiment or "no") + ("_when2fail" if a.when2fail else "")
     progress = not a.no_progress

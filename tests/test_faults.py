@@ -68,6 +68,8 @@ TINY_EVAL = ["--controller", "geo", "--num_trials", "1", "--duration", "0.2", "-
      ["--intensity_step", "MAX_INTENSITIES = 1000"]),
     (["--experiment", "wind", "--when2fail", "--intensity_step", "1", "--max_intensity", "1e12"],
      ["--max_intensity", "MAX_INTENSITIES"]),
+    (["--num_trials", "1000000000"], ["--num_trials", "GiB", "available"]),
+    (["--delay_margin", "--max_delay", "100000"], ["--max_delay", "GiB"]),
     (["--duration", "0.001"], ["--duration", "one control period"]),
     (["--duration", "nan"], ["--duration"]),
     (["--intensity", "3", "--experiment", "no"], ["--intensity", "no effect"]),
