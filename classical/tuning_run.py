@@ -15,6 +15,7 @@ The gains file holds every gain of the controller (`{"<controller>": {...}}`), i
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from dataclasses import dataclass
@@ -149,7 +150,12 @@ def initial_gains(opts: TuneOptions) -> tuple[Gains, str]:
                          f"gains file (.json)")
     if not Path(str(src)).is_file():
         raise ValueError(f"--init: no such gains file {str(src)!r}")
-    return tuning.parse_gains(opts.controller, str(src)), f"file {str(src)!r}"
+    tuning.parse_gains(opts.controller, str(src))  # validates the file (ValueError naming what is wrong)
+    raw = json.loads(Path(str(src)).read_text())  # a partial file starts from the setting's gain set
+    raw = raw[opts.controller] if opts.controller in raw else raw.get("gains", raw) if "type" in raw else raw
+    set_name = setting_values(opts)["gains"]
+    merged = {**sets.gain_set(set_name, opts.controller), **raw}
+    return tuning.parse_gains(opts.controller, merged), f"file {str(src)!r} on gain set {set_name!r}"
 
 
 def trial_options(opts: TuneOptions) -> dict[str, Any]:

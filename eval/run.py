@@ -447,7 +447,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as e:
         if created and run_guard.remove_if_empty(out, lock):
             return run_guard.exit_interrupted(parser.prog, e, f"nothing was finished; removed {out}")
-        return run_guard.exit_interrupted(parser.prog, e, f"nothing was finished; nothing written into {out}")
+        files = run_guard.folder_files(out)
+        return run_guard.exit_interrupted(parser.prog, e, f"stopped while writing {', '.join(files)} into {out} "
+                                          "(incomplete)" if files else f"nothing was finished; nothing written "
+                                          f"into {out}")
     print(f"results in {out}:", ", ".join(p.name for p in paths))
     print(f"total {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     lock.release()

@@ -181,7 +181,7 @@ def test_eval_into_a_folder_another_process_holds(ev, capsys, tmp_path):
         line = refused(ev, [*TINY_EVAL, "--out", str(out)], capsys)
         assert "in use by another run" in line and f"pid {first.pid}" in line
     finally:
-        stdout, stderr = first.communicate(timeout=120)
+        _, stderr = first.communicate(timeout=120)
     assert first.returncode == 0, stderr
     d = json.loads((out / "summary.json").read_text())
     assert d["duration"] == 4 and d["num_trials"] == 1 and d["trajectory"] == "hover"
@@ -273,7 +273,8 @@ def test_xadap_bad_input(xa, capsys, tmp_path):
     assert (ev_dir / "summary.json").read_text() == '{"experiment": "no"}'
 
 
-SMALL = dict(num_envs=16, steps_per_env=4, adaptation_envs=8, adaptation_batch=4, seed=5, compile_sim=False)
+SMALL = {"num_envs": 16, "steps_per_env": 4, "adaptation_envs": 8, "adaptation_batch": 4, "seed": 5,
+         "compile_sim": False}
 
 
 def test_resume_past_a_truncated_checkpoint(tmp_path):
@@ -456,3 +457,14 @@ def test_lock_dies_with_its_process(tmp_path):
     p.kill()
     p.wait()
     run_guard.RunLock(folder / run_guard.LOCK_NAME, "x").acquire().release()
+
+
+def test_tune_partial_init_file_starts_from_the_setting_gain_set(tmp_path):
+    from classical.gain_sets import gain_set
+    from classical.tuning_run import TuneOptions, initial_gains
+
+    f = tmp_path / "init.json"
+    f.write_text(json.dumps({"geo": {"kx": [9.0, 9.0, 9.0]}}))
+    gains, source = initial_gains(TuneOptions(controller="geo", init=str(f)))  # default setting: paper
+    assert gains.kx.tolist() == [9.0, 9.0, 9.0] and "on gain set 'paper'" in source
+    assert gains.kv.tolist() == pytest.approx(gain_set("paper", "geo")["kv"])

@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     a = parser.parse_args(argv)
     opts = options(a)
-    lock = None
+    lock, gains = None, None
     try:
         run_guard.check_device(a.device)
         if a.out is not None:
@@ -122,8 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileExistsError, OSError) as e:
         parser.error(str(e))
     except KeyboardInterrupt as e:
-        return run_guard.exit_interrupted(parser.prog, e, "interrupted before the starting gains were scored; "
-                                                          "nothing written")
+        written = gains is not None and gains.is_file()
+        return run_guard.exit_interrupted(parser.prog, e, f"stopped while writing the results beside {gains}" if written
+                                          else "no result was kept (the starting gains were not scored yet)")
     finally:
         if lock is not None:
             lock.release(remove=True)

@@ -27,8 +27,9 @@ import signal
 import sys
 import tempfile
 import threading
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Self
 
 #: exit status of an interrupted run (128 + SIGINT, the shell's convention); bad input exits 2
 EXIT_INTERRUPTED = 130
@@ -115,7 +116,7 @@ class RunLock:
     def __init__(self, path: str | os.PathLike, what: str):
         self.path, self.what, self.fd = Path(path), what, None
 
-    def acquire(self) -> RunLock:
+    def acquire(self) -> Self:
         import fcntl
 
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -142,7 +143,7 @@ class RunLock:
         os.close(self.fd)  # closing the descriptor drops the flock
         self.fd = None
 
-    def __enter__(self) -> RunLock:
+    def __enter__(self) -> Self:
         return self.acquire() if self.fd is None else self
 
     def __exit__(self, *exc) -> None:

@@ -30,10 +30,10 @@ from pathlib import Path
 
 import torch
 
-from diffquad.evaluation import run_guard
-from diffquad.evaluation.results import atomic_write_text
 from diffquad.envs.randomization import DisturbanceMix
 from diffquad.envs.task import QuadTask, TaskConfig
+from diffquad.evaluation import run_guard
+from diffquad.evaluation.results import atomic_write_text
 from policies.xadap.checkpoint import DEFAULT_RATE_DAMPING, save_policy
 from policies.xadap.network import check_rate_damping
 from policies.xadap.outer_loop import TiltPrioritizedLoop, deployed_loop
@@ -326,7 +326,7 @@ def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
     if resume and state_file.is_file():
         try:
             st = torch.load(state_file, map_location="cpu", weights_only=True)
-            st["step"], st["adaptation"], st["optimizer"]  # noqa: B018 - the keys a resume needs
+            st["step"], st["adaptation"], st["optimizer"]  # the keys a resume needs (KeyError otherwise)
         except Exception as e:  # noqa: BLE001 - an unreadable state: start phase 2 afresh
             log(f"warning: cannot read {state_file} ({type(e).__name__}); phase 2 starts afresh")
             st = None
@@ -423,7 +423,9 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
             train_phase1(cfg, out, resume, log, rank, world_size)
         return {}
     summary["config"] = dataclasses.asdict(cfg)
-    write_summary = lambda: atomic_write_text(summary_file, json.dumps(summary, indent=2))  # noqa: E731
+    def write_summary() -> None:
+        atomic_write_text(summary_file, json.dumps(summary, indent=2))
+
     write_summary()  # the run's sizes and task first: an interrupted run resumes with them
     if "1" in phases:
         summary["phase1"] = train_phase1(cfg, out, resume, log, rank, world_size)
