@@ -409,6 +409,7 @@ def run_delay_margin(a, factories, cfg: RunConfig, r: Resolved, out: Path, progr
     return paths
 
 
+@run_guard.cli_main("eval/run.py")
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     a = parser.parse_args(argv)

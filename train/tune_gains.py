@@ -99,6 +99,7 @@ def options(a: argparse.Namespace) -> TuneOptions:
         device=a.device, progress=not a.no_progress, tensorboard=not a.no_tensorboard)
 
 
+@run_guard.cli_main("train/tune_gains.py")
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     parser = build_parser()

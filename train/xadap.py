@@ -20,11 +20,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from diffquad.evaluation import run_guard
+
 
 def check_out(ap, a, world: int) -> Path:
     """The run folder, checked before anything is built: writable, and with --resume an xadap run's folder."""
-    from diffquad.evaluation import run_guard
-
     if a.resume and a.out is None:
         ap.error("--resume needs --out (the run folder to continue)")
     if world > 1 and a.out is None:
@@ -50,7 +50,6 @@ def check_out(ap, a, world: int) -> Path:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from diffquad.evaluation import run_guard
     from policies.xadap.training import TrainConfig
 
     d = TrainConfig()
@@ -81,8 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+@run_guard.cli_main("train/xadap.py")
 def main(argv: list[str] | None = None) -> int:
-    from diffquad.evaluation import run_guard
     from policies.xadap.training import TrainConfig
 
     ap = build_parser()
@@ -112,9 +111,6 @@ def main(argv: list[str] | None = None) -> int:
     if a.threads < 1:
         ap.error(f"--threads must be ≥ 1, got {a.threads}")
     out = check_out(ap, a, world)
-    import torch
-
-    torch.set_num_threads(a.threads)
     phases = ("1", "2") if a.phase == "both" else (a.phase,)
     from policies.xadap.training import train
 
@@ -124,6 +120,9 @@ def main(argv: list[str] | None = None) -> int:
             lock, _ = run_guard.claim_folder(out, "--out", allow_existing=run_guard.is_training_folder)
         except run_guard.GuardError as e:
             ap.error(str(e))
+    import torch
+
+    torch.set_num_threads(a.threads)  # once every check passed
     try:
         with run_guard.handle_signals():
             summary = train(cfg, out, phases, resume=a.resume, export_to=Path(a.export_to) if a.export_to else None,

@@ -12,7 +12,7 @@ output folder and its interrupts.
 * `handle_signals` / `deferred` / `Interrupted`: SIGINT (Ctrl-C) and SIGTERM raise `KeyboardInterrupt`; inside
   `deferred()` the first one is only recorded and raised at the next `check()` (a safe point, e.g. between two
   PPO iterations); a second one raises at once. Code that kept partial results raises `Interrupted(what was
-  kept)`; the CLIs print `interrupt_message` (one line) and exit with `EXIT_INTERRUPTED` (130).
+  kept)`; the CLIs (`cli_main`) print `interrupt_message` (one line) and exit with `EXIT_INTERRUPTED` (130).
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import errno
+import functools
 import io
 import os
 import re
@@ -304,7 +305,24 @@ def exit_interrupted(prog: str, e: BaseException, nothing: str = "nothing was fi
     return EXIT_INTERRUPTED
 
 
+def cli_main(prog: str):
+    """Decorator of a CLI's `main(argv)`: SIGINT/SIGTERM handled (`handle_signals`) for the whole run, and an
+    interrupt that `main` does not handle itself ends in one line and `EXIT_INTERRUPTED`."""
+    def wrap(main):
+        @functools.wraps(main)
+        def guarded(argv: list[str] | None = None) -> int:
+            with handle_signals():
+                try:
+                    return main(argv)
+                except KeyboardInterrupt as e:
+                    return exit_interrupted(prog, e)
+
+        return guarded
+
+    return wrap
+
+
 __all__ = ["EXIT_INTERRUPTED", "LOCK_NAME", "GuardError", "Interrupted", "OneLineParser", "RunLock",
-           "atomic_torch_save", "atomic_write_bytes", "check", "check_device", "claim_folder", "deferred",
+           "atomic_torch_save", "atomic_write_bytes", "check", "check_device", "claim_folder", "cli_main", "deferred",
            "exit_interrupted", "folder_files", "handle_signals", "interrupt_message", "is_training_folder",
            "probe_writable", "remove_if_empty", "requested"]
