@@ -150,7 +150,10 @@ def initial_gains(opts: TuneOptions) -> tuple[Gains, str]:
                          f"gains file (.json)")
     if not Path(str(src)).is_file():
         raise ValueError(f"--init: no such gains file {str(src)!r}")
-    tuning.parse_gains(opts.controller, str(src))  # validates the file (ValueError naming what is wrong)
+    try:  # validates the file
+        tuning.parse_gains(opts.controller, str(src))
+    except ValueError as e:
+        raise ValueError(f"--init {str(src)!r}: {e}") from None
     raw = json.loads(Path(str(src)).read_text())  # a partial file starts from the setting's gain set
     raw = raw[opts.controller] if opts.controller in raw else raw.get("gains", raw) if "type" in raw else raw
     set_name = setting_values(opts)["gains"]

@@ -347,7 +347,15 @@ TINY_TUNE = ["--controller", "geo", "--iterations", "1", "--eval_every", "1", "-
              "1", "--horizon", "0.3", "--heldout_duration", "0.3", "--trajectory", "circle", "--no_progress"]
 
 
-def test_tune_bad_input(tg, capsys, tmp_path):
+def test_tune_bad_input(tg, capsys, tmp_path, monkeypatch):
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)  # the default --out is a new folder under runs/ here
+    (cwd / "neg.json").write_text('{"geo": {"kx": -1}}')
+    assert "--init 'neg.json': GeoGains.kx must be" in refused(tg, [*TINY_TUNE, "--init", "neg.json"], capsys)
+    assert sorted(p.name for p in cwd.iterdir()) == ["neg.json"]  # runs/<new folder> made and removed
+    cwd.joinpath("neg.json").unlink()
+    cwd.rmdir()
     cases = [
         (["--budget", "0"], "budget must be > 0"),
         (["--budget", "abc"], "--budget"),

@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     a = parser.parse_args(argv)
     opts = options(a)
-    lock, gains = None, None
+    lock, gains, created = None, None, None
     try:
         run_guard.check_device(a.device)
         if a.out is not None:
@@ -113,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         check(opts)
         gains = output_paths(opts)["gains"]
         run_guard.probe_writable(gains, "--out", folder=False)
+        created = [d for d in (gains.parent, *gains.parent.parents) if not d.exists()]  # innermost first
         gains.parent.mkdir(parents=True, exist_ok=True)
         # one run per gains file: the lock beside it dies with the process; the file is checked again under it
         lock = run_guard.RunLock(gains.with_name(f".{gains.name}.lock"), f"--out {str(gains)!r}").acquire()
@@ -129,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if lock is not None:
             lock.release(remove=True)
+        for d in created or ():  # folders this run made and left empty (bad input found by the run) go
+            if not run_guard.remove_if_empty(d):
+                break
     h = record["heldout"]
     print(json.dumps({"gains": record["paths"]["gains"], "start": h["start"], "best": h["best"],
                       "budget": record["budget"]}, indent=2))
