@@ -447,4 +447,5 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
 
 
 __all__ = ["RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device",
-           "latest_runner_checkpoint", "load_phase1_actor", "ppo_config", "train", "train_phase1", "train_phase2"]
+           "latest_runner_checkpoint", "load_latest", "load_phase1_actor", "ppo_config", "runner_checkpoints", "train",
+           "train_phase1", "train_phase2"]
