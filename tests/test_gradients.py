@@ -74,8 +74,8 @@ def _directional_check(controller, experiment, motor_noise=0.0, horizon=0.6):
     and wind draws for every evaluation (the simulator is re-seeded per rollout)."""
     import math
 
-    from classical import tuning
     from diffquad.optim import Problem, TrialStream
+    from diffquad.optim import gains as tuning
 
     make_kw = {"dtype": F64, "motor_noise": motor_noise}
     stream = TrialStream(experiment, "random", 2, 0, horizon, 2, horizon, make_kw)

@@ -11,7 +11,8 @@ setting":
   setting's reference vehicle.
 * `gains=NAME` picks a gain set the controllers declare (`gain_sets` of each class; "default": the gains
   classes' defaults; a controller lacking the set flies its defaults), `gains=FILE.json` per-controller gains
-  from a file; controllers the file does not name keep the setting's gain set.
+  from a file on top of the setting's gain set: gains the file does not name, and controllers it does not
+  name, keep the setting's values.
 * the constructor options of each controller: its class's option set named by the setting (`options`).
 * `motor_noise` unset: the setting's noise; in the delay-margin mode only if the setting puts noise on the
   delay-margin flights.
@@ -168,7 +169,16 @@ def load_gains_file(path: str, registered: Sequence[str]) -> dict[str, dict]:
             raise ResolveError(f"--gains: unknown controller {k!r} in {path!r}; allowed: {', '.join(registered)}")
         if not isinstance(v, dict):
             raise ResolveError(f"--gains: the gains of {k!r} must be a JSON object, got {type(v).__name__}")
+        for g, x in v.items():
+            if not _numeric(x):
+                raise ResolveError(f"--gains: {k}.{g} in {path!r} must be a number or a list of numbers, got {x!r}")
     return data
+
+
+def _numeric(x) -> bool:
+    if isinstance(x, list):
+        return bool(x) and all(_numeric(v) for v in x)
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
 def resolve_gains(spec: str | None, setting: Setting, names: Sequence[str],
@@ -184,7 +194,7 @@ def resolve_gains(spec: str | None, setting: Setting, names: Sequence[str],
         raise ResolveError(f"--gains: no such file {spec!r}, and no built-in gain set of that name; allowed "
                            f"sets: {', '.join(known)}")
     data = load_gains_file(spec, list(registry.registered()) if registered is None else registered)
-    return spec, {n: data[n] if n in data else infos[n].gain_set(setting.gains) for n in names}
+    return spec, {n: {**infos[n].gain_set(setting.gains), **data.get(n, {})} for n in names}
 
 
 def _pick(explicit, default):

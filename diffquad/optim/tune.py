@@ -17,6 +17,7 @@ The gains file holds every gain of the controller (`{"<controller>": {...}}`), i
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from dataclasses import dataclass
@@ -101,7 +102,10 @@ def check(opts: TuneOptions) -> ControllerInfo:
     if opts.seed < 0:
         raise ValueError(f"seed must be ≥ 0, got {opts.seed}")
     tuning.tuned_names(info, opts.tune)
-    GradConfig(decay=opts.grad_decay, window=opts.window)
+    try:
+        GradConfig(decay=opts.grad_decay, window=opts.window)
+    except ValueError as e:
+        raise ValueError(f"grad_decay / window: {e}") from None
     LossConfig(heading_weight=opts.heading_weight, effort_weight=opts.effort_weight)
     search_config(opts)
     return info
@@ -135,7 +139,14 @@ def initial_gains(opts: TuneOptions, r: Resolved | None = None, info: Controller
         raise ValueError(f"--init {src!r} is neither a gain set ({', '.join(sets)}) nor a gains file (.json)")
     if not Path(str(src)).is_file():
         raise ValueError(f"--init: no such gains file {str(src)!r}")
-    return tuning.parse_gains(info, str(src)), f"file {str(src)!r}"
+    try:  # validates the file
+        tuning.parse_gains(info, str(src))
+    except ValueError as e:
+        raise ValueError(f"--init {str(src)!r}: {e}") from None
+    raw = json.loads(Path(str(src)).read_text())  # a partial file starts from the setting's gain set
+    raw = raw[opts.controller] if opts.controller in raw else raw.get("gains", raw) if "type" in raw else raw
+    merged = {**info.gain_set(r.gains_source), **raw}
+    return tuning.parse_gains(info, merged), f"file {str(src)!r} on gain set {r.gains_source!r}"
 
 
 def trial_options(opts: TuneOptions, r: Resolved) -> dict[str, Any]:
@@ -217,6 +228,11 @@ def run(opts: TuneOptions) -> dict[str, Any]:
     plot_history({opts.method: res.history}, paths["plot"],
                  f"{opts.controller} · {opts.experiment} · {opts.trajectory} · batch {opts.batch} · seed {opts.seed}")
     record["paths"] = {k: str(v) for k, v in paths.items()}
+    if res.stopped == "interrupted":  # the files above hold the best gains so far and the history
+        from diffquad.evaluation.run_guard import Interrupted
+
+        raise Interrupted(f"kept the best gains of {len(res.history) - 1} iterations in {paths['gains']} and the "
+                          f"history in {paths['record']}")
     return record
 
 
