@@ -47,6 +47,9 @@ def scenario_flags() -> dict[str, tuple[str, object]]:
 DT = 0.01
 #: --max_delay when not given (s)
 MAX_DELAY = 0.5
+#: longest --duration (s): ten minutes of flight per trial, 120× the paper's 5-s trials; bounds the work of a run
+#: whose trials are not recorded (when2fail, delay margin), which the memory check cannot see
+MAX_DURATION = 600.0
 #: memory of one simulated env per controller, excluding recordings (bytes; measured: geo + l1geo stacked,
 #: 2000 → 20000 trials of 0.5 s, peak RSS 318 → 850 MB, ≈ 15 KB per env and controller; rounded up)
 BYTES_PER_ENV = 16 * 1024
@@ -163,8 +166,8 @@ def check_args(parser, a) -> None:
         parser.error("--when2fail and --delay_margin are separate modes: choose one")
     if a.workers < 1:
         parser.error(f"--workers must be ≥ 1, got {a.workers}")
-    if a.threads is not None and a.threads < 1:
-        parser.error(f"--threads must be ≥ 1, got {a.threads}")
+    if a.threads is not None and not 1 <= a.threads <= (os.cpu_count() or 1):
+        parser.error(f"--threads must be from 1 to this machine's {os.cpu_count() or 1} cores, got {a.threads}")
     exp = a.experiment or "no"
     for flag, (name, o) in scenario_flags().items():
         if getattr(a, o.flag.lstrip("-")) is not None and exp != name:
@@ -197,6 +200,9 @@ def check_args(parser, a) -> None:
         parser.error("--workers has no effect with --serial (no worker processes)")
     if not (a.duration == a.duration and a.duration >= DT):  # NaN fails too
         parser.error(f"--duration must be at least one control period ({DT:g} s), got {a.duration:g}")
+    if a.duration > MAX_DURATION:
+        parser.error(f"--duration must be at most {MAX_DURATION:g} s (MAX_DURATION: a trial of the paper lasts 5 s), "
+                     f"got {a.duration:g}")
     if a.out is not None:
         try:
             run_guard.probe_writable(a.out, "--out")

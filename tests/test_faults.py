@@ -72,6 +72,8 @@ TINY_EVAL = ["--controller", "geo", "--num_trials", "1", "--duration", "0.2", "-
     (["--delay_margin", "--max_delay", "100000"], ["--max_delay", "GiB"]),
     (["--duration", "0.001"], ["--duration", "one control period"]),
     (["--duration", "nan"], ["--duration"]),
+    (["--duration", "1e9"], ["--duration", "MAX_DURATION"]),
+    (["--threads", "100000"], ["--threads", "cores"]),
     (["--intensity", "3", "--experiment", "no"], ["--intensity", "no effect"]),
     (["--when2fail"], ["--when2fail", "--experiment"]),
     (["--max_intensity", "3", "--experiment", "wind"], ["--max_intensity", "only applies to --when2fail"]),
