@@ -46,7 +46,12 @@ def test_eval_run_flies_it_in_a_setting_and_in_all(toy_installed, capsys):
     r = d["resolved"]
     assert r["controller_options"] == {"geo": {"heading": "projection", "feedback_derivatives": True},
                                        "toy": {"max_tilt": 0.5}}  # the `paper` option sets
-    assert r["gains"]["toy"] == {"kp": [12.0, 12.0, 14.0]} and r["gains"]["geo"] == {}  # geo lacks "stiff"
+    # the record holds every gain flown: the "stiff" set's kp over the toy's defaults; geo lacks "stiff" and
+    # flies its gains class's defaults
+    assert r["gains"]["toy"] == {"kp": [12.0, 12.0, 14.0], "kd": [4.0, 4.0, 5.0], "katt": 120.0, "krate": 16.0}
+    from classical.geo import GeoGains
+
+    assert r["gains"]["geo"] == GeoGains().to_dict()  # exact in float32: 16, 7, 200, 80, 20, 12
     s = d["controllers"]["toy"]
     assert s["success_rate"] == 1.0 and 0 < s["pos_rmse_mean"] < 0.2
     capsys.readouterr()
