@@ -15,6 +15,7 @@ import os
 import sys
 
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS
+from diffquad.optim.compare import format_comparison
 from diffquad.optim.methods import METHODS
 from diffquad.optim.tune import TuneOptions, check, run
 from diffquad.scenarios import SCENARIOS
@@ -64,7 +65,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--popsize", type=int, default=None, help="cmaes / random: candidates per iteration")
     p.add_argument("--sigma", type=float, default=D.sigma, help="cmaes: initial step in log-gain units")
     p.add_argument("--heading_weight", type=float, default=D.heading_weight,
-                   help="loss weight on yaw error² (m²/rad²)")
+                   help="loss weight on yaw error² (m²/rad²; default: 4 with --robust on, 0 with it off)")
+    p.add_argument("--robust", choices=("on", "off"), default="on" if D.robust else "off",
+                   help="on: trials also carry model uncertainty and latency, the loss weights the heading "
+                        "(docs/tuning.md); off: the nominal objective")
+    p.add_argument("--robust_latency_steps", type=int, default=D.robust_latency_steps, metavar="N",
+                   help="robust: latency uniform over 0 … N control periods")
+    p.add_argument("--robust_uncertainty", type=float, default=D.robust_uncertainty, metavar="R",
+                   help="robust: reference-model parameters × (1 + U(−R, R))")
+    p.add_argument("--compare_trials", type=int, default=D.compare_trials, metavar="N",
+                   help="after tuning: start vs tuned on N held-out trials of every experiment and the delay "
+                        "margin (0: skip)")
     p.add_argument("--effort_weight", type=float, default=D.effort_weight,
                    help="loss weight on control effort (m²)")
     p.add_argument("--out", default=None, metavar="gains.json",
@@ -82,7 +93,8 @@ def options(a: argparse.Namespace) -> TuneOptions:
         heldout_trials=a.heldout_trials, heldout_duration=a.heldout_duration, eval_every=a.eval_every, seed=a.seed, init=a.init,
         init_scale=a.init_scale, method=a.method, lr=a.lr, clip=a.clip, grad_decay=a.grad_decay,
         window=a.window, popsize=a.popsize, sigma=a.sigma, heading_weight=a.heading_weight,
-        effort_weight=a.effort_weight, tune=None if a.tune is None else tuple(a.tune), out=a.out,
+        effort_weight=a.effort_weight, robust=a.robust == "on", robust_latency_steps=a.robust_latency_steps,
+        robust_uncertainty=a.robust_uncertainty, compare_trials=a.compare_trials, tune=None if a.tune is None else tuple(a.tune), out=a.out,
         device=a.device, progress=not a.no_progress, tensorboard=not a.no_tensorboard)
 
 
@@ -97,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileExistsError) as e:
         parser.error(str(e))
     h = record["heldout"]
+    if record.get("comparison"):
+        print(format_comparison(record["comparison"]))
     print(json.dumps({"gains": record["paths"]["gains"], "start": h["start"], "best": h["best"],
                       "budget": record["budget"]}, indent=2))
     return 0

@@ -340,7 +340,9 @@ class QuadSim:
         cmd = command.to(self.device, self.dtype)
         if r.latency is not None:
             head = self.steps % r.buf_len
-            self._buf[head] = cmd  # ring buffer slot write (no new allocation)
+            if cmd.requires_grad:  # out of place: the earlier slots stay saved for the backward pass
+                self._buf = self._buf.clone()
+            self._buf[head] = cmd  # ring buffer slot write (no new allocation without gradients)
             slot = (head - r.latency) % r.buf_len  # [B]
             cmd = self._buf.gather(0, slot[None, :, None].expand(1, -1, 4)).squeeze(0)
         m = self.model()

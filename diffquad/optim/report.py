@@ -37,15 +37,25 @@ def clean_rows(history: Sequence[Mapping[str, Any]]) -> list[dict]:
 
 
 def plot_history(histories: Mapping[str, Sequence[Mapping[str, Any]]], path: str | os.PathLike,
-                 title: str = "") -> Path:
+                 title: str = "", comparison: Mapping[str, Any] | None = None) -> Path:
     """Training loss (lines) and held-out loss (markers) of every run in `histories` (label → history rows)
-    against the charged simulated env-seconds; log-scaled loss axis. Written atomically."""
+    against the charged simulated env-seconds; log-scaled loss axis. `comparison` (a
+    `diffquad.optim.compare.compare_gains` report): three panels below (RMSE, heading error per experiment,
+    delay margins). Written atomically."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.0, 4.2))
+    if comparison is None:
+        fig, ax = plt.subplots(figsize=(7.0, 4.2))
+    else:
+        from diffquad.optim.compare import draw_comparison
+
+        fig = plt.figure(figsize=(13.0, 8.0))
+        grid = fig.add_gridspec(2, 3, height_ratios=(1.0, 1.0))
+        ax = fig.add_subplot(grid[0, :])
+        draw_comparison([fig.add_subplot(grid[1, i]) for i in range(3)], comparison)
     for i, (label, rows) in enumerate(histories.items()):
         color = f"C{i}"
         tr = [(r["env_seconds"], r["train_loss"]) for r in rows if _finite(r.get("train_loss"))]

@@ -5,9 +5,10 @@ search → files.
 allowed); the setting is resolved once (`diffquad.evaluation.resolve.resolve`, as `eval/run.py --setting S
 --experiment E --trajectory T` would); `run(opts)` tunes and writes, beside the gains file `gains.json`:
 
-* `gains.tune.json`: the options, the resolved setting values, the parameter space, the start / best held-out
-  scores, the budget spent (env-seconds charged, held-out env-seconds, wall s) and the whole history;
-* `gains.png`: training and held-out loss against the charged env-seconds;
+* `gains.tune.json`: the options, the objective (`diffquad.optim.robust`), the resolved setting values, the
+  parameter space, the start / best held-out scores, the budget spent (env-seconds charged, held-out
+  env-seconds, wall s), the whole history and the start-vs-tuned comparison (`diffquad.optim.compare`);
+* `gains.png`: training and held-out loss against the charged env-seconds (and the comparison's panels);
 * `gains_tb/`: TensorBoard scalars (`tensorboard --logdir ...`).
 
 The gains file holds every gain of the controller (`{"<controller>": {...}}`), i.e. exactly what `eval/run.py
@@ -32,11 +33,12 @@ from diffquad.control.registry import ControllerInfo
 from diffquad.evaluation.config import RunConfig
 from diffquad.evaluation.resolve import Resolved, resolve
 from diffquad.evaluation.settings import get_setting
+from diffquad.optim import compare, robust
 from diffquad.optim import gains as tuning
 from diffquad.optim.methods import GRADIENT_METHODS, METHODS, SearchConfig, SearchResult, search
 from diffquad.optim.problem import Problem
 from diffquad.optim.report import TensorBoardLog, clean_rows, plot_history, write_json
-from diffquad.optim.rollout import GradConfig, LossConfig
+from diffquad.optim.rollout import GradConfig
 from diffquad.optim.streams import TrialStream
 
 #: default length (s) of the held-out trials: the evaluation's trial length
@@ -69,8 +71,12 @@ class TuneOptions:
     window: float | None = None
     popsize: int | None = None
     sigma: float = 0.3
-    heading_weight: float = 0.0
+    heading_weight: float | None = None
     effort_weight: float = 0.0
+    robust: bool = True
+    robust_latency_steps: int = 5
+    robust_uncertainty: float = 0.1
+    compare_trials: int = 100
     tune: tuple[str, ...] | None = None
     out: str | None = None
     device: str = "cpu"
@@ -102,7 +108,9 @@ def check(opts: TuneOptions) -> ControllerInfo:
         raise ValueError(f"seed must be ≥ 0, got {opts.seed}")
     tuning.tuned_names(info, opts.tune)
     GradConfig(decay=opts.grad_decay, window=opts.window)
-    LossConfig(heading_weight=opts.heading_weight, effort_weight=opts.effort_weight)
+    robust.loss_config(opts)
+    if isinstance(opts.compare_trials, bool) or not isinstance(opts.compare_trials, int) or opts.compare_trials < 0:
+        raise ValueError(f"compare_trials must be an integer ≥ 0 (0: no comparison), got {opts.compare_trials!r}")
     search_config(opts)
     return info
 
@@ -171,12 +179,11 @@ def build_problem(opts: TuneOptions, base: Gains, r: Resolved | None = None,
     `resolved(opts)`; `info`: the controller's, default looked up) and its training-trial stream."""
     r = resolved(opts) if r is None else r
     info = tuning.check_controller(opts.controller) if info is None else info
-    stream = TrialStream(opts.experiment, r.trajectory, opts.batch, opts.seed, opts.horizon,
-                         opts.heldout_trials, opts.heldout_duration, trial_options(opts, r))
+    stream = robust.make_stream(opts, r.trajectory, trial_options(opts, r))
     space = tuning.gain_space(info, opts.tune)
     build = tuning.make_builder(info, base, device=opts.device, **r.controller_options[info.name])
     problem = Problem(space, build, stream, stream.heldout(),
-                      loss=LossConfig(heading_weight=opts.heading_weight, effort_weight=opts.effort_weight),
+                      loss=robust.loss_config(opts),
                       grad=GradConfig(decay=opts.grad_decay, window=opts.window))
     return problem, stream
 
@@ -212,10 +219,14 @@ def run(opts: TuneOptions) -> dict[str, Any]:
             tb.close()
     best = tuning.gains_with(base, problem.space.to_lists(res.best_z))
     tuning.write_gains_file(paths["gains"], info, best)
-    record = make_record(opts, r, res, problem, source, base, best, time.perf_counter() - t0)
+    wall_s = time.perf_counter() - t0
+    comparison = compare.compare_tuning(opts, info, base, best) if opts.compare_trials else None
+    record = make_record(opts, r, res, problem, source, base, best, wall_s)
+    record.update(objective=robust.describe(opts, problem.heldout.dt), comparison=comparison)
     write_json(paths["record"], record)
     plot_history({opts.method: res.history}, paths["plot"],
-                 f"{opts.controller} · {opts.experiment} · {opts.trajectory} · batch {opts.batch} · seed {opts.seed}")
+                 f"{opts.controller} · {opts.experiment} · {opts.trajectory} · batch {opts.batch} · seed {opts.seed}",
+                 comparison=comparison)
     record["paths"] = {k: str(v) for k, v in paths.items()}
     return record
 

@@ -1,0 +1,167 @@
+"""The robust tuning objective: training and held-out trials that also carry model uncertainty and latency.
+
+Gains tuned on the nominal model alone trade away every margin the loss does not see (a weakly damped
+attitude loop that fails at a one-period delay). With `RobustConfig` (the tuning default; `--robust off`
+restores the nominal objective) every trial of the chosen experiment additionally gets, per env:
+
+* model uncertainty: the controller's reference model × (1 + U(−r, r)) per parameter, r = `uncertainty_range`
+  (0.1: the `uncertainty` experiment's normal mode; the same `UncertaintyScenario` draw, applied on top of
+  the experiment's own reference model);
+* actuation latency: an integer number of control periods uniform over {0, …, `max_latency_steps`} (default
+  5: 0–0.05 s at 100 Hz, i.e. 0 to 2.5 × the `latency` experiment's 0.02 s, up to the delay-margin goal of
+  0.05 s), added to the experiment's own latency;
+
+and the loss weights the heading error by `heading_weight` (m²/rad²). The draws come from their own seed
+streams ("robust-train" with the iteration index, "robust-heldout"; `diffquad.optim.streams.stream_seed`),
+so the experiment's trials are exactly those of the nominal objective, with the perturbations on top.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from diffquad.core.disturbance import Disturbances
+from diffquad.core.params import QuadParams
+from diffquad.evaluation.harness import Trials
+from diffquad.scenarios import ScenarioSample, UncertaintySample, make_scenario
+from diffquad.optim.rollout import LossConfig
+from diffquad.optim.streams import TrialStream, stream_seed
+
+#: heading weight of the robust objective (m²/rad²): at the goal (RMSE ≈ 0.015 m, heading ≈ 0.35°) the
+#: position term (≈ 2.3e-4 m²) and the heading term (4 · 0.0061² ≈ 1.5e-4) are of the same size
+ROBUST_HEADING_WEIGHT = 4.0
+
+
+@dataclass(frozen=True)
+class RobustConfig:
+    """Per-env perturbations of the robust objective (module docstring): reference-model factors in
+    1 ± `uncertainty_range`, latency uniform over {0, …, `max_latency_steps`} control periods;
+    `heading_weight` (m²/rad²) of the loss."""
+
+    uncertainty_range: float = 0.1
+    max_latency_steps: int = 5
+    heading_weight: float = ROBUST_HEADING_WEIGHT
+
+    def __post_init__(self) -> None:
+        r = self.uncertainty_range
+        if not (isinstance(r, (int, float)) and math.isfinite(r) and 0 <= r < 1):
+            raise ValueError(f"uncertainty_range must be a number in [0, 1), got {r!r}")
+        n = self.max_latency_steps
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ValueError(f"max_latency_steps must be an integer ≥ 0, got {n!r}")
+        h = self.heading_weight
+        if not (isinstance(h, (int, float)) and math.isfinite(h) and h >= 0):
+            raise ValueError(f"heading_weight must be a finite number ≥ 0, got {h!r}")
+
+    def describe(self, dt: float) -> dict[str, Any]:
+        """JSON-able description (latency also in seconds at control period dt s)."""
+        return {"uncertainty_range": self.uncertainty_range, "max_latency_steps": self.max_latency_steps,
+                "max_latency_s": round(self.max_latency_steps * dt, 12), "heading_weight": self.heading_weight}
+
+
+@dataclass(eq=False)
+class RobustSample(ScenarioSample):
+    """An experiment's draw `base` with `extra_latency` [B] control periods (int64) added to its latency and
+    its reference model perturbed by `uncertainty` (reference / true factors)."""
+
+    base: ScenarioSample
+    uncertainty: UncertaintySample
+    extra_latency: Tensor
+
+    def true_params(self, nominal: QuadParams) -> QuadParams:
+        return self.base.true_params(nominal)
+
+    def reference_params(self, nominal: QuadParams) -> QuadParams:
+        return self.uncertainty.reference_params(self.base.reference_params(nominal))
+
+    def disturbances(self, nominal: QuadParams, dt: float) -> Disturbances:
+        d = self.base.disturbances(nominal, dt)
+        extra = self.extra_latency.to(nominal.device)
+        lat = extra if d.latency_steps is None else d.latency_steps + extra
+        return dataclasses.replace(d, latency_steps=lat)
+
+    def describe(self) -> dict[str, Tensor]:
+        out = dict(self.base.describe())
+        out.update({f"robust_{k}": v for k, v in self.uncertainty.describe().items() if k != "c"})
+        out["robust_latency_steps"] = self.extra_latency
+        return out
+
+
+def perturb(trials: Trials, cfg: RobustConfig, seed: int) -> Trials:
+    """`trials` with the robust perturbations of `cfg` drawn from `seed` (the experiment's own draw, the
+    trajectories and the true vehicles unchanged)."""
+    B = trials.num_trials
+    g = torch.Generator().manual_seed(int(seed))
+    unc = make_scenario("uncertainty", mode="uniform", uniform_range=cfg.uncertainty_range).sample(
+        B, g, device=trials.device, dtype=trials.dtype)
+    lat = torch.randint(0, cfg.max_latency_steps + 1, (B,), generator=g).to(trials.device)
+    sample = RobustSample(trials.sample.name, B, trials.sample.intensity, base=trials.sample, uncertainty=unc,
+                          extra_latency=lat)
+    return dataclasses.replace(trials, sample=sample, reference_params=unc.reference_params(trials.reference_params))
+
+
+class RobustStream(TrialStream):
+    """A `TrialStream` whose training and held-out trials carry the perturbations of `robust` (each batch from
+    its own stream of the run seed: "robust-train" / index, "robust-heldout")."""
+
+    def __init__(self, *args: Any, robust: RobustConfig, **kw: Any) -> None:
+        super().__init__(*args, **kw)
+        self.robust = robust
+        self._robust_heldout: Trials | None = None
+
+    def __call__(self, i: int) -> Trials:
+        return perturb(super().__call__(i), self.robust, stream_seed(self.seed, "robust-train", i))
+
+    def heldout(self) -> Trials:
+        if self._robust_heldout is None:
+            self._robust_heldout = perturb(super().heldout(), self.robust, stream_seed(self.seed, "robust-heldout"))
+        return self._robust_heldout
+
+
+
+
+# ---------------------------------------------------------------------- the tuning run's objective
+def robust_config(opts: Any) -> RobustConfig | None:
+    """The robust perturbations of a `TuneOptions` (None with `robust` off)."""
+    if not opts.robust:
+        return None
+    return RobustConfig(uncertainty_range=opts.robust_uncertainty, max_latency_steps=opts.robust_latency_steps)
+
+
+def loss_config(opts: Any) -> LossConfig:
+    """The loss weights of a `TuneOptions`: `heading_weight` None means the objective's default
+    (`ROBUST_HEADING_WEIGHT` with `robust` on, 0 with it off); `ValueError` for bad values."""
+    rc = robust_config(opts)
+    h = opts.heading_weight
+    if h is None:
+        h = rc.heading_weight if rc is not None else 0.0
+    return LossConfig(heading_weight=h, effort_weight=opts.effort_weight)
+
+
+def make_stream(opts: Any, trajectory: str, make_kw: dict[str, Any]) -> TrialStream:
+    """The training / held-out trial stream of a `TuneOptions` (a `RobustStream` with `robust` on)."""
+    args = (opts.experiment, trajectory, opts.batch, opts.seed, opts.horizon, opts.heldout_trials,
+            opts.heldout_duration, make_kw)
+    rc = robust_config(opts)
+    return TrialStream(*args) if rc is None else RobustStream(*args, robust=rc)
+
+
+def describe(opts: Any, dt: float) -> dict[str, Any]:
+    """The objective of a `TuneOptions`, JSON-able (for `gains.tune.json`)."""
+    rc = robust_config(opts)
+    lc = loss_config(opts)
+    out = {"robust": rc is not None, "heading_weight": lc.heading_weight, "effort_weight": lc.effort_weight,
+           "e_max": lc.e_max}
+    if rc is not None:
+        out.update({k: v for k, v in rc.describe(dt).items() if k != "heading_weight"})
+    return out
+
+
+__all__ = ["ROBUST_HEADING_WEIGHT", "RobustConfig", "RobustSample", "RobustStream", "describe", "loss_config",
+           "make_stream", "perturb", "robust_config"]
