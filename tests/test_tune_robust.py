@@ -1,0 +1,150 @@
+"""The robust tuning objective and the start-vs-tuned comparison (docs/tuning.md).
+
+* the robust trials' latency and model-uncertainty draws stay within the stated ranges, on top of exactly the
+  nominal objective's trials;
+* `robust=False` is the nominal objective (the same trials and loss as a hand-built nominal problem);
+* the comparison of a tiny tuning run holds every normal-mode experiment and the delay margin for both gain
+  sets, equal to independent `eval/run.py` runs of the written gains at the comparison's seed.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from diffquad.evaluation.config import RunConfig
+from diffquad.optim import Problem, TrialStream
+from diffquad.optim import gains as tuning
+from diffquad.optim.compare import NORMAL_EXPERIMENTS, report_seed
+from diffquad.optim.robust import ROBUST_HEADING_WEIGHT, RobustConfig, RobustStream, loss_config
+from diffquad.optim.rollout import LossConfig
+from diffquad.optim.tune import TuneOptions, build_problem, check, initial_gains, resolved, trial_options
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = dict(batch=2, horizon=0.5, heldout_trials=2, heldout_duration=0.5, trajectory="circle")
+
+
+def _load(name: str, path: Path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("experiment", ["no", "latency"])
+def test_robust_draws_stay_in_their_ranges(experiment):
+    cfg = RobustConfig(uncertainty_range=0.1, max_latency_steps=3)
+    args = (experiment, "circle", 64, 7, 0.5, 32, 0.5, {})
+    plain, rob = TrialStream(*args), RobustStream(*args, robust=cfg)
+    for a, b in ((plain(3), rob(3)), (plain.heldout(), rob.heldout())):
+        extra = b.sample.extra_latency
+        assert extra.dtype == torch.long and int(extra.min()) >= 0 and int(extra.max()) <= 3
+        assert len(set(extra.tolist())) == 4  # every value of {0, 1, 2, 3} is drawn among 64 envs
+        base = a.disturbances().latency_steps
+        base = torch.zeros_like(extra) if base is None else base
+        assert torch.equal(b.disturbances().latency_steps, base + extra)
+        # the experiment's own trials are untouched: same true vehicles, same trajectory
+        assert torch.equal(b.true_params.mass, a.true_params.mass)
+        t = torch.full((64,), 0.3)
+        assert torch.equal(b.trajectory(t).pos, a.trajectory(t).pos)
+        for f in ("mass", "arm_length", "k_thrust", "k_torque", "tau_motor", "omega_max"):
+            ratio = getattr(b.reference_params, f) / getattr(a.reference_params, f)
+            assert float(ratio.min()) >= 0.9 - 1e-6 and float(ratio.max()) <= 1.1 + 1e-6, f
+            assert float(ratio.max() - ratio.min()) > 0.1, f  # really perturbed, env by env
+        jr = torch.diagonal(b.reference_params.inertia, dim1=-2, dim2=-1) / torch.diagonal(
+            a.reference_params.inertia, dim1=-2, dim2=-1)
+        assert float(jr.min()) >= 0.9 - 1e-6 and float(jr.max()) <= 1.1 + 1e-6
+    # fresh draws every iteration, fixed held-out
+    assert not torch.equal(rob(3).sample.extra_latency, rob(4).sample.extra_latency)
+    assert rob.heldout() is rob.heldout()
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(uncertainty_range=1.0), "uncertainty_range"), (dict(max_latency_steps=-1), "max_latency_steps"),
+    (dict(max_latency_steps=1.5), "max_latency_steps"), (dict(heading_weight=-1.0), "heading_weight")])
+def test_robust_config_refuses_bad_values(bad, message):
+    with pytest.raises(ValueError, match=message):
+        RobustConfig(**bad)
+
+
+def test_robust_off_is_the_nominal_objective():
+    off = TuneOptions(robust=False, **TINY)
+    assert loss_config(off) == LossConfig()
+    assert loss_config(TuneOptions(**TINY)).heading_weight == ROBUST_HEADING_WEIGHT
+    assert loss_config(TuneOptions(heading_weight=0.5, **TINY)).heading_weight == 0.5
+    info = check(off)
+    r = resolved(off)
+    base, _ = initial_gains(off, r, info)
+    problem, stream = build_problem(off, base, r, info)
+    assert type(stream) is TrialStream
+    z0 = problem.space.encode(base.as_dict())
+    # a nominal problem built by hand, as tuning did before the robust objective
+    ref_stream = TrialStream(off.experiment, r.trajectory, off.batch, off.seed, off.horizon, off.heldout_trials,
+                             off.heldout_duration, trial_options(off, r))
+    ref = Problem(problem.space, tuning.make_builder(info, base, **r.controller_options[info.name]), ref_stream,
+                  ref_stream.heldout(), loss=LossConfig())
+    got, want = problem.loss_grad(z0, stream(1)), ref.loss_grad(z0, ref_stream(1))
+    assert got.loss == want.loss and torch.equal(got.grad, want.grad)
+    # the robust objective flies other trials and weights the heading: another loss
+    on = TuneOptions(**TINY)
+    rp, rs = build_problem(on, base, resolved(on), info)
+    assert isinstance(rs, RobustStream) and rp.loss_cfg.heading_weight == ROBUST_HEADING_WEIGHT
+    assert rp.losses([z0], rs(1))[0][0] != got.loss
+
+
+def test_report_seed_is_held_out():
+    seeds = {report_seed(s) for s in range(200)}
+    assert RunConfig.seed not in seeds and len(seeds) == 200
+
+
+def test_comparison_matches_eval_run(tmp_path, capsys):
+    tune = _load("tune_gains_robust", ROOT / "train" / "tune_gains.py")
+    evalrun = _load("eval_run_for_robust", ROOT / "eval" / "run.py")
+    out = tmp_path / "t" / "gains.json"
+    argv = ["--controller", "geo", "--out", str(out), "--iterations", "1", "--eval_every", "1", "--batch", "2",
+            "--heldout_trials", "1", "--horizon", "0.5", "--heldout_duration", "0.5", "--trajectory", "circle",
+            "--init_scale", "0.7", "--lr", "0.3", "--compare_trials", "2", "--no_progress", "--no_tensorboard"]
+    assert tune.main(argv) == 0
+    printed = capsys.readouterr().out
+    rec = json.loads(out.with_name("gains.tune.json").read_text())
+    comp = rec["comparison"]
+    assert comp["labels"] == ["start", "tuned"] and list(comp["experiments"]) == list(NORMAL_EXPERIMENTS)
+    assert comp["seed"] == report_seed(0) and comp["num_trials"] == 2
+    assert rec["objective"]["robust"] and rec["objective"]["max_latency_steps"] == 5
+    assert "held-out comparison" in printed and "delay margin" in printed
+    files = {"start": tmp_path / "start.json", "tuned": out}
+    files["start"].write_text(json.dumps({"geo": rec["start_gains"]}))
+    assert json.loads(out.read_text())["geo"] == rec["best_gains"]
+    common = ["--controller", "geo", "--seed", str(comp["seed"]), "--no_progress"]
+    for label, path in files.items():
+        for exp in NORMAL_EXPERIMENTS:
+            res = tmp_path / f"{label}-{exp}"
+            assert evalrun.main([*common, "--gains", str(path), "--experiment", exp, "--num_trials", "2",
+                                 "--duration", "0.5", "--trajectory", "circle", "--out", str(res)]) == 0
+            want = json.loads((res / "summary.json").read_text())["controllers"]["geo"]
+            got = comp["experiments"][exp][label]
+            for k in ("pos_rmse_mean", "heading_err_mean_deg", "success_rate", "n_failed"):
+                assert got[k] == pytest.approx(want[k], rel=1e-4, abs=1e-7), (label, exp, k)
+        res = tmp_path / f"{label}-dm"
+        assert evalrun.main([*common, "--gains", str(path), "--delay_margin", "--duration", "0.5",
+                             "--out", str(res)]) == 0
+        want = json.loads((res / "delay_margin.json").read_text())["controllers"]["geo"]["margins"]
+        assert comp["delay_margin"]["margins"][label] == want
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--compare_trials", "-1"], "compare_trials must be an integer ≥ 0"),
+    (["--robust_latency_steps", "-2"], "max_latency_steps must be an integer ≥ 0"),
+    (["--robust_uncertainty", "1.5"], "uncertainty_range must be a number in [0, 1)"),
+    (["--robust", "maybe"], "invalid choice: 'maybe'"),
+])
+def test_bad_robust_arguments_exit_2(argv, message, capsys):
+    tune = _load("tune_gains_robust_bad", ROOT / "train" / "tune_gains.py")
+    with pytest.raises(SystemExit) as e:
+        tune.main(["--controller", "geo", *argv])
+    assert e.value.code == 2 and message in capsys.readouterr().err
