@@ -66,7 +66,7 @@ def plot_history(histories: Mapping[str, Sequence[Mapping[str, Any]]], path: str
             ax.plot(*zip(*ho), color=color, marker="o", ms=4, lw=1.6, label=f"{label}: held-out")
     ax.set_yscale("log")
     ax.set_xlabel("simulated env-seconds charged (backward counted as its forward-equivalent cost)")
-    ax.set_ylabel("loss (mean squared position error, m²)")
+    ax.set_ylabel("loss (m²: squared position error + weighted terms)")
     if title:
         ax.set_title(title, fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
