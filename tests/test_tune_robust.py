@@ -94,6 +94,11 @@ def test_robust_off_is_the_nominal_objective():
     rp, rs = build_problem(on, base, resolved(on), info)
     assert isinstance(rs, RobustStream) and rp.loss_cfg.heading_weight == ROBUST_HEADING_WEIGHT
     assert rp.losses([z0], rs(1))[0][0] != got.loss
+    # and its gradient flows through the per-env latency ring (an in-place ring write used to break it)
+    trials = rs(1)
+    assert int(trials.sample.extra_latency.max()) > 0
+    rg = rp.loss_grad(z0, trials)
+    assert bool(torch.isfinite(rg.grad).all()) and float(rg.grad.abs().max()) > 0
 
 
 def test_report_seed_is_held_out():
