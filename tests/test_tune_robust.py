@@ -144,8 +144,8 @@ def test_comparison_matches_eval_run(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv, message", [
     (["--compare_trials", "-1"], "compare_trials must be an integer ≥ 0"),
-    (["--robust_latency_steps", "-2"], "max_latency_steps must be an integer ≥ 0"),
-    (["--robust_uncertainty", "1.5"], "uncertainty_range must be a number in [0, 1)"),
+    (["--robust_latency_steps", "-2"], "--robust_latency_steps must be an integer ≥ 0"),
+    (["--robust_uncertainty", "1.5"], "--robust_uncertainty must be a number in [0, 1)"),
     (["--robust", "maybe"], "invalid choice: 'maybe'"),
 ])
 def test_bad_robust_arguments_exit_2(argv, message, capsys):

@@ -131,7 +131,12 @@ def robust_config(opts: Any) -> RobustConfig | None:
     """The robust perturbations of a `TuneOptions` (None with `robust` off)."""
     if not opts.robust:
         return None
-    return RobustConfig(uncertainty_range=opts.robust_uncertainty, max_latency_steps=opts.robust_latency_steps)
+    try:
+        return RobustConfig(uncertainty_range=opts.robust_uncertainty, max_latency_steps=opts.robust_latency_steps)
+    except ValueError as e:  # name the options' fields (the CLI's flags), not this record's
+        msg = str(e).replace("uncertainty_range", "robust_uncertainty").replace("max_latency_steps",
+                                                                                "robust_latency_steps")
+        raise ValueError(msg) from None
 
 
 def loss_config(opts: Any) -> LossConfig:
