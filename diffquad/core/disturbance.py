@@ -3,6 +3,12 @@
 Scenario classes (`diffquad.scenarios`) sample these; the simulator only consumes them, so no scenario is
 coded twice (docs/architecture.md). Frames: force in world axes at the COM (N), torque in body axes (N m), wind
 velocity in world axes (m/s), payload offset in body axes from the body-frame origin (m).
+
+Time-varying inputs: `KnotProfile` is a vector [B,3] linearly interpolated between knots [B,G,3] spaced
+`knot_dt` s apart (held at the last knot after the grid ends). As `Disturbances.force_profile` /
+`torque_profile` it is added to the constant force / torque (unswitched); `ProfileWind` turns one into a
+`WindModel`. Each is differentiable in its knots (the adversarial search of `diffquad.optim.adversary`
+moves them).
 """
 
 from __future__ import annotations
@@ -35,6 +41,65 @@ class WindModel(Protocol):
     def step(self, dt: float) -> Tensor: ...
 
 
+class KnotProfile:
+    """A vector profile v(t) [B,3] linear between `knots` [B,G,3] at t = 0, knot_dt, …, (G−1)·knot_dt s and
+    constant at the last knot after that (also for t < 0: the first). Units and frame are the caller's (force
+    N world, torque N m body, wind m/s world). If every knot satisfies ‖v‖ ≤ r so does every interpolated
+    value (the ball is convex). Differentiable in `knots`."""
+
+    def __init__(self, knots: Tensor, knot_dt: float) -> None:
+        if not isinstance(knots, Tensor) or knots.dim() != 3 or knots.shape[-1] != 3 or knots.shape[1] < 1:
+            got = tuple(knots.shape) if isinstance(knots, Tensor) else type(knots).__name__
+            raise ValueError(f"KnotProfile knots must be a tensor [B, G ≥ 1, 3], got {got}")
+        if not (float(knot_dt) > 0 and float(knot_dt) < float("inf")):
+            raise ValueError(f"KnotProfile knot_dt must be a finite number > 0 s, got {knot_dt!r}")
+        self.knots, self.knot_dt = knots, float(knot_dt)
+        self.batch_size = knots.shape[0]
+
+    def __call__(self, t: Tensor) -> Tensor:
+        """v at per-env times t [B] (s) → [B,3]."""
+        G = self.knots.shape[1]
+        u = (t.to(self.knots.dtype) / self.knot_dt).clamp(0.0, float(G - 1))
+        i0 = u.floor().long().clamp(max=max(G - 2, 0))
+        w = (u - i0.to(u.dtype))[:, None]
+        i1 = (i0 + 1).clamp(max=G - 1)
+        a = self.knots.gather(1, i0[:, None, None].expand(-1, 1, 3)).squeeze(1)
+        b = self.knots.gather(1, i1[:, None, None].expand(-1, 1, 3)).squeeze(1)
+        return a + w * (b - a)
+
+    def repeat(self, copies: int) -> "KnotProfile":
+        """The profile of `copies` tiled copies of the batch (env j·B + i follows env i)."""
+        return KnotProfile(self.knots.repeat(copies, 1, 1), self.knot_dt)
+
+
+class ProfileWind:
+    """`WindModel` whose wind (m/s, world) follows a `KnotProfile` of each env's time since its reset: the
+    wind held over the period [t, t + dt) is the profile at t."""
+
+    def __init__(self, profile: KnotProfile) -> None:
+        self.profile = profile
+        self.batch_size = profile.batch_size
+        self._k = torch.zeros(self.batch_size, dtype=torch.long, device=profile.knots.device)
+        self._dt = None
+
+    def reset(self, env_ids: Tensor | None = None) -> None:
+        if env_ids is None:
+            self._k = torch.zeros_like(self._k)
+            return
+        ids = torch.as_tensor(env_ids, device=self._k.device)
+        mask = ids if ids.dtype == torch.bool else torch.zeros_like(self._k, dtype=torch.bool).index_fill(
+            0, ids.long().reshape(-1), True)
+        self._k = torch.where(mask, torch.zeros_like(self._k), self._k)
+
+    def step(self, dt: float) -> Tensor:
+        w = self.profile(self._k.to(self.profile.knots.dtype) * float(dt))
+        self._k = self._k + 1
+        return w
+
+    def repeat(self, copies: int) -> "ProfileWind":
+        return ProfileWind(self.profile.repeat(copies))
+
+
 class TiledWind:
     """`WindModel` of `copies` tiled copies of a batch of `batch` envs: every copy sees the inner model's gusts
     (env j·batch + i gets the wind of env i)."""
@@ -63,7 +128,10 @@ class Disturbances(Batched):
     `torque_switch`; payload point mass `payload_mass` [B] kg at `payload_offset` [B,3] m (body, from the
     origin), attached per `payload_switch` (None: attached from the start); `wind` a `WindModel`;
     `latency_steps` [B] integer control periods of actuation delay (sensors undelayed);
-    `motor_noise_std` rad/s of Gaussian noise added to the rotor speeds every control period.
+    `motor_noise_std` rad/s of Gaussian noise added to the rotor speeds every control period;
+    `force_profile` / `torque_profile`: a `KnotProfile` (any callable t [B] s → [B,3] with `batch_size` and
+    `repeat(k)`) added to the force (N, world) / torque (N m, body) at every instant, never switched; like the
+    wind model it is batch-wide (a reset keeps the installed one).
     """
 
     force: Tensor | None = None
@@ -77,10 +145,14 @@ class Disturbances(Batched):
     latency_steps: Tensor | None = None
     motor_noise_std: float = 0.0
     motor_noise_clip: bool = False  # clip the noisy rotor speeds to [omega_min, omega_max]
+    force_profile: KnotProfile | None = None
+    torque_profile: KnotProfile | None = None
 
     def _map_other(self, name: str, value, fn_name: str, *args):
         if name == "wind" and value is not None and fn_name == "repeat":
             return TiledWind(value, args[0], value.batch_size)
+        if name in ("force_profile", "torque_profile") and value is not None and fn_name == "repeat":
+            return value.repeat(args[0])
         return value
 
     def validate(self, batch: int) -> "Disturbances":
@@ -102,6 +174,10 @@ class Disturbances(Batched):
             v = getattr(self, name)
             if v is not None and (not isinstance(v, Tensor) or v.dim() != 2 or v.shape[0] != batch):
                 raise ValueError(f"Disturbances.{name} must be a tensor of shape ({batch}, K)")
+        for name in ("force_profile", "torque_profile"):
+            v = getattr(self, name)
+            if v is not None and (not callable(v) or getattr(v, "batch_size", None) != batch):
+                raise ValueError(f"Disturbances.{name} must be a profile (t [B] → [B,3]) of batch {batch}")
         if (self.payload_mass is None) != (self.payload_offset is None):
             raise ValueError("Disturbances.payload_mass and payload_offset must be given together")
         if self.payload_mass is not None and not bool((self.payload_mass >= 0).all()):

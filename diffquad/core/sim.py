@@ -322,7 +322,8 @@ class QuadSim:
         return select_model(schedule_active(r.disturbances.payload_switch, self.t), r.model_loaded, r.model_base)
 
     def inputs(self) -> tuple[Tensor, Tensor]:
-        """External force (world) and torque (body) in force now, each [B,3]."""
+        """External force (world) and torque (body) in force now, each [B,3]: the switched constant ones plus
+        the disturbances' time-varying profiles (if any) at each env's time."""
         r = self.rows
         d = r.disturbances
         f, tq = r.force, r.torque
@@ -330,6 +331,10 @@ class QuadSim:
             f = f * schedule_active(d.force_switch, self.t)[:, None]
         if d.torque_switch is not None:
             tq = tq * schedule_active(d.torque_switch, self.t)[:, None]
+        if d.force_profile is not None:
+            f = f + d.force_profile(self.t).to(f.dtype)
+        if d.torque_profile is not None:
+            tq = tq + d.torque_profile(self.t).to(tq.dtype)
         return f, tq
 
     def step(self, command: Tensor) -> QuadState:

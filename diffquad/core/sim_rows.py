@@ -176,7 +176,8 @@ def with_disturbances(rows: Rows, mask: Tensor, new: Disturbances, refresh: bool
         return merge_envs(mask, a, b)
 
     force, torque = pick(new.force, rows.force, zero3), pick(new.torque, rows.torque, zero3)
-    merged = Disturbances(wind=old.wind, motor_noise_std=old.motor_noise_std, motor_noise_clip=old.motor_noise_clip)
+    merged = Disturbances(wind=old.wind, motor_noise_std=old.motor_noise_std, motor_noise_clip=old.motor_noise_clip,
+                          force_profile=old.force_profile, torque_profile=old.torque_profile)
     merged.force, merged.torque = force, torque
     for name in ("force_switch", "torque_switch", "payload_switch"):
         setattr(merged, name, merge_switch(mask, getattr(new, name), getattr(old, name), B, dev, dt))
@@ -205,6 +206,10 @@ def _check_mergeable(rows: Rows, new: Disturbances, B: int) -> None:
     if new.wind is not None and new.wind is not old.wind:
         raise ValueError("reset cannot install a new wind model for some envs: pass the installed one or None "
                          "(use set_disturbances to replace it for the whole batch)")
+    for name in ("force_profile", "torque_profile"):
+        if getattr(new, name) is not None and getattr(new, name) is not getattr(old, name):
+            raise ValueError(f"reset cannot install a new {name} for some envs: pass the installed one or None "
+                             "(use set_disturbances to replace it for the whole batch)")
     if new.motor_noise_std != old.motor_noise_std or new.motor_noise_clip != old.motor_noise_clip:
         raise ValueError(f"motor_noise_std and motor_noise_clip are batch-wide ({old.motor_noise_std}, "
                          f"{old.motor_noise_clip}); reset got ({new.motor_noise_std}, {new.motor_noise_clip})")

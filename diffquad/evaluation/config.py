@@ -25,7 +25,7 @@ from diffquad.evaluation.settings import INITIAL_ROTORS, SETTINGS
 from diffquad.scenarios import SCENARIO_CLASSES
 from diffquad.trajectories import TRAJECTORIES
 
-_STREAMS = {"trajectory": 1, "scenario": 2, "sim": 3}
+_STREAMS = {"trajectory": 1, "scenario": 2, "sim": 3, "worst_case": 4}
 #: the setting whose values are `RunConfig`'s defaults (the Python API's; the CLIs and `resolve` default to
 #: `settings.DEFAULT_SETTING`)
 API_SETTING = "clean"

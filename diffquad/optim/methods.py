@@ -20,6 +20,15 @@ candidate of that iteration):
 
 Every `eval_every` iterations (and after the last) the current point is scored on the held-out trials; the
 best held-out point (by held-out loss) is kept. The starting point is scored first (iteration 0).
+
+Per-trial problems (`SearchConfig(per_trial=True)`; parameters `Param(per_trial=True)`, a problem with
+`reduce="sum"`): every iteration flies the same trials, `problem.heldout` (the trials the parameters belong
+to), and each trial keeps its own best point, from the iterations' own evaluations (no held-out scoring):
+`adam` evaluates z and its gradient, keeps each trial's slice of z where its loss improved, then steps (Adam
+per coordinate; no loss normalisation or norm clipping, which would couple the trials); after the last step
+the final z is evaluated once more without gradients. `random` draws `popsize` candidates
+z0 + spread · U(−1, 1)^D (projected) per iteration and keeps each trial's best. `budget` stops either
+(env-seconds, backward charged as above).
 """
 
 from __future__ import annotations
@@ -46,7 +55,8 @@ class SearchConfig:
     """iterations (max), budget (env-seconds, None = no limit), eval_every (iterations), Adam `lr` (z units per
     step) and `clip` (gradient-norm limit of the normalised loss, None = off), `popsize` (cmaes / random;
     None: cma's default 4 + ⌊3 ln D⌋), `sigma` (cmaes initial step in z), `spread` (random: half-width in z;
-    ln 4 = gains from ¼ to 4 × the start), `seed` (candidate draws)."""
+    ln 4 = gains from ¼ to 4 × the start), `seed` (candidate draws), `per_trial` (a per-trial problem: the
+    module docstring)."""
 
     method: str = "adam"
     iterations: int = 100
@@ -58,6 +68,7 @@ class SearchConfig:
     sigma: float = 0.3
     spread: float = math.log(4.0)
     seed: int = 0
+    per_trial: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -174,6 +185,8 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
     iteration."""
     t_start = time.perf_counter()
     z0 = problem.space.project(z0.detach().double().cpu())
+    if cfg.per_trial:
+        return _search_per_trial(problem, z0, cfg, on_row, progress, t_start)
     start = problem.score(z0)
     held_s = start.env_seconds
     best_z, best = z0.clone(), start
@@ -216,6 +229,86 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
     return SearchResult(best_z=best_z, best=best, start=start, final_z=method.current(), history=history,
                         env_seconds=spent, heldout_env_seconds=held_s, wall_s=time.perf_counter() - t_start,
                         stopped=stopped)
+
+
+def _search_per_trial(problem: Problem, z0: Tensor, cfg: SearchConfig, on_row, progress, t_start: float
+                      ) -> SearchResult:
+    """`search` of a per-trial problem (module docstring)."""
+    if cfg.method == "cmaes":
+        raise ValueError("a per-trial search runs adam or random, not cmaes (one population for all trials)")
+    space, trials = problem.space, problem.heldout
+    best_z, best_env, start_env = z0.clone(), None, None
+    history: list[dict] = []
+    spent = 0.0
+    stopped = "iterations"
+
+    def keep(z: Tensor, per_env: Tensor) -> None:
+        nonlocal best_z, best_env, start_env
+        per_env = torch.where(torch.isfinite(per_env), per_env, torch.full_like(per_env, math.inf))
+        if best_env is None:
+            best_z, best_env, start_env = z.clone(), per_env.clone(), per_env.clone()
+            return
+        better = per_env < best_env
+        best_z = space.select(best_z, z, better)
+        best_env = torch.where(better, per_env, best_env)
+
+    def log(row: dict, cost: float) -> None:
+        row["wall_s"] = time.perf_counter() - t_start
+        history.append(row)
+        if on_row is not None:
+            on_row(row)
+        if progress is not None:
+            progress.update(1)
+
+    z = z0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([z], lr=cfg.lr) if cfg.method == "adam" else None
+    gen = torch.Generator().manual_seed(cfg.seed)
+    for it in range(1, cfg.iterations + 1):
+        if opt is not None:
+            r = problem.loss_grad(z, trials)
+            keep(z.detach(), r.per_env)
+            factor = r.backward_s / max(r.forward_s, 1e-9)
+            cost = r.env_seconds * (1.0 + factor)
+            g = torch.where(torch.isfinite(r.grad), r.grad, torch.zeros_like(r.grad))
+            opt.zero_grad()
+            z.grad = g.to(z.dtype)
+            opt.step()
+            with torch.no_grad():
+                z.copy_(space.project(z))
+            row = {"iteration": it, "env_seconds": spent + cost, "train_loss": r.loss,
+                   "best_loss": float(best_env.mean()), "backward_factor": factor}
+        else:
+            n = cfg.population(space.dim)
+            u = torch.rand(n, space.dim, generator=gen, dtype=torch.float64) * 2 - 1
+            cost, losses = 0.0, []
+            for i in range(n):
+                zi = space.project(z0 + cfg.spread * u[i])
+                per_env, c = problem.env_losses(zi, trials)
+                keep(zi, per_env)
+                losses.append(float(per_env.mean()))
+                cost += c
+                if cfg.budget is not None and spent + cost >= cfg.budget:
+                    break
+            row = {"iteration": it, "env_seconds": spent + cost, "train_loss": min(losses),
+                   "best_loss": float(best_env.mean()), "candidates": len(losses)}
+        spent += cost
+        log(row, cost)
+        if cfg.budget is not None and spent >= cfg.budget:
+            stopped = "budget"
+            break
+    if opt is not None:
+        final = z.detach().clone()
+        per_env, _ = problem.env_losses(final, trials)
+        keep(final, per_env)
+    else:
+        final = best_z.clone()
+
+    def as_score(per_env: Tensor) -> Score:
+        return Score(loss=float(per_env.mean()), rmse=None, success_rate=math.nan, env_seconds=0.0,
+                     per_env=per_env.tolist())
+
+    return SearchResult(best_z=best_z, best=as_score(best_env), start=as_score(start_env), final_z=final,
+                        history=history, env_seconds=spent, wall_s=time.perf_counter() - t_start, stopped=stopped)
 
 
 __all__ = ["GRADIENT_METHODS", "METHODS", "SearchConfig", "SearchResult", "search"]

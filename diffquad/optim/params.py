@@ -13,6 +13,12 @@ Transforms (value x ↔ coordinate z):
 * `Logit(lo, hi)`: x = lo + (hi − lo) σ(z), for quantities confined to an open interval (a rate in (0, 1), a
   disturbance inside its range); never leaves the interval, no projection needed.
 * `Affine(lo, hi, scale)`: x = scale · z, clamped by projection to [lo, hi] (signed quantities).
+* `Ball(radius, dim)`: x = radius · z for vectors of `dim` components (the last `dim` entries of a parameter's
+  shape), each kept within ‖x‖ ≤ radius by projecting z onto the unit ball (a disturbance budget).
+
+A parameter with `per_trial=True` has the trials as the first entry of its shape ([B, …]): one value per
+trial, each trial's loss depending on its own slice only (the adversarial search, `diffquad.optim.adversary`);
+`ParamSpace.select` merges two points trial by trial.
 """
 
 from __future__ import annotations
@@ -99,16 +105,55 @@ class Affine:
         return z.clamp(self.lo / self.scale, self.hi / self.scale)
 
 
-Transform = Log | Logit | Affine
+@dataclass(frozen=True)
+class Ball:
+    """x = radius · z for vectors of `dim` components, ‖x‖ ≤ radius kept by projection (z onto the unit ball,
+    vector by vector). A parameter's size must be a multiple of `dim`."""
+
+    radius: float = 1.0
+    dim: int = 3
+    name = "ball"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.radius) and self.radius > 0):
+            raise ValueError(f"Ball radius must be a finite number > 0, got {self.radius!r}")
+        if isinstance(self.dim, bool) or not isinstance(self.dim, int) or self.dim < 1:
+            raise ValueError(f"Ball dim must be an integer ≥ 1, got {self.dim!r}")
+
+    lo = property(lambda self: -self.radius)
+    hi = property(lambda self: self.radius)
+
+    def forward(self, z: Tensor) -> Tensor:
+        return self.radius * z
+
+    def inverse(self, x: Tensor) -> Tensor:
+        return x / self.radius
+
+    def project(self, z: Tensor) -> Tensor:
+        v = z.reshape(z.shape[:-1] + (-1, self.dim))
+        n = v.norm(dim=-1, keepdim=True)
+        return (v / n.clamp_min(1.0)).reshape(z.shape)
+
+
+Transform = Log | Logit | Affine | Ball
 
 
 @dataclass(frozen=True)
 class Param:
-    """One named parameter of shape `shape` (() for a scalar) and its transform."""
+    """One named parameter of shape `shape` (() for a scalar) and its transform; `per_trial`: shape[0] is the
+    trial index (one value per trial)."""
 
     name: str
     shape: tuple[int, ...]
     transform: Transform = Log()
+    per_trial: bool = False
+
+    def __post_init__(self) -> None:
+        if self.per_trial and not self.shape:
+            raise ValueError(f"per-trial parameter {self.name!r} needs a shape [B, …]")
+        if isinstance(self.transform, Ball) and self.size % self.transform.dim:
+            raise ValueError(f"parameter {self.name!r} of shape {self.shape} is not made of "
+                             f"{self.transform.dim}-vectors")
 
     @property
     def size(self) -> int:
@@ -167,6 +212,20 @@ class ParamSpace:
         parts = [p.transform.project(z[..., o:o + p.size]) for p, o in zip(self.params, self.offsets)]
         return torch.cat(parts, -1)
 
+    def trial_of(self) -> Tensor:
+        """The trial index [D] (long) of every coordinate; every parameter must be per-trial, with the same
+        number of trials."""
+        if not all(p.per_trial for p in self.params):
+            raise ValueError(f"trial_of needs per-trial parameters only; {self.names} are not all per-trial")
+        trials = {p.shape[0] for p in self.params}
+        if len(trials) != 1:
+            raise ValueError(f"per-trial parameters disagree on the number of trials: {sorted(trials)}")
+        return torch.cat([torch.arange(p.shape[0]).repeat_interleave(p.size // p.shape[0]) for p in self.params])
+
+    def select(self, z_old: Tensor, z_new: Tensor, take_new: Tensor) -> Tensor:
+        """z_new in the trials where take_new [B] (bool) is true, else z_old (per-trial parameters only)."""
+        return torch.where(take_new.to(torch.bool).cpu()[self.trial_of()], z_new, z_old)
+
     def to_lists(self, z: Tensor) -> dict[str, list[float] | float]:
         """Plain-Python values of z [D] (for JSON)."""
         return {k: v.detach().cpu().double().tolist() for k, v in self.decode(z.detach()).items()}
@@ -181,4 +240,4 @@ class ParamSpace:
         return rows
 
 
-__all__ = ["Affine", "Log", "Logit", "Param", "ParamSpace", "Transform"]
+__all__ = ["Affine", "Ball", "Log", "Logit", "Param", "ParamSpace", "Transform"]

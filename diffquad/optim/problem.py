@@ -10,6 +10,10 @@ offers what the optimisers need, with the simulated cost of each call in env-sec
 * `losses(zs, trials)`: the losses of several parameter vectors on the same trials, without gradients (all
   candidates flown as one stacked batch where the flights allow it);
 * `score(z)`: loss, mean RMSE and success rate on the held-out trials.
+
+`reduce="sum"` (per-trial problems, whose parameters are one slice per trial: `Param(per_trial=True)`) sums
+the envs' losses instead of averaging them, so each trial's slice of the gradient is that of its own loss;
+`loss_grad` returns the per-env losses too and `env_losses(z, trials)` gives them without gradients.
 """
 
 from __future__ import annotations
@@ -32,13 +36,14 @@ Build = Callable[[dict[str, Tensor], Trials], Flight]
 class GradResult:
     """One differentiable evaluation: loss (m²), gradient d loss / d z [D] (float64, CPU), forward and backward
     CPU times of this process (s: `time.process_time`, so other processes on a shared machine do not skew
-    their ratio), simulated env-seconds of the forward pass."""
+    their ratio), simulated env-seconds of the forward pass, the per-env losses [B] (float64, CPU)."""
 
     loss: float
     grad: Tensor
     forward_s: float
     backward_s: float
     env_seconds: float
+    per_env: Tensor | None = None
 
 
 class Problem:
@@ -46,7 +51,11 @@ class Problem:
     simulation's; z itself is float64)."""
 
     def __init__(self, space: ParamSpace, build: Build, train_trials: Callable[[int], Trials], heldout: Trials,
-                 loss: LossConfig | None = None, grad: GradConfig | None = None, dtype=torch.float32) -> None:
+                 loss: LossConfig | None = None, grad: GradConfig | None = None, dtype=torch.float32,
+                 reduce: str = "mean") -> None:
+        if reduce not in ("mean", "sum"):
+            raise ValueError(f"reduce must be 'mean' or 'sum', got {reduce!r}")
+        self.reduce = reduce
         self.space = space
         self.build = build
         self.train_trials = train_trials
@@ -66,12 +75,14 @@ class Problem:
         t0 = time.process_time()
         flight = self.build(self.values(zl), trials)
         rec = fly_flight(flight, self.grad_cfg)
-        loss = env_losses(rec, trials.reference_params, self.loss_cfg).mean()
+        per_env = env_losses(rec, trials.reference_params, self.loss_cfg)
+        loss = per_env.sum() if self.reduce == "sum" else per_env.mean()
         t1 = time.process_time()
         (g,) = torch.autograd.grad(loss, zl, allow_unused=True)
         t2 = time.process_time()
         g = torch.zeros_like(zl) if g is None else g
-        return GradResult(float(loss.detach()), g.detach().double().cpu(), t1 - t0, t2 - t1, flight.env_seconds)
+        return GradResult(float(per_env.detach().mean()), g.detach().double().cpu(), t1 - t0, t2 - t1,
+                          flight.env_seconds, per_env.detach().double().cpu())
 
     # ------------------------------------------------------------------ gradient-free
     @torch.no_grad()
@@ -94,6 +105,11 @@ class Problem:
         """The loss (m²) of every z on the same trials, and the env-seconds it cost."""
         recs, cost = self.recordings(zs, trials)
         return [float(env_losses(r, trials.reference_params, self.loss_cfg).mean()) for r in recs], cost
+
+    def env_losses(self, z: Tensor, trials: Trials) -> tuple[Tensor, float]:
+        """The per-env losses [B] (float64, CPU) of z on `trials` without gradients, and their env-seconds."""
+        (rec,), cost = self.recordings([z], trials)
+        return env_losses(rec, trials.reference_params, self.loss_cfg).detach().double().cpu(), cost
 
     def score(self, z: Tensor, trials: Trials | None = None) -> Score:
         """Loss, mean RMSE and success rate of z on the held-out trials (or `trials`)."""

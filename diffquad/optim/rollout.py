@@ -16,6 +16,11 @@ cap e_max (default 5 m, the harness's failure threshold) keeps a lost trial from
 gradient vanishes beyond the cap); a diverged env (non-finite state) counts e_max² at every instant, with no
 gradient. The batch loss is the mean of ℓ over envs.
 
+Other objectives (`LossConfig.objective`): "rmse", ℓ = sqrt(mean_k ‖x_k − x_d,k‖²) [m], and "max",
+ℓ = max_k ‖x_k − x_d,k‖ [m] (both uncapped; a diverged env counts e_max); `maximize=True` negates ℓ, so that
+minimising the loss maximises the objective (the adversarial search: a diverged env is then the best
+possible, −e_max). The weights apply to "tracking" only.
+
 Long horizons (`GradConfig`), applied to the simulator state after every control period:
 
 * `decay` γ ∈ (0, 1]: the state's gradient is multiplied by γ per period (identity in the forward pass), so
@@ -41,16 +46,24 @@ from diffquad.evaluation.harness import E_MAX, Trials
 from diffquad.evaluation.stacking import make_sim
 
 
+#: `LossConfig.objective` choices
+OBJECTIVES = ("tracking", "rmse", "max")
+
+
 @dataclass(frozen=True)
 class LossConfig:
     """Weights of the rollout loss (see the module docstring): heading_weight (m²/rad²), effort_weight (m²),
-    e_max (m) per-step error cap."""
+    e_max (m) per-step error cap; objective "tracking" (that loss), "rmse" or "max" (m); maximize: negate."""
 
     heading_weight: float = 0.0
     effort_weight: float = 0.0
     e_max: float = E_MAX
+    objective: str = "tracking"
+    maximize: bool = False
 
     def __post_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"unknown loss objective {self.objective!r}; allowed: {', '.join(OBJECTIVES)}")
         for name in ("heading_weight", "effort_weight"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -141,6 +154,11 @@ def env_losses(rec: Recording, reference, cfg: LossConfig) -> Tensor:
     """Per-env loss ℓ [B] of a recording (see the module docstring); `reference` is the reference model
     (`QuadParams` [B]) the effort term is normalised by."""
     e2 = ((rec.pos - rec.pos_des) ** 2).sum(-1)  # [T+1, B]
+    if cfg.objective != "tracking":
+        val = e2.mean(0).sqrt() if cfg.objective == "rmse" else e2.amax(0).sqrt()
+        lost = rec.diverged | ~torch.isfinite(val)
+        val = torch.where(lost, torch.full_like(val, cfg.e_max), val)
+        return -val if cfg.maximize else val
     per_step = e2.clamp(max=cfg.e_max ** 2)
     if cfg.heading_weight:
         d = rec.yaw - rec.yaw_des
@@ -151,7 +169,8 @@ def env_losses(rec: Recording, reference, cfg: LossConfig) -> Tensor:
         u = (rec.command - hover) / reference.omega_max[:, None]
         loss = loss + cfg.effort_weight * (u ** 2).mean(-1).mean(0)
     lost = rec.diverged | ~torch.isfinite(loss)
-    return torch.where(lost, torch.full_like(loss, cfg.e_max ** 2), loss)
+    loss = torch.where(lost, torch.full_like(loss, cfg.e_max ** 2), loss)
+    return -loss if cfg.maximize else loss
 
 
 def fly_flight(flight: Flight, grad: GradConfig | None = None) -> Recording:
@@ -179,5 +198,5 @@ class Score:
     per_env: list[float] = field(default_factory=list)
 
 
-__all__ = ["Flight", "GradConfig", "LossConfig", "Score", "ShapedGradSim", "env_losses", "flight_loss", "flight_sim",
+__all__ = ["OBJECTIVES", "Flight", "GradConfig", "LossConfig", "Score", "ShapedGradSim", "env_losses", "flight_loss", "flight_sim",
            "fly_flight"]

@@ -1,0 +1,470 @@
+"""Worst-case disturbances within a budget: projected gradient ascent through the differentiable closed loop.
+
+For every trial of a run the search looks for the disturbance of the experiment, within the budget I, that
+maximises the trial's position RMSE (or its max error), then re-simulates it without gradients and compares
+it with K random draws from the same bounded set on the same trials.
+
+Parametrisation (all three on the same time grid): a profile v(t) linear between G knots spaced `knot_dt` s
+apart (0.5 s by default; G = ⌊duration / knot_dt⌋ + 1, held at the last knot after that),
+`diffquad.core.disturbance.KnotProfile`:
+
+| experiment | v(t) | bound | enters the simulator as |
+|---|---|---|---|
+| `force` | external force at the COM, N, world | ‖f(t)‖ ≤ I N | `Disturbances.force_profile` |
+| `torque` | external torque, N m, body | ‖τ(t)‖ ≤ I N m | `Disturbances.torque_profile` |
+| `wind` | the whole wind velocity (mean and gusts together), m/s, world | ‖w(t)‖ ≤ I m/s | `ProfileWind` |
+
+Every knot is kept in the ball ‖v‖ ≤ I (`diffquad.optim.params.Ball`, projected after every step), so every
+interpolated value is inside too. The search is a per-trial problem of `diffquad.optim` (one `Param` of shape
+[N, G, 3] with `per_trial=True`, objective `LossConfig(objective, maximize=True)`, `reduce="sum"`,
+`SearchConfig(per_trial=True)`): Adam (lr in units of I) from `restarts` random starts per trial (uniform
+in the ball at every knot, flown side by side in one batch), every differentiable controller of the run
+stacked in one flight. A controller that cannot be differentiated (`differentiable = False`, e.g. the MPCs)
+gets random search over the same parametrisation with the same simulated env-seconds as one gradient
+controller spent (the backward pass charged as the forward seconds it costs).
+
+Random draws, K = `draws` per trial: the first half from the experiment's own sampler at intensity I
+(force / torque: variant "direction", magnitude exactly I with the normal-mode on/off schedule; wind: the
+setting's wind model at mean speed I, its velocity projected into the ball ‖w‖ ≤ I at every period), the
+rest random knot profiles (every knot uniform in the ball). The motor noise is the run's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from diffquad.core.disturbance import Disturbances, KnotProfile, ProfileWind
+from diffquad.evaluation import metrics
+from diffquad.evaluation.closed_loop import Recording, fly
+from diffquad.evaluation.config import InputError, RunConfig, generator
+from diffquad.evaluation.stacking import (
+    StackedController,
+    TiledTrajectory,
+    check_controllers,
+    make_sim,
+    resolve_controller,
+)
+from diffquad.evaluation.trials import Trials, make_trials
+from diffquad.optim.methods import SearchConfig, search
+from diffquad.optim.params import Ball, Param, ParamSpace
+from diffquad.optim.problem import Problem
+from diffquad.optim.rollout import Flight, LossConfig
+from diffquad.scenarios import make_scenario
+
+#: experiments with a searchable disturbance → (unit, frame, what is bounded)
+SEARCHABLE = {"force": ("N", "world", "external force"), "torque": ("N m", "body", "external torque"),
+              "wind": ("m/s", "world", "wind velocity (mean and gusts)")}
+#: why the other experiments cannot be searched (yet)
+NOT_SEARCHABLE = {"no": "has no disturbance to search", "latency": "has no searchable disturbance (a delay)",
+                  "payload": "is not searchable yet (force, torque, wind are)",
+                  "rotoreff": "is not searchable yet (force, torque, wind are)",
+                  "uncertainty": "is not searchable yet (force, torque, wind are)"}
+#: `WorstCaseConfig.objective` choices
+OBJECTIVES = ("rmse", "max")
+#: the backward/forward cost ratio charged to random search when no gradient controller measured one
+DEFAULT_BACKWARD_FACTOR = 2.0
+
+
+def check_experiment(experiment: str) -> str:
+    """`experiment` if it has a searchable disturbance, else `InputError` saying why."""
+    if experiment in SEARCHABLE:
+        return experiment
+    why = NOT_SEARCHABLE.get(experiment, "is unknown")
+    raise InputError(f"worst-case search: experiment {experiment!r} {why}; searchable: {', '.join(SEARCHABLE)}")
+
+
+@dataclass(frozen=True)
+class WorstCaseConfig:
+    """intensity I (the bound, in the experiment's unit), objective "rmse" or "max" (m), iterations of the
+    search (per restart, all restarts in one batch), restarts per trial, knot_dt (s), draws K per trial, Adam
+    lr (units of I per step), popsize of the random search, seed of the starts, draws and random search."""
+
+    intensity: float = 1.0
+    objective: str = "rmse"
+    iterations: int = 10
+    restarts: int = 2
+    knot_dt: float = 0.5
+    draws: int = 32
+    lr: float = 0.3
+    popsize: int = 4
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        i = self.intensity
+        if isinstance(i, bool) or not isinstance(i, (int, float)) or not (math.isfinite(i) and i > 0):
+            raise InputError(f"worst-case budget (--intensity) must be a finite number > 0, got {i!r}")
+        if self.objective not in OBJECTIVES:
+            raise InputError(f"worst-case objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
+        for name, lo in (("iterations", 1), ("restarts", 1), ("draws", 2), ("popsize", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise InputError(f"worst-case {name} must be an integer ≥ {lo}, got {v!r}")
+        for name in ("knot_dt", "lr"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"worst-case {name} must be a finite number > 0, got {v!r}")
+
+
+def num_knots(duration: float, knot_dt: float) -> int:
+    """G = ⌊duration / knot_dt⌋ + 1 knots at 0, knot_dt, … (the profile is held after the last)."""
+    return int(math.floor(duration / knot_dt + 1e-9)) + 1
+
+
+def random_ball(n: int, g: torch.Generator, radius: float, dim: int = 3) -> Tensor:
+    """[n, dim] points uniform in the ball of `radius` (float64)."""
+    v = torch.randn((n, dim), generator=g, dtype=torch.float64)
+    v = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    r = torch.rand((n, 1), generator=g, dtype=torch.float64) ** (1.0 / dim)
+    return radius * r * v
+
+
+class ClippedWind:
+    """A `WindModel` whose velocity is `inner`'s projected into the ball ‖w‖ ≤ radius (m/s) every period."""
+
+    def __init__(self, inner, radius: float) -> None:
+        self.inner, self.radius = inner, float(radius)
+        self.batch_size = inner.batch_size
+
+    def reset(self, env_ids: Tensor | None = None) -> None:
+        self.inner.reset(env_ids)
+
+    def step(self, dt: float) -> Tensor:
+        w = self.inner.step(dt)
+        return w / (w.norm(dim=-1, keepdim=True) / self.radius).clamp_min(1.0)
+
+
+def profile_disturbances(experiment: str, knots: Tensor, knot_dt: float, trials: Trials) -> Disturbances:
+    """The `Disturbances` of knot profiles [N, G, 3] for `experiment`, with the run's motor noise."""
+    prof = KnotProfile(knots, knot_dt)
+    cfg = trials.config
+    base = dict(motor_noise_std=cfg.motor_noise, motor_noise_clip=cfg.motor_noise_clip)
+    if experiment == "force":
+        return Disturbances(force_profile=prof, **base)
+    if experiment == "torque":
+        return Disturbances(torque_profile=prof, **base)
+    return Disturbances(wind=ProfileWind(prof), **base)
+
+
+def subset_trials(trials: Trials, idx: Tensor) -> Trials:
+    """The trials `idx` [N] (repeats allowed): env n flies trial idx[n]'s vehicle, reference and trajectory."""
+    idx = idx.to(trials.device)
+    init = None if trials.init_state is None else trials.init_state[idx]
+    return dataclasses.replace(trials, config=trials.config.replace(num_trials=int(idx.numel())),
+                               true_params=trials.true_params[idx], reference_params=trials.reference_params[idx],
+                               trajectory=trials.trajectory[idx], init_state=init)
+
+
+def fly_stack(ctrls: list, trials: Trials, d: Disturbances, duration: float) -> Recording:
+    """Fly controllers side by side: controller k on envs k·N … (k+1)·N − 1 of `trials` [N] (vehicles and
+    trajectories tiled), under `d` [K·N]; differentiable when grad mode is on."""
+    K, N = len(ctrls), trials.num_trials
+    tiled = subset_trials(trials, torch.arange(N).repeat(K)) if K > 1 else trials
+    ctrl = ctrls[0] if K == 1 else StackedController(ctrls, N)
+    sim = make_sim(tiled.true_params, trials.dt, d, trials.seed, tiled.init_state)
+    traj = TiledTrajectory(trials.trajectory, K) if K > 1 else trials.trajectory
+    return fly(sim, ctrl, traj, tiled.reference_params, duration)
+
+
+def trial_metrics(rec: Recording, e_max: float) -> dict[str, Tensor]:
+    """Per-env position RMSE, max error (m; e_max where the env diverged) and failure flags, CPU float64."""
+    finite = (~rec.diverged)[None].expand(rec.pos.shape[0], -1)
+    rmse = metrics.position_rmse(rec.pos, rec.pos_des).detach().double().cpu()
+    emax = metrics.max_position_error(rec.pos, rec.pos_des).detach().double().cpu()
+    div = rec.diverged.cpu()
+    rmse = torch.where(div | ~torch.isfinite(rmse), torch.full_like(rmse, e_max), rmse)
+    emax = torch.where(div | ~torch.isfinite(emax), torch.full_like(emax, e_max), emax)
+    return {"pos_rmse": rmse, "max_err": emax,
+            "failed": metrics.failed(rec.pos, rec.pos_des, finite, e_max=e_max).cpu()}
+
+
+@dataclass(eq=False)
+class ControllerWorstCase:
+    """One controller's numbers: per-trial [B] worst-case and random-draw metrics (draws [K, B]), the
+    method ("adam" or "random"), iterations, env-seconds spent, the found knots [B, G, 3], the recording of
+    the re-simulation (CPU) and the largest ‖v(t)‖ it applied."""
+
+    name: str
+    method: str
+    iterations: int
+    env_seconds: float
+    worst: dict[str, Tensor]
+    draws: dict[str, Tensor]
+    knots: Tensor
+    max_norm: float
+    recording: Recording | None = None
+
+
+@dataclass(eq=False)
+class WorstCaseResult:
+    experiment: str
+    config: WorstCaseConfig
+    trials: Trials
+    knot_dt: float
+    controllers: dict[str, ControllerWorstCase] = field(default_factory=dict)
+    wall_s: float = 0.0
+    sampler_draws: int = 0
+
+
+def _is_differentiable(ctrl) -> bool:
+    return bool(getattr(type(ctrl), "differentiable", getattr(ctrl, "differentiable", True)))
+
+
+def _profile_norm_max(experiment: str, knots: Tensor, knot_dt: float, rec: Recording) -> Tensor:
+    """max over the flown control periods of ‖v(t)‖ per env (wind: the recorded wind)."""
+    if experiment == "wind":
+        return rec.wind.detach().norm(dim=-1).amax(0).double().cpu()
+    prof = KnotProfile(knots, knot_dt)
+    ts = rec.t[:-1]
+    norms = torch.stack([prof(t.expand(knots.shape[0])).norm(dim=-1) for t in ts], 0)
+    return norms.amax(0).detach().double().cpu()
+
+
+def _search_group(names, factories, trials, wc: WorstCaseConfig, experiment: str, G: int, method: str,
+                  budget: float | None, progress) -> tuple[Tensor, dict]:
+    """Search the knots of the controllers `names` (stacked), `restarts` starts per trial: best knots
+    [K, R, B, G, 3] (per env of the stack) and the search record."""
+    K, B, R = len(names), trials.num_trials, wc.restarts
+    N = B * R
+    env_trials = subset_trials(trials, torch.arange(B).repeat(R))
+    space = ParamSpace([Param("knots", (K * N, G, 3), Ball(wc.intensity), per_trial=True)])
+
+    def build(values: dict[str, Tensor], tr: Trials) -> Flight:
+        ctrls = [resolve_controller(factories[n], n, tr.dt) for n in names]
+        ctrl = ctrls[0] if K == 1 else StackedController(ctrls, N)
+        tiled = subset_trials(tr, torch.arange(N).repeat(K)) if K > 1 else tr
+        return Flight(ctrl, tiled, disturbances=profile_disturbances(experiment, values["knots"], wc.knot_dt, tr))
+
+    # the losses are per env of the stack (the trials' own reference models serve no term of these objectives)
+    problem = Problem(space, build, lambda i: env_trials, env_trials,
+                      loss=LossConfig(objective=wc.objective, maximize=True, e_max=trials.config.e_max),
+                      dtype=trials.dtype, reduce="sum")
+    g = generator(trials.seed, "worst_case", offset=1 + 2 * wc.seed)
+    z0 = random_ball(K * N * G, g, 1.0).reshape(-1)
+    cfg = SearchConfig(method=method, iterations=wc.iterations, lr=wc.lr, clip=None, budget=budget,
+                       popsize=max(2, wc.popsize), spread=1.0, seed=wc.seed, per_trial=True)
+    res = search(problem, z0, cfg, progress=progress)
+    knots = space.decode(res.best_z)["knots"].reshape(K, R, B, G, 3)
+    best = torch.as_tensor(res.best.per_env, dtype=torch.float64).reshape(K, R, B)
+    pick = best.argmin(1)  # the restart with the largest objective (loss = −objective)
+    chosen = knots.gather(1, pick[:, None, :, None, None].expand(K, 1, B, G, 3)).squeeze(1)
+    return chosen, {"env_seconds": res.env_seconds, "iterations": len(res.history), "stopped": res.stopped,
+                    "backward_factor": [h.get("backward_factor") for h in res.history if "backward_factor" in h]}
+
+
+def _draw_flights(names, factories, trials, wc: WorstCaseConfig, experiment: str, G: int) -> tuple[dict, int]:
+    """Metrics [K_draws, B] per controller of the random draws, and how many came from the sampler."""
+    B, K = trials.num_trials, len(names)
+    n_s = wc.draws // 2
+    n_k = wc.draws - n_s
+    out = {n: {"pos_rmse": [], "max_err": [], "failed": []} for n in names}
+    g = generator(trials.seed, "worst_case", offset=2 + 2 * wc.seed)
+    cfg = trials.config
+    opts = dict(cfg.scenario_options)
+    if experiment in ("force", "torque"):
+        opts["variant"] = "direction"
+    scenario = make_scenario(experiment, **opts)
+
+    def run(tr: Trials, d: Disturbances, count: int) -> None:
+        ctrls = [resolve_controller(factories[n], n, tr.dt) for n in names]
+        with torch.no_grad():
+            rec = fly_stack(ctrls, tr, d, cfg.duration)
+        m = trial_metrics(rec, cfg.e_max)
+        for k, n in enumerate(names):
+            for key, v in m.items():
+                out[n][key].append(v[k * tr.num_trials:(k + 1) * tr.num_trials].reshape(count, B))
+
+    tr_s = subset_trials(trials, torch.arange(B).repeat(n_s))
+    sample = scenario.sample(B * n_s, g, wc.intensity, device=trials.device, dtype=trials.dtype)
+    d = sample.disturbances(trials.nominal, cfg.dt)
+    if experiment == "wind":
+        d = dataclasses.replace(d, wind=ClippedWind(d.wind, wc.intensity))
+    d = dataclasses.replace(d, motor_noise_std=cfg.motor_noise, motor_noise_clip=cfg.motor_noise_clip)
+    run(tr_s, d.repeat(K) if K > 1 else d, n_s)
+    tr_k = subset_trials(trials, torch.arange(B).repeat(n_k))
+    knots = random_ball(B * n_k * G, g, wc.intensity).reshape(B * n_k, G, 3).to(trials.device, trials.dtype)
+    d = profile_disturbances(experiment, knots, wc.knot_dt, tr_k)
+    run(tr_k, d.repeat(K) if K > 1 else d, n_k)
+    return {n: {k: torch.cat(v, 0) for k, v in per.items()} for n, per in out.items()}, n_s
+
+
+def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, /, *,
+               worst: WorstCaseConfig | None = None, progress=None, **fields: Any) -> WorstCaseResult:
+    """Search every trial's worst disturbance for every controller and compare it with K random draws on
+    the same trials (module docstring). `config` / `fields`: the run (`RunConfig`; its intensity is ignored,
+    the budget is `worst.intensity`); `InputError` for an experiment without a searchable disturbance."""
+    t0 = time.perf_counter()
+    controllers = check_controllers(controllers)
+    wc = worst or WorstCaseConfig()
+    cfg = RunConfig.build(config, **fields)
+    experiment = check_experiment(cfg.experiment)
+    trials = make_trials(cfg.replace(intensity=None))
+    G = num_knots(cfg.duration, wc.knot_dt)
+    names = list(controllers)
+    probe = {n: resolve_controller(controllers[n], n, cfg.dt) for n in names}
+    grad_names = [n for n in names if _is_differentiable(probe[n])]
+    free_names = [n for n in names if n not in grad_names]
+    B = trials.num_trials
+    found: dict[str, Tensor] = {}
+    info: dict[str, dict] = {}
+    per_ctrl_seconds = None
+    if grad_names:
+        knots, rec = _search_group(grad_names, controllers, trials, wc, experiment, G, "adam", None, progress)
+        bf = [x for x in rec["backward_factor"] if x is not None]
+        per_ctrl_seconds = rec["env_seconds"] / len(grad_names)
+        for k, n in enumerate(grad_names):
+            found[n] = knots[k]
+            info[n] = {"method": "adam", "iterations": rec["iterations"], "env_seconds": per_ctrl_seconds,
+                       "backward_factor": sum(bf) / len(bf) if bf else None}
+    for n in free_names:
+        budget = per_ctrl_seconds or (wc.iterations * (1 + DEFAULT_BACKWARD_FACTOR) * B * wc.restarts * cfg.duration)
+        knots, rec = _search_group([n], controllers, trials, dataclasses.replace(wc, iterations=10**6), experiment,
+                                   G, "random", budget, progress)
+        found[n] = knots[0]
+        info[n] = {"method": "random", "iterations": rec["iterations"], "env_seconds": rec["env_seconds"],
+                   "backward_factor": None}
+    # re-simulate the found disturbances without gradients, all controllers side by side
+    ctrls = [resolve_controller(controllers[n], n, cfg.dt) for n in names]
+    all_knots = torch.cat([found[n] for n in names], 0).detach().to(trials.device, trials.dtype)
+    with torch.no_grad():
+        rec = fly_stack(ctrls, trials, profile_disturbances(experiment, all_knots, wc.knot_dt, trials), cfg.duration)
+    m = trial_metrics(rec, cfg.e_max)
+    norms = _profile_norm_max(experiment, all_knots, wc.knot_dt, rec)
+    draws, n_s = _draw_flights(names, controllers, trials, wc, experiment, G)
+    res = WorstCaseResult(experiment=experiment, config=wc, trials=trials, knot_dt=wc.knot_dt, sampler_draws=n_s)
+    for k, n in enumerate(names):
+        sl = slice(k * B, (k + 1) * B)
+        res.controllers[n] = ControllerWorstCase(
+            name=n, method=info[n]["method"], iterations=info[n]["iterations"], env_seconds=info[n]["env_seconds"],
+            worst={key: v[sl] for key, v in m.items()}, draws=draws[n], knots=found[n].detach().double().cpu(),
+            max_norm=float(norms[sl].max()), recording=_cpu(rec[sl]))
+    res.wall_s = time.perf_counter() - t0
+    return res
+
+
+def _cpu(rec: Recording) -> Recording:
+    return Recording(**{k: ({n: x.detach().cpu() for n, x in v.items()} if k == "stats" else v.detach().cpu())
+                        for k, v in vars(rec).items()})
+
+
+# ---------------------------------------------------------------------- results file and figure
+def _stats(x: Tensor) -> dict[str, float]:
+    return {"mean": float(x.mean()), "max": float(x.max())}
+
+
+def worst_case_dict(res: WorstCaseResult) -> dict[str, Any]:
+    """The content of `worst_case.json` (schema: docs/eval.md)."""
+    unit, frame, what = SEARCHABLE[res.experiment]
+    wc, tr = res.config, res.trials
+    out: dict[str, Any] = {
+        "experiment": res.experiment, "intensity": wc.intensity,
+        "bound": f"‖v(t)‖ ≤ {wc.intensity:g} {unit} at every instant ({what}, {frame} frame)",
+        "objective": wc.objective, "knot_dt": res.knot_dt, "num_knots": num_knots(tr.duration, res.knot_dt),
+        "iterations": wc.iterations, "restarts": wc.restarts, "lr": wc.lr,
+        "draws": {"count": wc.draws, "sampler": res.sampler_draws, "knot_profiles": wc.draws - res.sampler_draws},
+        "num_trials": tr.num_trials, "seed": tr.seed, "trajectory": tr.trajectory_name, "vehicle": tr.vehicle,
+        "duration": tr.duration, "dt": tr.dt, "wall_s": res.wall_s, "controllers": {},
+    }
+    for n, c in res.controllers.items():
+        w, d = c.worst, c.draws
+        per_trial_max = d["pos_rmse"].amax(0)
+        b = int(w["pos_rmse"].argmax())
+        out["controllers"][n] = {
+            "method": c.method, "iterations": c.iterations, "env_seconds": c.env_seconds,
+            "random": {"pos_rmse": _stats(d["pos_rmse"].mean(0)), "max_err": _stats(d["max_err"].mean(0)),
+                       "pos_rmse_largest_draw": _stats(per_trial_max), "failure_rate": float(d["failed"].double().mean())},
+            "worst_case": {"pos_rmse": _stats(w["pos_rmse"]), "max_err": _stats(w["max_err"]),
+                           "failure_rate": float(w["failed"].double().mean())},
+            "rmse_ratio": float(w["pos_rmse"].mean() / d["pos_rmse"].mean()),
+            "trials_above_largest_draw": float((w["pos_rmse"] >= per_trial_max).double().mean()),
+            "max_norm": c.max_norm,
+            "worst_disturbance": {"trial": b, "pos_rmse": float(w["pos_rmse"][b]), "unit": unit, "frame": frame,
+                                  "knot_dt": res.knot_dt, "knots": c.knots[b].tolist()},
+            "per_trial": {"worst_pos_rmse": w["pos_rmse"].tolist(), "worst_max_err": w["max_err"].tolist(),
+                          "random_pos_rmse_mean": d["pos_rmse"].mean(0).tolist(),
+                          "random_pos_rmse_largest": per_trial_max.tolist()},
+        }
+    return out
+
+
+def format_worst_case(res: WorstCaseResult) -> str:
+    """A table: per controller method, random mean RMSE, largest draw, worst-case RMSE (mean / max), ratio."""
+    d = worst_case_dict(res)
+    rows = [["controller", "method", "random RMSE", "largest draw", "worst RMSE", "worst max RMSE", "ratio",
+             "≥ largest"]]
+    for n, c in d["controllers"].items():
+        rows.append([n, c["method"], f"{c['random']['pos_rmse']['mean']:.3f}",
+                     f"{c['random']['pos_rmse_largest_draw']['mean']:.3f}", f"{c['worst_case']['pos_rmse']['mean']:.3f}",
+                     f"{c['worst_case']['pos_rmse']['max']:.3f}", f"{c['rmse_ratio']:.2f}×",
+                     f"{100 * c['trials_above_largest_draw']:.0f} %"])
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(x.ljust(w) for x, w in zip(r, widths)) for r in rows)
+
+
+def write_worst_case(out_dir, res: WorstCaseResult, extra: dict[str, Any] | None = None) -> list[Path]:
+    """`worst_case.json` (with `extra`, e.g. the setting record) and `worst_case_<experiment>.png`."""
+    from diffquad.evaluation.results import write_json
+
+    out = Path(out_dir)
+    paths = [write_json(out / "worst_case.json", {**worst_case_dict(res), **(extra or {})})]
+    paths.append(plot_worst_case(res, out))
+    return paths
+
+
+def plot_worst_case(res: WorstCaseResult, out_dir) -> Path:
+    """Per controller (one row): tracking of its worst trial (position and reference per axis) and, beside
+    it, the worst-case disturbance over time with its bound."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from diffquad.evaluation.results import atomic_write_bytes
+
+    unit, frame, what = SEARCHABLE[res.experiment]
+    n = len(res.controllers)
+    fig, axes = plt.subplots(n, 2, figsize=(12, 3.2 * n), squeeze=False)
+    for row, (name, c) in enumerate(res.controllers.items()):
+        b = int(c.worst["pos_rmse"].argmax())
+        rec = c.recording
+        t = rec.t.numpy()
+        a = axes[row][0]
+        for i, ax in enumerate("xyz"):
+            line, = a.plot(t, rec.pos[:, b, i].numpy(), lw=1.2, label=f"{ax}")
+            a.plot(t, rec.pos_des[:, b, i].numpy(), "--", color=line.get_color(), lw=1.0)
+        a.set_title(f"{name} ({c.method}): trial {b}, worst-case RMSE {float(c.worst['pos_rmse'][b]):.3f} m")
+        a.set_xlabel("t [s]")
+        a.set_ylabel("position [m] (dashed: reference)")
+        a.legend(loc="best", fontsize=8)
+        a = axes[row][1]
+        prof = KnotProfile(c.knots[b:b + 1], res.knot_dt)
+        v = torch.stack([prof(torch.tensor([x], dtype=torch.float64))[0] for x in t], 0).numpy()
+        for i, ax in enumerate("xyz"):
+            a.plot(t, v[:, i], lw=1.2, label=f"{ax}")
+        a.plot(t, (v ** 2).sum(-1) ** 0.5, "k", lw=1.3, label="norm")
+        a.axhline(res.config.intensity, color="r", ls=":", lw=1.0, label="bound I")
+        a.set_title(f"worst-case {what} ({frame} frame)")
+        a.set_xlabel("t [s]")
+        a.set_ylabel(f"[{unit}]")
+        a.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    return atomic_write_bytes(Path(out_dir) / f"worst_case_{res.experiment}.png", buf.getvalue())
+
+
+__all__ = ["NOT_SEARCHABLE", "OBJECTIVES", "SEARCHABLE", "ClippedWind", "ControllerWorstCase", "WorstCaseConfig",
+           "WorstCaseResult", "check_experiment", "format_worst_case", "num_knots", "plot_worst_case",
+           "profile_disturbances", "random_ball", "subset_trials", "worst_case", "worst_case_dict",
+           "write_worst_case"]
