@@ -105,6 +105,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     p.add_argument("--checkpoint", default=None, metavar="FILE",
                    help="policy file of the learned controller(s) (e.g. xadap) instead of the shipped one")
+    p.add_argument("--worst_case", action="store_true",
+                   help="search every trial's worst disturbance within the budget --intensity (force, torque, "
+                        "wind): worst_case.json, worst_case_<experiment>.png")
+    p.add_argument("--worst_case_objective", choices=("rmse", "max"), default="rmse",
+                   help="what the worst-case search maximises: position RMSE or max error")
+    p.add_argument("--worst_case_iterations", type=int, default=None, metavar="N",
+                   help="worst-case search iterations (default: diffquad.optim.adversary.WorstCaseConfig's)")
     return p
 
 
@@ -321,6 +328,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     a = parser.parse_args(argv)
     check_args(parser, a)
+    if a.worst_case:
+        from diffquad.optim import adversary
+
+        adversary.check_cli(parser, a)
     if a.threads is not None:
         torch.set_num_threads(a.threads)
     elif "OMP_NUM_THREADS" not in os.environ:
@@ -337,6 +348,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = run_config(parser, a, r, device)
     factories = make_factories(parser, names, r, device, dt=0.01, checkpoint=a.checkpoint)
     label = "delay_margin" if a.delay_margin else (a.experiment or "no") + ("_when2fail" if a.when2fail else "")
+    if a.worst_case:
+        label = f"{a.experiment}_worst_case"
     progress = not a.no_progress
     t0 = time.perf_counter()
     try:
@@ -344,6 +357,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as e:
         parser.error(f"--out: {e}")
     mode = run_delay_margin if a.delay_margin else run_when2fail if a.when2fail else run_normal
+    if a.worst_case:
+        mode = adversary.run_cli
     try:
         paths = mode(a, factories, cfg, r, out, progress)
     except harness.InputError as e:  # input the checks above could not see (e.g. infeasible trajectory limits)

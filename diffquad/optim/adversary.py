@@ -90,7 +90,7 @@ class WorstCaseConfig:
 
     intensity: float = 1.0
     objective: str = "rmse"
-    iterations: int = 10
+    iterations: int = 5
     restarts: int = 2
     knot_dt: float = 0.5
     draws: int = 32
@@ -464,7 +464,50 @@ def plot_worst_case(res: WorstCaseResult, out_dir) -> Path:
     return atomic_write_bytes(Path(out_dir) / f"worst_case_{res.experiment}.png", buf.getvalue())
 
 
-__all__ = ["NOT_SEARCHABLE", "OBJECTIVES", "SEARCHABLE", "ClippedWind", "ControllerWorstCase", "WorstCaseConfig",
-           "WorstCaseResult", "check_experiment", "format_worst_case", "num_knots", "plot_worst_case",
-           "profile_disturbances", "random_ball", "subset_trials", "worst_case", "worst_case_dict",
+__all__ = ["DEFAULT_BUDGET", "NOT_SEARCHABLE", "OBJECTIVES", "SEARCHABLE", "ClippedWind", "ControllerWorstCase", "WorstCaseConfig",
+           "WorstCaseResult", "check_cli", "check_experiment", "format_worst_case", "num_knots", "plot_worst_case",
+           "profile_disturbances", "random_ball", "run_cli", "subset_trials", "worst_case", "worst_case_dict",
            "write_worst_case"]
+
+
+# ---------------------------------------------------------------------- eval/run.py --worst_case
+#: the budget I of `--worst_case` without `--intensity` (N, N m, m/s)
+DEFAULT_BUDGET = {"force": 1.0, "torque": 0.1, "wind": 3.0}
+
+
+def check_cli(parser, a) -> None:
+    """`eval/run.py --worst_case`'s input checks (`parser.error`: exit 2 with one line); sets `a.intensity`
+    to the experiment's default budget when it is not given."""
+    if a.when2fail or a.delay_margin:
+        mode = "--when2fail" if a.when2fail else "--delay_margin"
+        parser.error(f"--worst_case searches the worst disturbance within one budget (--intensity); {mode} is "
+                     "another mode: choose one")
+    exp = a.experiment or "no"
+    try:
+        check_experiment(exp)
+    except InputError as e:
+        parser.error(f"--worst_case --experiment {exp}: {e}")
+    if a.save_trials:
+        parser.error("--save_trials writes the trials of the normal mode or of --delay_margin, not of --worst_case")
+    if a.intensity is None:
+        a.intensity = DEFAULT_BUDGET[exp]
+    i = a.intensity
+    if not (math.isfinite(i) and i > 0):
+        parser.error(f"--intensity (the --worst_case budget, {SEARCHABLE[exp][0]}) must be a finite number > 0, "
+                     f"got {i!r}")
+    if a.worst_case_iterations is not None and a.worst_case_iterations < 1:
+        parser.error(f"--worst_case_iterations must be an integer ≥ 1, got {a.worst_case_iterations}")
+
+
+def run_cli(a, factories, cfg: RunConfig, r, out, progress) -> list[Path]:
+    """`eval/run.py --worst_case`: search, print the table, write worst_case.json (with the setting record
+    `r.record()`) and the figure."""
+    import sys
+
+    kw = {} if a.worst_case_iterations is None else {"iterations": a.worst_case_iterations}
+    wc = WorstCaseConfig(intensity=float(a.intensity), objective=a.worst_case_objective, **kw)
+    res = worst_case(factories, cfg, worst=wc)
+    print(format_worst_case(res))
+    paths = write_worst_case(out, res, extra=r.record())
+    print(f"({res.wall_s:.1f} s)", file=sys.stderr)
+    return paths
