@@ -17,9 +17,9 @@ apart (0.5 s by default; G = ⌊duration / knot_dt⌋ + 1, held at the last knot
 Every knot is kept in the ball ‖v‖ ≤ I (`diffquad.optim.params.Ball`, projected after every step), so every
 interpolated value is inside too. The search is a per-trial problem of `diffquad.optim` (one `Param` of shape
 [N, G, 3] with `per_trial=True`, objective `LossConfig(objective, maximize=True)`, `reduce="sum"`,
-`SearchConfig(per_trial=True)`): Adam (lr in units of I) from `restarts` random starts per trial (uniform
-in the ball at every knot, flown side by side in one batch), every differentiable controller of the run
-stacked in one flight. A controller that cannot be differentiated (`differentiable = False`, e.g. the MPCs)
+`SearchConfig(per_trial=True)`): Adam (lr in units of I) from `restarts` starts per trial flown side by
+side in one batch (the first: the trial's best random knot-profile draw below; the others uniform in the ball
+at every knot), every differentiable controller of the run stacked in one flight. A controller that cannot be differentiated (`differentiable = False`, e.g. the MPCs)
 gets random search over the same parametrisation with the same simulated env-seconds as one gradient
 controller spent (the backward pass charged as the forward seconds it costs).
 
@@ -86,7 +86,11 @@ def check_experiment(experiment: str) -> str:
 class WorstCaseConfig:
     """intensity I (the bound, in the experiment's unit), objective "rmse" or "max" (m), iterations of the
     search (per restart, all restarts in one batch), restarts per trial, knot_dt (s), draws K per trial, Adam
-    lr (units of I per step), popsize of the random search, seed of the starts, draws and random search."""
+    lr (units of I per step), popsize of the random search, seed of the starts, draws and random search;
+    method "auto" (Adam where the controller is differentiable, else random search) or "random" (random
+    search for every controller: the baseline of the gradient search); random_budget: env-seconds per
+    controller of the random search (None: what one gradient controller spent, else iterations ×
+    (1 + DEFAULT_BACKWARD_FACTOR) × trials × restarts × duration)."""
 
     intensity: float = 1.0
     objective: str = "rmse"
@@ -97,6 +101,8 @@ class WorstCaseConfig:
     lr: float = 0.3
     popsize: int = 4
     seed: int = 0
+    method: str = "auto"
+    random_budget: float | None = None
 
     def __post_init__(self) -> None:
         i = self.intensity
@@ -108,6 +114,11 @@ class WorstCaseConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise InputError(f"worst-case {name} must be an integer ≥ {lo}, got {v!r}")
+        if self.method not in ("auto", "random"):
+            raise InputError(f"worst-case method must be 'auto' or 'random', got {self.method!r}")
+        if self.random_budget is not None and not (math.isfinite(self.random_budget) and self.random_budget > 0):
+            raise InputError(f"worst-case random_budget must be a finite number > 0 env-seconds, got "
+                             f"{self.random_budget!r}")
         for name in ("knot_dt", "lr"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -229,9 +240,10 @@ def _profile_norm_max(experiment: str, knots: Tensor, knot_dt: float, rec: Recor
 
 
 def _search_group(names, factories, trials, wc: WorstCaseConfig, experiment: str, G: int, method: str,
-                  budget: float | None, progress) -> tuple[Tensor, dict]:
-    """Search the knots of the controllers `names` (stacked), `restarts` starts per trial: best knots
-    [K, R, B, G, 3] (per env of the stack) and the search record."""
+                  budget: float | None, progress, init: Tensor | None = None) -> tuple[Tensor, dict]:
+    """Search the knots of the controllers `names` (stacked), `restarts` starts per trial (the first from
+    `init` [K, B, G, 3] where given, the others uniform in the ball): the best knots [K, B, G, 3] and the
+    search record."""
     K, B, R = len(names), trials.num_trials, wc.restarts
     N = B * R
     env_trials = subset_trials(trials, torch.arange(B).repeat(R))
@@ -248,7 +260,10 @@ def _search_group(names, factories, trials, wc: WorstCaseConfig, experiment: str
                       loss=LossConfig(objective=wc.objective, maximize=True, e_max=trials.config.e_max),
                       dtype=trials.dtype, reduce="sum")
     g = generator(trials.seed, "worst_case", offset=1 + 2 * wc.seed)
-    z0 = random_ball(K * N * G, g, 1.0).reshape(-1)
+    z0 = random_ball(K * N * G, g, 1.0).reshape(K, R, B, G, 3)
+    if init is not None:
+        z0[:, 0] = init.detach().double().cpu() / wc.intensity
+    z0 = z0.reshape(-1)
     cfg = SearchConfig(method=method, iterations=wc.iterations, lr=wc.lr, clip=None, budget=budget,
                        popsize=max(2, wc.popsize), spread=1.0, seed=wc.seed, per_trial=True)
     res = search(problem, z0, cfg, progress=progress)
@@ -260,8 +275,10 @@ def _search_group(names, factories, trials, wc: WorstCaseConfig, experiment: str
                     "backward_factor": [h.get("backward_factor") for h in res.history if "backward_factor" in h]}
 
 
-def _draw_flights(names, factories, trials, wc: WorstCaseConfig, experiment: str, G: int) -> tuple[dict, int]:
-    """Metrics [K_draws, B] per controller of the random draws, and how many came from the sampler."""
+def _draw_flights(names, factories, trials, wc: WorstCaseConfig, experiment: str, G: int
+                  ) -> tuple[dict, int, Tensor]:
+    """Metrics [K_draws, B] per controller of the random draws (the sampler's first), how many came from the
+    sampler, and the knots [n_knot_draws, B, G, 3] of the knot-profile draws."""
     B, K = trials.num_trials, len(names)
     n_s = wc.draws // 2
     n_k = wc.draws - n_s
@@ -293,7 +310,8 @@ def _draw_flights(names, factories, trials, wc: WorstCaseConfig, experiment: str
     knots = random_ball(B * n_k * G, g, wc.intensity).reshape(B * n_k, G, 3).to(trials.device, trials.dtype)
     d = profile_disturbances(experiment, knots, wc.knot_dt, tr_k)
     run(tr_k, d.repeat(K) if K > 1 else d, n_k)
-    return {n: {k: torch.cat(v, 0) for k, v in per.items()} for n, per in out.items()}, n_s
+    return {n: {k: torch.cat(v, 0) for k, v in per.items()} for n, per in out.items()}, n_s, \
+        knots.detach().double().cpu().reshape(n_k, B, G, 3)
 
 
 def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, /, *,
@@ -310,14 +328,23 @@ def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, 
     G = num_knots(cfg.duration, wc.knot_dt)
     names = list(controllers)
     probe = {n: resolve_controller(controllers[n], n, cfg.dt) for n in names}
-    grad_names = [n for n in names if _is_differentiable(probe[n])]
+    grad_names = [n for n in names if wc.method == "auto" and _is_differentiable(probe[n])]
     free_names = [n for n in names if n not in grad_names]
     B = trials.num_trials
+    # the K random draws first: each trial's best knot-profile draw is the first start of its search
+    draws, n_s, draw_knots = _draw_flights(names, controllers, trials, wc, experiment, G)
+    key = "pos_rmse" if wc.objective == "rmse" else "max_err"
+
+    def init_of(group: list[str]) -> Tensor:
+        best = [draws[n][key][n_s:].argmax(0) for n in group]  # [B] per controller
+        return torch.stack([draw_knots[j, torch.arange(B)] for j in best], 0)
+
     found: dict[str, Tensor] = {}
     info: dict[str, dict] = {}
     per_ctrl_seconds = None
     if grad_names:
-        knots, rec = _search_group(grad_names, controllers, trials, wc, experiment, G, "adam", None, progress)
+        knots, rec = _search_group(grad_names, controllers, trials, wc, experiment, G, "adam", None, progress,
+                                   init_of(grad_names))
         bf = [x for x in rec["backward_factor"] if x is not None]
         per_ctrl_seconds = rec["env_seconds"] / len(grad_names)
         for k, n in enumerate(grad_names):
@@ -325,9 +352,10 @@ def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, 
             info[n] = {"method": "adam", "iterations": rec["iterations"], "env_seconds": per_ctrl_seconds,
                        "backward_factor": sum(bf) / len(bf) if bf else None}
     for n in free_names:
-        budget = per_ctrl_seconds or (wc.iterations * (1 + DEFAULT_BACKWARD_FACTOR) * B * wc.restarts * cfg.duration)
+        budget = wc.random_budget or per_ctrl_seconds or \
+            (wc.iterations * (1 + DEFAULT_BACKWARD_FACTOR) * B * wc.restarts * cfg.duration)
         knots, rec = _search_group([n], controllers, trials, dataclasses.replace(wc, iterations=10**6), experiment,
-                                   G, "random", budget, progress)
+                                   G, "random", budget, progress, init_of([n]))
         found[n] = knots[0]
         info[n] = {"method": "random", "iterations": rec["iterations"], "env_seconds": rec["env_seconds"],
                    "backward_factor": None}
@@ -338,7 +366,6 @@ def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, 
         rec = fly_stack(ctrls, trials, profile_disturbances(experiment, all_knots, wc.knot_dt, trials), cfg.duration)
     m = trial_metrics(rec, cfg.e_max)
     norms = _profile_norm_max(experiment, all_knots, wc.knot_dt, rec)
-    draws, n_s = _draw_flights(names, controllers, trials, wc, experiment, G)
     res = WorstCaseResult(experiment=experiment, config=wc, trials=trials, knot_dt=wc.knot_dt, sampler_draws=n_s)
     for k, n in enumerate(names):
         sl = slice(k * B, (k + 1) * B)

@@ -26,8 +26,8 @@ Per-trial problems (`SearchConfig(per_trial=True)`; parameters `Param(per_trial=
 to), and each trial keeps its own best point, from the iterations' own evaluations (no held-out scoring):
 `adam` evaluates z and its gradient, keeps each trial's slice of z where its loss improved, then steps (Adam
 per coordinate; no loss normalisation or norm clipping, which would couple the trials); after the last step
-the final z is evaluated once more without gradients. `random` draws `popsize` candidates
-z0 + spread · U(−1, 1)^D (projected) per iteration and keeps each trial's best. `budget` stops either
+the final z is evaluated once more without gradients. `random` evaluates z0, then draws `popsize`
+candidates z0 + spread · U(−1, 1)^D (projected) per iteration and keeps each trial's best. `budget` stops either
 (env-seconds, backward charged as above).
 """
 
@@ -263,6 +263,9 @@ def _search_per_trial(problem: Problem, z0: Tensor, cfg: SearchConfig, on_row, p
     z = z0.clone().requires_grad_(True)
     opt = torch.optim.Adam([z], lr=cfg.lr) if cfg.method == "adam" else None
     gen = torch.Generator().manual_seed(cfg.seed)
+    if opt is None:  # random search: the start is a candidate too (adam evaluates it in its first iteration)
+        per_env, spent = problem.env_losses(z0, trials)
+        keep(z0, per_env)
     for it in range(1, cfg.iterations + 1):
         if opt is not None:
             r = problem.loss_grad(z, trials)
