@@ -18,8 +18,8 @@ Every knot is kept in the ball ‖v‖ ≤ I (`diffquad.optim.params.Ball`, proj
 interpolated value is inside too. The search is a per-trial problem of `diffquad.optim` (one `Param` of shape
 [N, G, 3] with `per_trial=True`, objective `LossConfig(objective, maximize=True)`, `reduce="sum"`,
 `SearchConfig(per_trial=True)`): Adam (lr in units of I) from `restarts` starts per trial flown side by
-side in one batch (the first: the trial's best random knot-profile draw below; the others uniform in the ball
-at every knot), every differentiable controller of the run stacked in one flight. A controller that cannot be differentiated (`differentiable = False`, e.g. the MPCs)
+side in one batch (the first: the trial's best random knot-profile draw below; the second: its best draw
+of the experiment's sampler, read at the knot times; any others uniform in the ball at every knot), every differentiable controller of the run stacked in one flight. A controller that cannot be differentiated (`differentiable = False`, e.g. the MPCs)
 gets random search over the same parametrisation with the same simulated env-seconds as one gradient
 controller spent (the backward pass charged as the forward seconds it costs).
 
@@ -42,7 +42,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from diffquad.core.disturbance import Disturbances, KnotProfile, ProfileWind
+from diffquad.core.disturbance import Disturbances, KnotProfile, ProfileWind, schedule_active
 from diffquad.evaluation import metrics
 from diffquad.evaluation.closed_loop import Recording, fly
 from diffquad.evaluation.config import InputError, RunConfig, generator
@@ -241,8 +241,8 @@ def _profile_norm_max(experiment: str, knots: Tensor, knot_dt: float, rec: Recor
 
 def _search_group(names, factories, trials, wc: WorstCaseConfig, experiment: str, G: int, method: str,
                   budget: float | None, progress, init: Tensor | None = None) -> tuple[Tensor, dict]:
-    """Search the knots of the controllers `names` (stacked), `restarts` starts per trial (the first from
-    `init` [K, B, G, 3] where given, the others uniform in the ball): the best knots [K, B, G, 3] and the
+    """Search the knots of the controllers `names` (stacked), `restarts` starts per trial (the first S from
+    `init` [K, S, B, G, 3] where given, the others uniform in the ball): the best knots [K, B, G, 3] and the
     search record."""
     K, B, R = len(names), trials.num_trials, wc.restarts
     N = B * R
@@ -262,7 +262,8 @@ def _search_group(names, factories, trials, wc: WorstCaseConfig, experiment: str
     g = generator(trials.seed, "worst_case", offset=1 + 2 * wc.seed)
     z0 = random_ball(K * N * G, g, 1.0).reshape(K, R, B, G, 3)
     if init is not None:
-        z0[:, 0] = init.detach().double().cpu() / wc.intensity
+        S = min(R, init.shape[1])
+        z0[:, :S] = init[:, :S].detach().double().cpu() / wc.intensity
     z0 = z0.reshape(-1)
     cfg = SearchConfig(method=method, iterations=wc.iterations, lr=wc.lr, clip=None, budget=budget,
                        popsize=max(2, wc.popsize), spread=1.0, seed=wc.seed, per_trial=True)
@@ -276,9 +277,10 @@ def _search_group(names, factories, trials, wc: WorstCaseConfig, experiment: str
 
 
 def _draw_flights(names, factories, trials, wc: WorstCaseConfig, experiment: str, G: int
-                  ) -> tuple[dict, int, Tensor]:
+                  ) -> tuple[dict, int, Tensor, Tensor]:
     """Metrics [K_draws, B] per controller of the random draws (the sampler's first), how many came from the
-    sampler, and the knots [n_knot_draws, B, G, 3] of the knot-profile draws."""
+    sampler, the sampler's draws read at the knot times [n_sampler, B, G, 3] (force / torque: the switched
+    vector; wind: the applied wind) and the knots [n_knot_draws, B, G, 3] of the knot-profile draws."""
     B, K = trials.num_trials, len(names)
     n_s = wc.draws // 2
     n_k = wc.draws - n_s
@@ -290,7 +292,7 @@ def _draw_flights(names, factories, trials, wc: WorstCaseConfig, experiment: str
         opts["variant"] = "direction"
     scenario = make_scenario(experiment, **opts)
 
-    def run(tr: Trials, d: Disturbances, count: int) -> None:
+    def run(tr: Trials, d: Disturbances, count: int) -> Recording:
         ctrls = [resolve_controller(factories[n], n, tr.dt) for n in names]
         with torch.no_grad():
             rec = fly_stack(ctrls, tr, d, cfg.duration)
@@ -298,6 +300,7 @@ def _draw_flights(names, factories, trials, wc: WorstCaseConfig, experiment: str
         for k, n in enumerate(names):
             for key, v in m.items():
                 out[n][key].append(v[k * tr.num_trials:(k + 1) * tr.num_trials].reshape(count, B))
+        return rec
 
     tr_s = subset_trials(trials, torch.arange(B).repeat(n_s))
     sample = scenario.sample(B * n_s, g, wc.intensity, device=trials.device, dtype=trials.dtype)
@@ -305,13 +308,21 @@ def _draw_flights(names, factories, trials, wc: WorstCaseConfig, experiment: str
     if experiment == "wind":
         d = dataclasses.replace(d, wind=ClippedWind(d.wind, wc.intensity))
     d = dataclasses.replace(d, motor_noise_std=cfg.motor_noise, motor_noise_clip=cfg.motor_noise_clip)
-    run(tr_s, d.repeat(K) if K > 1 else d, n_s)
+    rec = run(tr_s, d.repeat(K) if K > 1 else d, n_s)
+    t_knots = torch.arange(G, dtype=torch.float64) * wc.knot_dt
+    if experiment == "wind":  # every controller's block saw the same wind: read the first at the knot times
+        steps = (t_knots / cfg.dt).round().long().clamp(max=rec.wind.shape[0] - 1)
+        at_knots = rec.wind[steps, :B * n_s].detach().double().cpu().transpose(0, 1)
+    else:
+        vec, sw = sample.vector.detach().double().cpu(), sample.switch.detach().double().cpu()
+        on = torch.stack([schedule_active(sw, t.expand(B * n_s)) for t in t_knots], 1)  # [B n_s, G]
+        at_knots = vec[:, None, :] * on[..., None].double()
     tr_k = subset_trials(trials, torch.arange(B).repeat(n_k))
     knots = random_ball(B * n_k * G, g, wc.intensity).reshape(B * n_k, G, 3).to(trials.device, trials.dtype)
     d = profile_disturbances(experiment, knots, wc.knot_dt, tr_k)
     run(tr_k, d.repeat(K) if K > 1 else d, n_k)
     return {n: {k: torch.cat(v, 0) for k, v in per.items()} for n, per in out.items()}, n_s, \
-        knots.detach().double().cpu().reshape(n_k, B, G, 3)
+        at_knots.reshape(n_s, B, G, 3), knots.detach().double().cpu().reshape(n_k, B, G, 3)
 
 
 def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, /, *,
@@ -332,12 +343,17 @@ def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, 
     free_names = [n for n in names if n not in grad_names]
     B = trials.num_trials
     # the K random draws first: each trial's best knot-profile draw is the first start of its search
-    draws, n_s, draw_knots = _draw_flights(names, controllers, trials, wc, experiment, G)
+    draws, n_s, sampler_knots, draw_knots = _draw_flights(names, controllers, trials, wc, experiment, G)
     key = "pos_rmse" if wc.objective == "rmse" else "max_err"
+    rows = torch.arange(B)
 
     def init_of(group: list[str]) -> Tensor:
-        best = [draws[n][key][n_s:].argmax(0) for n in group]  # [B] per controller
-        return torch.stack([draw_knots[j, torch.arange(B)] for j in best], 0)
+        """[K, 2, B, G, 3]: per trial the best knot-profile draw and the best sampler draw at the knots."""
+        out = []
+        for n in group:
+            jk, js = draws[n][key][n_s:].argmax(0), draws[n][key][:n_s].argmax(0)
+            out.append(torch.stack([draw_knots[jk, rows], sampler_knots[js, rows]], 0))
+        return torch.stack(out, 0)
 
     found: dict[str, Tensor] = {}
     info: dict[str, dict] = {}
