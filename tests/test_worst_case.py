@@ -193,3 +193,18 @@ def test_cli_writes_worst_case_json_and_figure(cli, tmp_path):
     assert all(math.isfinite(c[k]["pos_rmse"]["mean"]) for k in ("random", "worst_case"))
     assert d["setting"] == "clean"
     assert (out / "worst_case_torque.png").stat().st_size > 0
+
+
+def test_random_search_path_spends_its_budget_within_the_bounds():
+    pytest.importorskip("classical")
+    from diffquad.control.registry import make_controller
+    from diffquad.optim.adversary import WorstCaseConfig, worst_case
+
+    budget = 2 * 2 * 2 * 0.6  # two flights of 2 trials × 2 starts × 0.6 s
+    res = worst_case({"geo": lambda: make_controller("geo")}, experiment="torque", num_trials=2, duration=0.6,
+                     worst=WorstCaseConfig(intensity=0.05, draws=2, knot_dt=0.25, method="random",
+                                           random_budget=budget, popsize=2))
+    c = res.controllers["geo"]
+    assert c.method == "random"
+    assert budget <= c.env_seconds <= budget + 2 * 2 * 0.6 + 1e-9  # stops at the flight that reaches it
+    assert c.max_norm <= 0.05 * (1 + 1e-5)
