@@ -253,7 +253,8 @@ def _search_group(names, factories, trials, wc: WorstCaseConfig, experiment: str
         ctrls = [resolve_controller(factories[n], n, tr.dt) for n in names]
         ctrl = ctrls[0] if K == 1 else StackedController(ctrls, N)
         tiled = subset_trials(tr, torch.arange(N).repeat(K)) if K > 1 else tr
-        return Flight(ctrl, tiled, disturbances=profile_disturbances(experiment, values["knots"], wc.knot_dt, tr))
+        knots = values["knots"].to(tr.device)
+        return Flight(ctrl, tiled, disturbances=profile_disturbances(experiment, knots, wc.knot_dt, tr))
 
     # the losses are per env of the stack (the trials' own reference models serve no term of these objectives)
     problem = Problem(space, build, lambda i: env_trials, env_trials,
