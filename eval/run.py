@@ -122,6 +122,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     p.add_argument("--checkpoint", default=None, metavar="FILE",
                    help="policy file of the learned controller(s) (e.g. xadap) instead of the shipped one")
+    p.add_argument("--worst_case", action="store_true",
+                   help="search every trial's worst disturbance within the budget --intensity (force, torque, "
+                        "wind): worst_case.json, worst_case_<experiment>.png")
+    p.add_argument("--worst_case_objective", choices=("rmse", "max"), default="rmse",
+                   help="what the worst-case search maximises: position RMSE or max error")
+    p.add_argument("--worst_case_iterations", type=int, default=None, metavar="N",
+                   help="worst-case search iterations (default: diffquad.optim.adversary.WorstCaseConfig's)")
     return p
 
 
@@ -420,6 +427,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     a = parser.parse_args(argv)
     check_args(parser, a)
+    if a.worst_case:
+        from diffquad.optim import adversary
+
+        adversary.check_cli(parser, a)
     if a.threads is not None:
         torch.set_num_threads(a.threads)
     elif "OMP_NUM_THREADS" not in os.environ:
@@ -438,6 +449,8 @@ def main(argv: list[str] | None = None) -> int:
     factories, used_gains = make_factories(parser, names, r, device, dt=DT, checkpoint=a.checkpoint)
     r = dataclasses.replace(r, gains=used_gains)
     label = "delay_margin" if a.delay_margin else (a.experiment or "no") + ("_when2fail" if a.when2fail else "")
+    if a.worst_case:
+        label = f"{a.experiment}_worst_case"
     progress = not a.no_progress
     t0 = time.perf_counter()
     try:
@@ -445,6 +458,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as e:
         parser.error(str(e) if isinstance(e, run_guard.GuardError) else f"--out: {e}")
     mode = run_delay_margin if a.delay_margin else run_when2fail if a.when2fail else run_normal
+    if a.worst_case:
+        mode = adversary.run_cli
     try:
         with run_guard.handle_signals():
             paths = mode(a, factories, cfg, r, out, progress)
