@@ -30,7 +30,7 @@ import torch
 from diffquad.core.vehicles import VEHICLES
 from diffquad.evaluation import harness, results, run_guard
 from diffquad.evaluation.config import RunConfig, check_float
-from diffquad.evaluation.resolve import Overrides, Resolved, ResolveError, resolve
+from diffquad.evaluation.resolve import Overrides, Resolved, ResolveError, recorded_gains, resolve
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS, get_setting
 from diffquad.scenarios import INTENSITY, SCENARIO_CLASSES, SCENARIOS, make_scenario, when2fail_defaults
 from diffquad.trajectories import TRAJECTORIES
@@ -125,8 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--worst_case", action="store_true",
                    help="search every trial's worst disturbance within the budget --intensity (force, torque, "
                         "wind): worst_case.json, worst_case_<experiment>.png")
-    p.add_argument("--worst_case_objective", choices=("rmse", "max"), default="rmse",
-                   help="what the worst-case search maximises: position RMSE or max error")
+    p.add_argument("--worst_case_objective", choices=("rmse", "max"), default=None,
+                   help="what the worst-case search maximises: position RMSE (default) or max error")
     p.add_argument("--worst_case_iterations", type=int, default=None, metavar="N",
                    help="worst-case search iterations (default: diffquad.optim.adversary.WorstCaseConfig's)")
     return p
@@ -210,6 +210,7 @@ def check_args(parser, a) -> None:
     if a.duration > MAX_DURATION:
         parser.error(f"--duration must be at most {MAX_DURATION:g} s (MAX_DURATION: a trial of the paper lasts 5 s), "
                      f"got {a.duration:g}")
+    check_worst_case_args(parser, a)
     if a.out is not None:
         try:
             run_guard.probe_writable(a.out, "--out")
@@ -217,22 +218,31 @@ def check_args(parser, a) -> None:
             parser.error(str(e))
 
 
-def available_memory() -> int | None:
-    """MemAvailable of /proc/meminfo in bytes (None where unknown)."""
+def check_worst_case_args(parser, a) -> None:
+    """--worst_case: one budget (--intensity, default the experiment's `DEFAULT_BUDGET`) in its own mode."""
+    if not a.worst_case:
+        for flag in ("worst_case_objective", "worst_case_iterations"):
+            if getattr(a, flag) is not None:
+                parser.error(f"--{flag} only applies to --worst_case")
+        return
+    from diffquad.optim import adversary
+
+    for flag, on in (("--when2fail", a.when2fail), ("--delay_margin", a.delay_margin),
+                     ("--save_trials", a.save_trials), ("--vis", a.vis)):
+        if on:
+            parser.error(f"--worst_case writes worst_case.json and its figure; {flag} belongs to another mode")
     try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
+        a.intensity = adversary.check_budget(a.experiment or "no", a.intensity)
+    except harness.InputError as e:
+        parser.error(f"--worst_case: {e}")
+    if a.worst_case_iterations is not None and a.worst_case_iterations < 1:
+        parser.error(f"--worst_case_iterations must be an integer ≥ 1, got {a.worst_case_iterations}")
 
 
 def check_memory(parser, a, n_controllers: int, device) -> None:
     """Refuse a CPU run whose batch could not fit in the memory available now (a rough lower bound:
     `BYTES_PER_ENV`, plus `BYTES_PER_RECORDED_STEP` per period where trials are recorded)."""
-    free = available_memory()
+    free = run_guard.available_memory()
     if free is None or device.type != "cpu":
         return
     if a.delay_margin:
@@ -330,21 +340,12 @@ def make_factories(parser, names, r: Resolved, device, dt: float, checkpoint: st
         if used is None and cls is not None:
             used = cls()
         if used is not None and hasattr(used, "to_dict"):
-            used_gains[n] = _rounded(used.to_dict())
+            used_gains[n] = recorded_gains(used.to_dict())
         close = getattr(ctrl, "close", None)
         if callable(close):
             close()
         factories[n] = lambda kw=kw, n=n: reg.make_controller(n, **kw)
     return factories, used_gains
-
-
-def _rounded(x):
-    """Gains as recorded: float32 values at 7 significant digits (6.0533, not 6.053299903869629)."""
-    if isinstance(x, dict):
-        return {k: _rounded(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_rounded(v) for v in x]
-    return float(f"{x:.7g}") if isinstance(x, float) else x
 
 
 def output_dir(a, label: str) -> tuple[Path, run_guard.RunLock, bool]:
@@ -408,6 +409,18 @@ def run_when2fail(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress
     return paths
 
 
+def run_worst_case(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress: bool) -> list[Path]:
+    from diffquad.optim import adversary, adversary_report
+
+    kw = {} if a.worst_case_iterations is None else {"iterations": a.worst_case_iterations}
+    wc = adversary.WorstCaseConfig(intensity=a.intensity, objective=a.worst_case_objective or "rmse", **kw)
+    res = adversary.worst_case(factories, cfg, worst=wc)
+    print(adversary_report.format_worst_case(res))
+    paths = adversary_report.write_worst_case(out, res, extra=r.record())
+    print(f"({res.wall_s:.1f} s)", file=sys.stderr)
+    return paths
+
+
 def run_delay_margin(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress: bool) -> list[Path]:
     res = harness.delay_margin(factories, cfg, max_delay=MAX_DELAY if a.max_delay is None else a.max_delay, e_th=r.e_th, hover_offset=r.hover_offset,
                                circle_ramp_s=r.circle_ramp_s, progress=progress)
@@ -427,10 +440,6 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     a = parser.parse_args(argv)
     check_args(parser, a)
-    if a.worst_case:
-        from diffquad.optim import adversary
-
-        adversary.check_cli(parser, a)
     if a.threads is not None:
         torch.set_num_threads(a.threads)
     elif "OMP_NUM_THREADS" not in os.environ:
@@ -457,9 +466,8 @@ def main(argv: list[str] | None = None) -> int:
         out, lock, created = output_dir(a, label)
     except (ValueError, OSError) as e:
         parser.error(str(e) if isinstance(e, run_guard.GuardError) else f"--out: {e}")
-    mode = run_delay_margin if a.delay_margin else run_when2fail if a.when2fail else run_normal
-    if a.worst_case:
-        mode = adversary.run_cli
+    mode = (run_worst_case if a.worst_case else run_delay_margin if a.delay_margin else run_when2fail if a.when2fail
+            else run_normal)
     try:
         with run_guard.handle_signals():
             paths = mode(a, factories, cfg, r, out, progress)

@@ -197,6 +197,15 @@ def resolve_gains(spec: str | None, setting: Setting, names: Sequence[str],
     return spec, {n: {**infos[n].gain_set(setting.gains), **data.get(n, {})} for n in names}
 
 
+def recorded_gains(x):
+    """Gains as recorded: float32 values at 7 significant digits (6.0533, not 6.053299903869629)."""
+    if isinstance(x, dict):
+        return {k: recorded_gains(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [recorded_gains(v) for v in x]
+    return float(f"{x:.7g}") if isinstance(x, float) else x
+
+
 def _pick(explicit, default):
     return default if explicit is None else explicit
 
@@ -243,4 +252,4 @@ def resolve(setting: str | Setting | None = None, controllers: Sequence[str] = (
     )
 
 
-__all__ = ["MODES", "Overrides", "ResolveError", "Resolved", "load_gains_file", "resolve", "resolve_gains"]
+__all__ = ["recorded_gains", "MODES", "Overrides", "ResolveError", "Resolved", "load_gains_file", "resolve", "resolve_gains"]

@@ -90,6 +90,18 @@ def probe_writable(path: str | os.PathLike, flag: str, *, folder: bool = True) -
     return p
 
 
+def available_memory() -> int | None:
+    """MemAvailable of /proc/meminfo in bytes (None where unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 def check_device(spec: str, flag: str = "--device"):
     """`torch.device(spec)` if a tensor can be made on it here, else `GuardError` listing what is allowed."""
     import torch
@@ -322,7 +334,7 @@ def cli_main(prog: str):
     return wrap
 
 
-__all__ = ["EXIT_INTERRUPTED", "LOCK_NAME", "GuardError", "Interrupted", "OneLineParser", "RunLock",
+__all__ = ["EXIT_INTERRUPTED", "available_memory", "LOCK_NAME", "GuardError", "Interrupted", "OneLineParser", "RunLock",
            "atomic_torch_save", "atomic_write_bytes", "check", "check_device", "claim_folder", "cli_main", "deferred",
            "exit_interrupted", "folder_files", "handle_signals", "interrupt_message", "is_training_folder",
            "probe_writable", "remove_if_empty", "requested"]

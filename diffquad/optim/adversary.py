@@ -36,7 +36,6 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -399,159 +398,22 @@ def _cpu(rec: Recording) -> Recording:
                         for k, v in vars(rec).items()})
 
 
-# ---------------------------------------------------------------------- results file and figure
-def _stats(x: Tensor) -> dict[str, float]:
-    return {"mean": float(x.mean()), "max": float(x.max())}
-
-
-def worst_case_dict(res: WorstCaseResult) -> dict[str, Any]:
-    """The content of `worst_case.json` (schema: docs/eval.md)."""
-    unit, frame, what = SEARCHABLE[res.experiment]
-    wc, tr = res.config, res.trials
-    out: dict[str, Any] = {
-        "experiment": res.experiment, "intensity": wc.intensity,
-        "bound": f"‖v(t)‖ ≤ {wc.intensity:g} {unit} at every instant ({what}, {frame} frame)",
-        "objective": wc.objective, "knot_dt": res.knot_dt, "num_knots": num_knots(tr.duration, res.knot_dt),
-        "iterations": wc.iterations, "restarts": wc.restarts, "lr": wc.lr,
-        "draws": {"count": wc.draws, "sampler": res.sampler_draws, "knot_profiles": wc.draws - res.sampler_draws},
-        "num_trials": tr.num_trials, "seed": tr.seed, "trajectory": tr.trajectory_name, "vehicle": tr.vehicle,
-        "duration": tr.duration, "dt": tr.dt, "wall_s": res.wall_s, "controllers": {},
-    }
-    for n, c in res.controllers.items():
-        w, d = c.worst, c.draws
-        per_trial_max = d["pos_rmse"].amax(0)
-        b = int(w["pos_rmse"].argmax())
-        out["controllers"][n] = {
-            "method": c.method, "iterations": c.iterations, "env_seconds": c.env_seconds,
-            "random": {"pos_rmse": _stats(d["pos_rmse"].mean(0)), "max_err": _stats(d["max_err"].mean(0)),
-                       "pos_rmse_largest_draw": _stats(per_trial_max), "failure_rate": float(d["failed"].double().mean())},
-            "worst_case": {"pos_rmse": _stats(w["pos_rmse"]), "max_err": _stats(w["max_err"]),
-                           "failure_rate": float(w["failed"].double().mean())},
-            "rmse_ratio": float(w["pos_rmse"].mean() / d["pos_rmse"].mean()),
-            "trials_above_largest_draw": float((w["pos_rmse"] >= per_trial_max).double().mean()),
-            "max_norm": c.max_norm,
-            "worst_disturbance": {"trial": b, "pos_rmse": float(w["pos_rmse"][b]), "unit": unit, "frame": frame,
-                                  "knot_dt": res.knot_dt, "knots": c.knots[b].tolist()},
-            "per_trial": {"worst_pos_rmse": w["pos_rmse"].tolist(), "worst_max_err": w["max_err"].tolist(),
-                          "random_pos_rmse_mean": d["pos_rmse"].mean(0).tolist(),
-                          "random_pos_rmse_largest": per_trial_max.tolist()},
-        }
-    return out
-
-
-def format_worst_case(res: WorstCaseResult) -> str:
-    """A table: per controller method, random mean RMSE, largest draw, worst-case RMSE (mean / max), ratio."""
-    d = worst_case_dict(res)
-    rows = [["controller", "method", "random RMSE", "largest draw", "worst RMSE", "worst max RMSE", "ratio",
-             "≥ largest"]]
-    for n, c in d["controllers"].items():
-        rows.append([n, c["method"], f"{c['random']['pos_rmse']['mean']:.3f}",
-                     f"{c['random']['pos_rmse_largest_draw']['mean']:.3f}", f"{c['worst_case']['pos_rmse']['mean']:.3f}",
-                     f"{c['worst_case']['pos_rmse']['max']:.3f}", f"{c['rmse_ratio']:.2f}×",
-                     f"{100 * c['trials_above_largest_draw']:.0f} %"])
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    return "\n".join("  ".join(x.ljust(w) for x, w in zip(r, widths)) for r in rows)
-
-
-def write_worst_case(out_dir, res: WorstCaseResult, extra: dict[str, Any] | None = None) -> list[Path]:
-    """`worst_case.json` (with `extra`, e.g. the setting record) and `worst_case_<experiment>.png`."""
-    from diffquad.evaluation.results import write_json
-
-    out = Path(out_dir)
-    paths = [write_json(out / "worst_case.json", {**worst_case_dict(res), **(extra or {})})]
-    paths.append(plot_worst_case(res, out))
-    return paths
-
-
-def plot_worst_case(res: WorstCaseResult, out_dir) -> Path:
-    """Per controller (one row): tracking of its worst trial (position and reference per axis) and, beside
-    it, the worst-case disturbance over time with its bound."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from diffquad.evaluation.results import atomic_write_bytes
-
-    unit, frame, what = SEARCHABLE[res.experiment]
-    n = len(res.controllers)
-    fig, axes = plt.subplots(n, 2, figsize=(12, 3.2 * n), squeeze=False)
-    for row, (name, c) in enumerate(res.controllers.items()):
-        b = int(c.worst["pos_rmse"].argmax())
-        rec = c.recording
-        t = rec.t.numpy()
-        a = axes[row][0]
-        for i, ax in enumerate("xyz"):
-            line, = a.plot(t, rec.pos[:, b, i].numpy(), lw=1.2, label=f"{ax}")
-            a.plot(t, rec.pos_des[:, b, i].numpy(), "--", color=line.get_color(), lw=1.0)
-        a.set_title(f"{name} ({c.method}): trial {b}, worst-case RMSE {float(c.worst['pos_rmse'][b]):.3f} m")
-        a.set_xlabel("t [s]")
-        a.set_ylabel("position [m] (dashed: reference)")
-        a.legend(loc="best", fontsize=8)
-        a = axes[row][1]
-        prof = KnotProfile(c.knots[b:b + 1], res.knot_dt)
-        v = torch.stack([prof(torch.tensor([x], dtype=torch.float64))[0] for x in t], 0).numpy()
-        for i, ax in enumerate("xyz"):
-            a.plot(t, v[:, i], lw=1.2, label=f"{ax}")
-        a.plot(t, (v ** 2).sum(-1) ** 0.5, "k", lw=1.3, label="norm")
-        a.axhline(res.config.intensity, color="r", ls=":", lw=1.0, label="bound I")
-        a.set_title(f"worst-case {what} ({frame} frame)")
-        a.set_xlabel("t [s]")
-        a.set_ylabel(f"[{unit}]")
-        a.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90)
-    plt.close(fig)
-    return atomic_write_bytes(Path(out_dir) / f"worst_case_{res.experiment}.png", buf.getvalue())
-
-
-__all__ = ["DEFAULT_BUDGET", "NOT_SEARCHABLE", "OBJECTIVES", "SEARCHABLE", "ClippedWind", "ControllerWorstCase", "WorstCaseConfig",
-           "WorstCaseResult", "check_cli", "check_experiment", "format_worst_case", "num_knots", "plot_worst_case",
-           "profile_disturbances", "random_ball", "run_cli", "subset_trials", "worst_case", "worst_case_dict",
-           "write_worst_case"]
-
-
-# ---------------------------------------------------------------------- eval/run.py --worst_case
-#: the budget I of `--worst_case` without `--intensity` (N, N m, m/s)
+# ---------------------------------------------------------------------- the budget of a run
+#: the budget I of a search without an explicit intensity (N, N m, m/s)
 DEFAULT_BUDGET = {"force": 1.0, "torque": 0.1, "wind": 3.0}
 
 
-def check_cli(parser, a) -> None:
-    """`eval/run.py --worst_case`'s input checks (`parser.error`: exit 2 with one line); sets `a.intensity`
-    to the experiment's default budget when it is not given."""
-    if a.when2fail or a.delay_margin:
-        mode = "--when2fail" if a.when2fail else "--delay_margin"
-        parser.error(f"--worst_case searches the worst disturbance within one budget (--intensity); {mode} is "
-                     "another mode: choose one")
-    exp = a.experiment or "no"
-    try:
-        check_experiment(exp)
-    except InputError as e:
-        parser.error(f"--worst_case --experiment {exp}: {e}")
-    if a.save_trials:
-        parser.error("--save_trials writes the trials of the normal mode or of --delay_margin, not of --worst_case")
-    if a.intensity is None:
-        a.intensity = DEFAULT_BUDGET[exp]
-    i = a.intensity
-    if not (math.isfinite(i) and i > 0):
-        parser.error(f"--intensity (the --worst_case budget, {SEARCHABLE[exp][0]}) must be a finite number > 0, "
-                     f"got {i!r}")
-    if a.worst_case_iterations is not None and a.worst_case_iterations < 1:
-        parser.error(f"--worst_case_iterations must be an integer ≥ 1, got {a.worst_case_iterations}")
+def check_budget(experiment: str, intensity: float | None) -> float:
+    """The search budget I of `experiment` (`DEFAULT_BUDGET` where `intensity` is None); `InputError` for an
+    experiment without a searchable disturbance or a budget that is not a finite number > 0."""
+    check_experiment(experiment)
+    i = DEFAULT_BUDGET[experiment] if intensity is None else intensity
+    if isinstance(i, bool) or not isinstance(i, (int, float)) or not (math.isfinite(i) and i > 0):
+        raise InputError(f"the budget of --experiment {experiment} ({SEARCHABLE[experiment][0]}) must be a finite "
+                         f"number > 0, got {i!r}")
+    return float(i)
 
 
-def run_cli(a, factories, cfg: RunConfig, r, out, progress) -> list[Path]:
-    """`eval/run.py --worst_case`: search, print the table, write worst_case.json (with the setting record
-    `r.record()`) and the figure."""
-    import sys
-
-    kw = {} if a.worst_case_iterations is None else {"iterations": a.worst_case_iterations}
-    wc = WorstCaseConfig(intensity=float(a.intensity), objective=a.worst_case_objective, **kw)
-    res = worst_case(factories, cfg, worst=wc)
-    print(format_worst_case(res))
-    paths = write_worst_case(out, res, extra=r.record())
-    print(f"({res.wall_s:.1f} s)", file=sys.stderr)
-    return paths
+__all__ = ["DEFAULT_BUDGET", "NOT_SEARCHABLE", "OBJECTIVES", "SEARCHABLE", "ClippedWind", "ControllerWorstCase",
+           "WorstCaseConfig", "WorstCaseResult", "check_budget", "check_experiment", "num_knots",
+           "profile_disturbances", "random_ball", "subset_trials", "worst_case"]

@@ -25,7 +25,7 @@ import torch
 from diffquad.control import registry
 from diffquad.control.gains import Gains
 from diffquad.evaluation.config import RunConfig
-from diffquad.evaluation.experiments import DELAY_TRAJECTORIES, delay_margin, evaluate
+from diffquad.evaluation.experiments import delay_margin, evaluate
 from diffquad.evaluation.resolve import resolve
 from diffquad.optim.streams import stream_seed
 
