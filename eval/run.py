@@ -230,7 +230,7 @@ def check_worst_case_args(parser, a) -> None:
     for flag, on in (("--when2fail", a.when2fail), ("--delay_margin", a.delay_margin),
                      ("--save_trials", a.save_trials), ("--vis", a.vis)):
         if on:
-            parser.error(f"--worst_case writes worst_case.json and its figure; {flag} belongs to another mode")
+            parser.error(f"--worst_case writes worst_case.json and its figure; {flag} is another mode: choose one")
     try:
         a.intensity = adversary.check_budget(a.experiment or "no", a.intensity)
     except harness.InputError as e:
