@@ -143,7 +143,7 @@ def test_loss_weights_add_heading_and_effort_terms():
     with large_quad's ω_hover = √(m g / 4 k_t) = 490.7 rad/s and ω_max = 1000 rad/s."""
     import numpy as np
 
-    from diffquad.optim.rollout import rollout
+    from diffquad.optim.rollout import fly_flight as rollout
 
     base, z0, stream = _problem(batch=2, horizon=0.5)
     weighted, _, _ = _problem(batch=2, horizon=0.5,
@@ -170,7 +170,7 @@ def test_loss_weights_add_heading_and_effort_terms():
 # ---------------------------------------------------------------------- methods and budget
 def _heldout_loss_by_hand(prob, z) -> float:
     """Held-out loss of z from a fresh rollout, the loss formula typed in (e_max 5 m, no extra terms)."""
-    from diffquad.optim.rollout import rollout
+    from diffquad.optim.rollout import fly_flight as rollout
 
     with torch.no_grad():
         rec = rollout(prob.build(prob.values(z), prob.heldout))
