@@ -102,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write every trial's time series to trials.npz (normal mode, --delay_margin)")
     p.add_argument("--serial", action="store_true",
                    help="fly the controllers one after another (no stacked batch, no worker processes)")
+    p.add_argument("--compile", action="store_true",
+                   help="fly the torch controllers through the compiled closed loop (torch.compile; the first "
+                        "flight of each batch size compiles for about a minute)")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     p.add_argument("--checkpoint", default=None, metavar="FILE",
                    help="policy file of the learned controller(s) (e.g. xadap) instead of the shipped one")
@@ -191,7 +194,8 @@ def run_config(parser, a, r: Resolved, device) -> RunConfig:
         cfg = RunConfig(experiment=exp, trajectory=r.trajectory, num_trials=a.num_trials, seed=r.seed,
                         intensity=a.intensity, vehicle=r.vehicle, reference_vehicle=r.reference_vehicle,
                         duration=a.duration, motor_noise=r.motor_noise, motor_noise_clip=r.motor_noise_clip,
-                        initial_rotors=r.initial_rotors, stack=r.stack, device=device, scenario_options=options)
+                        initial_rotors=r.initial_rotors, stack=r.stack, device=device, scenario_options=options,
+                        compile=a.compile)
         if a.when2fail:
             sweep(cfg, r)
             thr = check_float("fail_threshold", r.fail_threshold)

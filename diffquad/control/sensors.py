@@ -41,11 +41,34 @@ class SensorNoise:
         return self.accel == 0 and self.gyro == 0 and self.rotor == 0
 
 
-def _noisy(x: Tensor, std: float, generator: torch.Generator | None) -> Tensor:
-    if std == 0:
-        return x
-    n = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
-    return x + std * n
+def draw_noise(noise: SensorNoise | None, batch: int, device, dtype, generator: torch.Generator | None = None
+               ) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+    """Unit-variance draws for `observe_with`: (accel [B,3], gyro [B,3], rotor [B,4]), None where that sensor
+    is noiseless; drawn from `generator` in that order (the draws `observe` makes)."""
+    if noise is None or noise.is_zero:
+        return None, None, None
+
+    def draw(std: float, n: int) -> Tensor | None:
+        return torch.randn((batch, n), generator=generator, device=device, dtype=dtype) if std > 0 else None
+
+    return draw(noise.accel, 3), draw(noise.gyro, 3), draw(noise.rotor, 4)
+
+
+def observe_with(sim, noise: SensorNoise | None, draws: tuple[Tensor | None, Tensor | None, Tensor | None]
+                 ) -> Observation:
+    """`observe` with the unit draws of `draw_noise` given (no random numbers drawn here, so it can run inside
+    a `torch.compile` graph)."""
+    s = sim.state
+    f = sim.specific_force()
+    w = s.rotor
+    a, g, r = draws
+    if a is not None:
+        f = f + noise.accel * a
+    if g is not None:
+        s = QuadState.unchecked(s.pos, s.vel, s.quat, s.omega + noise.gyro * g, s.rotor)
+    if r is not None:
+        w = w + noise.rotor * r
+    return Observation(state=s, specific_force=f, rotor_speeds=w, t=sim.t)
 
 
 def observe(sim, noise: SensorNoise | None = None, generator: torch.Generator | None = None) -> Observation:
@@ -56,11 +79,4 @@ def observe(sim, noise: SensorNoise | None = None, generator: torch.Generator | 
     measured (+ rotor noise); t [B] s since each env's reset.
     """
     s = sim.state
-    f = sim.specific_force()
-    w = s.rotor
-    if noise is not None and not noise.is_zero:
-        f = _noisy(f, noise.accel, generator)
-        if noise.gyro > 0:
-            s = QuadState.unchecked(s.pos, s.vel, s.quat, _noisy(s.omega, noise.gyro, generator), s.rotor)
-        w = _noisy(w, noise.rotor, generator)
-    return Observation(state=s, specific_force=f, rotor_speeds=w, t=sim.t)
+    return observe_with(sim, noise, draw_noise(noise, s.pos.shape[0], s.pos.device, s.pos.dtype, generator))

@@ -7,6 +7,7 @@ allocation and the simulator's latency buffer.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import torch
@@ -14,10 +15,11 @@ from torch import Tensor
 
 from diffquad.control.allocation import Allocator
 from diffquad.control.controller import Controller
-from diffquad.control.sensors import SensorNoise, observe
+from diffquad.control.sensors import SensorNoise, draw_noise, observe, observe_with
 from diffquad.core.params import QuadParams
 from diffquad.core.rotation import yaw_from_quat
 from diffquad.core.sim import QuadSim
+from diffquad.core.state import QuadState
 
 
 @dataclass
@@ -63,6 +65,7 @@ def fly(
     record: bool = True,
     sensor_noise: SensorNoise | None = None,
     sensor_generator: torch.Generator | None = None,
+    compile: bool | str = False,
 ) -> Recording:
     """Fly `duration` seconds from the simulator's current state (call `sim.reset(...)` first).
 
@@ -72,6 +75,11 @@ def fly(
     the trajectory (unwrapped from a harness wrapper's `.traj`) after its reset. The controller observes the
     simulator through `diffquad.control.sensors.observe` (with `sensor_noise` drawn from `sensor_generator`;
     None: ideal sensors).
+
+    compile: run each period's sensors, controller and allocation (after the first period, eager) as one
+    `torch.compile` graph (`compiled_control`; True: inductor, or the name of a `torch.compile` backend; the trajectory, the noise
+    draws and the recording stay eager). The simulator's own period is compiled when it was built with
+    `QuadSim(compile=True)`. False: the eager reference loop.
     """
     controller.reset(reference)
     if hasattr(controller, "set_trajectory"):
@@ -90,11 +98,25 @@ def fly(
             else:
                 series[k][-1] = v
 
-    for _ in range(n):
+    control = None
+    if compile:
+        control = compiled_control(controller, "inductor" if compile is True else compile)
+        # the same values in the layout a step leaves (views of one [B,17] tensor, a contiguous command):
+        # what the controller computes from them then has one layout in every period (strides are guarded)
+        sim.state = QuadState.from_flat(sim.state.flat())
+        sim.last_command = sim.last_command.contiguous()
+    for k in range(n):
         ref = trajectory(sim.t)
         sample(ref)
-        obs = observe(sim, sensor_noise, sensor_generator)
-        cmd = alloc.rotor_speeds(controller(obs, ref), controller.output_level)
+        # compiled, the first period still flies eagerly: what a controller or cache sets up lazily on its
+        # first call, and the tensor layouts a step leaves, are then in place, so that one graph (its guards
+        # check them) serves every later period
+        if control is None or k == 0:
+            obs = observe(sim, sensor_noise, sensor_generator)
+            cmd = alloc.rotor_speeds(controller(obs, ref), controller.output_level)
+        else:
+            draws = draw_noise(sensor_noise, sim.batch_size, sim.device, sim.dtype, sensor_generator)
+            cmd = control(sim, controller, alloc, ref, sensor_noise, draws)
         sim.step(cmd)
         if record or not series["command"]:
             series["command"].append(cmd)
@@ -106,3 +128,54 @@ def fly(
     t = torch.arange(stacked["pos"].shape[0], dtype=sim.dtype, device=sim.device) * sim.dt
     stats = controller.trial_stats() if hasattr(controller, "trial_stats") else {}
     return Recording(t=t, diverged=sim.diverged.clone(), stats=dict(stats), **stacked)
+
+
+def _control(sim: QuadSim, controller: Controller, alloc: Allocator, ref, noise: SensorNoise | None,
+             draws: tuple) -> Tensor:
+    """One control instant: sensors (with the unit noise `draws`), controller, allocation → rotor speed
+    command [B,4] rad/s. The unit `compiled_control` compiles."""
+    obs = observe_with(sim, noise, draws)
+    return alloc.rotor_speeds(controller(obs, ref), controller.output_level)
+
+
+_compiled: dict[str, object] = {}  # backend → the compiled `_control`
+_eager_only: set[tuple[str, str]] = set()  # (controller kind, backend) whose compile failed (warned once each)
+
+
+def _kind(controller) -> str:
+    subs = getattr(controller, "controllers", None)  # a stack of controllers compiles as one graph
+    names = [type(c).__name__ for c in subs] if subs is not None else [type(controller).__name__]
+    return "+".join(names)
+
+
+def compiled_control(controller: Controller, backend: str = "inductor"):
+    """`_control` through `torch.compile` (one full graph, static shapes: one compile per batch size and
+    controller kind; inductor's graphs are cached across processes by its FX graph cache), or `_control`
+    itself where that fails: the first call compiles, and if compiling raises (a graph break in the
+    controller, no C++ compiler, ...) it warns once per controller kind, backend and process, naming the
+    error, and runs eagerly."""
+    kind = _kind(controller)
+    if (kind, backend) in _eager_only:
+        return _control
+    if backend not in _compiled:
+        _compiled[backend] = torch.compile(_control, fullgraph=True, dynamic=False, backend=backend)
+    compiled = _compiled[backend]
+    chosen = None
+
+    def call(*args):
+        nonlocal chosen
+        if chosen is not None:
+            return chosen(*args)
+        try:
+            out = compiled(*args)
+        except Exception as e:  # noqa: BLE001 - any compile failure; a genuine error reappears in eager below
+            first_line = (str(e).strip().splitlines() or [""])[0][:200]
+            warnings.warn(f"torch.compile of the closed loop with {kind} failed ({type(e).__name__}: "
+                          f"{first_line}); flying it eagerly", RuntimeWarning, stacklevel=3)
+            _eager_only.add((kind, backend))
+            chosen = _control
+            return _control(*args)
+        chosen = compiled
+        return out
+
+    return call

@@ -84,8 +84,9 @@ class RunConfig:
     `num_trials` paired trials of `trajectory` (with `trajectory_options`) on `vehicle`, `duration` s at control
     period `dt` s, seed `seed`, rotor-speed noise `motor_noise` (rad/s std per control period, every scenario;
     `motor_noise_clip`: clip the noisy speeds to the motor range), failure threshold `e_max` (m), on `device`
-    / `dtype`; `stack`: fly all controllers in one batch. `reference_vehicle`: the preset the controllers'
-    reference model is built from (None: `vehicle`; the scenario's model perturbations apply to it);
+    / `dtype`; `stack`: fly all controllers in one batch; `compile`: the compiled closed loop (default: eager).
+    `reference_vehicle`: the preset the controllers' reference model is built from (None: `vehicle`; the
+    scenario's model perturbations apply to it);
     `initial_rotors`: "hover" (rotors start at hover speed) or "zero" (at 0 rad/s). The defaults are the
     `clean` setting's (`diffquad.evaluation.settings`); `eval/run.py` resolves its `--setting` into these.
 
@@ -106,6 +107,7 @@ class RunConfig:
     initial_rotors: str = "hover"
     e_max: float = E_MAX
     stack: bool = True
+    compile: bool = False
     device: torch.device | str = "cpu"
     dtype: torch.dtype = torch.float32
     trajectory_options: Mapping[str, Any] = field(default_factory=dict)
@@ -125,6 +127,7 @@ class RunConfig:
         set_("duration", check_float("duration", self.duration, strict=True))
         set_("motor_noise", check_float("motor_noise", self.motor_noise))
         set_("motor_noise_clip", bool(self.motor_noise_clip))
+        set_("compile", bool(self.compile))
         set_("e_max", check_float("e_max", self.e_max, strict=True))
         try:
             set_("device", torch.device(self.device))

@@ -153,7 +153,8 @@ def evaluate_trials(controllers, trials: Trials, progress, *, keep_recordings: b
         recs = fly_controllers(
             controllers, true_params=trials.true_params, reference_params=trials.reference_params,
             disturbances=trials.disturbances, trajectory=trials.trajectory, dt=cfg.dt,
-            duration=cfg.duration, seed=cfg.seed, init_state=trials.init_state, stack=cfg.stack, progress=bar)
+            duration=cfg.duration, seed=cfg.seed, init_state=trials.init_state, stack=cfg.stack, progress=bar,
+            compile=cfg.compile)
     finally:
         _close_bar(bar, progress)
     results = {n: score(n, r, cfg.e_max, keep_recordings) for n, r in recs.items()}
@@ -342,7 +343,7 @@ def delay_margin(controllers: Mapping[str, ControllerSpec], config: RunConfig | 
                                                                  motor_noise_clip=cfg.motor_noise_clip),
                                trajectory=traj,
                                dt=dt, duration=duration, seed=cfg.seed, init_state=init, stack=cfg.stack,
-                               progress=bar)
+                               progress=bar, compile=cfg.compile)
     finally:
         _close_bar(bar, progress)
     margins, means, mins, errs, firsts, keep = {}, {}, {}, {}, {}, {}
