@@ -9,12 +9,19 @@ of `--repeats` timings, taken in turns (a shared machine only ever slows a run d
     python bench/closed_loop.py                       # B = 4096, 1 thread, geo geo-a l1geo indi-a
     python bench/closed_loop.py --batch 100 4096 --threads 1 2 --controllers geo indi-a
     python bench/closed_loop.py --batch 100 4096 --controllers geo xadap [--checkpoint runs/…/xadap.pt]
+    python bench/closed_loop.py --compile --batch 1024 4096 16384 --threads 1 2 --controllers geo [--backward]
+
+`--compile` times the compiled closed loop (`QuadSim(compile=True)`, `fly(..., compile=True)`) beside the eager
+one, alternating them, and prints each batch size's compile time (its first flight's warm-up: the compile cost
+in this process, smaller on a warm inductor cache). `--backward` also times d(loss)/d(gains) through a
+`--duration` flight: forward with the gains requiring grad, then the backward pass.
 """
 
 from __future__ import annotations
 
 import argparse
 import platform
+import statistics
 import time
 
 import torch
@@ -37,15 +44,39 @@ def open_loop(B: int, steps: int) -> float:
     return B * steps / (time.perf_counter() - t0)
 
 
-def closed_loop(name: str, B: int, duration: float, checkpoint: str | None = None) -> float:
+def closed_loop(name: str, B: int, duration: float, checkpoint: str | None = None, compile: bool = False,
+                warmups: dict | None = None) -> float:
+    """Closed-loop env-steps/s; the warm-up flight's wall time goes to `warmups[(name, B, compile)]` the first
+    time (with `compile`, that is the compile time)."""
     p = QuadParams.large_quad(batch=B)
     traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(0))
     ctrl = make_controller(name, checkpoint=checkpoint) if checkpoint else make_controller(name)
-    fly(QuadSim(p), ctrl, traj, p, 0.05, record=False)  # warm-up
-    sim = QuadSim(p)
     t0 = time.perf_counter()
-    fly(sim, ctrl, traj, p, duration, record=False)
+    fly(QuadSim(p, compile=compile), ctrl, traj, p, 0.05, record=False, compile=compile)  # warm-up
+    if warmups is not None:
+        warmups.setdefault((name, B, compile), time.perf_counter() - t0)
+    sim = QuadSim(p, compile=compile)
+    t0 = time.perf_counter()
+    fly(sim, ctrl, traj, p, duration, record=False, compile=compile)
     return B * round(duration / sim.dt) / (time.perf_counter() - t0)
+
+
+def backward_cost(name: str, B: int, duration: float, compile: bool) -> tuple[float, float]:
+    """(forward s, backward s) of the mean squared position error of a `duration` flight w.r.t. the
+    controller's gains (after one untimed warm-up of both)."""
+    p = QuadParams.large_quad(batch=B)
+    traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(0))
+    times = []
+    for _ in range(2):
+        ctrl = make_controller(name)
+        ctrl.gains.requires_grad_()
+        t0 = time.perf_counter()
+        rec = fly(QuadSim(p, compile=compile), ctrl, traj, p, duration, compile=compile)
+        loss = ((rec.pos - rec.pos_des) ** 2).sum(-1).mean()
+        t1 = time.perf_counter()
+        loss.backward()
+        times = [t1 - t0, time.perf_counter() - t1]
+    return times[0], times[1]
 
 
 def main() -> None:
@@ -56,7 +87,12 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=1.0, help="seconds of flight timed per configuration")
     ap.add_argument("--checkpoint", default=None, help="xadap checkpoint to time (default: the shipped one)")
     ap.add_argument("--repeats", type=int, default=3, help="timings per configuration; the fastest is kept")
+    ap.add_argument("--compile", action="store_true", help="also time the compiled closed loop (alternated)")
+    ap.add_argument("--backward", action="store_true", help="also time forward and backward w.r.t. the gains")
     args = ap.parse_args()
+    if args.compile:
+        compiled_table(args)
+        return
     print(f"# closed-loop throughput — {platform.machine()}, torch {torch.__version__}, cpu, float32, eager\n")
     first = args.controllers[0]
     print("| threads | B | controller | closed-loop env-steps/s | open-loop sim env-steps/s | ratio "
@@ -80,6 +116,37 @@ def main() -> None:
                 base = cost if base is None else base
                 print(f"| {n} | {B} | {name} | {cl:.3g} | {ol:.3g} | {cl / ol:.2f} | {cost:.2f} | {cost / base:.2f} |",
                       flush=True)
+
+
+def compiled_table(args) -> None:
+    """Eager against compiled per (threads, B, controller): medians of `--repeats` alternated timings."""
+    print(f"# closed-loop throughput — {platform.machine()}, torch {torch.__version__}, cpu, float32, large_quad, "
+          f"default substeps; eager against compiled, medians of {args.repeats} alternated runs\n")
+    print("| threads | B | controller | eager env-steps/s | compiled env-steps/s | compiled / eager | compile s |")
+    print("|---:|---:|---|---:|---:|---:|---:|")
+    warm: dict = {}
+    for n in args.threads:
+        torch.set_num_threads(n)
+        for B in args.batch:
+            for name in args.controllers:
+                runs = {False: [], True: []}
+                for _ in range(args.repeats):
+                    for c in (False, True):
+                        runs[c].append(closed_loop(name, B, args.duration, compile=c, warmups=warm))
+                e, c = statistics.median(runs[False]), statistics.median(runs[True])
+                print(f"| {n} | {B} | {name} | {e:.3g} | {c:.3g} | {c / e:.2f} | {warm[(name, B, True)]:.0f} |",
+                      flush=True)
+    if args.backward:
+        print("\n| threads | B | controller | path | forward s | backward s | backward / forward |")
+        print("|---:|---:|---|---|---:|---:|---:|")
+        for n in args.threads:
+            torch.set_num_threads(n)
+            for B in args.batch:
+                for name in args.controllers:
+                    for c in (False, True):
+                        f, b = backward_cost(name, B, args.duration, c)
+                        print(f"| {n} | {B} | {name} | {'compiled' if c else 'eager'} | {f:.2f} | {b:.2f} | "
+                              f"{b / f:.2f} |", flush=True)
 
 
 if __name__ == "__main__":
