@@ -45,10 +45,10 @@ def open_loop(B: int, steps: int) -> float:
 
 
 def closed_loop(name: str, B: int, duration: float, checkpoint: str | None = None, compile: bool = False,
-                warmups: dict | None = None) -> float:
+                warmups: dict | None = None, vehicle: str = "large_quad") -> float:
     """Closed-loop env-steps/s; the warm-up flight's wall time goes to `warmups[(name, B, compile)]` the first
     time (with `compile`, that is the compile time)."""
-    p = QuadParams.large_quad(batch=B)
+    p = QuadParams.preset(vehicle, B)
     traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(0))
     ctrl = make_controller(name, checkpoint=checkpoint) if checkpoint else make_controller(name)
     t0 = time.perf_counter()
@@ -61,10 +61,10 @@ def closed_loop(name: str, B: int, duration: float, checkpoint: str | None = Non
     return B * round(duration / sim.dt) / (time.perf_counter() - t0)
 
 
-def backward_cost(name: str, B: int, duration: float, compile: bool) -> tuple[float, float]:
+def backward_cost(name: str, B: int, duration: float, compile: bool, vehicle: str) -> tuple[float, float]:
     """(forward s, backward s) of the mean squared position error of a `duration` flight w.r.t. the
     controller's gains (after one untimed warm-up of both)."""
-    p = QuadParams.large_quad(batch=B)
+    p = QuadParams.preset(vehicle, B)
     traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(0))
     times = []
     for _ in range(2):
@@ -89,6 +89,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="timings per configuration; the fastest is kept")
     ap.add_argument("--compile", action="store_true", help="also time the compiled closed loop (alternated)")
     ap.add_argument("--backward", action="store_true", help="also time forward and backward w.r.t. the gains")
+    ap.add_argument("--vehicle", default="large_quad", help="vehicle preset of the --compile tables")
     args = ap.parse_args()
     if args.compile:
         compiled_table(args)
@@ -120,8 +121,8 @@ def main() -> None:
 
 def compiled_table(args) -> None:
     """Eager against compiled per (threads, B, controller): medians of `--repeats` alternated timings."""
-    print(f"# closed-loop throughput — {platform.machine()}, torch {torch.__version__}, cpu, float32, large_quad, "
-          f"default substeps; eager against compiled, medians of {args.repeats} alternated runs\n")
+    print(f"# closed-loop throughput — {platform.machine()}, torch {torch.__version__}, cpu, float32, "
+          f"{args.vehicle}, default substeps; eager against compiled, medians of {args.repeats} alternated runs\n")
     print("| threads | B | controller | eager env-steps/s | compiled env-steps/s | compiled / eager | compile s |")
     print("|---:|---:|---|---:|---:|---:|---:|")
     warm: dict = {}
@@ -132,7 +133,8 @@ def compiled_table(args) -> None:
                 runs = {False: [], True: []}
                 for _ in range(args.repeats):
                     for c in (False, True):
-                        runs[c].append(closed_loop(name, B, args.duration, compile=c, warmups=warm))
+                        runs[c].append(closed_loop(name, B, args.duration, compile=c, warmups=warm,
+                                                         vehicle=args.vehicle))
                 e, c = statistics.median(runs[False]), statistics.median(runs[True])
                 print(f"| {n} | {B} | {name} | {e:.3g} | {c:.3g} | {c / e:.2f} | {warm[(name, B, True)]:.0f} |",
                       flush=True)
@@ -144,7 +146,7 @@ def compiled_table(args) -> None:
             for B in args.batch:
                 for name in args.controllers:
                     for c in (False, True):
-                        f, b = backward_cost(name, B, args.duration, c)
+                        f, b = backward_cost(name, B, args.duration, c, args.vehicle)
                         print(f"| {n} | {B} | {name} | {'compiled' if c else 'eager'} | {f:.2f} | {b:.2f} | "
                               f"{b / f:.2f} |", flush=True)
 

@@ -103,8 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--serial", action="store_true",
                    help="fly the controllers one after another (no stacked batch, no worker processes)")
     p.add_argument("--compile", action="store_true",
-                   help="fly the torch controllers through the compiled closed loop (torch.compile; the first "
-                        "flight of each batch size compiles for about a minute)")
+                   help="fly through the compiled closed loop (torch.compile; the first run of a batch size "
+                        "compiles for minutes, later runs load inductor's cache; docs/benchmarks.md)")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     p.add_argument("--checkpoint", default=None, metavar="FILE",
                    help="policy file of the learned controller(s) (e.g. xadap) instead of the shipped one")

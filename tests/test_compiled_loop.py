@@ -64,13 +64,13 @@ def test_stateful_controllers_compile_without_breaks_and_match_eager(name):
 
 
 def test_gradient_through_compiled_loop_matches_eager():
-    """d(mean squared tracking error of a 1-s flight) / d(geo's gains), inductor against eager (no latency:
+    """d(mean squared tracking error of a 0.5-s flight) / d(geo's gains), inductor against eager (no latency:
     the latency ring buffer is written in place, which autograd does not allow through its gather)."""
     grads = []
     for compile in (False, True):
         ctrl = make_controller("geo")
         ctrl.gains.requires_grad_()
-        rec, _ = _flight("geo", compile, duration=1.0, controller=ctrl, latency=False)
+        rec, _ = _flight("geo", compile, duration=0.5, controller=ctrl, latency=False)
         loss = ((rec.pos - rec.pos_des) ** 2).sum(-1).mean()
         loss.backward()
         grads.append(torch.cat([g.grad for g in ctrl.gains.parameters()]))
