@@ -46,15 +46,15 @@ def open_loop(B: int, steps: int) -> float:
 
 def closed_loop(name: str, B: int, duration: float, checkpoint: str | None = None, compile: bool = False,
                 warmups: dict | None = None, vehicle: str = "large_quad") -> float:
-    """Closed-loop env-steps/s; the warm-up flight's wall time goes to `warmups[(name, B, compile)]` the first
-    time (with `compile`, that is the compile time)."""
+    """Closed-loop env-steps/s; the warm-up flight's wall time goes to `warmups[(threads, name, B, compile)]`
+    the first time (with `compile`, the compile time: ≈ 0 where an earlier thread count compiled it)."""
     p = QuadParams.preset(vehicle, B)
     traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(0))
     ctrl = make_controller(name, checkpoint=checkpoint) if checkpoint else make_controller(name)
     t0 = time.perf_counter()
     fly(QuadSim(p, compile=compile), ctrl, traj, p, 0.05, record=False, compile=compile)  # warm-up
     if warmups is not None:
-        warmups.setdefault((name, B, compile), time.perf_counter() - t0)
+        warmups.setdefault((torch.get_num_threads(), name, B, compile), time.perf_counter() - t0)
     sim = QuadSim(p, compile=compile)
     t0 = time.perf_counter()
     fly(sim, ctrl, traj, p, duration, record=False, compile=compile)
@@ -136,7 +136,7 @@ def compiled_table(args) -> None:
                         runs[c].append(closed_loop(name, B, args.duration, compile=c, warmups=warm,
                                                          vehicle=args.vehicle))
                 e, c = statistics.median(runs[False]), statistics.median(runs[True])
-                print(f"| {n} | {B} | {name} | {e:.3g} | {c:.3g} | {c / e:.2f} | {warm[(name, B, True)]:.0f} |",
+                print(f"| {n} | {B} | {name} | {e:.3g} | {c:.3g} | {c / e:.2f} | {warm[(n, name, B, True)]:.0f} |",
                       flush=True)
     if args.backward:
         print("\n| threads | B | controller | path | forward s | backward s | backward / forward |")
