@@ -77,9 +77,9 @@ def fly(
     None: ideal sensors).
 
     compile: run each period's sensors, controller and allocation (after the first period, eager) as one
-    `torch.compile` graph (`compiled_control`; True: inductor, or the name of a `torch.compile` backend; the trajectory, the noise
-    draws and the recording stay eager). The simulator's own period is compiled when it was built with
-    `QuadSim(compile=True)`. False: the eager reference loop.
+    `torch.compile` graph (`compiled_control`; True: inductor, or the name of a `torch.compile` backend; the
+    trajectory, the noise draws and the recording stay eager). The simulator's own period is compiled when it
+    was built with `QuadSim(compile=True)`. False: the eager reference loop.
     """
     controller.reset(reference)
     if hasattr(controller, "set_trajectory"):
