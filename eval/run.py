@@ -119,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write every trial's time series to trials.npz (normal mode, --delay_margin)")
     p.add_argument("--serial", action="store_true",
                    help="fly the controllers one after another (no stacked batch, no worker processes)")
+    p.add_argument("--compile", action="store_true",
+                   help="fly through the compiled closed loop (torch.compile; the first run of a batch size "
+                        "compiles for minutes, later runs load inductor's cache; docs/benchmarks.md)")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     p.add_argument("--checkpoint", default=None, metavar="FILE",
                    help="policy file of the learned controller(s) (e.g. xadap) instead of the shipped one")
@@ -285,7 +288,7 @@ def run_config(parser, a, r: Resolved, device) -> RunConfig:
     try:
         scenario = make_scenario(exp, **options)
         cfg = r.run_config(num_trials=a.num_trials, intensity=a.intensity, duration=a.duration, device=device,
-                           scenario_options=options)
+                           scenario_options=options, compile=a.compile)
         if a.when2fail:
             sweep(cfg, r)
             thr = check_float("fail_threshold", r.fail_threshold)
