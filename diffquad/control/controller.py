@@ -48,6 +48,16 @@ class Command:
     rotor_speeds: Tensor | None = None
 
 
+def in_dtype(state: QuadState, ref, dtype) -> tuple[QuadState, object]:
+    """The state and the reference flat outputs (a `FlatRef`) in `dtype` (the same objects where they already
+    are), for a controller whose network or filters run in one precision whatever the simulator's."""
+    if state.pos.dtype != dtype:
+        state = QuadState.unchecked(*(t.to(dtype) for t in state.as_tuple()))
+    if ref.pos.dtype != dtype:
+        ref = ref.map(lambda t: t.to(dtype))
+    return state, ref
+
+
 @runtime_checkable
 class Controller(Protocol):
     """Batched controller. Attributes: `name` (registry name), `output_level` (one of OUTPUT_LEVELS),

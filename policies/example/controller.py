@@ -14,8 +14,7 @@ from typing import ClassVar
 
 import torch
 
-from diffquad.control.controller import ROTOR_SPEEDS, Command, Observation
-from diffquad.core.state import QuadState
+from diffquad.control.controller import ROTOR_SPEEDS, Command, Observation, in_dtype
 from diffquad.envs.task import TaskConfig, action_to_rotor_speeds
 from policies.example.policy import action_map, observation
 
@@ -55,11 +54,7 @@ class ExampleMLPController:
     def __call__(self, obs: Observation, ref) -> Command:
         if self.omega_max is None:
             raise RuntimeError("ExampleMLPController: call reset(reference_params) before using the controller")
-        f32 = torch.float32
-        s = obs.state
-        s32 = s if s.pos.dtype == f32 else QuadState.unchecked(*(t.to(f32) for t in s.as_tuple()))
-        ref32 = ref if ref.pos.dtype == f32 else ref.map(lambda t: t.to(f32))
-        x = observation(s32, ref32)
+        x = observation(*in_dtype(obs.state, ref, torch.float32))
         with torch.no_grad():
             a = action_map(self.net(x))
         return Command(rotor_speeds=action_to_rotor_speeds(a, self.omega_max).to(self.dtype))

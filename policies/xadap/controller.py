@@ -23,12 +23,11 @@ from typing import ClassVar
 
 import torch
 
-from diffquad.control.controller import ROTOR_SPEEDS, Command, Observation
+from diffquad.control.controller import ROTOR_SPEEDS, Command, Observation, in_dtype
 from diffquad.control.filters import FirstOrderLowPass
 from diffquad.core.batch import env_mask
 from diffquad.core.params import QuadParams
 from diffquad.core.rotation import quat_rotate
-from diffquad.core.state import QuadState
 from diffquad.envs.task import action_to_rotor_speeds, rotor_speeds_to_action
 from policies.xadap.checkpoint import deployment_settings, load_policy
 from policies.xadap.interface import COMMAND_EVERY
@@ -144,9 +143,7 @@ class XAdapController:
         if self.batch_size is None:
             raise RuntimeError("XAdapController: call reset(reference_params) before using the controller")
         f32 = torch.float32
-        s = obs.state
-        state32 = s if s.pos.dtype == f32 else QuadState.unchecked(*(t.to(f32) for t in s.as_tuple()))
-        ref32 = _ref_to(ref, f32)
+        state32, ref32 = in_dtype(obs.state, ref, f32)
         dist = None
         if self.drag_compensation:  # the accelerometer's in-plane specific force (drag, external force), world axes
             f = obs.specific_force.to(f32)
@@ -199,13 +196,6 @@ class RateJitter:
         self.mean_square = torch.where(steps >= 2, new, self.mean_square)
         self.before_last, self.last = self.last, w
         return self.mean_square.sqrt()
-
-
-def _ref_to(ref, dtype):
-    """The reference flat outputs (a `FlatRef`) in `dtype`."""
-    if ref.pos.dtype == dtype:
-        return ref
-    return ref.map(lambda t: t.to(dtype))
 
 
 def export_torchscript(path: str | os.PathLike, checkpoint: str | os.PathLike | None = None) -> str:
