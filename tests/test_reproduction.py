@@ -1,8 +1,8 @@
 """Claims of the docs, at the smallest size that separates right from wrong: `docs/reproduction.md`'s numbers
-for this project in the `paper` setting (Table II with 25 trials per controller and its ranking, two rows of
-the per-disturbance table, the delay margins), `aqb_quad` against the paper code's vehicle file, the tuner
-lowering the RMSE of fresh trials (docs/tuning.md), and byte-identical result files from one command in fresh
-processes on 1 or 2 threads (docs/eval.md)."""
+for this project (Table II's `paper` and `clean` columns, 20–25 trials per controller, and the ranking; two
+rows of the per-disturbance table; the delay margins of both settings), `aqb_quad` against the paper code's
+vehicle file, the tuner lowering the RMSE of fresh trials (docs/tuning.md), and byte-identical result files
+from one command in fresh processes on 1 or 2 threads (docs/eval.md)."""
 
 from __future__ import annotations
 
@@ -52,18 +52,81 @@ def test_table_ii_paper_row_and_ranking(cli, tmp_path, capsys):
         assert s["success_rate"] == 1.0, name
         assert abs(s["pos_rmse_mean"] - rmse) < 3 * rmse_std / math.sqrt(n), (name, s["pos_rmse_mean"])
         assert abs(s["heading_err_mean_deg"] - head) < 3 * head_std / math.sqrt(n), (name, s["heading_err_mean_deg"])
-    per = {}
-    lines = (tmp_path / "trials.csv").read_text().splitlines()
+    _assert_ranked(tmp_path, (("indi-a", "l1geo"), ("l1geo", "geo")))
+    capsys.readouterr()
+
+
+def _assert_ranked(folder, pairs) -> None:
+    """For each (better, worse): on the paired trials of `folder`/trials.csv the mean per-trial RMSE
+    difference better − worse is negative by more than 3 of its standard errors."""
+    per: dict[str, list[float]] = {}
+    lines = (folder / "trials.csv").read_text().splitlines()
     header = lines[0].split(",")
     ci, ri = header.index("controller"), header.index("pos_rmse")
     for line in lines[1:]:
         row = line.split(",")
         per.setdefault(row[ci], []).append(float(row[ri]))
-    for better, worse in (("indi-a", "l1geo"), ("l1geo", "geo")):
+    for better, worse in pairs:
         d = [a - b for a, b in zip(per[better], per[worse])]
+        n = len(d)
         mean = sum(d) / n
         se = math.sqrt(sum((x - mean) ** 2 for x in d) / (n - 1) / n)
         assert mean < -3 * se, (better, worse, mean, se)
+
+
+#: the same column's MPC rows (`python eval/run.py --controller mpc l1mpc --num_trials 100 --workers 2`: 49 s)
+TABLE_II_PAPER_MPC = {
+    "mpc": (0.039, 0.0135, 0.751, 0.300),
+    "l1mpc": (0.034, 0.0138, 0.244, 0.209),
+}
+
+
+@pytest.mark.slow
+def test_table_ii_paper_mpc_rows_and_ranking(cli, tmp_path, capsys):
+    """The MPC rows of the same column, 20 trials each (≈ 10 s): within 3 σ₁₀₀ / √20 of the documented
+    100-trial means (RMSE ±0.009 m; heading ±0.20° / ±0.14°), 100 % success, and the order of the docs:
+    l1mpc below mpc on the paired trials (100 trials: −0.0050 ± 0.0005 m), l1mpc's heading below mpc's, and
+    both MPCs below geo's documented 0.055 m (the docs' indi-a < {l1mpc, mpc} < l1geo < geo; indi-a, l1geo
+    and geo are ranked against each other above)."""
+    n = 20
+    _run(cli, tmp_path, "--controller", *TABLE_II_PAPER_MPC, "--experiment", "no", "--num_trials", str(n))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["setting"] == "paper" and summary["num_trials"] == n
+    for name, (rmse, rmse_std, head, head_std) in TABLE_II_PAPER_MPC.items():
+        s = summary["controllers"][name]
+        assert s["success_rate"] == 1.0, name
+        assert abs(s["pos_rmse_mean"] - rmse) < 3 * rmse_std / math.sqrt(n), (name, s["pos_rmse_mean"])
+        assert abs(s["heading_err_mean_deg"] - head) < 3 * head_std / math.sqrt(n), (name, s["heading_err_mean_deg"])
+        assert s["pos_rmse_mean"] < TABLE_II_PAPER["geo"][0] - 3 * TABLE_II_PAPER["geo"][1] / math.sqrt(n), name
+    c = summary["controllers"]
+    assert c["l1mpc"]["heading_err_mean_deg"] < c["mpc"]["heading_err_mean_deg"]  # 0.24° against 0.75°
+    _assert_ranked(tmp_path, (("l1mpc", "mpc"),))
+    capsys.readouterr()
+
+
+#: the `clean` column of the same table (100 trials, seed 42; the stds from `python eval/run.py --setting clean
+#: --controller geo geo-a l1geo indi-a mpc l1mpc --num_trials 100 --workers 2`, 74 s)
+TABLE_II_CLEAN = {
+    "geo": (0.008, 0.0030, 0.110, 0.140), "geo-a": (0.007, 0.0028, 0.140, 0.192),
+    "l1geo": (0.008, 0.0030, 0.117, 0.150), "indi-a": (0.004, 0.0015, 0.089, 0.154),
+    "mpc": (0.006, 0.0030, 1.072, 0.981), "l1mpc": (0.007, 0.0030, 1.078, 0.983),
+}
+
+
+@pytest.mark.slow
+def test_table_ii_clean_column(cli, tmp_path, capsys):
+    """The `clean` column, 20 trials per controller: 100 % success and each mean within 3 σ₁₀₀ / √20 of the
+    documented value, plus half its last printed digit (the docs round RMSE to 1 mm and heading to 0.001°)."""
+    n = 20
+    _run(cli, tmp_path, "--setting", "clean", "--controller", *TABLE_II_CLEAN, "--experiment", "no",
+         "--num_trials", str(n))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["setting"] == "clean" and summary["num_trials"] == n
+    for name, (rmse, rmse_std, head, head_std) in TABLE_II_CLEAN.items():
+        s = summary["controllers"][name]
+        assert s["success_rate"] == 1.0, name
+        assert abs(s["pos_rmse_mean"] - rmse) < 3 * rmse_std / math.sqrt(n) + 5e-4, (name, s["pos_rmse_mean"])
+        assert abs(s["heading_err_mean_deg"] - head) < 3 * head_std / math.sqrt(n) + 5e-4, (name, s["heading_err_mean_deg"])
     capsys.readouterr()
 
 
@@ -133,6 +196,26 @@ def _eval_in_fresh_process(out, threads: int) -> tuple[bytes, bytes]:
     done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
     return (out / "summary.json").read_bytes(), (out / "trials.csv").read_bytes()
+
+
+#: docs/reproduction.md, "Delay margin", this project's `clean` row (e_th 0.5 m, no motor noise): controller →
+#: (lowest, highest) margin over the five trajectories, s
+DELAY_MARGINS_CLEAN = {"geo": (0.04, 0.04), "geo-a": (0.04, 0.04), "l1geo": (0.04, 0.04), "indi-a": (0.02, 0.03)}
+
+
+def test_delay_margins_clean(cli, tmp_path, capsys):
+    """The `clean` row exactly as the docs state it (a grid of 0.01 s, no noise: the sweep is deterministic):
+    0.04 s for geo, geo-a and l1geo on every trajectory, indi-a 0.02 s on hover and 0.03 s on the others."""
+    _run(cli, tmp_path, "--setting", "clean", "--controller", *DELAY_MARGINS_CLEAN, "--delay_margin",
+         "--max_delay", "0.06")
+    data = json.loads((tmp_path / "delay_margin.json").read_text())
+    assert data["e_th"] == 0.5 and data["setting"] == "clean"
+    for name, (lo, hi) in DELAY_MARGINS_CLEAN.items():
+        margins = data["controllers"][name]["margins"]
+        assert min(margins.values()) == pytest.approx(lo, abs=1e-9), (name, margins)
+        assert max(margins.values()) == pytest.approx(hi, abs=1e-9), (name, margins)
+    assert data["controllers"]["indi-a"]["margins"]["hover"] == pytest.approx(0.02, abs=1e-9)
+    capsys.readouterr()
 
 
 @pytest.mark.slow
