@@ -1,6 +1,6 @@
 """Claims of the docs, at the smallest size that separates right from wrong: `docs/reproduction.md`'s numbers
-for this project (Table II's `paper` and `clean` columns, 20–25 trials per controller, and the ranking; two
-rows of the per-disturbance table; the delay margins of both settings), `aqb_quad` against the paper code's
+for this project (Table II's `paper` and `clean` columns, 20–25 trials per controller, and the ranking; every
+row of the per-disturbance table; the delay margins of both settings), `aqb_quad` against the paper code's
 vehicle file, the tuner lowering the RMSE of fresh trials (docs/tuning.md), and byte-identical result files
 from one command in fresh processes on 1 or 2 threads (docs/eval.md)."""
 
@@ -130,37 +130,50 @@ def test_table_ii_clean_column(cli, tmp_path, capsys):
     capsys.readouterr()
 
 
-#: docs/reproduction.md, the per-disturbance table's `paper` rows (100 trials, seed 42): controller →
-#: (RMSE mean m, RMSE std m, heading mean deg, heading std deg), the stds from that run's summary.json
-#: (`python eval/run.py --controller geo geo-a l1geo indi-a --experiment EXP --num_trials 100`); None: the
-#: controller fails every trial
-PER_DISTURBANCE_PAPER = {
-    "wind": {"geo": (0.137, 0.053, 0.38, 0.200), "geo-a": (0.136, 0.049, 0.38, 0.176),
-             "l1geo": (0.116, 0.044, 0.28, 0.192), "indi-a": (0.074, 0.027, 0.30, 0.195)},
-    "latency": {"geo": (0.055, 0.016, 0.34, 0.140), "geo-a": (0.052, 0.016, 0.37, 0.119), "l1geo": None,
-                "indi-a": (0.028, 0.008, 0.26, 0.161)},
+#: docs/reproduction.md, the per-disturbance table, both settings (100 trials, seed 42): (experiment, setting) →
+#: controller → (RMSE mean m, RMSE std m, heading mean deg, heading std deg, success rate) with the means as the
+#: docs print them and the stds from the same command's summary.json (`python eval/run.py [--setting clean]
+#: --controller geo geo-a l1geo indi-a --experiment EXP --num_trials 100`); None: the controller fails every
+#: trial
+PER_DISTURBANCE = {
+    ('wind', 'paper'): {"geo": (0.137, 0.0532, 0.38, 0.2, 1.0), "geo-a": (0.136, 0.0489, 0.38, 0.176, 1.0), "l1geo": (0.116, 0.0443, 0.28, 0.192, 1.0), "indi-a": (0.074, 0.0274, 0.3, 0.195, 1.0)},
+    ('wind', 'clean'): {"geo": (0.084, 0.0418, 0.15, 0.14, 1.0), "geo-a": (0.021, 0.0078, 0.2, 0.186, 1.0), "l1geo": (0.081, 0.0398, 0.17, 0.156, 1.0), "indi-a": (0.006, 0.0021, 0.16, 0.261, 1.0)},
+    ('payload', 'paper'): {"geo": (0.235, 0.1667, 0.62, 0.539, 1.0), "geo-a": (0.119, 0.0546, 0.4, 0.207, 1.0), "l1geo": (0.043, 0.0159, 0.21, 0.157, 1.0), "indi-a": (0.027, 0.0072, 0.24, 0.161, 1.0)},
+    ('payload', 'clean'): {"geo": (0.103, 0.0637, 0.2, 0.174, 1.0), "geo-a": (0.048, 0.0261, 0.23, 0.211, 1.0), "l1geo": (0.02, 0.008, 0.15, 0.162, 1.0), "indi-a": (0.005, 0.002, 0.11, 0.137, 1.0)},
+    ('force', 'paper'): {"geo": (0.133, 0.0519, 0.52, 0.247, 1.0), "geo-a": (0.148, 0.0648, 0.49, 0.219, 1.0), "l1geo": (0.135, 0.0582, 0.38, 0.232, 1.0), "indi-a": (0.09, 0.0376, 0.38, 0.216, 1.0)},
+    ('force', 'clean'): {"geo": (0.025, 0.0145, 0.12, 0.161, 1.0), "geo-a": (0.013, 0.006, 0.16, 0.214, 1.0), "l1geo": (0.021, 0.0123, 0.13, 0.162, 1.0), "indi-a": (0.005, 0.0019, 0.12, 0.228, 1.0)},
+    ('torque', 'paper'): {"geo": (0.218, 0.1047, 5.76, 5.172, 1.0), "geo-a": (0.083, 0.0231, 3.99, 5.677, 1.0), "l1geo": (0.044, 0.0164, 0.41, 1.197, 1.0), "indi-a": (0.028, 0.0076, 0.38, 1.218, 1.0)},
+    ('torque', 'clean'): {"geo": (0.018, 0.0101, 1.25, 1.511, 1.0), "geo-a": (0.01, 0.0045, 0.97, 1.168, 1.0), "l1geo": (0.01, 0.0034, 0.51, 0.827, 1.0), "indi-a": (0.004, 0.0016, 0.19, 0.526, 1.0)},
+    ('rotoreff', 'paper'): {"geo": (0.69, 0.4121, 3.37, 2.739, 0.98), "geo-a": (0.12, 0.0395, 0.53, 0.238, 1.0), "l1geo": (0.046, 0.0172, 0.22, 0.158, 1.0), "indi-a": (0.029, 0.0081, 0.24, 0.164, 1.0)},
+    ('rotoreff', 'clean'): {"geo": (0.096, 0.0327, 0.97, 0.576, 1.0), "geo-a": (0.027, 0.0109, 0.51, 0.485, 1.0), "l1geo": (0.015, 0.0052, 0.22, 0.171, 1.0), "indi-a": (0.004, 0.0016, 0.09, 0.179, 1.0)},
+    ('latency', 'paper'): {"geo": (0.055, 0.0162, 0.34, 0.14, 1.0), "geo-a": (0.052, 0.0162, 0.37, 0.119, 1.0), "l1geo": None, "indi-a": (0.028, 0.0078, 0.26, 0.161, 1.0)},
+    ('latency', 'clean'): {"geo": (0.011, 0.004, 0.23, 0.413, 1.0), "geo-a": (0.012, 0.0197, 0.38, 1.081, 1.0), "l1geo": (0.011, 0.004, 0.23, 0.397, 1.0), "indi-a": (0.013, 0.0245, 0.5, 1.581, 1.0)},
+    ('uncertainty', 'paper'): {"geo": (0.077, 0.0277, 0.33, 0.149, 1.0), "geo-a": (0.065, 0.0209, 0.32, 0.125, 1.0), "l1geo": (0.045, 0.0167, 0.22, 0.159, 1.0), "indi-a": (0.029, 0.0081, 0.24, 0.163, 1.0)},
+    ('uncertainty', 'clean'): {"geo": (0.042, 0.0256, 0.14, 0.216, 1.0), "geo-a": (0.014, 0.0076, 0.19, 0.39, 1.0), "l1geo": (0.009, 0.0031, 0.13, 0.159, 1.0), "indi-a": (0.004, 0.0015, 0.09, 0.155, 1.0)},
 }
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("experiment", list(PER_DISTURBANCE_PAPER))
-def test_per_disturbance_paper_rows(cli, tmp_path, capsys, experiment):
-    """Two rows of the per-disturbance table in `paper`, 20 trials per controller within 3 standard errors of
-    the 100-trial means (3 σ₁₀₀ / √20); in the latency experiment (0.02 s) l1geo fails every trial, as its
-    0.00-s delay margin predicts, and the others fly as without latency."""
+@pytest.mark.parametrize("experiment, setting", list(PER_DISTURBANCE), ids=[f"{e}-{s}" for e, s in PER_DISTURBANCE])
+def test_per_disturbance_rows(cli, tmp_path, capsys, experiment, setting):
+    """Every row of the per-disturbance table, 20 trials per controller: each mean within 3 standard errors of
+    the 100-trial spread (3 σ₁₀₀ / √20) plus half the docs' last printed digit, the success rate within 3
+    binomial standard errors of the documented one (100 %: every trial); in the `paper` latency experiment
+    (0.02 s) l1geo fails every trial, as its 0.00-s delay margin predicts."""
     n = 20
-    _run(cli, tmp_path, "--controller", *PER_DISTURBANCE_PAPER[experiment], "--experiment", experiment,
+    row = PER_DISTURBANCE[(experiment, setting)]
+    _run(cli, tmp_path, "--setting", setting, "--controller", *row, "--experiment", experiment,
          "--num_trials", str(n))
     summary = json.loads((tmp_path / "summary.json").read_text())
-    for name, row in PER_DISTURBANCE_PAPER[experiment].items():
+    for name, expected in row.items():
         s = summary["controllers"][name]
-        if row is None:
+        if expected is None:
             assert s["success_rate"] == 0.0 and s["pos_rmse_mean"] is None, (name, s)
             continue
-        rmse, rmse_std, head, head_std = row
-        assert s["success_rate"] == 1.0, name
-        assert abs(s["pos_rmse_mean"] - rmse) < 3 * rmse_std / math.sqrt(n), (name, s["pos_rmse_mean"])
-        assert abs(s["heading_err_mean_deg"] - head) < 3 * head_std / math.sqrt(n), (name, s["heading_err_mean_deg"])
+        rmse, rmse_std, head, head_std, success = expected
+        assert s["success_rate"] >= success - 3 * math.sqrt(success * (1 - success) / n) - 1e-9, (name, s)
+        assert abs(s["pos_rmse_mean"] - rmse) < 3 * rmse_std / math.sqrt(n) + 5e-4, (name, s["pos_rmse_mean"])
+        assert abs(s["heading_err_mean_deg"] - head) < 3 * head_std / math.sqrt(n) + 5e-3, (name, s["heading_err_mean_deg"])
     capsys.readouterr()
 
 
