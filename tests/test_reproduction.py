@@ -130,6 +130,25 @@ def test_table_ii_clean_column(cli, tmp_path, capsys):
     capsys.readouterr()
 
 
+#: docs/reproduction.md, the shipped xadap's line under Table II: setting → (RMSE mean m, RMSE std m, heading
+#: mean deg, heading std deg) of 100 trials (`python eval/run.py [--setting clean] --controller xadap`)
+TABLE_II_XADAP = {"paper": (0.019, 0.0027, 0.38, 0.171), "clean": (0.041, 0.0085, 1.54, 0.818)}
+
+
+@pytest.mark.parametrize("setting", list(TABLE_II_XADAP))
+def test_table_ii_shipped_xadap(cli, tmp_path, capsys, setting):
+    """The shipped checkpoint's no-disturbance figures, 20 trials: 100 % success and each mean within
+    3 σ₁₀₀ / √20 of the documented one plus half its last printed digit."""
+    n = 20
+    _run(cli, tmp_path, "--setting", setting, "--controller", "xadap", "--experiment", "no", "--num_trials", str(n))
+    s = json.loads((tmp_path / "summary.json").read_text())["controllers"]["xadap"]
+    rmse, rmse_std, head, head_std = TABLE_II_XADAP[setting]
+    assert s["success_rate"] == 1.0
+    assert abs(s["pos_rmse_mean"] - rmse) < 3 * rmse_std / math.sqrt(n) + 5e-4, s["pos_rmse_mean"]
+    assert abs(s["heading_err_mean_deg"] - head) < 3 * head_std / math.sqrt(n) + 5e-3, s["heading_err_mean_deg"]
+    capsys.readouterr()
+
+
 #: docs/reproduction.md, the per-disturbance table, both settings (100 trials, seed 42): (experiment, setting) →
 #: controller → (RMSE mean m, RMSE std m, heading mean deg, heading std deg, success rate) with the means as the
 #: docs print them and the stds from the same command's summary.json (`python eval/run.py [--setting clean]
