@@ -16,7 +16,6 @@ intensities flown). `--setting` (default "paper", the paper code's setup;
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import re
 import sys
@@ -29,8 +28,8 @@ import torch
 
 from diffquad.core.vehicles import VEHICLES
 from diffquad.evaluation import harness, results, run_guard
-from diffquad.evaluation.config import RunConfig, check_float
-from diffquad.evaluation.resolve import Overrides, Resolved, ResolveError, recorded_gains, resolve
+from diffquad.evaluation.config import check_float
+from diffquad.evaluation.resolve import Overrides, RunConfig, recorded_gains, resolve
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS, get_setting
 from diffquad.scenarios import INTENSITY, SCENARIO_CLASSES, SCENARIOS, make_scenario, when2fail_defaults
 from diffquad.trajectories import TRAJECTORIES
@@ -44,7 +43,7 @@ def scenario_flags() -> dict[str, tuple[str, object]]:
 
 
 #: the control period of every evaluation run (s)
-DT = 0.01
+DT = Overrides.dt
 #: --max_delay when not given (s)
 MAX_DELAY = 0.5
 #: longest --duration (s): ten minutes of flight per trial, 120× the paper's 5-s trials; bounds the work of a run
@@ -82,12 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(flag, type=o.type, choices=o.choices, default=None, metavar=o.metavar, help=o.help)
     p.add_argument("--trajectory", choices=TRAJECTORIES, default=None,
                    help="reference trajectory (default and 'random': the setting's sampler)")
-    p.add_argument("--num_trials", type=int, default=RunConfig.num_trials, help="trials per controller (one batch)")
+    p.add_argument("--num_trials", type=int, default=Overrides.num_trials, help="trials per controller (one batch)")
     p.add_argument("--seed", type=int, default=None,
                    help="seed of the trials (same seed: identical results; default: the setting's, 42)")
     p.add_argument("--intensity", type=float, default=None,
                    help="run the normal mode at this when2fail intensity instead of the normal-mode ranges")
-    p.add_argument("--duration", type=float, default=RunConfig.duration, help="trial length (s)")
+    p.add_argument("--duration", type=float, default=Overrides.duration, help="trial length (s)")
     p.add_argument("--motor_noise", type=float, default=None, metavar="RAD_S",
                    help="std of Gaussian noise added to the rotor speeds every period (default: the setting's)")
     p.add_argument("--vis", action="store_true", help="plot one rollout (trial 0) of every controller")
@@ -270,33 +269,29 @@ def scenario_options(a) -> dict:
     return {k: v for k, v in vals.items() if v is not None}
 
 
-def overrides(a) -> Overrides:
+def overrides(a, device) -> Overrides:
     """The values the flags set over the setting (None: unset)."""
     return Overrides(experiment=a.experiment, trajectory=a.trajectory, vehicle=a.vehicle,
                      reference_vehicle=a.reference_vehicle, motor_noise=a.motor_noise, gains=a.gains, seed=a.seed,
                      fail_threshold=a.fail_threshold, max_intensity=a.max_intensity,
-                     intensity_step=a.intensity_step, e_th=a.e_th, serial=a.serial, workers=a.workers,
-                     mode="delay_margin" if a.delay_margin else "when2fail" if a.when2fail else "normal")
+                     intensity_step=a.intensity_step, e_th=a.e_th, stack=not a.serial,
+                     workers=1 if a.serial else a.workers, num_trials=a.num_trials, intensity=a.intensity,
+                     duration=a.duration, device=device, compile=a.compile, scenario_options=scenario_options(a),
+                     run_mode="delay_margin" if a.delay_margin else "when2fail" if a.when2fail else "normal")
 
 
-def run_config(parser, a, r: Resolved, device) -> RunConfig:
-    """The run's `RunConfig` (every value validated there) from the resolved values `r`, plus the sweep values
-    of the chosen mode checked with the harness's own rules — all before any controller is built. Errors name
-    the flag."""
-    exp = a.experiment or "no"
-    options = {**r.scenario_options, **scenario_options(a)}  # the scenario's own flags win
+def check_run(parser, a, cfg: RunConfig) -> None:
+    """The sweep values of the chosen mode and the scenario options of the record `cfg`, checked with the
+    harness's own rules before any controller is built. Errors name the flag."""
+    exp = cfg.experiment
     try:
-        scenario = make_scenario(exp, **options)
-        cfg = r.run_config(num_trials=a.num_trials, intensity=a.intensity, duration=a.duration, device=device,
-                           scenario_options=options, compile=a.compile)
+        scenario = make_scenario(exp, **cfg.scenario_options)
         if a.when2fail:
-            sweep(cfg, r)
-            thr = check_float("fail_threshold", r.fail_threshold)
-            if thr > 1:
-                raise harness.InputError(f"--fail_threshold is a success rate in [0, 1], got {r.fail_threshold}")
+            sweep(cfg)
+            if cfg.fail_threshold > 1:
+                raise harness.InputError(f"--fail_threshold is a success rate in [0, 1], got {cfg.fail_threshold}")
         if a.delay_margin:
             check_float("max_delay", MAX_DELAY if a.max_delay is None else a.max_delay)
-            check_float("e_th", r.e_th, strict=True)
     except ValueError as e:  # InputError, or a scenario option's own rule
         msg = re.sub(r"^([a-z_]+) must", r"--\1 must", str(e))
         for o in SCENARIO_CLASSES[exp].cli_options:
@@ -306,28 +301,26 @@ def run_config(parser, a, r: Resolved, device) -> RunConfig:
         scenario.check_intensity(a.intensity)
     except ValueError as e:
         parser.error(f"--intensity must be valid for --experiment {exp}: {e}")
-    return cfg
 
 
-def sweep(cfg: RunConfig, r: Resolved) -> list[float]:
+def sweep(cfg: RunConfig) -> list[float]:
     """The when2fail intensities of the run (see `harness.sweep_intensities`)."""
-    return harness.sweep_intensities(cfg.experiment, r.max_intensity, r.intensity_step, **cfg.scenario_options)
+    return harness.sweep_intensities(cfg.experiment, cfg.max_intensity, cfg.intensity_step, **cfg.scenario_options)
 
 
-def make_factories(parser, names, r: Resolved, device, dt: float, checkpoint: str | None = None
-                   ) -> tuple[dict, dict[str, dict]]:
+def make_factories(parser, r: RunConfig, checkpoint: str | None = None) -> tuple[dict, dict[str, dict]]:
     """name → zero-argument factory; builds each controller once now so bad gains or a bad checkpoint fail
     before any flight. `checkpoint` goes to the learned controllers (classes with `accepts_checkpoint`);
-    without one → exit 2. Gains and constructor options come from the resolved setting `r`. Returns the
+    without one → exit 2. Controllers, gains, constructor options, dt and device come from the record `r`. Returns the
     factories and every gain of each built controller (its gains class's fields), for the run record."""
-    reg = _registry()
+    reg, names = _registry(), r.controllers
     factories, used_gains = {}, {n: dict(g) for n, g in r.gains.items()}
     learned = [n for n in names if reg.info(n).accepts_checkpoint]
     if checkpoint is not None and not learned:
         parser.error(f"--checkpoint needs a learned controller (one of: {', '.join(reg.learned_controllers())}); "
                      f"got --controller {' '.join(names)}")
     for n in names:
-        kw = dict(gains=r.gains.get(n) or None, dt=dt, device=device, dtype=torch.float32, workers=r.workers,
+        kw = dict(gains=r.gains.get(n) or None, dt=r.dt, device=r.device, dtype=r.dtype, workers=r.workers,
                   **r.controller_options.get(n, {}))
         if checkpoint is not None and n in learned:
             kw["checkpoint"] = checkpoint
@@ -372,10 +365,10 @@ def output_dir(a, label: str) -> tuple[Path, run_guard.RunLock, bool]:
 
 
 # ---------------------------------------------------------------------- modes
-def run_normal(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress: bool) -> list[Path]:
+def run_normal(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
     res = harness.evaluate(factories, cfg, progress=progress, keep_recordings=a.vis or a.save_trials)
     print(results.format_summary(res))
-    paths = results.write_summary(out, res, extra=r.record())
+    paths = results.write_summary(out, res, extra=cfg.record())
     if a.save_trials:
         paths.append(results.write_trials_npz(out, {n: c.recording for n, c in res.controllers.items()}))
     if a.vis:
@@ -386,22 +379,20 @@ def run_normal(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress: b
     return paths
 
 
-def run_when2fail(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress: bool) -> list[Path]:
+def run_when2fail(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
     exp = cfg.experiment
-    ok = sweep(cfg, r)
+    ok = sweep(cfg)
     d_max, d_step = when2fail_defaults(exp)
-    grid = harness.intensity_grid(d_max if r.max_intensity is None else r.max_intensity,
-                                  d_step if r.intensity_step is None else r.intensity_step)
+    grid = harness.intensity_grid(d_max if cfg.max_intensity is None else cfg.max_intensity,
+                                  d_step if cfg.intensity_step is None else cfg.intensity_step)
     if len(ok) < len(grid):
         print(f"note: {exp} intensities must satisfy {INTENSITY[exp].allowed()}; sweeping up to {ok[-1]:g}",
               file=sys.stderr)
-    res = harness.when2fail(factories, cfg, max_intensity=r.max_intensity, intensity_step=r.intensity_step,
-                            fail_threshold=r.fail_threshold, stop_rule=r.when2fail_stop,
-                            fresh_draws=r.when2fail_fresh_draws, progress=progress)
+    res = harness.when2fail(factories, cfg, progress=progress)  # the sweep's conventions are the record's
     print(results.format_when2fail(res))
     from diffquad.evaluation import plots
 
-    paths = results.write_when2fail(out, res, extra=r.record())
+    paths = results.write_when2fail(out, res, extra=cfg.record())
     if res.intensities:
         paths += plots.plot_when2fail(res, out)
     print(f"({res.wall_s:.1f} s)", file=sys.stderr)
@@ -412,25 +403,25 @@ def run_when2fail(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress
     return paths
 
 
-def run_worst_case(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress: bool) -> list[Path]:
+def run_worst_case(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
     from diffquad.optim import adversary, adversary_report
 
     kw = {} if a.worst_case_iterations is None else {"iterations": a.worst_case_iterations}
     wc = adversary.WorstCaseConfig(intensity=a.intensity, objective=a.worst_case_objective or "rmse", **kw)
     res = adversary.worst_case(factories, cfg, worst=wc)
     print(adversary_report.format_worst_case(res))
-    paths = adversary_report.write_worst_case(out, res, extra=r.record())
+    paths = adversary_report.write_worst_case(out, res, extra=cfg.record())
     print(f"({res.wall_s:.1f} s)", file=sys.stderr)
     return paths
 
 
-def run_delay_margin(a, factories, cfg: RunConfig, r: Resolved, out: Path, progress: bool) -> list[Path]:
-    res = harness.delay_margin(factories, cfg, max_delay=MAX_DELAY if a.max_delay is None else a.max_delay, e_th=r.e_th, hover_offset=r.hover_offset,
-                               circle_ramp_s=r.circle_ramp_s, progress=progress)
+def run_delay_margin(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
+    res = harness.delay_margin(factories, cfg, max_delay=MAX_DELAY if a.max_delay is None else a.max_delay,
+                               progress=progress)  # e_th, hover offset, circle ramp: the record's
     print(results.format_delay_margin(res))
     from diffquad.evaluation import plots
 
-    paths = results.write_delay_margin(out, res, extra=r.record()) + plots.plot_delay_margin(res, out)
+    paths = results.write_delay_margin(out, res, extra=cfg.record()) + plots.plot_delay_margin(res, out)
     if a.save_trials:
         paths.append(results.write_trials_npz(out, {f"{n}/{t}": rec for n, per in res.recordings.items()
                                                     for t, rec in per.items()}))
@@ -451,15 +442,15 @@ def main(argv: list[str] | None = None) -> int:
     names = resolve_controllers(parser, a.controller)
     setting = get_setting(a.setting)
     try:
-        r = resolve(setting, names, overrides(a))
-    except ResolveError as e:
+        cfg = resolve(setting, names, overrides(a, device))
+    except harness.InputError as e:
         parser.error(re.sub(r"^([a-z_]+) must", r"--\1 must", str(e)))
-    print(f"setting {setting.name!r}: vehicle {r.vehicle}, gains {r.gains_source}, trajectory {r.trajectory}, "
-          f"motor noise {r.motor_noise:g} rad/s, seed {r.seed}", file=sys.stderr)
-    cfg = run_config(parser, a, r, device)
+    print(f"setting {setting.name!r}: vehicle {cfg.vehicle}, gains {cfg.gains_source}, trajectory {cfg.trajectory}, "
+          f"motor noise {cfg.motor_noise:g} rad/s, seed {cfg.seed}", file=sys.stderr)
+    check_run(parser, a, cfg)
     check_memory(parser, a, len(names), device)
-    factories, used_gains = make_factories(parser, names, r, device, dt=DT, checkpoint=a.checkpoint)
-    r = dataclasses.replace(r, gains=used_gains)
+    factories, used_gains = make_factories(parser, cfg, checkpoint=a.checkpoint)
+    cfg = cfg.replace(gains=used_gains)
     label = "delay_margin" if a.delay_margin else (a.experiment or "no") + ("_when2fail" if a.when2fail else "")
     if a.worst_case:
         label = f"{a.experiment}_worst_case"
@@ -473,7 +464,7 @@ def main(argv: list[str] | None = None) -> int:
             else run_normal)
     try:
         with run_guard.handle_signals():
-            paths = mode(a, factories, cfg, r, out, progress)
+            paths = mode(a, factories, cfg, out, progress)
     except harness.InputError as e:  # input the checks above could not see (e.g. infeasible trajectory limits)
         if created:
             run_guard.remove_if_empty(out, lock)

@@ -476,6 +476,6 @@ def test_tune_partial_init_file_starts_from_the_setting_gain_set(tmp_path):
 
     f = tmp_path / "init.json"
     f.write_text(json.dumps({"geo": {"kx": [9.0, 9.0, 9.0]}}))
-    gains, source = initial_gains(TuneOptions(controller="geo", init=str(f)))  # default setting: paper
+    gains, source = initial_gains(TuneOptions.create("geo", init=str(f)))  # default setting: paper
     assert gains.kx.tolist() == [9.0, 9.0, 9.0] and "on gain set 'paper'" in source
     assert gains.kv.tolist() == pytest.approx(info("geo").gain_set("paper")["kv"])

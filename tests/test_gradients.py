@@ -77,8 +77,11 @@ def _directional_check(controller, experiment, motor_noise=0.0, horizon=0.6):
     from diffquad.optim import Problem, TrialStream
     from diffquad.optim import gains as tuning
 
-    make_kw = {"dtype": F64, "motor_noise": motor_noise}
-    stream = TrialStream(experiment, "random", 2, 0, horizon, 2, horizon, make_kw)
+    from diffquad.evaluation.resolve import resolve
+
+    run = resolve("clean", experiment=experiment, seed=0, num_trials=2, duration=horizon, dtype=F64,
+                  motor_noise=motor_noise)
+    stream = TrialStream(run, 2, horizon)
     base = tuning.gains_class(controller)()
     space = tuning.gain_space(controller)
     prob = Problem(space, tuning.make_builder(controller, base, dtype=F64), stream, stream.heldout(), dtype=F64)

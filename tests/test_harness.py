@@ -80,7 +80,7 @@ def _check_summary(path, names, experiment, trials):
 
 @pytest.mark.parametrize("experiment", SCENARIOS)
 def test_every_experiment_end_to_end(experiment, geo_pair, tmp_path):
-    res = harness.evaluate(geo_pair, experiment=experiment, trajectory="random", num_trials=4, seed=3, duration=1.0)
+    res = harness.evaluate(geo_pair, setting="clean", experiment=experiment, trajectory="random", num_trials=4, seed=3, duration=1.0)
     results.write_summary(tmp_path, res)
     data = _check_summary(tmp_path / "summary.json", geo_pair, experiment, 4)
     assert data["intensity"] is None and data["trajectory"] == "random"
@@ -99,7 +99,7 @@ def test_every_experiment_end_to_end(experiment, geo_pair, tmp_path):
 def test_same_seed_same_files_other_seed_differs(geo_pair, tmp_path):
     files = []
     for k, seed in enumerate((5, 5, 6)):
-        res = harness.evaluate(geo_pair, experiment="wind", num_trials=3, seed=seed, duration=0.6)
+        res = harness.evaluate(geo_pair, setting="clean", experiment="wind", num_trials=3, seed=seed, duration=0.6)
         results.write_summary(tmp_path / str(k), res)
         files.append(((tmp_path / str(k) / "summary.json").read_bytes(), (tmp_path / str(k) / "trials.csv").read_bytes()))
     assert files[0] == files[1]
@@ -109,8 +109,8 @@ def test_same_seed_same_files_other_seed_differs(geo_pair, tmp_path):
 def test_stacked_equals_one_simulator_per_controller(geo_pair):
     kw = {"experiment": "payload", "trajectory": "random", "num_trials": 3, "seed": 1, "duration": 0.6,
               "switch": {"window": (0.1, 0.5), "count": (1, 2), "min_gap": 0.1}}
-    a = harness.evaluate(geo_pair, stack=True, **kw)
-    b = harness.evaluate(geo_pair, stack=False, **kw)
+    a = harness.evaluate(geo_pair, setting="clean", stack=True, **kw)
+    b = harness.evaluate(geo_pair, setting="clean", stack=False, **kw)
     for n in geo_pair:
         ra, rb = a.controllers[n], b.controllers[n]
         torch.testing.assert_close(ra.recording.pos, rb.recording.pos, rtol=1e-5, atol=1e-6)
@@ -120,7 +120,7 @@ def test_stacked_equals_one_simulator_per_controller(geo_pair):
 
 def test_diverging_trial_is_a_failure_and_the_run_finishes():
     ctrls = {"pd": lambda: PD(), "nan0": lambda: PD(nan_env=0)}
-    res = harness.evaluate(ctrls, experiment="no", trajectory="circle", num_trials=3, seed=0, duration=0.5)
+    res = harness.evaluate(ctrls, setting="clean", experiment="no", trajectory="circle", num_trials=3, seed=0, duration=0.5)
     bad, good = res.controllers["nan0"], res.controllers["pd"]
     assert bad.diverged.tolist() == [True, False, False]
     assert bad.failed.tolist() == [True, False, False]
@@ -129,7 +129,7 @@ def test_diverging_trial_is_a_failure_and_the_run_finishes():
     # the other envs of the batch are untouched by the NaN env
     torch.testing.assert_close(bad.pos_rmse[1:], good.pos_rmse[1:])
     # every trial failed: summary means are None, JSON stays valid (null)
-    huge = harness.evaluate({"pd": PD}, experiment="force", trajectory="hover", num_trials=2, seed=0, intensity=200.0, duration=1.0,
+    huge = harness.evaluate({"pd": PD}, setting="clean", experiment="force", trajectory="hover", num_trials=2, seed=0, intensity=200.0, duration=1.0,
                             switch={"window": (0.1, 0.2), "count": (1, 1)})
     s = huge.controllers["pd"].summary
     assert s["success_rate"] == 0.0 and s["pos_rmse_mean"] is None
@@ -139,7 +139,7 @@ def test_diverging_trial_is_a_failure_and_the_run_finishes():
 def test_when2fail_stops_a_controller_below_the_threshold():
     kw = {"trajectory": "hover", "num_trials": 2, "seed": 0, "max_intensity": 100.0, "intensity_step": 50.0, "duration": 1.0,
               "switch": {"window": (0.1, 0.3), "count": (1, 1)}}  # force on from ≤ 0.3 s to the end
-    res = harness.when2fail({"pd": PD}, experiment="force", **kw)
+    res = harness.when2fail({"pd": PD}, setting="clean", experiment="force", **kw)
     assert res.intensities == [0.0, 50.0]  # 50 N on a 0.75 kg vehicle: all trials fail → stop there
     pts = res.curves["pd"]
     assert [p["intensity"] for p in pts] == [0.0, 50.0]
@@ -148,19 +148,19 @@ def test_when2fail_stops_a_controller_below_the_threshold():
     assert {"experiment", "intensities", "controllers"} <= set(data)
     assert {"intensity", "success_rate", "pos_rmse_mean", "heading_err_mean_deg"} <= set(data["controllers"]["pd"][0])
     # threshold 0 never stops: every intensity is tested
-    res0 = harness.when2fail({"pd": PD}, experiment="force", fail_threshold=0.0, **kw)
+    res0 = harness.when2fail({"pd": PD}, setting="clean", experiment="force", fail_threshold=0.0, **kw)
     assert res0.intensities == [0.0, 50.0, 100.0]
 
 
 def test_when2fail_respects_the_scenario_intensity_range():
-    res = harness.when2fail({"pd": PD}, experiment="uncertainty", trajectory="hover", num_trials=1, max_intensity=1.5, intensity_step=0.5,
+    res = harness.when2fail({"pd": PD}, setting="clean", experiment="uncertainty", trajectory="hover", num_trials=1, max_intensity=1.5, intensity_step=0.5,
                             duration=0.2)
     assert res.intensities == [0.0, 0.5]  # uncertainty needs I < 1
 
 
 def test_delay_margin_batched_equals_sequential():
     trajs = ("hover", "circle")
-    res = harness.delay_margin({"pd": PD}, seed=0, max_delay=0.02, e_th=0.5, duration=1.0, trajectories=trajs)
+    res = harness.delay_margin({"pd": PD}, setting="clean", seed=0, max_delay=0.02, e_th=0.5, duration=1.0, trajectories=trajs)
     assert res.delays == [0.0, 0.01, 0.02]
     nominal = QuadParams.preset("large_quad", 1)
     for tname in trajs:
@@ -239,7 +239,7 @@ def test_delay_margin_known_values():
     gains = {"a": (200.0, 40.0), "b": (150.0, 30.0)}
     expect = {n: _linear_delay_margin(*g, max_steps=6) for n, g in gains.items()}
     assert expect == {"a": 0.02, "b": 0.03}
-    res = harness.delay_margin({n: (lambda g=g: VerticalPD(*g)) for n, g in gains.items()}, max_delay=0.06,
+    res = harness.delay_margin({n: (lambda g=g: VerticalPD(*g)) for n, g in gains.items()}, setting="clean", max_delay=0.06,
                                e_th=0.01, duration=4.0, trajectories=("hover",), hover_offset=0.003)
     for n in gains:
         assert res.margins[n]["hover"] == pytest.approx(expect[n]), n
@@ -248,9 +248,9 @@ def test_delay_margin_known_values():
         assert errs[: k + 1] == pytest.approx([0.003] * (k + 1), abs=1e-5)  # stable: the start offset is the max
         assert res.first_fail[n]["hover"] == k + 1 and errs[-1] > 0.1  # unstable from d* + 1 on
     # a threshold below the 0.2 m start offset fails at once; one above every error never does
-    tight = harness.delay_margin({"pd": PD}, max_delay=0.02, e_th=0.1, duration=0.3, trajectories=("hover",))
+    tight = harness.delay_margin({"pd": PD}, setting="clean", max_delay=0.02, e_th=0.1, duration=0.3, trajectories=("hover",))
     assert tight.margins["pd"]["hover"] == 0.0 and tight.first_fail["pd"]["hover"] == 0
-    loose = harness.delay_margin({"pd": PD}, max_delay=0.02, e_th=100.0, duration=0.3, trajectories=("hover",))
+    loose = harness.delay_margin({"pd": PD}, setting="clean", max_delay=0.02, e_th=100.0, duration=0.3, trajectories=("hover",))
     assert loose.margins["pd"]["hover"] == 0.02 and loose.first_fail["pd"]["hover"] is None
     data = results.delay_margin_dict(loose)
     assert data["e_th"] == 100.0 and set(data["controllers"]["pd"]) >= {"margins", "mean", "min"}
@@ -263,7 +263,7 @@ def test_delay_margin_known_values():
 def test_bad_arguments_raise_value_error(kw, msg):
     args = {"experiment": "no", "trajectory": "hover", "num_trials": 1, "duration": 0.1} | kw
     with pytest.raises(ValueError, match=msg):
-        harness.evaluate({"pd": PD}, **args)
+        harness.evaluate({"pd": PD}, setting="clean", **args)
 
 
 def test_intensity_grid_and_seeds():
@@ -278,9 +278,9 @@ def test_motor_noise_option_perturbs_the_flight_reproducibly():
     from diffquad.control.registry import make_controller
 
     ctl = {"geo": lambda: make_controller("geo")}
-    quiet = harness.evaluate(ctl, experiment="no", trajectory="circle", num_trials=3, seed=1, duration=1.0)
-    noisy = harness.evaluate(ctl, experiment="no", trajectory="circle", num_trials=3, seed=1, duration=1.0, motor_noise=50.0)
-    again = harness.evaluate(ctl, experiment="no", trajectory="circle", num_trials=3, seed=1, duration=1.0, motor_noise=50.0)
+    quiet = harness.evaluate(ctl, setting="clean", experiment="no", trajectory="circle", num_trials=3, seed=1, duration=1.0)
+    noisy = harness.evaluate(ctl, setting="clean", experiment="no", trajectory="circle", num_trials=3, seed=1, duration=1.0, motor_noise=50.0)
+    again = harness.evaluate(ctl, setting="clean", experiment="no", trajectory="circle", num_trials=3, seed=1, duration=1.0, motor_noise=50.0)
     q, n = quiet.controllers["geo"].pos_rmse, noisy.controllers["geo"].pos_rmse
     assert (n > q).all()
     assert torch.equal(n, again.controllers["geo"].pos_rmse)
@@ -309,7 +309,7 @@ def test_controller_hooks_trajectory_stats_and_close(tmp_path, stack):
         made.append(CountingPD())
         return made[-1]
 
-    res = harness.evaluate({"pd": PD, "counting": factory}, experiment="no", trajectory="circle", num_trials=3, seed=0, duration=0.5, stack=stack)
+    res = harness.evaluate({"pd": PD, "counting": factory}, setting="clean", experiment="no", trajectory="circle", num_trials=3, seed=0, duration=0.5, stack=stack)
     c = made[0]
     assert isinstance(c.traj, harness.Trajectory) and c.traj.batch_size == 3  # the real trajectory, not a wrapper
     assert c.closed

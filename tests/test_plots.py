@@ -20,7 +20,7 @@ def _is_png(path) -> bool:
 @pytest.mark.parametrize("experiment", SCENARIOS)
 def test_rollout_plot_for_every_experiment(experiment, tmp_path):
     ctrls = {"pd": PD, "pd-soft": lambda: PD(kp=3.0, kd=3.0)}
-    res = harness.evaluate(ctrls, experiment=experiment, trajectory="circle", num_trials=2, seed=0, duration=0.8,
+    res = harness.evaluate(ctrls, setting="clean", experiment=experiment, trajectory="circle", num_trials=2, seed=0, duration=0.8,
                            **({"switch": {"window": (0.1, 0.6), "count": (1, 2), "min_gap": 0.2}}
                               if experiment in ("force", "torque", "payload") else {}))
     paths = plots.plot_rollout(res, tmp_path)
@@ -30,7 +30,7 @@ def test_rollout_plot_for_every_experiment(experiment, tmp_path):
 
 
 def test_rollout_plot_needs_recordings(tmp_path):
-    res = harness.evaluate({"pd": PD}, experiment="no", trajectory="hover", num_trials=1, duration=0.1, keep_recordings=False)
+    res = harness.evaluate({"pd": PD}, setting="clean", experiment="no", trajectory="hover", num_trials=1, duration=0.1, keep_recordings=False)
     with pytest.raises(ValueError, match="recordings"):
         plots.plot_rollout(res, tmp_path)
 
@@ -48,7 +48,7 @@ def test_when2fail_plot(tmp_path):
 
 
 def test_delay_margin_plots(tmp_path):
-    res = harness.delay_margin({"pd": PD, "pd/soft": lambda: PD(kp=3.0, kd=3.0)}, max_delay=0.3, duration=1.0,
+    res = harness.delay_margin({"pd": PD, "pd/soft": lambda: PD(kp=3.0, kd=3.0)}, setting="clean", max_delay=0.3, duration=1.0,
                                trajectories=("hover", "circle"))
     paths = plots.plot_delay_margin(res, tmp_path)
     assert [p.name for p in paths] == ["delay_margin.png", "delay_traces_pd.png", "delay_traces_pd_soft.png"]

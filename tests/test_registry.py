@@ -54,7 +54,7 @@ def test_register_adds_a_controller_everywhere_then_unregister_removes_it():
     try:
         assert available_controllers()[0] == "hover-ff"  # registry_order 5 < geo's 10
         c = make_controller("hover-ff", dt=0.01)
-        res = harness.evaluate({"hover-ff": lambda: make_controller("hover-ff")}, experiment="no",
+        res = harness.evaluate({"hover-ff": lambda: make_controller("hover-ff")}, setting="clean", experiment="no",
                                trajectory="hover", num_trials=2, duration=0.5)
         assert res.controllers["hover-ff"].summary["success_rate"] == 1.0
         assert isinstance(c, Hover)
@@ -104,12 +104,12 @@ def test_a_scenario_is_one_class_plus_one_registration():
     SCENARIO_CLASSES["updraft"] = UpdraftScenario
     try:
         ctl = {"geo": lambda: make_controller("geo")}
-        res = harness.evaluate(ctl, experiment="updraft", trajectory="hover", num_trials=2, duration=1.0)
+        res = harness.evaluate(ctl, setting="clean", experiment="updraft", trajectory="hover", num_trials=2, duration=1.0)
         assert torch.allclose(res.scenario_values()["force_z"], torch.full((2,), 0.5))
-        sweep = harness.when2fail(ctl, experiment="updraft", trajectory="hover", num_trials=2, duration=0.5)
+        sweep = harness.when2fail(ctl, setting="clean", experiment="updraft", trajectory="hover", num_trials=2, duration=0.5)
         assert sweep.intensities == [0.0, 1.0, 2.0]  # the class's own default sweep
         with pytest.raises(ValueError, match="upward force"):
-            harness.evaluate(ctl, experiment="updraft", trajectory="hover", num_trials=1, duration=0.1,
+            harness.evaluate(ctl, setting="clean", experiment="updraft", trajectory="hover", num_trials=1, duration=0.1,
                              intensity=-1.0)
     finally:
         del SCENARIO_CLASSES["updraft"]

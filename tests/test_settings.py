@@ -117,25 +117,40 @@ def test_paper_gains_are_the_original_absolute_gains():
 
 
 def test_one_record_and_one_default_per_value():
-    from diffquad.envs.randomization import DisturbanceMix
-    from diffquad.evaluation.config import API_SETTING, RunConfig
-    from diffquad.evaluation.resolve import Overrides
+    import json
 
-    assert resolve("paper", mode="delay_margin").motor_noise == 50.0  # paper flies the delay margin noisy
-    assert resolve("clean", mode="delay_margin", motor_noise=None).motor_noise == 0.0
+    from diffquad.envs.randomization import DisturbanceMix
+    from diffquad.evaluation.resolve import Overrides, RunConfig
+    from diffquad.optim.tune import TuneOptions
+
+    assert resolve("paper", run_mode="delay_margin").motor_noise == 50.0  # paper flies the delay margin noisy
+    assert resolve("clean", run_mode="delay_margin", motor_noise=None).motor_noise == 0.0
     assert resolve("paper", overrides=Overrides(seed=3, vehicle="large_quad"), seed=4).seed == 4  # kw wins
     assert resolve(overrides=Overrides(vehicle="large_quad")).setting is SETTINGS[DEFAULT_SETTING]
-    with pytest.raises(ResolveError, match="unknown mode 'bogus'"):
-        resolve("paper", mode="bogus")
-    # the API's RunConfig defaults are one setting's values, and resolve() hands the same record to RunConfig
-    api, default = resolve(API_SETTING).run_config(), RunConfig()
-    for name in ("experiment", "trajectory", "seed", "vehicle", "motor_noise", "motor_noise_clip", "initial_rotors"):
-        assert getattr(api, name) == getattr(default, name), name
-    assert default.seed == SETTINGS[API_SETTING].seed == 42
+    with pytest.raises(ResolveError, match="unknown run mode 'bogus'"):
+        resolve("paper", run_mode="bogus")
+    # one default setting for the Python API and the CLIs: a record built from keywords alone is resolve()'s
+    assert RunConfig.build() == resolve() and RunConfig.build().setting.name == DEFAULT_SETTING == "paper"
+    with pytest.raises(TypeError):
+        RunConfig()  # no second set of defaults: every record comes from resolve
     r = resolve("paper", ["geo"], experiment="wind")
-    cfg = r.run_config(num_trials=3, duration=0.5, scenario_options={"mean_speed": (0.0, 2.0)})
+    cfg = RunConfig.build(r, num_trials=3, duration=0.5, mean_speed=(0.0, 2.0))
     assert (cfg.vehicle, cfg.seed, cfg.motor_noise, cfg.initial_rotors, cfg.num_trials) == ("aqb_quad", 42, 50.0,
                                                                                            "zero", 3)
-    assert cfg.scenario_options == {"variant": "aqb", "mean_speed": (0.0, 2.0)}
+    assert dict(cfg.scenario_options) == {"variant": "aqb", "mean_speed": (0.0, 2.0)}
+    assert resolve("paper", experiment="wind", scenario_options={"variant": "uniform"}).scenario_options == \
+        {"variant": "uniform"}  # explicit options win over the setting's variants
+    with pytest.raises(ResolveError, match="num_trials must be a positive integer"):
+        r.replace(num_trials=0)  # every new record is validated again
+    rec = json.loads(json.dumps(cfg.record()))
+    assert rec["setting"] == "paper" and rec["setting_values"]["motor_noise"] == 50.0
+    assert rec["resolved"]["num_trials"] == 3 and rec["resolved"]["device"] == "cpu"
+    assert set(rec["resolved"]) == {f.name for f in dataclasses.fields(RunConfig)} - {"setting"}
+    # tuning holds the same record, plus its own knobs only
+    opts = TuneOptions.create("geo", setting="clean", experiment="wind", heldout_trials=8, batch=4)
+    assert opts.run == resolve("clean", ["geo"], experiment="wind", seed=0, num_trials=8)
+    assert (opts.controller, opts.heldout_trials, opts.batch) == ("geo", 8, 4) and "run" not in opts.knobs()
+    with pytest.raises(ValueError, match="heldout_trials must be a positive integer"):
+        TuneOptions.create("geo", heldout_trials=0)
     # the paper's motor noise is one number, shared by the setting and the training-time randomisation
     assert DisturbanceMix().motor_noise_std == SETTINGS["paper"].motor_noise

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from classical.geo import GeoGains
-from diffquad.evaluation.harness import make_trials
+from diffquad.evaluation.harness import make_trials, resolve
 from diffquad.optim import (
     GradConfig,
     Log,
@@ -28,7 +28,9 @@ from diffquad.optim import gains as tuning
 
 def _problem(batch=3, horizon=1.0, dtype=torch.float32, scale=1.0, grad=None, experiment="no", loss=None,
              trajectory="random"):
-    stream = TrialStream(experiment, trajectory, batch, 0, horizon, batch, horizon, {"dtype": dtype})
+    base_run = resolve("clean", experiment=experiment, trajectory=trajectory, seed=0, num_trials=batch,
+                       duration=horizon, dtype=dtype)
+    stream = TrialStream(base_run, batch, horizon)
     base = tuning.scaled("geo", GeoGains(), tuning.tuned_names("geo"), scale) if scale != 1 else GeoGains()
     space = tuning.gain_space("geo")
     prob = Problem(space, tuning.make_builder("geo", base, dtype=dtype), stream, stream.heldout(), loss=loss,
@@ -101,7 +103,7 @@ def test_gradient_matches_central_difference_float64():
 def test_gradients_finite_over_the_longest_default_horizon():
     from diffquad.optim.tune import TuneOptions, build_problem, initial_gains
 
-    opts = TuneOptions(batch=2, heldout_trials=1)  # the default setting, horizon 5 s, wind-free
+    opts = TuneOptions.create("geo", batch=2, heldout_trials=1)  # the default setting, horizon 5 s, wind-free
     base, _ = initial_gains(opts)
     prob, stream = build_problem(opts, base)
     z0 = prob.space.encode({n: getattr(base, n) for n in tuning.tuned_names("geo")})
@@ -210,9 +212,9 @@ def test_budget_stops_the_search():
 
 
 def test_trial_streams_are_disjoint_and_reproducible():
-    s = TrialStream("no", "random", 2, 0, 1.0, 2, 1.0)
+    s = TrialStream(resolve("clean", seed=0, num_trials=2, duration=1.0), 2, 1.0)
     a, b = s(1), s(2)
     assert a.seed != b.seed != s.heldout().seed
-    again = TrialStream("no", "random", 2, 0, 1.0, 2, 1.0)(1)
+    again = TrialStream(resolve("clean", seed=0, num_trials=2, duration=1.0), 2, 1.0)(1)
     assert torch.equal(again.trajectory(torch.tensor(0.3)).pos, a.trajectory(torch.tensor(0.3)).pos)
-    assert isinstance(make_trials(experiment="no", num_trials=1, seed=a.seed, duration=1.0).seed, int)
+    assert isinstance(make_trials(setting="clean", experiment="no", num_trials=1, seed=a.seed, duration=1.0).seed, int)

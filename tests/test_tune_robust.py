@@ -16,13 +16,14 @@ from pathlib import Path
 import pytest
 import torch
 
-from diffquad.evaluation.config import RunConfig
+from diffquad.evaluation.resolve import resolve
+from diffquad.evaluation.settings import SETTINGS
 from diffquad.optim import Problem, TrialStream
 from diffquad.optim import gains as tuning
 from diffquad.optim.compare import NORMAL_EXPERIMENTS, report_seed
 from diffquad.optim.robust import ROBUST_HEADING_WEIGHT, RobustConfig, RobustStream, loss_config
 from diffquad.optim.rollout import LossConfig
-from diffquad.optim.tune import TuneOptions, build_problem, check, initial_gains, resolved, trial_options
+from diffquad.optim.tune import TuneOptions, build_problem, check, initial_gains
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(batch=2, horizon=0.5, heldout_trials=2, heldout_duration=0.5, trajectory="circle")
@@ -38,7 +39,7 @@ def _load(name: str, path: Path):
 @pytest.mark.parametrize("experiment", ["no", "latency"])
 def test_robust_draws_stay_in_their_ranges(experiment):
     cfg = RobustConfig(uncertainty_range=0.1, max_latency_steps=3)
-    args = (experiment, "circle", 64, 7, 0.5, 32, 0.5, {})
+    args = (resolve("clean", experiment=experiment, trajectory="circle", seed=7, num_trials=32, duration=0.5), 64, 0.5)
     plain, rob = TrialStream(*args), RobustStream(*args, robust=cfg)
     for a, b in ((plain(3), rob(3)), (plain.heldout(), rob.heldout())):
         extra = b.sample.extra_latency
@@ -72,26 +73,25 @@ def test_robust_config_refuses_bad_values(bad, message):
 
 
 def test_robust_off_is_the_nominal_objective():
-    off = TuneOptions(robust=False, **TINY)
+    off = TuneOptions.create("geo", robust=False, **TINY)
     assert loss_config(off) == LossConfig()
-    assert loss_config(TuneOptions(**TINY)).heading_weight == ROBUST_HEADING_WEIGHT
-    assert loss_config(TuneOptions(heading_weight=0.5, **TINY)).heading_weight == 0.5
+    assert loss_config(TuneOptions.create("geo", **TINY)).heading_weight == ROBUST_HEADING_WEIGHT
+    assert loss_config(TuneOptions.create("geo", heading_weight=0.5, **TINY)).heading_weight == 0.5
     info = check(off)
-    r = resolved(off)
-    base, _ = initial_gains(off, r, info)
-    problem, stream = build_problem(off, base, r, info)
+    base, _ = initial_gains(off, info)
+    problem, stream = build_problem(off, base, info)
     assert type(stream) is TrialStream
     z0 = problem.space.encode(base.as_dict())
     # a nominal problem built by hand, as tuning did before the robust objective
-    ref_stream = TrialStream(off.experiment, r.trajectory, off.batch, off.seed, off.horizon, off.heldout_trials,
-                             off.heldout_duration, trial_options(off, r))
+    r = resolve(None, ["geo"], experiment="no", trajectory="circle", seed=0, num_trials=2, duration=0.5)
+    ref_stream = TrialStream(r, 2, 0.5)
     ref = Problem(problem.space, tuning.make_builder(info, base, **r.controller_options[info.name]), ref_stream,
                   ref_stream.heldout(), loss=LossConfig())
     got, want = problem.loss_grad(z0, stream(1)), ref.loss_grad(z0, ref_stream(1))
     assert got.loss == want.loss and torch.equal(got.grad, want.grad)
     # the robust objective flies other trials and weights the heading: another loss
-    on = TuneOptions(**TINY)
-    rp, rs = build_problem(on, base, resolved(on), info)
+    on = TuneOptions.create("geo", **TINY)
+    rp, rs = build_problem(on, base, info)
     assert isinstance(rs, RobustStream) and rp.loss_cfg.heading_weight == ROBUST_HEADING_WEIGHT
     assert rp.losses([z0], rs(1))[0][0] != got.loss
     # and its gradient flows through the per-env latency ring (an in-place ring write used to break it)
@@ -103,7 +103,7 @@ def test_robust_off_is_the_nominal_objective():
 
 def test_report_seed_is_held_out():
     seeds = {report_seed(s) for s in range(200)}
-    assert RunConfig.seed not in seeds and len(seeds) == 200
+    assert seeds.isdisjoint(s.seed for s in SETTINGS.values()) and len(seeds) == 200
 
 
 def test_comparison_matches_eval_run(tmp_path, capsys):

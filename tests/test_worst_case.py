@@ -132,7 +132,7 @@ def _tiny(experiment: str, intensity: float, seed: int = 0):
     from diffquad.optim.adversary import WorstCaseConfig, worst_case
 
     ctrls = {"geo": lambda: make_controller("geo")}
-    return worst_case(ctrls, experiment=experiment, num_trials=2, duration=0.6, seed=seed,
+    return worst_case(ctrls, setting="clean", experiment=experiment, num_trials=2, duration=0.6, seed=seed,
                       worst=WorstCaseConfig(intensity=intensity, iterations=2, restarts=2, draws=2, knot_dt=0.25))
 
 
@@ -201,7 +201,7 @@ def test_random_search_path_spends_its_budget_within_the_bounds():
     from diffquad.optim.adversary import WorstCaseConfig, worst_case
 
     budget = 2 * 2 * 2 * 0.6  # two flights of 2 trials × 2 starts × 0.6 s
-    res = worst_case({"geo": lambda: make_controller("geo")}, experiment="torque", num_trials=2, duration=0.6,
+    res = worst_case({"geo": lambda: make_controller("geo")}, setting="clean", experiment="torque", num_trials=2, duration=0.6,
                      worst=WorstCaseConfig(intensity=0.05, draws=2, knot_dt=0.25, method="random",
                                            random_budget=budget, popsize=2))
     c = res.controllers["geo"]

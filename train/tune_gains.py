@@ -11,9 +11,12 @@ search starts); Ctrl-C / SIGTERM exit 130 after writing the best gains so far an
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import inspect
 import json
 import os
 import sys
+from types import SimpleNamespace
 
 from diffquad.evaluation import run_guard
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS
@@ -23,7 +26,10 @@ from diffquad.optim.tune import TuneOptions, check, output_paths, run
 from diffquad.scenarios import SCENARIOS
 from diffquad.trajectories import TRAJECTORIES
 
-D = TuneOptions()
+#: every default of a tuning run: the knobs' (`TuneOptions`) and the record's (`TuneOptions.create`)
+D = SimpleNamespace(**{f.name: f.default for f in dataclasses.fields(TuneOptions) if f.name != "run"},
+                    **{k: p.default for k, p in inspect.signature(TuneOptions.create).parameters.items()
+                       if p.kind is p.KEYWORD_ONLY})
 
 
 def _none_or_float(text: str) -> float | None:
@@ -100,8 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def options(a: argparse.Namespace) -> TuneOptions:
-    return TuneOptions(
-        controller=a.controller, experiment=a.experiment, trajectory=a.trajectory, setting=a.setting,
+    return TuneOptions.create(
+        a.controller, experiment=a.experiment, trajectory=a.trajectory, setting=a.setting,
         iterations=a.iterations, budget=a.budget, batch=a.batch, horizon=a.horizon,
         heldout_trials=a.heldout_trials, heldout_duration=a.heldout_duration, eval_every=a.eval_every, seed=a.seed, init=a.init,
         init_scale=a.init_scale, method=a.method, lr=a.lr, clip=a.clip, grad_decay=a.grad_decay,
@@ -116,10 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     parser = build_parser()
     a = parser.parse_args(argv)
-    opts = options(a)
     lock, gains, created = None, None, None
     try:
         run_guard.check_device(a.device)
+        opts = options(a)
         if a.out is not None:
             run_guard.probe_writable(a.out, "--out", folder=False)
         check(opts)

@@ -2,8 +2,10 @@
 `when2fail` (intensity sweep) and `delay_margin`. Controller-agnostic: controllers come in as a dict name →
 spec (a zero-argument factory, preferred, or a `Controller` instance that is reset before every flight).
 
-Each takes a `RunConfig` (positional) and/or its fields as keywords (`RunConfig.build`); names that are not
-fields are scenario options (e.g. mode="scaled", delay=0.05). The same arguments give identical numbers.
+Each takes a run record `RunConfig` (positional) and/or keywords (`RunConfig.build`: with no record, the
+keywords are `resolve`'s, `setting` included, so the default setting's values fill the rest; names that are
+neither are scenario options, e.g. mode="scaled", delay=0.05). The same arguments give identical numbers.
+The when2fail and delay-margin conventions an argument leaves unset (None) are the record's.
 
 Metrics (`diffquad.evaluation.metrics`), once at the end of a flight: position RMSE over the whole trial, mean
 wrapped heading error (deg), max position error, failed = error > e_max (5 m) at any instant or the state went
@@ -43,7 +45,8 @@ from diffquad.core.params import QuadParams
 from diffquad.core.state import QuadState
 from diffquad.evaluation import metrics
 from diffquad.evaluation.closed_loop import Recording
-from diffquad.evaluation.config import InputError, RunConfig, check_choice, check_float
+from diffquad.evaluation.config import InputError, check_choice, check_float
+from diffquad.evaluation.resolve import RunConfig
 from diffquad.evaluation.stacking import (
     ConcatTrajectory,
     ControllerSpec,
@@ -136,10 +139,15 @@ def evaluate(controllers: Mapping[str, ControllerSpec], config: RunConfig | None
     intensity. `InputError` for bad names/values."""
     t0 = time.perf_counter()
     controllers = check_controllers(controllers)
-    trials = make_trials(config, **fields)
+    trials = make_trials(_record(config, "normal", fields))
     res = evaluate_trials(controllers, trials, progress, keep_recordings=keep_recordings)
     res.wall_s = time.perf_counter() - t0
     return res
+
+
+def _record(config: RunConfig | None, run_mode: str, fields: dict[str, Any]) -> RunConfig:
+    """The run record of an experiment called with `config` and/or `fields` (no record: resolved in `run_mode`)."""
+    return RunConfig.build(config, **({"run_mode": run_mode, **fields} if config is None else fields))
 
 
 def evaluate_trials(controllers, trials: Trials, progress, *, keep_recordings: bool,
@@ -225,16 +233,22 @@ STOP_RULES = ("below", "at_or_below")
 
 
 def when2fail(controllers: Mapping[str, ControllerSpec], config: RunConfig | None = None, /, *,
-              max_intensity: float | None = None, intensity_step: float | None = None, fail_threshold: float = 0.1,
-              stop_rule: str = "below", fresh_draws: bool = False, progress: bool | Any = False,
-              **fields: Any) -> When2FailResult:
+              max_intensity: float | None = None, intensity_step: float | None = None,
+              fail_threshold: float | None = None, stop_rule: str | None = None, fresh_draws: bool | None = None,
+              progress: bool | Any = False, **fields: Any) -> When2FailResult:
     """Raise the intensity from 0 to `max_intensity` in `intensity_step` (see `sweep_intensities`); a controller
     stops after an intensity whose success rate is below `fail_threshold` (`stop_rule` "below") or at or below
     it ("at_or_below"). `fresh_draws`: draw the scenario afresh at every intensity (another stream of the
-    seed per intensity; the trajectories stay) instead of common random numbers along the sweep."""
+    seed per intensity; the trajectories stay) instead of common random numbers along the sweep. Each of these
+    None: the record's (`RunConfig.max_intensity`, ..., `when2fail_stop`, `when2fail_fresh_draws`)."""
     t0 = time.perf_counter()
     controllers = check_controllers(controllers)
-    cfg = RunConfig.build(config, **fields)
+    cfg = _record(config, "when2fail", fields)
+    max_intensity = cfg.max_intensity if max_intensity is None else max_intensity
+    intensity_step = cfg.intensity_step if intensity_step is None else intensity_step
+    fail_threshold = cfg.fail_threshold if fail_threshold is None else fail_threshold
+    stop_rule = cfg.when2fail_stop if stop_rule is None else stop_rule
+    fresh_draws = cfg.when2fail_fresh_draws if fresh_draws is None else fresh_draws
     allowed = sweep_intensities(cfg.experiment, max_intensity, intensity_step, **cfg.scenario_options)
     thr = check_float("fail_threshold", fail_threshold)
     if thr > 1:
@@ -312,34 +326,60 @@ class DelayMarginResult:
 
 
 def delay_margin(controllers: Mapping[str, ControllerSpec], config: RunConfig | None = None, /, *,
-                 max_delay: float = 0.5, e_th: float = 0.5, trajectories: Sequence[str] = DELAY_TRAJECTORIES,
-                 hover_offset: float = HOVER_OFFSET, circle_ramp_s: float | None = None,
+                 max_delay: float = 0.5, e_th: float | None = None, trajectories: Sequence[str] = DELAY_TRAJECTORIES,
+                 hover_offset: float | None = None, circle_ramp_s: float | None = None,
                  progress: bool | Any = False, keep_recordings: bool = True, **fields: Any) -> DelayMarginResult:
-    """Delay margin of every controller on each of `trajectories` (module docstring); the config gives the
-    vehicle (and reference vehicle), seed, dt, duration, device, dtype, stacking, the motor noise (0: none)
-    and the initial rotor speeds; `circle_ramp_s` the circle's ramp-up (see `delay_trajectory`)."""
+    """Delay margin of every controller on each of `trajectories` (module docstring); the record gives the
+    vehicle (and reference vehicle), seed, dt, duration, device, dtype, stacking, the motor noise (0: none),
+    the initial rotor speeds and, where the arguments are None, `e_th`, `hover_offset` and `circle_ramp_s`
+    (the circle's ramp-up, see `delay_trajectory`)."""
     t0 = time.perf_counter()
     controllers = check_controllers(controllers)
-    cfg = RunConfig.build(config, **fields)
+    cfg = _record(config, "delay_margin", fields)
     max_delay = check_float("max_delay", max_delay)
-    e_th = check_float("e_th", e_th, strict=True)
-    hover_offset = check_float("hover_offset", hover_offset)
+    e_th = check_float("e_th", cfg.e_th if e_th is None else e_th, strict=True)
+    hover_offset = check_float("hover_offset", cfg.hover_offset if hover_offset is None else hover_offset)
+    circle_ramp_s = check_float("circle_ramp_s", cfg.circle_ramp_s if circle_ramp_s is None else circle_ramp_s)
     trajectories = list(trajectories)
     if not trajectories:
         raise InputError("need at least one delay-margin trajectory")
     for name in trajectories:
         check_choice("delay-margin trajectory", name, DELAY_TRAJECTORIES)
-    dt, duration, device, dtype = cfg.dt, cfg.duration, cfg.device, cfg.dtype
-    n_steps = math.floor(max_delay / dt + 1e-9)
-    delays = [round(k * dt, 12) for k in range(n_steps + 1)]
-    N, J = len(delays), len(trajectories)
+    n_steps = math.floor(max_delay / cfg.dt + 1e-9)
+    delays = [round(k * cfg.dt, 12) for k in range(n_steps + 1)]
+    params, reference, traj, latency, init = _delay_flights(cfg, trajectories, len(delays), hover_offset,
+                                                            circle_ramp_s)
+    bar = _progress(progress, (1 if cfg.stack else len(controllers)) * steps_per_flight(cfg.duration, cfg.dt),
+                    f"delay margin: {', '.join(controllers)}")
+    try:
+        recs = fly_controllers(controllers, true_params=params, reference_params=reference,
+                               disturbances=lambda: Disturbances(latency_steps=latency.clone(),
+                                                                 motor_noise_std=cfg.motor_noise,
+                                                                 motor_noise_clip=cfg.motor_noise_clip),
+                               trajectory=traj, dt=cfg.dt, duration=cfg.duration, seed=cfg.seed, init_state=init,
+                               stack=cfg.stack, progress=bar, compile=cfg.compile)
+    finally:
+        _close_bar(bar, progress)
+    margins, errs, firsts, keep = _read_margins(recs, trajectories, delays, e_th, keep_recordings)
+    means = {n: round(sum(m.values()) / len(m), 12) for n, m in margins.items()}
+    mins = {n: float(min(m.values())) for n, m in margins.items()}
+    return DelayMarginResult(e_th=e_th, max_delay=max_delay, delays=delays, trajectories=trajectories,
+                             margins=margins, mean=means, min=mins, max_err=errs, first_fail=firsts,
+                             recordings=keep, hover_offset=hover_offset, seed=cfg.seed,
+                             wall_s=time.perf_counter() - t0, circle_ramp_s=circle_ramp_s,
+                             motor_noise=cfg.motor_noise)
+
+
+def _delay_flights(cfg: RunConfig, trajectories: list[str], N: int, hover_offset: float, circle_ramp_s: float):
+    """The delay-margin batch, trajectory j's N delays at envs j·N … (j+1)·N − 1 (env k of a block delayed by
+    k control periods): true and reference params, the trajectory, latency [N·J] and the initial state
+    (the hover block offset by `hover_offset` m along (1, 1, 1)/√3)."""
+    J, device, dtype = len(trajectories), cfg.device, cfg.dtype
     nominal = QuadParams.preset(cfg.vehicle, 1, device=device, dtype=dtype)
     params = nominal.expand(N * J)
-    reference = params if cfg.reference_vehicle in (None, cfg.vehicle) else \
+    reference = params if cfg.reference_vehicle == cfg.vehicle else \
         QuadParams.preset(cfg.reference_vehicle, 1, device=device, dtype=dtype).expand(N * J)
-    if circle_ramp_s is not None:
-        circle_ramp_s = check_float("circle_ramp_s", circle_ramp_s)
-    traj = ConcatTrajectory([delay_trajectory(n, N, nominal, cfg.seed, duration, circle_ramp_s)
+    traj = ConcatTrajectory([delay_trajectory(n, N, nominal, cfg.seed, cfg.duration, circle_ramp_s)
                              for n in trajectories])
     latency = torch.arange(N, device=device).repeat(J)
     init = initial_state(params, cfg.initial_rotors) or QuadState.hover(params)
@@ -349,23 +389,21 @@ def delay_margin(controllers: Mapping[str, ControllerSpec], config: RunConfig | 
         pos = init.pos.clone()
         pos[j * N:(j + 1) * N] += off
         init = QuadState(pos=pos, vel=init.vel, quat=init.quat, omega=init.omega, rotor=init.rotor)
-    bar = _progress(progress, (1 if cfg.stack else len(controllers)) * steps_per_flight(duration, dt),
-                    f"delay margin: {', '.join(controllers)}")
-    try:
-        recs = fly_controllers(controllers, true_params=params, reference_params=reference,
-                               disturbances=lambda: Disturbances(latency_steps=latency.clone(),
-                                                                 motor_noise_std=cfg.motor_noise,
-                                                                 motor_noise_clip=cfg.motor_noise_clip),
-                               trajectory=traj,
-                               dt=dt, duration=duration, seed=cfg.seed, init_state=init, stack=cfg.stack,
-                               progress=bar, compile=cfg.compile)
-    finally:
-        _close_bar(bar, progress)
-    margins, means, mins, errs, firsts, keep = {}, {}, {}, {}, {}, {}
+    return params, reference, traj, latency, init
+
+
+def _read_margins(recs: Mapping[str, Recording], trajectories: list[str], delays: list[float], e_th: float,
+                  keep_recordings: bool):
+    """Per controller and trajectory: the margin (s), the max errors [N] (inf where diverged), the first
+    failing delay's index (None: none fails) and, when kept, the recording on the CPU."""
+    N = len(delays)
+    margins, errs, firsts, keep = {}, {}, {}, {}
     for name, rec in recs.items():
         err = metrics.max_position_error(rec.pos, rec.pos_des)
         err = torch.where(rec.diverged, torch.full_like(err, math.inf), err).detach().to("cpu", torch.float64)
-        margins[name], errs[name], firsts[name], keep[name] = {}, {}, {}, {}
+        margins[name], errs[name], firsts[name] = {}, {}, {}
+        if keep_recordings:
+            keep[name] = {}
         for j, tname in enumerate(trajectories):
             e = err[j * N:(j + 1) * N].tolist()
             margins[name][tname] = metrics.delay_margin(e, delays, e_th)
@@ -374,10 +412,4 @@ def delay_margin(controllers: Mapping[str, ControllerSpec], config: RunConfig | 
             firsts[name][tname] = bad[0] if bad else None
             if keep_recordings:
                 keep[name][tname] = recording_to_cpu(rec[slice(j * N, (j + 1) * N)])
-        vals = list(margins[name].values())
-        means[name], mins[name] = round(sum(vals) / len(vals), 12), float(min(vals))
-    return DelayMarginResult(e_th=e_th, max_delay=max_delay, delays=delays, trajectories=trajectories,
-                             margins=margins, mean=means, min=mins, max_err=errs, first_fail=firsts,
-                             recordings=keep if keep_recordings else {}, hover_offset=hover_offset, seed=cfg.seed,
-                             wall_s=time.perf_counter() - t0, circle_ramp_s=circle_ramp_s,
-                             motor_noise=cfg.motor_noise)
+    return margins, errs, firsts, keep

@@ -1,14 +1,15 @@
 """The evaluation harness (controller-agnostic): one import for the whole evaluation API.
 
 It is split along its seams; this module re-exports their public names:
-- `diffquad.evaluation.config`: `RunConfig` (what one run is, validated once), seed streams, `InputError`;
+- `diffquad.evaluation.resolve`: `resolve` and the run record `RunConfig` (validated once);
+- `diffquad.evaluation.config`: seed streams, `InputError`;
 - `diffquad.evaluation.trials`: the paired trials of a run (`make_trials`, `Trials`);
 - `diffquad.evaluation.stacking`: flying several controllers on the same trials (`fly_controllers`);
 - `diffquad.evaluation.experiments`: `evaluate`, `when2fail`, `delay_margin` and their result types.
 This package never imports a controller package.
 """
 
-from diffquad.evaluation.config import InputError, RunConfig, derive_seed
+from diffquad.evaluation.config import InputError, derive_seed
 from diffquad.evaluation.experiments import (
     DELAY_TRAJECTORIES,
     HOVER_OFFSET,
@@ -27,6 +28,7 @@ from diffquad.evaluation.experiments import (
     when2fail,
 )
 from diffquad.evaluation.metrics import E_MAX
+from diffquad.evaluation.resolve import RunConfig, resolve
 from diffquad.evaluation.stacking import ControllerSpec, fly_controllers, steps_per_flight
 from diffquad.evaluation.trials import ACCEL_MARGIN, Trials, make_trials, max_accel_of, sample_trajectory
 from diffquad.trajectories import Trajectory
@@ -54,6 +56,7 @@ __all__ = [
     "fly_controllers",
     "intensity_grid",
     "make_trials",
+    "resolve",
     "max_accel_of",
     "sample_trajectory",
     "score",

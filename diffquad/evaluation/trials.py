@@ -22,7 +22,8 @@ from torch import Tensor
 from diffquad.core.disturbance import Disturbances
 from diffquad.core.params import QuadParams
 from diffquad.core.state import QuadState
-from diffquad.evaluation.config import InputError, RunConfig, generator
+from diffquad.evaluation.config import InputError, generator
+from diffquad.evaluation.resolve import RunConfig
 from diffquad.scenarios import ScenarioSample, make_scenario
 from diffquad.trajectories import Trajectory, make_trajectory
 

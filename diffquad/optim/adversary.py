@@ -44,7 +44,8 @@ from torch import Tensor
 from diffquad.core.disturbance import Disturbances, KnotProfile, ProfileWind, schedule_active
 from diffquad.evaluation import metrics
 from diffquad.evaluation.closed_loop import Recording, fly
-from diffquad.evaluation.config import InputError, RunConfig, generator
+from diffquad.evaluation.config import InputError, generator
+from diffquad.evaluation.resolve import RunConfig
 from diffquad.evaluation.stacking import (
     StackedController,
     TiledTrajectory,

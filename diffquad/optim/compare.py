@@ -24,9 +24,9 @@ import torch
 
 from diffquad.control import registry
 from diffquad.control.gains import Gains
-from diffquad.evaluation.config import RunConfig
 from diffquad.evaluation.experiments import delay_margin, evaluate
-from diffquad.evaluation.resolve import resolve
+from diffquad.evaluation.resolve import Overrides, resolve
+from diffquad.evaluation.settings import SETTINGS, Setting
 from diffquad.optim.streams import stream_seed
 
 #: the normal-mode experiments of the comparison (every scenario of the evaluation suite)
@@ -38,9 +38,10 @@ GOAL_DELAY_MARGIN = 0.05
 
 
 def report_seed(seed: int) -> int:
-    """The comparison's seed for tuning seed `seed`: stream "report" of `stream_seed`, never `RunConfig.seed`."""
+    """The comparison's seed for tuning seed `seed`: stream "report" of `stream_seed`, never a setting's
+    evaluation seed."""
     s = stream_seed(seed, "report")
-    return s if s != RunConfig.seed else stream_seed(seed, "report", 1)
+    return s if s not in {st.seed for st in SETTINGS.values()} else stream_seed(seed, "report", 1)
 
 
 def _gains_dict(g: Gains | Mapping[str, Any]) -> dict[str, Any]:
@@ -48,8 +49,8 @@ def _gains_dict(g: Gains | Mapping[str, Any]) -> dict[str, Any]:
 
 
 def compare_gains(controller: str | registry.ControllerInfo, gain_sets: Mapping[str, Gains | Mapping[str, Any]],
-                  *, setting: str | None = None, trajectory: str = "random", num_trials: int = 100,
-                  seed: int = 0, duration: float = RunConfig.duration, max_delay: float = 0.5,
+                  *, setting: str | Setting | None = None, trajectory: str = "random", num_trials: int = 100,
+                  seed: int = 0, duration: float = Overrides.duration, max_delay: float = 0.5,
                   experiments: Sequence[str] = NORMAL_EXPERIMENTS, with_delay_margin: bool = True,
                   device: str = "cpu") -> dict[str, Any]:
     """Held-out summaries of every gain set (label → gains of `controller`) under each of `experiments`
@@ -63,25 +64,24 @@ def compare_gains(controller: str | registry.ControllerInfo, gain_sets: Mapping[
     gains = {label: _gains_dict(g) for label, g in gain_sets.items()}
     dev = torch.device(device)
 
-    def factories(r, dt):
+    def factories(r):
         opts = dict(r.controller_options.get(name, {}))
-        return {label: (lambda g=g: registry.make_controller(name, gains=g, dt=dt, device=dev, dtype=torch.float32,
-                                                             workers=r.workers, **opts))
+        return {label: (lambda g=g: registry.make_controller(name, gains=g, dt=r.dt, device=r.device,
+                                                             dtype=r.dtype, workers=r.workers, **opts))
                 for label, g in gains.items()}
 
     out: dict[str, Any] = {"seed": seed, "num_trials": num_trials, "duration": duration, "labels": list(gains),
                            "experiments": {}}
     for exp in experiments:
-        r = resolve(setting, [name], experiment=exp, trajectory=trajectory, seed=seed)
-        cfg = r.run_config(num_trials=num_trials, duration=duration, device=dev)
-        res = evaluate(factories(r, cfg.dt), cfg, keep_recordings=False)
+        r = resolve(setting, [name], experiment=exp, trajectory=trajectory, seed=seed, num_trials=num_trials,
+                    duration=duration, device=dev)
+        res = evaluate(factories(r), r, keep_recordings=False)
         out["experiments"][exp] = {label: dict(c.summary) for label, c in res.controllers.items()}
         out["setting"], out["trajectory"] = r.setting.name, r.trajectory
     if with_delay_margin:
-        r = resolve(setting, [name], mode="delay_margin", seed=seed)
-        cfg = r.run_config(num_trials=num_trials, duration=duration, device=dev)
-        dm = delay_margin(factories(r, cfg.dt), cfg, max_delay=max_delay, e_th=r.e_th, hover_offset=r.hover_offset,
-                          circle_ramp_s=r.circle_ramp_s, keep_recordings=False)
+        r = resolve(setting, [name], run_mode="delay_margin", seed=seed, num_trials=num_trials, duration=duration,
+                    device=dev)
+        dm = delay_margin(factories(r), r, max_delay=max_delay, keep_recordings=False)
         out["delay_margin"] = {"e_th": dm.e_th, "max_delay": dm.max_delay, "trajectories": list(dm.trajectories),
                                "margins": dm.margins, "min": dm.min}
         out.setdefault("setting", r.setting.name)
@@ -92,8 +92,8 @@ def compare_gains(controller: str | registry.ControllerInfo, gain_sets: Mapping[
 def compare_tuning(opts: Any, info: registry.ControllerInfo, start: Gains, tuned: Gains) -> dict[str, Any]:
     """`compare_gains` of a tuning run (`TuneOptions`): "start" and "tuned" on `opts.compare_trials` trials of
     `opts.heldout_duration` s, its setting and trajectory, at `report_seed(opts.seed)`, plus the `goals`."""
-    rep = compare_gains(info, {"start": start, "tuned": tuned}, setting=opts.setting, trajectory=opts.trajectory,
-                        num_trials=opts.compare_trials, seed=report_seed(opts.seed),
+    rep = compare_gains(info, {"start": start, "tuned": tuned}, setting=opts.run.setting,
+                        trajectory=opts.trajectory, num_trials=opts.compare_trials, seed=report_seed(opts.seed),
                         duration=opts.heldout_duration, device=opts.device)
     rep["goals"] = goals(rep)
     return rep

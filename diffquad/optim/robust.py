@@ -149,11 +149,11 @@ def loss_config(opts: Any) -> LossConfig:
     return LossConfig(heading_weight=h, effort_weight=opts.effort_weight)
 
 
-def make_stream(opts: Any, trajectory: str, make_kw: dict[str, Any]) -> TrialStream:
-    """The training / held-out trial stream of a `TuneOptions` (a `RobustStream` with `robust` on)."""
-    args = (opts.experiment, trajectory, opts.batch, opts.seed, opts.horizon, opts.heldout_trials,
-            opts.heldout_duration, make_kw)
+def make_stream(opts: Any) -> TrialStream:
+    """The training / held-out trial stream of a `TuneOptions` (a `RobustStream` with `robust` on): the trials
+    of its record `opts.run`, `opts.batch` per iteration of `opts.horizon` s."""
     rc = robust_config(opts)
+    args = (opts.run, opts.batch, opts.horizon)
     return TrialStream(*args) if rc is None else RobustStream(*args, robust=rc)
 
 

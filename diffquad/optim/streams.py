@@ -10,12 +10,10 @@ not use (any S: the derived seeds are 31-bit hashes, a collision is a 1-in-2³¹
 from __future__ import annotations
 
 import zlib
-from collections.abc import Mapping
-from typing import Any
 
 import numpy as np
 
-from diffquad.evaluation.harness import Trials, make_trials
+from diffquad.evaluation.harness import RunConfig, Trials, make_trials
 
 
 def stream_seed(seed: int, stream: str, index: int = 0) -> int:
@@ -26,26 +24,27 @@ def stream_seed(seed: int, stream: str, index: int = 0) -> int:
 
 class TrialStream:
     """`stream(i)`: the training trials of iteration i (`batch` envs, `horizon` s); `heldout()`: the held-out
-    trials (`heldout_trials` envs, `heldout_duration` s), sampled once and cached. `make_kw` go to
-    `make_trials` (vehicle, dt, device, dtype, intensity, scenario options such as motor_noise)."""
+    trials, sampled once and cached. Both are the trials of the run record `base` (experiment, trajectory,
+    vehicles, motor noise, scenario options, dt, device, dtype; `diffquad.evaluation.resolve`) at seeds derived
+    from `base.seed`; the held-out ones have `base.num_trials` envs of `base.duration` s."""
 
-    def __init__(self, experiment: str, trajectory: str, batch: int, seed: int, horizon: float,
-                 heldout_trials: int, heldout_duration: float, make_kw: Mapping[str, Any] | None = None) -> None:
-        self.experiment, self.trajectory = experiment, trajectory
-        self.batch, self.seed, self.horizon = batch, seed, horizon
-        self.heldout_trials, self.heldout_duration = heldout_trials, heldout_duration
-        self.make_kw = dict(make_kw or {})
+    def __init__(self, base: RunConfig, batch: int, horizon: float) -> None:
+        self.base, self.batch, self.horizon = base, batch, horizon
         self._heldout: Trials | None = None
 
+    seed = property(lambda self: self.base.seed)
+    experiment = property(lambda self: self.base.experiment)
+    trajectory = property(lambda self: self.base.trajectory)
+    heldout_trials = property(lambda self: self.base.num_trials)
+    heldout_duration = property(lambda self: self.base.duration)
+
     def __call__(self, i: int) -> Trials:
-        return make_trials(experiment=self.experiment, trajectory=self.trajectory, num_trials=self.batch,
-                           seed=stream_seed(self.seed, "train", i), duration=self.horizon, **self.make_kw)
+        return make_trials(self.base.replace(num_trials=self.batch, seed=stream_seed(self.seed, "train", i),
+                                             duration=self.horizon))
 
     def heldout(self) -> Trials:
         if self._heldout is None:
-            self._heldout = make_trials(experiment=self.experiment, trajectory=self.trajectory,
-                                        num_trials=self.heldout_trials, seed=stream_seed(self.seed, "heldout"),
-                                        duration=self.heldout_duration, **self.make_kw)
+            self._heldout = make_trials(self.base.replace(seed=stream_seed(self.seed, "heldout")))
         return self._heldout
 
 

@@ -1,11 +1,13 @@
 """One gain-tuning run of any registered controller (what `train/tune_gains.py` does): options → problem →
 search → files.
 
-`TuneOptions` holds the run's choices (validated in `check`, `ValueError` naming the bad value and what is
-allowed); the setting is resolved once (`diffquad.evaluation.resolve.resolve`, as `eval/run.py --setting S
---experiment E --trajectory T` would); `run(opts)` tunes and writes, beside the gains file `gains.json`:
+`TuneOptions` holds the run record of the tuning (`run`: the one controller, its setting, experiment,
+trajectory, held-out trials, seed and device, resolved once by `diffquad.evaluation.resolve.resolve` as
+`eval/run.py --setting S --experiment E --trajectory T` would) and the tuning's own knobs (validated in
+`check`, `ValueError` naming the bad value and what is allowed); `TuneOptions.create` builds both.
+`run(opts)` tunes and writes, beside the gains file `gains.json`:
 
-* `gains.tune.json`: the options, the objective (`diffquad.optim.robust`), the resolved setting values, the
+* `gains.tune.json`: the knobs, the objective (`diffquad.optim.robust`), the run record (`"setting"`), the
   parameter space, the start / best held-out scores, the budget spent (env-seconds charged, held-out
   env-seconds, wall s), the whole history and the start-vs-tuned comparison (`diffquad.optim.compare`);
 * `gains.png`: training and held-out loss against the charged env-seconds (and the comparison's panels);
@@ -31,9 +33,8 @@ import torch
 from diffquad.control import registry
 from diffquad.control.gains import Gains
 from diffquad.control.registry import ControllerInfo
-from diffquad.evaluation.config import RunConfig
-from diffquad.evaluation.resolve import Resolved, resolve
-from diffquad.evaluation.settings import get_setting
+from diffquad.evaluation.config import InputError
+from diffquad.evaluation.resolve import Overrides, RunConfig, resolve
 from diffquad.optim import compare, robust
 from diffquad.optim import gains as tuning
 from diffquad.optim.methods import GRADIENT_METHODS, METHODS, SearchConfig, SearchResult, search
@@ -43,26 +44,25 @@ from diffquad.optim.rollout import GradConfig
 from diffquad.optim.streams import TrialStream
 
 #: default length (s) of the held-out trials: the evaluation's trial length
-HELDOUT_DURATION = RunConfig.duration
+HELDOUT_DURATION = Overrides.duration
+#: default number of held-out trials
+HELDOUT_TRIALS = 64
+#: default tuning seed (its streams: `diffquad.optim.streams`; never the evaluation's seed)
+TUNE_SEED = 0
 
 
 @dataclass
 class TuneOptions:
-    """See `train/tune_gains.py --help` for every field (units: horizon / window s, budget env-seconds).
-    `setting` None: `DEFAULT_SETTING`, as in the CLI."""
+    """One tuning run: `run`, its record (`TuneOptions.create`), and the tuning's knobs; see
+    `train/tune_gains.py --help` for every one (units: horizon / window s, budget env-seconds). The record's
+    `num_trials` / `duration` are the held-out trials and their length, its `seed` the tuning seed."""
 
-    controller: str = "geo"
-    experiment: str = "no"
-    trajectory: str = "random"
-    setting: str | None = None
+    run: RunConfig
     iterations: int = 1000
     budget: float | None = 40000.0
     batch: int = 64
     horizon: float = 5.0
-    heldout_trials: int = 64
-    heldout_duration: float = HELDOUT_DURATION
     eval_every: int = 5
-    seed: int = 0
     init: str | None = None
     init_scale: float = 1.0
     method: str = "adam"
@@ -80,14 +80,46 @@ class TuneOptions:
     compare_trials: int = 100
     tune: tuple[str, ...] | None = None
     out: str | None = None
-    device: str = "cpu"
     progress: bool = True
     tensorboard: bool = True
+
+    # views of the record
+    controller = property(lambda self: self.run.controllers[0])
+    experiment = property(lambda self: self.run.experiment)
+    trajectory = property(lambda self: self.run.trajectory)
+    seed = property(lambda self: self.run.seed)
+    device = property(lambda self: self.run.device)
+    heldout_trials = property(lambda self: self.run.num_trials)
+    heldout_duration = property(lambda self: self.run.duration)
+
+    @classmethod
+    def create(cls, controller: str, *, setting: str | None = None, experiment: str = "no",
+               trajectory: str = "random", seed: int = TUNE_SEED, heldout_trials: int = HELDOUT_TRIALS,
+               heldout_duration: float = HELDOUT_DURATION, device: str = "cpu", **knobs: Any) -> TuneOptions:
+        """The options of tuning `controller` in `setting` (None: `DEFAULT_SETTING`) on `experiment` /
+        `trajectory`: the record `resolve` gives (`ValueError` naming the bad value) and `knobs`."""
+        try:
+            run = resolve(setting, [controller], experiment=experiment, trajectory=trajectory, seed=seed,
+                          num_trials=heldout_trials, duration=heldout_duration, device=device)
+        except InputError as e:  # name the tuning's own fields
+            msg = str(e)
+            for field_, name in (("num_trials", "heldout_trials"), ("duration", "heldout_duration")):
+                msg = msg.replace(f"{field_} must", f"{name} must")
+            raise InputError(msg) from None
+        return cls(run=run, **knobs)
+
+    def knobs(self) -> dict[str, Any]:
+        """Every knob (JSON-able), i.e. every field but the record."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "run"}
+        out["tune"] = None if self.tune is None else list(self.tune)
+        return out
 
 
 def check(opts: TuneOptions) -> ControllerInfo:
     """Validate names and numbers (`ValueError` naming the value and what is allowed); returns what the
     controller declares (`diffquad.control.registry.info`), looked up once for the whole run."""
+    if len(opts.run.controllers) != 1:
+        raise ValueError(f"a tuning run tunes one controller; its record names {list(opts.run.controllers)}")
     info = tuning.check_controller(opts.controller)
     if opts.method not in METHODS:
         raise ValueError(f"unknown method {opts.method!r}; allowed: {', '.join(METHODS)}")
@@ -96,17 +128,14 @@ def check(opts: TuneOptions) -> ControllerInfo:
         free = [m for m in METHODS if m not in GRADIENT_METHODS]
         raise ValueError(f"controller {opts.controller!r} cannot be differentiated: use --method "
                          f"{' or '.join(free)}; --method {opts.method} works with {', '.join(grad_ok)}")
-    get_setting(opts.setting)
-    for name in ("batch", "heldout_trials", "iterations", "eval_every"):
+    for name in ("batch", "iterations", "eval_every"):
         v = getattr(opts, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
-    for name in ("horizon", "init_scale", "heldout_duration"):
+    for name in ("horizon", "init_scale"):
         v = getattr(opts, name)
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-    if opts.seed < 0:
-        raise ValueError(f"seed must be ≥ 0, got {opts.seed}")
     tuning.tuned_names(info, opts.tune)
     try:
         GradConfig(decay=opts.grad_decay, window=opts.window)
@@ -125,19 +154,11 @@ def search_config(opts: TuneOptions) -> SearchConfig:
                         sigma=opts.sigma, seed=opts.seed)
 
 
-def resolved(opts: TuneOptions) -> Resolved:
-    """The run values `eval/run.py --setting <setting> --experiment <experiment> --trajectory <trajectory>
-    --controller <controller>` would use (no other flag given): the same vehicles, trajectory sampler, motor
-    noise, initial rotor speeds, scenario variants, gain set and controller options."""
-    return resolve(opts.setting, [opts.controller], experiment=opts.experiment, trajectory=opts.trajectory)
-
-
-def initial_gains(opts: TuneOptions, r: Resolved | None = None, info: ControllerInfo | None = None
-                  ) -> tuple[Gains, str]:
+def initial_gains(opts: TuneOptions, info: ControllerInfo | None = None) -> tuple[Gains, str]:
     """The starting gains (before `init_scale`) and where they came from: `init` a gain-set name the
-    controller declares or a gains file; None: the setting's gain set (`r`: the resolved run, default `resolved(opts)`;
-    `info`: the controller's, default looked up)."""
-    r = resolved(opts) if r is None else r
+    controller declares or a gains file; None: the record's gain set (`info`: the controller's, default
+    looked up)."""
+    r = opts.run
     info = tuning.check_controller(opts.controller) if info is None else info
     sets = list(info.gain_sets)
     src = opts.init if opts.init is not None else r.gains_source
@@ -155,14 +176,6 @@ def initial_gains(opts: TuneOptions, r: Resolved | None = None, info: Controller
     raw = raw[opts.controller] if opts.controller in raw else raw.get("gains", raw) if "type" in raw else raw
     merged = {**info.gain_set(r.gains_source), **raw}
     return tuning.parse_gains(info, merged), f"file {str(src)!r} on gain set {r.gains_source!r}"
-
-
-def trial_options(opts: TuneOptions, r: Resolved) -> dict[str, Any]:
-    """`make_trials` keyword arguments of the resolved run `r` (everything but experiment, trajectory, number
-    of trials, seed and duration), plus the device."""
-    return {"vehicle": r.vehicle, "reference_vehicle": r.reference_vehicle, "motor_noise": r.motor_noise,
-            "motor_noise_clip": r.motor_noise_clip, "initial_rotors": r.initial_rotors,
-            "scenario_options": dict(r.scenario_options), "device": opts.device}
 
 
 def output_paths(opts: TuneOptions) -> dict[str, Path]:
@@ -184,15 +197,14 @@ def output_paths(opts: TuneOptions) -> dict[str, Path]:
             "tensorboard": gains.with_name(stem + "_tb")}
 
 
-def build_problem(opts: TuneOptions, base: Gains, r: Resolved | None = None,
-                  info: ControllerInfo | None = None) -> tuple[Problem, TrialStream]:
-    """The tuning problem of `opts` from the starting gains `base` (`r`: the resolved run, default
-    `resolved(opts)`; `info`: the controller's, default looked up) and its training-trial stream."""
-    r = resolved(opts) if r is None else r
+def build_problem(opts: TuneOptions, base: Gains, info: ControllerInfo | None = None
+                  ) -> tuple[Problem, TrialStream]:
+    """The tuning problem of `opts` from the starting gains `base` (`info`: the controller's, default looked
+    up) and its training-trial stream."""
     info = tuning.check_controller(opts.controller) if info is None else info
-    stream = robust.make_stream(opts, r.trajectory, trial_options(opts, r))
+    stream = robust.make_stream(opts)
     space = tuning.gain_space(info, opts.tune)
-    build = tuning.make_builder(info, base, device=opts.device, **r.controller_options[info.name])
+    build = tuning.make_builder(info, base, device=opts.device, **opts.run.controller_options[info.name])
     problem = Problem(space, build, stream, stream.heldout(),
                       loss=robust.loss_config(opts),
                       grad=GradConfig(decay=opts.grad_decay, window=opts.window))
@@ -203,12 +215,11 @@ def run(opts: TuneOptions) -> dict[str, Any]:
     """Tune (see the module docstring); returns the record written to `gains.tune.json` (plus "paths")."""
     info = check(opts)
     torch.set_default_dtype(torch.float32)
-    r = resolved(opts)
-    start_gains, source = initial_gains(opts, r, info)
+    start_gains, source = initial_gains(opts, info)
     names = tuning.tuned_names(info, opts.tune)
     base = tuning.scaled(info, start_gains, names, opts.init_scale) if opts.init_scale != 1 else start_gains
     paths = output_paths(opts)
-    problem, _ = build_problem(opts, base, r, info)
+    problem, _ = build_problem(opts, base, info)
     z0 = problem.space.encode({n: getattr(base, n) for n in names})
     cfg = search_config(opts)
     tb = TensorBoardLog(paths["tensorboard"]) if opts.tensorboard else None
@@ -233,7 +244,7 @@ def run(opts: TuneOptions) -> dict[str, Any]:
     wall_s = time.perf_counter() - t0
     comparison = (compare.compare_tuning(opts, info, base, best)
                   if opts.compare_trials and res.stopped != "interrupted" else None)
-    record = make_record(opts, r, res, problem, source, base, best, wall_s)
+    record = make_record(opts, res, problem, source, base, best, wall_s)
     record.update(objective=robust.describe(opts, problem.heldout.dt), comparison=comparison)
     write_json(paths["record"], record)
     plot_history({opts.method: res.history}, paths["plot"],
@@ -252,12 +263,12 @@ def _score(s) -> dict[str, Any]:
     return {"loss": s.loss, "rmse": s.rmse, "success_rate": s.success_rate}
 
 
-def make_record(opts: TuneOptions, r: Resolved, res: SearchResult, problem: Problem, source: str, base: Gains,
+def make_record(opts: TuneOptions, res: SearchResult, problem: Problem, source: str, base: Gains,
                 best: Gains, wall_s: float) -> dict[str, Any]:
     factors = [r["backward_factor"] for r in res.history if "backward_factor" in r]
     return {
-        "options": dataclasses.asdict(opts),
-        "setting": r.record(),
+        "options": opts.knobs(),
+        "setting": opts.run.record(),
         "init_source": source,
         "start_gains": base.to_dict(),
         "best_gains": best.to_dict(),
@@ -272,5 +283,5 @@ def make_record(opts: TuneOptions, r: Resolved, res: SearchResult, problem: Prob
     }
 
 
-__all__ = ["HELDOUT_DURATION", "TuneOptions", "build_problem", "check", "initial_gains", "output_paths",
-           "resolved", "run", "trial_options"]
+__all__ = ["HELDOUT_DURATION", "HELDOUT_TRIALS", "TUNE_SEED", "TuneOptions", "build_problem", "check",
+           "initial_gains", "output_paths", "run"]
