@@ -55,7 +55,7 @@ def test_tiny_run_round_trips_through_eval_run(tune, evalrun, tmp_path, capsys):
     data = json.loads(out.read_text())
     assert list(data) == ["geo"] and set(data["geo"]) == {"kx", "kv", "kR", "kw"}
     rec = json.loads((tmp_path / "g" / "gains.tune.json").read_text())
-    assert rec["best_gains"] == data["geo"] and rec["options"]["controller"] == "geo"
+    assert rec["best_gains"] == data["geo"] and rec["setting"]["resolved"]["controllers"] == ["geo"]
     paper = {"kx": [6.05327, 6.05327, 12.1065], "kv": [4.84262, 4.84262, 9.68523], "kR": [63.8298, 60.0, 40.5405],
              "kw": [6.38298, 6.0, 4.05405]}  # classical/gain_sets.py, the paper's code's absolute gains
     for k, v in paper.items():

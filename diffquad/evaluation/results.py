@@ -165,7 +165,7 @@ def trial_rows(result, prefix: list[Any] | None = None) -> tuple[list[str], list
 
 def write_summary(out_dir: str | os.PathLike, result, extra: dict[str, Any] | None = None) -> list[Path]:
     """summary.json and trials.csv of an `EvalResult` into `out_dir`; `extra` (e.g. the resolved setting,
-    `diffquad.evaluation.resolve.Resolved.record()`) is added to summary.json."""
+    `diffquad.evaluation.resolve.RunConfig.record()`) is added to summary.json."""
     out = Path(out_dir)
     header, rows = trial_rows(result)
     return [write_json(out / "summary.json", {**summary_dict(result), **(extra or {})}),

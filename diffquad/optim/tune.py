@@ -98,6 +98,7 @@ class TuneOptions:
                heldout_duration: float = HELDOUT_DURATION, device: str = "cpu", **knobs: Any) -> TuneOptions:
         """The options of tuning `controller` in `setting` (None: `DEFAULT_SETTING`) on `experiment` /
         `trajectory`: the record `resolve` gives (`ValueError` naming the bad value) and `knobs`."""
+        tuning.check_controller(controller)  # a controller that cannot be tuned is named as such
         try:
             run = resolve(setting, [controller], experiment=experiment, trajectory=trajectory, seed=seed,
                           num_trials=heldout_trials, duration=heldout_duration, device=device)

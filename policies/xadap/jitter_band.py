@@ -56,7 +56,7 @@ def calm_jitter(checkpoint: str | os.PathLike | None = None, num_trials: int = 1
                 device: str | torch.device = "cpu") -> Tensor:
     """Jitter samples (flat, rad/s) of the policy in `checkpoint` (None: the shipped one), flown with a fixed
     τ_rp on the calm reference case (`paper`, no disturbance; `seed` None: the setting's), after `SETTLE_S`."""
-    cfg = resolve("paper", experiment="no", seed=seed).run_config(num_trials=num_trials, device=device)
+    cfg = resolve("paper", experiment="no", seed=seed, num_trials=num_trials, device=device)
     ctrl = XAdapController(checkpoint=checkpoint, jitter_schedule=False, device=device, dt=cfg.dt)
     res = harness.evaluate({"xadap": ctrl}, cfg)
     rec = res.controllers["xadap"].recording
