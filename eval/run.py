@@ -89,7 +89,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=Overrides.duration, help="trial length (s)")
     p.add_argument("--motor_noise", type=float, default=None, metavar="RAD_S",
                    help="std of Gaussian noise added to the rotor speeds every period (default: the setting's)")
-    p.add_argument("--vis", action="store_true", help="plot one rollout (trial 0) of every controller")
+    _add_mode_flags(p)
+    _add_output_flags(p)
+    return p
+
+
+def _add_mode_flags(p: argparse.ArgumentParser) -> None:
+    """--when2fail, --delay_margin, --worst_case and their values."""
     p.add_argument("--when2fail", action="store_true", help="stress test: sweep the disturbance intensity")
     p.add_argument("--max_intensity", type=float, default=None,
                    help="largest when2fail intensity (default per experiment, e.g. wind 5 m/s)")
@@ -101,6 +107,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max_delay", type=float, default=None, help=f"largest delay tried (s; default {MAX_DELAY})")
     p.add_argument("--e_th", type=float, default=None,
                    help="delay-margin position error threshold (m; default: the setting's)")
+    p.add_argument("--worst_case", action="store_true",
+                   help="search every trial's worst disturbance within the budget --intensity (force, torque, "
+                        "wind): worst_case.json, worst_case_<experiment>.png")
+    p.add_argument("--worst_case_objective", choices=("rmse", "max"), default=None,
+                   help="what the worst-case search maximises: position RMSE (default) or max error")
+    p.add_argument("--worst_case_iterations", type=int, default=None, metavar="N",
+                   help="worst-case search iterations (default: diffquad.optim.adversary.WorstCaseConfig's)")
+
+
+def _add_output_flags(p: argparse.ArgumentParser) -> None:
+    """Vehicles, device, processes, gains, output files and the learned controllers' checkpoint."""
+    p.add_argument("--vis", action="store_true", help="plot one rollout (trial 0) of every controller")
     p.add_argument("--vehicle", choices=VEHICLES, default=None, help="vehicle preset (default: the setting's)")
     p.add_argument("--reference_vehicle", choices=VEHICLES, default=None,
                    help="preset the controllers are built on (default: --vehicle if given, else the setting's)")
@@ -124,14 +142,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     p.add_argument("--checkpoint", default=None, metavar="FILE",
                    help="policy file of the learned controller(s) (e.g. xadap) instead of the shipped one")
-    p.add_argument("--worst_case", action="store_true",
-                   help="search every trial's worst disturbance within the budget --intensity (force, torque, "
-                        "wind): worst_case.json, worst_case_<experiment>.png")
-    p.add_argument("--worst_case_objective", choices=("rmse", "max"), default=None,
-                   help="what the worst-case search maximises: position RMSE (default) or max error")
-    p.add_argument("--worst_case_iterations", type=int, default=None, metavar="N",
-                   help="worst-case search iterations (default: diffquad.optim.adversary.WorstCaseConfig's)")
-    return p
 
 
 # ---------------------------------------------------------------------- input checks (all → parser.error)

@@ -362,7 +362,12 @@ class MPCController:
         iters = np.zeros(B, dtype=np.int64)
         for (a, b), out in zip(self._bounds, outs):
             u[a:b], ok[a:b], t_s[a:b], iters[a:b] = out
-        # statistics (per env since its reset)
+        self._count_solves(due, ok, t_s, iters)
+        return u
+
+    def _count_solves(self, due: np.ndarray, ok: np.ndarray, t_s: np.ndarray, iters: np.ndarray) -> None:
+        """Statistics per env since its reset, of this period's solves: `due` [B] (a solve ran), `ok` [B]
+        (it succeeded), `t_s` [B] (its time, s), `iters` [B] (its iterations)."""
         self._since[due] = 0
         self._solves += due
         self._failures += due & ~ok
@@ -372,7 +377,6 @@ class MPCController:
         self._iter_sum += np.where(due & ~first, iters, 0)
         if due.any():
             self._times.append(t_s[due].copy())
-        return u
 
     def _require_reset(self) -> None:
         if self.batch_size is None:

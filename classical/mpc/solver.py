@@ -264,51 +264,16 @@ class MPCSolver:
         u_lo, u_hi = params[PARAM_INDEX["u_min"]], params[PARAM_INDEX["u_max"]]
 
         def fallback(status: str, guess: WarmStart | None) -> MPCResult:
-            base = guess if guess is not None and np.all(np.isfinite(guess.x)) else None
-            if base is None:
-                xr = np.nan_to_num(x_ref, nan=0.0, posinf=0.0, neginf=0.0)
-                ur = np.nan_to_num(u_ref, nan=0.0, posinf=0.0, neginf=0.0)
-                base = WarmStart(np.zeros(self.n_w), np.zeros(self.n_w), np.zeros(self.n_g))
-                base.x[self._ix], base.x[self._iu] = xr, ur
-            lo = u_lo if np.isfinite(u_lo) else 0.0
-            hi = u_hi if np.isfinite(u_hi) and u_hi >= lo else lo
-            u_plan = np.clip(base.x[self._iu], lo, hi)
-            x_plan = base.x[self._ix].copy()
-            return MPCResult(
-                u_plan[0].copy(),
-                u_plan,
-                x_plan,
-                False,
-                0,
-                time.perf_counter() - t0,
-                self._shift(base.x, base.lam_x, base.lam_g),
-                status,
-            )
+            return self._fallback(status, guess, x_ref, u_ref, u_lo, u_hi, t0)
 
-        if not (
-            np.all(np.isfinite(x0))
-            and np.all(np.isfinite(x_ref))
-            and np.all(np.isfinite(u_ref))
-            and np.all(np.isfinite(params))
-            and u_lo <= u_hi
-        ):
-            return fallback("invalid_input", warm)
-        qn = np.linalg.norm(x0[6:10])
-        if qn < 1e-9:
-            return fallback("invalid_input", warm)
-        if np.max(np.linalg.norm(x_ref[:, 0:3] - x0[0:3], axis=1)) > cfg.max_position_error:
-            return fallback("reference_out_of_range", warm)
+        bad = self._input_problem(x0, x_ref, u_ref, params, u_lo, u_hi)
+        if bad is not None:
+            return fallback(bad, warm)
         x0 = x0.copy()
-        x0[6:10] /= qn
+        x0[6:10] /= np.linalg.norm(x0[6:10])
 
         guess = warm if warm is not None else self.cold_start(x0, x_ref, u_ref)
-        w0 = guess.x.copy()
-        w0[self._ix[0]] = x0
-        lbw = np.full(self.n_w, -np.inf)
-        ubw = np.full(self.n_w, np.inf)
-        lbw[self._ix[0]] = ubw[self._ix[0]] = x0
-        lbw[self._iu], ubw[self._iu] = u_lo, u_hi
-        w0[self._iu] = np.clip(w0[self._iu], u_lo, u_hi)
+        w0, lbw, ubw = self._bounds(x0, guess, u_lo, u_hi)
         p = np.concatenate(
             [params, [cfg.horizon / N], cfg.weight_vector(), x_ref.reshape(-1), u_ref.reshape(-1)]
         )
@@ -341,4 +306,57 @@ class MPCSolver:
             status,
             float(np.asarray(sol["f"]).reshape(-1)[0]),
             WarmStart(w, lam_x, lam_g),
+        )
+
+    def _input_problem(self, x0, x_ref, u_ref, params, u_lo, u_hi) -> str | None:
+        """Why the inputs of `solve` cannot be solved for ("invalid_input": non-finite values, empty thrust
+        range or a zero quaternion; "reference_out_of_range"), or None."""
+        if not (
+            np.all(np.isfinite(x0))
+            and np.all(np.isfinite(x_ref))
+            and np.all(np.isfinite(u_ref))
+            and np.all(np.isfinite(params))
+            and u_lo <= u_hi
+        ):
+            return "invalid_input"
+        if np.linalg.norm(x0[6:10]) < 1e-9:
+            return "invalid_input"
+        if np.max(np.linalg.norm(x_ref[:, 0:3] - x0[0:3], axis=1)) > self.config.max_position_error:
+            return "reference_out_of_range"
+        return None
+
+    def _bounds(self, x0, guess: WarmStart, u_lo, u_hi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Initial point w0 (the guess with x_0 = x0, inputs clipped) and the bounds lbw / ubw (x_0 fixed,
+        inputs within [u_lo, u_hi])."""
+        w0 = guess.x.copy()
+        w0[self._ix[0]] = x0
+        lbw = np.full(self.n_w, -np.inf)
+        ubw = np.full(self.n_w, np.inf)
+        lbw[self._ix[0]] = ubw[self._ix[0]] = x0
+        lbw[self._iu], ubw[self._iu] = u_lo, u_hi
+        w0[self._iu] = np.clip(w0[self._iu], u_lo, u_hi)
+        return w0, lbw, ubw
+
+    def _fallback(self, status: str, guess: WarmStart | None, x_ref, u_ref, u_lo, u_hi, t0: float) -> MPCResult:
+        """A finite failed result: the plan of `guess` (or of the references when it is missing or not finite),
+        inputs clipped to the thrust limits."""
+        base = guess if guess is not None and np.all(np.isfinite(guess.x)) else None
+        if base is None:
+            xr = np.nan_to_num(x_ref, nan=0.0, posinf=0.0, neginf=0.0)
+            ur = np.nan_to_num(u_ref, nan=0.0, posinf=0.0, neginf=0.0)
+            base = WarmStart(np.zeros(self.n_w), np.zeros(self.n_w), np.zeros(self.n_g))
+            base.x[self._ix], base.x[self._iu] = xr, ur
+        lo = u_lo if np.isfinite(u_lo) else 0.0
+        hi = u_hi if np.isfinite(u_hi) and u_hi >= lo else lo
+        u_plan = np.clip(base.x[self._iu], lo, hi)
+        x_plan = base.x[self._ix].copy()
+        return MPCResult(
+            u_plan[0].copy(),
+            u_plan,
+            x_plan,
+            False,
+            0,
+            time.perf_counter() - t0,
+            self._shift(base.x, base.lam_x, base.lam_g),
+            status,
         )

@@ -93,18 +93,9 @@ def fly(
         s = sim.state
         for k, v in (("pos", s.pos), ("vel", s.vel), ("quat", s.quat), ("omega", s.omega), ("rotor", s.rotor),
                      ("pos_des", ref.pos), ("yaw", yaw_from_quat(s.quat)), ("yaw_des", ref.yaw)):
-            if record or not series[k]:
-                series[k].append(v)
-            else:
-                series[k][-1] = v
+            _keep(series, k, v, record)
 
-    control = None
-    if compile:
-        control = compiled_control(controller, "inductor" if compile is True else compile)
-        # the same values in the layout a step leaves (views of one [B,17] tensor, a contiguous command):
-        # what the controller computes from them then has one layout in every period (strides are guarded)
-        sim.state = QuadState.from_flat(sim.state.flat())
-        sim.last_command = sim.last_command.contiguous()
+    control = _compiled_loop(sim, controller, compile) if compile else None
     for k in range(n):
         ref = trajectory(sim.t)
         sample(ref)
@@ -118,16 +109,31 @@ def fly(
             draws = draw_noise(sensor_noise, sim.batch_size, sim.device, sim.dtype, sensor_generator)
             cmd = control(sim, controller, alloc, ref, sensor_noise, draws)
         sim.step(cmd)
-        if record or not series["command"]:
-            series["command"].append(cmd)
-            series["wind"].append(sim.wind)
-        else:
-            series["command"][-1], series["wind"][-1] = cmd, sim.wind
+        _keep(series, "command", cmd, record)
+        _keep(series, "wind", sim.wind, record)
     sample(trajectory(sim.t))
     stacked = {k: torch.stack(v, 0) for k, v in series.items()}
     t = torch.arange(stacked["pos"].shape[0], dtype=sim.dtype, device=sim.device) * sim.dt
     stats = controller.trial_stats() if hasattr(controller, "trial_stats") else {}
     return Recording(t=t, diverged=sim.diverged.clone(), stats=dict(stats), **stacked)
+
+
+def _keep(series: dict[str, list[Tensor]], key: str, value: Tensor, record: bool) -> None:
+    """Append `value` to `series[key]` (`record`), or keep it as the series' only sample."""
+    if record or not series[key]:
+        series[key].append(value)
+    else:
+        series[key][-1] = value
+
+
+def _compiled_loop(sim: QuadSim, controller: Controller, compile: bool | str):
+    """The compiled control period of `fly` (`compiled_control`), with the simulator's state and last command
+    put in the layout a step leaves (views of one [B,17] tensor, a contiguous command): what the controller
+    computes from them then has one layout in every period (strides are guarded)."""
+    control = compiled_control(controller, "inductor" if compile is True else compile)
+    sim.state = QuadState.from_flat(sim.state.flat())
+    sim.last_command = sim.last_command.contiguous()
+    return control
 
 
 def _control(sim: QuadSim, controller: Controller, alloc: Allocator, ref, noise: SensorNoise | None,

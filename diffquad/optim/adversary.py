@@ -376,12 +376,23 @@ def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, 
         found[n] = knots[0]
         info[n] = {"method": "random", "iterations": rec["iterations"], "env_seconds": rec["env_seconds"],
                    "backward_factor": None}
-    # re-simulate the found disturbances without gradients, all controllers side by side
-    ctrls = [resolve_controller(controllers[n], n, cfg.dt) for n in names]
+    res = _resimulate(controllers, trials, wc, experiment, found, info, draws, n_s, key)
+    res.wall_s = time.perf_counter() - t0
+    return res
+
+
+def _resimulate(controllers: Mapping[str, Any], trials: Trials, wc: WorstCaseConfig, experiment: str,
+                found: dict[str, Tensor], info: dict[str, dict], draws: dict, n_s: int, key: str) -> WorstCaseResult:
+    """The found disturbances (`found`: controller → knots [B,G,3]) flown again without gradients, all
+    controllers side by side, and the result of the search (`info`: its method, iterations and cost per
+    controller; `draws`: the random draws' metrics; `n_s` of them the sampler's)."""
+    names, B, dt = list(controllers), trials.num_trials, trials.config.dt
+    ctrls = [resolve_controller(controllers[n], n, dt) for n in names]
     all_knots = torch.cat([found[n] for n in names], 0).detach().to(trials.device, trials.dtype)
     with torch.no_grad():
-        rec = fly_stack(ctrls, trials, profile_disturbances(experiment, all_knots, wc.knot_dt, trials), cfg.duration)
-    m = trial_metrics(rec, cfg.e_max)
+        rec = fly_stack(ctrls, trials, profile_disturbances(experiment, all_knots, wc.knot_dt, trials),
+                        trials.config.duration)
+    m = trial_metrics(rec, trials.config.e_max)
     norms = _profile_norm_max(experiment, all_knots, wc.knot_dt, rec)
     res = WorstCaseResult(experiment=experiment, config=wc, trials=trials, knot_dt=wc.knot_dt, sampler_draws=n_s)
     for k, n in enumerate(names):
@@ -390,7 +401,6 @@ def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, 
             name=n, method=info[n]["method"], iterations=info[n]["iterations"], env_seconds=info[n]["env_seconds"],
             worst={key: v[sl] for key, v in m.items()}, draws=draws[n], knots=found[n].detach().double().cpu(),
             max_norm=float(norms[sl].max()), recording=_cpu(rec[sl]))
-    res.wall_s = time.perf_counter() - t0
     return res
 
 

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from diffquad.optim.params import ParamSpace
 from diffquad.optim.problem import Problem
 from diffquad.optim.rollout import Score
 
@@ -235,86 +236,102 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
                         stopped=stopped)
 
 
+class _PerTrialBest:
+    """Each trial's best point so far (`z`, selected per trial by `space.select`), its loss `env` [B] and the
+    first point's loss `start` [B]; non-finite losses count as +inf."""
+
+    def __init__(self, space: ParamSpace, z0: Tensor) -> None:
+        self.space, self.z, self.env, self.start = space, z0.clone(), None, None
+
+    def keep(self, z: Tensor, per_env: Tensor) -> None:
+        per_env = torch.where(torch.isfinite(per_env), per_env, torch.full_like(per_env, math.inf))
+        if self.env is None:
+            self.z, self.env, self.start = z.clone(), per_env.clone(), per_env.clone()
+            return
+        better = per_env < self.env
+        self.z = self.space.select(self.z, z, better)
+        self.env = torch.where(better, per_env, self.env)
+
+
+def _adam_step(problem: Problem, z: Tensor, opt, trials, best: _PerTrialBest) -> tuple[float, float, dict]:
+    """One per-trial Adam iteration on `z` (in place): its cost (env-s, backward charged), train loss and the
+    row's extra fields."""
+    r = problem.loss_grad(z, trials)
+    best.keep(z.detach(), r.per_env)
+    factor = r.backward_s / max(r.forward_s, 1e-9)
+    g = torch.where(torch.isfinite(r.grad), r.grad, torch.zeros_like(r.grad))
+    opt.zero_grad()
+    z.grad = g.to(z.dtype)
+    opt.step()
+    with torch.no_grad():
+        z.copy_(problem.space.project(z))
+    return r.env_seconds * (1.0 + factor), r.loss, {"backward_factor": factor}
+
+
+def _random_step(problem: Problem, z0: Tensor, cfg: SearchConfig, gen: torch.Generator, trials,
+                 best: _PerTrialBest, spent: float) -> tuple[float, float, dict]:
+    """One per-trial random-search iteration around `z0` (stops early at the budget): its cost (env-s), best
+    candidate's mean loss and the row's extra fields."""
+    space = problem.space
+    n = cfg.population(space.dim)
+    u = torch.rand(n, space.dim, generator=gen, dtype=torch.float64) * 2 - 1
+    cost, losses = 0.0, []
+    for i in range(n):
+        zi = space.project(z0 + cfg.spread * u[i])
+        per_env, c = problem.env_losses(zi, trials)
+        best.keep(zi, per_env)
+        losses.append(float(per_env.mean()))
+        cost += c
+        if cfg.budget is not None and spent + cost >= cfg.budget:
+            break
+    return cost, min(losses), {"candidates": len(losses)}
+
+
 def _search_per_trial(problem: Problem, z0: Tensor, cfg: SearchConfig, on_row, progress, t_start: float
                       ) -> SearchResult:
     """`search` of a per-trial problem (module docstring)."""
     if cfg.method == "cmaes":
         raise ValueError("a per-trial search runs adam or random, not cmaes (one population for all trials)")
-    space, trials = problem.space, problem.heldout
-    best_z, best_env, start_env = z0.clone(), None, None
+    trials = problem.heldout
+    best = _PerTrialBest(problem.space, z0)
     history: list[dict] = []
     spent = 0.0
     stopped = "iterations"
-
-    def keep(z: Tensor, per_env: Tensor) -> None:
-        nonlocal best_z, best_env, start_env
-        per_env = torch.where(torch.isfinite(per_env), per_env, torch.full_like(per_env, math.inf))
-        if best_env is None:
-            best_z, best_env, start_env = z.clone(), per_env.clone(), per_env.clone()
-            return
-        better = per_env < best_env
-        best_z = space.select(best_z, z, better)
-        best_env = torch.where(better, per_env, best_env)
-
-    def log(row: dict, cost: float) -> None:
+    z = z0.clone().requires_grad_(True)
+    opt = torch.optim.Adam([z], lr=cfg.lr) if cfg.method == "adam" else None
+    gen = torch.Generator().manual_seed(cfg.seed)
+    if opt is None:  # random search: the start is a candidate too (adam evaluates it in its first iteration)
+        per_env, spent = problem.env_losses(z0, trials)
+        best.keep(z0, per_env)
+    for it in range(1, cfg.iterations + 1):
+        if opt is not None:
+            cost, train, extra = _adam_step(problem, z, opt, trials, best)
+        else:
+            cost, train, extra = _random_step(problem, z0, cfg, gen, trials, best, spent)
+        row = {"iteration": it, "env_seconds": spent + cost, "train_loss": train,
+               "best_loss": float(best.env.mean()), **extra}
+        spent += cost
         row["wall_s"] = time.perf_counter() - t_start
         history.append(row)
         if on_row is not None:
             on_row(row)
         if progress is not None:
             progress.update(1)
-
-    z = z0.clone().requires_grad_(True)
-    opt = torch.optim.Adam([z], lr=cfg.lr) if cfg.method == "adam" else None
-    gen = torch.Generator().manual_seed(cfg.seed)
-    if opt is None:  # random search: the start is a candidate too (adam evaluates it in its first iteration)
-        per_env, spent = problem.env_losses(z0, trials)
-        keep(z0, per_env)
-    for it in range(1, cfg.iterations + 1):
-        if opt is not None:
-            r = problem.loss_grad(z, trials)
-            keep(z.detach(), r.per_env)
-            factor = r.backward_s / max(r.forward_s, 1e-9)
-            cost = r.env_seconds * (1.0 + factor)
-            g = torch.where(torch.isfinite(r.grad), r.grad, torch.zeros_like(r.grad))
-            opt.zero_grad()
-            z.grad = g.to(z.dtype)
-            opt.step()
-            with torch.no_grad():
-                z.copy_(space.project(z))
-            row = {"iteration": it, "env_seconds": spent + cost, "train_loss": r.loss,
-                   "best_loss": float(best_env.mean()), "backward_factor": factor}
-        else:
-            n = cfg.population(space.dim)
-            u = torch.rand(n, space.dim, generator=gen, dtype=torch.float64) * 2 - 1
-            cost, losses = 0.0, []
-            for i in range(n):
-                zi = space.project(z0 + cfg.spread * u[i])
-                per_env, c = problem.env_losses(zi, trials)
-                keep(zi, per_env)
-                losses.append(float(per_env.mean()))
-                cost += c
-                if cfg.budget is not None and spent + cost >= cfg.budget:
-                    break
-            row = {"iteration": it, "env_seconds": spent + cost, "train_loss": min(losses),
-                   "best_loss": float(best_env.mean()), "candidates": len(losses)}
-        spent += cost
-        log(row, cost)
         if cfg.budget is not None and spent >= cfg.budget:
             stopped = "budget"
             break
     if opt is not None:
         final = z.detach().clone()
         per_env, _ = problem.env_losses(final, trials)
-        keep(final, per_env)
+        best.keep(final, per_env)
     else:
-        final = best_z.clone()
+        final = best.z.clone()
 
     def as_score(per_env: Tensor) -> Score:
         return Score(loss=float(per_env.mean()), rmse=None, success_rate=math.nan, env_seconds=0.0,
                      per_env=per_env.tolist())
 
-    return SearchResult(best_z=best_z, best=as_score(best_env), start=as_score(start_env), final_z=final,
+    return SearchResult(best_z=best.z, best=as_score(best.env), start=as_score(best.start), final_z=final,
                         history=history, env_seconds=spent, wall_s=time.perf_counter() - t_start, stopped=stopped)
 
 
