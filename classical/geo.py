@@ -68,7 +68,7 @@ class GeoGains(Gains):
     on circles, steps and 100 random motion-primitive chains: position ω_n = 4 rad/s, ζ ≈ 0.98 with the 0.83
     1/s of linear drag (no step overshoot); roll/pitch ω_n ≈ 14 rad/s, ζ ≈ 0.71; yaw ω_n ≈ 8.9 rad/s, ζ ≈ 0.67.
 
-    The attitude loop trades tracking for delay robustness. Measured (`harness.delay_margin`, e_th 0.5 m;
+    The attitude loop trades tracking for delay robustness. Measured (`harness.delay_margin`, setting clean, e_th 0.5 m;
     RMSE on 50 random primitives, no disturbance):
         kR (roll/pitch, yaw), kw        circle delay margin   random RMSE
         (500, 150), (30, 18)            0.02 s                0.005 m
