@@ -122,8 +122,8 @@ def _add_output_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", choices=VEHICLES, default=None, help="vehicle preset (default: the setting's)")
     p.add_argument("--reference_vehicle", choices=VEHICLES, default=None,
                    help="preset the controllers are built on (default: --vehicle if given, else the setting's)")
-    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, …")
-    p.add_argument("--workers", type=int, default=1,
+    p.add_argument("--device", default=Overrides.device, help="torch device: cpu, cuda, cuda:1, …")
+    p.add_argument("--workers", type=int, default=Overrides.workers,
                    help="worker processes for controllers that support it (e.g. MPC)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: 1 unless OMP_NUM_THREADS is set; small batches run "

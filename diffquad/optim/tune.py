@@ -95,7 +95,8 @@ class TuneOptions:
     @classmethod
     def create(cls, controller: str, *, setting: str | None = None, experiment: str = "no",
                trajectory: str = "random", seed: int = TUNE_SEED, heldout_trials: int = HELDOUT_TRIALS,
-               heldout_duration: float = HELDOUT_DURATION, device: str = "cpu", **knobs: Any) -> TuneOptions:
+               heldout_duration: float = HELDOUT_DURATION, device: str = Overrides.device, **knobs: Any
+               ) -> TuneOptions:
         """The options of tuning `controller` in `setting` (None: `DEFAULT_SETTING`) on `experiment` /
         `trajectory`: the record `resolve` gives (`ValueError` naming the bad value) and `knobs`."""
         tuning.check_controller(controller)  # a controller that cannot be tuned is named as such
