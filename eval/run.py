@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="policy file of the learned controller(s) (e.g. xadap) instead of the shipped one")
     p.add_argument("--worst_case", action="store_true",
                    help="search every trial's worst disturbance within the budget --intensity (force, torque, "
-                        "wind): worst_case.json, worst_case_<experiment>.png")
+                        "wind, payload, rotoreff, uncertainty): worst_case.json, worst_case_<experiment>.png")
     p.add_argument("--worst_case_objective", choices=("rmse", "max"), default=None,
                    help="what the worst-case search maximises: position RMSE (default) or max error")
     p.add_argument("--worst_case_iterations", type=int, default=None, metavar="N",

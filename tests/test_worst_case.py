@@ -142,12 +142,13 @@ def test_found_disturbance_respects_its_bound_and_is_deterministic(experiment, i
     r1 = _tiny(experiment, intensity)
     c = r1.controllers["geo"]
     assert c.method == "adam" and c.iterations == 2
-    assert c.knots.shape == (2, 3, 3)  # 0.6 s at 0.25 s: knots at 0, 0.25, 0.5
-    assert float(c.knots.norm(dim=-1).max()) <= intensity * (1 + 1e-6)
+    knots = c.found.values["knots"]
+    assert knots.shape == (2, 3, 3)  # 0.6 s at 0.25 s: knots at 0, 0.25, 0.5
+    assert float(knots.norm(dim=-1).max()) <= intensity * (1 + 1e-6)
     assert 0 < c.max_norm <= intensity * (1 + 1e-5)  # checked on the re-simulation
     assert c.draws["pos_rmse"].shape == (2, 2) and c.worst["pos_rmse"].shape == (2,)
     r2 = _tiny(experiment, intensity)
-    assert torch.equal(c.knots, r2.controllers["geo"].knots)
+    assert torch.equal(knots, r2.controllers["geo"].found.values["knots"])
     assert torch.equal(c.worst["pos_rmse"], r2.controllers["geo"].worst["pos_rmse"])
 
 
@@ -160,7 +161,8 @@ def cli():
 BAD = [
     (["--experiment", "no", "--worst_case"], "has no disturbance to search"),
     (["--experiment", "latency", "--worst_case"], "no searchable disturbance"),
-    (["--experiment", "payload", "--worst_case"], "not searchable yet"),
+    (["--experiment", "uncertainty", "--worst_case", "--intensity", "1"], "must be < 1"),
+    (["--experiment", "rotoreff", "--worst_case", "--intensity", "1.5"], "must be ≤ 0.99"),
     (["--experiment", "force", "--worst_case", "--when2fail"], "choose one"),
     (["--worst_case", "--delay_margin"], "choose one"),
     (["--experiment", "force", "--worst_case", "--intensity", "-1"], "must be a finite number > 0"),

@@ -90,12 +90,15 @@ class GradConfig:
 @dataclass(eq=False)
 class Flight:
     """One rollout: `controller` flies `trials` (disturbances: `trials.disturbances()` unless given) for
-    `duration` s (default the trials' duration)."""
+    `duration` s (default the trials' duration); `noise_tiles`: the motor noise of the batch is that many
+    copies of the noise of its first B / noise_tiles envs (`QuadSim`'s option: a batch of tiled copies of the
+    same trials gives every copy of a trial the same noise, whatever the number of copies)."""
 
     controller: Controller
     trials: Trials
     disturbances: Disturbances | None = None
     duration: float | None = None
+    noise_tiles: int = 1
 
     @property
     def horizon(self) -> float:
@@ -143,11 +146,12 @@ def flight_sim(flight: Flight, grad: GradConfig | None = None) -> QuadSim:
     `ShapedGradSim` when `grad` is given."""
     tr = flight.trials
     d = flight.disturbances if flight.disturbances is not None else tr.disturbances()
+    tiles = {} if flight.noise_tiles == 1 else {"noise_tiles": flight.noise_tiles}
     if grad is None:
-        return make_sim(tr.true_params, tr.dt, d, tr.seed, tr.init_state)
+        return make_sim(tr.true_params, tr.dt, d, tr.seed, tr.init_state, **tiles)
     steps = None if grad.window is None else max(1, round(grad.window / tr.dt))
     return make_sim(tr.true_params, tr.dt, d, tr.seed, tr.init_state, ShapedGradSim, decay=grad.decay,
-                    window_steps=steps)
+                    window_steps=steps, **tiles)
 
 
 def env_losses(rec: Recording, reference, cfg: LossConfig) -> Tensor:
