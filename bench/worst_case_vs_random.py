@@ -66,8 +66,8 @@ def run_pair(names, setting: str, experiment: str, intensity: float, num_trials:
 def table(experiment: str, intensity: float, grad: dict, rnd: dict) -> list[str]:
     unit = SEARCHABLE[experiment][0]
     lines = [f"{experiment}, I = {intensity:g} {unit}",
-             "| controller | draws RMSE [m] | largest draw [m] | gradient worst [m] | random-search worst [m] | "
-             "gradient / random search | ≥ largest (gradient) | ≥ largest (random) | env-s | backward factor |",
+             ("| controller | draws RMSE [m] | largest draw [m] | gradient worst [m] | random-search worst [m] | "
+              "gradient / random search | ≥ largest (gradient) | ≥ largest (random) | env-s | backward factor |"),
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for n, c in grad["controllers"].items():
         g, q = c["worst_case"]["pos_rmse"]["mean"], rnd[n]["worst_case"]["pos_rmse"]["mean"]
