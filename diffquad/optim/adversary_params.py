@@ -26,10 +26,10 @@ Payload: the schedule (attached from t = 0, or a sampler draw's attach/detach ti
 searched (a switch time has no useful gradient); ρ and r are. Offset range: the payload experiment's,
 each body-axis component within ± `PayloadConfig.offset` (0.2) arm lengths.
 
-Rotor effectiveness k_i = 1 − δ_i ∈ [1 − I, 1]: the `rotoreff` experiment draws 1 + U(−I, I), but a factor
-above 1 (a rotor stronger than the model) is not a fault, and the worst case of a stronger rotor is the
-mirror of a weaker one on the opposite rotor; the search keeps to losses. The sampler's draws are projected
-into the set (factors above 1 set to 1). I ≤ `RotorEffConfig.max_delta` (0.99): every rotor keeps thrust.
+Rotor effectiveness k_i = 1 − δ_i ∈ [1 − I, 1]: the `rotoreff` experiment draws 1 + U(−I, I) (the issue's
+1 ± I), but a factor above 1, a rotor stronger than its model, is not a fault a vehicle suffers; the search
+keeps to losses. The sampler's draws are projected into the set (factors above 1 set to 1).
+I ≤ `RotorEffConfig.max_delta` (0.99): every rotor keeps some thrust.
 
 Model uncertainty: the box of the experiment's `uniform` mode, every perturbed reference parameter (mass,
 inertia diagonal ×3, arm length, k_thrust, k_torque, tau_motor, omega_max, drag ×3, rotor_drag ×3; the
