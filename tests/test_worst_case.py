@@ -163,6 +163,7 @@ BAD = [
     (["--experiment", "latency", "--worst_case"], "no searchable disturbance"),
     (["--experiment", "uncertainty", "--worst_case", "--intensity", "1"], "must be < 1"),
     (["--experiment", "rotoreff", "--worst_case", "--intensity", "1.5"], "must be ≤ 0.99"),
+    (["--experiment", "uncertainty", "--uncertainty", "scaled", "--worst_case"], "uniform mode's box"),
     (["--experiment", "force", "--worst_case", "--when2fail"], "choose one"),
     (["--worst_case", "--delay_margin"], "choose one"),
     (["--experiment", "force", "--worst_case", "--intensity", "-1"], "must be a finite number > 0"),
