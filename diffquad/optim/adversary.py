@@ -136,7 +136,7 @@ class WorstCaseConfig:
 
 def num_knots(duration: float, knot_dt: float) -> int:
     """G = ⌊duration / knot_dt⌋ + 1 knots at 0, knot_dt, … (the profile is held after the last)."""
-    return int(math.floor(duration / knot_dt + 1e-9)) + 1
+    return math.floor(duration / knot_dt + 1e-9) + 1
 
 
 def subset_trials(trials: Trials, idx: Tensor) -> Trials:
