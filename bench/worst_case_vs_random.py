@@ -47,10 +47,9 @@ def factories(names, r):
 def run_pair(names, setting: str, experiment: str, intensity: float, num_trials: int, wc: WorstCaseConfig,
              duration: float | None = None):
     """(gradient result dict, random-search result dict, wall seconds of each) on the same trials."""
-    r = resolve(setting, names, experiment=experiment)
-    cfg = r.run_config(num_trials=num_trials, intensity=None, device="cpu",
-                       **({} if duration is None else {"duration": duration}))
-    f = factories(names, r)
+    cfg = resolve(setting, names, experiment=experiment, num_trials=num_trials, intensity=None, device="cpu",
+                  **({} if duration is None else {"duration": duration}))
+    f = factories(names, cfg)
     t0 = time.perf_counter()
     grad = worst_case(f, cfg, worst=dataclasses.replace(wc, intensity=intensity))
     t1 = time.perf_counter()

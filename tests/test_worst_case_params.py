@@ -11,7 +11,8 @@ import pytest
 import torch
 from cli_scripts import load_script
 
-from diffquad.evaluation.config import RunConfig, generator
+from diffquad.evaluation.config import generator
+from diffquad.evaluation.resolve import RunConfig
 from diffquad.evaluation.trials import make_trials
 from diffquad.optim.adversary import TIE_RTOL, WorstCaseConfig, fly_stack, tiled, worst_case
 from diffquad.optim.adversary_params import BaseKnotProfile, Points, make_adversary
@@ -22,7 +23,7 @@ BUDGET = {"force": 1.0, "wind": 3.0, "payload": 0.5, "rotoreff": 0.4, "uncertain
 
 def _trials(experiment: str, n: int = 2, duration: float = 0.4, **kw):
     """Undisturbed trials labelled `experiment` (what `worst_case` builds its flights on)."""
-    tr = make_trials(RunConfig.build(experiment="no", num_trials=n, duration=duration, **kw))
+    tr = make_trials(RunConfig.build(setting="clean", experiment="no", num_trials=n, duration=duration, **kw))
     return dataclasses.replace(tr, config=tr.config.replace(experiment=experiment))
 
 
@@ -92,8 +93,8 @@ def test_static_searches_respect_their_bounds_and_beat_every_draw(experiment):
     ctrl = _geo()
     I = BUDGET[experiment]
     wc = WorstCaseConfig(intensity=I, iterations=1, restarts=2, draws=2)
-    res = worst_case({"geo": lambda: ctrl}, experiment=experiment, num_trials=2, duration=0.4, motor_noise=20.0,
-                     worst=wc)
+    res = worst_case({"geo": lambda: ctrl}, setting="clean", experiment=experiment, num_trials=2, duration=0.4,
+                     motor_noise=20.0, worst=wc)
     c = res.controllers["geo"]
     assert c.method == "adam" and 0 < c.max_norm <= I
     v = c.found.values
@@ -111,8 +112,8 @@ def test_xadap_takes_the_gradient_path():
     pytest.importorskip("policies")
     from diffquad.control.registry import make_controller
 
-    res = worst_case({"xadap": lambda: make_controller("xadap")}, experiment="force", num_trials=2, duration=0.4,
-                     worst=WorstCaseConfig(intensity=1.0, iterations=1, restarts=1, draws=2, knot_dt=0.1))
+    res = worst_case({"xadap": lambda: make_controller("xadap")}, setting="clean", experiment="force", num_trials=2,
+                     duration=0.4, worst=WorstCaseConfig(intensity=1.0, iterations=1, restarts=1, draws=2, knot_dt=0.1))
     c = res.controllers["xadap"]
     assert c.method == "adam" and c.backward_factor is not None
     # and the gradient through an xadap flight reaches the knots
