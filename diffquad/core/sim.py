@@ -311,6 +311,14 @@ class QuadSim:
     def _start(self, ep: Episode) -> None:
         self.state, self.k, self.diverged, self._buf, self.last_command, self._wind = ep
 
+    def detach_(self) -> "QuadSim":
+        """Cut the autograd history of what a step carries to the next (state, latency ring, last command,
+        wind): truncated back-propagation through time starts a new window here. Values are unchanged."""
+        ep = self._episode()
+        self._start(Episode(ep.state.detach(), ep.k, ep.diverged, ep.buf.detach(), ep.last_command.detach(),
+                            ep.wind.detach()))
+        return self
+
     # ------------------------------------------------------------------ stepping
     def model(self) -> VehicleModel:
         """The per-env vehicle model in force now (payload attached where its schedule says so)."""

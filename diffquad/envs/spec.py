@@ -13,6 +13,9 @@ and a factory of the observation builder, an `Observer` made once per task:
     observer.tracking_errors(task, specific_force) -> dict   after a step: the errors [B] of the commands the
                                         policy follows, by name ("rate_error", "yaw_rate_error",
                                         "thrust_error"), each rewarded by its `RewardWeights` term; {} if none.
+    observer.detach_()                  optional: cut the autograd history of the observer's own state
+                                        (held commands, filters) where it keeps any; `QuadTask.detach_` calls it
+                                        (back-propagation through the task in windows: `diffquad.optim.apg`).
 
 See `policies.xadap.step.task_spec` (xadap) and `policies.example` (an MLP from the tracking error).
 """

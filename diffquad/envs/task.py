@@ -42,10 +42,33 @@ from diffquad.trajectories import FlatRef, RandomPrimitives
 CRITIC_DIM = 13
 
 
+#: the thrust share x = (a + 1)/2 below which the square root's derivative is held at its value here
+SQRT_GRAD_FLOOR = 1e-4
+
+
+class _SqrtBoundedGrad(torch.autograd.Function):
+    """sqrt(x) (x ≥ 0); its derivative 1/(2 sqrt(max(x, SQRT_GRAD_FLOOR))): finite at zero thrust, where the
+    exact one is infinite (and a clipped action's zero times it would be NaN)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        ctx.save_for_backward(x)
+        return torch.sqrt(x)
+
+    @staticmethod
+    def backward(ctx, g: Tensor) -> Tensor:
+        (x,) = ctx.saved_tensors
+        return g * 0.5 / torch.sqrt(x.clamp_min(SQRT_GRAD_FLOOR))
+
+
 def action_to_rotor_speeds(action: Tensor, omega_max: Tensor) -> Tensor:
-    """Rotor speed commands [B,4] rad/s from per-rotor actions [B,4] (clipped to [−1, 1]): ω = ω_max sqrt((a+1)/2)."""
+    """Rotor speed commands [B,4] rad/s from per-rotor actions [B,4] (clipped to [−1, 1]): ω = ω_max sqrt((a+1)/2).
+    Differentiable: the clip's derivative is 0 outside [−1, 1]; the square root's is bounded near a = −1
+    (`SQRT_GRAD_FLOOR`)."""
     a = action.clamp(-1.0, 1.0)
-    return omega_max[:, None] * torch.sqrt(0.5 * (a + 1.0))
+    x = 0.5 * (a + 1.0)
+    root = _SqrtBoundedGrad.apply(x) if torch.is_grad_enabled() and x.requires_grad else torch.sqrt(x)
+    return omega_max[:, None] * root
 
 
 def rotor_speeds_to_action(rotor: Tensor, omega_max: Tensor) -> Tensor:
@@ -128,7 +151,9 @@ class QuadTask:
     (observations, reward [B], terminated [B], truncated [B]); finished envs are reset and re-randomised in
     place (with `auto_reset`; otherwise the caller resets them with `reset_envs(mask)`, as torchrl does);
     `reset()` restarts every env. `prev_action` [B,4]: the last per-rotor actions (at a reset: those of the
-    start's rotor speeds); `fresh` [B] bool: envs not observed since their reset."""
+    start's rotor speeds); `fresh` [B] bool: envs not observed since their reset; `state_hook`: None, or a
+    function QuadState → QuadState applied to the simulator's state after each period, before anything reads
+    it (gradient shaping: `diffquad.optim.rollout.decay_grad`)."""
 
     def __init__(self, config: TaskConfig, spec: PolicySpec, auto_reset: bool = True) -> None:
         if not isinstance(config, TaskConfig):
@@ -166,6 +191,7 @@ class QuadTask:
         self.fresh = torch.ones(B, dtype=torch.bool, device=self.device)
         self.last_reward_terms: dict[str, Tensor] = {}
         self.last_errors: dict[str, Tensor] = {}
+        self.state_hook = None
         self.observer = spec.observer(self)
         self.reset()
 
@@ -284,6 +310,22 @@ class QuadTask:
         """The observation groups after the last step or reset."""
         return self._obs
 
+    def detach_(self) -> "QuadTask":
+        """Cut the autograd history that the task carries from one step to the next (the simulator's episode,
+        the previous action, the observations, the observer's state through its `detach_()` if it has one):
+        truncated back-propagation through the closed loop starts a new window here. Values are unchanged."""
+        self.sim.detach_()
+        self.prev_action = self.prev_action.detach()
+        if self.history is not None:
+            self.history = self.history.detach()
+        if self.priv is not None:
+            self.priv = self.priv.detach()
+        self._obs = {k: v.detach() for k, v in self._obs.items()}
+        detach = getattr(self.observer, "detach_", None)
+        if detach is not None:
+            detach()
+        return self
+
     # ------------------------------------------------------------------ stepping
     def step(self, actions: Tensor) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
         """Apply policy outputs u [B, num_actions] (the spec's `action_map` makes them per-rotor actions) for one
@@ -291,6 +333,8 @@ class QuadTask:
         sim, w = self.sim, self.cfg.rewards
         a = self.spec.action_map(actions.to(self.device, self.dtype))
         sim.step(action_to_rotor_speeds(a, sim.params.omega_max))
+        if self.state_hook is not None:
+            sim.state = self.state_hook(sim.state)
         s = sim.state
         ref = self.traj(sim.t)
         errors = self.observer.tracking_errors(self, sim.specific_force())
@@ -327,4 +371,4 @@ def _put_rows(ref: FlatRef, sel: Tensor, new: FlatRef) -> FlatRef:
     return dataclasses.replace(ref, **out)
 
 
-__all__ = ["CRITIC_DIM", "QuadTask", "RewardWeights", "TaskConfig", "action_to_rotor_speeds", "rotor_speeds_to_action"]
+__all__ = ["CRITIC_DIM", "SQRT_GRAD_FLOOR", "QuadTask", "RewardWeights", "TaskConfig", "action_to_rotor_speeds", "rotor_speeds_to_action"]

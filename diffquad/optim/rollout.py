@@ -120,6 +120,14 @@ class _ScaleGrad(torch.autograd.Function):
         return g * ctx.factor, None
 
 
+def decay_grad(x, factor: float):
+    """`x` (a tensor, or anything with `map`, e.g. a `QuadState`) unchanged forward, its gradient multiplied by
+    `factor` backward: the per-period decay γ of `GradConfig`."""
+    if isinstance(x, Tensor):
+        return _ScaleGrad.apply(x, factor)
+    return x.map(lambda t: _ScaleGrad.apply(t, factor))
+
+
 class ShapedGradSim(QuadSim):
     """`QuadSim` whose state gradient is decayed every period and/or detached every `window_steps` periods."""
 
@@ -133,7 +141,7 @@ class ShapedGradSim(QuadSim):
         if self.window_steps is not None and self.steps % self.window_steps == 0:
             self.state = self.state.detach()
         elif self.decay < 1.0 and torch.is_grad_enabled():
-            self.state = self.state.map(lambda t: _ScaleGrad.apply(t, self.decay))
+            self.state = decay_grad(self.state, self.decay)
         return self.state
 
 
@@ -198,5 +206,5 @@ class Score:
     per_env: list[float] = field(default_factory=list)
 
 
-__all__ = ["OBJECTIVES", "Flight", "GradConfig", "LossConfig", "Score", "ShapedGradSim", "env_losses", "flight_loss", "flight_sim",
+__all__ = ["OBJECTIVES", "Flight", "GradConfig", "LossConfig", "Score", "ShapedGradSim", "decay_grad", "env_losses", "flight_loss", "flight_sim",
            "fly_flight"]

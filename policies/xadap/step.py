@@ -222,6 +222,12 @@ class TaskObserver:
         return self.obs(s.omega, task.sim.specific_force(), thrust, rates, task.prev_action, task.episode_length_buf,
                         task.fresh)
 
+    def detach_(self) -> None:
+        """Cut the autograd history of the held commands and the filter (a new back-propagation window)."""
+        self.obs.thrust_cmd = self.obs.thrust_cmd.detach()
+        self.obs.rate_cmd = self.obs.rate_cmd.detach()
+        self.obs.filter.detach_()
+
     def tracking_errors(self, task, specific_force: Tensor) -> dict[str, Tensor]:
         omega = task.sim.state.omega
         return {"rate_error": (omega - self.rate_cmd).norm(dim=-1),
