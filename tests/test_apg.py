@@ -1,0 +1,123 @@
+"""The APG/SHAC trainer (`diffquad.optim.apg`): its gradient on a linear system with a quadratic cost equals
+the analytic one (with the critic's bootstrap and the state-gradient decay), and no gradient crosses a reset."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from diffquad.optim.apg import APGConfig, APGTrainer, validate
+
+
+class _Sim:
+    def __init__(self, x: torch.Tensor) -> None:
+        self.state = x
+
+
+class LinearTask:
+    """x' = a x + b u, reward −(q x² + ρ u²); a bool mask `reset_at` [steps, B] restarts envs at x = 1 (truncated)."""
+
+    def __init__(self, x0: torch.Tensor, a=0.9, b=0.5, q=1.0, rho=0.1, reset_at=None) -> None:
+        self.num_envs, self.device = x0.shape[0], torch.device("cpu")
+        self.generator = torch.Generator().manual_seed(0)
+        self.max_episode_length = 1000
+        self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long)
+        self.sim = _Sim(x0.clone())
+        self.state_hook = None
+        self.a, self.b, self.q, self.rho, self.reset_at, self.k = a, b, q, rho, reset_at, 0
+
+    def detach_(self):
+        self.sim.state = self.sim.state.detach()
+        return self
+
+    def observations(self):
+        return {"x": self.sim.state[:, None]}
+
+    def step(self, u):
+        x, u = self.sim.state, u[:, 0]
+        r = -(self.q * x ** 2 + self.rho * u ** 2)
+        nxt = self.a * x + self.b * u
+        trunc = torch.zeros(self.num_envs, dtype=torch.bool)
+        if self.reset_at is not None:
+            trunc = self.reset_at[self.k]
+            nxt = torch.where(trunc, torch.ones_like(nxt), nxt)
+        self.k += 1
+        self.sim.state = nxt if self.state_hook is None else self.state_hook(nxt)
+        return self.observations(), r, torch.zeros_like(trunc), trunc
+
+
+class QuadraticCritic(nn.Module):
+    def __init__(self, c: float) -> None:
+        super().__init__()
+        self.c = nn.Parameter(torch.tensor(c))
+
+    def forward(self, obs):
+        return -self.c * obs["x"][:, 0] ** 2
+
+
+def analytic_grad(k, x0, W, gamma, a, b, q, rho, c=0.0, decay=1.0):
+    """d/dk of the SHAC actor loss −1/(W B) Σ_envs [Σ_t γ^t r_t + γ^W V(x_W)] for u = −k x, V = −c x², with the
+    state gradient scaled by `decay` per period: dx_t/dk = Σ_{j<t} decay^(t−j) (a − b k)^(t−1−j) (−b x_j)."""
+    m = a - b * k
+    x = [x0 * m ** t for t in range(W + 1)]
+    dx = [sum(decay ** (t - j) * m ** (t - 1 - j) * (-b * x[j]) for j in range(t)) if t else 0 * x0
+          for t in range(W + 1)]
+    ret_grad = 0.0
+    for t in range(W):  # r_t = −(q + ρ k²) x_t²
+        ret_grad = ret_grad + gamma ** t * (-(2 * rho * k) * x[t] ** 2 - (q + rho * k ** 2) * 2 * x[t] * dx[t])
+    ret_grad = ret_grad + gamma ** W * (-c * 2 * x[W] * dx[W])
+    return float(-(ret_grad.sum()) / (W * x0.numel()))
+
+
+def _trainer(task, critic, **kw):
+    actor = nn.Linear(1, 1, bias=False).double()
+    with torch.no_grad():
+        actor.weight.fill_(-0.7)  # u = −k x, k = 0.7
+    cfg = APGConfig(random_start=False, clip=1e6, **kw)
+    return actor, APGTrainer(task, _Wrap(actor), critic, cfg)
+
+
+class _Wrap(nn.Module):
+    def __init__(self, lin: nn.Linear) -> None:
+        super().__init__()
+        self.lin = lin
+
+    def forward(self, obs):
+        return self.lin(obs["x"])
+
+
+@pytest.mark.parametrize("critic_c, decay", [(None, 1.0), (2.0, 1.0), (2.0, 0.8)])
+def test_gradient_equals_the_analytic_one(critic_c, decay):
+    torch.manual_seed(0)
+    x0 = torch.randn(5, dtype=torch.float64)
+    task = LinearTask(x0)
+    critic = None if critic_c is None else QuadraticCritic(critic_c).double()
+    actor, tr = _trainer(task, critic, horizon=12, gamma=0.95, decay=decay)
+    loss, _ = tr._rollout()
+    loss.backward()
+    got = -float(actor.weight.grad)  # the loss's derivative in k = −w
+    want = analytic_grad(0.7, x0, 12, 0.95, 0.9, 0.5, 1.0, 0.1, c=critic_c or 0.0, decay=decay)
+    assert got == pytest.approx(want, rel=1e-9, abs=1e-12)
+
+
+def test_no_gradient_crosses_a_reset():
+    """Env 0 is reset (truncated) after period 4: its loss terms after the reset do not depend on x0[0]."""
+    x0 = torch.tensor([0.8, -0.5], dtype=torch.float64, requires_grad=True)
+    reset_at = torch.zeros(10, 2, dtype=torch.bool)
+    reset_at[4, 0] = True
+    task = LinearTask(x0, reset_at=reset_at)
+    actor, tr = _trainer(task, None, horizon=10, gamma=1.0)
+    task.detach_ = lambda: task  # keep x0's graph to look at d loss / d x0
+    loss, _ = tr._rollout()
+    (g,) = torch.autograd.grad(loss, x0)
+    m, k = 0.9 - 0.5 * 0.7, 0.7
+    # env 0 contributes −1/(W B) Σ_{t ≤ 4} r_t with r_t = −(q + ρ k²) m^(2t) x0²: d/dx0 = 2 (q + ρ k²) x0 Σ m^(2t) / 20
+    want0 = 2 * (1 + 0.1 * k ** 2) * 0.8 * sum(m ** (2 * t) for t in range(5)) / 20
+    assert float(g[0]) == pytest.approx(want0, rel=1e-9)
+
+
+def test_bad_config_is_refused():
+    for bad in ({"horizon": 0}, {"gamma": 1.5}, {"decay": 0.0}, {"clip": -1.0}, {"betas": (0.9,)}):
+        with pytest.raises(ValueError, match="APGConfig|decay"):
+            APGConfig(**bad)
