@@ -3,6 +3,7 @@
     python train/xadap.py                      # both phases, defaults (docs/xadap.md), into runs/xadap-<time>/
     python train/xadap.py --phase 1 --out runs/a   # PPO only;   --phase 2 --out runs/a: adaptation only
     python train/xadap.py --resume --out runs/a    # continue an interrupted run
+    python train/xadap.py --algo apg --out runs/b  # phase 1 by analytic policy gradients (SHAC-style windows)
     torchrun --nproc_per_node=4 train/xadap.py --device cuda --out runs/a   # PPO on 4 GPUs (--num_envs each)
 Writes DIR/xadap.pt (deployable, same format as policies/checkpoints/xadap.pt) beside the rsl-rl checkpoints
 and TensorBoard logs; --export_to FILE also writes the policy there (e.g. policies/checkpoints/xadap.pt).
@@ -13,6 +14,7 @@ saving the current PPO iteration (or phase 2's state): --resume continues from t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -48,13 +50,19 @@ def check_out(ap, a, world: int) -> Path:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from policies.xadap.apg_training import APG_DEFAULTS, APG_ITERATIONS, APG_NUM_ENVS
     from policies.xadap.training import TrainConfig
 
     d = TrainConfig()
     ap = run_guard.OneLineParser(prog="train/xadap.py", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--num_envs", type=int, default=d.num_envs, help="parallel envs in phase 1 (PPO)")
-    ap.add_argument("--iterations", type=int, default=d.iterations, help="PPO iterations (total, with --resume)")
+    ap.add_argument("--algo", default="ppo", help="phase 1 algorithm: ppo (default) or apg")
+    ap.add_argument("--num_envs", type=int, default=None,
+                    help=f"parallel envs in phase 1 (default: ppo {d.num_envs}, apg {APG_NUM_ENVS})")
+    ap.add_argument("--iterations", type=int, default=None,
+                    help=f"phase-1 iterations, total with --resume (default: ppo {d.iterations}, apg {APG_ITERATIONS})")
+    ap.add_argument("--horizon", type=int, default=None,
+                    help=f"--algo apg: periods per back-propagation window (default {APG_DEFAULTS.horizon})")
     ap.add_argument("--adaptation_steps", type=int, default=d.adaptation_steps, help="phase-2 env steps")
     ap.add_argument("--adaptation_envs", type=int, default=d.adaptation_envs, help="parallel envs in phase 2")
     ap.add_argument("--device", default=d.device, help="cpu, cuda, cuda:0, ...")
@@ -78,12 +86,33 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def algo_config(ap, a):
+    """Check --algo and fill the algorithm's defaults of --num_envs / --iterations; the APGConfig (or None)."""
+    from policies.xadap.apg_training import APG_DEFAULTS, APG_ITERATIONS, APG_NUM_ENVS
+    from policies.xadap.training import TrainConfig
+
+    if a.algo not in ("ppo", "apg"):
+        ap.error(f"--algo must be ppo or apg, got {a.algo!r}")
+    if a.algo == "ppo" and a.horizon is not None:
+        ap.error("--horizon is a setting of --algo apg (PPO's rollout length is fixed)")
+    d = TrainConfig()
+    a.num_envs = a.num_envs if a.num_envs is not None else (APG_NUM_ENVS if a.algo == "apg" else d.num_envs)
+    a.iterations = a.iterations if a.iterations is not None else (APG_ITERATIONS if a.algo == "apg" else d.iterations)
+    if a.algo == "ppo":
+        return None
+    try:
+        return APG_DEFAULTS if a.horizon is None else dataclasses.replace(APG_DEFAULTS, horizon=a.horizon)
+    except ValueError as e:
+        ap.error(str(e))
+
+
 @run_guard.cli_main("train/xadap.py")
 def main(argv: list[str] | None = None) -> int:
     from policies.xadap.training import TrainConfig
 
     ap = build_parser()
     a = ap.parse_args(argv)
+    apg = algo_config(ap, a)
     try:
         cfg = TrainConfig(num_envs=a.num_envs, iterations=a.iterations, adaptation_steps=a.adaptation_steps,
                           adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
@@ -98,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         device, rank, world = distributed_device(a.device)
     except ValueError as e:
         ap.error(str(e))
+    if world > 1 and a.algo == "apg":
+        ap.error(f"--algo apg trains in one process (WORLD_SIZE={world} under torchrun): run it without torchrun")
     if device != a.device:
         import dataclasses
 
@@ -124,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with run_guard.handle_signals():
             summary = train(cfg, out, phases, resume=a.resume, export_to=Path(a.export_to) if a.export_to else None,
-                            rank=rank, world_size=world)
+                            rank=rank, world_size=world, algo=a.algo, apg=apg)
     except ValueError as e:
         print(f"{ap.prog}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2

@@ -396,10 +396,12 @@ def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
 
 
 def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), resume: bool = False,
-          export_to: Path | None = None, log=print, rank: int = 0, world_size: int = 1) -> dict:
+          export_to: Path | None = None, log=print, rank: int = 0, world_size: int = 1, algo: str = "ppo",
+          apg=None) -> dict:
     """Run the requested phases into `out` and write out/xadap.pt (after phase 2) and out/summary.json.
 
     rank > 0 (a torchrun worker): phase 1 only, writing nothing (rank 0 writes, then runs phase 2 alone); returns {}.
+    algo: phase 1 by "ppo" or "apg" (`policies.xadap.apg_training`, with `apg` its `APGConfig`).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -419,17 +421,28 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     if "1" in phases and not resume and last is not None:  # before anything of that run is touched
         raise ValueError(f"{str(out / 'phase1')!r} already holds {last.name} of an earlier run: continue it with "
                          "--resume, or train into a new --out")
+    if algo not in ("ppo", "apg"):
+        raise ValueError(f"unknown algo {algo!r}; allowed: ppo, apg")
+    if summary.get("algo", "ppo") != algo and resume and "1" in phases and summary.get("config"):
+        raise ValueError(f"{str(out)!r} holds a phase 1 trained with --algo {summary.get('algo', 'ppo')}: continue it "
+                         f"with that --algo, not {algo}")
     if rank:  # read-only above: the same sizes and task as rank 0
         if "1" in phases:
             train_phase1(cfg, out, resume, log, rank, world_size)
         return {}
     summary["config"] = dataclasses.asdict(cfg)
+    summary["algo"] = algo
     def write_summary() -> None:
         atomic_write_text(summary_file, json.dumps(summary, indent=2))
 
     write_summary()  # the run's sizes and task first: an interrupted run resumes with them
     if "1" in phases:
-        summary["phase1"] = train_phase1(cfg, out, resume, log, rank, world_size)
+        if algo == "apg":
+            from policies.xadap.apg_training import train_phase1_apg
+
+            summary["phase1"] = train_phase1_apg(cfg, out, resume, log, apg)
+        else:
+            summary["phase1"] = train_phase1(cfg, out, resume, log, rank, world_size)
         write_summary()
     if "2" in phases:
         policy, summary["phase2"] = train_phase2(cfg, out, resume, log)
