@@ -121,3 +121,17 @@ def test_bad_config_is_refused():
     for bad in ({"horizon": 0}, {"gamma": 1.5}, {"decay": 0.0}, {"clip": -1.0}, {"betas": (0.9,)}):
         with pytest.raises(ValueError, match="APGConfig|decay"):
             APGConfig(**bad)
+
+
+def test_reward_gradient_floor_keeps_the_values_and_bounds_the_slope():
+    from diffquad.envs.task import RewardWeights, reward_kernel
+
+    x = torch.tensor([0.0, 0.5, 3.0, 10.0], dtype=torch.float64, requires_grad=True)
+    y = reward_kernel(x, 0.2)
+    (g,) = torch.autograd.grad(y.sum(), x)
+    assert torch.equal(y.detach(), torch.exp(-x.detach()))
+    assert torch.allclose(g, -torch.exp(-x.detach()).clamp_min(0.2))
+    (g0,) = torch.autograd.grad(reward_kernel(x, 0.0).sum(), x)
+    assert torch.allclose(g0, -torch.exp(-x.detach()))
+    with pytest.raises(ValueError, match="grad_floor"):
+        RewardWeights(grad_floor=1.5)

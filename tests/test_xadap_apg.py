@@ -87,3 +87,53 @@ def test_train_cli_refuses_bad_apg_input(argv, message, capsys, tmp_path):
     code, err = exit_code(load_script("train_xadap", "train/xadap.py"), [*argv, "--out", str(tmp_path / "r")], capsys)
     assert code == 2 and message in err
     assert not (tmp_path / "r").exists()
+
+
+def test_the_task_is_differentiable_in_windows_and_finite_at_zero_thrust():
+    """Gradients of the reward w.r.t. the actions flow through QuadTask.step (xadap's observer, commander,
+    rewards), stay finite with the rotors cut (a = −1: the square root's infinite slope is bounded), and a
+    second window after `detach_()` back-propagates on its own."""
+    from diffquad.envs.task import QuadTask, SQRT_GRAD_FLOOR, action_to_rotor_speeds
+    from policies.xadap.outer_loop import TiltPrioritizedLoop
+    from policies.xadap.step import task_spec
+    from policies.xadap.training import TrainConfig, task_config
+
+    task = QuadTask(task_config(TrainConfig(num_envs=6, seed=1), 6), task_spec(TiltPrioritizedLoop()))
+    for window in range(2):
+        task.detach_()
+        u = torch.full((6, 4), 0.0, requires_grad=True)
+        total = 0
+        for k in range(5):
+            cut = torch.tensor([-3.0, 0, 0, 0]) if k == 2 else torch.zeros(4)  # collective beyond a = −1
+            _, r, _, _ = task.step(u + cut - 0.4)
+            total = total + r.sum()
+        (g,) = torch.autograd.grad(total, u)
+        assert torch.isfinite(g).all() and g.abs().sum() > 0, window
+    a = torch.tensor([[-1.0, -0.5, 0.0, 1.0]], requires_grad=True)
+    (ga,) = torch.autograd.grad(action_to_rotor_speeds(a, torch.tensor([100.0])).sum(), a)
+    x = 0.5 * (a.detach() + 1)
+    exact = 100.0 * 0.25 / torch.sqrt(x.clamp_min(SQRT_GRAD_FLOOR))
+    assert torch.allclose(ga, exact) and torch.isfinite(ga).all()
+
+
+def test_learning_curve_command_writes_both_curves(tmp_path):
+    """bench/apg_vs_ppo.py's work (tiny sizes): one row per validation of each algorithm, on the same validation
+    flights, as CSV, PNG and TensorBoard files; where APG reaches PPO's final return is found from the rows."""
+    import csv
+
+    from policies.xadap.curves import compare, reach, write_curves
+    from policies.xadap.training import TrainConfig
+
+    ppo = TrainConfig(num_envs=16, steps_per_env=4, iterations=2, seed=1, compile_sim=False)
+    apg_cfg = dataclasses.replace(ppo, num_envs=8, iterations=2)
+    res = compare(ppo, apg_cfg, APGConfig(horizon=4), ppo_every=1, apg_every=1, val_envs=4, val_steps=5, log=quiet)
+    rows = res["rows"]
+    assert [(r["algo"], r["iteration"]) for r in rows] == [("ppo", 0), ("ppo", 1), ("ppo", 2), ("apg", 0), ("apg", 1),
+                                                            ("apg", 2)]
+    assert rows[0]["return"] == rows[3]["return"]  # both start from the same networks on the same flights
+    assert rows[2]["env_steps"] == 2 * 4 * 16 and rows[5]["env_steps"] == 2 * 4 * 8
+    files = write_curves(rows, tmp_path)
+    assert all(f.exists() for f in files) and (tmp_path / "curves.png").stat().st_size > 1000
+    with open(tmp_path / "curves.csv") as f:
+        assert len(list(csv.DictReader(f))) == 6
+    assert reach(rows[3:], float("inf")) is None and reach(rows[3:], -float("inf")) == rows[3]

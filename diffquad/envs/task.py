@@ -61,6 +61,30 @@ class _SqrtBoundedGrad(torch.autograd.Function):
         return g * 0.5 / torch.sqrt(x.clamp_min(SQRT_GRAD_FLOOR))
 
 
+class _ExpNegFloor(torch.autograd.Function):
+    """exp(−x), with the derivative's magnitude held at ≥ `floor` (`RewardWeights.grad_floor`)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, floor: float) -> Tensor:
+        y = torch.exp(-x)
+        ctx.save_for_backward(y)
+        ctx.floor = floor
+        return y
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        (y,) = ctx.saved_tensors
+        return -g * y.clamp_min(ctx.floor), None
+
+
+def reward_kernel(x: Tensor, floor: float = 0.0) -> Tensor:
+    """exp(−x) of a reward term (x ≥ 0: an error over its scale); `floor` > 0 bounds its derivative's magnitude
+    below by `floor` where gradients flow."""
+    if floor > 0 and torch.is_grad_enabled() and x.requires_grad:
+        return _ExpNegFloor.apply(x, floor)
+    return torch.exp(-x)
+
+
 def action_to_rotor_speeds(action: Tensor, omega_max: Tensor) -> Tensor:
     """Rotor speed commands [B,4] rad/s from per-rotor actions [B,4] (clipped to [−1, 1]): ω = ω_max sqrt((a+1)/2).
     Differentiable: the clip's derivative is 0 outside [−1, 1]; the square root's is bounded near a = −1
@@ -83,7 +107,10 @@ class RewardWeights:
     the heading drifts); thrust · exp(−|f_z −
     thrust_cmd| / thrust_scale) (m/s²); position · exp(−‖p − p_ref‖ / position_scale) (m); − smooth · ‖a −
     a_prev‖²; − crash on termination. The rate, yaw-rate and thrust terms apply where the policy's observer
-    reports those tracking errors (`Observer.tracking_errors`; xadap's does, the example's does not)."""
+    reports those tracking errors (`Observer.tracking_errors`; xadap's does, the example's does not).
+    grad_floor: for back-propagation through the task only (the values are unchanged): the derivative of each
+    exp(−e/scale) is held at ≥ grad_floor of its value at e = 0, so an error far off (a yaw spinning away) still
+    has a gradient back; 0: the exact derivative, which vanishes as exp(−e/scale)."""
 
     alive: float = 0.2
     rate: float = 0.4
@@ -96,6 +123,11 @@ class RewardWeights:
     position_scale: float = 1.0
     smooth: float = 0.05
     crash: float = 5.0
+    grad_floor: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.grad_floor <= 1:
+            raise ValueError(f"RewardWeights.grad_floor must be in [0, 1], got {self.grad_floor!r}")
 
 
 @dataclass(frozen=True)
@@ -345,13 +377,14 @@ class QuadTask:
         self.episode_length_buf = self.episode_length_buf + 1
         truncated = (self.episode_length_buf >= self.max_episode_length) & ~terminated
         terms = {"alive": torch.full_like(e_pos, w.alive)}
+        f = w.grad_floor
         if "rate_error" in errors:
-            terms["rate"] = w.rate * torch.exp(-errors["rate_error"].nan_to_num(1e3) / w.rate_scale)
+            terms["rate"] = w.rate * reward_kernel(errors["rate_error"].nan_to_num(1e3) / w.rate_scale, f)
         if "yaw_rate_error" in errors:
-            terms["yaw_rate"] = w.yaw_rate * torch.exp(-errors["yaw_rate_error"].nan_to_num(1e3) / w.yaw_rate_scale)
+            terms["yaw_rate"] = w.yaw_rate * reward_kernel(errors["yaw_rate_error"].nan_to_num(1e3) / w.yaw_rate_scale, f)
         if "thrust_error" in errors:
-            terms["thrust"] = w.thrust * torch.exp(-errors["thrust_error"].nan_to_num(1e3) / w.thrust_scale)
-        terms["position"] = w.position * torch.exp(-e_pos.nan_to_num(1e3) / w.position_scale)
+            terms["thrust"] = w.thrust * reward_kernel(errors["thrust_error"].nan_to_num(1e3) / w.thrust_scale, f)
+        terms["position"] = w.position * reward_kernel(e_pos.nan_to_num(1e3) / w.position_scale, f)
         terms["smooth"] = -w.smooth * ((a - self.prev_action) ** 2).sum(-1)
         terms["crash"] = -w.crash * terminated.to(self.dtype)
         reward = sum(terms.values())
@@ -371,4 +404,5 @@ def _put_rows(ref: FlatRef, sel: Tensor, new: FlatRef) -> FlatRef:
     return dataclasses.replace(ref, **out)
 
 
-__all__ = ["CRITIC_DIM", "SQRT_GRAD_FLOOR", "QuadTask", "RewardWeights", "TaskConfig", "action_to_rotor_speeds", "rotor_speeds_to_action"]
+__all__ = ["CRITIC_DIM", "SQRT_GRAD_FLOOR", "QuadTask", "RewardWeights", "TaskConfig", "action_to_rotor_speeds", "reward_kernel",
+           "rotor_speeds_to_action"]

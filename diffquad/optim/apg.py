@@ -36,6 +36,9 @@ Non-differentiable corners (what the gradient sees there):
   motor noise: drawn from the simulator's generator independently of the actions, so it is data (the
       gradient is that of the noise sequence drawn);
   ‖·‖ at 0 in the tracking errors: torch's subgradient 0; `nan_to_num` of a diverged env: gradient 0.
+The reward terms are the task's own (`RewardWeights`: smooth where they are not indicators); their exp(−e/s)
+kernels' gradient vanishes far from the command, which `RewardWeights.grad_floor` bounds below for training
+through the task without changing any reward value.
 """
 
 from __future__ import annotations
@@ -60,7 +63,8 @@ class APGConfig:
     """SHAC settings: horizon W (periods per window), γ, λ (TD(λ) of the critic targets), Adam learning rates
     and betas, gradient-norm clip of the actor (and of the critic), per-period state-gradient decay, critic
     passes per window, the target critic's Polyak α, `random_start`: spread the envs' episode clocks over an
-    episode at the start (as PPO's runner does), so that resets do not come in one wave."""
+    episode at the start (as PPO's runner does), so that resets do not come in one wave; `linear_lr`: both
+    learning rates fall linearly to 0 over the run (`APGTrainer.step(total)`), as SHAC's do."""
 
     horizon: int = 32
     gamma: float = 0.99
@@ -74,6 +78,7 @@ class APGConfig:
     critic_minibatches: int = 4
     target_alpha: float = 0.2
     random_start: bool = True
+    linear_lr: bool = False
 
     def __post_init__(self) -> None:
         for name in ("horizon", "critic_epochs", "critic_minibatches"):
@@ -213,8 +218,19 @@ class APGTrainer:
                 bt.copy_(b)
         return sum(losses) / len(losses)
 
-    def step(self) -> dict:
-        """One iteration (window, actor step, critic step, `observe`); returns its numbers."""
+    def _set_lr(self, total: int | None) -> None:
+        if not self.cfg.linear_lr or total is None:
+            return
+        f = max(0.0, 1.0 - self.iteration / max(total, 1))
+        for opt, lr in ((self.actor_opt, self.cfg.actor_lr), (getattr(self, "critic_opt", None), self.cfg.critic_lr)):
+            if opt is not None:
+                for g in opt.param_groups:
+                    g["lr"] = lr * f
+
+    def step(self, total: int | None = None) -> dict:
+        """One iteration (window, actor step, critic step, `observe`) of a run of `total` iterations (what
+        `linear_lr` decays over); returns its numbers."""
+        self._set_lr(total)
         t0 = time.time()
         loss, data = self._rollout()
         t1 = time.time()

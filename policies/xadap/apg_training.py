@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from diffquad.envs.task import QuadTask
+from diffquad.envs.task import QuadTask, TaskConfig
 from diffquad.evaluation import run_guard
 from diffquad.optim.apg import APGConfig, APGTrainer, validate
 from diffquad.optim.streams import stream_seed
@@ -33,8 +33,12 @@ from policies.xadap.training import TrainConfig, _make_runner, latest_runner_che
 APG_NUM_ENVS = 256
 APG_ITERATIONS = 40
 #: `--algo apg`'s SHAC settings (`APGConfig` with a larger actor step: 5e-3 reached the 1e-3 step's validation
-#: return of 60 windows in 20)
-APG_DEFAULTS = APGConfig(actor_lr=5e-3)
+#: return of 60 windows in 20; both steps fall linearly to 0 over the run)
+APG_DEFAULTS = APGConfig(actor_lr=5e-3, linear_lr=True)
+#: `RewardWeights.grad_floor` of the training task (the reward values are PPO's; only their gradient differs):
+#: without it the exp(−|Ω_z − Ω_z,cmd| / 0.5) term's gradient vanished once the yaw rate was off by a few rad/s,
+#: and a run could end with its heading lost
+APG_GRAD_FLOOR = 0.2
 #: iterations between phase-1 checkpoints
 APG_SAVE_INTERVAL = 10
 #: the validation flight at the end of phase 1: envs (at most the training's), periods
@@ -46,6 +50,12 @@ def validation_task(cfg: TrainConfig, num_envs: int = VALIDATION_ENVS) -> QuadTa
     """The task of the validation flights: `cfg`'s task with a seed of its own stream ("apg-validation")."""
     tc = dataclasses.replace(task_config(cfg, num_envs), seed=stream_seed(cfg.seed, "apg-validation"))
     return QuadTask(tc, task_spec(TiltPrioritizedLoop()))
+
+
+def training_task_config(cfg: TrainConfig, seed_offset: int = 0) -> TaskConfig:
+    """PPO's task of `cfg` (`task_config`) with the reward gradient floor `APG_GRAD_FLOOR`."""
+    tc = task_config(cfg, cfg.num_envs, seed_offset=seed_offset)
+    return dataclasses.replace(tc, rewards=dataclasses.replace(tc.rewards, grad_floor=APG_GRAD_FLOOR))
 
 
 def _networks(cfg: TrainConfig):
@@ -87,7 +97,7 @@ def _iterate(trainer: APGTrainer, runner, total: int, folder: Path, offset: int,
     t0, steps0 = time.time(), trainer.env_steps
     with run_guard.deferred():
         while trainer.iteration < total:
-            row = trainer.step()
+            row = trainer.step(total)
             rate = (trainer.env_steps - steps0) / max(time.time() - t0, 1e-9)
             _log_row(writer, row, rate)
             it = trainer.iteration
@@ -120,7 +130,7 @@ def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=prin
     state = _resume_state(runner, folder, log) if last is not None else None
     # a resumed run's task starts from new draws: its seed moves on by the iterations done
     offset = 0 if state is None else state["seed_offset"] + 7919 * (state["trainer"]["iteration"] + 1)
-    task = QuadTask(task_config(cfg, cfg.num_envs, seed_offset=offset), task_spec(TiltPrioritizedLoop()))
+    task = QuadTask(training_task_config(cfg, seed_offset=offset), task_spec(TiltPrioritizedLoop()))
     actor.train()
     critic.train()
 
@@ -153,5 +163,5 @@ def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=prin
             "apg": dataclasses.asdict(apg)}
 
 
-__all__ = ["APG_DEFAULTS", "APG_ITERATIONS", "APG_NUM_ENVS", "APG_SAVE_INTERVAL", "VALIDATION_ENVS", "VALIDATION_STEPS",
-           "train_phase1_apg", "validation_task"]
+__all__ = ["APG_DEFAULTS", "APG_GRAD_FLOOR", "APG_ITERATIONS", "APG_NUM_ENVS", "APG_SAVE_INTERVAL", "VALIDATION_ENVS", "VALIDATION_STEPS",
+           "train_phase1_apg", "training_task_config", "validation_task"]
