@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch import nn
 
-from diffquad.optim.apg import APGConfig, APGTrainer, validate
+from diffquad.optim.apg import APGConfig, APGTrainer
 
 
 class _Sim:
@@ -107,7 +107,7 @@ def test_no_gradient_crosses_a_reset():
     reset_at = torch.zeros(10, 2, dtype=torch.bool)
     reset_at[4, 0] = True
     task = LinearTask(x0, reset_at=reset_at)
-    actor, tr = _trainer(task, None, horizon=10, gamma=1.0)
+    _, tr = _trainer(task, None, horizon=10, gamma=1.0)
     task.detach_ = lambda: task  # keep x0's graph to look at d loss / d x0
     loss, _ = tr._rollout()
     (g,) = torch.autograd.grad(loss, x0)

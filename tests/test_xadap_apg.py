@@ -11,7 +11,7 @@ import torch
 from diffquad.optim.apg import APGConfig, APGTrainer, validate
 from policies.xadap.checkpoint import load_policy
 
-quiet = lambda *a: None  # noqa: E731
+quiet = lambda *a: None
 
 
 def test_a_short_apg_run_raises_the_validation_return():
@@ -68,7 +68,7 @@ def test_apg_phase1_resumes_and_feeds_phase2(tmp_path):
     adam = resumed["apg"]["trainer"]["actor_optimizer"]["state"]
     assert adam and {float(v["step"]) for v in adam.values()} == {3.0}  # Adam went on, not afresh
     assert s["phase2"]["phase1_checkpoint"] == "model_3.pt"
-    policy, _, blob = load_policy(tmp_path / "xadap.pt")
+    _, _, blob = load_policy(tmp_path / "xadap.pt")
     assert blob["meta"]["phase1"]["algo"] == "apg"
     with pytest.raises(ValueError, match="--algo apg"):
         train(TrainConfig(iterations=4, **small), tmp_path, ("1",), resume=True, log=quiet)
@@ -93,7 +93,7 @@ def test_the_task_is_differentiable_in_windows_and_finite_at_zero_thrust():
     """Gradients of the reward w.r.t. the actions flow through QuadTask.step (xadap's observer, commander,
     rewards), stay finite with the rotors cut (a = −1: the square root's infinite slope is bounded), and a
     second window after `detach_()` back-propagates on its own."""
-    from diffquad.envs.task import QuadTask, SQRT_GRAD_FLOOR, action_to_rotor_speeds
+    from diffquad.envs.task import SQRT_GRAD_FLOOR, QuadTask, action_to_rotor_speeds
     from policies.xadap.outer_loop import TiltPrioritizedLoop
     from policies.xadap.step import task_spec
     from policies.xadap.training import TrainConfig, task_config

@@ -342,7 +342,7 @@ class QuadTask:
         """The observation groups after the last step or reset."""
         return self._obs
 
-    def detach_(self) -> "QuadTask":
+    def detach_(self) -> QuadTask:
         """Cut the autograd history that the task carries from one step to the next (the simulator's episode,
         the previous action, the observations, the observer's state through its `detach_()` if it has one):
         truncated back-propagation through the closed loop starts a new window here. Values are unchanged."""

@@ -3,9 +3,10 @@
 
 The networks are PPO's (`training._make_runner`: `XAdapActor` on groups policy+priv, the same privileged
 latent; the critic MLP on policy+priv+critic, here the SHAC critic), on the same task (observation,
-randomisation, commander, reward terms: `TrainConfig`'s). The actor acts deterministically (its Gaussian's
-mean); the running observation normalisers of both networks are updated from every window's observations,
-as PPO's runner does from its rollouts. Phase 1 writes `DIR/phase1/model_<it>.pt` in the rsl-rl runner format
+randomisation, commander, reward values: `TrainConfig`'s; the reward kernels' gradient floored,
+`APG_GRAD_FLOOR`). The actor acts deterministically (its Gaussian's mean); the running observation
+normalisers of both networks are updated from every window's observations, as PPO's runner does from its
+rollouts. Phase 1 writes `DIR/phase1/model_<it>.pt` in the rsl-rl runner format
 (so phase 2 and `load_phase1_actor` read it unchanged) with the APG optimiser state, the iteration count and
 the task's seed under the key "apg" (what --resume continues from), every `save_interval` iterations and at
 the end; TensorBoard logs `apg/*` and `perf/env_steps_per_s` in DIR/phase1, and the run's validation
@@ -27,7 +28,13 @@ from diffquad.optim.apg import APGConfig, APGTrainer, validate
 from diffquad.optim.streams import stream_seed
 from policies.xadap.outer_loop import TiltPrioritizedLoop
 from policies.xadap.step import task_spec
-from policies.xadap.training import TrainConfig, _make_runner, latest_runner_checkpoint, load_latest, task_config
+from policies.xadap.training import (
+    TrainConfig,
+    _make_runner,
+    latest_runner_checkpoint,
+    load_latest,
+    task_config,
+)
 
 #: `--algo apg` defaults of the TrainConfig fields phase 1 reads (chosen on the validation stream: docs/xadap.md)
 APG_NUM_ENVS = 256

@@ -89,7 +89,7 @@ def reach(rows: list[dict], target: float) -> dict | None:
 def compare(ppo: TrainConfig, apg_cfg: TrainConfig, apg: APGConfig = APG_DEFAULTS, ppo_every: int = 25,
             apg_every: int = 5, val_envs: int = 128, val_steps: int = 300, log=print) -> dict:
     """Both curves and where APG first reaches PPO's final validation return (env-steps and wall-time ratios)."""
-    val_fn = lambda: validation_task(ppo, val_envs)  # noqa: E731 - the same stream for both
+    val_fn = lambda: validation_task(ppo, val_envs)
     torch.manual_seed(ppo.seed)
     rows_apg = apg_curve(apg_cfg, apg, apg_every, val_fn, val_steps, log)
     rows_ppo = ppo_curve(ppo, ppo_every, val_fn, val_steps, log)
