@@ -120,10 +120,11 @@ def write_curves(rows: list[dict], out: Path) -> list[Path]:
         rs = [r for r in rows if r["algo"] == algo]
         for i, (y, label) in enumerate((("return", "validation return"), ("rmse", "validation RMSE [m]"))):
             for j, (x, xl) in enumerate((("env_steps", "env-steps"), ("wall_s", "training wall time [s]"))):
-                axes[i][j].plot([r[x] for r in rs], [r[y] for r in rs], "o-", label=algo.upper())
+                pts = [r for r in rs if r[x] > 0 or x == "wall_s"]  # log env-steps: the start is the wall plot's
+                axes[i][j].plot([r[x] for r in pts], [r[y] for r in pts], "o-", label=algo.upper())
                 axes[i][j].set_xlabel(xl)
                 axes[i][j].set_ylabel(label)
-                axes[i][j].set_xscale("symlog" if x == "env_steps" else "linear")
+                axes[i][j].set_xscale("log" if x == "env_steps" else "linear")
     axes[0][0].legend()
     fig.tight_layout()
     fig.savefig(out / "curves.png", dpi=110)

@@ -431,7 +431,8 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
             train_phase1(cfg, out, resume, log, rank, world_size)
         return {}
     summary["config"] = dataclasses.asdict(cfg)
-    summary["algo"] = algo
+    if "1" in phases:  # phase 2 alone keeps the run's phase-1 algorithm
+        summary["algo"] = algo
     def write_summary() -> None:
         atomic_write_text(summary_file, json.dumps(summary, indent=2))
 
