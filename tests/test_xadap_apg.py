@@ -15,25 +15,25 @@ quiet = lambda *a: None
 
 
 def test_a_short_apg_run_raises_the_validation_return():
-    """12 windows of 64 envs (fixed seeds) raise the deterministic return of the validation stream's flights above
-    the starting policy's."""
+    """12 windows of 64 envs (xadap's APG task and settings, fixed seeds) raise the deterministic return of the
+    validation stream's flights well above the starting policy's."""
     from diffquad.envs.task import QuadTask
-    from policies.xadap.apg_training import _networks, validation_task
+    from policies.xadap.apg_training import APG_DEFAULTS, _networks, training_task_config, validation_task
     from policies.xadap.outer_loop import TiltPrioritizedLoop
     from policies.xadap.step import task_spec
-    from policies.xadap.training import TrainConfig, task_config
+    from policies.xadap.training import TrainConfig
 
     torch.manual_seed(0)
     cfg = TrainConfig(num_envs=64, seed=2, compile_sim=False)
     _, actor, critic = _networks(cfg)
-    task = QuadTask(task_config(cfg, 64), task_spec(TiltPrioritizedLoop()))
+    task = QuadTask(training_task_config(cfg), task_spec(TiltPrioritizedLoop()))
 
     def observe(o):
         actor.update_normalization(o)
         critic.update_normalization(o)
 
     observe(task.observations())
-    trainer = APGTrainer(task, actor, critic, APGConfig(actor_lr=5e-3), observe=observe)
+    trainer = APGTrainer(task, actor, critic, APG_DEFAULTS, observe=observe)
 
     def val():
         actor.eval()
@@ -43,10 +43,10 @@ def test_a_short_apg_run_raises_the_validation_return():
 
     before = val()
     for _ in range(12):
-        row = trainer.step()
+        row = trainer.step(12)
         assert torch.isfinite(torch.tensor(row["actor_loss"])) and row["grad_norm"] > 0
     after = val()
-    assert after["return"] > before["return"] + 5.0, (before, after)
+    assert after["return"] > before["return"] + 15.0, (before, after)
     assert trainer.env_steps == 12 * 32 * 64
 
 
