@@ -93,6 +93,9 @@ def algo_config(ap, a):
 
     if a.algo not in ("ppo", "apg"):
         ap.error(f"--algo must be ppo or apg, got {a.algo!r}")
+    world = int(os.environ.get("WORLD_SIZE", "1") or 1)
+    if a.algo == "apg" and world > 1:
+        ap.error(f"--algo apg trains in one process (WORLD_SIZE={world} under torchrun): run it without torchrun")
     if a.algo == "ppo" and a.horizon is not None:
         ap.error("--horizon is a setting of --algo apg (PPO's rollout length is fixed)")
     d = TrainConfig()
@@ -127,8 +130,6 @@ def main(argv: list[str] | None = None) -> int:
         device, rank, world = distributed_device(a.device)
     except ValueError as e:
         ap.error(str(e))
-    if world > 1 and a.algo == "apg":
-        ap.error(f"--algo apg trains in one process (WORLD_SIZE={world} under torchrun): run it without torchrun")
     if device != a.device:
         import dataclasses
 
