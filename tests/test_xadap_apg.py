@@ -1,0 +1,139 @@
+"""xadap phase 1 by analytic policy gradients (`train/xadap.py --algo apg`): it raises the validation return,
+resumes, feeds phase 2 unchanged, and refuses bad input (exit 2)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from diffquad.optim.apg import APGConfig, APGTrainer, validate
+from policies.xadap.checkpoint import load_policy
+
+quiet = lambda *a: None
+
+
+def test_a_short_apg_run_raises_the_validation_return():
+    """12 windows of 64 envs (xadap's APG task and settings, fixed seeds) raise the deterministic return of the
+    validation stream's flights well above the starting policy's."""
+    from diffquad.envs.task import QuadTask
+    from policies.xadap.apg_training import APG_DEFAULTS, _networks, training_task_config, validation_task
+    from policies.xadap.outer_loop import TiltPrioritizedLoop
+    from policies.xadap.step import task_spec
+    from policies.xadap.training import TrainConfig
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(num_envs=64, seed=2, compile_sim=False)
+    _, actor, critic = _networks(cfg)
+    task = QuadTask(training_task_config(cfg), task_spec(TiltPrioritizedLoop()))
+
+    def observe(o):
+        actor.update_normalization(o)
+        critic.update_normalization(o)
+
+    observe(task.observations())
+    trainer = APGTrainer(task, actor, critic, APG_DEFAULTS, observe=observe)
+
+    def val():
+        actor.eval()
+        v = validate(validation_task(cfg, 32), actor, 150)
+        actor.train()
+        return v
+
+    before = val()
+    for _ in range(12):
+        row = trainer.step(12)
+        assert torch.isfinite(torch.tensor(row["actor_loss"])) and row["grad_norm"] > 0
+    after = val()
+    assert after["return"] > before["return"] + 15.0, (before, after)
+    assert trainer.env_steps == 12 * 32 * 64
+
+
+def test_apg_phase1_resumes_and_feeds_phase2(tmp_path):
+    """--algo apg writes rsl-rl-format checkpoints that phase 2 reads unchanged; --resume continues the iteration
+    count, optimiser state and networks; a PPO resume of an APG run is refused."""
+    from policies.xadap.training import TrainConfig, train
+
+    small = dict(num_envs=8, adaptation_envs=8, adaptation_batch=4, adaptation_steps=2, seed=4, compile_sim=False)
+    apg = APGConfig(horizon=4)
+    s = train(TrainConfig(iterations=2, **small), tmp_path, ("1",), log=quiet, algo="apg", apg=apg)
+    assert (s["algo"], s["phase1"]["iterations"], s["phase1"]["env_steps"]) == ("apg", 2, 2 * 4 * 8)
+    saved = torch.load(tmp_path / "phase1" / "model_2.pt", weights_only=False)
+    assert saved["apg"]["trainer"]["iteration"] == 2 and "actor_state_dict" in saved
+    s = train(TrainConfig(iterations=3, **small), tmp_path, ("1", "2"), resume=True, log=quiet, algo="apg", apg=apg)
+    assert (s["phase1"]["iterations"], s["phase1"]["total_iterations"]) == (1, 3)
+    resumed = torch.load(tmp_path / "phase1" / "model_3.pt", weights_only=False)
+    assert resumed["apg"]["trainer"]["env_steps"] == 3 * 4 * 8
+    adam = resumed["apg"]["trainer"]["actor_optimizer"]["state"]
+    assert adam and {float(v["step"]) for v in adam.values()} == {3.0}  # Adam went on, not afresh
+    assert s["phase2"]["phase1_checkpoint"] == "model_3.pt"
+    _, _, blob = load_policy(tmp_path / "xadap.pt")
+    assert blob["meta"]["phase1"]["algo"] == "apg"
+    with pytest.raises(ValueError, match="--algo apg"):
+        train(TrainConfig(iterations=4, **small), tmp_path, ("1",), resume=True, log=quiet)
+    with pytest.raises(ValueError, match="model_3.pt of an earlier run"):
+        train(TrainConfig(iterations=4, **small), tmp_path, ("1",), log=quiet, algo="apg")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--algo", "sgd"], "--algo must be ppo or apg, got 'sgd'"),
+    (["--algo", "apg", "--horizon", "0"], "--horizon must be an integer ≥ 1, got 0"),
+    (["--horizon", "16"], "--horizon is a setting of --algo apg"),
+])
+def test_train_cli_refuses_bad_apg_input(argv, message, capsys, tmp_path):
+    from cli_scripts import exit_code, load_script
+
+    code, err = exit_code(load_script("train_xadap", "train/xadap.py"), [*argv, "--out", str(tmp_path / "r")], capsys)
+    assert code == 2 and message in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_the_task_is_differentiable_in_windows_and_finite_at_zero_thrust():
+    """Gradients of the reward w.r.t. the actions flow through QuadTask.step (xadap's observer, commander,
+    rewards), stay finite with the rotors cut (a = −1: the square root's infinite slope is bounded), and a
+    second window after `detach_()` back-propagates on its own."""
+    from diffquad.envs.task import SQRT_GRAD_FLOOR, QuadTask, action_to_rotor_speeds
+    from policies.xadap.outer_loop import TiltPrioritizedLoop
+    from policies.xadap.step import task_spec
+    from policies.xadap.training import TrainConfig, task_config
+
+    task = QuadTask(task_config(TrainConfig(num_envs=6, seed=1), 6), task_spec(TiltPrioritizedLoop()))
+    for window in range(2):
+        task.detach_()
+        u = torch.full((6, 4), 0.0, requires_grad=True)
+        total = 0
+        for k in range(5):
+            cut = torch.tensor([-3.0, 0, 0, 0]) if k == 2 else torch.zeros(4)  # collective beyond a = −1
+            _, r, _, _ = task.step(u + cut - 0.4)
+            total = total + r.sum()
+        (g,) = torch.autograd.grad(total, u)
+        assert torch.isfinite(g).all() and g.abs().sum() > 0, window
+    a = torch.tensor([[-1.0, -0.5, 0.0, 1.0]], requires_grad=True)
+    (ga,) = torch.autograd.grad(action_to_rotor_speeds(a, torch.tensor([100.0])).sum(), a)
+    x = 0.5 * (a.detach() + 1)
+    exact = 100.0 * 0.25 / torch.sqrt(x.clamp_min(SQRT_GRAD_FLOOR))
+    assert torch.allclose(ga, exact) and torch.isfinite(ga).all()
+
+
+def test_learning_curve_command_writes_both_curves(tmp_path):
+    """bench/apg_vs_ppo.py's work (tiny sizes): one row per validation of each algorithm, on the same validation
+    flights, as CSV, PNG and TensorBoard files; where APG reaches PPO's final return is found from the rows."""
+    import csv
+
+    from policies.xadap.curves import compare, reach, write_curves
+    from policies.xadap.training import TrainConfig
+
+    ppo = TrainConfig(num_envs=16, steps_per_env=4, iterations=2, seed=1, compile_sim=False)
+    apg_cfg = dataclasses.replace(ppo, num_envs=8, iterations=2)
+    res = compare(ppo, apg_cfg, APGConfig(horizon=4), ppo_every=1, apg_every=1, val_envs=4, val_steps=5, log=quiet)
+    rows = res["rows"]
+    assert [(r["algo"], r["iteration"]) for r in rows] == [("ppo", 0), ("ppo", 1), ("ppo", 2), ("apg", 0), ("apg", 1),
+                                                            ("apg", 2)]
+    assert rows[0]["return"] == rows[3]["return"]  # both start from the same networks on the same flights
+    assert rows[2]["env_steps"] == 2 * 4 * 16 and rows[5]["env_steps"] == 2 * 4 * 8
+    files = write_curves(rows, tmp_path)
+    assert all(f.exists() for f in files) and (tmp_path / "curves.png").stat().st_size > 1000
+    with open(tmp_path / "curves.csv") as f:
+        assert len(list(csv.DictReader(f))) == 6
+    assert reach(rows[3:], float("inf")) is None and reach(rows[3:], -float("inf")) == rows[3]
