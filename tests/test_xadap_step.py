@@ -11,22 +11,26 @@ from diffquad.core.state import QuadState
 from diffquad.envs import QuadTask, TaskConfig
 from diffquad.envs.task import action_to_rotor_speeds
 from diffquad.trajectories import make_trajectory
-from policies.xadap.checkpoint import DEFAULT_CHECKPOINT, load_policy, save_policy
+from policies.xadap.checkpoint import load_policy, save_policy
 from policies.xadap.interface import OBS_DIM, mix_actions
-from policies.xadap.outer_loop import TiltPrioritizedLoop
+from policies.xadap.outer_loop import OuterLoop, TiltPrioritizedLoop
 from policies.xadap.step import XAdapObservation, XAdapStep, task_spec
 
 
 def test_training_task_and_controller_give_identical_observations_histories_and_actions(tmp_path):
     """The training task (phase 2: the student acts with `output(obs, latent(history))`, the latent refreshed every
     `latent_every` steps) and `XAdapController` on the same flight (the controller flies the task's simulator,
-    with the task's commander; no deployment-only terms) see bit-identical observations and histories and give
-    bit-identical actions and rotor speeds, through the reset of one env inside a step (as in training)."""
+    with the loop of the checkpoint, which is the training's: k_p, integral action with its anti-windup, drag
+    compensation from the filtered specific force) see bit-identical observations and histories and give
+    bit-identical actions and rotor speeds, through the reset of one env inside a step (as in training); the
+    integral, the drag estimate and the rate change ΔΩ are all at work (non-zero)."""
     H, B, every = 48, 4, 2
     pol = random_policy(4, H)
-    f = save_policy(tmp_path / "x.pt", pol, TiltPrioritizedLoop(), 0.01, latent_every=every,
-                    drag_compensation=False, integral_gain=(0.0, 0.0, 0.0), rate_damping=0.0)
+    loop = TiltPrioritizedLoop(max_integral_acc=0.05)  # a low anti-windup bound: the clip acts within the flight
+    assert loop.drag_compensation and all(v > 0 for v in loop.integral_gain) and loop.kp == (8.0, 8.0, 30.0)
+    f = save_policy(tmp_path / "x.pt", pol, loop, 0.01, latent_every=every)
     ctrl = make_controller("xadap", checkpoint=f)
+    assert ctrl.outer == loop
     task = QuadTask(TaskConfig(num_envs=B, history=H, trajectory_pool=8, seed=3), task_spec(ctrl.outer))
     seen = []
     ctrl.step.register_forward_pre_hook(lambda module, args: seen.append(args[0].clone()))
@@ -38,6 +42,9 @@ def test_training_task_and_controller_give_identical_observations_histories_and_
             ctrl.reset(task.sim.params, done)
         cmd = ctrl(observe(task.sim), task.traj(task.sim.t))
         assert torch.equal(seen[-1], obs["policy"])
+        o = ctrl.outer_loop  # the same outer-loop state
+        assert torch.equal(o.integral, task.observer.outer.integral)
+        assert torch.equal(o.filter.state, task.observer.outer.filter.state)
         hist = obs["history"].view(B, H, OBS_DIM)
         ring, pos = ctrl.step.ring, ctrl.step.pos
         assert torch.equal(ring[:, pos:pos + H], pol.embed(hist))  # the controller keeps the embedded history
@@ -53,9 +60,13 @@ def test_training_task_and_controller_give_identical_observations_histories_and_
         done = terminated | truncated
         assert k != 17 or bool(done[1])
     assert float(seen[-1][:, 4:8].abs().max()) > 0.1  # the commands are not all zero
+    assert float(seen[-1][:, 12:15].abs().max()) > 1e-3  # ΔΩ is observed
+    assert float(o.filter.state.abs().max()) > 1e-3  # the drag estimate acts
+    lim = o.limit  # some integral component sits on its anti-windup bound
+    assert bool(((o.integral.abs() - lim).abs() < 1e-6).any()) and bool((o.integral.abs() > 0).all())
 
 
-def _flight(policy, mass, steps=20, rate_damping=2.0):
+def _flight(policy, mass, steps=20):
     """RMSE (m) of a short hover of xadap's step (`XAdapObservation` + `XAdapStep`, float64) on a vehicle of
     mass `mass` [1], from an offset start."""
     f64 = torch.float64
@@ -63,17 +74,18 @@ def _flight(policy, mass, steps=20, rate_damping=2.0):
     p = p.replace(mass=mass.expand(2))
     sim = QuadSim(p)
     sim.reset(state=QuadState.hover(p, pos=torch.tensor([0.1, -0.05, 0.05], dtype=f64).expand(2, 3)))
-    outer, traj = TiltPrioritizedLoop(), make_trajectory("hover", 2, dtype=f64)
+    outer, traj = OuterLoop(TiltPrioritizedLoop(), 2, 0.01, dtype=f64), make_trajectory("hover", 2, dtype=f64)
     build = XAdapObservation(2, 0.01, dtype=f64)
-    step = XAdapStep(policy, latent_every=3, rate_damping=rate_damping)
+    step = XAdapStep(policy, latent_every=3)
     prev = torch.zeros(2, 4, dtype=f64)
     fresh = torch.ones(2, dtype=torch.bool)
     err = []
     for k in range(steps):
         s = sim.state
         ref = traj(sim.t)
-        thrust, rates = outer(s, ref)
-        x = build(s.omega, sim.specific_force(), thrust, rates, prev, torch.full((2,), k), fresh)
+        f = sim.specific_force()
+        thrust, rates = outer(s, ref, f, fresh)
+        x = build(s.omega, f, thrust, rates, prev, torch.full((2,), k), fresh)
         fresh = torch.zeros_like(fresh)
         prev = step(x)
         sim.step(action_to_rotor_speeds(prev, p.omega_max))
@@ -82,9 +94,9 @@ def _flight(policy, mass, steps=20, rate_damping=2.0):
 
 
 def test_gradient_through_an_xadap_flight_matches_finite_differences():
-    """d RMSE / d vehicle mass and d RMSE / d a policy weight through 20 periods of xadap's step (the shipped
-    weights where present) equal float64 central differences."""
-    pol = (load_policy()[0] if DEFAULT_CHECKPOINT.is_file() else random_policy(5)).double()
+    """d RMSE / d vehicle mass and d RMSE / d a policy weight through 20 periods of xadap's step (outer loop with
+    integral and drag filter included; the shipped weights) equal float64 central differences."""
+    pol = load_policy()[0].double()
     weight = pol.head[-1].bias
     mass = torch.tensor([0.8], dtype=torch.float64, requires_grad=True)
     loss = _flight(pol, mass)
@@ -109,7 +121,7 @@ def test_the_step_writes_the_same_history_with_and_without_gradients():
     """With gradients flowing the history is updated out of place; without, in place: the same values."""
     pol = random_policy(6)
     x = torch.randn(30, 3, OBS_DIM, generator=torch.Generator().manual_seed(0))
-    a_plain, a_grad = XAdapStep(pol, 2, 1.5), XAdapStep(pol, 2, 1.5)
+    a_plain, a_grad = XAdapStep(pol, 2), XAdapStep(pol, 2)
     for k in range(30):
         with torch.no_grad():
             out = a_plain(x[k])

@@ -47,6 +47,14 @@ def check_out(ap, a, world: int) -> Path:
     return out
 
 
+def command_line(argv: list[str] | None) -> str:
+    """The command as typed (recorded in DIR/xadap.pt's meta)."""
+    import shlex
+
+    args = sys.argv[1:] if argv is None else argv
+    return " ".join(shlex.quote(x) for x in ["python", "train/xadap.py", *args])
+
+
 def build_parser() -> argparse.ArgumentParser:
     from policies.xadap.training import TrainConfig
 
@@ -71,25 +79,27 @@ def build_parser() -> argparse.ArgumentParser:
                     help="give that wind the evaluation's Dryden gusts")
     ap.add_argument("--compile_sim", action=argparse.BooleanOptionalAction, default=d.compile_sim,
                     help="step phase 1's simulator through torch.compile (default: on; eager where it fails)")
-    ap.add_argument("--rate_damping", type=float, default=d.rate_damping, metavar="C",
-                    help="roll/pitch rate damping written into DIR/xadap.pt (control periods; the shipped file: 4)")
     ap.add_argument("--threads", type=int, default=min(os.cpu_count() or 1, 8),
                     help="torch CPU threads (default: every core, at most 8; 1 is fastest on a busy box)")
     return ap
 
 
-@run_guard.cli_main("train/xadap.py")
-def main(argv: list[str] | None = None) -> int:
+def config_from_args(a):
+    """The `TrainConfig` of parsed arguments (ValueError for a bad value)."""
     from policies.xadap.training import TrainConfig
 
+    return TrainConfig(num_envs=a.num_envs, iterations=a.iterations, adaptation_steps=a.adaptation_steps,
+                       adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
+                       motor_noise_gain=tuple(a.motor_noise_gain), wind_prob=a.wind_prob, wind_gusts=a.wind_gusts,
+                       compile_sim=a.compile_sim)
+
+
+@run_guard.cli_main("train/xadap.py")
+def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     a = ap.parse_args(argv)
     try:
-        cfg = TrainConfig(num_envs=a.num_envs, iterations=a.iterations, adaptation_steps=a.adaptation_steps,
-                          adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
-                          motor_noise_gain=tuple(a.motor_noise_gain), wind_prob=a.wind_prob,
-                          wind_gusts=a.wind_gusts, compile_sim=a.compile_sim,
-                          rate_damping=a.rate_damping)
+        cfg = config_from_args(a)
     except ValueError as e:
         ap.error(str(e))
     from policies.xadap.training import distributed_device
@@ -124,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with run_guard.handle_signals():
             summary = train(cfg, out, phases, resume=a.resume, export_to=Path(a.export_to) if a.export_to else None,
-                            rank=rank, world_size=world)
+                            rank=rank, world_size=world, command=command_line(argv))
     except ValueError as e:
         print(f"{ap.prog}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2

@@ -10,6 +10,9 @@ and a factory of the observation builder, an `Observer` made once per task:
     observer(task, ref) -> [B, obs_dim] the policy observation now (task.sim, task.prev_action,
                                         task.episode_length_buf, task.fresh [B] bool: envs not observed since
                                         their reset; ref: the reference `FlatRef` now)
+    observer(task, ref, rows)           the same after a partial reset between steps (`QuadTask.reset_envs`):
+                                        only the envs of the bool mask rows [B] are new; the observer must
+                                        leave the state of the others as it was (the task keeps their rows)
     observer.tracking_errors(task, specific_force) -> dict   after a step: the errors [B] of the commands the
                                         policy follows, by name ("rate_error", "yaw_rate_error",
                                         "thrust_error"), each rewarded by its `RewardWeights` term; {} if none.
@@ -28,7 +31,7 @@ from torch import Tensor
 class Observer(Protocol):
     def reset(self, put: Callable[[Tensor, Tensor], Tensor], n: int, generator) -> None: ...
 
-    def __call__(self, task: Any, ref: Any) -> Tensor: ...
+    def __call__(self, task: Any, ref: Any, rows: Tensor | None = None) -> Tensor: ...
 
     def tracking_errors(self, task: Any, specific_force: Tensor) -> dict[str, Tensor]: ...
 

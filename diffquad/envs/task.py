@@ -249,14 +249,17 @@ class QuadTask:
         return self._observe()
 
     def reset_envs(self, mask: Tensor) -> dict[str, Tensor]:
-        """Restart the envs of the bool mask [B] only; returns the observations of the whole batch."""
+        """Restart the envs of the bool mask [B] only; returns the observations of the whole batch (those of the
+        other envs as after the last step: their observer state and history do not advance)."""
         self._reset_envs(mask)
-        return self._observe()
+        return self._observe(rows=mask)
 
     # ------------------------------------------------------------------ observation
-    def _observe(self, after_step: tuple[FlatRef, Tensor, Tensor | None] | None = None) -> dict[str, Tensor]:
+    def _observe(self, after_step: tuple[FlatRef, Tensor, Tensor | None] | None = None,
+                 rows: Tensor | None = None) -> dict[str, Tensor]:
         """after_step: (reference, rotation matrix, rows reset since) of `step`'s post-step state: only the rows
-        reset since (an index tensor: the CPU) are evaluated again."""
+        reset since (an index tensor: the CPU) are evaluated again. rows (bool [B]): only those envs get a new
+        "policy" observation and history entry (a partial reset between steps); the others keep theirs."""
         sim = self.sim
         s = sim.state
         if after_step is not None and after_step[2] is not None and after_step[2].dtype != torch.bool:
@@ -267,7 +270,10 @@ class QuadTask:
         else:
             ref = self.traj(sim.t)
             R = quat_to_rotmat(s.quat)
-        obs = self.observer(self, ref)
+        if rows is None:
+            obs = self.observer(self, ref)
+        else:
+            obs = torch.where(rows[:, None], self.observer(self, ref, rows), self._obs["policy"])
         self.fresh = torch.zeros_like(self.fresh)
         critic = torch.cat((s.pos - ref.pos, s.vel - ref.vel, R[..., :, 2], s.rotor / sim.params.omega_max[:, None]), -1)
         out = {"policy": obs}
@@ -275,7 +281,8 @@ class QuadTask:
             out["priv"] = self.priv
         out["critic"] = critic
         if self.history is not None:
-            self.history = torch.cat((self.history[:, 1:], obs[:, None]), 1)
+            pushed = torch.cat((self.history[:, 1:], obs[:, None]), 1)
+            self.history = pushed if rows is None else torch.where(rows[:, None, None], pushed, self.history)
             out["history"] = self.history.reshape(self.num_envs, -1)
         self._obs = out
         return out

@@ -35,7 +35,7 @@ class Observer:
     def reset(self, put, n: int, generator) -> None:
         pass
 
-    def __call__(self, task, ref) -> Tensor:
+    def __call__(self, task, ref, rows=None) -> Tensor:  # stateless: a partial reset's rows need no care
         return observation(task.sim.state, ref)
 
     def tracking_errors(self, task, specific_force: Tensor) -> dict[str, Tensor]:

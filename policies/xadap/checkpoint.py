@@ -1,14 +1,15 @@
 """The xadap checkpoint file (`xadap.pt`): the deployable policy with its normaliser, and how it was made.
 
-Format: a `torch.save` dict {"format": "diffquad-xadap", "version": 1, "architecture": {history, head_hidden,
-state_hidden, channels}, "outer_loop": TiltPrioritizedLoop fields, "dt": control period (s), "latent_every":
-the adaptation latent's refresh period (control periods), "drag_compensation": whether the deployed outer loop
-cancels the accelerometer's in-plane specific force (`XAdapController`), "integral_gain": the outer loop's
-integral action (3 gains, 1/s³; absent: none), "rate_damping": the rate-damping term c of the policy's rate
-command (control periods, `policies.xadap.network.damp_rate_command`; absent: 0), "state_dict": the
-`XAdapPolicy` weights, "meta": free-form training facts}. `load_policy` refuses anything else with a
-ValueError naming the file and what is wrong (missing file, a folder, not a torch file, the TorchScript
-export, another format or version, weights that do not fit the architecture, non-finite weights).
+Format: a `torch.save` dict {"format": "diffquad-xadap", "version": 2, "architecture": {history, head_hidden,
+state_hidden, channels, obs_dim}, "outer_loop": the `TiltPrioritizedLoop` fields (gains, integral action, drag
+compensation), "dt": control period (s), "latent_every": the adaptation latent's refresh period (control
+periods), "command_every": the outer loop's command hold (periods), "accel_cutoff_hz": the observation's
+specific-force low-pass (Hz), "state_dict": the `XAdapPolicy` weights, "meta": how it was made (train/xadap.py:
+the command, the commit, torch's version, wall times, the `TrainConfig`)}. Every deployment setting is the
+training's: `XAdapController` flies the file's outer loop, hold and refresh and offers no override.
+`load_policy` refuses anything else with a ValueError naming the file and what is wrong (missing file, a
+folder, not a torch file, the TorchScript export, another format or version — version 1 files have 12
+observations and deployment-only terms, weights that do not fit the architecture, non-finite weights).
 """
 
 from __future__ import annotations
@@ -20,28 +21,22 @@ from typing import Any
 
 import torch
 
-from policies.xadap.network import XAdapPolicy, check_rate_damping
+from policies.xadap.interface import ACCEL_CUTOFF_HZ, COMMAND_EVERY, OBS_DIM
+from policies.xadap.network import XAdapPolicy
 from policies.xadap.outer_loop import TiltPrioritizedLoop
 
 FORMAT = "diffquad-xadap"
-VERSION = 1
-#: integral gain (1/s³, world x, y, z) of the deployed outer loop written into new checkpoints (files without
-#: the key fly without integral action); Routh-Hurwitz with the loop's k_p, k_d: k_i < k_p k_d (20, 270)
-DEFAULT_INTEGRAL_GAIN = (4.0, 4.0, 20.0)
-#: rate damping c (control periods) written into new checkpoints (files without the key fly with 0): the policy
-#: sees the roll/pitch rate command Ω_cmd − c (Ω_k − Ω_k−1). The best c belongs to the weights: the shipped file
-#: carries 4 (measured on its weights); 2 is what every policy of the default command measured so far flies within
-#: the no-disturbance heading bar with (at 4 one of them gave 2.29°; docs/xadap.md, "Rate damping")
-DEFAULT_RATE_DAMPING = 2.0
+VERSION = 2
 #: the shipped, trained policy
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "xadap.pt"
 
 
 def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPrioritizedLoop, dt: float,
-                meta: dict[str, Any] | None = None, latent_every: int = 1, drag_compensation: bool = True,
-                integral_gain: tuple[float, float, float] = DEFAULT_INTEGRAL_GAIN,
-                rate_damping: float = DEFAULT_RATE_DAMPING) -> Path:
+                meta: dict[str, Any] | None = None, latent_every: int = 1, command_every: int = COMMAND_EVERY,
+                accel_cutoff_hz: float = ACCEL_CUTOFF_HZ) -> Path:
     """Write `policy` (weights on the CPU) to `path` (parent folders are created; the file appears whole)."""
+    if not isinstance(outer, TiltPrioritizedLoop):
+        raise ValueError(f"outer must be a TiltPrioritizedLoop, got {type(outer).__name__}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     head = tuple(m.out_features for m in policy.head if isinstance(m, torch.nn.Linear))[:-1]
@@ -49,10 +44,9 @@ def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPriorit
     blob = {
         "format": FORMAT, "version": VERSION,
         "architecture": {"history": policy.history, "head_hidden": list(head), "state_hidden": list(state),
-                         "channels": policy.channels},
+                         "channels": policy.channels, "obs_dim": OBS_DIM},
         "outer_loop": dataclasses.asdict(outer), "dt": float(dt), "latent_every": int(latent_every),
-        "drag_compensation": bool(drag_compensation), "integral_gain": [float(v) for v in integral_gain],
-        "rate_damping": check_rate_damping(rate_damping),
+        "command_every": int(command_every), "accel_cutoff_hz": float(accel_cutoff_hz),
         "state_dict": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
         "meta": dict(meta or {}),
     }
@@ -63,36 +57,10 @@ def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPriorit
 
 
 def deployment_settings(blob: dict[str, Any]) -> dict[str, Any]:
-    """The deployment settings of a loaded file, as `save_policy` keywords: latent_every, drag_compensation,
-    integral_gain, rate_damping (where an older file lacks a key: 1 period, off, no integral action, 0)."""
-    return {"latent_every": int(blob.get("latent_every", 1)),
-            "drag_compensation": bool(blob.get("drag_compensation", False)),
-            "integral_gain": tuple(float(v) for v in blob.get("integral_gain", (0.0, 0.0, 0.0))),
-            "rate_damping": float(blob.get("rate_damping", 0.0))}
-
-
-def rewrite_deployment(checkpoint: str | os.PathLike, out: str | os.PathLike, note: str = "",
-                       outer: TiltPrioritizedLoop | None = None, **settings: Any) -> Path:
-    """A copy of `checkpoint` at `out` with the deployment settings in `settings` (`save_policy` keywords:
-    latent_every, drag_compensation, integral_gain, rate_damping) replaced, and the outer loop by `outer`
-    where given; the weights unchanged; `meta.deployment_rewrites` records each change with `note`."""
-    allowed = list(deployment_settings({}))
-    unknown = sorted(set(settings) - set(allowed))
-    if unknown:
-        raise ValueError(f"unknown deployment setting(s) {unknown}; allowed: {', '.join(allowed)}")
-    policy, loop, blob = load_policy(checkpoint)
-    old = deployment_settings(blob)
-    new = {**old, **settings}
-    change = {k: {"from": _jsonable(old[k]), "to": _jsonable(new[k])} for k in settings}
-    if outer is not None and outer != loop:
-        change["outer_loop"] = {"from": dataclasses.asdict(loop), "to": dataclasses.asdict(outer)}
-    meta = dict(blob.get("meta", {}))
-    meta["deployment_rewrites"] = [*meta.get("deployment_rewrites", []), {"change": change, "note": note}]
-    return save_policy(out, policy, loop if outer is None else outer, float(blob["dt"]), meta, **new)
-
-
-def _jsonable(v: Any) -> Any:
-    return list(v) if isinstance(v, tuple) else v
+    """The deployment settings of a loaded file, as `save_policy` keywords: latent_every, command_every,
+    accel_cutoff_hz."""
+    return {"latent_every": int(blob["latent_every"]), "command_every": int(blob["command_every"]),
+            "accel_cutoff_hz": float(blob["accel_cutoff_hz"])}
 
 
 def _is_torchscript(path: Path) -> bool:
@@ -129,14 +97,20 @@ def load_policy(path: str | os.PathLike | None = None) -> tuple[XAdapPolicy, Til
             "actor_state_dict" in blob else ""
         raise ValueError(f"xadap checkpoint {str(path)!r} is not a {FORMAT!r} file (got {what!r}){hint}")
     if blob.get("version") != VERSION:
-        raise ValueError(f"xadap checkpoint {str(path)!r} has version {blob.get('version')!r}; this code reads {VERSION}")
+        old = " (a version-1 file: 12 observations and deployment-only outer-loop terms; retrain it with " \
+              "train/xadap.py)" if blob.get("version") == 1 else ""
+        raise ValueError(f"xadap checkpoint {str(path)!r} has version {blob.get('version')!r}; this code reads "
+                         f"{VERSION}{old}")
     try:
         arch = blob["architecture"]
+        if int(arch["obs_dim"]) != OBS_DIM:
+            raise ValueError(f"it has {arch['obs_dim']} observations, this code {OBS_DIM}")
         policy = XAdapPolicy(history=int(arch["history"]), head_hidden=tuple(arch["head_hidden"]),
                              state_hidden=tuple(arch["state_hidden"]), channels=int(arch["channels"]))
         policy.load_state_dict(blob["state_dict"])
         outer = TiltPrioritizedLoop(**{k: tuple(v) if isinstance(v, list) else v for k, v in blob["outer_loop"].items()})
         float(blob["dt"])
+        deployment_settings(blob)
     except (KeyError, TypeError, RuntimeError, ValueError) as e:
         raise ValueError(f"xadap checkpoint {str(path)!r} does not match the xadap architecture: {e}") from None
     bad = [k for k, v in policy.state_dict().items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
@@ -147,5 +121,4 @@ def load_policy(path: str | os.PathLike | None = None) -> tuple[XAdapPolicy, Til
     return policy, outer, blob
 
 
-__all__ = ["DEFAULT_CHECKPOINT", "DEFAULT_RATE_DAMPING", "FORMAT", "VERSION", "deployment_settings", "load_policy",
-           "rewrite_deployment", "save_policy"]
+__all__ = ["DEFAULT_CHECKPOINT", "FORMAT", "VERSION", "deployment_settings", "load_policy", "save_policy"]

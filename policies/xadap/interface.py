@@ -1,9 +1,10 @@
 """xadap's observation and action conventions: sizes, the observation layout, the action mix, the privileged
 vector. Pure functions of tensors (no state); `policies.xadap.step` builds the stateful step on them.
 
-Observation "policy" (12): body rates Ω (3, rad/s, body), specific force along body z through a 2nd-order
+Observation "policy" (15): body rates Ω (3, rad/s, body), specific force along body z through a 2nd-order
 Butterworth at `ACCEL_CUTOFF_HZ` (1, m/s²), commanded body rates (3, rad/s), commanded mass-normalised thrust
-(1, m/s²), previous per-rotor action (4). Action: the head's u = (collective, roll, pitch, yaw), mixed by a
+(1, m/s²), previous per-rotor action (4), the body rates' change over the last period ΔΩ = Ω_k − Ω_k−1 (3,
+rad/s; 0 on an env's first period): what lets the learned rate loop damp the attitude on slow motors. Action: the head's u = (collective, roll, pitch, yaw), mixed by a
 fixed X-layout sign pattern into per-rotor actions a ∈ [−1, 1] (`mix_actions`), which the task and the
 controller turn into rotor speeds ω = ω_max sqrt((a + 1)/2) (`diffquad.envs.task.action_to_rotor_speeds`).
 """
@@ -17,16 +18,15 @@ from diffquad.core.constants import GRAVITY
 from diffquad.core.disturbance import Disturbances
 from diffquad.core.params import QuadParams, attach_point_mass
 
-OBS_DIM = 12
+OBS_DIM = 15
 PRIV_DIM = 29
 NUM_ACTIONS = 4
 #: the outer loop's command is held for this many control periods (50 Hz at dt = 0.01 s, as the original)
 COMMAND_EVERY = 2
 #: cut-off of the specific-force low-pass of the observation (Hz)
 ACCEL_CUTOFF_HZ = 30.0
-#: where `policy_observation` puts the body rates Ω (3 columns from here) and the commanded body rates Ω_cmd
+#: where `policy_observation` puts the body rates Ω (3 columns from here)
 OBS_RATES_AT = 0
-OBS_RATE_CMD_AT = 4
 
 #: policy output u (collective, roll, pitch, yaw) → per-rotor action a = MIX u (X layout: rotor 1 front-left,
 #: 2 front-right, 3 back-right, 4 back-left; yaw reaction signs +, −, +, −); differential parts at half scale
@@ -46,9 +46,10 @@ def apply_mix(u: Tensor, mix: Tensor) -> Tensor:
 
 
 def policy_observation(omega: Tensor, accel_z: Tensor, rate_cmd: Tensor, thrust_cmd: Tensor,
-                       prev_action: Tensor) -> Tensor:
-    """The 12 policy inputs [B,12]: Ω (3), filtered specific force z (1), Ω_cmd (3), thrust_cmd (1), a_prev (4)."""
-    return torch.cat((omega, accel_z[:, None], rate_cmd, thrust_cmd[:, None], prev_action), -1)
+                       prev_action: Tensor, rate_change: Tensor) -> Tensor:
+    """The 15 policy inputs [B,15]: Ω (3), filtered specific force z (1), Ω_cmd (3), thrust_cmd (1), a_prev (4),
+    ΔΩ (3)."""
+    return torch.cat((omega, accel_z[:, None], rate_cmd, thrust_cmd[:, None], prev_action, rate_change), -1)
 
 
 def privileged_vector(true: QuadParams, d: Disturbances, wind: Tensor | None = None) -> Tensor:
@@ -75,5 +76,5 @@ def privileged_vector(true: QuadParams, d: Disturbances, wind: Tensor | None = N
     return torch.cat(cols, -1)
 
 
-__all__ = ["ACCEL_CUTOFF_HZ", "COMMAND_EVERY", "MIX", "NUM_ACTIONS", "OBS_DIM", "OBS_RATES_AT", "OBS_RATE_CMD_AT",
+__all__ = ["ACCEL_CUTOFF_HZ", "COMMAND_EVERY", "MIX", "NUM_ACTIONS", "OBS_DIM", "OBS_RATES_AT",
            "PRIV_DIM", "apply_mix", "mix_actions", "policy_observation", "privileged_vector"]

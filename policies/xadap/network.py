@@ -1,10 +1,10 @@
 """The xadap networks (pure torch; no rsl-rl needed at deployment).
 
 Architecture (after the deployed original of Zhang et al., T-RO 2025, sized for a 2-core CPU budget):
-  state encoder  12 normalised observations → 128 → 128 → 8, tanh (as the original);
+  state encoder  15 normalised observations → 128 → 128 → 8, tanh (as the original);
   latent z (8)   phase 1: privileged encoder 29 → 64 → 8, tanh (the true vehicle and disturbances);
                  phase 2 / deployed: `AdaptationEncoder` of the last `history` observations (RMA's
-                 state-history encoder as in the original: per step Linear 12→C + tanh, Conv1d C channels
+                 state-history encoder as in the original: per step Linear 15→C + tanh, Conv1d C channels
                  (kernel 8 stride 4, 5/1, 5/1, LeakyReLU), flatten, Linear → 8, tanh), with C = 16 channels
                  over 50 steps (0.5 s) instead of 32 over 100 (1 s): 8× cheaper per step, so the deployed
                  policy costs about as much as the classical controllers in the evaluation loop;
@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from policies.xadap.interface import MIX, NUM_ACTIONS, OBS_DIM, OBS_RATE_CMD_AT, OBS_RATES_AT, PRIV_DIM, apply_mix
+from policies.xadap.interface import MIX, NUM_ACTIONS, OBS_DIM, PRIV_DIM, apply_mix
 
 LATENT_DIM = 8
 NORM_EPS = 1e-2
@@ -59,7 +59,7 @@ class Normalizer(nn.Module):
 
 
 class AdaptationEncoder(nn.Module):
-    """History [B, H, 12] (normalised, oldest first) → latent [B, 8]."""
+    """History [B, H, 15] (normalised, oldest first) → latent [B, 8]."""
 
     def __init__(self, history: int = 50, channels: int = 16) -> None:
         super().__init__()
@@ -85,34 +85,8 @@ class AdaptationEncoder(nn.Module):
         return self.out(self.conv(e).flatten(1))
 
 
-def check_rate_damping(c: object, name: str = "rate_damping") -> float:
-    """`c` as a float if it is a rate damping `damp_rate_command` takes (a finite number ≥ 0, control
-    periods); otherwise a ValueError naming `name` and the value."""
-    if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0.0 <= c < float("inf"):
-        raise ValueError(f"{name} must be a finite number ≥ 0 (control periods), got {c!r}")
-    return float(c)
-
-
-def damp_rate_command(obs: Tensor, prev_omega: Tensor, damping: float, rates_at: int = OBS_RATES_AT,
-                      cmd_at: int = OBS_RATE_CMD_AT) -> Tensor:
-    """Observations [B,12] whose commanded roll and pitch rates are Ω_cmd − c (Ω − Ω_prev) (x, y body axes;
-    the yaw-rate command unchanged), with c = `damping` (control periods, ≥ 0) and prev_omega [B,3] the
-    previous period's body rates (rad/s, body axes).
-
-    The deployed rate-damping term (`XAdapController`, the checkpoint's `rate_damping`): the policy sees body
-    rates but no rate derivative, so its learned rate loop acts on Ω_cmd − Ω alone; the difference adds
-    c · dt · dΩ/dt, a derivative (phase-lead) term of c periods, which on slow motors (τ_m 72 ms) damps the
-    tilt jitter that rotor-speed noise drives. On yaw it only amplified the noise into heading error (the
-    5-ms-motor Crazyflie under motor noise: 2° → 11°), so yaw is left out (docs/xadap.md). c = 0 returns `obs`
-    itself."""
-    if damping == 0.0:
-        return obs
-    cmd = obs[:, cmd_at:cmd_at + 2] - damping * (obs[:, rates_at:rates_at + 2] - prev_omega[:, :2])
-    return torch.cat((obs[:, :cmd_at], cmd, obs[:, cmd_at + 2:]), -1)
-
-
 class XAdapPolicy(nn.Module):
-    """The deployed policy: (observation [B,12], history [B,H,12]) → action [B,4] in [−1, 1], deterministic."""
+    """The deployed policy: (observation [B,15], history [B,H,15]) → action [B,4] in [−1, 1], deterministic."""
 
     def __init__(self, history: int = 50, head_hidden: tuple[int, ...] = (128, 128),
                  state_hidden: tuple[int, ...] = (128, 128), channels: int = 16) -> None:
@@ -128,7 +102,7 @@ class XAdapPolicy(nn.Module):
         return self.adaptation(self.normalizer(hist))
 
     def embed(self, obs: Tensor) -> Tensor:
-        """The adaptation encoder's per-step embedding [..., C] of raw observations [..., 12]."""
+        """The adaptation encoder's per-step embedding [..., C] of raw observations [..., 15]."""
         return self.adaptation.embed(self.normalizer(obs))
 
     def output(self, obs: Tensor, z: Tensor) -> Tensor:
@@ -140,5 +114,5 @@ class XAdapPolicy(nn.Module):
         return apply_mix(self.output(obs, self.latent(hist)), self.mix)
 
 
-__all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "XAdapPolicy", "check_rate_damping", "damp_rate_command", "mlp",
+__all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "XAdapPolicy", "mlp",
            "priv_encoder", "state_encoder"]

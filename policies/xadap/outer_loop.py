@@ -1,9 +1,10 @@
-"""Tilt-prioritised position controller: the outer loop of `xadap` (facts of the deployed original, issue 10).
+"""xadap's outer loop: tilt-prioritised position control with integral action and drag compensation.
 
 World z up, gravity (0, 0, −g), quaternions (w, x, y, z) body → world. From the reference flat outputs and
-the state, at the outer-loop rate (50 Hz in the original):
+the state, every control period:
 
-    a = ẍ_d + k_p∘(x_d − x) + k_d∘(v_d − v) + g e3                  proper acceleration command (m/s², world)
+    d = LP(R f_xy) − k_i∘∫(x_d − x) dt                             disturbance estimate (m/s², world)
+    a = ẍ_d + k_p∘(x_d − x) + k_d∘(v_d − v) + g e3 − d             proper acceleration command (m/s², world)
     a_z ≥ min_vertical (0.5 g),  ‖a‖ ≤ max_acc (20 m/s²: the horizontal part is scaled down first)
     thrust_cmd = ‖a‖                                                 mass-normalised collective thrust (m/s²)
     R_des = [x_d, y_d, z_d],  z_d = a/‖a‖,  y_d ∥ z_d × (cos ψ_d, sin ψ_d, 0),  x_d = y_d × z_d
@@ -11,38 +12,19 @@ the state, at the outer-loop rate (50 Hz in the original):
     Ω_cmd,xy = (2/τ_rp) (w x − y z, w y + x z) / √(w² + z²),   Ω_cmd,z = (2/τ_yaw) z / √(w² + z²)
 
 (the reduced-attitude split of Brescianini & D'Andrea, "Tilt-prioritized quadrocopter attitude control",
-IEEE TCST 2020). With `rate_feedforward` (our addition; the original's loop is feedback only) the body rates
+IEEE TCST 2020). f_xy is the accelerometer's in-plane specific force (body x, y; z zeroed), rotated to world
+axes and low-passed at `drag_filter_hz` (first order): the drag and external force the loop has no model of
+(`drag_compensation`). The integral ∫(x_d − x) dt is clipped per axis so that k_i ∫ stays within
+± `max_integral_acc` (anti-windup); it removes the steady offset a constant force or a misjudged vehicle leaves
+behind a PD loop (Routh–Hurwitz with k_p, k_d: k_i < k_p k_d per axis). With `rate_feedforward` the body rates
 of the reference's own motion are added, the differential-flatness feed-forward of Mellinger & Kumar (ICRA
 2011): h = (j_d − (z_d·j_d) z_d)/‖a‖, Ω_ff = Rᵀ R_des (−h·y_d, h·x_d, ψ̇_d z_d·e3), with j_d the reference
-jerk. Without it the commanded tilt lags the reference by the attitude time constant plus the inner loop's, which
-on a circle of radius r and angular rate w leaves an acceleration error ≈ τ r w³ (≈ 0.1 m of position error
-for a Crazyflie with τ_m 0.07 s on the 2 m, 0.2 Hz circle). Gains k_d (4, 4, 9) 1/s and τ_rp 0.05 s as the
-original; τ_yaw 0.3 s instead of its 1 s (with 1 s our policy's small yaw-rate bias left ≈ 26° of heading
-error). k_p (5, 5, 30) 1/s² as the original: the training's commands use it. The trained policy flies with
-`DEPLOYED_KP` (8, 8, 30) instead (train/xadap.py writes it into the checkpoint): the learned inner loop leaves
-a small acceleration error δa (on the clean Crazyflie circle its thrust ran 5.6 % over the command), and on a
-circle of angular rate w the PD loop turns it into a position error |δa| / |k_p − w² + i k_d w|, so 5 → 8
-shrinks that error 1.3×; measured on four trained policies it cut the RMSE by 20–25 % (docs/xadap.md). k_d stays,
-since the velocity feedback carries the motor noise (k_d 5 raised the heavy quad's noisy circle error); the
-commands stay at 5 in training, since the one run trained with 8 missed the heading bar (2.8°). It needs no
-vehicle parameters (everything is per unit mass), so the same loop serves every vehicle. No host syncs.
+jerk. Gains k_d (4, 4, 9) 1/s and τ_rp 0.05 s as the original xadap; k_p (8, 8, 30) 1/s² (the original: 5 in
+x, y); τ_yaw 0.3 s (the original: 1 s). Everything is per unit mass, so the same loop serves every vehicle.
 
-Rate-jitter schedule (our addition, on the loop of L, the file shipped before the current one, whose weights the
-shipped file keeps; the shipped file replaces it by the rate damping of `policies.xadap.network.damp_rate_command`;
-`tau_rp_jittery` None turns it off, as in training's commands, in the loop train/xadap.py writes and in the
-shipped file): the loop softens τ_rp from 0.05 s towards
-`DEPLOYED_TAU_RP_JITTERY` (0.08 s) as the measured rate jitter (`policies.xadap.controller.RateJitter`,
-rad/s) rises through `jitter_band`. Under the `paper` motor noise the Crazyflie's 72-ms motors let the
-rotor-speed noise build up, its tilt spikes past 60° and the stiff attitude loop loses it (L's weights undamped
-with a fixed τ_rp: circle 99 % success, 0.30 m; K, the file before it: 96 %); a fixed softer τ_rp saves those
-flights but its attitude lag costs every clean flight (K, τ_rp 0.07 s: `clean` no disturbance 0.037 → 0.052 m).
-The jitter tells the two apart (with L's weights undamped, after the first second, 5th–95th percentile: 0.003–0.05
-rad/s on `clean` random flights, 0.16–0.21 on the paper's vehicle and 0.19–0.24 on the heavy quad under the
-noise, 0.29–0.38 on the Crazyflie under it), so the band leaves those clean and calm noisy flights at 0.05 s.
-The band is read off the policy's own calm flights (`policies.xadap.jitter_band`, train/jitter_band.py): the
-default (0.21, 0.29) rad/s is L's. The jitter includes the policy's own dither: L's on the Hummingbird (0.26–0.36 rad/s under the noise, 0.22–0.29 without) and on the clean Crazyflie
-circle (0.12–0.23) enters the band, where it costs the Hummingbird 0.041 → 0.046 m; the default command's
-policy (run I), which tracks the Hummingbird less well, loses more there (docs/xadap.md).
+`TiltPrioritizedLoop` is the loop's settings and its stateless law; `OuterLoop` holds the filter and the
+integral of a batch and is what both the training task (`policies.xadap.step.TaskObserver`) and the deployed
+`XAdapController` run, so the commands a policy is trained on are those it flies with. No host syncs.
 """
 
 from __future__ import annotations
@@ -52,8 +34,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from diffquad.control.filters import FirstOrderLowPass
 from diffquad.core.constants import GRAVITY
-from diffquad.core.rotation import quat_conj, quat_mul, quat_rotate_inverse, rotmat_to_quat
+from diffquad.core.rotation import quat_conj, quat_mul, quat_rotate, quat_rotate_inverse, rotmat_to_quat
 from diffquad.core.state import QuadState
 
 
@@ -61,46 +44,35 @@ from diffquad.core.state import QuadState
 class TiltPrioritizedLoop:
     """Callable (state [B], ref FlatRef [B]) → (thrust_cmd [B] m/s², rate_cmd [B,3] rad/s body)."""
 
-    kp: tuple[float, float, float] = (5.0, 5.0, 30.0)
+    kp: tuple[float, float, float] = (8.0, 8.0, 30.0)
     kd: tuple[float, float, float] = (4.0, 4.0, 9.0)
     tau_rp: float = 0.05
     tau_yaw: float = 0.3
     max_acc: float = 20.0
     min_vertical: float = 0.5 * GRAVITY
     rate_feedforward: bool = True
-    tau_rp_jittery: float | None = None
-    jitter_band: tuple[float, float] = (0.21, 0.29)
-    jitter_time_constant: float = 0.3
+    integral_gain: tuple[float, float, float] = (4.0, 4.0, 20.0)
+    max_integral_acc: float = 3.0
+    drag_compensation: bool = True
+    drag_filter_hz: float = 5.0
 
     def __post_init__(self) -> None:
-        for name in ("tau_rp", "tau_yaw", "max_acc", "min_vertical", "jitter_time_constant"):
+        for name in ("tau_rp", "tau_yaw", "max_acc", "min_vertical", "max_integral_acc", "drag_filter_hz"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and v > 0):
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 < v < float("inf")):
                 raise ValueError(f"TiltPrioritizedLoop.{name} must be a positive number, got {v!r}")
         if self.min_vertical >= self.max_acc:
             raise ValueError("TiltPrioritizedLoop.min_vertical must be below max_acc")
-        v = self.tau_rp_jittery
-        if v is not None and not (isinstance(v, (int, float)) and v > 0):
-            raise ValueError(f"TiltPrioritizedLoop.tau_rp_jittery must be None or a positive number, got {v!r}")
-        lo, hi = self.jitter_band
-        if not (0 <= lo < hi < float("inf")):
-            raise ValueError(f"TiltPrioritizedLoop.jitter_band must be (low, high) with 0 ≤ low < high, "
-                             f"got {self.jitter_band!r}")
+        for name in ("kp", "kd", "integral_gain"):
+            v = getattr(self, name)
+            ok = isinstance(v, (tuple, list)) and len(v) == 3 and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x < float("inf") for x in v)
+            if not ok:
+                raise ValueError(f"TiltPrioritizedLoop.{name} must be three numbers ≥ 0, got {v!r}")
 
-    def scheduled_tau_rp(self, jitter: Tensor) -> Tensor | None:
-        """Roll/pitch time constant [B] (s) at the measured rate jitter [B] (rad/s, `RateJitter`): tau_rp at or
-        below jitter_band's low end, tau_rp_jittery at or above its high end, linear between. None when the
-        loop has no schedule (tau_rp_jittery None)."""
-        if self.tau_rp_jittery is None:
-            return None
-        lo, hi = self.jitter_band
-        f = ((jitter - lo) / (hi - lo)).clamp(0.0, 1.0)
-        return self.tau_rp + (self.tau_rp_jittery - self.tau_rp) * f
-
-    def __call__(self, state: QuadState, ref, disturbance: Tensor | None = None,
-                 tau_rp: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """disturbance [B,3] (m/s², world): an estimate of the non-thrust specific force to cancel (None: 0);
-        tau_rp [B] (s): a per-env roll/pitch time constant (e.g. `scheduled_tau_rp`; None: the field's)."""
+    def __call__(self, state: QuadState, ref, disturbance: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """The PD law with the disturbance estimate d [B,3] (m/s², world) to cancel (None: 0); `OuterLoop`
+        computes d from the filtered specific force and the integral."""
         dev, dt = state.pos.device, state.pos.dtype
         kp = torch.tensor(self.kp, device=dev, dtype=dt)
         kd = torch.tensor(self.kd, device=dev, dtype=dt)
@@ -125,7 +97,7 @@ class TiltPrioritizedLoop:
         q_e = q_e * torch.where(q_e[:, :1] < 0, -1.0, 1.0).to(dt)
         w, x, y, z = q_e.unbind(-1)
         c = torch.sqrt(w * w + z * z).clamp_min(1e-9)
-        k_rp = 2.0 / (self.tau_rp if tau_rp is None else tau_rp)
+        k_rp = 2.0 / self.tau_rp
         rates = torch.stack((k_rp * (w * x - y * z) / c, k_rp * (w * y + x * z) / c, 2.0 / self.tau_yaw * z / c), -1)
         if self.rate_feedforward:
             h = ref.jerk - (ref.jerk * z_d).sum(-1, keepdim=True) * z_d
@@ -136,17 +108,66 @@ class TiltPrioritizedLoop:
         return thrust, rates
 
 
-#: the x, y, z position gains (1/s²) a trained policy flies with (see the module docstring)
-DEPLOYED_KP = (8.0, 8.0, 30.0)
-#: the roll/pitch time constant (s) of L's loop under strong rate jitter (module docstring)
-DEPLOYED_TAU_RP_JITTERY = 0.08
+class OuterLoop:
+    """The stateful outer loop of a batch of B envs (module docstring): `loop` (a `TiltPrioritizedLoop`), the
+    control period dt (s). `__call__(state, ref, specific_force [B,3] (m/s², body), fresh [B] bool)` advances
+    the drag filter and the integral of every env by one period (an env with `fresh` set starts afresh: empty
+    integral, filter at steady state) and returns the loop's (thrust_cmd [B], rate_cmd [B,3]); `rows` (an
+    index tensor) evaluates the loop on those envs only (the filter and integral still advance for all), and
+    the commands returned are then of those rows. Differentiable; no host syncs."""
+
+    def __init__(self, loop: TiltPrioritizedLoop, batch: int, dt: float, device=None, dtype=torch.float32) -> None:
+        if not isinstance(loop, TiltPrioritizedLoop):
+            raise ValueError(f"loop must be a TiltPrioritizedLoop, got {type(loop).__name__}")
+        kw = {"device": device, "dtype": dtype}
+        self.loop, self.dt = loop, float(dt)
+        self.ki = torch.tensor(loop.integral_gain, **kw)
+        self.use_integral = any(v > 0 for v in loop.integral_gain)
+        self.limit = loop.max_integral_acc / self.ki.clamp_min(1e-9)  # anti-windup bound on ∫e (m s)
+        self.integral = torch.zeros(batch, 3, **kw)  # ∫(x_d − x) dt (m s)
+        self.filter = FirstOrderLowPass(loop.drag_filter_hz, dt, device, dtype)
+
+    def disturbance(self, state: QuadState, ref, specific_force: Tensor, fresh: Tensor) -> Tensor | None:
+        """Advance the filter and the integral one period; the disturbance estimate d [B,3] (None: neither)."""
+        d = None
+        if self.loop.drag_compensation:
+            f = specific_force
+            f_xy = torch.cat((f[:, :2], torch.zeros_like(f[:, 2:])), -1)
+            self.filter.reset(fresh)
+            d = self.filter(quat_rotate(state.quat, f_xy))
+        if self.use_integral:
+            e = ref.pos - state.pos
+            acc = torch.where(fresh[:, None], torch.zeros_like(self.integral), self.integral) + self.dt * e
+            self.integral = torch.minimum(torch.maximum(acc, -self.limit), self.limit)
+            i_acc = self.ki * self.integral
+            d = -i_acc if d is None else d - i_acc
+        return d
+
+    def __call__(self, state: QuadState, ref, specific_force: Tensor, fresh: Tensor,
+                 rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        d = self.disturbance(state, ref, specific_force, fresh)
+        if rows is None:
+            return self.loop(state, ref, d)
+        sub = QuadState.unchecked(*(t[rows] for t in state.as_tuple()))
+        return self.loop(sub, ref[rows], None if d is None else d[rows])
+
+    def state(self) -> tuple:
+        """The per-env state (to restore rows with `restore`)."""
+        return self.integral, self.filter.state, self.filter._fresh
+
+    def restore(self, saved: tuple, keep: Tensor) -> None:
+        """Put back the `saved` state of the envs where the bool mask `keep` [B] is set."""
+        self.integral = torch.where(keep[:, None], saved[0], self.integral)
+        self.filter.state, self.filter._fresh = restore_filter(saved[1:], (self.filter.state, self.filter._fresh), keep)
 
 
-def deployed_loop(jitter_schedule: bool = False) -> TiltPrioritizedLoop:
-    """The outer loop a trained policy flies with: the training's loop with `DEPLOYED_KP`; with
-    `jitter_schedule` also the rate-jitter schedule of τ_rp up to `DEPLOYED_TAU_RP_JITTERY` over the default
-    `jitter_band` (measured for L, whose weights the shipped file keeps; train/xadap.py writes the loop without it)."""
-    return TiltPrioritizedLoop(kp=DEPLOYED_KP, tau_rp_jittery=DEPLOYED_TAU_RP_JITTERY if jitter_schedule else None)
+def restore_filter(saved: tuple, now: tuple, keep: Tensor) -> tuple:
+    """A filter's (state, fresh) with the rows of `keep` [B] bool taken from `saved` (a filter not yet started
+    before: `now` unchanged)."""
+    if saved[0] is None or now[0] is None:
+        return now
+    mb = keep.reshape(-1, *([1] * (now[0].dim() - 1)))
+    return torch.where(mb, saved[0], now[0]), torch.where(keep, saved[1], now[1])
 
 
-__all__ = ["DEPLOYED_KP", "DEPLOYED_TAU_RP_JITTERY", "TiltPrioritizedLoop", "deployed_loop"]
+__all__ = ["OuterLoop", "TiltPrioritizedLoop", "restore_filter"]

@@ -1,13 +1,16 @@
 """The one definition of xadap's control step, shared by training, `XAdapController` and the TorchScript export.
 
 Per control period:
-  1. `XAdapObservation`: the outer loop's mass-normalised thrust and body-rate command is held for
-     `command_every` periods (refreshed on an env's first period after a reset), the specific force along body
-     z goes through the `ACCEL_CUTOFF_HZ` Butterworth, and the 12 observations are assembled
-     (`policy_observation`, with the previous per-rotor action). `QuadTask` builds its "policy" group with it
-     (through `task_spec`), `XAdapController` its policy input.
-  2. `XAdapStep` (an `nn.Module`, TorchScript-compatible: it is what `export_torchscript` scripts): the rate
-     damping of the checkpoint (`damp_rate_command`), the history (the adaptation encoder's per-step
+  0. `policies.xadap.outer_loop.OuterLoop`: the outer loop (drag filter, integral, tilt-prioritised law) turns
+     the reference into a mass-normalised thrust and body-rate command — the same object in training
+     (`TaskObserver`) and deployment (`XAdapController`).
+  1. `XAdapObservation`: that command is held for `command_every` periods (refreshed on an env's first period
+     after a reset), the specific force along body z goes through the `ACCEL_CUTOFF_HZ` Butterworth, and the
+     15 observations are assembled (`policy_observation`, with the previous per-rotor action and the body
+     rates' change ΔΩ). `QuadTask` builds its "policy" group with it (through `task_spec`), `XAdapController`
+     its policy input.
+  2. `XAdapStep` (an `nn.Module`, TorchScript-compatible: it is what `export_torchscript` scripts): the
+     history (the adaptation encoder's per-step
      embeddings, each observation embedded once, in a ring buffer of twice the history length), the latent
      refreshed every `latent_every` calls (the whole batch together) and held between, the head and the action
      mix → per-rotor actions a ∈ [−1, 1] (deterministic). ω = ω_max sqrt((a + 1)/2) gives rotor speeds
@@ -21,33 +24,33 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Optional
 
 import torch
 from torch import Tensor, nn
 
 from diffquad.control.filters import ButterworthLowPass
 from diffquad.core.constants import GRAVITY
-from diffquad.core.state import QuadState
 from diffquad.envs.spec import PolicySpec
 from policies.xadap.interface import (
     ACCEL_CUTOFF_HZ,
     COMMAND_EVERY,
     NUM_ACTIONS,
     OBS_DIM,
-    OBS_RATES_AT,
     PRIV_DIM,
     apply_mix,
     mix_actions,
     policy_observation,
     privileged_vector,
 )
-from policies.xadap.network import LATENT_DIM, XAdapPolicy, check_rate_damping, damp_rate_command
+from policies.xadap.network import LATENT_DIM, XAdapPolicy
+from policies.xadap.outer_loop import OuterLoop, TiltPrioritizedLoop, restore_filter
 
 
 class XAdapObservation:
-    """Stateful builder of the 12 observations of a batch of B envs (step 1 of the module docstring); dt: the
-    control period (s). `thrust_cmd` [B] (m/s²) and `rate_cmd` [B,3] (rad/s, body) are the held commands."""
+    """Stateful builder of the 15 observations of a batch of B envs (step 1 of the module docstring); dt: the
+    control period (s). `thrust_cmd` [B] (m/s²) and `rate_cmd` [B,3] (rad/s, body) are the held commands,
+    `prev_omega` [B,3] the body rates of the last call."""
 
     def __init__(self, batch: int, dt: float, device=None, dtype=torch.float32, command_every: int = COMMAND_EVERY,
                  accel_cutoff_hz: float = ACCEL_CUTOFF_HZ) -> None:
@@ -56,38 +59,49 @@ class XAdapObservation:
         self.command_every = command_every
         self.thrust_cmd = torch.zeros(batch, device=device, dtype=dtype)
         self.rate_cmd = torch.zeros(batch, 3, device=device, dtype=dtype)
+        self.prev_omega = torch.zeros(batch, 3, device=device, dtype=dtype)
         self.filter = ButterworthLowPass(accel_cutoff_hz, dt, device, dtype)
 
     def __call__(self, omega: Tensor, specific_force: Tensor, thrust: Tensor, rates: Tensor, prev_action: Tensor,
                  steps: Tensor, fresh: Tensor) -> Tensor:
-        """Observations [B,12] from the body rates omega [B,3] (rad/s), the specific force [B,3] (m/s², body),
+        """Observations [B,15] from the body rates omega [B,3] (rad/s), the specific force [B,3] (m/s², body),
         the outer loop's command now (thrust [B] m/s², rates [B,3] rad/s), the previous per-rotor action [B,4],
         each env's period index since its reset `steps` [B] and `fresh` [B] bool (its first period since a
-        reset: the command is taken and the filter starts at steady state)."""
+        reset: the command is taken, the filter starts at steady state and ΔΩ is 0)."""
         update = ((steps % self.command_every) == 0) | fresh
         self.thrust_cmd = torch.where(update, thrust, self.thrust_cmd)
         self.rate_cmd = torch.where(update[:, None], rates, self.rate_cmd)
         self.filter.reset(fresh)
         accel_z = self.filter(specific_force[:, 2:3])[:, 0]
-        return policy_observation(omega, accel_z, self.rate_cmd, self.thrust_cmd, prev_action)
+        change = torch.where(fresh[:, None], torch.zeros_like(omega), omega - self.prev_omega)
+        self.prev_omega = omega.clone()
+        return policy_observation(omega, accel_z, self.rate_cmd, self.thrust_cmd, prev_action, change)
+
+    def state(self) -> tuple:
+        """The per-env state (to restore rows with `restore`)."""
+        return self.thrust_cmd, self.rate_cmd, self.prev_omega, self.filter.state, self.filter._fresh
+
+    def restore(self, saved: tuple, keep: Tensor) -> None:
+        """Put back the `saved` state of the envs where the bool mask `keep` [B] is set."""
+        self.thrust_cmd = torch.where(keep, saved[0], self.thrust_cmd)
+        self.rate_cmd = torch.where(keep[:, None], saved[1], self.rate_cmd)
+        self.prev_omega = torch.where(keep[:, None], saved[2], self.prev_omega)
+        self.filter.state, self.filter._fresh = restore_filter(saved[3:], (self.filter.state, self.filter._fresh), keep)
 
 
 class XAdapStep(nn.Module):
-    """Step 2 of the module docstring: `forward(obs [B,12])` → per-rotor actions a [B,4] in [−1, 1] (the head's
+    """Step 2 of the module docstring: `forward(obs [B,15])` → per-rotor actions a [B,4] in [−1, 1] (the head's
     output u [B,4] stays in `u`, the latent [B,8] in `z`). `reset(mask)`: the envs of the bool mask [B] start
-    afresh (empty history, no rate change on their next call); `reset()`: every env, the latent schedule
-    included (a new batch size does the same). latent_every: the latent's refresh period (calls ≥ 1);
-    rate_damping: c ≥ 0 control periods (`damp_rate_command`)."""
+    afresh (empty history); `reset()`: every env, the latent schedule included (a new batch size does the
+    same). latent_every: the latent's refresh period (calls ≥ 1)."""
 
-    def __init__(self, policy: XAdapPolicy, latent_every: int = 1, rate_damping: float = 0.0) -> None:
+    def __init__(self, policy: XAdapPolicy, latent_every: int = 1) -> None:
         super().__init__()
         if isinstance(latent_every, bool) or not isinstance(latent_every, int) or latent_every < 1:
             raise ValueError(f"latent_every must be an integer ≥ 1 (control periods), got {latent_every!r}")
         self.policy = policy
         self.history_len = policy.history
         self.latent_every = latent_every
-        self.rate_damping = check_rate_damping(rate_damping)
-        self.rates_at = OBS_RATES_AT
         self.obs_dim = OBS_DIM
         # ring [B, 2H, C]: slot i and i + H hold the same step, so the window (oldest first) is the view
         # [:, pos : pos + H], with pos the slot the next step overwrites (time-major per env)
@@ -95,8 +109,6 @@ class XAdapStep(nn.Module):
         self.empty = torch.zeros(policy.channels)
         self.pos = 0
         self.calls = 0
-        self.prev_omega = torch.zeros(0, 3)
-        self.fresh = torch.zeros(0, dtype=torch.bool)
         self.z = torch.zeros(0, LATENT_DIM)
         self.u = torch.zeros(0, NUM_ACTIONS)
 
@@ -108,24 +120,16 @@ class XAdapStep(nn.Module):
             return
         if self.ring.shape[0] == mask.shape[0]:
             self.ring = torch.where(mask[:, None, None], self.empty[None, None, :], self.ring)
-            self.fresh = self.fresh | mask
 
     def forward(self, obs: Tensor) -> Tensor:
         B, H = obs.shape[0], self.history_len
-        omega = obs[:, self.rates_at:self.rates_at + 3]
         if self.ring.shape[0] != B or self.ring.dtype != obs.dtype or self.ring.device != obs.device:
             # the embedding of a zero observation: what an empty history slot holds
             self.empty = self.policy.embed(torch.zeros(1, self.obs_dim, dtype=obs.dtype, device=obs.device))[0]
             self.ring = self.empty[None, None, :].expand(B, 2 * H, self.empty.shape[0]).contiguous()
             self.pos = 0
             self.calls = 0
-            self.fresh = torch.ones(B, dtype=torch.bool, device=obs.device)
-            self.prev_omega = omega
         x = obs
-        if self.rate_damping != 0.0:
-            x = damp_rate_command(obs, torch.where(self.fresh[:, None], omega, self.prev_omega), self.rate_damping)
-        self.prev_omega = omega.clone()
-        self.fresh = torch.zeros_like(self.fresh)
         e = self.policy.embed(x)
         pos = self.pos
         if e.requires_grad or self.ring.requires_grad:  # out of place: autograd keeps every step's window
@@ -141,9 +145,6 @@ class XAdapStep(nn.Module):
         self.calls += 1
         self.u = self.policy.output(x, self.z)
         return apply_mix(self.u, self.policy.mix)
-
-
-Commander = Callable[..., tuple[Tensor, Tensor]]
 
 
 @dataclass(frozen=True)
@@ -175,14 +176,15 @@ class CommandConfig:
 
 
 class TaskObserver:
-    """xadap's `Observer` of a `QuadTask`: the commander on the true state and the reference (on the CPU only
-    for the envs whose held command is renewed this period), the random commands of `CommandConfig`, then
-    `XAdapObservation`; the reward's tracking errors are those of the held
-    commands: ‖Ω − Ω_cmd‖, |Ω_z − Ω_z,cmd| (rad/s), |f_z − thrust_cmd| (m/s²)."""
+    """xadap's `Observer` of a `QuadTask`: the `OuterLoop` of `loop` on the true state, the reference and the
+    specific force (its law evaluated, on the CPU, only for the envs whose held command is renewed this
+    period), the random commands of `CommandConfig`, then `XAdapObservation`; the reward's tracking errors
+    are those of the held commands: ‖Ω − Ω_cmd‖, |Ω_z − Ω_z,cmd| (rad/s), |f_z − thrust_cmd| (m/s²)."""
 
-    def __init__(self, task, commander: Commander, config: CommandConfig) -> None:
+    def __init__(self, task, loop: TiltPrioritizedLoop, config: CommandConfig) -> None:
         B, dev, dt = task.num_envs, task.device, task.dtype
-        self.commander, self.cfg, self.dt = commander, config, task.cfg.dt
+        self.cfg, self.dt = config, task.cfg.dt
+        self.outer = OuterLoop(loop, B, task.cfg.dt, dev, dt)
         self.obs = XAdapObservation(B, task.cfg.dt, dev, dt, config.command_every, config.accel_cutoff_hz)
         self.random_command = torch.zeros(B, dtype=torch.bool, device=dev)
         self.random_thrust = torch.zeros(B, device=dev, dtype=dt)
@@ -205,22 +207,27 @@ class TaskObserver:
         self.random_rates = put(self.random_rates, rates)
         self.random_thrust = put(self.random_thrust, thrust.clamp(0.5 * GRAVITY, 1.5 * GRAVITY))
 
-    def __call__(self, task, ref) -> Tensor:
-        s, c = task.sim.state, self.cfg
-        if s.pos.device.type == "cpu":  # the outer loop runs on the envs that take a new command only
+    def __call__(self, task, ref, rows: Tensor | None = None) -> Tensor:
+        """The observations [B,15] now; with `rows` (bool [B]) only those envs advance (the others keep their
+        state: their rows of the result are not new)."""
+        saved = (self.outer.state(), self.obs.state()) if rows is not None else None
+        s, c, f = task.sim.state, self.cfg, task.sim.specific_force()
+        if s.pos.device.type == "cpu":  # the law runs on the envs that take a new command only
             held = self.obs
             sel = (((task.episode_length_buf % c.command_every) == 0) | task.fresh).nonzero().squeeze(-1)
-            sub = QuadState.unchecked(*(t[sel] for t in s.as_tuple()))
-            t_new, r_new = self.commander(sub, ref[sel])
+            t_new, r_new = self.outer(s, ref, f, task.fresh, sel)
             thrust, rates = held.thrust_cmd.index_copy(0, sel, t_new), held.rate_cmd.index_copy(0, sel, r_new)
         else:  # no host sync on a GPU: every env, the hold picks
-            thrust, rates = self.commander(s, ref)
+            thrust, rates = self.outer(s, ref, f, task.fresh)
         if c.rate_command_share > 0:  # a config constant: no per-step work when the random commands are off
             random = self.random_command & (task.episode_length_buf * self.dt < c.rate_command_s)
             thrust = torch.where(random, self.random_thrust, thrust)
             rates = torch.where(random[:, None], self.random_rates, rates)
-        return self.obs(s.omega, task.sim.specific_force(), thrust, rates, task.prev_action, task.episode_length_buf,
-                        task.fresh)
+        out = self.obs(s.omega, f, thrust, rates, task.prev_action, task.episode_length_buf, task.fresh)
+        if saved is not None:
+            self.outer.restore(saved[0], ~rows)
+            self.obs.restore(saved[1], ~rows)
+        return out
 
     def tracking_errors(self, task, specific_force: Tensor) -> dict[str, Tensor]:
         omega = task.sim.state.omega
@@ -229,21 +236,18 @@ class TaskObserver:
                 "thrust_error": (specific_force[:, 2] - self.thrust_cmd).abs()}
 
 
-def task_spec(commander: Commander | None = None, commands: CommandConfig | None = None) -> PolicySpec:
-    """xadap's `PolicySpec` for `diffquad.envs.QuadTask`: 12 observations (`XAdapObservation` of the
-    `commander`'s commands; None: the training's `TiltPrioritizedLoop()`), 4 outputs mixed by `mix_actions`,
-    the 29-value `privileged_vector`."""
-    if commander is None:
-        from policies.xadap.outer_loop import TiltPrioritizedLoop
-
-        commander = TiltPrioritizedLoop()
-    if not callable(commander):
-        raise ValueError("commander must be callable: (QuadState, FlatRef) -> (thrust [B], rates [B,3])")
+def task_spec(loop: TiltPrioritizedLoop | None = None, commands: CommandConfig | None = None) -> PolicySpec:
+    """xadap's `PolicySpec` for `diffquad.envs.QuadTask`: 15 observations (`XAdapObservation` of the commands
+    of `loop`'s `OuterLoop`; None: `TiltPrioritizedLoop()`), 4 outputs mixed by `mix_actions`, the 29-value
+    `privileged_vector`."""
+    loop = TiltPrioritizedLoop() if loop is None else loop
+    if not isinstance(loop, TiltPrioritizedLoop):
+        raise ValueError(f"loop must be a policies.xadap.outer_loop.TiltPrioritizedLoop, got {type(loop).__name__}")
     commands = CommandConfig() if commands is None else commands
     if not isinstance(commands, CommandConfig):
         raise ValueError(f"commands must be a CommandConfig, got {type(commands).__name__}")
     return PolicySpec(obs_dim=OBS_DIM, num_actions=NUM_ACTIONS, action_map=mix_actions,
-                      observer=lambda task: TaskObserver(task, commander, commands), priv_dim=PRIV_DIM,
+                      observer=lambda task: TaskObserver(task, loop, commands), priv_dim=PRIV_DIM,
                       privileged=privileged_vector)
 
 

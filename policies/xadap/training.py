@@ -34,10 +34,9 @@ from diffquad.envs.randomization import DisturbanceMix
 from diffquad.envs.task import QuadTask, TaskConfig
 from diffquad.evaluation import run_guard
 from diffquad.evaluation.results import atomic_write_text
-from policies.xadap.checkpoint import DEFAULT_RATE_DAMPING, save_policy
-from policies.xadap.network import check_rate_damping
-from policies.xadap.outer_loop import TiltPrioritizedLoop, deployed_loop
-from policies.xadap.step import task_spec
+from policies.xadap.checkpoint import save_policy
+from policies.xadap.outer_loop import TiltPrioritizedLoop
+from policies.xadap.step import CommandConfig, task_spec
 
 #: initial output bias of the actor: the hover action of a vehicle with thrust-to-weight ≈ 3.3
 HOVER_ACTION_GUESS = -0.4
@@ -47,9 +46,10 @@ HOVER_ACTION_GUESS = -0.4
 class TrainConfig:
     """Defaults of `python train/xadap.py` (the documented reproduce command uses them)."""
 
-    #: 1024 envs reach the no-disturbance bar in as many iterations as 2048 (docs/xadap.md) at ≈ 2/3 the time
     num_envs: int = 1024
-    iterations: int = 500
+    #: with 3 PPO epochs a phase-1 iteration costs ≈ 1.0 s at 1024 envs on 2 cores (docs/benchmarks.md), so the
+    #: default command fits in 8 minutes end to end
+    iterations: int = 400
     steps_per_env: int = 16
     adaptation_steps: int = 1500
     adaptation_envs: int = 512
@@ -76,23 +76,32 @@ class TrainConfig:
     #: PPO iteration at 1024 envs 2.08 -> 1.73-1.77 s on 2 cores, for 82 s of compiling with a fresh cache;
     #: phase 2's shorter run stays eager (docs/xadap.md, "Training runs", runs I and J)
     compile_sim: bool = True
-    #: the rate damping c written into DIR/xadap.pt (a deployment setting: `damp_rate_command`; training flies
-    #: without it)
-    rate_damping: float = DEFAULT_RATE_DAMPING
+    #: PPO's passes over each iteration's rollout and the mini-batches per pass (3 epochs: the update ≈ half of
+    #: 5's cost; the mini-batch count barely changes it)
+    learning_epochs: int = 3
+    mini_batches: int = 4
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
-                     "adaptation_batch", "save_interval", "latent_every", "history"):
+                     "adaptation_batch", "save_interval", "latent_every", "history", "learning_epochs",
+                     "mini_batches"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer ≥ 0, got {self.seed!r}")
-        check_rate_damping(self.rate_damping)
         self.disturbance_mix()  # validates the ranges
         if self.wind_gusts and not self.wind_prob > 0:
             raise ValueError(f"wind_gusts gives the training's wind gusts, but wind_prob is {self.wind_prob!r}: "
                              "no episode has wind (give wind_prob > 0, e.g. --wind_prob 0.3)")
+
+    def outer_loop(self) -> TiltPrioritizedLoop:
+        """The outer loop the task trains with and DIR/xadap.pt deploys (one object for both)."""
+        return TiltPrioritizedLoop()
+
+    def commands(self) -> CommandConfig:
+        """The command hold and observation filter the task trains with and DIR/xadap.pt deploys."""
+        return CommandConfig()
 
     def disturbance_mix(self) -> DisturbanceMix:
         """The training task's `DisturbanceMix`: its defaults with this config's noise and wind fields."""
@@ -128,7 +137,8 @@ def ppo_config(cfg: TrainConfig) -> dict:
         "critic": {"class_name": "MLPModel", "hidden_dims": list(cfg.critic_hidden), "activation": "tanh",
                    "obs_normalization": True},
         "algorithm": {
-            "class_name": "PPO", "learning_rate": cfg.learning_rate, "num_learning_epochs": 5, "num_mini_batches": 4,
+            "class_name": "PPO", "learning_rate": cfg.learning_rate, "num_learning_epochs": cfg.learning_epochs,
+            "num_mini_batches": cfg.mini_batches,
             "gamma": 0.99, "lam": 0.95, "entropy_coef": cfg.entropy_coef, "clip_param": 0.2, "desired_kl": 0.01,
             "schedule": "adaptive", "max_grad_norm": 1.0, "value_loss_coef": 1.0, "use_clipped_value_loss": True,
         },
@@ -220,7 +230,7 @@ def _make_runner(cfg: TrainConfig, log_dir: str | None, num_envs: int | None = N
     torch.manual_seed(cfg.seed)
     task = task or task_config(cfg, num_envs or cfg.num_envs, seed_offset=rank * RANK_SEED_STRIDE,
                                compile=cfg.compile_sim)
-    env = RslRlVecEnv(QuadTask(task, task_spec(TiltPrioritizedLoop())))
+    env = RslRlVecEnv(QuadTask(task, task_spec(cfg.outer_loop(), cfg.commands())))
     runner = OnPolicyRunner(env, copy.deepcopy(ppo_config(cfg)), log_dir=log_dir, device=cfg.device)
     runner.save = _atomic_runner_save(runner)
     with torch.no_grad():  # collective near hover of a mid-range vehicle (a = 2/(T/W) − 1 ≈ −0.4), not at 0
@@ -343,7 +353,7 @@ def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
                 f"{source.name}: phase 2 starts afresh")
     torch.manual_seed(cfg.seed + 7)
     task = QuadTask(task_config(cfg, cfg.adaptation_envs, cfg.history, seed_offset=start + 1000),
-                    task_spec(TiltPrioritizedLoop()))
+                    task_spec(cfg.outer_loop(), cfg.commands()))
     writer = SummaryWriter(str(folder), flush_secs=10)
     B, H = task.num_envs, cfg.history
     t0, loss_avg, z_all = time.time(), None, None
@@ -395,12 +405,41 @@ def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
     return policy, stats
 
 
+def save_deployable(path: Path, policy, cfg: TrainConfig, meta: dict) -> Path:
+    """DIR/xadap.pt: the policy with exactly the training's deployment settings (outer loop, command hold,
+    observation filter, latent refresh, control period)."""
+    c = cfg.commands()
+    return save_policy(path, policy, cfg.outer_loop(), TaskConfig().dt, meta, cfg.latent_every, c.command_every,
+                       c.accel_cutoff_hz)
+
+
+def provenance(command: str | None) -> dict:
+    """What DIR/xadap.pt's meta records of how it was made: the command, the commit (with "+dirty" when the
+    tree had changes; None outside a git checkout) and torch's version."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent.parent
+    commit = None
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        if rev.returncode == 0:
+            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                                   capture_output=True, text=True, timeout=10).stdout.strip()
+            commit = rev.stdout.strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {"command": command, "commit": commit, "torch": str(torch.__version__)}
+
+
 def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), resume: bool = False,
-          export_to: Path | None = None, log=print, rank: int = 0, world_size: int = 1) -> dict:
-    """Run the requested phases into `out` and write out/xadap.pt (after phase 2) and out/summary.json.
+          export_to: Path | None = None, log=print, rank: int = 0, world_size: int = 1,
+          command: str | None = None) -> dict:
+    """Run the requested phases into `out` and write out/xadap.pt (after phase 2) and out/summary.json;
+    `command`: the command line to record in the file's meta.
 
     rank > 0 (a torchrun worker): phase 1 only, writing nothing (rank 0 writes, then runs phase 2 alone); returns {}.
     """
+    t_start = time.time()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary_file = out / "summary.json"
@@ -433,16 +472,14 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
         write_summary()
     if "2" in phases:
         policy, summary["phase2"] = train_phase2(cfg, out, resume, log)
-        meta = {"seed": cfg.seed, "phase1": summary.get("phase1"), "phase2": summary["phase2"],
+        walls = [summary.get(k, {}).get("wall_s") or 0.0 for k in ("phase1", "phase2")]
+        meta = {**provenance(command), "wall_s": round(time.time() - t_start, 1), "phases_wall_s": walls,
+                "seed": cfg.seed, "phase1": summary.get("phase1"), "phase2": summary["phase2"],
                 "config": dataclasses.asdict(cfg)}
-        dt = TaskConfig().dt
-        save_policy(out / "xadap.pt", policy, deployed_loop(), dt, meta, cfg.latent_every,
-                    rate_damping=cfg.rate_damping)
-        log(f"wrote {out / 'xadap.pt'}")
-        if export_to is not None:
-            save_policy(export_to, policy, deployed_loop(), dt, meta, cfg.latent_every,
-                        rate_damping=cfg.rate_damping)
-            log(f"wrote {export_to}")
+        for path in (out / "xadap.pt", export_to):
+            if path is not None:
+                save_deployable(path, policy, cfg, meta)
+                log(f"wrote {path}")
         write_summary()
     return summary
 
