@@ -439,7 +439,7 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
 
     rank > 0 (a torchrun worker): phase 1 only, writing nothing (rank 0 writes, then runs phase 2 alone); returns {}.
     """
-    t_start = time.time()
+    t_start, made = time.time(), provenance(command)  # the tree as the run starts
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary_file = out / "summary.json"
@@ -473,7 +473,7 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     if "2" in phases:
         policy, summary["phase2"] = train_phase2(cfg, out, resume, log)
         walls = [summary.get(k, {}).get("wall_s") or 0.0 for k in ("phase1", "phase2")]
-        meta = {**provenance(command), "wall_s": round(time.time() - t_start, 1), "phases_wall_s": walls,
+        meta = {**made, "wall_s": round(time.time() - t_start, 1), "phases_wall_s": walls,
                 "seed": cfg.seed, "phase1": summary.get("phase1"), "phase2": summary["phase2"],
                 "config": dataclasses.asdict(cfg)}
         for path in (out / "xadap.pt", export_to):
