@@ -93,13 +93,42 @@ def test_torchrl_partial_reset_touches_only_masked_envs():
     torch.testing.assert_close(env.task.sim.params.mass[1:], mass[1:])
 
 
+def test_torchrl_partial_reset_leaves_the_other_envs_observer_and_history_as_they_were():
+    """After a partial reset (torchrl's "_reset" mask between steps) the envs not reset observe, remember and
+    step exactly as a twin env without the reset: their observer state (outer-loop integral and filter,
+    command hold, observation filter, ΔΩ) and history do not advance."""
+    from tensordict import TensorDict
+
+    from diffquad.envs import TorchRLEnv
+
+    cfg = TaskConfig(num_envs=4, trajectory_pool=8, history=4, seed=2)
+    a, b = TorchRLEnv(cfg, task_spec()), TorchRLEnv(cfg, task_spec())
+    act = TensorDict({"action": 0.1 * torch.ones(4, 4)}, batch_size=[4])
+    for env in (a, b):
+        env.reset()
+        for _ in range(3):
+            env.step(act)
+    before = {k: v.clone() for k, v in a.task.observations().items()}
+    integral = a.task.observer.outer.integral.clone()
+    a.reset(TensorDict({"_reset": torch.tensor([[True], [False], [False], [False]])}, batch_size=[4]))
+    after = a.task.observations()
+    for k in ("policy", "history"):
+        assert torch.equal(after[k][1:], before[k][1:]), k
+        assert not torch.equal(after[k][0], before[k][0]), k
+    assert torch.equal(a.task.observer.outer.integral[1:], integral[1:])
+    for _ in range(3):
+        oa, ob = a.step(act), b.step(act)
+        for k in ("policy", "history", "critic"):
+            assert torch.equal(oa["next", k][1:], ob["next", k][1:]), k
+
+
 def test_bad_task_config_is_a_clear_error():
     with pytest.raises(ValueError, match="num_envs"):
         TaskConfig(num_envs=0)
     with pytest.raises(ValueError, match="PolicySpec"):
         QuadTask(TaskConfig(num_envs=2, trajectory_pool=4), TiltPrioritizedLoop())
-    with pytest.raises(ValueError, match="commander"):
-        task_spec(commander=1.0)
+    with pytest.raises(ValueError, match="TiltPrioritizedLoop"):
+        task_spec(loop=1.0)
     from diffquad.envs import VehicleFamily
 
     with pytest.raises(ValueError, match="thrust_to_weight"):

@@ -13,6 +13,7 @@ from diffquad.control.registry import make_controller
 from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import make_trajectory
 from policies.xadap.checkpoint import DEFAULT_CHECKPOINT, load_policy, save_policy
+from policies.xadap.interface import OBS_DIM
 from policies.xadap.network import XAdapPolicy
 from policies.xadap.outer_loop import TiltPrioritizedLoop
 
@@ -30,7 +31,7 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
     pol = random_policy()
     f = save_policy(tmp_path / "x.pt", pol, TiltPrioritizedLoop(), 0.01, {"note": "test"})
     back, outer, blob = load_policy(f)
-    obs, hist = torch.randn(5, 12), torch.randn(5, 48, 12)
+    obs, hist = torch.randn(5, OBS_DIM), torch.randn(5, 48, OBS_DIM)
     torch.testing.assert_close(back(obs, hist), pol(obs, hist), rtol=0, atol=0)
     assert outer == TiltPrioritizedLoop() and blob["meta"]["note"] == "test"
 
@@ -52,6 +53,19 @@ def test_wrong_checkpoints_are_clear_errors(tmp_path):
         load_policy(tmp_path / "mismatch.pt")
     with pytest.raises(ValueError, match="control period"):
         make_controller("xadap", dt=0.02, checkpoint=f)
+    blob = torch.load(f, weights_only=True)
+    blob["version"] = 1  # a file of the 12-observation format with deployment-only terms
+    torch.save(blob, tmp_path / "v1.pt")
+    with pytest.raises(ValueError, match=r"version 1.*12 observations.*retrain it with train/xadap\.py"):
+        load_policy(tmp_path / "v1.pt")
+    blob = torch.load(f, weights_only=True)
+    blob["architecture"]["obs_dim"] = 12
+    torch.save(blob, tmp_path / "shape.pt")
+    with pytest.raises(ValueError, match="12 observations, this code 15"):
+        load_policy(tmp_path / "shape.pt")
+    for bad in ({"rate_damping": 4.0}, {"integral_gain": (0, 0, 0)}, {"jitter_schedule": True}):
+        with pytest.raises(TypeError):  # no deployment-only overrides: the file's settings are the training's
+            make_controller("xadap", checkpoint=f, **bad)
 
 
 def test_exported_torchscript_equals_eager(tmp_path):
@@ -59,23 +73,16 @@ def test_exported_torchscript_equals_eager(tmp_path):
 
     from policies.xadap.interface import apply_mix
 
-    c = 2.5  # rate damping: the policy sees Ω_cmd,xy − c (Ω_k − Ω_k−1)_xy, no change on the first call
-    f = save_policy(tmp_path / "x.pt", random_policy(1), TiltPrioritizedLoop(), 0.01, latent_every=3,
-                    rate_damping=c)
+    f = save_policy(tmp_path / "x.pt", random_policy(1), TiltPrioritizedLoop(), 0.01, latent_every=3)
     ts = torch.jit.load(export_torchscript(tmp_path / "x.ts", f))
     pol, _, _ = load_policy(f)
-    hist = torch.zeros(3, 48, 12)
-    prev = None
+    hist = torch.zeros(3, 48, OBS_DIM)
     for k in range(25):
-        raw = torch.randn(3, 12)
-        obs = raw.clone()
-        if prev is not None:
-            obs[:, 4:6] -= c * (raw[:, :2] - prev[:, :2])
-        prev = raw[:, :3]
+        obs = torch.randn(3, OBS_DIM)
         hist = torch.cat((hist[:, 1:], obs[:, None]), 1)
         if k % 3 == 0:
             z = pol.latent(hist)
-        torch.testing.assert_close(ts(raw), apply_mix(pol.output(obs, z), pol.mix), rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(ts(obs), apply_mix(pol.output(obs, z), pol.mix), rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(pol(obs, hist), apply_mix(pol.output(obs, pol.latent(hist)), pol.mix))
     assert isinstance(XAdapController(checkpoint=f), XAdapController)
 
@@ -95,7 +102,7 @@ def test_controller_history_matches_the_policy_on_the_full_history(tmp_path):
     seen = []
     embed = pol.embed
     pol.embed = lambda x: (seen.append(x.clone()), embed(x))[1]
-    hist = torch.zeros(B, 48, 12)
+    hist = torch.zeros(B, 48, OBS_DIM)
     traj = make_trajectory("circle", B, duration=2.0)
     g = torch.Generator().manual_seed(0)
     for k in range(60):
@@ -114,66 +121,25 @@ def test_controller_history_matches_the_policy_on_the_full_history(tmp_path):
             torch.testing.assert_close(ctrl.latent, pol.latent(hist), rtol=1e-5, atol=1e-5)
 
 
-def test_rate_damping_gives_the_policy_the_damped_rate_command(tmp_path):
-    """With rate_damping c the policy (and its history) sees the observation of an undamped controller with the
-    roll/pitch rate command Ω_cmd − c (Ω_k − Ω_k−1) (yaw unchanged), computed here from the body rates fed in;
-    the first period after a reset, of every env or of one, sees no rate change. An older file without the key flies undamped; a
-    rewritten copy changes that setting only."""
-    from diffquad.control.controller import Observation
-    from diffquad.core.state import QuadState
-    from policies.xadap.checkpoint import deployment_settings, rewrite_deployment
+def test_the_observation_carries_the_rate_change_of_the_last_period():
+    """ΔΩ (the last 3 observations) is Ω_k − Ω_k−1 of the body rates fed in, 0 on an env's first period after a
+    reset (of every env or of one)."""
+    from policies.xadap.step import XAdapObservation
 
-    f = save_policy(tmp_path / "x.pt", random_policy(3), TiltPrioritizedLoop(), 0.01, rate_damping=0.0)
-    B, c = 3, 3.0
-    p = QuadParams.preset("large_quad", batch=B)
-    seen = {}
-    ctrls = {}
-    for name, damping in (("plain", 0.0), ("damped", c)):
-        ctrl = make_controller("xadap", checkpoint=f, rate_damping=damping)
-        ctrl.reset(p)
-        embed, log = ctrl.policy.embed, seen.setdefault(name, [])
-        ctrl.policy.embed = lambda x, embed=embed, log=log: (log.append(x.clone()), embed(x))[1]
-        ctrls[name] = ctrl
-    traj = make_trajectory("circle", B, duration=1.0)
+    B = 3
+    build = XAdapObservation(B, 0.01)
     g = torch.Generator().manual_seed(1)
-    omegas, prev = [], None
-    for k in range(12):
-        if k == 6:
-            for ctrl in ctrls.values():
-                ctrl.reset(p, env_ids=torch.tensor([1]))
-        s = QuadState.hover(p)
-        s = QuadState.unchecked(s.pos, s.vel, s.quat, torch.randn(B, 3, generator=g), s.rotor)
-        t = torch.full((B,), 0.01 * k)
-        obs = Observation(state=s, specific_force=torch.tensor([[0.0, 0.0, 9.8]]).expand(B, 3), rotor_speeds=s.rotor,
-                          t=t)
-        for ctrl in ctrls.values():
-            ctrl(obs, traj(t))
-        change = torch.zeros(B, 3) if prev is None else s.omega - prev
-        if k == 6:
-            change[1] = 0.0
-        expected = seen["plain"][-1][:, :8].clone()  # the last 4 columns: each controller's own previous action
-        expected[:, 4:6] -= c * change[:, :2]
-        torch.testing.assert_close(seen["damped"][-1][:, :8], expected)
-        prev = s.omega
-    assert float((seen["damped"][-1] - seen["plain"][-1]).abs().max()) > 0.1
-    blob = torch.load(f, weights_only=True)
-    del blob["rate_damping"]
-    torch.save(blob, tmp_path / "old.pt")
-    assert make_controller("xadap", checkpoint=tmp_path / "old.pt").rate_damping == 0.0
-    g2 = rewrite_deployment(tmp_path / "old.pt", tmp_path / "new.pt", note="test", rate_damping=4.0)
-    new = torch.load(g2, weights_only=True)
-    assert deployment_settings(new) == {**deployment_settings(blob), "rate_damping": 4.0}
-    assert all(torch.equal(new["state_dict"][k], v) for k, v in blob["state_dict"].items())
-    assert new["meta"]["deployment_rewrites"][-1]["change"] == {"rate_damping": {"from": 0.0, "to": 4.0}}
-    with pytest.raises(ValueError, match="unknown deployment setting"):
-        rewrite_deployment(f, tmp_path / "bad.pt", rate_dampng=4.0)
-    from policies.xadap.step import XAdapStep
-
-    for bad in (-1.0, float("nan"), "4"):
-        with pytest.raises(ValueError, match="rate_damping"):
-            make_controller("xadap", checkpoint=f, rate_damping=bad)
-        with pytest.raises(ValueError, match="rate_damping"):  # the exported wrapper refuses it too
-            XAdapStep(load_policy(f)[0], 1, bad)
+    prev = None
+    for k in range(8):
+        omega = torch.randn(B, 3, generator=g)
+        fresh = torch.tensor([k == 0, k in (0, 5), k == 0])
+        x = build(omega, torch.tensor([[0.0, 0.0, 9.8]]).expand(B, 3), torch.full((B,), 9.8), torch.zeros(B, 3),
+                  torch.zeros(B, 4), torch.full((B,), k), fresh)
+        want = torch.zeros(B, 3) if prev is None else omega - prev
+        want[fresh] = 0.0
+        torch.testing.assert_close(x[:, 12:15], want)
+        torch.testing.assert_close(x[:, :3], omega)
+        prev = omega
 
 
 def test_eval_cli_checkpoint_flag_errors(tmp_path):
@@ -298,27 +264,32 @@ def test_outer_loop_rate_feedforward_is_the_flatness_body_rate():
     torch.testing.assert_close(fb, torch.zeros_like(fb), rtol=0, atol=1e-9)
 
 
-@pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
-def test_integral_action_removes_the_steady_offset_of_a_constant_force():
-    """Hover against a constant sideways force of 0.1 weight: the PD outer loop leaves an offset; with the
-    integral gain it is driven out (final error measured after 6 s)."""
+def test_integral_action_removes_the_steady_offset_of_a_constant_force(tmp_path):
+    """Hover against a constant sideways force of 0.1 weight with the shipped weights: the outer loop without
+    integral action (and without drag compensation, which would cancel the force itself) leaves an offset;
+    with the training's integral gain it is driven out (final error measured after 6 s)."""
+    from dataclasses import replace
+
     from diffquad.core.disturbance import Disturbances
 
     B = 2
     p = QuadParams.preset("large_quad", batch=B)
     force = torch.tensor([[0.1, 0.0, 0.0]]).expand(B, 3) * float(p.mass[0]) * 9.81
+    pol, loop, blob = load_policy()
+    assert all(v > 0 for v in loop.integral_gain)
 
     def final_error(ki):
+        f = save_policy(tmp_path / f"{ki[0]}.pt", pol, replace(loop, integral_gain=ki, drag_compensation=False),
+                        blob["dt"], latent_every=blob["latent_every"])
         sim = QuadSim(p, disturbances=Disturbances(force=force.clone()))
-        ctrl = make_controller("xadap", integral_gain=ki, drag_compensation=False)
-        rec = fly(sim, ctrl, make_trajectory("hover", B, duration=6.0), p, 6.0)
+        rec = fly(sim, make_controller("xadap", checkpoint=f), make_trajectory("hover", B, duration=6.0), p, 6.0)
         assert not rec.diverged.any()
         return float((rec.pos[-50:] - rec.pos_des[-50:]).norm(dim=-1).mean())
 
-    without, with_ki = final_error((0.0, 0.0, 0.0)), final_error((4.0, 4.0, 20.0))
+    without, with_ki = final_error((0.0, 0.0, 0.0)), final_error(loop.integral_gain)
     assert without > 0.05 and with_ki < 0.3 * without, (without, with_ki)
     with pytest.raises(ValueError, match="integral_gain"):
-        make_controller("xadap", integral_gain=(1.0, -1.0, 0.0))
+        TiltPrioritizedLoop(integral_gain=(1.0, -1.0, 0.0))
 
 
 def test_a_continued_run_keeps_its_own_network_sizes_and_task():
@@ -346,19 +317,18 @@ def test_a_continued_run_keeps_its_own_network_sizes_and_task():
     del windy["wind_prob"], windy["wind_gusts"]  # a run older than the wind fields trained without wind
     assert (continued_config(cfg, windy).wind_prob, continued_config(cfg, windy).wind_gusts) == (0.0, False)
     assert continued_config(cfg, dataclasses.asdict(cfg)) == cfg
-    assert continued_config(cfg, dataclasses.asdict(TrainConfig(rate_damping=4.0))).rate_damping == cfg.rate_damping
-    for bad in (-1.0, float("nan"), float("inf"), True, "4"):
-        with pytest.raises(ValueError, match=r"rate_damping must be a finite number ≥ 0.*got"):
-            TrainConfig(rate_damping=bad)
 
 
-def test_train_cli_refuses_a_bad_rate_damping(capsys):
-    """`python train/xadap.py --rate_damping -1` exits 2 naming the option and the allowed range, before any
-    training."""
+def test_train_cli_refuses_a_bad_ppo_size(capsys):
+    """`python train/xadap.py --iterations 0` exits 2 naming the option and the allowed range, before any
+    training; the removed deployment-only option is unknown."""
     from cli_scripts import exit_code, load_script
 
-    code, err = exit_code(load_script("train_xadap", "train/xadap.py"), ["--rate_damping", "-1"], capsys)
-    assert code == 2 and "rate_damping must be a finite number ≥ 0" in err and "-1.0" in err
+    cli = load_script("train_xadap", "train/xadap.py")
+    code, err = exit_code(cli, ["--iterations", "0"], capsys)
+    assert code == 2 and "iterations must be an integer ≥ 1" in err
+    code, err = exit_code(cli, ["--rate_damping", "4"], capsys)
+    assert code == 2 and "--rate_damping" in err
 
 
 def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):
@@ -371,23 +341,21 @@ def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):
     quiet = lambda *a: None
     s = train(TrainConfig(iterations=1, adaptation_steps=3, **small), tmp_path, log=quiet)
     assert (s["phase2"]["steps"], s["phase2"]["phase1_checkpoint"]) == (3, "model_0.pt")
-    from policies.xadap.outer_loop import DEPLOYED_KP
+    from policies.xadap.checkpoint import deployment_settings
 
-    _, outer, blob = load_policy(tmp_path / "xadap.pt")  # trained on the original's k_p, flies with DEPLOYED_KP
-    assert outer.kp == DEPLOYED_KP != TiltPrioritizedLoop().kp == (5.0, 5.0, 30.0)
-    from policies.xadap.checkpoint import DEFAULT_RATE_DAMPING
-
-    # the default command's c (the shipped file carries its own 4) and, as shipped, no schedule
-    assert blob["rate_damping"] == DEFAULT_RATE_DAMPING == 2.0 and outer.tau_rp_jittery is None
+    _, outer, blob = load_policy(tmp_path / "xadap.pt")  # deploys exactly what it trained with
+    cfg = TrainConfig()
+    assert outer == cfg.outer_loop() and blob["meta"]["config"]["latent_every"] == cfg.latent_every
+    assert deployment_settings(blob) == {"latent_every": cfg.latent_every, "command_every": cfg.commands().command_every,
+                                         "accel_cutoff_hz": cfg.commands().accel_cutoff_hz}
+    assert blob["meta"]["torch"] == str(torch.__version__) and blob["meta"]["wall_s"] > 0
     st = torch.load(tmp_path / "phase2" / "adaptation.pt", weights_only=True)
     assert (st["step"], st["phase1_checkpoint"]) == (3, "model_0.pt")
     s = train(TrainConfig(iterations=2, adaptation_steps=5, **small), tmp_path, resume=True, log=quiet)
     assert s["phase1"]["iterations"] == 1
     assert (s["phase2"]["steps"], s["phase2"]["phase1_checkpoint"]) == (5, "model_1.pt")  # afresh, all 5 steps
-    s = train(TrainConfig(iterations=2, adaptation_steps=7, rate_damping=0.5, **small), tmp_path, ("2",),
-              resume=True, log=quiet)
+    s = train(TrainConfig(iterations=2, adaptation_steps=7, **small), tmp_path, ("2",), resume=True, log=quiet)
     assert s["phase2"]["steps"] == 2  # the same phase-1 checkpoint: steps 5 and 6 only
-    assert load_policy(tmp_path / "xadap.pt")[2]["rate_damping"] == 0.5  # the command's, not the run's
     with pytest.raises(ValueError, match=r"model_1\.pt of an earlier run.*--resume"):
         train(TrainConfig(iterations=1, adaptation_steps=3, **small), tmp_path, ("1",), log=quiet)
 
@@ -424,78 +392,6 @@ def test_torchrun_processes_get_their_own_gpu_and_rank_zero_alone_writes(tmp_pat
     assert source.name == "model_0.pt" and not actor.training
 
 
-def test_rate_jitter_ignores_smooth_rates_and_measures_white_noise():
-    """The jitter (RMS second difference of the roll/pitch rate) of a rate ramp is 0; of white noise of std σ
-    per axis it tends to √12 σ (variance (1 + 4 + 1) σ² per axis, two axes); it reads 0 for the first two
-    periods after a reset, and a partial reset forgets only the reset envs."""
-    from policies.xadap.controller import RateJitter
-
-    B, n, sigma = 3, 3000, 0.1
-    g = torch.Generator().manual_seed(0)
-    j = RateJitter(B, 0.01, 0.3, "cpu")
-    steps = torch.zeros(B, dtype=torch.long)
-    ramp = torch.tensor([0.5, -2.0, 1.0])
-    avg = torch.zeros(B)  # time average of the moving mean square, after it has settled
-    for k in range(n):
-        w = torch.zeros(B, 3)
-        w[0] = ramp * k * 0.01                       # smooth: constant angular acceleration
-        w[1, :2] = sigma * torch.randn(2, generator=g)  # white rate noise on roll and pitch
-        w[2, 2] = sigma * torch.randn(1, generator=g)   # yaw noise only: not counted
-        out = j.update(w, steps)
-        if k < 2:
-            assert float(out.abs().max()) == 0.0
-        if k >= 500:
-            avg += out**2 / (n - 500)
-        steps = steps + 1
-    assert float(out[0]) < 1e-4 and float(out[2]) == 0.0
-    assert abs(float(avg[1]) / (12 * sigma**2) - 1) < 0.05, float(avg[1])
-    j.reset(torch.tensor([False, True, False]))
-    assert float(j.mean_square[1]) == 0.0 and float(j.mean_square[0]) > 0.0
-
-
-def test_scheduled_tau_rp_is_the_loop_between_its_band_ends():
-    """τ_rp at or below the band's low end, tau_rp_jittery at or above its high end, linear between; a per-env
-    τ_rp given to the loop equals a loop built with that τ_rp; no schedule: None; bad fields are errors."""
-    from dataclasses import replace
-
-    from diffquad.core.state import QuadState
-
-    loop = TiltPrioritizedLoop(tau_rp=0.05, tau_rp_jittery=0.08, jitter_band=(0.2, 0.3))
-    tau = loop.scheduled_tau_rp(torch.tensor([0.0, 0.2, 0.25, 0.3, 1.0]))
-    torch.testing.assert_close(tau, torch.tensor([0.05, 0.05, 0.065, 0.08, 0.08]))
-    assert TiltPrioritizedLoop().scheduled_tau_rp(torch.tensor([1.0])) is None
-    B = 4
-    traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(1))
-    ref = traj(torch.full((B,), 1.5))
-    q = torch.nn.functional.normalize(torch.randn(B, 4, generator=torch.Generator().manual_seed(2)), dim=-1)
-    s = QuadState.unchecked(ref.pos + 0.3, ref.vel, q, torch.zeros(B, 3), torch.zeros(B, 4))
-    per_env = torch.tensor([0.05, 0.06, 0.07, 0.08])
-    _, rates = loop(s, ref, tau_rp=per_env)
-    for i, t in enumerate(per_env.tolist()):
-        _, r_i = replace(loop, tau_rp=t)(s, ref)
-        torch.testing.assert_close(rates[i], r_i[i])
-    for bad in ({"tau_rp_jittery": -0.1}, {"jitter_band": (0.3, 0.2)}, {"jitter_time_constant": 0.0}):
-        with pytest.raises(ValueError, match=next(iter(bad))):
-            TiltPrioritizedLoop(**bad)
-
-
-def test_training_writes_the_fixed_loop_and_the_schedule_can_be_switched_per_controller(tmp_path):
-    """train/xadap.py's loop (`deployed_loop()`) has no schedule (its band is measured per policy);
-    `jitter_schedule=True` gives a file without one the shipped file's schedule, False removes it."""
-    from policies.xadap.outer_loop import DEPLOYED_TAU_RP_JITTERY, deployed_loop
-
-    assert deployed_loop().tau_rp_jittery is None
-    assert deployed_loop(jitter_schedule=True).tau_rp_jittery == DEPLOYED_TAU_RP_JITTERY
-    f = save_policy(tmp_path / "x.pt", random_policy(), deployed_loop(), 0.01)
-    assert make_controller("xadap", checkpoint=f).outer.tau_rp_jittery is None
-    assert make_controller("xadap", checkpoint=f, jitter_schedule=True).outer.tau_rp_jittery == DEPLOYED_TAU_RP_JITTERY
-    g = save_policy(tmp_path / "y.pt", random_policy(), deployed_loop(jitter_schedule=True), 0.01)
-    assert make_controller("xadap", checkpoint=g).outer == deployed_loop(jitter_schedule=True)
-    assert make_controller("xadap", checkpoint=g, jitter_schedule=False).outer == deployed_loop()
-    if DEFAULT_CHECKPOINT.is_file():  # the shipped file flies a fixed τ_rp (its rate damping replaces the schedule)
-        assert load_policy(DEFAULT_CHECKPOINT)[1] == deployed_loop()
-
-
 @pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
 def test_shipped_checkpoint_flies_the_paper_simulators_crazyflie_circle_under_its_motor_noise():
     """The Crazyflie of the paper's simulator (5-ms motors) under that file's 100 rad/s motor noise, clipped to
@@ -513,61 +409,3 @@ def test_shipped_checkpoint_flies_the_paper_simulators_crazyflie_circle_under_it
     assert not rec.diverged.any() and float(err.max()) < 0.15, float(err.max())
     rmse = float(err.pow(2).mean(0).sqrt().max())
     assert rmse < 0.06, rmse
-
-
-@pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
-def test_shipped_policy_softens_its_attitude_loop_only_under_strong_motor_noise():
-    """The shipped weights flown as they were before the rate damping (`rate_damping=0`) with the schedule of
-    their band (`jitter_schedule=True`): the Crazyflie under the paper's 50 rad/s motor noise raises the jitter
-    past the band's high end (τ_rp at the jittery end), the noise-free Crazyflie leaves it at the loop's τ_rp;
-    `jitter_schedule=False` flies a fixed τ_rp (the schedule changes the noisy flight, not the calm one)."""
-    from diffquad.core.disturbance import Disturbances
-
-    B, T = 4, 1.5
-    p = QuadParams.preset("crazyflie", batch=B)
-
-    def flight(noise, jitter_schedule=True):
-        ctrl = make_controller("xadap", rate_damping=0.0, jitter_schedule=jitter_schedule)
-        sim = QuadSim(p, disturbances=Disturbances(motor_noise_std=noise), generator=torch.Generator().manual_seed(3))
-        rec = fly(sim, ctrl, make_trajectory("hover", B, duration=T), p, T)
-        assert not rec.diverged.any()
-        return ctrl, rec
-
-    ctrl, noisy = flight(50.0)
-    lo, hi = ctrl.outer.jitter_band
-    jitter = ctrl.jitter.mean_square.sqrt()
-    assert ctrl.outer.tau_rp_jittery is not None and bool((jitter > hi).all()), jitter
-    ctrl, calm = flight(0.0)
-    jitter = ctrl.jitter.mean_square.sqrt()
-    assert bool((jitter < lo).all()), jitter
-    torch.testing.assert_close(ctrl.outer.scheduled_tau_rp(jitter), torch.full((B,), ctrl.outer.tau_rp))
-    _, calm_fixed = flight(0.0, jitter_schedule=False)
-    torch.testing.assert_close(calm.pos, calm_fixed.pos)
-    _, noisy_fixed = flight(50.0, jitter_schedule=False)
-    assert float((noisy.pos - noisy_fixed.pos).abs().max()) > 1e-3
-    with pytest.raises(ValueError, match="jitter_schedule"):
-        make_controller("xadap", jitter_schedule="yes")
-
-
-@pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason="no shipped checkpoint")
-def test_shipped_rate_damping_steadies_the_crazyflie_under_the_paper_motor_noise():
-    """RotorPy's Crazyflie (72-ms motors) under the paper's 50 rad/s motor noise, circle: the shipped file's rate
-    damping (c = 4) against the same weights undamped. 100 trials of `eval/run.py --vehicle crazyflie
-    --trajectory circle` gave 0.079 m (100 %) against 0.300 m (99 %, `rate_damping=0`)."""
-    from diffquad.core.disturbance import Disturbances
-
-    B, T = 6, 5.0
-    p = QuadParams.preset("crazyflie", batch=B)
-
-    def rmse(**kw):
-        sim = QuadSim(p, disturbances=Disturbances(motor_noise_std=50.0, motor_noise_clip=True),
-                      generator=torch.Generator().manual_seed(11))
-        rec = fly(sim, make_controller("xadap", **kw), make_trajectory("circle", B, duration=T), p, T)
-        err = (rec.pos - rec.pos_des).norm(dim=-1).nan_to_num(10.0).clamp_max(10.0)
-        return rec.diverged, err.pow(2).mean(0).sqrt()
-
-    assert make_controller("xadap").rate_damping == 4.0
-    diverged, damped = rmse()
-    _, undamped = rmse(rate_damping=0.0)
-    assert not diverged.any() and float(damped.max()) < 0.12, damped
-    assert float(damped.mean()) < 0.6 * float(undamped.mean()), (damped, undamped)

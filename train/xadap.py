@@ -78,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--wind_gusts", action="store_true", default=d.wind_gusts,
                     help="give that wind the evaluation's Dryden gusts")
     ap.add_argument("--compile_sim", action=argparse.BooleanOptionalAction, default=d.compile_sim,
-                    help="step phase 1's simulator through torch.compile (default: on; eager where it fails)")
+                    help="step phase 1's simulator through torch.compile (default: off; eager where it fails)")
     ap.add_argument("--threads", type=int, default=min(os.cpu_count() or 1, 8),
                     help="torch CPU threads (default: every core, at most 8; 1 is fastest on a busy box)")
     return ap

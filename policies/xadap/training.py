@@ -72,10 +72,10 @@ class TrainConfig:
     #: off by default: wind in training cost precision at this budget, docs/xadap.md)
     wind_prob: float = DisturbanceMix.wind_prob
     wind_gusts: bool = DisturbanceMix.wind_gusts
-    #: step phase 1's simulator through torch.compile (`QuadSim(compile=True)`, eager where compiling fails): a
-    #: PPO iteration at 1024 envs 2.08 -> 1.73-1.77 s on 2 cores, for 82 s of compiling with a fresh cache;
-    #: phase 2's shorter run stays eager (docs/xadap.md, "Training runs", runs I and J)
-    compile_sim: bool = True
+    #: step phase 1's simulator through torch.compile (`QuadSim(compile=True)`, eager where compiling fails);
+    #: off by default: with a fresh compile cache its first iterations cost 14-180 s each on 2 loaded cores
+    #: (docs/benchmarks.md), more than it saves over a 400-iteration run
+    compile_sim: bool = False
     #: PPO's passes over each iteration's rollout and the mini-batches per pass (3 epochs: the update ≈ half of
     #: 5's cost; the mini-batch count barely changes it)
     learning_epochs: int = 3
