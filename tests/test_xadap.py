@@ -155,16 +155,14 @@ def test_eval_cli_checkpoint_flag_errors(tmp_path):
 
 @pytest.mark.slow
 def test_short_training_is_deterministic_and_updates_the_policy():
-    """Two short PPO runs with one seed on the default path (phase 1's simulator compiled, `TrainConfig()`'s
-    `compile_sim`) give the same weights, different from the initial ones. The first run compiles the
+    """Two short PPO runs with one seed with phase 1's simulator compiled (`compile_sim`) give the same weights, different from the initial ones. The first run compiles the
     substep (≈ 30 s of CPU with a cold inductor cache), the second reuses it. (A measurable rise of the mean
     reward needs ≈ 5 × 10⁵ samples on this task, minutes of CPU: see docs/xadap.md for the training curve;
     it is not checked here.)"""
     from diffquad.core.sim import control_period
     from policies.xadap.training import TrainConfig, _make_runner
 
-    cfg = TrainConfig(num_envs=16, iterations=2, steps_per_env=4, seed=3)
-    assert cfg.compile_sim is True
+    cfg = TrainConfig(num_envs=16, iterations=2, steps_per_env=4, seed=3, compile_sim=True)  # off by default
 
     def run():
         runner = _make_runner(cfg, None)
