@@ -89,17 +89,17 @@ def test_a_failing_compile_falls_back_to_eager_with_a_warning(monkeypatch):
     assert torch.equal(fallback.state.flat(), eager.state.flat())
 
 
-def test_training_compiles_phase_one_only():
-    """`train/xadap.py` steps phase 1's simulator compiled by default (`TrainConfig.compile_sim`), and a task
-    config carries the choice to its simulator (eager unless asked)."""
+def test_training_compiles_phase_one_only_when_asked():
+    """`train/xadap.py --compile_sim` steps phase 1's simulator compiled (`TrainConfig.compile_sim`, off by
+    default), and a task config carries the choice to its simulator (eager unless asked)."""
     from diffquad.envs.task import QuadTask, TaskConfig
     from policies.xadap.step import task_spec
     from policies.xadap.outer_loop import TiltPrioritizedLoop
     from policies.xadap.training import TrainConfig, _make_runner, task_config
 
-    assert TrainConfig().compile_sim is True and TaskConfig().compile is False
-    assert task_config(TrainConfig(), 8).compile is False  # phase 2's task
-    runner = _make_runner(TrainConfig(num_envs=8), None)  # builds, does not step: nothing compiles yet
+    assert TrainConfig().compile_sim is False and TaskConfig().compile is False
+    assert task_config(TrainConfig(compile_sim=True), 8).compile is False  # phase 2's task
+    runner = _make_runner(TrainConfig(num_envs=8, compile_sim=True), None)  # builds, does not step: nothing compiles
     assert runner.env.task.cfg.compile is True
     from diffquad.core.sim import control_period
 

@@ -407,3 +407,28 @@ def test_shipped_checkpoint_flies_the_paper_simulators_crazyflie_circle_under_it
     assert not rec.diverged.any() and float(err.max()) < 0.15, float(err.max())
     rmse = float(err.pow(2).mean(0).sqrt().max())
     assert rmse < 0.06, rmse
+
+
+def test_shipped_file_is_the_output_of_its_recorded_command():
+    """The shipped file's meta records the command, the commit (a clean tree), torch's version and the wall time;
+    the recorded command, parsed by train/xadap.py, resolves to the `TrainConfig` stored in the file, and the
+    file deploys exactly that config's outer loop, hold, filter and refresh. The file is under 1 MiB."""
+    import dataclasses
+    import shlex
+
+    from cli_scripts import load_script
+    from policies.xadap.checkpoint import deployment_settings
+
+    _, outer, blob = load_policy()
+    meta = blob["meta"]
+    argv = shlex.split(meta["command"])
+    assert argv[:2] == ["python", "train/xadap.py"]
+    assert len(meta["commit"]) == 40 and meta["torch"] and meta["wall_s"] > 0
+    cli = load_script("train_xadap_recorded", "train/xadap.py")
+    cfg = cli.config_from_args(cli.build_parser().parse_args(argv[2:]))
+    assert dataclasses.asdict(cfg) == meta["config"]
+    c = cfg.commands()
+    assert outer == cfg.outer_loop()
+    assert deployment_settings(blob) == {"latent_every": cfg.latent_every, "command_every": c.command_every,
+                                         "accel_cutoff_hz": c.accel_cutoff_hz}
+    assert DEFAULT_CHECKPOINT.stat().st_size < 1 << 20
