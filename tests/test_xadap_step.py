@@ -27,7 +27,7 @@ def test_training_task_and_controller_give_identical_observations_histories_and_
     H, B, every = 48, 4, 2
     pol = random_policy(4, H)
     loop = TiltPrioritizedLoop(max_integral_acc=0.05)  # a low anti-windup bound: the clip acts within the flight
-    assert loop.drag_compensation and all(v > 0 for v in loop.integral_gain) and loop.kp == (5.0, 5.0, 30.0)
+    assert loop.drag_compensation and all(v > 0 for v in loop.integral_gain) and loop.kp == (8.0, 8.0, 30.0)
     f = save_policy(tmp_path / "x.pt", pol, loop, 0.01, latent_every=every)
     ctrl = make_controller("xadap", checkpoint=f)
     assert ctrl.outer == loop

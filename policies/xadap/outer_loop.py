@@ -19,8 +19,9 @@ axes and low-passed at `drag_filter_hz` (first order): the drag and external for
 behind a PD loop (Routh–Hurwitz with k_p, k_d: k_i < k_p k_d per axis). With `rate_feedforward` the body rates
 of the reference's own motion are added, the differential-flatness feed-forward of Mellinger & Kumar (ICRA
 2011): h = (j_d − (z_d·j_d) z_d)/‖a‖, Ω_ff = Rᵀ R_des (−h·y_d, h·x_d, ψ̇_d z_d·e3), with j_d the reference
-jerk. Gains k_p (5, 5, 30) 1/s², k_d (4, 4, 9) 1/s and τ_rp 0.05 s as the original xadap; τ_yaw 0.3 s (the
-original: 1 s). Everything is per unit mass, so the same loop serves every vehicle.
+jerk. Gains k_p (8, 8, 30) 1/s² (the original: 5 in x, y; chosen on the validation flights of
+`policies.xadap.validate`, docs/xadap.md), k_d (4, 4, 9) 1/s and τ_rp 0.05 s as the original xadap; τ_yaw 0.3 s
+(the original: 1 s). Everything is per unit mass, so the same loop serves every vehicle.
 
 `TiltPrioritizedLoop` is the loop's settings and its stateless law; `OuterLoop` holds the filter and the
 integral of a batch and is what both the training task (`policies.xadap.step.TaskObserver`) and the deployed
@@ -44,7 +45,7 @@ from diffquad.core.state import QuadState
 class TiltPrioritizedLoop:
     """Callable (state [B], ref FlatRef [B]) → (thrust_cmd [B] m/s², rate_cmd [B,3] rad/s body)."""
 
-    kp: tuple[float, float, float] = (5.0, 5.0, 30.0)
+    kp: tuple[float, float, float] = (8.0, 8.0, 30.0)
     kd: tuple[float, float, float] = (4.0, 4.0, 9.0)
     tau_rp: float = 0.05
     tau_yaw: float = 0.3
