@@ -180,10 +180,10 @@ def test_short_training_is_deterministic_and_updates_the_policy():
 
 
 def test_short_training_raises_the_mean_reward():
-    """20 PPO iterations of 128 envs × 16 steps (seed 0) on an easy variant of the task (hover from up to 0.5 rad
-    of tilt and 1.5 rad/s, mid-size vehicles, no disturbance) raise the return of the deterministic policy on a
-    fixed set of 256 evaluation episodes (2 s; the return of an episode stops at its termination). Measured:
-    24 → 93 (8 iterations: 24 → 34)."""
+    """40 PPO iterations (the default 3 epochs) of 128 envs × 16 steps (seed 0) on an easy variant of the task
+    (hover from up to 0.5 rad of tilt and 1.5 rad/s, mid-size vehicles, no disturbance) raise the return of the
+    deterministic policy on a fixed set of 256 evaluation episodes (2 s; the return of an episode stops at its
+    termination). Measured: 37 → 77 (20 iterations: 37 → 52)."""
     from tensordict import TensorDict
 
     from diffquad.envs import QuadTask, TaskConfig
@@ -210,7 +210,7 @@ def test_short_training_raises_the_mean_reward():
     cfg = TrainConfig(num_envs=128, steps_per_env=16, seed=0, init_std=0.3)
     runner = _make_runner(cfg, None, task=TaskConfig(num_envs=128, seed=0, **easy))
     before = mean_return(runner.alg.actor)
-    runner.learn(20)
+    runner.learn(40)
     after = mean_return(runner.alg.actor)
     assert after > 2.0 * before, (before, after)
 
