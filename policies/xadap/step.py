@@ -129,8 +129,7 @@ class XAdapStep(nn.Module):
             self.ring = self.empty[None, None, :].expand(B, 2 * H, self.empty.shape[0]).contiguous()
             self.pos = 0
             self.calls = 0
-        x = obs
-        e = self.policy.embed(x)
+        e = self.policy.embed(obs)
         pos = self.pos
         if e.requires_grad or self.ring.requires_grad:  # out of place: autograd keeps every step's window
             slots = torch.tensor([pos, pos + H], device=obs.device)
@@ -143,7 +142,7 @@ class XAdapStep(nn.Module):
             # the vehicle estimate from the last H steps, oldest first
             self.z = self.policy.adaptation.from_embedded(self.ring[:, pos:pos + H].transpose(1, 2))
         self.calls += 1
-        self.u = self.policy.output(x, self.z)
+        self.u = self.policy.output(obs, self.z)
         return apply_mix(self.u, self.policy.mix)
 
 
