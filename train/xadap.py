@@ -49,6 +49,14 @@ def check_out(ap, a, world: int) -> Path:
     return out
 
 
+def command_line(argv: list[str] | None) -> str:
+    """The command as typed (recorded in DIR/xadap.pt's meta)."""
+    import shlex
+
+    args = sys.argv[1:] if argv is None else argv
+    return " ".join(shlex.quote(x) for x in ["python", "train/xadap.py", *args])
+
+
 def build_parser() -> argparse.ArgumentParser:
     from policies.xadap.apg_training import APG_DEFAULTS, APG_ITERATIONS, APG_NUM_ENVS
     from policies.xadap.training import TrainConfig
@@ -78,18 +86,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--wind_gusts", action="store_true", default=d.wind_gusts,
                     help="give that wind the evaluation's Dryden gusts")
     ap.add_argument("--compile_sim", action=argparse.BooleanOptionalAction, default=d.compile_sim,
-                    help="step phase 1's simulator through torch.compile (default: on; eager where it fails)")
-    ap.add_argument("--rate_damping", type=float, default=d.rate_damping, metavar="C",
-                    help="roll/pitch rate damping written into DIR/xadap.pt (control periods; the shipped file: 4)")
+                    help="step phase 1's simulator through torch.compile (default: off; eager where it fails)")
     ap.add_argument("--threads", type=int, default=min(os.cpu_count() or 1, 8),
                     help="torch CPU threads (default: every core, at most 8; 1 is fastest on a busy box)")
     return ap
 
 
 def algo_config(ap, a):
-    """Check --algo and fill the algorithm's defaults of --num_envs / --iterations; the APGConfig (or None)."""
-    from policies.xadap.apg_training import APG_DEFAULTS, APG_ITERATIONS, APG_NUM_ENVS
-    from policies.xadap.training import TrainConfig
+    """Check --algo and its flags; the APGConfig (or None for PPO)."""
+    from policies.xadap.apg_training import APG_DEFAULTS
 
     if a.algo not in ("ppo", "apg"):
         ap.error(f"--algo must be ppo or apg, got {a.algo!r}")
@@ -98,9 +103,6 @@ def algo_config(ap, a):
         ap.error(f"--algo apg trains in one process (WORLD_SIZE={world} under torchrun): run it without torchrun")
     if a.algo == "ppo" and a.horizon is not None:
         ap.error("--horizon is a setting of --algo apg (PPO's rollout length is fixed)")
-    d = TrainConfig()
-    a.num_envs = a.num_envs if a.num_envs is not None else (APG_NUM_ENVS if a.algo == "apg" else d.num_envs)
-    a.iterations = a.iterations if a.iterations is not None else (APG_ITERATIONS if a.algo == "apg" else d.iterations)
     if a.algo == "ppo":
         return None
     try:
@@ -109,19 +111,28 @@ def algo_config(ap, a):
         ap.error(str(e))
 
 
-@run_guard.cli_main("train/xadap.py")
-def main(argv: list[str] | None = None) -> int:
+def config_from_args(a):
+    """The `TrainConfig` of parsed arguments, --num_envs / --iterations defaulting to the --algo's (ValueError
+    for a bad value)."""
+    from policies.xadap.apg_training import APG_ITERATIONS, APG_NUM_ENVS
     from policies.xadap.training import TrainConfig
 
+    d, apg = TrainConfig(), getattr(a, "algo", "ppo") == "apg"
+    num_envs = a.num_envs if a.num_envs is not None else (APG_NUM_ENVS if apg else d.num_envs)
+    iterations = a.iterations if a.iterations is not None else (APG_ITERATIONS if apg else d.iterations)
+    return TrainConfig(num_envs=num_envs, iterations=iterations, adaptation_steps=a.adaptation_steps,
+                       adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
+                       motor_noise_gain=tuple(a.motor_noise_gain), wind_prob=a.wind_prob, wind_gusts=a.wind_gusts,
+                       compile_sim=a.compile_sim)
+
+
+@run_guard.cli_main("train/xadap.py")
+def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     a = ap.parse_args(argv)
     apg = algo_config(ap, a)
     try:
-        cfg = TrainConfig(num_envs=a.num_envs, iterations=a.iterations, adaptation_steps=a.adaptation_steps,
-                          adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
-                          motor_noise_gain=tuple(a.motor_noise_gain), wind_prob=a.wind_prob,
-                          wind_gusts=a.wind_gusts, compile_sim=a.compile_sim,
-                          rate_damping=a.rate_damping)
+        cfg = config_from_args(a)
     except ValueError as e:
         ap.error(str(e))
     from policies.xadap.training import distributed_device
@@ -156,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with run_guard.handle_signals():
             summary = train(cfg, out, phases, resume=a.resume, export_to=Path(a.export_to) if a.export_to else None,
-                            rank=rank, world_size=world, algo=a.algo, apg=apg)
+                            rank=rank, world_size=world, algo=a.algo, apg=apg, command=command_line(argv))
     except ValueError as e:
         print(f"{ap.prog}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2

@@ -26,7 +26,6 @@ from diffquad.envs.task import QuadTask, TaskConfig
 from diffquad.evaluation import run_guard
 from diffquad.optim.apg import APGConfig, APGTrainer, validate
 from diffquad.optim.streams import stream_seed
-from policies.xadap.outer_loop import TiltPrioritizedLoop
 from policies.xadap.step import task_spec
 from policies.xadap.training import (
     TrainConfig,
@@ -56,7 +55,7 @@ VALIDATION_STEPS = 300
 def validation_task(cfg: TrainConfig, num_envs: int = VALIDATION_ENVS) -> QuadTask:
     """The task of the validation flights: `cfg`'s task with a seed of its own stream ("apg-validation")."""
     tc = dataclasses.replace(task_config(cfg, num_envs), seed=stream_seed(cfg.seed, "apg-validation"))
-    return QuadTask(tc, task_spec(TiltPrioritizedLoop()))
+    return QuadTask(tc, task_spec(cfg.outer_loop(), cfg.commands()))
 
 
 def training_task_config(cfg: TrainConfig, seed_offset: int = 0) -> TaskConfig:
@@ -137,7 +136,7 @@ def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=prin
     state = _resume_state(runner, folder, log) if last is not None else None
     # a resumed run's task starts from new draws: its seed moves on by the iterations done
     offset = 0 if state is None else state["seed_offset"] + 7919 * (state["trainer"]["iteration"] + 1)
-    task = QuadTask(training_task_config(cfg, seed_offset=offset), task_spec(TiltPrioritizedLoop()))
+    task = QuadTask(training_task_config(cfg, seed_offset=offset), task_spec(cfg.outer_loop(), cfg.commands()))
     actor.train()
     critic.train()
 

@@ -21,7 +21,6 @@ import torch
 from diffquad.envs.task import QuadTask
 from diffquad.optim.apg import APGConfig, APGTrainer, validate
 from policies.xadap.apg_training import APG_DEFAULTS, _networks, training_task_config, validation_task
-from policies.xadap.outer_loop import TiltPrioritizedLoop
 from policies.xadap.step import task_spec
 from policies.xadap.training import TrainConfig, _make_runner
 
@@ -59,7 +58,7 @@ def apg_curve(cfg: TrainConfig, apg: APGConfig, every: int, val_task_fn, val_ste
     """APG for `cfg.iterations`, validated every `every` iterations (and before the first)."""
     t0 = time.time()
     _, actor, critic = _networks(cfg)
-    task = QuadTask(training_task_config(cfg), task_spec(TiltPrioritizedLoop()))
+    task = QuadTask(training_task_config(cfg), task_spec(cfg.outer_loop(), cfg.commands()))
 
     def observe(obs):
         actor.update_normalization(obs)

@@ -20,10 +20,8 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
-import glob
 import json
 import os
-import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,10 +32,10 @@ from diffquad.envs.randomization import DisturbanceMix
 from diffquad.envs.task import QuadTask, TaskConfig
 from diffquad.evaluation import run_guard
 from diffquad.evaluation.results import atomic_write_text
-from policies.xadap.checkpoint import DEFAULT_RATE_DAMPING, save_policy
-from policies.xadap.network import check_rate_damping
-from policies.xadap.outer_loop import TiltPrioritizedLoop, deployed_loop
-from policies.xadap.step import task_spec
+from policies.xadap.checkpoint import save_policy
+from policies.xadap.outer_loop import TiltPrioritizedLoop
+from policies.xadap.runner_files import atomic_runner_save, latest_runner_checkpoint, load_latest, runner_checkpoints
+from policies.xadap.step import CommandConfig, task_spec
 
 #: initial output bias of the actor: the hover action of a vehicle with thrust-to-weight ≈ 3.3
 HOVER_ACTION_GUESS = -0.4
@@ -47,9 +45,10 @@ HOVER_ACTION_GUESS = -0.4
 class TrainConfig:
     """Defaults of `python train/xadap.py` (the documented reproduce command uses them)."""
 
-    #: 1024 envs reach the no-disturbance bar in as many iterations as 2048 (docs/xadap.md) at ≈ 2/3 the time
     num_envs: int = 1024
-    iterations: int = 500
+    #: with 3 PPO epochs a phase-1 iteration costs ≈ 1.0 s at 1024 envs on 2 cores (docs/benchmarks.md), so the
+    #: default command fits in 8 minutes end to end
+    iterations: int = 400
     steps_per_env: int = 16
     adaptation_steps: int = 1500
     adaptation_envs: int = 512
@@ -72,27 +71,36 @@ class TrainConfig:
     #: off by default: wind in training cost precision at this budget, docs/xadap.md)
     wind_prob: float = DisturbanceMix.wind_prob
     wind_gusts: bool = DisturbanceMix.wind_gusts
-    #: step phase 1's simulator through torch.compile (`QuadSim(compile=True)`, eager where compiling fails): a
-    #: PPO iteration at 1024 envs 2.08 -> 1.73-1.77 s on 2 cores, for 82 s of compiling with a fresh cache;
-    #: phase 2's shorter run stays eager (docs/xadap.md, "Training runs", runs I and J)
-    compile_sim: bool = True
-    #: the rate damping c written into DIR/xadap.pt (a deployment setting: `damp_rate_command`; training flies
-    #: without it)
-    rate_damping: float = DEFAULT_RATE_DAMPING
+    #: step phase 1's simulator through torch.compile (`QuadSim(compile=True)`, eager where compiling fails);
+    #: off by default: with a fresh compile cache its first iterations cost 14-180 s each on 2 loaded cores
+    #: (docs/benchmarks.md), more than it saves over a 400-iteration run
+    compile_sim: bool = False
+    #: PPO's passes over each iteration's rollout and the mini-batches per pass (3 epochs: the update ≈ half of
+    #: 5's cost; the mini-batch count barely changes it)
+    learning_epochs: int = 3
+    mini_batches: int = 4
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
-                     "adaptation_batch", "save_interval", "latent_every", "history"):
+                     "adaptation_batch", "save_interval", "latent_every", "history", "learning_epochs",
+                     "mini_batches"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer ≥ 0, got {self.seed!r}")
-        check_rate_damping(self.rate_damping)
         self.disturbance_mix()  # validates the ranges
         if self.wind_gusts and not self.wind_prob > 0:
             raise ValueError(f"wind_gusts gives the training's wind gusts, but wind_prob is {self.wind_prob!r}: "
                              "no episode has wind (give wind_prob > 0, e.g. --wind_prob 0.3)")
+
+    def outer_loop(self) -> TiltPrioritizedLoop:
+        """The outer loop the task trains with and DIR/xadap.pt deploys (one object for both)."""
+        return TiltPrioritizedLoop()
+
+    def commands(self) -> CommandConfig:
+        """The command hold and observation filter the task trains with and DIR/xadap.pt deploys."""
+        return CommandConfig()
 
     def disturbance_mix(self) -> DisturbanceMix:
         """The training task's `DisturbanceMix`: its defaults with this config's noise and wind fields."""
@@ -128,7 +136,8 @@ def ppo_config(cfg: TrainConfig) -> dict:
         "critic": {"class_name": "MLPModel", "hidden_dims": list(cfg.critic_hidden), "activation": "tanh",
                    "obs_normalization": True},
         "algorithm": {
-            "class_name": "PPO", "learning_rate": cfg.learning_rate, "num_learning_epochs": 5, "num_mini_batches": 4,
+            "class_name": "PPO", "learning_rate": cfg.learning_rate, "num_learning_epochs": cfg.learning_epochs,
+            "num_mini_batches": cfg.mini_batches,
             "gamma": 0.99, "lam": 0.95, "entropy_coef": cfg.entropy_coef, "clip_param": 0.2, "desired_kl": 0.01,
             "schedule": "adaptive", "max_grad_norm": 1.0, "value_loss_coef": 1.0, "use_clipped_value_loss": True,
         },
@@ -164,51 +173,6 @@ def distributed_device(device: str, environ=None) -> tuple[str, int, int]:
 RANK_SEED_STRIDE = 1009
 
 
-def runner_checkpoints(folder: str | os.PathLike) -> list[Path]:
-    """The `model_<it>.pt` files in `folder`, largest it first."""
-    found = []
-    for f in glob.glob(os.path.join(str(folder), "model_*.pt")):
-        m = re.search(r"model_(\d+)\.pt$", f)
-        if m:
-            found.append((int(m.group(1)), Path(f)))
-    return [f for _, f in sorted(found, reverse=True)]
-
-
-def latest_runner_checkpoint(folder: str | os.PathLike) -> Path | None:
-    """The `model_<it>.pt` with the largest it in `folder` (None if there is none)."""
-    found = runner_checkpoints(folder)
-    return found[0] if found else None
-
-
-def load_latest(runner, folder: str | os.PathLike, log=print) -> Path | None:
-    """Load the newest readable `model_<it>.pt` of `folder` into `runner`; one that cannot be read (truncated,
-    empty, not a runner checkpoint) is named in a warning and the previous one is tried. None if the folder
-    has none; `ValueError` naming the files if none can be read."""
-    found = runner_checkpoints(folder)
-    for f in found:
-        try:
-            runner.load(str(f))
-            return f
-        except Exception as e:  # noqa: BLE001 - any unreadable file: fall back to the previous one
-            log(f"warning: cannot read {f} ({type(e).__name__}: {(str(e).splitlines() or [''])[0][:120]}); "
-                "using the previous checkpoint")
-    if found:
-        raise ValueError(f"no readable phase-1 checkpoint in {str(folder)!r} (tried {', '.join(f.name for f in found)})")
-    return None
-
-
-def _atomic_runner_save(runner):
-    """`runner.save` writing its file whole or not at all (rsl-rl's own save writes in place)."""
-    def save(path: str, infos: dict | None = None) -> None:
-        saved = runner.alg.save()
-        saved["iter"] = runner.current_learning_iteration
-        saved["infos"] = infos
-        run_guard.atomic_torch_save(saved, path)
-        runner.logger.save_model(path, runner.current_learning_iteration)
-
-    return save
-
-
 def _make_runner(cfg: TrainConfig, log_dir: str | None, num_envs: int | None = None, task: TaskConfig | None = None,
                  rank: int = 0):
     """An rsl-rl OnPolicyRunner on the xadap task (`task`: another task config, e.g. for tests). The networks
@@ -220,9 +184,9 @@ def _make_runner(cfg: TrainConfig, log_dir: str | None, num_envs: int | None = N
     torch.manual_seed(cfg.seed)
     task = task or task_config(cfg, num_envs or cfg.num_envs, seed_offset=rank * RANK_SEED_STRIDE,
                                compile=cfg.compile_sim)
-    env = RslRlVecEnv(QuadTask(task, task_spec(TiltPrioritizedLoop())))
+    env = RslRlVecEnv(QuadTask(task, task_spec(cfg.outer_loop(), cfg.commands())))
     runner = OnPolicyRunner(env, copy.deepcopy(ppo_config(cfg)), log_dir=log_dir, device=cfg.device)
-    runner.save = _atomic_runner_save(runner)
+    runner.save = atomic_runner_save(runner)
     with torch.no_grad():  # collective near hover of a mid-range vehicle (a = 2/(T/W) − 1 ≈ −0.4), not at 0
         runner.alg.actor.mlp[-1].bias.zero_()
         runner.alg.actor.mlp[-1].bias[0] = HOVER_ACTION_GUESS
@@ -308,104 +272,134 @@ def load_phase1_actor(cfg: TrainConfig, out: Path):
     return actor, last
 
 
+def _resume_phase2(state_file: Path, source: Path, policy, opt, resume: bool, log) -> int:
+    """Load phase 2's saved encoder and optimiser when it regressed the latent of `source` (the phase-1
+    checkpoint in use); returns the step to start at (0: afresh)."""
+    if not (resume and state_file.is_file()):
+        return 0
+    try:
+        st = torch.load(state_file, map_location="cpu", weights_only=True)
+        st["step"], st["adaptation"], st["optimizer"]  # the keys a resume needs (KeyError otherwise)
+    except Exception as e:  # noqa: BLE001 - an unreadable state: start phase 2 afresh
+        log(f"warning: cannot read {state_file} ({type(e).__name__}); phase 2 starts afresh")
+        return 0
+    if st.get("phase1_checkpoint") != source.name:  # phase 1 went on since: that encoder regressed another latent
+        log(f"phase 2: {state_file.name} was trained on the latent of "
+            f"{st.get('phase1_checkpoint') or 'an unrecorded phase-1 checkpoint'}, phase 1 is now at "
+            f"{source.name}: phase 2 starts afresh")
+        return 0
+    policy.adaptation.load_state_dict(st["adaptation"])
+    opt.load_state_dict(st["optimizer"])
+    log(f"phase 2: resumed at step {int(st['step'])}")
+    return int(st["step"])
+
+
+def _adaptation_step(cfg: TrainConfig, task: QuadTask, actor, policy, opt, step: int, z_all):
+    """One phase-2 step: regress the phase-1 latent on a sub-batch, then the student acts with its own latent
+    (refreshed every `latent_every` steps, as the deployed controller does). Returns (loss, latent in use)."""
+    obs = task.observations()
+    B, H = task.num_envs, cfg.history
+    hist = obs["history"].view(B, H, -1)
+    with torch.no_grad():
+        target = actor.priv_latent(obs)
+        if z_all is None or step % cfg.latent_every == 0:
+            z_all = policy.latent(hist)
+    sub = torch.randperm(B)[: cfg.adaptation_batch]
+    loss = torch.nn.functional.mse_loss(policy.latent(hist[sub]), target[sub])
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    with torch.no_grad():  # DAgger-style: the student's own rollouts
+        task.step(policy.output(obs["policy"], z_all))
+    return float(loss.detach()), z_all
+
+
+def _student(actor, cfg: TrainConfig):
+    """The deployable policy of the phase-1 actor with only its adaptation encoder trainable, and its optimiser."""
+    policy = actor.to_policy(cfg.history)
+    policy.requires_grad_(False)
+    policy.adaptation.requires_grad_(True)
+    return policy, torch.optim.Adam(policy.adaptation.parameters(), lr=cfg.adaptation_lr)
+
+
 def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
     """Adaptation module by latent regression; returns (policy, stats)."""
     from torch.utils.tensorboard import SummaryWriter
 
     actor, source = load_phase1_actor(cfg, out)
-    policy = actor.to_policy(cfg.history)
-    for p in policy.parameters():
-        p.requires_grad_(False)
-    for p in policy.adaptation.parameters():
-        p.requires_grad_(True)
-    opt = torch.optim.Adam(policy.adaptation.parameters(), lr=cfg.adaptation_lr)
+    policy, opt = _student(actor, cfg)
     folder = out / "phase2"
     folder.mkdir(parents=True, exist_ok=True)
     state_file = folder / "adaptation.pt"
-    start = 0
-    st = None
-    if resume and state_file.is_file():
-        try:
-            st = torch.load(state_file, map_location="cpu", weights_only=True)
-            st["step"], st["adaptation"], st["optimizer"]  # the keys a resume needs (KeyError otherwise)
-        except Exception as e:  # noqa: BLE001 - an unreadable state: start phase 2 afresh
-            log(f"warning: cannot read {state_file} ({type(e).__name__}); phase 2 starts afresh")
-            st = None
-    if st is not None:
-        if st.get("phase1_checkpoint") == source.name:
-            policy.adaptation.load_state_dict(st["adaptation"])
-            opt.load_state_dict(st["optimizer"])
-            start = int(st["step"])
-            log(f"phase 2: resumed at step {start}")
-        else:  # phase 1 went on since: that encoder regressed another actor's latent
-            log(f"phase 2: {state_file.name} was trained on the latent of "
-                f"{st.get('phase1_checkpoint') or 'an unrecorded phase-1 checkpoint'}, phase 1 is now at "
-                f"{source.name}: phase 2 starts afresh")
+    start = _resume_phase2(state_file, source, policy, opt, resume, log)
     torch.manual_seed(cfg.seed + 7)
     task = QuadTask(task_config(cfg, cfg.adaptation_envs, cfg.history, seed_offset=start + 1000),
-                    task_spec(TiltPrioritizedLoop()))
+                    task_spec(cfg.outer_loop(), cfg.commands()))
     writer = SummaryWriter(str(folder), flush_secs=10)
-    B, H = task.num_envs, cfg.history
-    t0, loss_avg, z_all = time.time(), None, None
+    t0, loss_avg, z_all, n = time.time(), None, None, cfg.adaptation_steps
+
     def save_state(done: int) -> None:
         run_guard.atomic_torch_save({"adaptation": policy.adaptation.state_dict(), "optimizer": opt.state_dict(),
                                      "step": done, "phase1_checkpoint": source.name}, state_file)
 
     with run_guard.deferred():  # a signal ends the step in flight, then saves the state
-        for step in range(start, cfg.adaptation_steps):
-            obs = task.observations()
-            hist = obs["history"].view(B, H, -1)
-            with torch.no_grad():
-                target = actor.priv_latent(obs)
-                if z_all is None or step % cfg.latent_every == 0:  # refreshed as often as the deployed controller does
-                    z_all = policy.latent(hist)
-            sub = torch.randperm(B)[: cfg.adaptation_batch]
-            loss = torch.nn.functional.mse_loss(policy.latent(hist[sub]), target[sub])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            with torch.no_grad():  # the student acts with its own latent (DAgger-style)
-                task.step(policy.output(obs["policy"], z_all))
-            if step % 50 == 0 or step == cfg.adaptation_steps - 1:
-                lv = float(loss.detach())
+        for step in range(start, n):
+            lv, z_all = _adaptation_step(cfg, task, actor, policy, opt, step, z_all)
+            if step % 50 == 0 or step == n - 1:
                 loss_avg = lv if loss_avg is None else 0.8 * loss_avg + 0.2 * lv
                 pos = float(task.last_errors["position_error"].nan_to_num(0.0).mean())
-                rate = (step + 1 - start) * B / max(time.time() - t0, 1e-9)
-                writer.add_scalar("adaptation/loss", lv, step)
-                writer.add_scalar("adaptation/position_error", pos, step)
-                writer.add_scalar("perf/env_steps_per_s", rate, step)
-                log(f"phase 2: step {step + 1}/{cfg.adaptation_steps}  latent MSE {lv:.4f}  position error {pos:.3f} m"
+                rate = (step + 1 - start) * task.num_envs / max(time.time() - t0, 1e-9)
+                for k, v in (("adaptation/loss", lv), ("adaptation/position_error", pos),
+                             ("perf/env_steps_per_s", rate)):
+                    writer.add_scalar(k, v, step)
+                log(f"phase 2: step {step + 1}/{n}  latent MSE {lv:.4f}  position error {pos:.3f} m"
                     f"  {rate:,.0f} env-steps/s")
-            if (step + 1) % 500 == 0 or step == cfg.adaptation_steps - 1:
+            if (step + 1) % 500 == 0 or step == n - 1 or run_guard.requested() is not None:
                 save_state(step + 1)
             if run_guard.requested() is not None:
-                save_state(step + 1)
                 writer.close()
-                raise run_guard.Interrupted(f"phase 2 saved {state_file} (step {step + 1} of {cfg.adaptation_steps}); "
+                raise run_guard.Interrupted(f"phase 2 saved {state_file} (step {step + 1} of {n}); "
                                             "continue with --resume")
     writer.close()
-    wall = time.time() - t0
-    steps = (cfg.adaptation_steps - start) * B
+    wall, steps = time.time() - t0, (n - start) * task.num_envs
     policy.eval()
-    for p in policy.parameters():
-        p.requires_grad_(False)
-    stats = {"steps": cfg.adaptation_steps - start, "env_steps": steps, "wall_s": round(wall, 1),
-             "env_steps_per_s": round(steps / wall, 1) if wall > 0 else None, "num_envs": B,
-             "final_latent_mse": loss_avg, "phase1_checkpoint": source.name}
-    return policy, stats
+    policy.requires_grad_(False)
+    return policy, {"steps": n - start, "env_steps": steps, "wall_s": round(wall, 1),
+                    "env_steps_per_s": round(steps / wall, 1) if wall > 0 else None, "num_envs": task.num_envs,
+                    "final_latent_mse": loss_avg, "phase1_checkpoint": source.name}
 
 
-def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), resume: bool = False,
-          export_to: Path | None = None, log=print, rank: int = 0, world_size: int = 1, algo: str = "ppo",
-          apg=None) -> dict:
-    """Run the requested phases into `out` and write out/xadap.pt (after phase 2) and out/summary.json.
+def save_deployable(path: Path, policy, cfg: TrainConfig, meta: dict) -> Path:
+    """DIR/xadap.pt: the policy with exactly the training's deployment settings (outer loop, command hold,
+    observation filter, latent refresh, control period)."""
+    c = cfg.commands()
+    return save_policy(path, policy, cfg.outer_loop(), TaskConfig().dt, meta, cfg.latent_every, c.command_every,
+                       c.accel_cutoff_hz)
 
-    rank > 0 (a torchrun worker): phase 1 only, writing nothing (rank 0 writes, then runs phase 2 alone); returns {}.
-    algo: phase 1 by "ppo" or "apg" (`policies.xadap.apg_training`, with `apg` its `APGConfig`).
-    """
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    summary_file = out / "summary.json"
+
+def provenance(command: str | None) -> dict:
+    """What DIR/xadap.pt's meta records of how it was made: the command, the commit (with "+dirty" when the
+    tree had changes; None outside a git checkout) and torch's version."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent.parent
+    commit = None
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        if rev.returncode == 0:
+            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                                   capture_output=True, text=True, timeout=10).stdout.strip()
+            commit = rev.stdout.strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {"command": command, "commit": commit, "torch": str(torch.__version__)}
+
+
+def _run_summary(summary_file: Path, cfg: TrainConfig, phases, resume: bool, algo: str, log):
+    """(the run folder's summary so far, the config to train with: a continued run keeps its own sizes and
+    task); `ValueError` for a folder that is not a run's, a phase 1 already there without --resume, an unknown
+    algo or a resume with the other algo."""
+    out = summary_file.parent
     try:
         summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -426,6 +420,23 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     if summary.get("algo", "ppo") != algo and resume and "1" in phases and summary.get("config"):
         raise ValueError(f"{str(out)!r} holds a phase 1 trained with --algo {summary.get('algo', 'ppo')}: continue it "
                          f"with that --algo, not {algo}")
+    return summary, cfg
+
+
+def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), resume: bool = False,
+          export_to: Path | None = None, log=print, rank: int = 0, world_size: int = 1, algo: str = "ppo",
+          apg=None, command: str | None = None) -> dict:
+    """Run the requested phases into `out` and write out/xadap.pt (after phase 2) and out/summary.json;
+    `command`: the command line to record in the file's meta.
+
+    rank > 0 (a torchrun worker): phase 1 only, writing nothing (rank 0 writes, then runs phase 2 alone); returns {}.
+    algo: phase 1 by "ppo" or "apg" (`policies.xadap.apg_training`, with `apg` its `APGConfig`).
+    """
+    t_start, made = time.time(), provenance(command)  # the tree as the run starts
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary_file = out / "summary.json"
+    summary, cfg = _run_summary(summary_file, cfg, phases, resume, algo, log)
     if rank:  # read-only above: the same sizes and task as rank 0
         if "1" in phases:
             train_phase1(cfg, out, resume, log, rank, world_size)
@@ -433,6 +444,7 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     summary["config"] = dataclasses.asdict(cfg)
     if "1" in phases:  # phase 2 alone keeps the run's phase-1 algorithm
         summary["algo"] = algo
+
     def write_summary() -> None:
         atomic_write_text(summary_file, json.dumps(summary, indent=2))
 
@@ -447,16 +459,14 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
         write_summary()
     if "2" in phases:
         policy, summary["phase2"] = train_phase2(cfg, out, resume, log)
-        meta = {"seed": cfg.seed, "phase1": summary.get("phase1"), "phase2": summary["phase2"],
+        walls = [summary.get(k, {}).get("wall_s") or 0.0 for k in ("phase1", "phase2")]
+        meta = {**made, "wall_s": round(time.time() - t_start, 1), "phases_wall_s": walls,
+                "seed": cfg.seed, "phase1": summary.get("phase1"), "phase2": summary["phase2"],
                 "config": dataclasses.asdict(cfg)}
-        dt = TaskConfig().dt
-        save_policy(out / "xadap.pt", policy, deployed_loop(), dt, meta, cfg.latent_every,
-                    rate_damping=cfg.rate_damping)
-        log(f"wrote {out / 'xadap.pt'}")
-        if export_to is not None:
-            save_policy(export_to, policy, deployed_loop(), dt, meta, cfg.latent_every,
-                        rate_damping=cfg.rate_damping)
-            log(f"wrote {export_to}")
+        for path in (out / "xadap.pt", export_to):
+            if path is not None:
+                save_deployable(path, policy, cfg, meta)
+                log(f"wrote {path}")
         write_summary()
     return summary
 
