@@ -49,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(a.threads)
     ppo = TrainConfig(iterations=a.ppo_iterations, seed=a.seed, compile_sim=a.compile_sim)
-    apg = dataclasses.replace(ppo, iterations=a.apg_iterations, num_envs=APG_NUM_ENVS, compile_sim=False)
+    apg = dataclasses.replace(ppo, iterations=a.apg_iterations, num_envs=APG_NUM_ENVS, compile_sim=False,
+                              rate_change_obs=False)
     res = compare(ppo, apg, ppo_every=a.ppo_every, apg_every=a.apg_every, val_envs=a.val_envs,
                   val_steps=a.val_steps, log=lambda m: print(m, flush=True))
     out = Path(a.out)

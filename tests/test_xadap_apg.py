@@ -19,14 +19,13 @@ def test_a_short_apg_run_raises_the_validation_return():
     validation stream's flights well above the starting policy's."""
     from diffquad.envs.task import QuadTask
     from policies.xadap.apg_training import APG_DEFAULTS, _networks, training_task_config, validation_task
-    from policies.xadap.outer_loop import TiltPrioritizedLoop
     from policies.xadap.step import task_spec
     from policies.xadap.training import TrainConfig
 
     torch.manual_seed(0)
-    cfg = TrainConfig(num_envs=64, seed=2, compile_sim=False)
+    cfg = TrainConfig(num_envs=64, seed=2, compile_sim=False, rate_change_obs=False)
     _, actor, critic = _networks(cfg)
-    task = QuadTask(training_task_config(cfg), task_spec(TiltPrioritizedLoop()))
+    task = QuadTask(training_task_config(cfg), task_spec(cfg.outer_loop(), cfg.commands()))
 
     def observe(o):
         actor.update_normalization(o)
@@ -94,11 +93,11 @@ def test_the_task_is_differentiable_in_windows_and_finite_at_zero_thrust():
     rewards), stay finite with the rotors cut (a = −1: the square root's infinite slope is bounded), and a
     second window after `detach_()` back-propagates on its own."""
     from diffquad.envs.task import SQRT_GRAD_FLOOR, QuadTask, action_to_rotor_speeds
-    from policies.xadap.outer_loop import TiltPrioritizedLoop
     from policies.xadap.step import task_spec
     from policies.xadap.training import TrainConfig, task_config
 
-    task = QuadTask(task_config(TrainConfig(num_envs=6, seed=1), 6), task_spec(TiltPrioritizedLoop()))
+    cfg = TrainConfig(num_envs=6, seed=1)
+    task = QuadTask(task_config(cfg, 6), task_spec(cfg.outer_loop(), cfg.commands()))
     for window in range(2):
         task.detach_()
         u = torch.full((6, 4), 0.0, requires_grad=True)

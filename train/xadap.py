@@ -123,7 +123,7 @@ def config_from_args(a):
     return TrainConfig(num_envs=num_envs, iterations=iterations, adaptation_steps=a.adaptation_steps,
                        adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
                        motor_noise_gain=tuple(a.motor_noise_gain), wind_prob=a.wind_prob, wind_gusts=a.wind_gusts,
-                       compile_sim=a.compile_sim)
+                       compile_sim=a.compile_sim, rate_change_obs=not apg)
 
 
 @run_guard.cli_main("train/xadap.py")

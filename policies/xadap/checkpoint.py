@@ -4,7 +4,7 @@ Format: a `torch.save` dict {"format": "diffquad-xadap", "version": 2, "architec
 state_hidden, channels, obs_dim}, "outer_loop": the `TiltPrioritizedLoop` fields (gains, integral action, drag
 compensation), "dt": control period (s), "latent_every": the adaptation latent's refresh period (control
 periods), "command_every": the outer loop's command hold (periods), "accel_cutoff_hz": the observation's
-specific-force low-pass (Hz), "state_dict": the `XAdapPolicy` weights, "meta": how it was made (train/xadap.py:
+specific-force low-pass (Hz), "rate_change": whether ΔΩ is among the inputs (absent: True), "state_dict": the `XAdapPolicy` weights, "meta": how it was made (train/xadap.py:
 the command, the commit, torch's version, wall times, the `TrainConfig`)}. Every deployment setting is the
 training's: `XAdapController` flies the file's outer loop, hold and refresh and offers no override.
 `load_policy` refuses anything else with a ValueError naming the file and what is wrong (missing file, a
@@ -33,7 +33,7 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "x
 
 def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPrioritizedLoop, dt: float,
                 meta: dict[str, Any] | None = None, latent_every: int = 1, command_every: int = COMMAND_EVERY,
-                accel_cutoff_hz: float = ACCEL_CUTOFF_HZ) -> Path:
+                accel_cutoff_hz: float = ACCEL_CUTOFF_HZ, rate_change: bool = True) -> Path:
     """Write `policy` (weights on the CPU) to `path` (parent folders are created; the file appears whole)."""
     if not isinstance(outer, TiltPrioritizedLoop):
         raise ValueError(f"outer must be a TiltPrioritizedLoop, got {type(outer).__name__}")
@@ -47,6 +47,7 @@ def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPriorit
                          "channels": policy.channels, "obs_dim": OBS_DIM},
         "outer_loop": dataclasses.asdict(outer), "dt": float(dt), "latent_every": int(latent_every),
         "command_every": int(command_every), "accel_cutoff_hz": float(accel_cutoff_hz),
+        "rate_change": bool(rate_change),
         "state_dict": {k: v.detach().cpu().clone() for k, v in policy.state_dict().items()},
         "meta": dict(meta or {}),
     }
@@ -58,9 +59,9 @@ def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPriorit
 
 def deployment_settings(blob: dict[str, Any]) -> dict[str, Any]:
     """The deployment settings of a loaded file, as `save_policy` keywords: latent_every, command_every,
-    accel_cutoff_hz."""
+    accel_cutoff_hz, rate_change (absent: True)."""
     return {"latent_every": int(blob["latent_every"]), "command_every": int(blob["command_every"]),
-            "accel_cutoff_hz": float(blob["accel_cutoff_hz"])}
+            "accel_cutoff_hz": float(blob["accel_cutoff_hz"]), "rate_change": bool(blob.get("rate_change", True))}
 
 
 def _is_torchscript(path: Path) -> bool:

@@ -50,7 +50,7 @@ class XAdapController:
         self.dt = float(dt)
         saved = deployment_settings(blob)
         self.latent_every, self.command_every = saved["latent_every"], saved["command_every"]
-        self.accel_cutoff_hz = saved["accel_cutoff_hz"]
+        self.accel_cutoff_hz, self.rate_change = saved["accel_cutoff_hz"], saved["rate_change"]
         self.device, self.dtype = torch.device(device), dtype
         self.policy.requires_grad_(False)  # inference builds no autograd graph (inputs that require grad still do)
         self.policy.to(self.device)
@@ -73,7 +73,7 @@ class XAdapController:
             self.k = torch.zeros(B, dtype=torch.long, device=p.device)
             self.fresh = torch.ones(B, dtype=torch.bool, device=p.device)
             self.observation = XAdapObservation(B, self.dt, p.device, torch.float32, self.command_every,
-                                                self.accel_cutoff_hz)
+                                                self.accel_cutoff_hz, self.rate_change)
             self.outer_loop = OuterLoop(self.outer, B, self.dt, p.device, torch.float32)
             self.dtype = p.dtype
             return

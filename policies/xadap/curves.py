@@ -88,10 +88,10 @@ def reach(rows: list[dict], target: float) -> dict | None:
 def compare(ppo: TrainConfig, apg_cfg: TrainConfig, apg: APGConfig = APG_DEFAULTS, ppo_every: int = 25,
             apg_every: int = 5, val_envs: int = 128, val_steps: int = 300, log=print) -> dict:
     """Both curves and where APG first reaches PPO's final validation return (env-steps and wall-time ratios)."""
-    val_fn = lambda: validation_task(ppo, val_envs)
+    # the same validation flights (seed stream of ppo.seed) observed as each algorithm trains (ΔΩ or not)
     torch.manual_seed(ppo.seed)
-    rows_apg = apg_curve(apg_cfg, apg, apg_every, val_fn, val_steps, log)
-    rows_ppo = ppo_curve(ppo, ppo_every, val_fn, val_steps, log)
+    rows_apg = apg_curve(apg_cfg, apg, apg_every, lambda: validation_task(apg_cfg, val_envs), val_steps, log)
+    rows_ppo = ppo_curve(ppo, ppo_every, lambda: validation_task(ppo, val_envs), val_steps, log)
     final = rows_ppo[-1]
     hit = reach(rows_apg, final["return"])
     out = {"ppo_final": final, "apg_final": rows_apg[-1], "apg_reaches_ppo_final": hit}

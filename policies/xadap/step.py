@@ -50,13 +50,16 @@ from policies.xadap.outer_loop import OuterLoop, TiltPrioritizedLoop, restore_fi
 class XAdapObservation:
     """Stateful builder of the 15 observations of a batch of B envs (step 1 of the module docstring); dt: the
     control period (s). `thrust_cmd` [B] (m/s²) and `rate_cmd` [B,3] (rad/s, body) are the held commands,
-    `prev_omega` [B,3] the body rates of the last call."""
+    `prev_omega` [B,3] the body rates of the last call. rate_change False: the ΔΩ inputs are held at 0 (the
+    observation keeps its 15 columns, so one network shape serves both)."""
 
     def __init__(self, batch: int, dt: float, device=None, dtype=torch.float32, command_every: int = COMMAND_EVERY,
-                 accel_cutoff_hz: float = ACCEL_CUTOFF_HZ) -> None:
+                 accel_cutoff_hz: float = ACCEL_CUTOFF_HZ, rate_change: bool = True) -> None:
         if isinstance(command_every, bool) or not isinstance(command_every, int) or command_every < 1:
             raise ValueError(f"command_every must be an integer ≥ 1 (control periods), got {command_every!r}")
-        self.command_every = command_every
+        if not isinstance(rate_change, bool):
+            raise ValueError(f"rate_change must be True or False, got {rate_change!r}")
+        self.command_every, self.rate_change = command_every, rate_change
         self.thrust_cmd = torch.zeros(batch, device=device, dtype=dtype)
         self.rate_cmd = torch.zeros(batch, 3, device=device, dtype=dtype)
         self.prev_omega = torch.zeros(batch, 3, device=device, dtype=dtype)
@@ -73,7 +76,7 @@ class XAdapObservation:
         self.rate_cmd = torch.where(update[:, None], rates, self.rate_cmd)
         self.filter.reset(fresh)
         accel_z = self.filter(specific_force[:, 2:3])[:, 0]
-        change = torch.where(fresh[:, None], torch.zeros_like(omega), omega - self.prev_omega)
+        change = torch.where(fresh[:, None] | (not self.rate_change), torch.zeros_like(omega), omega - self.prev_omega)
         self.prev_omega = omega.clone()
         return policy_observation(omega, accel_z, self.rate_cmd, self.thrust_cmd, prev_action, change)
 
@@ -162,6 +165,8 @@ class CommandConfig:
     rate_command_s: float = 0.25
     rate_command_std: tuple[float, float, float] = (2.8, 2.8, 1.3)
     rate_command_thrust: tuple[float, float] = (10.5, 3.0)
+    #: ΔΩ in the observation (False: held at 0; `XAdapObservation`)
+    rate_change: bool = True
 
     def __post_init__(self) -> None:
         v = self.command_every
@@ -184,7 +189,8 @@ class TaskObserver:
         B, dev, dt = task.num_envs, task.device, task.dtype
         self.cfg, self.dt = config, task.cfg.dt
         self.outer = OuterLoop(loop, B, task.cfg.dt, dev, dt)
-        self.obs = XAdapObservation(B, task.cfg.dt, dev, dt, config.command_every, config.accel_cutoff_hz)
+        self.obs = XAdapObservation(B, task.cfg.dt, dev, dt, config.command_every, config.accel_cutoff_hz,
+                                    config.rate_change)
         self.random_command = torch.zeros(B, dtype=torch.bool, device=dev)
         self.random_thrust = torch.zeros(B, device=dev, dtype=dt)
         self.random_rates = torch.zeros(B, 3, device=dev, dtype=dt)

@@ -75,6 +75,9 @@ class TrainConfig:
     #: off by default: with a fresh compile cache its first iterations cost 14-180 s each on 2 loaded cores
     #: (docs/benchmarks.md), more than it saves over a 400-iteration run
     compile_sim: bool = False
+    #: ΔΩ among the policy's inputs (`CommandConfig.rate_change`): PPO learns from it what rate damping patched;
+    #: `--algo apg` trains with it held at 0 (with it, APG's short runs did not raise the validation return)
+    rate_change_obs: bool = True
     #: PPO's passes over each iteration's rollout and the mini-batches per pass (3 epochs: the update ≈ half of
     #: 5's cost; the mini-batch count barely changes it)
     learning_epochs: int = 3
@@ -100,7 +103,7 @@ class TrainConfig:
 
     def commands(self) -> CommandConfig:
         """The command hold and observation filter the task trains with and DIR/xadap.pt deploys."""
-        return CommandConfig()
+        return CommandConfig(rate_change=self.rate_change_obs)
 
     def disturbance_mix(self) -> DisturbanceMix:
         """The training task's `DisturbanceMix`: its defaults with this config's noise and wind fields."""
@@ -374,7 +377,7 @@ def save_deployable(path: Path, policy, cfg: TrainConfig, meta: dict) -> Path:
     observation filter, latent refresh, control period)."""
     c = cfg.commands()
     return save_policy(path, policy, cfg.outer_loop(), TaskConfig().dt, meta, cfg.latent_every, c.command_every,
-                       c.accel_cutoff_hz)
+                       c.accel_cutoff_hz, c.rate_change)
 
 
 def provenance(command: str | None) -> dict:

@@ -46,9 +46,8 @@ def validate(checkpoint: str | os.PathLike | None = None, cases: Sequence[tuple[
     file); the other controllers fly the setting's gains. ValueError for a bad name or value."""
     rows = []
     for i, (experiment, trajectory, vehicle) in enumerate(cases):
-        r = resolve(setting, list(controllers), experiment=experiment, trajectory=trajectory, vehicle=vehicle,
-                    seed=validation_seed(i, seed))
-        cfg = r.run_config(num_trials=num_trials)
+        cfg = r = resolve(setting, list(controllers), experiment=experiment, trajectory=trajectory, vehicle=vehicle,
+                          seed=validation_seed(i, seed), num_trials=num_trials)
         factories = {}
         for n in controllers:
             kw = dict(gains=r.gains.get(n) or None, dt=cfg.dt, dtype=torch.float32, **r.controller_options.get(n, {}))
