@@ -344,7 +344,8 @@ def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):
     cfg = TrainConfig()
     assert outer == cfg.outer_loop() and blob["meta"]["config"]["latent_every"] == cfg.latent_every
     assert deployment_settings(blob) == {"latent_every": cfg.latent_every, "command_every": cfg.commands().command_every,
-                                         "accel_cutoff_hz": cfg.commands().accel_cutoff_hz}
+                                         "accel_cutoff_hz": cfg.commands().accel_cutoff_hz,
+                                         "rate_change": cfg.commands().rate_change}
     assert blob["meta"]["torch"] == str(torch.__version__) and blob["meta"]["wall_s"] > 0
     st = torch.load(tmp_path / "phase2" / "adaptation.pt", weights_only=True)
     assert (st["step"], st["phase1_checkpoint"]) == (3, "model_0.pt")
@@ -425,9 +426,13 @@ def test_shipped_file_is_the_output_of_its_recorded_command():
     assert len(meta["commit"]) == 40 and meta["torch"] and meta["wall_s"] > 0
     cli = load_script("train_xadap_recorded", "train/xadap.py")
     cfg = cli.config_from_args(cli.build_parser().parse_args(argv[2:]))
-    assert dataclasses.asdict(cfg) == meta["config"]
+    # a field newer than the file is absent from its config; the run then flew that field's RUN_FIELDS value
+    from policies.xadap.training import RUN_FIELDS
+
+    newer = {k: v for k, v in RUN_FIELDS.items() if v is not None and k not in meta["config"]}
+    assert dataclasses.asdict(cfg) == {**meta["config"], **newer}
     c = cfg.commands()
     assert outer == cfg.outer_loop()
     assert deployment_settings(blob) == {"latent_every": cfg.latent_every, "command_every": c.command_every,
-                                         "accel_cutoff_hz": c.accel_cutoff_hz}
+                                         "accel_cutoff_hz": c.accel_cutoff_hz, "rate_change": c.rate_change}
     assert DEFAULT_CHECKPOINT.stat().st_size < 1 << 20

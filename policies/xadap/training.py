@@ -114,7 +114,7 @@ class TrainConfig:
 #: the TrainConfig fields a continued run (--resume, or phase 2 alone) takes from the run's summary.json: the
 #: network shapes and the task; a field the summary lacks (a run older than the field) has the value given here
 RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "motor_noise_gain": (1.0, 1.0),
-              "wind_prob": 0.0, "wind_gusts": False}
+              "wind_prob": 0.0, "wind_gusts": False, "rate_change_obs": True}
 
 
 def continued_config(cfg: TrainConfig, saved: dict) -> TrainConfig:
