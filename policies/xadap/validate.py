@@ -46,18 +46,18 @@ def validate(checkpoint: str | os.PathLike | None = None, cases: Sequence[tuple[
     file); the other controllers fly the setting's gains. ValueError for a bad name or value."""
     rows = []
     for i, (experiment, trajectory, vehicle) in enumerate(cases):
-        cfg = r = resolve(setting, list(controllers), experiment=experiment, trajectory=trajectory, vehicle=vehicle,
-                          seed=validation_seed(i, seed), num_trials=num_trials)
+        cfg = resolve(setting, list(controllers), experiment=experiment, trajectory=trajectory, vehicle=vehicle,
+                      seed=validation_seed(i, seed), num_trials=num_trials)
         factories = {}
         for n in controllers:
-            kw = dict(gains=r.gains.get(n) or None, dt=cfg.dt, dtype=torch.float32, **r.controller_options.get(n, {}))
+            kw = dict(gains=cfg.gains.get(n) or None, dt=cfg.dt, dtype=torch.float32, **cfg.controller_options.get(n, {}))
             if registry.info(n).accepts_checkpoint and checkpoint is not None:
                 kw["checkpoint"] = checkpoint
             factories[n] = lambda kw=kw, n=n: registry.make_controller(n, **kw)
         res = evaluate(factories, cfg, keep_recordings=False)
         for n, c in res.controllers.items():
             s = c.summary
-            rows.append({"experiment": experiment, "trajectory": trajectory, "vehicle": r.vehicle, "seed": cfg.seed,
+            rows.append({"experiment": experiment, "trajectory": trajectory, "vehicle": cfg.vehicle, "seed": cfg.seed,
                          "controller": n, "success_rate": s["success_rate"], "pos_rmse_mean": s["pos_rmse_mean"],
                          "heading_err_mean_deg": s["heading_err_mean_deg"]})
     return rows
