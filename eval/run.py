@@ -136,9 +136,11 @@ def _add_output_flags(p: argparse.ArgumentParser) -> None:
                    help="also write every trial's time series to trials.npz (normal mode, --delay_margin)")
     p.add_argument("--serial", action="store_true",
                    help="fly the controllers one after another (no stacked batch, no worker processes)")
-    p.add_argument("--compile", action="store_true",
-                   help="fly through the compiled closed loop (torch.compile; the first run of a batch size "
-                        "compiles for minutes, later runs load inductor's cache; docs/benchmarks.md)")
+    p.add_argument("--compile", nargs="?", const=True, default=False, choices=(True, "aoti"), metavar="aoti",
+                   help="fly through the compiled closed loop: --compile alone, torch.compile (the first run of a "
+                        "batch size compiles for minutes, later runs load inductor's cache but trace again); "
+                        "--compile aoti, each period as one AOTInductor graph built on first use and loaded "
+                        "from $DIFFQUAD_CACHE (default ~/.cache/diffquad) by later runs (docs/benchmarks.md)")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     p.add_argument("--checkpoint", default=None, metavar="FILE",
                    help="policy file of the learned controller(s) (e.g. xadap) instead of the shipped one")

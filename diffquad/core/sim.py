@@ -9,6 +9,7 @@ loop has no host syncs: an env whose state goes non-finite is frozen at its last
 from __future__ import annotations
 
 import warnings
+from contextlib import contextmanager
 
 import torch
 from torch import Tensor
@@ -197,6 +198,7 @@ class QuadSim:
             raise ValueError(f"max_latency_steps must be an integer ≥ 0 or None, got {max_latency_steps!r}")
         self.max_latency_steps = max_latency_steps
         self._noise_gain: Tensor | None = None
+        self._head: Tensor | None = None  # the ring buffer's head as a tensor while `traced_steps` is on
         self.rows = install(params, disturbances or Disturbances(), all_terms, max_latency_steps)
         self.reset()
 
@@ -320,6 +322,21 @@ class QuadSim:
         return self
 
     # ------------------------------------------------------------------ stepping
+    @contextmanager
+    def traced_steps(self):
+        """While on, `step` is one traceable function of the simulator's tensors: the eager period
+        (`control_period`, whatever `compile` says), the latency ring buffer's head a tensor (`_head`, the
+        slot of the next write) written out of place, so a graph of a step serves every later step. `steps`
+        still counts in Python; the caller advances it for the steps a graph took. On exit the head goes
+        back to `steps`' count."""
+        saved = self._period
+        self._period = control_period
+        self._head = torch.tensor(self.steps % self.rows.buf_len, device=self.device)
+        try:
+            yield self
+        finally:
+            self._period, self._head = saved, None
+
     def model(self) -> VehicleModel:
         """The per-env vehicle model in force now (payload attached where its schedule says so)."""
         r = self.rows
@@ -352,8 +369,11 @@ class QuadSim:
         d = r.disturbances
         cmd = command.to(self.device, self.dtype)
         if r.latency is not None:
-            head = self.steps % r.buf_len
-            if cmd.requires_grad or self._buf.requires_grad:  # in place would break backward through the delay
+            head = self.steps % r.buf_len if self._head is None else self._head
+            if self._head is not None:  # traced: the head is a tensor, the write out of place
+                self._buf = self._buf.index_copy(0, head.reshape(1), cmd[None])
+                self._head = (head + 1) % r.buf_len
+            elif cmd.requires_grad or self._buf.requires_grad:  # in place would break backward through the delay
                 self._buf = self._buf.index_copy(0, torch.tensor([head], device=self.device), cmd[None])
             else:
                 self._buf[head] = cmd  # ring buffer slot write (no new allocation)

@@ -20,6 +20,7 @@ from diffquad.core.params import QuadParams
 from diffquad.core.rotation import yaw_from_quat
 from diffquad.core.sim import QuadSim
 from diffquad.core.state import QuadState
+from diffquad.evaluation import artifact, period_graph, slots
 
 
 @dataclass
@@ -79,8 +80,15 @@ def fly(
     compile: run each period's sensors, controller and allocation (after the first period, eager) as one
     `torch.compile` graph (`compiled_control`; True: inductor, or the name of a `torch.compile` backend; the
     trajectory, the noise draws and the recording stay eager). The simulator's own period is compiled when it
-    was built with `QuadSim(compile=True)`. False: the eager reference loop.
+    was built with `QuadSim(compile=True)`. "aoti": every period after the first (sensors, controller,
+    allocation and the simulator's step, its substeps and latency buffer included) as one AOTInductor graph,
+    built on first use and loaded from the on-disk cache by later processes (`diffquad.evaluation.artifact`;
+    the simulator's own `compile` is then not used; no autograd: no tensor of the flight may require grad);
+    where the period cannot be captured it warns once and flies eagerly. False: the eager reference loop.
     """
+    if compile == "aoti":
+        return _fly_artifact(sim, controller, trajectory, reference, duration, record, sensor_noise,
+                             sensor_generator)
     controller.reset(reference)
     if hasattr(controller, "set_trajectory"):
         controller.set_trajectory(getattr(trajectory, "traj", trajectory))
@@ -116,6 +124,63 @@ def fly(
     t = torch.arange(stacked["pos"].shape[0], dtype=sim.dtype, device=sim.device) * sim.dt
     stats = controller.trial_stats() if hasattr(controller, "trial_stats") else {}
     return Recording(t=t, diverged=sim.diverged.clone(), stats=dict(stats), **stacked)
+
+
+def _fly_artifact(sim: QuadSim, controller: Controller, trajectory, reference: QuadParams, duration: float,
+                  record: bool, sensor_noise: SensorNoise | None, sensor_generator) -> Recording:
+    """`fly` with compile="aoti": the first period eager (recording its random draws), the others through the
+    cached artifact's `Runner` (or eagerly where there is none)."""
+    controller.reset(reference)
+    if hasattr(controller, "set_trajectory"):
+        controller.set_trajectory(getattr(trajectory, "traj", trajectory))
+    alloc = Allocator(reference)
+    n = int(round(duration / sim.dt))
+    rec = _Series(record)
+    roots = period_graph.roots_of(sim, controller, alloc, None, sensor_noise, sensor_generator)
+    specs: list = []
+    runner = None
+    with sim.traced_steps():
+        for k in range(n):
+            ref = trajectory(sim.t)
+            rec.sample(sim, ref)
+            roots["ref"] = ref
+            if k == 1:
+                runner = artifact.period_runner(roots, specs, _kind(controller))
+            if runner is not None:
+                cmd = runner.period(ref)
+            elif k == 0:
+                with period_graph.record_draws(period_graph.generator_paths(roots, slots.walk(roots)), specs):
+                    cmd = period_graph.one_period(roots)
+            else:
+                cmd = period_graph.one_period(roots)
+            rec.keep("command", cmd)
+            rec.keep("wind", sim.wind)
+    rec.sample(sim, trajectory(sim.t))
+    return rec.recording(sim, controller)
+
+
+class _Series:
+    """The series of a `Recording`, appended once per control instant (or only the latest: `record` False)."""
+
+    def __init__(self, record: bool) -> None:
+        self.record = record
+        self.series: dict[str, list[Tensor]] = {k: [] for k in ("pos", "vel", "quat", "omega", "rotor", "pos_des",
+                                                                 "yaw", "yaw_des", "command", "wind")}
+
+    def keep(self, key: str, value: Tensor) -> None:
+        _keep(self.series, key, value, self.record)
+
+    def sample(self, sim: QuadSim, ref) -> None:
+        s = sim.state
+        for k, v in (("pos", s.pos), ("vel", s.vel), ("quat", s.quat), ("omega", s.omega), ("rotor", s.rotor),
+                     ("pos_des", ref.pos), ("yaw", yaw_from_quat(s.quat)), ("yaw_des", ref.yaw)):
+            self.keep(k, v)
+
+    def recording(self, sim: QuadSim, controller) -> Recording:
+        stacked = {k: torch.stack(v, 0) for k, v in self.series.items()}
+        t = torch.arange(stacked["pos"].shape[0], dtype=sim.dtype, device=sim.device) * sim.dt
+        stats = controller.trial_stats() if hasattr(controller, "trial_stats") else {}
+        return Recording(t=t, diverged=sim.diverged.clone(), stats=dict(stats), **stacked)
 
 
 def _keep(series: dict[str, list[Tensor]], key: str, value: Tensor, record: bool) -> None:

@@ -49,6 +49,7 @@ from diffquad.trajectories import TRAJECTORIES
 
 #: the run modes of `resolve(run_mode=...)`
 MODES = ("normal", "when2fail", "delay_margin")
+COMPILE_MODES = (False, True, "aoti")  # eager; torch.compile; the cached AOTInductor period (`fly`'s compile)
 
 #: a value `resolve` rejects is an `InputError` (the CLIs exit 2 with its message)
 ResolveError = InputError
@@ -62,7 +63,7 @@ class Overrides:
     `run_mode` "normal", "when2fail" or "delay_margin"; `stack`: fly all controllers in one batch; `workers`:
     worker processes of controllers that take them; `num_trials` paired trials of `duration` s at control
     period `dt` s; `intensity` None (normal-mode ranges) or a when2fail intensity; `e_max` (m) failure
-    threshold; `compile`: the compiled closed loop; `device` / `dtype`; `trajectory_options` for the
+    threshold; `compile`: the compiled closed loop (`COMPILE_MODES`, as `fly` takes them); `device` / `dtype`; `trajectory_options` for the
     trajectory sampler; `scenario_options` for `make_scenario`, over the setting's."""
 
     experiment: str | None = None
@@ -84,7 +85,7 @@ class Overrides:
     dt: float = 0.01
     duration: float = 5.0
     e_max: float = E_MAX
-    compile: bool = False
+    compile: bool | str = False
     device: torch.device | str = "cpu"
     dtype: torch.dtype = torch.float32
     trajectory_options: Mapping[str, Any] = field(default_factory=dict)
@@ -150,7 +151,7 @@ class RunConfig:
     circle_ramp_s: float
     stack: bool
     workers: int
-    compile: bool
+    compile: bool | str
     device: torch.device
     dtype: torch.dtype
 
@@ -168,8 +169,10 @@ class RunConfig:
         for name, strict in (("dt", True), ("duration", True), ("e_max", True), ("motor_noise", False),
                              ("fail_threshold", False), ("e_th", True)):
             set_(name, check_float(name, getattr(self, name), strict=strict))
-        for name in ("motor_noise_clip", "when2fail_fresh_draws", "stack", "compile"):
+        for name in ("motor_noise_clip", "when2fail_fresh_draws", "stack"):
             set_(name, bool(getattr(self, name)))
+        if self.compile not in COMPILE_MODES:
+            raise InputError(f"compile must be one of {COMPILE_MODES}, got {self.compile!r}")
         try:
             set_("device", torch.device(self.device))
         except (RuntimeError, TypeError) as e:

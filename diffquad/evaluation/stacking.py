@@ -163,12 +163,13 @@ def fly_controllers(
     init_state: QuadState | None = None,
     stack: bool = True,
     progress=None,
-    compile: bool = False,
+    compile: bool | str = False,
 ) -> dict[str, Recording]:
     """Fly every controller on the same batch (fresh simulator and controller each, or all stacked in one
     simulator) and return its `Recording` (on the device). `disturbances()` builds a fresh `Disturbances`.
     `progress`: an optional tqdm-like bar, ticked once per control step of each flight. `compile`: the
-    compiled closed loop (`QuadSim(compile=True)` and `fly(..., compile=True)`); default the eager one."""
+    compiled closed loop (True: `QuadSim(compile=True)` and `fly(..., compile=True)`; "aoti": `fly(...,
+    compile="aoti")`); default the eager one."""
     names = list(controllers)
     ctrls = {n: resolve_controller(controllers[n], n, dt) for n in names}
     if len({id(c) for c in ctrls.values()}) < len(ctrls):
@@ -180,7 +181,7 @@ def fly_controllers(
         # noise_tiles: every controller sees the motor noise of an unstacked flight
         sim = make_sim(true_params.repeat(K), dt, d0.repeat(K), seed,
                        None if init_state is None else init_state.map(lambda t: repeat_envs(t, K)), noise_tiles=K,
-                       **({"compile": True} if compile else {}))
+                       **({"compile": True} if compile is True else {}))
         stacked = StackedController([ctrls[n] for n in names], B)
         try:
             rec = fly(sim, stacked, TiledTrajectory(trajectory, K, progress), reference_params.repeat(K), duration,
@@ -192,7 +193,7 @@ def fly_controllers(
     try:
         for i, n in enumerate(names):
             d = d0 if i == 0 else disturbances()
-            sim = make_sim(true_params, dt, d, seed, init_state, **({"compile": True} if compile else {}))
+            sim = make_sim(true_params, dt, d, seed, init_state, **({"compile": True} if compile is True else {}))
             out[n] = fly(sim, ctrls[n], TiledTrajectory(trajectory, 1, progress), reference_params, duration,
                          compile=compile)
     finally:

@@ -1,0 +1,156 @@
+"""The closed loop's period as an AOTInductor artifact, built on first use and cached on disk.
+
+`fly(..., compile="aoti")` flies its first period eagerly, then asks `period_runner` for a `Runner` of the
+rest: the period (`diffquad.evaluation.period_graph`) exported with `torch.export` and compiled ahead of time
+by AOTInductor (`torch._inductor.aoti_compile_and_package`) into one shared library, saved in the cache and
+loaded (`aoti_load_package`) without tracing in every later process whose flight has the same key.
+
+The key is a hash of everything the graph depends on: torch's and Python's versions and the machine, the
+source of every package whose objects the flight holds (diffquad itself, the controllers' package), the
+objects' structure (classes, flags, floats such as dt and noise levels, which path holds which tensor) and
+every tensor's shape, strides, dtype and device (so the controller set, batch size, vehicle model, term set
+and latency buffer), and the period's random draws. A flight whose key differs builds a new artifact; a
+stale one is never loaded. The cache is `$DIFFQUAD_CACHE/aoti` (default `~/.cache/diffquad/aoti`); each
+artifact is `<key>.pt2` with `<key>.json` (its layout and the key's parts).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+from diffquad.evaluation import period_graph as pg
+from diffquad.evaluation import slots as sl
+
+_loaded: dict[str, object] = {}  # package path → its run function (one load per process)
+_failed: set[str] = set()  # what could not be built (warned once each)
+_code_hashes: dict[str, str] = {}
+
+
+def cache_dir() -> Path:
+    """`$DIFFQUAD_CACHE/aoti`, or `~/.cache/diffquad/aoti`."""
+    root = os.environ.get("DIFFQUAD_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "diffquad")
+    return Path(root) / "aoti"
+
+
+def _package_hash(name: str) -> str:
+    """Hash of the .py files of the top-level package (or module) `name` (cached per process)."""
+    if name not in _code_hashes:
+        mod = sys.modules.get(name)
+        h = hashlib.sha256()
+        f = getattr(mod, "__file__", None)
+        if f:
+            base = Path(f).parent if Path(f).name == "__init__.py" else Path(f)
+            files = sorted(base.rglob("*.py")) if base.is_dir() else [base]
+            for p in files:
+                h.update(str(p.relative_to(base.parent)).encode())
+                h.update(p.read_bytes())
+        _code_hashes[name] = h.hexdigest()
+    return _code_hashes[name]
+
+
+def _packages(walked: sl.Slots) -> list[str]:
+    """The top-level packages of the classes and functions in the flight's objects (diffquad always)."""
+    names = {"diffquad"}
+    for _, d in walked.structure:
+        kind, _, what = d.partition(":")
+        if kind in ("type", "fn", "method") and what:
+            names.add(what.split(".")[0])
+    return sorted(n for n in names if n not in ("builtins", "torch", "typing", "") and n in sys.modules)
+
+
+def key_parts(roots: dict, specs: list) -> dict:
+    """What the artifact of these objects depends on (see the module docstring)."""
+    walked = sl.walk(roots)
+    sig = [x for x in walked.signature() if x[0] != sl._show(pg._STEPS)]
+    return {"torch": torch.__version__, "python": sys.version.split()[0], "machine": platform.machine(),
+            "code": {n: _package_hash(n) for n in _packages(walked)},
+            "objects": sig, "draws": [[f, _json_path(p), list(s), d] for f, p, s, d in specs]}
+
+
+def key_of(parts: dict) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:32]
+
+
+def _json_path(path) -> list | None:
+    return None if path is None else [path[0]] + [list(x) for x in path[1:]]
+
+
+def _layout_from(d: dict) -> pg.Layout:
+    lay = pg.Layout(**d)
+    lay.draws = [(f, None if p is None else (p[0], *map(tuple, p[1:])), tuple(s), dt) for f, p, s, dt in lay.draws]
+    return lay
+
+
+def _build(roots: dict, specs: list, key: str, parts: dict) -> tuple[pg.Layout, object]:
+    """Export and compile the period, save it under `key`, return (layout, loaded package)."""
+    import torch._inductor  # noqa: PLC0415 - only a build needs inductor (and dynamo, which it imports)
+
+    t0 = time.perf_counter()
+    ep, layout, _ = pg.trace(roots, specs)
+    t1 = time.perf_counter()
+    d = cache_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / f".{key}.{os.getpid()}.pt2"
+    torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp))
+    meta = layout.to_json()
+    meta["draws"] = [[f, _json_path(p), list(s), dt] for f, p, s, dt in layout.draws]
+    info = {"layout": meta, "key": parts, "export_s": t1 - t0, "compile_s": time.perf_counter() - t1}
+    (d / f".{key}.{os.getpid()}.json").write_text(json.dumps(info, default=str))
+    os.replace(tmp, d / f"{key}.pt2")  # the package first: a json without its package is never read
+    os.replace(d / f".{key}.{os.getpid()}.json", d / f"{key}.json")
+    return layout, _open(d / f"{key}.pt2")
+
+
+def _load(key: str, parts: dict) -> tuple[pg.Layout, object] | None:
+    """The cached artifact of `key` (None: none, or its record is not this key's)."""
+    d = cache_dir()
+    pkg, meta = d / f"{key}.pt2", d / f"{key}.json"
+    if not (pkg.is_file() and meta.is_file()):
+        return None
+    try:
+        info = json.loads(meta.read_text())
+    except (OSError, ValueError):
+        return None
+    if json.loads(json.dumps(parts, default=str)) != info.get("key"):
+        return None
+    return _layout_from(info["layout"]), _open(pkg)
+
+
+def _open(pkg: Path):
+    """The loaded package's run function (inputs as a list → outputs), loaded once per process. Through the
+    loader itself: `torch._inductor.aoti_load_package` would import inductor and dynamo (≈ 2 s)."""
+    if str(pkg) not in _loaded:
+        loader = torch._C._aoti.AOTIModelPackageLoader(str(pkg), "model", False, 1, -1)
+        if loader.get_constant_fqns():
+            raise pg.NotCapturable(f"{pkg} holds constants: tensors the period read that are not the flight's")
+        _loaded[str(pkg)] = loader.boxed_run
+    return _loaded[str(pkg)]
+
+
+def period_runner(roots: dict, specs: list, kind: str) -> pg.Runner | None:
+    """A `Runner` of the flight's later periods through its cached artifact (built now if missing), or None
+    where the period cannot be captured or compiled (a warning, once per `kind` and process: the flight
+    goes on eagerly). Call inside `sim.traced_steps()`, after one eager period that recorded `specs`."""
+    if kind in _failed:
+        return None
+    try:
+        parts = key_parts(roots, specs)
+        key = key_of(parts)
+        hit = _load(key, parts)
+        layout, fn = hit if hit is not None else _build(roots, specs, key, parts)
+        return pg.Runner(roots, layout, fn)
+    except Exception as e:  # noqa: BLE001 - not capturable, no compiler, ...: the eager loop is the fallback
+        first = (str(e).strip().splitlines() or [""])[0][:300]
+        warnings.warn(f"the compiled period artifact of {kind} is not available ({type(e).__name__}: {first}); "
+                      "flying it eagerly", RuntimeWarning, stacklevel=3)
+        _failed.add(kind)
+        return None

@@ -1,0 +1,166 @@
+"""The closed loop's period as one exported graph (`diffquad.evaluation.period_graph`) and its on-disk artifact
+cache (`diffquad.evaluation.artifact`, `fly(..., compile="aoti")`).
+
+The traced period runs here through the exported program itself (no AOTInductor compile, which takes minutes
+on one core); `DIFFQUAD_TEST_AOTI=1` also builds and loads a real artifact (≈ 3–5 min on one core).
+"""
+
+import json
+import os
+import warnings
+
+import pytest
+import torch
+
+from diffquad import Disturbances, QuadParams, QuadSim
+from diffquad.control.allocation import Allocator
+from diffquad.control.registry import make_controller
+from diffquad.control.sensors import SensorNoise
+from diffquad.evaluation import artifact
+from diffquad.evaluation import period_graph as pg
+from diffquad.evaluation import slots as sl
+from diffquad.evaluation.closed_loop import fly
+from diffquad.trajectories import make_trajectory
+
+B = 4
+NOISE = SensorNoise(accel=0.05, gyro=0.005, rotor=1.0)
+
+
+def _setup(name="geo", controller=None):
+    """Simulator (force, latency 0/1, motor noise), controller, trajectory and reference of B envs."""
+    p = QuadParams.large_quad(batch=B)
+    traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(0))
+    force = 0.3 * torch.randn(B, 3, generator=torch.Generator().manual_seed(2))
+    d = Disturbances(force=force, latency_steps=torch.arange(B) % 2, motor_noise_std=5.0)
+    sim = QuadSim(p, disturbances=d, generator=torch.Generator().manual_seed(3))
+    return sim, controller if controller is not None else make_controller(name), traj, p
+
+
+def _eager(duration):
+    sim, ctrl, traj, p = _setup()
+    return fly(sim, ctrl, traj, p, duration, sensor_noise=NOISE, sensor_generator=torch.Generator().manual_seed(1))
+
+
+def _roots_after_first_period(sim, ctrl, traj, p):
+    ctrl.reset(p)
+    roots = pg.roots_of(sim, ctrl, Allocator(p), traj(sim.t), NOISE, torch.Generator().manual_seed(1))
+    specs = []
+    with pg.record_draws(pg.generator_paths(roots, sl.walk(roots)), specs):
+        pg.one_period(roots)
+    roots["ref"] = traj(sim.t)
+    return roots, specs
+
+
+def test_exported_period_flies_as_the_eager_loop():
+    """Trace once, then fly 1 s through the exported graph: positions and commands as the eager `fly` to
+    float32 round-off, the same noise (sensors, motors) drawn outside the graph, the objects left as eager."""
+    ref = _eager(1.0)
+    sim, ctrl, traj, p = _setup()
+    pos, cmds = [sim.state.pos], []
+    with sim.traced_steps():
+        roots, specs = _roots_after_first_period(sim, ctrl, traj, p)
+        assert [s[0] for s in specs] == ["randn"] * 4  # accel, gyro, rotor sensors; motor noise
+        pos.append(sim.state.pos)
+        ep, layout, _ = pg.trace(roots, specs)
+        assert sim.steps == 1 and not isinstance(sim.state.pos, torch._subclasses.FakeTensor)
+        run = pg.Runner(roots, layout, pg.boxed(ep.module()))
+        for _ in range(99):
+            cmds.append(run.period(traj(sim.t)))
+            pos.append(sim.state.pos)
+    assert sim.steps == 100 and sim._head is None
+    err = (torch.stack(pos) - ref.pos).abs().max()
+    assert 0 <= err < 1e-5
+    assert (torch.stack(cmds) - ref.command[1:]).abs().max() < 1e-2
+
+
+class _CountingGeo:
+    """geo with a Python counter that changes every period: a graph would freeze it."""
+
+    def __init__(self):
+        self.inner = make_controller("geo")
+        self.name, self.output_level, self.dt = "counting", self.inner.output_level, self.inner.dt
+        self.calls = 0
+
+    def reset(self, reference_params, env_ids=None):
+        self.inner.reset(reference_params, env_ids)
+
+    def __call__(self, obs, ref):
+        self.calls += 1
+        return self.inner(obs, ref)
+
+
+def test_python_state_that_changes_is_not_captured_and_the_flight_goes_on_eagerly(tmp_path, monkeypatch):
+    monkeypatch.setenv("DIFFQUAD_CACHE", str(tmp_path))
+    sim, ctrl, traj, p = _setup(controller=_CountingGeo())
+    with sim.traced_steps():
+        roots, specs = _roots_after_first_period(sim, ctrl, traj, p)
+        with pytest.raises(pg.NotCapturable, match="calls"):
+            pg.trace(roots, specs)
+    artifact._failed.discard("_CountingGeo")
+    ref = _eager(0.3)
+    sim, ctrl, traj, p = _setup(controller=_CountingGeo())
+    with pytest.warns(RuntimeWarning, match="_CountingGeo is not available"):
+        rec = fly(sim, ctrl, traj, p, 0.3, sensor_noise=NOISE, sensor_generator=torch.Generator().manual_seed(1),
+                  compile="aoti")
+    assert torch.equal(rec.pos, ref.pos) and ctrl.calls == 30
+    assert not list(tmp_path.rglob("*.pt2"))
+
+
+def test_artifact_key_follows_what_changes_the_graph_and_a_mismatch_is_never_loaded(tmp_path, monkeypatch):
+    monkeypatch.setenv("DIFFQUAD_CACHE", str(tmp_path))
+    sim, ctrl, traj, p = _setup()
+    with sim.traced_steps():
+        roots, specs = _roots_after_first_period(sim, ctrl, traj, p)
+        parts = artifact.key_parts(roots, specs)
+        key = artifact.key_of(parts)
+        assert artifact.key_of(artifact.key_parts(roots, specs)) == key  # deterministic
+        assert set(parts["code"]) >= {"diffquad", "classical"}
+        for change in ("gains", "batch", "dtype"):
+            other = _setup()
+            if change == "gains":  # new gain values, same graph
+                other[1].gains.kx = other[1].gains.kx * 2
+            with other[0].traced_steps():
+                o = _setup_roots(other, change)
+                same = artifact.key_of(artifact.key_parts(*o)) == key
+            assert same == (change == "gains"), change
+    d = artifact.cache_dir()
+    d.mkdir(parents=True)
+    (d / f"{key}.pt2").write_bytes(b"not a package")
+    stale = dict(json.loads(json.dumps(parts, default=str)), torch="0.0")
+    (d / f"{key}.json").write_text(json.dumps({"key": stale, "layout": {}}))
+    assert artifact._load(key, parts) is None  # its record names another key: never loaded
+
+
+def _setup_roots(setup, change):
+    sim, ctrl, traj, p = setup
+    if change == "batch":
+        sim, ctrl, traj, p = _resized(B + 1)
+    elif change == "dtype":
+        sim, ctrl, traj, p = _resized(B, torch.float64)
+    return _roots_after_first_period(sim, ctrl, traj, p)
+
+
+def _resized(n, dtype=torch.float32):
+    p = QuadParams.large_quad(batch=n).to(dtype=dtype)
+    traj = make_trajectory("random", n, generator=torch.Generator().manual_seed(0), dtype=dtype)
+    d = Disturbances(force=torch.zeros(n, 3, dtype=dtype), latency_steps=torch.arange(n) % 2, motor_noise_std=5.0)
+    ctrl = make_controller("geo", dtype=dtype)
+    return QuadSim(p, disturbances=d, generator=torch.Generator().manual_seed(3)), ctrl, traj, p
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("DIFFQUAD_TEST_AOTI") != "1", reason="set DIFFQUAD_TEST_AOTI=1 (minutes)")
+def test_aoti_artifact_is_built_once_then_loaded_without_tracing(tmp_path, monkeypatch):
+    monkeypatch.setenv("DIFFQUAD_CACHE", str(tmp_path))
+    ref = _eager(1.0)
+    for build in (True, False):
+        if not build:
+            artifact._loaded.clear()
+            monkeypatch.setattr(pg, "trace", lambda *a: pytest.fail("traced again"))
+        sim, ctrl, traj, p = _setup()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
+            rec = fly(sim, ctrl, traj, p, 1.0, sensor_noise=NOISE,
+                      sensor_generator=torch.Generator().manual_seed(1), compile="aoti")
+        assert (rec.pos - ref.pos).abs().max() < 1e-4
+        assert len(list(tmp_path.rglob("*.pt2"))) == 1
