@@ -10,7 +10,11 @@ of `--repeats` timings, taken in turns (a shared machine only ever slows a run d
     python bench/closed_loop.py --batch 100 4096 --threads 1 2 --controllers geo indi-a
     python bench/closed_loop.py --batch 100 4096 --controllers geo xadap [--checkpoint runs/…/xadap.pt]
     python bench/closed_loop.py --compile --batch 1024 4096 16384 --threads 1 2 --controllers geo [--backward]
+    python bench/closed_loop.py --aoti --vehicle aqb_quad --batch 4096 16384 --threads 1 2 --controllers geo
 
+`--aoti` times `fly(..., compile="aoti")` (each period after the first as one AOTInductor graph, built on
+first use and cached: `diffquad.evaluation.artifact`) beside the eager loop; its "first flight s" is the
+build (or the load from the cache) plus one flight of 0.05 s.
 `--compile` times the compiled closed loop (`QuadSim(compile=True)`, `fly(..., compile=True)`) beside the eager
 one, alternating them, and prints each batch size's compile time (its first flight's warm-up: the compile cost
 in this process, smaller on a warm inductor cache). `--backward` also times d(loss)/d(gains) through a
@@ -32,8 +36,11 @@ from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import make_trajectory
 
 
+DEVICE = "cpu"  # --device
+
+
 def open_loop(B: int, steps: int) -> float:
-    p = QuadParams.large_quad(batch=B)
+    p = QuadParams.large_quad(batch=B).to(device=DEVICE)
     sim = QuadSim(p)
     cmd = p.hover_rotor_speeds() * 1.001
     for _ in range(3):
@@ -48,27 +55,36 @@ def closed_loop(name: str, B: int, duration: float, checkpoint: str | None = Non
                 warmups: dict | None = None, vehicle: str = "large_quad") -> float:
     """Closed-loop env-steps/s; the warm-up flight's wall time goes to `warmups[(threads, name, B, compile)]`
     the first time (with `compile`, the compile time: ≈ 0 where an earlier thread count compiled it)."""
-    p = QuadParams.preset(vehicle, B)
-    traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(0))
-    ctrl = make_controller(name, checkpoint=checkpoint) if checkpoint else make_controller(name)
+    p = QuadParams.preset(vehicle, B).to(device=DEVICE)
+    traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(0)).to(DEVICE)
+    extra = {"checkpoint": checkpoint} if checkpoint else {}
+    ctrl = make_controller(name, device=DEVICE, **extra)
+    sim_compile = compile is True  # "aoti" compiles the whole period itself
     t0 = time.perf_counter()
-    fly(QuadSim(p, compile=compile), ctrl, traj, p, 0.05, record=False, compile=compile)  # warm-up
+    fly(QuadSim(p, compile=sim_compile), ctrl, traj, p, 0.05, record=False, compile=compile)  # warm-up
     if warmups is not None:
         warmups.setdefault((torch.get_num_threads(), name, B, compile), time.perf_counter() - t0)
-    sim = QuadSim(p, compile=compile)
+    sim = QuadSim(p, compile=sim_compile)
+    _sync()
     t0 = time.perf_counter()
     fly(sim, ctrl, traj, p, duration, record=False, compile=compile)
+    _sync()
     return B * round(duration / sim.dt) / (time.perf_counter() - t0)
+
+
+def _sync() -> None:
+    if torch.device(DEVICE).type == "cuda":
+        torch.cuda.synchronize()
 
 
 def backward_cost(name: str, B: int, duration: float, compile: bool, vehicle: str) -> tuple[float, float]:
     """(forward s, backward s) of the mean squared position error of a `duration` flight w.r.t. the
     controller's gains (after one untimed warm-up of both)."""
-    p = QuadParams.preset(vehicle, B)
-    traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(0))
+    p = QuadParams.preset(vehicle, B).to(device=DEVICE)
+    traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(0)).to(DEVICE)
     times = []
     for _ in range(2):
-        ctrl = make_controller(name)
+        ctrl = make_controller(name, device=DEVICE)
         ctrl.gains.requires_grad_()
         t0 = time.perf_counter()
         rec = fly(QuadSim(p, compile=compile), ctrl, traj, p, duration, compile=compile)
@@ -88,13 +104,19 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=None, help="xadap checkpoint to time (default: the shipped one)")
     ap.add_argument("--repeats", type=int, default=3, help="timings per configuration; the fastest is kept")
     ap.add_argument("--compile", action="store_true", help="also time the compiled closed loop (alternated)")
+    ap.add_argument("--aoti", action="store_true",
+                    help="also time fly(compile=\"aoti\"): the whole period as one cached AOTInductor graph (its "
+                         "first flight builds it, minutes, or loads it from the cache)")
     ap.add_argument("--backward", action="store_true", help="also time forward and backward w.r.t. the gains")
     ap.add_argument("--vehicle", default="large_quad", help="vehicle preset of the --compile tables")
+    ap.add_argument("--device", default="cpu", help="torch device of every flight (cpu, cuda, ...)")
     args = ap.parse_args()
-    if args.compile:
+    global DEVICE
+    DEVICE = args.device
+    if args.compile or args.aoti:
         compiled_table(args)
         return
-    print(f"# closed-loop throughput — {platform.machine()}, torch {torch.__version__}, cpu, float32, eager\n")
+    print(f"# closed-loop throughput — {platform.machine()}, torch {torch.__version__}, {DEVICE}, float32, eager\n")
     first = args.controllers[0]
     print("| threads | B | controller | closed-loop env-steps/s | open-loop sim env-steps/s | ratio "
           f"| controller µs per env-step | × {first} |")
@@ -120,24 +142,30 @@ def main() -> None:
 
 
 def compiled_table(args) -> None:
-    """Eager against compiled per (threads, B, controller): medians of `--repeats` alternated timings."""
-    print(f"# closed-loop throughput — {platform.machine()}, torch {torch.__version__}, cpu, float32, "
-          f"{args.vehicle}, default substeps; eager against compiled, medians of {args.repeats} alternated runs\n")
-    print("| threads | B | controller | eager env-steps/s | compiled env-steps/s | compiled / eager | compile s |")
-    print("|---:|---:|---|---:|---:|---:|---:|")
+    """Eager against compiled (and the AOTInductor period, `--aoti`) per (threads, B, controller): medians of
+    `--repeats` alternated timings."""
+    modes = [False] + ([True] if args.compile else []) + (["aoti"] if args.aoti else [])
+    label = {False: "eager", True: "compiled", "aoti": "aoti"}
+    print(f"# closed-loop throughput — {platform.machine()}, torch {torch.__version__}, {DEVICE}, float32, "
+          f"{args.vehicle}, default substeps; medians of {args.repeats} alternated runs\n")
+    cols = [f"{label[m]} env-steps/s" for m in modes] + [f"{label[m]} / eager" for m in modes[1:]] + \
+        [f"{label[m]} first flight s" for m in modes[1:]]
+    print("| threads | B | controller | " + " | ".join(cols) + " |")
+    print("|---:|---:|---|" + "---:|" * len(cols))
     warm: dict = {}
     for n in args.threads:
         torch.set_num_threads(n)
         for B in args.batch:
             for name in args.controllers:
-                runs = {False: [], True: []}
+                runs = {m: [] for m in modes}
                 for _ in range(args.repeats):
-                    for c in (False, True):
-                        runs[c].append(closed_loop(name, B, args.duration, compile=c, warmups=warm,
-                                                         vehicle=args.vehicle))
-                e, c = statistics.median(runs[False]), statistics.median(runs[True])
-                print(f"| {n} | {B} | {name} | {e:.3g} | {c:.3g} | {c / e:.2f} | {warm[(n, name, B, True)]:.0f} |",
-                      flush=True)
+                    for m in modes:
+                        runs[m].append(closed_loop(name, B, args.duration, compile=m, warmups=warm,
+                                                   vehicle=args.vehicle))
+                med = {m: statistics.median(runs[m]) for m in modes}
+                cells = [f"{med[m]:.3g}" for m in modes] + [f"{med[m] / med[False]:.2f}" for m in modes[1:]] + \
+                    [f"{warm[(n, name, B, m)]:.0f}" for m in modes[1:]]
+                print(f"| {n} | {B} | {name} | " + " | ".join(cells) + " |", flush=True)
     if args.backward:
         print("\n| threads | B | controller | path | forward s | backward s | backward / forward |")
         print("|---:|---:|---|---|---:|---:|---:|")

@@ -9,6 +9,7 @@ the same hover scenario in the same process and the ratio is printed.
 
     python bench/sim_throughput.py                     # defaults below
     python bench/sim_throughput.py --batch 1024 16384 --threads 1 --steps 50 --no-compile
+    python bench/sim_throughput.py --roofline --threads 1 2    # FLOPs per env-step against measured peaks
 """
 
 from __future__ import annotations
@@ -46,18 +47,21 @@ class ConstantWind:
         return self.v
 
 
-def time_diffquad(B, mode, compile_, steps, device, dtype, substeps=1) -> float:
-    if compile_:
-        torch._dynamo.reset()  # every configuration compiles afresh (the per-function recompile limit is 8)
+def _open_loop_sim(B, mode, compile_, device, dtype, substeps) -> QuadSim:
     if mode == "full":
         p = full_vehicle(B, device, dtype)
         z = torch.ones(B, 3, device=device, dtype=dtype)
         d = Disturbances(force=0.1 * z, torque=0.01 * z, wind=ConstantWind(2.0 * z))
-        sim = QuadSim(p, dt=0.01, substeps=substeps, disturbances=d, compile=compile_, all_terms=True)
-    else:
-        p = QuadParams.large_quad(batch=B, device=device, dtype=dtype)
-        sim = QuadSim(p, dt=0.01, substeps=substeps, compile=compile_)
-    cmd = p.hover_rotor_speeds() * 1.001
+        return QuadSim(p, dt=0.01, substeps=substeps, disturbances=d, compile=compile_, all_terms=True)
+    p = QuadParams.large_quad(batch=B, device=device, dtype=dtype)
+    return QuadSim(p, dt=0.01, substeps=substeps, compile=compile_)
+
+
+def time_diffquad(B, mode, compile_, steps, device, dtype, substeps=1) -> float:
+    if compile_:
+        torch._dynamo.reset()  # every configuration compiles afresh (the per-function recompile limit is 8)
+    sim = _open_loop_sim(B, mode, compile_, device, dtype, substeps)
+    cmd = sim.params.hover_rotor_speeds() * 1.001
     for _ in range(3):  # warm-up (and compilation)
         sim.step(cmd)
     _sync(device)
@@ -97,6 +101,90 @@ def time_rotorpy(B, steps, device) -> float | None:
     return B * steps / (time.perf_counter() - t0)
 
 
+_MOVES = ("view", "_unsafe_view", "reshape", "expand", "permute", "transpose", "t", "unsqueeze", "squeeze",
+          "select", "slice", "cat", "stack", "clone", "_to_copy", "copy", "alias", "index", "gather",
+          "index_select", "index_copy", "where", "full", "zeros", "ones", "empty", "scalar_tensor", "lift_fresh_copy",
+          "detach", "split", "split_with_sizes", "unbind", "repeat", "masked_fill", "fill", "zeros_like",
+          "ones_like", "full_like", "empty_like", "unfold", "diagonal", "narrow", "as_strided", "contiguous", "sym_size")
+_REDUCE = ("sum", "mean", "amax", "amin", "all", "any", "prod", "max", "min", "norm", "linalg_vector_norm")
+
+
+def flops_per_env_step(mode: str, substeps: int) -> float:
+    """FLOPs of one control period of one env, counted on the traced ATen graph of the period at B = 1024:
+    elementwise ops one per output element (a transcendental counts as one), reductions one per input element,
+    matrix products 2·m·n·k, data movement (views, cat, where, copies) none."""
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    from diffquad.core.sim import control_period
+
+    B = 1024
+    sim = _open_loop_sim(B, mode, False, "cpu", torch.float32, substeps)
+    cmd = sim.params.hover_rotor_speeds() * 1.001
+    m, f, tq = sim.model(), *sim.inputs()
+    fn = lambda x, c, w: control_period(m, x, c, sim.dt, substeps, w, f, tq, sim.terms, None, sim.diverged)  # noqa: E731
+    g = make_fx(fn)(sim.state.flat(), cmd, sim.wind)
+    total = 0
+    for node in g.graph.nodes:
+        if node.op != "call_function" or "val" not in node.meta or not hasattr(node.target, "__name__"):
+            continue
+        name = node.target.__name__.split(".")[0]
+        out = node.meta["val"]
+        if name in _MOVES or not isinstance(out, torch.Tensor):
+            continue
+        ins = [a.meta["val"] for a in node.args if isinstance(a, torch.fx.Node) and "val" in a.meta]
+        if name in ("mm", "bmm", "matmul", "addmm", "baddbmm") and len(ins) >= 2:
+            total += 2 * out.numel() * ins[0].shape[-1]
+        elif name in _REDUCE and ins:
+            total += ins[0].numel()
+        else:
+            total += out.numel()
+    return total / B
+
+
+def peak_flops(device, threads: int) -> tuple[float, float]:
+    """(fused elementwise, matrix product) FLOP/s measured here: a `torch.compile`d chain of 12 multiply-adds
+    (inductor fuses it into one loop; longer chains it splits) over 2²⁰ float32 values, 2 FLOPs each, and a
+    2048² float32 matrix product."""
+    torch.set_num_threads(threads)
+    x = torch.rand(1 << 20, device=device)
+
+    def chain(v):
+        for _ in range(12):
+            v = v * 0.999 + 0.001
+        return v
+
+    fused = torch.compile(chain, fullgraph=True, dynamic=False)
+    a = torch.rand(2048, 2048, device=device)
+    out = []
+    for fn, flops in ((lambda: fused(x), 24 * x.numel()), (lambda: a @ a, 2 * 2048 ** 3)):
+        fn()
+        best = float("inf")
+        for _ in range(5):
+            _sync(device)
+            t0 = time.perf_counter()
+            fn()
+            _sync(device)
+            best = min(best, time.perf_counter() - t0)
+        out.append(flops / best)
+    return out[0], out[1]
+
+
+def roofline(args) -> None:
+    """FLOPs per env-step, this machine's measured peaks, and the env-steps/s they bound."""
+    print(f"# roofline — {platform.machine()}, torch {torch.__version__}, {args.device}, float32, "
+          f"{args.substeps} substep(s)\n")
+    per = {m: flops_per_env_step(m, args.substeps) for m in ("paper", "full")}
+    print("| terms | FLOPs per env-step |\n|---|---:|")
+    for m, v in per.items():
+        print(f"| {m} | {v:.0f} |")
+    print("\n| threads | fused elementwise GFLOP/s | matmul GFLOP/s | paper bound env-steps/s | full bound env-steps/s |")
+    print("|---:|---:|---:|---:|---:|")
+    for n in args.threads:
+        fused, mm = peak_flops(args.device, n)
+        print(f"| {n} | {fused / 1e9:.1f} | {mm / 1e9:.1f} | {fused / per['paper']:.3g} | {fused / per['full']:.3g} |",
+              flush=True)
+
+
 def _sync(device) -> None:
     if torch.device(device).type == "cuda":
         torch.cuda.synchronize()
@@ -114,7 +202,13 @@ def main() -> None:
     ap.add_argument("--substeps", type=int, default=1,
                     help="RK4 substeps per 10 ms period (1 matches RotorPy's single rk4 step; QuadSim's default "
                          "for the paper's vehicle is 2, which halves these figures)")
+    ap.add_argument("--roofline", action="store_true",
+                    help="print FLOPs per env-step (counted on the traced period), this machine's measured peaks "
+                         "and the env-steps/s they bound, instead of the throughput table")
     args = ap.parse_args()
+    if args.roofline:
+        roofline(args)
+        return
     dtype = torch.float32
     print(f"# diffquad simulator throughput — {platform.processor() or platform.machine()}, torch {torch.__version__},"
           f" device {args.device}, float32, RK4, {args.substeps} substep(s) per 10 ms period\n")

@@ -129,10 +129,7 @@ def _open(pkg: Path):
     """The loaded package's run function (inputs as a list → outputs), loaded once per process. Through the
     loader itself: `torch._inductor.aoti_load_package` would import inductor and dynamo (≈ 2 s)."""
     if str(pkg) not in _loaded:
-        loader = torch._C._aoti.AOTIModelPackageLoader(str(pkg), "model", False, 1, -1)
-        if loader.get_constant_fqns():
-            raise pg.NotCapturable(f"{pkg} holds constants: tensors the period read that are not the flight's")
-        _loaded[str(pkg)] = loader.boxed_run
+        _loaded[str(pkg)] = torch._C._aoti.AOTIModelPackageLoader(str(pkg), "model", False, 1, -1).boxed_run
     return _loaded[str(pkg)]
 
 

@@ -208,6 +208,7 @@ def trace(roots: dict, specs: list):
     finally:
         _put_back(roots, before)
     _check_no_random_ops(ep)
+    _check_constants(ep)
     return ep, got["layout"], example
 
 
@@ -218,6 +219,15 @@ def _put_back(roots: dict, before: sl.Slots) -> None:
             sl.put(roots, p, v)
         except (AttributeError, KeyError, IndexError, TypeError):
             pass  # a path the failed trace removed: that object is not captured anyway
+
+
+def _check_constants(ep) -> None:
+    """The graph's constants are the small tensors the period makes from Python numbers (e.g. gravity); a
+    larger one is a tensor it read from outside the flight's objects, whose values a graph would freeze."""
+    for name, t in ep.constants.items():
+        if isinstance(t, Tensor) and t.numel() > 16:
+            raise NotCapturable(f"the period reads a tensor of shape {tuple(t.shape)} that is not among the "
+                                f"flight's objects ({name})")
 
 
 def _check_no_random_ops(ep) -> None:
