@@ -164,3 +164,13 @@ def test_aoti_artifact_is_built_once_then_loaded_without_tracing(tmp_path, monke
                       sensor_generator=torch.Generator().manual_seed(1), compile="aoti")
         assert (rec.pos - ref.pos).abs().max() < 1e-4
         assert len(list(tmp_path.rglob("*.pt2"))) == 1
+
+
+def test_run_config_takes_the_compile_modes_and_names_a_bad_one():
+    from diffquad.evaluation.config import InputError
+    from diffquad.evaluation.resolve import Overrides, resolve
+
+    for mode in (False, True, "aoti"):
+        assert resolve("clean", overrides=Overrides(compile=mode)).compile == mode
+    with pytest.raises(InputError, match=r"compile must be one of .*'aoti'.*got 'inductor'"):
+        resolve("clean", overrides=Overrides(compile="inductor"))

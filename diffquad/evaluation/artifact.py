@@ -92,7 +92,7 @@ def _layout_from(d: dict) -> pg.Layout:
 
 def _build(roots: dict, specs: list, key: str, parts: dict) -> tuple[pg.Layout, object]:
     """Export and compile the period, save it under `key`, return (layout, loaded package)."""
-    import torch._inductor  # noqa: PLC0415 - only a build needs inductor (and dynamo, which it imports)
+    import torch._inductor  # only a build needs inductor (and dynamo, which it imports)
 
     t0 = time.perf_counter()
     ep, layout, _ = pg.trace(roots, specs)

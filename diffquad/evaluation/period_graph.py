@@ -202,7 +202,7 @@ def trace(roots: dict, specs: list):
         ep = torch.export.export(_Period(fn), tuple(example), strict=False)
     except NotCapturable:
         raise
-    except Exception as e:  # noqa: BLE001 - export's many failure types: a host sync, an unsupported op
+    except Exception as e:  # export's many failure types: a host sync, an unsupported op
         first = (str(e).strip().splitlines() or [""])[0][:300]
         raise NotCapturable(f"torch.export failed ({type(e).__name__}: {first})") from e
     finally:

@@ -63,8 +63,9 @@ class Overrides:
     `run_mode` "normal", "when2fail" or "delay_margin"; `stack`: fly all controllers in one batch; `workers`:
     worker processes of controllers that take them; `num_trials` paired trials of `duration` s at control
     period `dt` s; `intensity` None (normal-mode ranges) or a when2fail intensity; `e_max` (m) failure
-    threshold; `compile`: the compiled closed loop (`COMPILE_MODES`, as `fly` takes them); `device` / `dtype`; `trajectory_options` for the
-    trajectory sampler; `scenario_options` for `make_scenario`, over the setting's."""
+    threshold; `compile`: the compiled closed loop (`COMPILE_MODES`, as `fly` takes them); `device` /
+    `dtype`; `trajectory_options` for the trajectory sampler; `scenario_options` for `make_scenario`, over the
+    setting's."""
 
     experiment: str | None = None
     trajectory: str | None = None
