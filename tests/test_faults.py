@@ -347,7 +347,7 @@ def test_phase2_interrupt_saves_its_state(tmp_path):
 # ====================================================================== train/tune_gains.py
 TINY_TUNE = ["--controller", "geo", "--iterations", "1", "--eval_every", "1", "--batch", "2", "--heldout_trials",
              "1", "--horizon", "0.3", "--heldout_duration", "0.3", "--trajectory", "circle", "--compare_trials", "0",
-             "--no_progress"]
+             "--no_progress", "--no_compile"]
 
 
 def test_tune_bad_input(tg, capsys, tmp_path, monkeypatch):

@@ -62,7 +62,8 @@ def test_tune_gains_tunes_it(toy_installed, capsys):
     out = toy_installed / "tuned" / "gains.json"
     assert tune.main(["--controller", "toy", "--out", str(out), "--iterations", "1", "--eval_every", "1",
                       "--batch", "2", "--heldout_trials", "1", "--horizon", "0.5", "--heldout_duration", "0.5",
-                      "--trajectory", "circle", "--compare_trials", "1", "--no_progress", "--no_tensorboard"]) == 0
+                      "--trajectory", "circle", "--compare_trials", "1", "--no_progress", "--no_tensorboard",
+                      "--no_compile"]) == 0
     rec = json.loads((out.parent / "gains.tune.json").read_text())
     assert [p["name"] for p in rec["space"]] == ["kp", "kd"] and rec["init_source"] == "gain set 'paper'"
     assert rec["start_gains"]["kp"] == [5.0, 5.0, 7.0] and rec["start_gains"]["katt"] == 120.0

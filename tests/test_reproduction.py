@@ -305,7 +305,7 @@ def test_tuner_lowers_heldout_rmse_on_fresh_trials(tmp_path, capsys):
     out = tmp_path / "gains.json"
     assert tune.main(["--controller", "geo", "--out", str(out), "--iterations", "3", "--eval_every", "3",
                       "--batch", "2", "--heldout_trials", "2", "--horizon", "1", "--heldout_duration", "1",
-                      "--lr", "0.2", "--compare_trials", "0", "--no_progress"]) == 0
+                      "--lr", "0.2", "--compare_trials", "0", "--no_progress", "--no_compile"]) == 0
     rec = json.loads((tmp_path / "gains.tune.json").read_text())
     assert rec["heldout"]["best"]["rmse"] < rec["heldout"]["start"]["rmse"]
     cli = load_script("eval_run_tuned", "eval/run.py")

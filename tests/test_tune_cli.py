@@ -34,7 +34,7 @@ def evalrun():
 
 TINY = ["--iterations", "1", "--eval_every", "1", "--batch", "2", "--heldout_trials", "1", "--horizon", "0.5",
         "--heldout_duration", "0.5",
-        "--trajectory", "circle", "--compare_trials", "1", "--no_progress"]
+        "--trajectory", "circle", "--compare_trials", "1", "--no_progress", "--no_compile"]
 
 
 def _exit(mod, argv, capsys) -> tuple[int, str]:

@@ -103,7 +103,7 @@ def test_gradient_matches_central_difference_float64():
 def test_gradients_finite_over_the_longest_default_horizon():
     from diffquad.optim.tune import TuneOptions, build_problem, initial_gains
 
-    opts = TuneOptions.create("geo", batch=2, heldout_trials=1)  # the default setting, horizon 5 s, wind-free
+    opts = TuneOptions.create("geo", batch=2, heldout_trials=1, compile=False)  # default setting, 5 s, wind-free
     base, _ = initial_gains(opts)
     prob, stream = build_problem(opts, base)
     z0 = prob.space.encode({n: getattr(base, n) for n in tuning.tuned_names("geo")})

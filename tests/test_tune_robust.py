@@ -26,7 +26,7 @@ from diffquad.optim.rollout import LossConfig
 from diffquad.optim.tune import TuneOptions, build_problem, check, initial_gains
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = dict(batch=2, horizon=0.5, heldout_trials=2, heldout_duration=0.5, trajectory="circle")
+TINY = dict(batch=2, horizon=0.5, heldout_trials=2, heldout_duration=0.5, trajectory="circle", compile=False)
 
 
 def _load(name: str, path: Path):
@@ -36,9 +36,9 @@ def _load(name: str, path: Path):
     return mod
 
 
-@pytest.mark.parametrize("experiment", ["no", "latency"])
+@pytest.mark.parametrize("experiment", ["no", "latency", "rotoreff"])
 def test_robust_draws_stay_in_their_ranges(experiment):
-    cfg = RobustConfig(uncertainty_range=0.1, max_latency_steps=3)
+    cfg = RobustConfig(uncertainty_range=0.1, max_latency_steps=3, rotor_eff_range=0.3)
     args = (resolve("clean", experiment=experiment, trajectory="circle", seed=7, num_trials=32, duration=0.5), 64, 0.5)
     plain, rob = TrialStream(*args), RobustStream(*args, robust=cfg)
     for a, b in ((plain(3), rob(3)), (plain.heldout(), rob.heldout())):
@@ -48,8 +48,12 @@ def test_robust_draws_stay_in_their_ranges(experiment):
         base = a.disturbances().latency_steps
         base = torch.zeros_like(extra) if base is None else base
         assert torch.equal(b.disturbances().latency_steps, base + extra)
-        # the experiment's own trials are untouched: same true vehicles, same trajectory
+        # the experiment's own trials are untouched (same true vehicles but for their rotors, same trajectory);
+        # each rotor's effectiveness × 1 + U(−0.3, 0.3), on the experiment's own (rotoreff: its own draw too)
         assert torch.equal(b.true_params.mass, a.true_params.mass)
+        k = b.true_params.motor_eff / a.true_params.motor_eff
+        assert float(k.min()) >= 0.7 - 1e-6 and float(k.max()) <= 1.3 + 1e-6 and float(k.max() - k.min()) > 0.4
+        assert torch.equal(b.sample.true_params(b.nominal).motor_eff, b.true_params.motor_eff)
         t = torch.full((64,), 0.3)
         assert torch.equal(b.trajectory(t).pos, a.trajectory(t).pos)
         for f in ("mass", "arm_length", "k_thrust", "k_torque", "tau_motor", "omega_max"):
@@ -66,7 +70,8 @@ def test_robust_draws_stay_in_their_ranges(experiment):
 
 @pytest.mark.parametrize("bad, message", [
     (dict(uncertainty_range=1.0), "uncertainty_range"), (dict(max_latency_steps=-1), "max_latency_steps"),
-    (dict(max_latency_steps=1.5), "max_latency_steps"), (dict(heading_weight=-1.0), "heading_weight")])
+    (dict(max_latency_steps=1.5), "max_latency_steps"), (dict(heading_weight=-1.0), "heading_weight"),
+    (dict(rotor_eff_range=1.0), "rotor_eff_range"), (dict(rotor_eff_range=-0.1), "rotor_eff_range")])
 def test_robust_config_refuses_bad_values(bad, message):
     with pytest.raises(ValueError, match=message):
         RobustConfig(**bad)
@@ -112,7 +117,8 @@ def test_comparison_matches_eval_run(tmp_path, capsys):
     out = tmp_path / "t" / "gains.json"
     argv = ["--controller", "geo", "--out", str(out), "--iterations", "1", "--eval_every", "1", "--batch", "2",
             "--heldout_trials", "1", "--horizon", "0.5", "--heldout_duration", "0.5", "--trajectory", "circle",
-            "--init_scale", "0.7", "--lr", "0.3", "--compare_trials", "2", "--no_progress", "--no_tensorboard"]
+            "--init_scale", "0.7", "--lr", "0.3", "--compare_trials", "2", "--no_progress", "--no_tensorboard",
+            "--no_compile"]
     assert tune.main(argv) == 0
     printed = capsys.readouterr().out
     rec = json.loads(out.with_name("gains.tune.json").read_text())
@@ -146,6 +152,7 @@ def test_comparison_matches_eval_run(tmp_path, capsys):
     (["--compare_trials", "-1"], "compare_trials must be an integer ≥ 0"),
     (["--robust_latency_steps", "-2"], "--robust_latency_steps must be an integer ≥ 0"),
     (["--robust_uncertainty", "1.5"], "--robust_uncertainty must be a number in [0, 1)"),
+    (["--robust_rotor_eff", "1"], "--robust_rotor_eff must be a number in [0, 1)"),
     (["--robust", "maybe"], "invalid choice: 'maybe'"),
 ])
 def test_bad_robust_arguments_exit_2(argv, message, capsys):

@@ -92,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="robust: latency uniform over 0 … N control periods")
     p.add_argument("--robust_uncertainty", type=float, default=D.robust_uncertainty, metavar="R",
                    help="robust: reference-model parameters × (1 + U(−R, R))")
+    p.add_argument("--robust_rotor_eff", type=float, default=D.robust_rotor_eff, metavar="D",
+                   help="robust: each rotor's effectiveness × (1 + U(−D, D)) on the true vehicle (0: off)")
     p.add_argument("--compare_trials", type=int, default=D.compare_trials, metavar="N",
                    help="after tuning: start vs tuned on N held-out trials of every experiment and the delay "
                         "margin (0: skip)")
@@ -99,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="loss weight on control effort (m²)")
     p.add_argument("--out", default=None, metavar="gains.json",
                    help="gains file (default: a new folder under runs/)")
+    p.add_argument("--no_compile", action="store_true",
+                   help="fly the eager closed loop (the reference) instead of the compiled one "
+                        "(torch.compile: the same flights to float32 round-off, faster after a one-off compile)")
     p.add_argument("--device", default=D.device, help="torch device")
     p.add_argument("--no_tensorboard", action="store_true", help="no TensorBoard log")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
@@ -113,8 +118,8 @@ def options(a: argparse.Namespace) -> TuneOptions:
         init_scale=a.init_scale, method=a.method, lr=a.lr, clip=a.clip, grad_decay=a.grad_decay,
         window=a.window, popsize=a.popsize, sigma=a.sigma, heading_weight=a.heading_weight,
         effort_weight=a.effort_weight, robust=a.robust == "on", robust_latency_steps=a.robust_latency_steps,
-        robust_uncertainty=a.robust_uncertainty, compare_trials=a.compare_trials, tune=None if a.tune is None else tuple(a.tune), out=a.out,
-        device=a.device, progress=not a.no_progress, tensorboard=not a.no_tensorboard)
+        robust_uncertainty=a.robust_uncertainty, robust_rotor_eff=a.robust_rotor_eff, compare_trials=a.compare_trials, tune=None if a.tune is None else tuple(a.tune), out=a.out,
+        compile=not a.no_compile, device=a.device, progress=not a.no_progress, tensorboard=not a.no_tensorboard)
 
 
 @run_guard.cli_main("train/tune_gains.py")

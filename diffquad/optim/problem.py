@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from diffquad.evaluation.closed_loop import Recording
 from diffquad.evaluation.harness import Trials, fly_controllers, score
 from diffquad.optim.params import ParamSpace
 from diffquad.optim.rollout import Flight, GradConfig, LossConfig, Score, env_losses, fly_flight
@@ -48,14 +49,16 @@ class GradResult:
 
 class Problem:
     """See the module docstring. `dtype`: the dtype the decoded values are cast to before `build` (the
-    simulation's; z itself is float64)."""
+    simulation's; z itself is float64). `compile`: every flight through the compiled closed loop
+    (`diffquad.optim.rollout.fly_flight`); default the eager one."""
 
     def __init__(self, space: ParamSpace, build: Build, train_trials: Callable[[int], Trials], heldout: Trials,
                  loss: LossConfig | None = None, grad: GradConfig | None = None, dtype=torch.float32,
-                 reduce: str = "mean") -> None:
+                 reduce: str = "mean", compile: bool = False) -> None:
         if reduce not in ("mean", "sum"):
             raise ValueError(f"reduce must be 'mean' or 'sum', got {reduce!r}")
         self.reduce = reduce
+        self.compile = bool(compile)
         self.space = space
         self.build = build
         self.train_trials = train_trials
@@ -74,7 +77,7 @@ class Problem:
         zl = z.detach().clone().requires_grad_(True)
         t0 = time.process_time()
         flight = self.build(self.values(zl), trials)
-        rec = fly_flight(flight, self.grad_cfg)
+        rec = fly_flight(flight, self.grad_cfg, self.compile)
         per_env = env_losses(rec, trials.reference_params, self.loss_cfg)
         loss = per_env.sum() if self.reduce == "sum" else per_env.mean()
         t1 = time.process_time()
@@ -98,9 +101,9 @@ class Problem:
                 {str(i): f.controller for i, f in enumerate(flights)}, true_params=trials.true_params,
                 reference_params=trials.reference_params, disturbances=trials.disturbances,
                 trajectory=trials.trajectory, dt=trials.dt, duration=flights[0].horizon, seed=trials.seed,
-                init_state=trials.init_state, stack=True)
+                init_state=trials.init_state, stack=True, compile=self.compile)
             return [recs[str(i)] for i in range(len(flights))], cost
-        return [fly_flight(f) for f in flights], cost
+        return [fly_flight(f, compile=self.compile) for f in flights], cost
 
     def losses(self, zs: Sequence[Tensor], trials: Trials) -> tuple[list[float], float]:
         """The loss (m²) of every z on the same trials, and the env-seconds it cost."""
@@ -113,9 +116,19 @@ class Problem:
         return env_losses(rec, trials.reference_params, self.loss_cfg).detach().double().cpu(), cost
 
     def score(self, z: Tensor, trials: Trials | None = None) -> Score:
-        """Loss, mean RMSE and success rate of z on the held-out trials (or `trials`)."""
+        """Loss, mean RMSE and success rate of z on the held-out trials (or `trials`). Compiled, z is flown as
+        `loss_grad` flies it (grad mode on, z requiring grad; the graph is dropped unused), so the graphs
+        compiled for training serve held-out trials of the training batch's size without a second compile."""
         trials = self.heldout if trials is None else trials
-        (rec,), cost = self.recordings([z], trials)
+        if self.compile:
+            with torch.enable_grad():
+                flight = self.build(self.values(z.detach().clone().requires_grad_(True)), trials)
+                rec = fly_flight(flight, self.grad_cfg, True)
+            rec = Recording(**{k: ({n: x.detach() for n, x in v.items()} if k == "stats" else v.detach())
+                               for k, v in vars(rec).items()})
+            cost = flight.env_seconds
+        else:
+            (rec,), cost = self.recordings([z], trials)
         per_env = env_losses(rec, trials.reference_params, self.loss_cfg).detach().double().cpu()
         s = score("heldout", rec, self.loss_cfg.e_max, keep_recording=False).summary
         return Score(loss=float(per_env.mean()), rmse=s["pos_rmse_mean"], success_rate=float(s["success_rate"]),

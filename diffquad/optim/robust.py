@@ -10,6 +10,10 @@ restores the nominal objective) every trial of the chosen experiment additionall
 * actuation latency: an integer number of control periods uniform over {0, …, `max_latency_steps`} (default
   5: 0–0.05 s at 100 Hz, i.e. 0 to 2.5 × the `latency` experiment's 0.02 s, up to the delay-margin goal of
   0.05 s), added to the experiment's own latency;
+* rotor effectiveness: each rotor's thrust and drag torque of the true vehicle × (1 + U(−d, d)), d =
+  `rotor_eff_range` (0.3: the `rotoreff` experiment's normal mode), on top of the experiment's own vehicle: the
+  unequal rotors put a steady moment on the vehicle that the controller's nominal model does not know of, so
+  gains with too little attitude stiffness to hold it lose;
 
 and the loss weights the heading error by `heading_weight` (m²/rad²). The draws come from their own seed
 streams ("robust-train" with the iteration index, "robust-heldout"; `diffquad.optim.streams.stream_seed`),
@@ -47,6 +51,7 @@ class RobustConfig:
     uncertainty_range: float = 0.1
     max_latency_steps: int = 5
     heading_weight: float = ROBUST_HEADING_WEIGHT
+    rotor_eff_range: float = 0.3
 
     def __post_init__(self) -> None:
         r = self.uncertainty_range
@@ -58,24 +63,30 @@ class RobustConfig:
         h = self.heading_weight
         if not (isinstance(h, (int, float)) and math.isfinite(h) and h >= 0):
             raise ValueError(f"heading_weight must be a finite number ≥ 0, got {h!r}")
+        d = self.rotor_eff_range
+        if not (isinstance(d, (int, float)) and math.isfinite(d) and 0 <= d < 1):
+            raise ValueError(f"rotor_eff_range must be a number in [0, 1), got {d!r}")
 
     def describe(self, dt: float) -> dict[str, Any]:
         """JSON-able description (latency also in seconds at control period dt s)."""
         return {"uncertainty_range": self.uncertainty_range, "max_latency_steps": self.max_latency_steps,
-                "max_latency_s": round(self.max_latency_steps * dt, 12), "heading_weight": self.heading_weight}
+                "max_latency_s": round(self.max_latency_steps * dt, 12), "rotor_eff_range": self.rotor_eff_range,
+                "heading_weight": self.heading_weight}
 
 
 @dataclass(eq=False)
 class RobustSample(ScenarioSample):
-    """An experiment's draw `base` with `extra_latency` [B] control periods (int64) added to its latency and
-    its reference model perturbed by `uncertainty` (reference / true factors)."""
+    """An experiment's draw `base` with `extra_latency` [B] control periods (int64) added to its latency, its
+    reference model perturbed by `uncertainty` (reference / true factors) and its true vehicle's rotor
+    effectiveness × `rotor_eff` [B, 4] (None: unchanged)."""
 
     base: ScenarioSample
     uncertainty: UncertaintySample
     extra_latency: Tensor
+    rotor_eff: Tensor | None = None
 
     def true_params(self, nominal: QuadParams) -> QuadParams:
-        return self.base.true_params(nominal)
+        return scale_rotors(self.base.true_params(nominal), self.rotor_eff)
 
     def reference_params(self, nominal: QuadParams) -> QuadParams:
         return self.uncertainty.reference_params(self.base.reference_params(nominal))
@@ -90,20 +101,31 @@ class RobustSample(ScenarioSample):
         out = dict(self.base.describe())
         out.update({f"robust_{k}": v for k, v in self.uncertainty.describe().items() if k != "c"})
         out["robust_latency_steps"] = self.extra_latency
+        if self.rotor_eff is not None:
+            out["robust_rotor_eff"] = self.rotor_eff
         return out
+
+
+def scale_rotors(p: QuadParams, k: Tensor | None) -> QuadParams:
+    """`p` with each rotor's effectiveness × k [B, 4] (None: `p` itself)."""
+    return p if k is None else p.replace(motor_eff=p.motor_eff * k.to(p.device, p.dtype))
 
 
 def perturb(trials: Trials, cfg: RobustConfig, seed: int) -> Trials:
     """`trials` with the robust perturbations of `cfg` drawn from `seed` (the experiment's own draw, the
-    trajectories and the true vehicles unchanged)."""
+    trajectories and the true vehicles but for their rotors' effectiveness unchanged)."""
     B = trials.num_trials
     g = torch.Generator().manual_seed(int(seed))
     unc = make_scenario("uncertainty", mode="uniform", uniform_range=cfg.uncertainty_range).sample(
         B, g, device=trials.device, dtype=trials.dtype)
     lat = torch.randint(0, cfg.max_latency_steps + 1, (B,), generator=g).to(trials.device)
+    # drawn after the others, so that the uncertainty and latency draws do not depend on rotor_eff_range
+    k = (1.0 + cfg.rotor_eff_range * (2 * torch.rand(B, 4, generator=g, dtype=torch.float64) - 1)
+         ).to(trials.device, trials.dtype) if cfg.rotor_eff_range > 0 else None
     sample = RobustSample(trials.sample.name, B, trials.sample.intensity, base=trials.sample, uncertainty=unc,
-                          extra_latency=lat)
-    return dataclasses.replace(trials, sample=sample, reference_params=unc.reference_params(trials.reference_params))
+                          extra_latency=lat, rotor_eff=k)
+    return dataclasses.replace(trials, sample=sample, true_params=scale_rotors(trials.true_params, k),
+                               reference_params=unc.reference_params(trials.reference_params))
 
 
 class RobustStream(TrialStream):
@@ -132,10 +154,11 @@ def robust_config(opts: Any) -> RobustConfig | None:
     if not opts.robust:
         return None
     try:
-        return RobustConfig(uncertainty_range=opts.robust_uncertainty, max_latency_steps=opts.robust_latency_steps)
+        return RobustConfig(uncertainty_range=opts.robust_uncertainty, max_latency_steps=opts.robust_latency_steps,
+                            rotor_eff_range=opts.robust_rotor_eff)
     except ValueError as e:  # name the options' fields (the CLI's flags), not this record's
-        msg = str(e).replace("uncertainty_range", "robust_uncertainty").replace("max_latency_steps",
-                                                                                "robust_latency_steps")
+        msg = str(e).replace("uncertainty_range", "robust_uncertainty").replace(
+            "max_latency_steps", "robust_latency_steps").replace("rotor_eff_range", "robust_rotor_eff")
         raise ValueError(msg) from None
 
 
@@ -169,4 +192,4 @@ def describe(opts: Any, dt: float) -> dict[str, Any]:
 
 
 __all__ = ["ROBUST_HEADING_WEIGHT", "RobustConfig", "RobustSample", "RobustStream", "describe", "loss_config",
-           "make_stream", "perturb", "robust_config"]
+           "make_stream", "perturb", "robust_config", "scale_rotors"]

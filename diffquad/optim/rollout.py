@@ -148,13 +148,15 @@ class ShapedGradSim(QuadSim):
         return self.state
 
 
-def flight_sim(flight: Flight, grad: GradConfig | None = None) -> QuadSim:
+def flight_sim(flight: Flight, grad: GradConfig | None = None, compile: bool = False) -> QuadSim:
     """The simulator of a flight (`diffquad.evaluation.stacking.make_sim`: the trials' vehicles and
     disturbances, motor noise seeded like the harness's, reset to the trials' initial state); a
-    `ShapedGradSim` when `grad` is given."""
+    `ShapedGradSim` when `grad` is given; `compile`: its period compiled (`QuadSim(compile=True)`)."""
     tr = flight.trials
     d = flight.disturbances if flight.disturbances is not None else tr.disturbances()
     tiles = {} if flight.noise_tiles == 1 else {"noise_tiles": flight.noise_tiles}
+    if compile:
+        tiles["compile"] = True
     if grad is None:
         return make_sim(tr.true_params, tr.dt, d, tr.seed, tr.init_state, **tiles)
     steps = None if grad.window is None else max(1, round(grad.window / tr.dt))
@@ -185,16 +187,19 @@ def env_losses(rec: Recording, reference, cfg: LossConfig) -> Tensor:
     return -loss if cfg.maximize else loss
 
 
-def fly_flight(flight: Flight, grad: GradConfig | None = None) -> Recording:
-    """Fly `flight` (differentiably when grad mode is on; `grad` shapes the state gradient)."""
-    sim = flight_sim(flight, grad)
-    return fly(sim, flight.controller, flight.trials.trajectory, flight.trials.reference_params, flight.horizon)
+def fly_flight(flight: Flight, grad: GradConfig | None = None, compile: bool = False) -> Recording:
+    """Fly `flight` (differentiably when grad mode is on; `grad` shapes the state gradient). `compile`: the
+    compiled closed loop (`QuadSim(compile=True)` and `fly(..., compile=True)`: the same flight to float32
+    round-off, one compile per batch size, grad mode and term set); default the eager reference loop."""
+    sim = flight_sim(flight, grad, compile)
+    return fly(sim, flight.controller, flight.trials.trajectory, flight.trials.reference_params, flight.horizon,
+               compile=compile)
 
 
-def flight_loss(flight: Flight, cfg: LossConfig | None = None, grad: GradConfig | None = None
-                ) -> tuple[Tensor, Recording]:
+def flight_loss(flight: Flight, cfg: LossConfig | None = None, grad: GradConfig | None = None,
+                compile: bool = False) -> tuple[Tensor, Recording]:
     """The batch loss (scalar tensor, m²) of one flight (default `LossConfig()`) and its recording."""
-    rec = fly_flight(flight, grad)
+    rec = fly_flight(flight, grad, compile)
     return env_losses(rec, flight.trials.reference_params, cfg or LossConfig()).mean(), rec
 
 

@@ -58,7 +58,7 @@ class TuneOptions:
     `num_trials` / `duration` are the held-out trials and their length, its `seed` the tuning seed."""
 
     run: RunConfig
-    iterations: int = 1000
+    iterations: int = 40
     budget: float | None = 40000.0
     batch: int = 64
     horizon: float = 5.0
@@ -77,7 +77,9 @@ class TuneOptions:
     robust: bool = True
     robust_latency_steps: int = 5
     robust_uncertainty: float = 0.1
+    robust_rotor_eff: float = 0.3
     compare_trials: int = 100
+    compile: bool = True
     tune: tuple[str, ...] | None = None
     out: str | None = None
     progress: bool = True
@@ -209,7 +211,7 @@ def build_problem(opts: TuneOptions, base: Gains, info: ControllerInfo | None = 
     build = tuning.make_builder(info, base, device=opts.device, **opts.run.controller_options[info.name])
     problem = Problem(space, build, stream, stream.heldout(),
                       loss=robust.loss_config(opts),
-                      grad=GradConfig(decay=opts.grad_decay, window=opts.window))
+                      grad=GradConfig(decay=opts.grad_decay, window=opts.window), compile=opts.compile)
     return problem, stream
 
 

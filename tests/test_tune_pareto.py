@@ -1,0 +1,69 @@
+"""`train/tune_pareto.py`: a tiny sweep tunes one point per robustness weight, measures every point and the
+reference gain sets on the report seed (the same numbers as `compare_gains` of the written gains), writes
+pareto.json / pareto.png; the non-dominated set is right; bad points exit 2."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from diffquad.control import registry
+from diffquad.optim import gains as tuning
+from diffquad.optim.compare import compare_gains, report_seed
+from cli_scripts import load_script
+
+TINY = ["--iterations", "1", "--eval_every", "1", "--batch", "2", "--heldout_trials", "1", "--horizon", "0.3",
+        "--heldout_duration", "0.5", "--trajectory", "circle", "--report_trials", "2", "--no_progress",
+        "--no_compile"]
+
+
+@pytest.fixture(scope="module")
+def pareto():
+    return load_script("tune_pareto", "train/tune_pareto.py")
+
+
+def test_tiny_sweep_measures_every_point(pareto, tmp_path, capsys):
+    out = tmp_path / "p"
+    assert pareto.main(["--controller", "geo", "--points", "off", "2", "--out", str(out), *TINY]) == 0
+    printed = capsys.readouterr().out
+    rec = json.loads((out / "pareto.json").read_text())
+    assert (out / "pareto.png").stat().st_size > 0 and "non-dominated" in printed
+    assert [p["label"] for p in rec["points"]] == ["off", "N=2"] and list(rec["references"]) == ["start", "paper",
+                                                                                                   "default"]
+    assert rec["report_seed"] == report_seed(0) and rec["points"][0]["robust"] is False
+    tuned = json.loads((out / "N=2" / "gains.tune.json").read_text())
+    assert tuned["objective"]["max_latency_steps"] == 2 and tuned["comparison"] is None
+    assert json.loads((out / "N=2" / "gains.json").read_text())["geo"] == rec["points"][1]["gains"]
+    # the numbers are those of the evaluation at the report seed (2 of the sets, flown on their own)
+    info = registry.info("geo")
+    sets = {"N=2": rec["points"][1]["gains"], "default": info.gain_set("default")}
+    want = compare_gains(info, sets, trajectory="circle", num_trials=2, seed=report_seed(0), duration=0.5,
+                         experiments=("no",))
+    for label, got in (("N=2", rec["points"][1]), ("default", rec["references"]["default"])):
+        assert got["rmse"] == pytest.approx(want["experiments"]["no"][label]["pos_rmse_mean"], rel=1e-4)
+        assert got["delay_margin"] == want["delay_margin"]["margins"][label]
+        assert got["delay_margin_min"] == min(got["delay_margin"].values())
+    assert set(rec["pareto"]) <= {"off", "N=2", "start", "paper", "default"} and rec["pareto"]
+    assert set(tuning.tuned_names("geo")) <= set(rec["points"][0]["gains"])
+
+
+def test_pareto_labels_keep_the_non_dominated(pareto):
+    pts = {"a": {"rmse": 0.02, "delay_margin_min": 0.03}, "b": {"rmse": 0.03, "delay_margin_min": 0.06},
+           "c": {"rmse": 0.04, "delay_margin_min": 0.05}, "d": {"rmse": 0.02, "delay_margin_min": 0.03},
+           "e": {"rmse": None, "delay_margin_min": 0.0}}
+    assert pareto.pareto_labels(pts) == ["a", "d", "b"]  # c is dominated by b; equal points both kept
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--points", "maybe"], "robustness point 'maybe' is neither 'off' nor an integer N ≥ 0"),
+    (["--points", "-1"], "robustness point '-1'"),
+    (["--points", "2", "2"], "names a weight twice"),
+    (["--controller", "nope"], "cannot be tuned"),
+])
+def test_bad_points_exit_2(pareto, tmp_path, capsys, argv, message):
+    base = ["--controller", "geo", "--out", str(tmp_path / "bad"), *TINY]
+    with pytest.raises(SystemExit) as e:
+        pareto.main([*base, *argv])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
