@@ -2,7 +2,8 @@
 --controller geo`.
 
 Each point is one `train/tune_gains.py` run (`diffquad.optim.tune.run`, the comparison skipped) with the same
-seed, setting and budget, at one robustness weight: `off` is the nominal objective (`--robust off`), an integer
+seed, setting and iterations (default 20, half the tuning default: a reduced budget per point), at one
+robustness weight: `off` is the nominal objective (`--robust off`), an integer
 N the robust default objective with latency uniform over 0 … N control periods (`--robust_latency_steps N`;
 N = 5 is `train/tune_gains.py`'s default). Every tuned point, the starting gains and the controller's `paper`
 and `default` gain sets are then flown on the tuning seed's "report" stream (`diffquad.optim.compare.
@@ -31,9 +32,10 @@ from diffquad.optim.tune import HELDOUT_DURATION, HELDOUT_TRIALS, TUNE_SEED, Tun
 from diffquad.trajectories import TRAJECTORIES
 
 #: default robustness weights: the nominal objective, then latency ranges of 0 … N periods
-DEFAULT_POINTS = ("off", "0", "2", "5", "8")
-#: default budget per point (env-seconds): 30 % of `train/tune_gains.py`'s 40 000
-DEFAULT_BUDGET = 12000.0
+DEFAULT_POINTS = ("off", "2", "5", "8")
+#: default Adam iterations per point: half of `train/tune_gains.py`'s 40 (no env-second budget: a compiled
+#: run's first backward pass, which compiles, would be charged as thousands of env-seconds)
+DEFAULT_ITERATIONS = 20
 #: reference gain sets marked on the plot beside the start
 REFERENCE_SETS = ("paper", "default")
 
@@ -51,6 +53,13 @@ def parse_point(text: str) -> dict[str, Any]:
     return {"label": f"N={n}", "robust": True, "robust_latency_steps": n}
 
 
+def _budget(text: str) -> float | None:
+    return None if text.lower() in ("none", "off") else float(text)
+
+
+_budget.__name__ = "env-seconds or 'none'"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = run_guard.OneLineParser(prog="train/tune_pareto.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -60,8 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--setting", choices=tuple(SETTINGS), default=DEFAULT_SETTING, help="evaluation setting")
     p.add_argument("--trajectory", choices=TRAJECTORIES, default="random", help="training trajectory")
     p.add_argument("--seed", type=int, default=TUNE_SEED, help="tuning seed (its report stream is the evaluation's)")
-    p.add_argument("--budget", type=float, default=DEFAULT_BUDGET, metavar="ENV_S", help="budget per point")
-    p.add_argument("--iterations", type=int, default=1000, help="maximum Adam iterations per point")
+    p.add_argument("--budget", type=_budget, default=None, metavar="ENV_S",
+                   help="budget per point in env-seconds ('none': the iterations alone)")
+    p.add_argument("--iterations", type=int, default=DEFAULT_ITERATIONS, help="Adam iterations per point")
     p.add_argument("--batch", type=int, default=64, help="training trials per iteration")
     p.add_argument("--horizon", type=float, default=5.0, help="training flight length (s)")
     p.add_argument("--eval_every", type=int, default=5, help="held-out scoring every N iterations")
@@ -181,7 +191,8 @@ def pareto(a: argparse.Namespace) -> dict[str, Any]:
         r.update(measured[r["label"]])
     record = {"controller": a.controller, "setting": a.setting, "trajectory": a.trajectory, "seed": a.seed,
               "report_seed": report_seed(a.seed), "report_trials": a.report_trials,
-              "duration": a.heldout_duration, "budget_per_point": a.budget, "points": rows,
+              "duration": a.heldout_duration, "budget_per_point": a.budget,
+              "iterations_per_point": a.iterations, "points": rows,
               "references": {k: {"gains": g, **measured[k]} for k, g in refs.items()}}
     record["pareto"] = pareto_labels({**{r["label"]: r for r in rows}, **record["references"]})
     write_json(out / "pareto.json", record)

@@ -11,9 +11,9 @@ restores the nominal objective) every trial of the chosen experiment additionall
   5: 0–0.05 s at 100 Hz, i.e. 0 to 2.5 × the `latency` experiment's 0.02 s, up to the delay-margin goal of
   0.05 s), added to the experiment's own latency;
 * rotor effectiveness: each rotor's thrust and drag torque of the true vehicle × (1 + U(−d, d)), d =
-  `rotor_eff_range` (0.3: the `rotoreff` experiment's normal mode), on top of the experiment's own vehicle: the
-  unequal rotors put a steady moment on the vehicle that the controller's nominal model does not know of, so
-  gains with too little attitude stiffness to hold it lose;
+  `rotor_eff_range` (default 0.15, half the `rotoreff` experiment's normal-mode 0.3), on top of the
+  experiment's own vehicle: the unequal rotors put a steady moment on the vehicle that the controller's
+  nominal model does not know of, so gains with too little attitude stiffness to hold it lose;
 
 and the loss weights the heading error by `heading_weight` (m²/rad²). The draws come from their own seed
 streams ("robust-train" with the iteration index, "robust-heldout"; `diffquad.optim.streams.stream_seed`),
@@ -51,7 +51,7 @@ class RobustConfig:
     uncertainty_range: float = 0.1
     max_latency_steps: int = 5
     heading_weight: float = ROBUST_HEADING_WEIGHT
-    rotor_eff_range: float = 0.3
+    rotor_eff_range: float = 0.15
 
     def __post_init__(self) -> None:
         r = self.uncertainty_range

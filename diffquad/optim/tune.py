@@ -77,7 +77,7 @@ class TuneOptions:
     robust: bool = True
     robust_latency_steps: int = 5
     robust_uncertainty: float = 0.1
-    robust_rotor_eff: float = 0.3
+    robust_rotor_eff: float = 0.15
     compare_trials: int = 100
     compile: bool = True
     tune: tuple[str, ...] | None = None
