@@ -289,6 +289,35 @@ def test_integral_action_removes_the_steady_offset_of_a_constant_force(tmp_path)
         TiltPrioritizedLoop(integral_gain=(1.0, -1.0, 0.0))
 
 
+def test_heading_integral_removes_the_steady_heading_error_of_a_constant_yaw_torque(tmp_path):
+    """Hover under a constant yaw torque with the shipped weights: without the outer loop's heading integral the
+    learned rate loop holds a steady heading error; with it (k_ψ 2 1/s²) the error is driven out (mean |ψ_e| over
+    the last 0.5 s of 6 s); bad gains are clear errors."""
+    from dataclasses import replace
+
+    from diffquad.core.disturbance import Disturbances
+    from diffquad.evaluation.metrics import wrap_angle
+
+    B = 2
+    p = QuadParams.preset("large_quad", batch=B)
+    torque = torch.tensor([[0.0, 0.0, 1.0]]).expand(B, 3) * float(p.mass[0]) * 9.81 * float(p.arm_length[0]) * 0.03
+    pol, loop, blob = load_policy()
+
+    def final_heading_error(k):
+        f = save_policy(tmp_path / f"{k}.pt", pol, replace(loop, yaw_integral_gain=k), blob["dt"],
+                        latent_every=blob["latent_every"])
+        sim = QuadSim(p, disturbances=Disturbances(torque=torque.clone()))
+        rec = fly(sim, make_controller("xadap", checkpoint=f), make_trajectory("hover", B, duration=6.0), p, 6.0)
+        assert not rec.diverged.any()
+        return float(wrap_angle(rec.yaw[-50:] - rec.yaw_des[-50:]).abs().mean())
+
+    without, with_k = final_heading_error(0.0), final_heading_error(2.0)
+    assert without > 0.02 and with_k < 0.3 * without, (without, with_k)
+    for bad in (-1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="yaw_integral_gain"):
+            TiltPrioritizedLoop(yaw_integral_gain=bad)
+
+
 def test_a_continued_run_keeps_its_own_network_sizes_and_task():
     """--resume / phase 2 alone take the sizes and the motor-noise gain from the run's summary.json config
     (JSON lists); a run older than the gain (no key) trained without it and continues without it."""

@@ -26,7 +26,8 @@ def test_training_task_and_controller_give_identical_observations_histories_and_
     integral, the drag estimate and the rate change ΔΩ are all at work (non-zero)."""
     H, B, every = 48, 4, 2
     pol = random_policy(4, H)
-    loop = TiltPrioritizedLoop(max_integral_acc=0.05)  # a low anti-windup bound: the clip acts within the flight
+    # low anti-windup bounds: the clips act within the flight
+    loop = TiltPrioritizedLoop(max_integral_acc=0.05, yaw_integral_gain=2.0, max_yaw_integral_rate=0.01)
     assert loop.drag_compensation and all(v > 0 for v in loop.integral_gain) and loop.kp == (8.0, 8.0, 30.0)
     f = save_policy(tmp_path / "x.pt", pol, loop, 0.01, latent_every=every)
     ctrl = make_controller("xadap", checkpoint=f)
@@ -44,6 +45,7 @@ def test_training_task_and_controller_give_identical_observations_histories_and_
         assert torch.equal(seen[-1], obs["policy"])
         o = ctrl.outer_loop  # the same outer-loop state
         assert torch.equal(o.integral, task.observer.outer.integral)
+        assert torch.equal(o.yaw_integral, task.observer.outer.yaw_integral)
         assert torch.equal(o.filter.state, task.observer.outer.filter.state)
         hist = obs["history"].view(B, H, OBS_DIM)
         ring, pos = ctrl.step.ring, ctrl.step.pos
@@ -64,6 +66,7 @@ def test_training_task_and_controller_give_identical_observations_histories_and_
     assert float(o.filter.state.abs().max()) > 1e-3  # the drag estimate acts
     lim = o.limit  # some integral component sits on its anti-windup bound
     assert bool(((o.integral.abs() - lim).abs() < 1e-6).any()) and bool((o.integral.abs() > 0).all())
+    assert bool(((o.yaw_integral.abs() - o.yaw_limit).abs() < 1e-6).any())  # the heading integral too
 
 
 def _flight(policy, mass, steps=20):

@@ -4,6 +4,7 @@ World z up, gravity (0, 0, −g), quaternions (w, x, y, z) body → world. From 
 the state, every control period:
 
     d = LP(R f_xy) − k_i∘∫(x_d − x) dt                             disturbance estimate (m/s², world)
+    Ω_z,cmd += k_ψ ∫ wrap(ψ_d − ψ) dt                                heading integral (rad/s; off when k_ψ = 0)
     a = ẍ_d + k_p∘(x_d − x) + k_d∘(v_d − v) + g e3 − d             proper acceleration command (m/s², world)
     a_z ≥ min_vertical (0.5 g),  ‖a‖ ≤ max_acc (20 m/s²: the horizontal part is scaled down first)
     thrust_cmd = ‖a‖                                                 mass-normalised collective thrust (m/s²)
@@ -16,7 +17,10 @@ IEEE TCST 2020). f_xy is the accelerometer's in-plane specific force (body x, y;
 axes and low-passed at `drag_filter_hz` (first order): the drag and external force the loop has no model of
 (`drag_compensation`). The integral ∫(x_d − x) dt is clipped per axis so that k_i ∫ stays within
 ± `max_integral_acc` (anti-windup); it removes the steady offset a constant force or a misjudged vehicle leaves
-behind a PD loop (Routh–Hurwitz with k_p, k_d: k_i < k_p k_d per axis). With `rate_feedforward` the body rates
+behind a PD loop (Routh–Hurwitz with k_p, k_d: k_i < k_p k_d per axis). The heading integral (`yaw_integral_gain` k_ψ, clipped
+so that k_ψ ∫ stays within ± `max_yaw_integral_rate`) does the same for the heading: a learned rate loop that
+needs a steady yaw torque (rotor-drag imbalance, an out-of-family vehicle) otherwise holds a steady heading
+error, with the proportional rate command 2/τ_yaw · ψ_e/2 standing against its rate-tracking offset. With `rate_feedforward` the body rates
 of the reference's own motion are added, the differential-flatness feed-forward of Mellinger & Kumar (ICRA
 2011): h = (j_d − (z_d·j_d) z_d)/‖a‖, Ω_ff = Rᵀ R_des (−h·y_d, h·x_d, ψ̇_d z_d·e3), with j_d the reference
 jerk. Gains k_p (8, 8, 30) 1/s² (the original: 5 in x, y; chosen on the validation flights of
@@ -37,7 +41,8 @@ from torch import Tensor
 
 from diffquad.control.filters import FirstOrderLowPass
 from diffquad.core.constants import GRAVITY
-from diffquad.core.rotation import quat_conj, quat_mul, quat_rotate, quat_rotate_inverse, rotmat_to_quat
+from diffquad.core.rotation import (quat_conj, quat_mul, quat_rotate, quat_rotate_inverse, rotmat_to_quat, wrap_angle,
+                                    yaw_from_quat)
 from diffquad.core.state import QuadState
 
 
@@ -56,12 +61,18 @@ class TiltPrioritizedLoop:
     max_integral_acc: float = 3.0
     drag_compensation: bool = True
     drag_filter_hz: float = 5.0
+    yaw_integral_gain: float = 0.0
+    max_yaw_integral_rate: float = 1.5
 
     def __post_init__(self) -> None:
-        for name in ("tau_rp", "tau_yaw", "max_acc", "min_vertical", "max_integral_acc", "drag_filter_hz"):
+        for name in ("tau_rp", "tau_yaw", "max_acc", "min_vertical", "max_integral_acc", "drag_filter_hz",
+                     "max_yaw_integral_rate"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 < v < float("inf")):
                 raise ValueError(f"TiltPrioritizedLoop.{name} must be a positive number, got {v!r}")
+        v = self.yaw_integral_gain
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 <= v < float("inf")):
+            raise ValueError(f"TiltPrioritizedLoop.yaw_integral_gain must be a number ≥ 0 (1/s²), got {v!r}")
         if self.min_vertical >= self.max_acc:
             raise ValueError("TiltPrioritizedLoop.min_vertical must be below max_acc")
         for name in ("kp", "kd", "integral_gain"):
@@ -113,7 +124,8 @@ class OuterLoop:
     """The stateful outer loop of a batch of B envs (module docstring): `loop` (a `TiltPrioritizedLoop`), the
     control period dt (s). `__call__(state, ref, specific_force [B,3] (m/s², body), fresh [B] bool)` advances
     the drag filter and the integral of every env by one period (an env with `fresh` set starts afresh: empty
-    integral, filter at steady state) and returns the loop's (thrust_cmd [B], rate_cmd [B,3]); `rows` (an
+    integral, filter at steady state) and returns the loop's (thrust_cmd [B], rate_cmd [B,3], the heading
+    integral's rate added to Ω_z,cmd); `rows` (an
     index tensor) evaluates the loop on those envs only (the filter and integral still advance for all), and
     the commands returned are then of those rows. Differentiable; no host syncs."""
 
@@ -127,6 +139,9 @@ class OuterLoop:
         self.limit = loop.max_integral_acc / self.ki.clamp_min(1e-9)  # anti-windup bound on ∫e (m s)
         self.integral = torch.zeros(batch, 3, **kw)  # ∫(x_d − x) dt (m s)
         self.filter = FirstOrderLowPass(loop.drag_filter_hz, dt, device, dtype)
+        self.use_yaw_integral = loop.yaw_integral_gain > 0
+        self.yaw_limit = loop.max_yaw_integral_rate / max(loop.yaw_integral_gain, 1e-9)  # bound on ∫ψ_e (rad s)
+        self.yaw_integral = torch.zeros(batch, **kw)  # ∫wrap(ψ_d − ψ) dt (rad s)
 
     def disturbance(self, state: QuadState, ref, specific_force: Tensor, fresh: Tensor) -> Tensor | None:
         """Advance the filter and the integral one period; the disturbance estimate d [B,3] (None: neither)."""
@@ -144,22 +159,42 @@ class OuterLoop:
             d = -i_acc if d is None else d - i_acc
         return d
 
+    def yaw_rate_bias(self, state: QuadState, ref, fresh: Tensor) -> Tensor:
+        """Advance the heading integral one period; its rate k_ψ ∫ψ_e [B] (rad/s) to add to Ω_z,cmd."""
+        e = wrap_angle(ref.yaw - yaw_from_quat(state.quat))
+        acc = torch.where(fresh, torch.zeros_like(self.yaw_integral), self.yaw_integral) + self.dt * e
+        self.yaw_integral = acc.clamp(-self.yaw_limit, self.yaw_limit)
+        return self.loop.yaw_integral_gain * self.yaw_integral
+
     def __call__(self, state: QuadState, ref, specific_force: Tensor, fresh: Tensor,
                  rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
         d = self.disturbance(state, ref, specific_force, fresh)
+        bias = self.yaw_rate_bias(state, ref, fresh) if self.use_yaw_integral else None
         if rows is None:
-            return self.loop(state, ref, d)
-        sub = QuadState.unchecked(*(t[rows] for t in state.as_tuple()))
-        return self.loop(sub, ref[rows], None if d is None else d[rows])
+            thrust, rates = self.loop(state, ref, d)
+        else:
+            sub = QuadState.unchecked(*(t[rows] for t in state.as_tuple()))
+            thrust, rates = self.loop(sub, ref[rows], None if d is None else d[rows])
+            bias = None if bias is None else bias[rows]
+        if bias is not None:
+            rates = torch.cat((rates[:, :2], rates[:, 2:] + bias[:, None]), -1)
+        return thrust, rates
 
     def state(self) -> tuple:
         """The per-env state (to restore rows with `restore`)."""
-        return self.integral, self.filter.state, self.filter._fresh
+        return self.integral, self.yaw_integral, self.filter.state, self.filter._fresh
 
     def restore(self, saved: tuple, keep: Tensor) -> None:
         """Put back the `saved` state of the envs where the bool mask `keep` [B] is set."""
         self.integral = torch.where(keep[:, None], saved[0], self.integral)
-        self.filter.state, self.filter._fresh = restore_filter(saved[1:], (self.filter.state, self.filter._fresh), keep)
+        self.yaw_integral = torch.where(keep, saved[1], self.yaw_integral)
+        self.filter.state, self.filter._fresh = restore_filter(saved[2:], (self.filter.state, self.filter._fresh), keep)
+
+    def detach_(self) -> None:
+        """Cut the autograd history of the integrals and the filter (a new back-propagation window)."""
+        self.integral = self.integral.detach()
+        self.yaw_integral = self.yaw_integral.detach()
+        self.filter.detach_()
 
 
 def restore_filter(saved: tuple, now: tuple, keep: Tensor) -> tuple:

@@ -241,8 +241,7 @@ class TaskObserver:
         self.obs.rate_cmd = self.obs.rate_cmd.detach()
         self.obs.prev_omega = self.obs.prev_omega.detach()
         self.obs.filter.detach_()
-        self.outer.integral = self.outer.integral.detach()
-        self.outer.filter.detach_()
+        self.outer.detach_()
 
     def tracking_errors(self, task, specific_force: Tensor) -> dict[str, Tensor]:
         omega = task.sim.state.omega

@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 
 from diffquad.envs.randomization import DisturbanceMix
-from diffquad.envs.task import QuadTask, TaskConfig
+from diffquad.envs.task import QuadTask, RewardWeights, TaskConfig
 from diffquad.evaluation import run_guard
 from diffquad.evaluation.results import atomic_write_text
 from policies.xadap.checkpoint import save_policy
@@ -82,6 +82,12 @@ class TrainConfig:
     #: 5's cost; the mini-batch count barely changes it)
     learning_epochs: int = 3
     mini_batches: int = 4
+    #: the outer loop's heading integral k_ψ (1/s², `TiltPrioritizedLoop.yaw_integral_gain`): without it the
+    #: learned rate loop holds a steady heading error (docs/xadap.md); `--algo apg` trains without (`APG_FIELDS`)
+    yaw_integral_gain: float = 2.0
+    #: the reward's yaw-rate term (`RewardWeights.yaw_rate`, `yaw_rate_scale` rad/s); `--algo apg`: the task's
+    yaw_rate_reward: float = 0.3
+    yaw_rate_reward_scale: float = 0.25
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
@@ -99,7 +105,11 @@ class TrainConfig:
 
     def outer_loop(self) -> TiltPrioritizedLoop:
         """The outer loop the task trains with and DIR/xadap.pt deploys (one object for both)."""
-        return TiltPrioritizedLoop()
+        return TiltPrioritizedLoop(yaw_integral_gain=float(self.yaw_integral_gain))
+
+    def rewards(self) -> RewardWeights:
+        """The training task's reward: `RewardWeights`' defaults with this config's yaw-rate term."""
+        return RewardWeights(yaw_rate=float(self.yaw_rate_reward), yaw_rate_scale=float(self.yaw_rate_reward_scale))
 
     def commands(self) -> CommandConfig:
         """The command hold and observation filter the task trains with and DIR/xadap.pt deploys."""
@@ -114,7 +124,13 @@ class TrainConfig:
 #: the TrainConfig fields a continued run (--resume, or phase 2 alone) takes from the run's summary.json: the
 #: network shapes and the task; a field the summary lacks (a run older than the field) has the value given here
 RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "motor_noise_gain": (1.0, 1.0),
-              "wind_prob": 0.0, "wind_gusts": False, "rate_change_obs": True}
+              "wind_prob": 0.0, "wind_gusts": False, "rate_change_obs": True, "yaw_integral_gain": 0.0,
+              "yaw_rate_reward": RewardWeights.yaw_rate, "yaw_rate_reward_scale": RewardWeights.yaw_rate_scale}
+
+#: the TrainConfig fields `--algo apg` trains with (PPO's defaults differ): ΔΩ held at 0 (with it APG did not
+#: learn), the task's own yaw-rate reward and no heading integral (APG's recipe as it was chosen)
+APG_FIELDS = {"rate_change_obs": False, "yaw_integral_gain": 0.0, "yaw_rate_reward": RewardWeights.yaw_rate,
+              "yaw_rate_reward_scale": RewardWeights.yaw_rate_scale}
 
 
 def continued_config(cfg: TrainConfig, saved: dict) -> TrainConfig:
@@ -152,7 +168,7 @@ def ppo_config(cfg: TrainConfig) -> dict:
 def task_config(cfg: TrainConfig, num_envs: int, history: int = 0, seed_offset: int = 0,
                 compile: bool = False) -> TaskConfig:
     return TaskConfig(num_envs=num_envs, history=history, seed=cfg.seed + seed_offset, device=cfg.device,
-                      disturbances=cfg.disturbance_mix(), compile=compile)
+                      disturbances=cfg.disturbance_mix(), compile=compile, rewards=cfg.rewards())
 
 
 def distributed_device(device: str, environ=None) -> tuple[str, int, int]:
@@ -474,6 +490,6 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     return summary
 
 
-__all__ = ["RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device",
+__all__ = ["APG_FIELDS", "RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device",
            "latest_runner_checkpoint", "load_latest", "load_phase1_actor", "ppo_config", "runner_checkpoints", "train",
            "train_phase1", "train_phase2"]
