@@ -2,7 +2,8 @@
 
 Per control period (dt = the checkpoint's, 0.01 s): the checkpoint's outer loop (`OuterLoop`: drag filter,
 integral action and the tilt-prioritised law, `policies.xadap.outer_loop`) turns the reference into a
-mass-normalised thrust and body-rate command; the rest is xadap's one step (`policies.xadap.step`, the code
+mass-normalised thrust and body-rate command (its law evaluated, on the CPU, only for the envs that take a new
+command this period, as in training: `policies.xadap.step.outer_commands`); the rest is xadap's one step (`policies.xadap.step`, the code
 training and the TorchScript export run too): the command held for the checkpoint's `command_every` periods,
 the specific force along body z through the Butterworth, the 15 observations, the history, the adaptation
 latent refreshed every `latent_every` periods (the checkpoint's; the whole batch at once, so a partial reset of
@@ -26,7 +27,7 @@ from diffquad.core.params import QuadParams
 from diffquad.envs.task import action_to_rotor_speeds, rotor_speeds_to_action
 from policies.xadap.checkpoint import deployment_settings, load_policy
 from policies.xadap.outer_loop import OuterLoop
-from policies.xadap.step import XAdapObservation, XAdapStep
+from policies.xadap.step import XAdapObservation, XAdapStep, outer_commands
 
 
 class XAdapController:
@@ -98,7 +99,7 @@ class XAdapController:
         f32 = torch.float32
         state32, ref32 = in_dtype(obs.state, ref, f32)
         f = obs.specific_force.to(f32)
-        thrust, rates = self.outer_loop(state32, ref32, f, self.fresh)
+        thrust, rates = outer_commands(self.outer_loop, self.observation, state32, ref32, f, self.k, self.fresh)
         a0 = rotor_speeds_to_action(obs.rotor_speeds.to(f32), self.omega_max)
         self.prev_action = torch.where(self.fresh[:, None], a0, self.prev_action)
         x = self.observation(state32.omega, f, thrust, rates, self.prev_action, self.k, self.fresh)

@@ -33,7 +33,7 @@ class Tanh(nn.Module):
     """tanh(x) = 2 σ(2x) − 1 (module docstring: torch.sigmoid is vectorised better than torch.tanh on the CPU)."""
 
     def forward(self, x: Tensor) -> Tensor:
-        return 2.0 * torch.sigmoid(2.0 * x) - 1.0
+        return torch.sigmoid(x * 2.0).mul(2.0).sub_(1.0)  # sub_ on mul's fresh result: autograd-safe
 
 
 def mlp(sizes: list[int], out_tanh: bool = False) -> nn.Sequential:

@@ -92,6 +92,20 @@ class XAdapObservation:
         self.filter.state, self.filter._fresh = restore_filter(saved[3:], (self.filter.state, self.filter._fresh), keep)
 
 
+def outer_commands(outer: OuterLoop, obs: XAdapObservation, state, ref, specific_force: Tensor, steps: Tensor,
+                   fresh: Tensor) -> tuple[Tensor, Tensor]:
+    """The outer loop's (thrust [B], rates [B,3]) for `obs` to hold (`XAdapObservation.__call__`'s thrust and
+    rates): the loop advances its filter and integrals for every env, and on the CPU evaluates its law only for
+    the envs that take a new command this period (period index `steps` [B] a multiple of the hold, or `fresh`),
+    the others keeping the held command (which the observation keeps anyway); on a GPU every env (no host sync),
+    the hold picks. Both give the same observation."""
+    if state.pos.device.type != "cpu":
+        return outer(state, ref, specific_force, fresh)
+    sel = (((steps % obs.command_every) == 0) | fresh).nonzero().squeeze(-1)
+    t_new, r_new = outer(state, ref, specific_force, fresh, sel)
+    return obs.thrust_cmd.index_copy(0, sel, t_new), obs.rate_cmd.index_copy(0, sel, r_new)
+
+
 class XAdapStep(nn.Module):
     """Step 2 of the module docstring: `forward(obs [B,15])` → per-rotor actions a [B,4] in [−1, 1] (the head's
     output u [B,4] stays in `u`, the latent [B,8] in `z`). `reset(mask)`: the envs of the bool mask [B] start
@@ -217,13 +231,7 @@ class TaskObserver:
         state: their rows of the result are not new)."""
         saved = (self.outer.state(), self.obs.state()) if rows is not None else None
         s, c, f = task.sim.state, self.cfg, task.sim.specific_force()
-        if s.pos.device.type == "cpu":  # the law runs on the envs that take a new command only
-            held = self.obs
-            sel = (((task.episode_length_buf % c.command_every) == 0) | task.fresh).nonzero().squeeze(-1)
-            t_new, r_new = self.outer(s, ref, f, task.fresh, sel)
-            thrust, rates = held.thrust_cmd.index_copy(0, sel, t_new), held.rate_cmd.index_copy(0, sel, r_new)
-        else:  # no host sync on a GPU: every env, the hold picks
-            thrust, rates = self.outer(s, ref, f, task.fresh)
+        thrust, rates = outer_commands(self.outer, self.obs, s, ref, f, task.episode_length_buf, task.fresh)
         if c.rate_command_share > 0:  # a config constant: no per-step work when the random commands are off
             random = self.random_command & (task.episode_length_buf * self.dt < c.rate_command_s)
             thrust = torch.where(random, self.random_thrust, thrust)
@@ -265,4 +273,4 @@ def task_spec(loop: TiltPrioritizedLoop | None = None, commands: CommandConfig |
                       privileged=privileged_vector)
 
 
-__all__ = ["CommandConfig", "TaskObserver", "XAdapObservation", "XAdapStep", "task_spec"]
+__all__ = ["CommandConfig", "TaskObserver", "XAdapObservation", "XAdapStep", "outer_commands", "task_spec"]
