@@ -357,6 +357,24 @@ def test_train_cli_refuses_a_bad_ppo_size(capsys):
     assert code == 2 and "--rate_damping" in err
 
 
+def test_ppo_trains_with_the_heading_integral_and_apg_keeps_its_own_recipe():
+    """The PPO command's task and deployed loop carry the heading integral and the sharper yaw-rate reward;
+    `--algo apg` trains with `APG_FIELDS` (no integral, the task's own reward, ΔΩ held at 0)."""
+    from cli_scripts import load_script
+
+    from diffquad.envs.task import RewardWeights
+    from policies.xadap.training import APG_FIELDS, task_config
+
+    cli = load_script("train_xadap_algos", "train/xadap.py")
+    ppo = cli.config_from_args(cli.build_parser().parse_args([]))
+    apg = cli.config_from_args(cli.build_parser().parse_args(["--algo", "apg"]))
+    assert ppo.outer_loop().yaw_integral_gain > 0 and ppo.rate_change_obs
+    assert task_config(ppo, 8).rewards.yaw_rate_scale < RewardWeights().yaw_rate_scale
+    assert apg.outer_loop().yaw_integral_gain == 0 and not apg.rate_change_obs
+    assert task_config(apg, 8).rewards == RewardWeights()
+    assert all(getattr(apg, k) == v for k, v in APG_FIELDS.items())
+
+
 def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):
     """Phase 2 resumes its encoder only when it regressed the latent of today's latest phase-1 checkpoint (after
     phase 1 went on it starts afresh); a fresh phase 1 into a folder with checkpoints is refused (phase 2 would
