@@ -370,8 +370,7 @@ def test_ppo_trains_with_the_heading_integral_and_apg_keeps_its_own_recipe():
     apg = cli.config_from_args(cli.build_parser().parse_args(["--algo", "apg"]))
     assert ppo.outer_loop().yaw_integral_gain > 0 and ppo.rate_change_obs
     assert task_config(ppo, 8).rewards.yaw_rate_scale < RewardWeights().yaw_rate_scale
-    assert apg.outer_loop() == TiltPrioritizedLoop() and not apg.rate_change_obs
-    assert ppo.outer_loop().tau_yaw < TiltPrioritizedLoop().tau_yaw
+    assert apg.outer_loop().yaw_integral_gain == 0 and not apg.rate_change_obs
     assert task_config(apg, 8).rewards == RewardWeights()
     assert all(getattr(apg, k) == v for k, v in APG_FIELDS.items())
 

@@ -85,8 +85,6 @@ class TrainConfig:
     #: the outer loop's heading integral k_ψ (1/s², `TiltPrioritizedLoop.yaw_integral_gain`): without it the
     #: learned rate loop holds a steady heading error (docs/xadap.md); `--algo apg` trains without (`APG_FIELDS`)
     yaw_integral_gain: float = 2.0
-    #: the outer loop's heading time constant (s, `TiltPrioritizedLoop.tau_yaw`; `--algo apg`: the loop's 0.3 s)
-    tau_yaw: float = 0.15
     #: the reward's yaw-rate term (`RewardWeights.yaw_rate`, `yaw_rate_scale` rad/s); `--algo apg`: the task's
     yaw_rate_reward: float = 0.3
     yaw_rate_reward_scale: float = 0.25
@@ -107,7 +105,7 @@ class TrainConfig:
 
     def outer_loop(self) -> TiltPrioritizedLoop:
         """The outer loop the task trains with and DIR/xadap.pt deploys (one object for both)."""
-        return TiltPrioritizedLoop(yaw_integral_gain=float(self.yaw_integral_gain), tau_yaw=float(self.tau_yaw))
+        return TiltPrioritizedLoop(yaw_integral_gain=float(self.yaw_integral_gain))
 
     def rewards(self) -> RewardWeights:
         """The training task's reward: `RewardWeights`' defaults with this config's yaw-rate term."""
@@ -127,14 +125,11 @@ class TrainConfig:
 #: network shapes and the task; a field the summary lacks (a run older than the field) has the value given here
 RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "motor_noise_gain": (1.0, 1.0),
               "wind_prob": 0.0, "wind_gusts": False, "rate_change_obs": True, "yaw_integral_gain": 0.0,
-              "tau_yaw": TiltPrioritizedLoop.tau_yaw,
               "yaw_rate_reward": RewardWeights.yaw_rate, "yaw_rate_reward_scale": RewardWeights.yaw_rate_scale}
 
 #: the TrainConfig fields `--algo apg` trains with (PPO's defaults differ): ΔΩ held at 0 (with it APG did not
-#: learn), the task's own yaw-rate reward, the loop's own heading time constant and no heading integral (APG's
-#: recipe as it was chosen)
-APG_FIELDS = {"rate_change_obs": False, "yaw_integral_gain": 0.0, "tau_yaw": TiltPrioritizedLoop.tau_yaw,
-              "yaw_rate_reward": RewardWeights.yaw_rate,
+#: learn), the task's own yaw-rate reward and no heading integral (APG's recipe as it was chosen)
+APG_FIELDS = {"rate_change_obs": False, "yaw_integral_gain": 0.0, "yaw_rate_reward": RewardWeights.yaw_rate,
               "yaw_rate_reward_scale": RewardWeights.yaw_rate_scale}
 
 
