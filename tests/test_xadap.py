@@ -357,22 +357,26 @@ def test_train_cli_refuses_a_bad_ppo_size(capsys):
     assert code == 2 and "--rate_damping" in err
 
 
-def test_ppo_trains_with_the_heading_integral_and_apg_keeps_its_own_recipe():
-    """The PPO command's task and deployed loop carry the heading integral and the sharper yaw-rate reward;
-    `--algo apg` trains with `APG_FIELDS` (no integral, the task's own reward, ΔΩ held at 0)."""
-    from cli_scripts import load_script
+def test_the_heading_recipe_flags_reach_the_training_task_and_the_deployed_loop(capsys):
+    """`--heading_integral K --yaw_rate_reward W SCALE` set the loop the task trains with and the file deploys
+    and the task's yaw-rate reward; without them (PPO or APG) the loop has no heading integral and the reward is
+    `RewardWeights`'; bad values exit 2 naming the option."""
+    from cli_scripts import exit_code, load_script
 
     from diffquad.envs.task import RewardWeights
-    from policies.xadap.training import APG_FIELDS, task_config
+    from policies.xadap.training import task_config
 
-    cli = load_script("train_xadap_algos", "train/xadap.py")
-    ppo = cli.config_from_args(cli.build_parser().parse_args([]))
-    apg = cli.config_from_args(cli.build_parser().parse_args(["--algo", "apg"]))
-    assert ppo.outer_loop().yaw_integral_gain > 0 and ppo.rate_change_obs
-    assert task_config(ppo, 8).rewards.yaw_rate_scale < RewardWeights().yaw_rate_scale
-    assert apg.outer_loop().yaw_integral_gain == 0 and not apg.rate_change_obs
-    assert task_config(apg, 8).rewards == RewardWeights()
-    assert all(getattr(apg, k) == v for k, v in APG_FIELDS.items())
+    cli = load_script("train_xadap_heading", "train/xadap.py")
+    parse = lambda *args: cli.config_from_args(cli.build_parser().parse_args(list(args)))  # noqa: E731
+    for cfg in (parse(), parse("--algo", "apg")):
+        assert cfg.outer_loop() == TiltPrioritizedLoop() and task_config(cfg, 8).rewards == RewardWeights()
+    cfg = parse("--heading_integral", "2", "--yaw_rate_reward", "0.3", "0.25")
+    assert cfg.outer_loop().yaw_integral_gain == 2.0 and cfg.rate_change_obs
+    assert (task_config(cfg, 8).rewards.yaw_rate, task_config(cfg, 8).rewards.yaw_rate_scale) == (0.3, 0.25)
+    code, err = exit_code(cli, ["--heading_integral", "-1"], capsys)
+    assert code == 2 and "yaw_integral_gain" in err
+    code, err = exit_code(cli, ["--yaw_rate_reward", "0.3", "0"], capsys)
+    assert code == 2 and "yaw_rate_reward_scale" in err
 
 
 def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):

@@ -132,15 +132,3 @@ def test_the_step_writes_the_same_history_with_and_without_gradients():
         assert out_g.requires_grad and torch.equal(out, out_g.detach())
     assert torch.equal(a_plain.ring, a_grad.ring.detach())
 
-
-def test_the_networks_tanh_is_torch_tanh_to_rounding_with_its_gradient():
-    """`network.Tanh` (2 σ(2x) − 1, the cheaper form every xadap network uses) equals torch.tanh to within 3e-7
-    over [−30, 30], with the same derivative 1 − tanh² to within 1e-6, and scripts for the TorchScript export."""
-    from policies.xadap.network import Tanh
-
-    x = torch.linspace(-30.0, 30.0, 200001, requires_grad=True)
-    y = Tanh()(x)
-    assert float((y - torch.tanh(x)).abs().max()) < 3e-7
-    (g,) = torch.autograd.grad(y.sum(), x)
-    assert float((g - (1 - torch.tanh(x.detach()) ** 2)).abs().max()) < 1e-6
-    assert torch.equal(torch.jit.script(Tanh())(x.detach()), y.detach())

@@ -87,6 +87,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="give that wind the evaluation's Dryden gusts")
     ap.add_argument("--compile_sim", action=argparse.BooleanOptionalAction, default=d.compile_sim,
                     help="step phase 1's simulator through torch.compile (default: off; eager where it fails)")
+    ap.add_argument("--heading_integral", type=float, default=d.yaw_integral_gain, metavar="K",
+                    help="the outer loop's heading integral gain k_psi (1/s^2; trained and deployed; default: none)")
+    ap.add_argument("--yaw_rate_reward", type=float, nargs=2, default=(d.yaw_rate_reward, d.yaw_rate_reward_scale),
+                    metavar=("W", "SCALE"), help="the reward's yaw-rate term W exp(-|err|/SCALE rad/s) "
+                    f"(default {d.yaw_rate_reward} {d.yaw_rate_reward_scale})")
     ap.add_argument("--threads", type=int, default=min(os.cpu_count() or 1, 8),
                     help="torch CPU threads (default: every core, at most 8; 1 is fastest on a busy box)")
     return ap
@@ -115,7 +120,7 @@ def config_from_args(a):
     """The `TrainConfig` of parsed arguments, --num_envs / --iterations defaulting to the --algo's (ValueError
     for a bad value)."""
     from policies.xadap.apg_training import APG_ITERATIONS, APG_NUM_ENVS
-    from policies.xadap.training import APG_FIELDS, TrainConfig
+    from policies.xadap.training import TrainConfig
 
     d, apg = TrainConfig(), getattr(a, "algo", "ppo") == "apg"
     num_envs = a.num_envs if a.num_envs is not None else (APG_NUM_ENVS if apg else d.num_envs)
@@ -123,7 +128,8 @@ def config_from_args(a):
     return TrainConfig(num_envs=num_envs, iterations=iterations, adaptation_steps=a.adaptation_steps,
                        adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
                        motor_noise_gain=tuple(a.motor_noise_gain), wind_prob=a.wind_prob, wind_gusts=a.wind_gusts,
-                       compile_sim=a.compile_sim, **(APG_FIELDS if apg else {}))
+                       compile_sim=a.compile_sim, rate_change_obs=not apg, yaw_integral_gain=a.heading_integral,
+                       yaw_rate_reward=a.yaw_rate_reward[0], yaw_rate_reward_scale=a.yaw_rate_reward[1])
 
 
 @run_guard.cli_main("train/xadap.py")

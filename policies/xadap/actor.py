@@ -12,7 +12,7 @@ from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 
 from policies.xadap.interface import OBS_DIM
-from policies.xadap.network import LATENT_DIM, Tanh, XAdapPolicy, priv_encoder, state_encoder
+from policies.xadap.network import LATENT_DIM, XAdapPolicy, priv_encoder, state_encoder
 
 
 class XAdapActor(MLPModel):
@@ -27,9 +27,6 @@ class XAdapActor(MLPModel):
                          distribution_cfg)
         if list(self.obs_groups) != ["policy", "priv"]:
             raise ValueError(f"XAdapActor needs the observation groups ['policy', 'priv'], got {self.obs_groups}")
-        for i, m in enumerate(self.mlp):  # the head's tanh: the deployed head's (`network.Tanh`)
-            if isinstance(m, torch.nn.Tanh):
-                self.mlp[i] = Tanh()
         self.state_encoder = state_encoder(tuple(state_hidden))
         self.priv_encoder = priv_encoder(tuple(priv_hidden))
         self.hidden_dims, self.state_hidden = tuple(hidden_dims), tuple(state_hidden)

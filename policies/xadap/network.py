@@ -12,9 +12,7 @@ Architecture (after the deployed original of Zhang et al., T-RO 2025, sized for 
                  linear output mixed into per-rotor actions and clipped to [−1, 1] (`mix_actions`; the original:
                  256 → 256 → 4 rotor actions → tanh; 128-wide layers halve the PPO update cost here, and the
                  fixed mixer decouples the exploration noise of the four axes).
-Every tanh is `Tanh`, 2 σ(2x) − 1: the same function as torch.tanh to within 3e-7 and ≈ 2.5× cheaper on the CPU,
-where torch.tanh was the largest single cost of an xadap step (the phase-1 actor's head uses it too, so training
-and deployment compute the same). The observation normaliser is (x − μ)/(σ + 0.01) with μ, σ from PPO's running statistics (rsl-rl's
+The observation normaliser is (x − μ)/(σ + 0.01) with μ, σ from PPO's running statistics (rsl-rl's
 `EmpiricalNormalization`), frozen after training; the history entries are normalised the same way.
 """
 
@@ -29,20 +27,13 @@ LATENT_DIM = 8
 NORM_EPS = 1e-2
 
 
-class Tanh(nn.Module):
-    """tanh(x) = 2 σ(2x) − 1 (module docstring: torch.sigmoid is vectorised better than torch.tanh on the CPU)."""
-
-    def forward(self, x: Tensor) -> Tensor:
-        return torch.sigmoid(x * 2.0).mul(2.0).sub_(1.0)  # sub_ on mul's fresh result: autograd-safe
-
-
 def mlp(sizes: list[int], out_tanh: bool = False) -> nn.Sequential:
-    """Linear layers with tanh (`Tanh`) between them (and after the last one if `out_tanh`)."""
+    """Linear layers with tanh between them (and after the last one if `out_tanh`)."""
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
         layers.append(nn.Linear(sizes[i], sizes[i + 1]))
         if i < len(sizes) - 2 or out_tanh:
-            layers.append(Tanh())
+            layers.append(nn.Tanh())
     return nn.Sequential(*layers)
 
 
@@ -76,13 +67,13 @@ class AdaptationEncoder(nn.Module):
         if history < 8 or length < 1:
             raise ValueError(f"history must be ≥ 40 steps for the conv stack, got {history}")
         self.history = history
-        self.embed = nn.Sequential(nn.Linear(OBS_DIM, channels), Tanh())
+        self.embed = nn.Sequential(nn.Linear(OBS_DIM, channels), nn.Tanh())
         self.conv = nn.Sequential(
             nn.Conv1d(channels, channels, 8, stride=4), nn.LeakyReLU(),
             nn.Conv1d(channels, channels, 5, stride=1), nn.LeakyReLU(),
             nn.Conv1d(channels, channels, 5, stride=1), nn.LeakyReLU(),
         )
-        self.out = nn.Sequential(nn.Linear(channels * length, LATENT_DIM), Tanh())
+        self.out = nn.Sequential(nn.Linear(channels * length, LATENT_DIM), nn.Tanh())
 
     def forward(self, hist: Tensor) -> Tensor:
         return self.from_embedded(self.embed(hist).transpose(1, 2))
@@ -123,5 +114,5 @@ class XAdapPolicy(nn.Module):
         return apply_mix(self.output(obs, self.latent(hist)), self.mix)
 
 
-__all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "Tanh", "XAdapPolicy", "mlp",
+__all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "XAdapPolicy", "mlp",
            "priv_encoder", "state_encoder"]

@@ -25,7 +25,8 @@ of the reference's own motion are added, the differential-flatness feed-forward 
 2011): h = (j_d − (z_d·j_d) z_d)/‖a‖, Ω_ff = Rᵀ R_des (−h·y_d, h·x_d, ψ̇_d z_d·e3), with j_d the reference
 jerk. Gains k_p (8, 8, 30) 1/s² (the original: 5 in x, y; chosen on the validation flights of
 `policies.xadap.validate`, docs/xadap.md), k_d (4, 4, 9) 1/s and τ_rp 0.05 s as the original xadap; τ_yaw 0.3 s
-(the original: 1 s). Everything is per unit mass, so the same loop serves every vehicle.
+(the original: 1 s); no heading integral by default (`python train/xadap.py --heading_integral K` trains and
+deploys one). Everything is per unit mass, so the same loop serves every vehicle.
 
 `TiltPrioritizedLoop` is the loop's settings and its stateless law; `OuterLoop` holds the filter and the
 integral of a batch and is what both the training task (`policies.xadap.step.TaskObserver`) and the deployed

@@ -82,12 +82,13 @@ class TrainConfig:
     #: 5's cost; the mini-batch count barely changes it)
     learning_epochs: int = 3
     mini_batches: int = 4
-    #: the outer loop's heading integral k_ψ (1/s², `TiltPrioritizedLoop.yaw_integral_gain`): without it the
-    #: learned rate loop holds a steady heading error (docs/xadap.md); `--algo apg` trains without (`APG_FIELDS`)
-    yaw_integral_gain: float = 2.0
-    #: the reward's yaw-rate term (`RewardWeights.yaw_rate`, `yaw_rate_scale` rad/s); `--algo apg`: the task's
-    yaw_rate_reward: float = 0.3
-    yaw_rate_reward_scale: float = 0.25
+    #: the outer loop's heading integral k_ψ (1/s², `TiltPrioritizedLoop.yaw_integral_gain`; 0: none), trained and
+    #: deployed; `--heading_integral` (docs/xadap.md: with it and the sharper yaw-rate reward below, the heading
+    #: error fell in every validation case, the Hummingbird and heavy-quad RMSE rose: not the default)
+    yaw_integral_gain: float = 0.0
+    #: the reward's yaw-rate term (`RewardWeights.yaw_rate`, `yaw_rate_scale` rad/s); `--yaw_rate_reward W SCALE`
+    yaw_rate_reward: float = RewardWeights.yaw_rate
+    yaw_rate_reward_scale: float = RewardWeights.yaw_rate_scale
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
@@ -99,6 +100,12 @@ class TrainConfig:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer ≥ 0, got {self.seed!r}")
         self.disturbance_mix()  # validates the ranges
+        self.outer_loop()  # the heading integral's gain
+        for name in ("yaw_rate_reward", "yaw_rate_reward_scale"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 <= v < float("inf")) or (
+                    name.endswith("scale") and v == 0):
+                raise ValueError(f"{name} must be a number ≥ 0 (the scale > 0), got {v!r}")
         if self.wind_gusts and not self.wind_prob > 0:
             raise ValueError(f"wind_gusts gives the training's wind gusts, but wind_prob is {self.wind_prob!r}: "
                              "no episode has wind (give wind_prob > 0, e.g. --wind_prob 0.3)")
@@ -126,11 +133,6 @@ class TrainConfig:
 RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "motor_noise_gain": (1.0, 1.0),
               "wind_prob": 0.0, "wind_gusts": False, "rate_change_obs": True, "yaw_integral_gain": 0.0,
               "yaw_rate_reward": RewardWeights.yaw_rate, "yaw_rate_reward_scale": RewardWeights.yaw_rate_scale}
-
-#: the TrainConfig fields `--algo apg` trains with (PPO's defaults differ): ΔΩ held at 0 (with it APG did not
-#: learn), the task's own yaw-rate reward and no heading integral (APG's recipe as it was chosen)
-APG_FIELDS = {"rate_change_obs": False, "yaw_integral_gain": 0.0, "yaw_rate_reward": RewardWeights.yaw_rate,
-              "yaw_rate_reward_scale": RewardWeights.yaw_rate_scale}
 
 
 def continued_config(cfg: TrainConfig, saved: dict) -> TrainConfig:
@@ -490,6 +492,6 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     return summary
 
 
-__all__ = ["APG_FIELDS", "RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device",
+__all__ = ["RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device",
            "latest_runner_checkpoint", "load_latest", "load_phase1_actor", "ppo_config", "runner_checkpoints", "train",
            "train_phase1", "train_phase2"]
