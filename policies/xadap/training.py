@@ -29,7 +29,7 @@ from pathlib import Path
 import torch
 
 from diffquad.envs.randomization import DisturbanceMix
-from diffquad.envs.task import QuadTask, TaskConfig
+from diffquad.envs.task import QuadTask, RewardWeights, TaskConfig
 from diffquad.evaluation import run_guard
 from diffquad.evaluation.results import atomic_write_text
 from policies.xadap.checkpoint import save_policy
@@ -82,6 +82,13 @@ class TrainConfig:
     #: 5's cost; the mini-batch count barely changes it)
     learning_epochs: int = 3
     mini_batches: int = 4
+    #: the outer loop's heading integral k_ψ (1/s², `TiltPrioritizedLoop.yaw_integral_gain`; 0: none), trained and
+    #: deployed; `--heading_integral` (docs/xadap.md: with it and the sharper yaw-rate reward below, the heading
+    #: error fell in every validation case, the Hummingbird and heavy-quad RMSE rose: not the default)
+    yaw_integral_gain: float = 0.0
+    #: the reward's yaw-rate term (`RewardWeights.yaw_rate`, `yaw_rate_scale` rad/s); `--yaw_rate_reward W SCALE`
+    yaw_rate_reward: float = RewardWeights.yaw_rate
+    yaw_rate_reward_scale: float = RewardWeights.yaw_rate_scale
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
@@ -93,13 +100,23 @@ class TrainConfig:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer ≥ 0, got {self.seed!r}")
         self.disturbance_mix()  # validates the ranges
+        self.outer_loop()  # the heading integral's gain
+        for name in ("yaw_rate_reward", "yaw_rate_reward_scale"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 <= v < float("inf")) or (
+                    name.endswith("scale") and v == 0):
+                raise ValueError(f"{name} must be a number ≥ 0 (the scale > 0), got {v!r}")
         if self.wind_gusts and not self.wind_prob > 0:
             raise ValueError(f"wind_gusts gives the training's wind gusts, but wind_prob is {self.wind_prob!r}: "
                              "no episode has wind (give wind_prob > 0, e.g. --wind_prob 0.3)")
 
     def outer_loop(self) -> TiltPrioritizedLoop:
         """The outer loop the task trains with and DIR/xadap.pt deploys (one object for both)."""
-        return TiltPrioritizedLoop()
+        return TiltPrioritizedLoop(yaw_integral_gain=float(self.yaw_integral_gain))
+
+    def rewards(self) -> RewardWeights:
+        """The training task's reward: `RewardWeights`' defaults with this config's yaw-rate term."""
+        return RewardWeights(yaw_rate=float(self.yaw_rate_reward), yaw_rate_scale=float(self.yaw_rate_reward_scale))
 
     def commands(self) -> CommandConfig:
         """The command hold and observation filter the task trains with and DIR/xadap.pt deploys."""
@@ -114,7 +131,8 @@ class TrainConfig:
 #: the TrainConfig fields a continued run (--resume, or phase 2 alone) takes from the run's summary.json: the
 #: network shapes and the task; a field the summary lacks (a run older than the field) has the value given here
 RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "motor_noise_gain": (1.0, 1.0),
-              "wind_prob": 0.0, "wind_gusts": False, "rate_change_obs": True}
+              "wind_prob": 0.0, "wind_gusts": False, "rate_change_obs": True, "yaw_integral_gain": 0.0,
+              "yaw_rate_reward": RewardWeights.yaw_rate, "yaw_rate_reward_scale": RewardWeights.yaw_rate_scale}
 
 
 def continued_config(cfg: TrainConfig, saved: dict) -> TrainConfig:
@@ -152,7 +170,7 @@ def ppo_config(cfg: TrainConfig) -> dict:
 def task_config(cfg: TrainConfig, num_envs: int, history: int = 0, seed_offset: int = 0,
                 compile: bool = False) -> TaskConfig:
     return TaskConfig(num_envs=num_envs, history=history, seed=cfg.seed + seed_offset, device=cfg.device,
-                      disturbances=cfg.disturbance_mix(), compile=compile)
+                      disturbances=cfg.disturbance_mix(), compile=compile, rewards=cfg.rewards())
 
 
 def distributed_device(device: str, environ=None) -> tuple[str, int, int]:
