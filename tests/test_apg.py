@@ -1,5 +1,6 @@
 """The APG/SHAC trainer (`diffquad.optim.apg`): its gradient on a linear system with a quadratic cost equals
-the analytic one (with the critic's bootstrap and the state-gradient decay), and no gradient crosses a reset."""
+the analytic one (with the critic's bootstrap, the state-gradient decay and the observations' gradient scaled
+by the `inputs` map), and no gradient crosses a reset."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from diffquad.optim.apg import APGConfig, APGTrainer
+from diffquad.optim.apg import APGConfig, APGTrainer, scale_grad
 
 
 class _Sim:
@@ -56,26 +57,28 @@ class QuadraticCritic(nn.Module):
         return -self.c * obs["x"][:, 0] ** 2
 
 
-def analytic_grad(k, x0, W, gamma, a, b, q, rho, c=0.0, decay=1.0):
+def analytic_grad(k, x0, W, gamma, a, b, q, rho, c=0.0, decay=1.0, s=1.0):
     """d/dk of the SHAC actor loss −1/(W B) Σ_envs [Σ_t γ^t r_t + γ^W V(x_W)] for u = −k x, V = −c x², with the
-    state gradient scaled by `decay` per period: dx_t/dk = Σ_{j<t} decay^(t−j) (a − b k)^(t−1−j) (−b x_j)."""
+    state gradient scaled by `decay` per period and the observation's gradient by `s` (the actor and the critic
+    read x with its gradient × s): du_t/dk = −x_t − k s dx_t, dx_{t+1}/dk = decay (a dx_t + b du_t/dk)."""
     m = a - b * k
     x = [x0 * m ** t for t in range(W + 1)]
-    dx = [sum(decay ** (t - j) * m ** (t - 1 - j) * (-b * x[j]) for j in range(t)) if t else 0 * x0
-          for t in range(W + 1)]
+    dx = [0 * x0]
+    for t in range(W):
+        dx.append(decay * ((a - b * k * s) * dx[t] - b * x[t]))
     ret_grad = 0.0
-    for t in range(W):  # r_t = −(q + ρ k²) x_t²
-        ret_grad = ret_grad + gamma ** t * (-(2 * rho * k) * x[t] ** 2 - (q + rho * k ** 2) * 2 * x[t] * dx[t])
-    ret_grad = ret_grad + gamma ** W * (-c * 2 * x[W] * dx[W])
+    for t in range(W):  # r_t = −(q x_t² + ρ u_t²), u_t = −k x_t
+        ret_grad = ret_grad + gamma ** t * (-2 * q * x[t] * dx[t] - 2 * rho * k * x[t] * (x[t] + k * s * dx[t]))
+    ret_grad = ret_grad + gamma ** W * (-c * 2 * x[W] * s * dx[W])
     return float(-(ret_grad.sum()) / (W * x0.numel()))
 
 
-def _trainer(task, critic, **kw):
+def _trainer(task, critic, inputs=None, **kw):
     actor = nn.Linear(1, 1, bias=False).double()
     with torch.no_grad():
         actor.weight.fill_(-0.7)  # u = −k x, k = 0.7
     cfg = APGConfig(random_start=False, clip=1e6, **kw)
-    return actor, APGTrainer(task, _Wrap(actor), critic, cfg)
+    return actor, APGTrainer(task, _Wrap(actor), critic, cfg, inputs=inputs)
 
 
 class _Wrap(nn.Module):
@@ -99,6 +102,25 @@ def test_gradient_equals_the_analytic_one(critic_c, decay):
     got = -float(actor.weight.grad)  # the loss's derivative in k = −w
     want = analytic_grad(0.7, x0, 12, 0.95, 0.9, 0.5, 1.0, 0.1, c=critic_c or 0.0, decay=decay)
     assert got == pytest.approx(want, rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.parametrize("s", [0.0, 0.3])
+def test_the_inputs_map_scales_the_observations_gradient(s):
+    """`inputs` = x with its gradient × s (`scale_grad`): the actor's and the critic's path back into the state
+    is scaled, the weights' own gradient and every value are not."""
+    torch.manual_seed(1)
+    x0 = torch.randn(4, dtype=torch.float64)
+    inputs = lambda obs: {"x": scale_grad(obs["x"], s)}  # noqa: E731
+    actor, tr = _trainer(LinearTask(x0), QuadraticCritic(1.5).double(), inputs=inputs, horizon=9, gamma=0.9)
+    loss, data = tr._rollout()
+    loss.backward()
+    want = analytic_grad(0.7, x0, 9, 0.9, 0.9, 0.5, 1.0, 0.1, c=1.5, s=s)
+    assert -float(actor.weight.grad) == pytest.approx(want, rel=1e-9, abs=1e-12)
+    assert want != pytest.approx(analytic_grad(0.7, x0, 9, 0.9, 0.9, 0.5, 1.0, 0.1, c=1.5), rel=1e-3)
+    _, ref = _trainer(LinearTask(x0), QuadraticCritic(1.5).double(), horizon=9, gamma=0.9)
+    loss_ref, data_ref = ref._rollout()
+    assert float(loss.detach()) == pytest.approx(float(loss_ref.detach()), rel=1e-12)
+    assert torch.equal(data["reward"], data_ref["reward"])
 
 
 def test_no_gradient_crosses_a_reset():

@@ -136,3 +136,23 @@ def test_learning_curve_command_writes_both_curves(tmp_path):
     with open(tmp_path / "curves.csv") as f:
         assert len(list(csv.DictReader(f))) == 6
     assert reach(rows[3:], float("inf")) is None and reach(rows[3:], -float("inf")) == rows[3]
+
+
+def test_the_rate_change_inputs_keep_their_values_and_scale_their_gradient():
+    """`rate_change_inputs(f)`: the ΔΩ columns (the "policy" group's last 3) pass their values unchanged and their
+    gradient × f; the other columns and groups are untouched; a factor outside [0, 1] is refused by name."""
+    from policies.xadap.apg_training import RATE_CHANGE_COLUMNS, rate_change_inputs
+
+    a, b = RATE_CHANGE_COLUMNS
+    assert (a, b) == (12, 15)
+    for f in (0.0, 0.25, 1.0):
+        x = torch.randn(3, 15, requires_grad=True)
+        priv = torch.randn(3, 29)
+        o = rate_change_inputs(f)({"policy": x, "priv": priv})
+        assert torch.equal(o["policy"], x) and o["priv"] is priv
+        (g,) = torch.autograd.grad((o["policy"] * torch.arange(15.0)).sum(), x)
+        want = torch.arange(15.0).expand(3, 15).clone()
+        want[:, a:b] *= f
+        assert torch.allclose(g, want)
+    with pytest.raises(ValueError, match="ΔΩ gradient factor.*1.5"):
+        rate_change_inputs(1.5)

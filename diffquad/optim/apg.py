@@ -24,6 +24,9 @@ windows), `decay` its per-period state-gradient decay γ_g (`decay_grad`, `GradC
 task's `state_hook`.
 `critic=None` runs short-horizon back-propagation without a value beyond the window (the loss is then the
 windows' rewards only: a policy that is myopic beyond W).
+`inputs` (optional) maps each observation of the window before the actor and the target critic read it, with
+the same values: where an input's gradient path is to be cut or scaled (`scale_grad`), e.g. a finite
+difference of the state whose normalised derivative would dominate the back-propagated gradient.
 
 Non-differentiable corners (what the gradient sees there):
   resets: a reset env's new state, vehicle, reference and observer state are data (written into the batch
@@ -107,11 +110,12 @@ class APGTrainer:
     """See the module docstring. task: a `QuadTask` (auto-reset); actor: observation groups → the spec's
     outputs u [B, num_actions] (deterministic, differentiable, a function of the current observations); critic:
     observation groups → value [B] or [B,1] (or None); observe: called with each window step's observations
-    (detached) after the updates."""
+    (detached) after the updates; inputs: the map of the window's observations (module docstring)."""
 
     def __init__(self, task, actor: nn.Module, critic: nn.Module | None, cfg: APGConfig | None = None,
-                 observe: Callable[[Obs], None] | None = None) -> None:
+                 observe: Callable[[Obs], None] | None = None, inputs: Callable[[Obs], Obs] | None = None) -> None:
         self.task, self.actor, self.critic = task, actor, critic
+        self.inputs = (lambda obs: obs) if inputs is None else inputs
         self.cfg = cfg = APGConfig() if cfg is None else cfg
         if not isinstance(cfg, APGConfig):
             raise ValueError(f"cfg must be an APGConfig, got {type(cfg).__name__}")
@@ -137,7 +141,7 @@ class APGTrainer:
         """The window's actor loss (with its graph) and what the critic update needs."""
         cfg, task = self.cfg, self.task
         task.detach_()
-        obs = task.observations()
+        obs = self.inputs(task.observations())
         B, W = task.num_envs, cfg.horizon
         acc = disc = total = None  # discounted rewards of the current piece, γ^(k − k0), the sum of the pieces
         seen, rewards, terms, truncs = [], [], [], []
@@ -157,7 +161,7 @@ class APGTrainer:
             total = total + torch.where(done, acc, torch.zeros_like(acc)).sum()
             acc = torch.where(done, torch.zeros_like(acc), acc)
             disc = torch.where(done, torch.ones_like(disc), disc * cfg.gamma)
-            obs = nxt
+            obs = self.inputs(nxt)
         if self.target is not None:
             acc = acc + disc * _value(self.target, obs)
         total = total + acc.sum()
@@ -264,6 +268,14 @@ class APGTrainer:
         self.iteration, self.env_steps = int(st["iteration"]), int(st["env_steps"])
 
 
+def scale_grad(x: Tensor, factor: float) -> Tensor:
+    """x with its value unchanged and its backward gradient multiplied by `factor` (0: x held as data)."""
+    if factor == 1.0:
+        return x
+    d = x.detach()
+    return d if factor == 0.0 else d + factor * (x - d)
+
+
 @torch.no_grad()
 def validate(task, actor: Callable[[Obs], Tensor], steps: int | None = None) -> dict:
     """Deterministic flight of `actor` on `task` (a fresh task from a validation seed) for `steps` periods
@@ -295,4 +307,4 @@ def validate(task, actor: Callable[[Obs], Tensor], steps: int | None = None) -> 
             "env_steps": steps * task.num_envs}
 
 
-__all__ = ["APGConfig", "APGTrainer", "validate"]
+__all__ = ["APGConfig", "APGTrainer", "scale_grad", "validate"]

@@ -24,8 +24,9 @@ import torch
 
 from diffquad.envs.task import QuadTask, TaskConfig
 from diffquad.evaluation import run_guard
-from diffquad.optim.apg import APGConfig, APGTrainer, validate
+from diffquad.optim.apg import APGConfig, APGTrainer, scale_grad, validate
 from diffquad.optim.streams import stream_seed
+from policies.xadap.interface import OBS_DIM
 from policies.xadap.step import task_spec
 from policies.xadap.training import (
     TrainConfig,
@@ -45,6 +46,11 @@ APG_DEFAULTS = APGConfig(actor_lr=5e-3, linear_lr=True)
 #: without it the exp(−|Ω_z − Ω_z,cmd| / 0.5) term's gradient vanished once the yaw rate was off by a few rad/s,
 #: and a run could end with its heading lost
 APG_GRAD_FLOOR = 0.2
+#: the gradient factor of the ΔΩ inputs (when the run observes them, `TrainConfig.rate_change_obs`) on its way
+#: back into the state (`rate_change_inputs`); their values and the weights' gradient on them are unchanged
+APG_RATE_CHANGE_GRAD = 0.0
+#: ΔΩ's columns in the "policy" group (`interface.policy_observation`: its last 3)
+RATE_CHANGE_COLUMNS = (OBS_DIM - 3, OBS_DIM)
 #: iterations between phase-1 checkpoints
 APG_SAVE_INTERVAL = 10
 #: the validation flight at the end of phase 1: envs (at most the training's), periods
@@ -62,6 +68,22 @@ def training_task_config(cfg: TrainConfig, seed_offset: int = 0) -> TaskConfig:
     """PPO's task of `cfg` (`task_config`) with the reward gradient floor `APG_GRAD_FLOOR`."""
     tc = task_config(cfg, cfg.num_envs, seed_offset=seed_offset)
     return dataclasses.replace(tc, rewards=dataclasses.replace(tc.rewards, grad_floor=APG_GRAD_FLOOR))
+
+
+def rate_change_inputs(factor: float):
+    """The trainer's `inputs` map (`APGTrainer`): the ΔΩ columns of the "policy" group with their gradient into
+    the state × `factor` (0: held as data). ΔΩ = Ω_k − Ω_k−1 over one 10-ms period, divided by its small running
+    standard deviation by the networks' normalisers: through it the window's state gradient grows by a large
+    factor every period (with the full gradient, APG did not learn)."""
+    if not 0.0 <= factor <= 1.0:
+        raise ValueError(f"the ΔΩ gradient factor must be in [0, 1], got {factor!r}")
+    a, b = RATE_CHANGE_COLUMNS
+
+    def inputs(obs: dict) -> dict:
+        x = obs["policy"]
+        return {**obs, "policy": torch.cat((x[:, :a], scale_grad(x[:, a:b], factor), x[:, b:]), -1)}
+
+    return inputs
 
 
 def _networks(cfg: TrainConfig):
@@ -119,9 +141,11 @@ def _iterate(trainer: APGTrainer, runner, total: int, folder: Path, offset: int,
 
 
 def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=print,
-                     apg: APGConfig | None = None, save_interval: int = APG_SAVE_INTERVAL) -> dict:
+                     apg: APGConfig | None = None, save_interval: int = APG_SAVE_INTERVAL,
+                     rate_change_grad: float | None = None) -> dict:
     """APG to `cfg.iterations` total iterations of `cfg.num_envs` envs (continuing the latest checkpoint with
-    `resume`); returns the phase's numbers (as `train_phase1`'s, with the validation flight's)."""
+    `resume`); returns the phase's numbers (as `train_phase1`'s, with the validation flight's).
+    rate_change_grad: the ΔΩ inputs' gradient factor (`rate_change_inputs`; None: `APG_RATE_CHANGE_GRAD`)."""
     from torch.utils.tensorboard import SummaryWriter
 
     t_begin = time.time()
@@ -145,8 +169,9 @@ def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=prin
         critic.update_normalization(obs)
 
     observe(task.observations())
+    rc = APG_RATE_CHANGE_GRAD if rate_change_grad is None else rate_change_grad
     trainer = APGTrainer(task, actor, critic, dataclasses.replace(apg, random_start=apg.random_start and state is None),
-                         observe=observe)
+                         observe=observe, inputs=rate_change_inputs(rc) if cfg.rate_change_obs else None)
     if state is not None:
         trainer.load_state_dict(state["trainer"])
     start, steps0 = trainer.iteration, trainer.env_steps
@@ -166,8 +191,9 @@ def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=prin
             "env_steps": steps, "wall_s": round(wall, 1), "windows_s": round(loop, 1),
             "env_steps_per_s": round(steps / loop, 1) if loop > 0 else None,
             "num_envs": cfg.num_envs, "processes": 1, "horizon": apg.horizon, "validation": val,
-            "apg": dataclasses.asdict(apg)}
+            "apg": dataclasses.asdict(apg), "rate_change_grad": rc if cfg.rate_change_obs else None}
 
 
-__all__ = ["APG_DEFAULTS", "APG_GRAD_FLOOR", "APG_ITERATIONS", "APG_NUM_ENVS", "APG_SAVE_INTERVAL", "VALIDATION_ENVS", "VALIDATION_STEPS",
-           "train_phase1_apg", "training_task_config", "validation_task"]
+__all__ = ["APG_DEFAULTS", "APG_GRAD_FLOOR", "APG_ITERATIONS", "APG_NUM_ENVS", "APG_RATE_CHANGE_GRAD", "APG_SAVE_INTERVAL",
+           "RATE_CHANGE_COLUMNS", "VALIDATION_ENVS", "VALIDATION_STEPS", "rate_change_inputs", "train_phase1_apg",
+           "training_task_config", "validation_task"]
