@@ -114,7 +114,7 @@ def algo_config(ap, a):
 def config_from_args(a):
     """The `TrainConfig` of parsed arguments, --num_envs / --iterations defaulting to the --algo's (ValueError
     for a bad value)."""
-    from policies.xadap.apg_training import APG_ITERATIONS, APG_NUM_ENVS
+    from policies.xadap.apg_training import APG_ITERATIONS, APG_NUM_ENVS, APG_RATE_CHANGE_OBS
     from policies.xadap.training import TrainConfig
 
     d, apg = TrainConfig(), getattr(a, "algo", "ppo") == "apg"
@@ -123,7 +123,7 @@ def config_from_args(a):
     return TrainConfig(num_envs=num_envs, iterations=iterations, adaptation_steps=a.adaptation_steps,
                        adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
                        motor_noise_gain=tuple(a.motor_noise_gain), wind_prob=a.wind_prob, wind_gusts=a.wind_gusts,
-                       compile_sim=a.compile_sim, rate_change_obs=not apg)
+                       compile_sim=a.compile_sim, rate_change_obs=APG_RATE_CHANGE_OBS if apg else d.rate_change_obs)
 
 
 @run_guard.cli_main("train/xadap.py")

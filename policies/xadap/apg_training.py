@@ -46,6 +46,8 @@ APG_DEFAULTS = APGConfig(actor_lr=5e-3, linear_lr=True)
 #: without it the exp(−|Ω_z − Ω_z,cmd| / 0.5) term's gradient vanished once the yaw rate was off by a few rad/s,
 #: and a run could end with its heading lost
 APG_GRAD_FLOOR = 0.2
+#: `TrainConfig.rate_change_obs` of `--algo apg` runs (whether the policy observes ΔΩ)
+APG_RATE_CHANGE_OBS = False
 #: the gradient factor of the ΔΩ inputs (when the run observes them, `TrainConfig.rate_change_obs`) on its way
 #: back into the state (`rate_change_inputs`); their values and the weights' gradient on them are unchanged
 APG_RATE_CHANGE_GRAD = 0.0
@@ -84,6 +86,14 @@ def rate_change_inputs(factor: float):
         return {**obs, "policy": torch.cat((x[:, :a], scale_grad(x[:, a:b], factor), x[:, b:]), -1)}
 
     return inputs
+
+
+def apg_inputs(cfg: TrainConfig, rate_change_grad: float | None = None):
+    """The trainer's `inputs` map of a run of `cfg`: `rate_change_inputs` when it observes ΔΩ, else None;
+    rate_change_grad None: `APG_RATE_CHANGE_GRAD`."""
+    if not cfg.rate_change_obs:
+        return None
+    return rate_change_inputs(APG_RATE_CHANGE_GRAD if rate_change_grad is None else rate_change_grad)
 
 
 def _networks(cfg: TrainConfig):
@@ -171,7 +181,7 @@ def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=prin
     observe(task.observations())
     rc = APG_RATE_CHANGE_GRAD if rate_change_grad is None else rate_change_grad
     trainer = APGTrainer(task, actor, critic, dataclasses.replace(apg, random_start=apg.random_start and state is None),
-                         observe=observe, inputs=rate_change_inputs(rc) if cfg.rate_change_obs else None)
+                         observe=observe, inputs=apg_inputs(cfg, rc))
     if state is not None:
         trainer.load_state_dict(state["trainer"])
     start, steps0 = trainer.iteration, trainer.env_steps
@@ -194,6 +204,6 @@ def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=prin
             "apg": dataclasses.asdict(apg), "rate_change_grad": rc if cfg.rate_change_obs else None}
 
 
-__all__ = ["APG_DEFAULTS", "APG_GRAD_FLOOR", "APG_ITERATIONS", "APG_NUM_ENVS", "APG_RATE_CHANGE_GRAD", "APG_SAVE_INTERVAL",
-           "RATE_CHANGE_COLUMNS", "VALIDATION_ENVS", "VALIDATION_STEPS", "rate_change_inputs", "train_phase1_apg",
+__all__ = ["APG_DEFAULTS", "APG_GRAD_FLOOR", "APG_ITERATIONS", "APG_NUM_ENVS", "APG_RATE_CHANGE_GRAD", "APG_RATE_CHANGE_OBS", "APG_SAVE_INTERVAL",
+           "RATE_CHANGE_COLUMNS", "VALIDATION_ENVS", "VALIDATION_STEPS", "apg_inputs", "rate_change_inputs", "train_phase1_apg",
            "training_task_config", "validation_task"]
