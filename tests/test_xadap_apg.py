@@ -18,12 +18,19 @@ def test_a_short_apg_run_raises_the_validation_return():
     """12 windows of 64 envs (xadap's APG task and settings, fixed seeds) raise the deterministic return of the
     validation stream's flights well above the starting policy's."""
     from diffquad.envs.task import QuadTask
-    from policies.xadap.apg_training import APG_DEFAULTS, _networks, training_task_config, validation_task
+    from policies.xadap.apg_training import (
+        APG_DEFAULTS,
+        APG_RATE_CHANGE_OBS,
+        _networks,
+        apg_inputs,
+        training_task_config,
+        validation_task,
+    )
     from policies.xadap.step import task_spec
     from policies.xadap.training import TrainConfig
 
     torch.manual_seed(0)
-    cfg = TrainConfig(num_envs=64, seed=2, compile_sim=False, rate_change_obs=False)
+    cfg = TrainConfig(num_envs=64, seed=2, compile_sim=False, rate_change_obs=APG_RATE_CHANGE_OBS)
     _, actor, critic = _networks(cfg)
     task = QuadTask(training_task_config(cfg), task_spec(cfg.outer_loop(), cfg.commands()))
 
@@ -32,7 +39,7 @@ def test_a_short_apg_run_raises_the_validation_return():
         critic.update_normalization(o)
 
     observe(task.observations())
-    trainer = APGTrainer(task, actor, critic, APG_DEFAULTS, observe=observe)
+    trainer = APGTrainer(task, actor, critic, APG_DEFAULTS, observe=observe, inputs=apg_inputs(cfg))
 
     def val():
         actor.eval()

@@ -47,7 +47,7 @@ APG_DEFAULTS = APGConfig(actor_lr=5e-3, linear_lr=True)
 #: and a run could end with its heading lost
 APG_GRAD_FLOOR = 0.2
 #: `TrainConfig.rate_change_obs` of `--algo apg` runs (whether the policy observes ΔΩ)
-APG_RATE_CHANGE_OBS = False
+APG_RATE_CHANGE_OBS = True
 #: the gradient factor of the ΔΩ inputs (when the run observes them, `TrainConfig.rate_change_obs`) on its way
 #: back into the state (`rate_change_inputs`); their values and the weights' gradient on them are unchanged
 APG_RATE_CHANGE_GRAD = 0.0
@@ -74,9 +74,11 @@ def training_task_config(cfg: TrainConfig, seed_offset: int = 0) -> TaskConfig:
 
 def rate_change_inputs(factor: float):
     """The trainer's `inputs` map (`APGTrainer`): the ΔΩ columns of the "policy" group with their gradient into
-    the state × `factor` (0: held as data). ΔΩ = Ω_k − Ω_k−1 over one 10-ms period, divided by its small running
-    standard deviation by the networks' normalisers: through it the window's state gradient grows by a large
-    factor every period (with the full gradient, APG did not learn)."""
+    the state × `factor` (0: held as data; the weights' gradient on ΔΩ is kept). ΔΩ = Ω_k − Ω_k−1 over one
+    10-ms period is divided by its running standard deviation in the networks' normalisers (0.13-0.33 rad/s at
+    the start of a run, Ω's 3-4 rad/s): its path back into the state carries 10-30× the gain of Ω's. Held as
+    data, APG learns with ΔΩ observed (docs/xadap.md); an earlier APG run with ΔΩ and its full gradient did not
+    (validation return 139)."""
     if not 0.0 <= factor <= 1.0:
         raise ValueError(f"the ΔΩ gradient factor must be in [0, 1], got {factor!r}")
     a, b = RATE_CHANGE_COLUMNS
