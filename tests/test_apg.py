@@ -110,7 +110,7 @@ def test_the_inputs_map_scales_the_observations_gradient(s):
     is scaled, the weights' own gradient and every value are not."""
     torch.manual_seed(1)
     x0 = torch.randn(4, dtype=torch.float64)
-    inputs = lambda obs: {"x": scale_grad(obs["x"], s)}  # noqa: E731
+    inputs = lambda obs: {"x": scale_grad(obs["x"], s)}
     actor, tr = _trainer(LinearTask(x0), QuadraticCritic(1.5).double(), inputs=inputs, horizon=9, gamma=0.9)
     loss, data = tr._rollout()
     loss.backward()
