@@ -73,12 +73,12 @@ def analytic_grad(k, x0, W, gamma, a, b, q, rho, c=0.0, decay=1.0, s=1.0):
     return float(-(ret_grad.sum()) / (W * x0.numel()))
 
 
-def _trainer(task, critic, inputs=None, **kw):
+def _trainer(task, critic, inputs=None, penalty=None, **kw):
     actor = nn.Linear(1, 1, bias=False).double()
     with torch.no_grad():
         actor.weight.fill_(-0.7)  # u = −k x, k = 0.7
     cfg = APGConfig(random_start=False, clip=1e6, **kw)
-    return actor, APGTrainer(task, _Wrap(actor), critic, cfg, inputs=inputs)
+    return actor, APGTrainer(task, _Wrap(actor), critic, cfg, inputs=inputs, penalty=penalty)
 
 
 class _Wrap(nn.Module):
@@ -120,6 +120,22 @@ def test_the_inputs_map_scales_the_observations_gradient(s):
     _, ref = _trainer(LinearTask(x0), QuadraticCritic(1.5).double(), horizon=9, gamma=0.9)
     loss_ref, data_ref = ref._rollout()
     assert float(loss.detach()) == pytest.approx(float(loss_ref.detach()), rel=1e-12)
+    assert torch.equal(data["reward"], data_ref["reward"])
+
+
+def test_the_action_penalty_enters_the_actor_loss_only():
+    """penalty(u) = 0.3 u² is the linear system's ρ raised by 0.3 in the actor's gradient; the rewards the critic
+    regresses and the trainer reports are the task's."""
+    torch.manual_seed(2)
+    x0 = torch.randn(3, dtype=torch.float64)
+    actor, tr = _trainer(LinearTask(x0), QuadraticCritic(1.0).double(), penalty=lambda u: 0.3 * u[:, 0] ** 2,
+                         horizon=7, gamma=0.9)
+    loss, data = tr._rollout()
+    loss.backward()
+    want = analytic_grad(0.7, x0, 7, 0.9, 0.9, 0.5, 1.0, 0.1 + 0.3, c=1.0)
+    assert -float(actor.weight.grad) == pytest.approx(want, rel=1e-9, abs=1e-12)
+    _, ref = _trainer(LinearTask(x0), QuadraticCritic(1.0).double(), horizon=7, gamma=0.9)
+    _, data_ref = ref._rollout()
     assert torch.equal(data["reward"], data_ref["reward"])
 
 

@@ -163,3 +163,21 @@ def test_the_rate_change_inputs_keep_their_values_and_scale_their_gradient():
         assert torch.allclose(g, want)
     with pytest.raises(ValueError, match="ΔΩ gradient factor.*1.5"):
         rate_change_inputs(1.5)
+
+
+def test_the_saturation_penalty_is_zero_inside_the_rotor_range_and_pushes_back_outside():
+    """`saturation_penalty(w)`: 0 (and no gradient) while every per-rotor action MIX u is in [−1, 1]; beyond, the
+    cost is w Σ (|a| − 1)² and its gradient descent moves the collective back in; weight 0 is None, < 0 refused."""
+    from policies.xadap.apg_training import saturation_penalty
+
+    pen = saturation_penalty(2.0)
+    inside = torch.tensor([[0.2, 0.3, -0.4, 0.1]], requires_grad=True)
+    assert float(pen(inside)) == 0.0
+    cut = torch.tensor([[-1.5, 0.0, 0.0, 0.0]], requires_grad=True)  # every rotor at a = −1.5
+    cost = pen(cut)
+    assert float(cost) == pytest.approx(2.0 * 4 * 0.25)
+    (g,) = torch.autograd.grad(cost.sum(), cut)
+    assert float(g[0, 0]) < 0  # descending the cost raises the collective
+    assert saturation_penalty(0.0) is None
+    with pytest.raises(ValueError, match="saturation penalty weight must be ≥ 0, got -1"):
+        saturation_penalty(-1.0)

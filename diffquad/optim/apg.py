@@ -27,6 +27,9 @@ windows' rewards only: a policy that is myopic beyond W).
 `inputs` (optional) maps each observation of the window before the actor and the target critic read it, with
 the same values: where an input's gradient path is to be cut or scaled (`scale_grad`), e.g. a finite
 difference of the state whose normalised derivative would dominate the back-propagated gradient.
+`penalty` (optional) maps the actor's outputs u [B, A] of each period to a cost [B] subtracted from that
+period's reward in the actor loss only (the critic's targets and every reported reward are the task's): a
+gradient where the task's clips pass none, e.g. out of the rotors' dead zone at a = −1.
 
 Non-differentiable corners (what the gradient sees there):
   resets: a reset env's new state, vehicle, reference and observer state are data (written into the batch
@@ -110,11 +113,14 @@ class APGTrainer:
     """See the module docstring. task: a `QuadTask` (auto-reset); actor: observation groups → the spec's
     outputs u [B, num_actions] (deterministic, differentiable, a function of the current observations); critic:
     observation groups → value [B] or [B,1] (or None); observe: called with each window step's observations
-    (detached) after the updates; inputs: the map of the window's observations (module docstring)."""
+    (detached) after the updates; inputs: the map of the window's observations, penalty: the cost of the
+    actions in the actor loss (module docstring)."""
 
     def __init__(self, task, actor: nn.Module, critic: nn.Module | None, cfg: APGConfig | None = None,
-                 observe: Callable[[Obs], None] | None = None, inputs: Callable[[Obs], Obs] | None = None) -> None:
+                 observe: Callable[[Obs], None] | None = None, inputs: Callable[[Obs], Obs] | None = None,
+                 penalty: Callable[[Tensor], Tensor] | None = None) -> None:
         self.task, self.actor, self.critic = task, actor, critic
+        self.penalty = penalty
         self.inputs = (lambda obs: obs) if inputs is None else inputs
         self.cfg = cfg = APGConfig() if cfg is None else cfg
         if not isinstance(cfg, APGConfig):
@@ -154,7 +160,7 @@ class APGTrainer:
             rewards.append(r.detach())
             terms.append(term)
             truncs.append(trunc)
-            acc = acc + disc * r
+            acc = acc + disc * (r if self.penalty is None else r - self.penalty(u))
             done = term | trunc
             if self.target is not None and bool(trunc.any()):
                 acc = acc + torch.where(trunc, disc * cfg.gamma * _value(self.target, obs), torch.zeros_like(acc))

@@ -26,7 +26,7 @@ from diffquad.envs.task import QuadTask, TaskConfig
 from diffquad.evaluation import run_guard
 from diffquad.optim.apg import APGConfig, APGTrainer, scale_grad, validate
 from diffquad.optim.streams import stream_seed
-from policies.xadap.interface import OBS_DIM
+from policies.xadap.interface import MIX, OBS_DIM
 from policies.xadap.step import task_spec
 from policies.xadap.training import (
     TrainConfig,
@@ -47,10 +47,12 @@ APG_DEFAULTS = APGConfig(actor_lr=5e-3, linear_lr=True)
 #: and a run could end with its heading lost
 APG_GRAD_FLOOR = 0.2
 #: `TrainConfig.rate_change_obs` of `--algo apg` runs (whether the policy observes ΔΩ)
-APG_RATE_CHANGE_OBS = True
+APG_RATE_CHANGE_OBS = False
 #: the gradient factor of the ΔΩ inputs (when the run observes them, `TrainConfig.rate_change_obs`) on its way
 #: back into the state (`rate_change_inputs`); their values and the weights' gradient on them are unchanged
 APG_RATE_CHANGE_GRAD = 0.0
+#: weight of `saturation_penalty` in the actor loss (0: none)
+APG_SATURATION_PENALTY = 0.0
 #: ΔΩ's columns in the "policy" group (`interface.policy_observation`: its last 3)
 RATE_CHANGE_COLUMNS = (OBS_DIM - 3, OBS_DIM)
 #: iterations between phase-1 checkpoints
@@ -88,6 +90,22 @@ def rate_change_inputs(factor: float):
         return {**obs, "policy": torch.cat((x[:, :a], scale_grad(x[:, a:b], factor), x[:, b:]), -1)}
 
     return inputs
+
+
+def saturation_penalty(weight: float):
+    """The trainer's `penalty` (`APGTrainer`): weight · Σ_rotors max(|a| − 1, 0)² of the per-rotor actions
+    a = MIX u before their clip to [−1, 1] (`interface.MIX`): where the clip binds (a rotor cut at a = −1 or
+    at ω_max) the task passes no gradient, this cost does. None for weight 0."""
+    if not weight >= 0.0:
+        raise ValueError(f"the saturation penalty weight must be ≥ 0, got {weight!r}")
+    if weight == 0.0:
+        return None
+
+    def penalty(u: torch.Tensor) -> torch.Tensor:
+        a = u @ torch.tensor(MIX, dtype=u.dtype, device=u.device).T
+        return weight * ((a.abs() - 1.0).clamp_min(0.0) ** 2).sum(-1)
+
+    return penalty
 
 
 def apg_inputs(cfg: TrainConfig, rate_change_grad: float | None = None):
@@ -154,10 +172,11 @@ def _iterate(trainer: APGTrainer, runner, total: int, folder: Path, offset: int,
 
 def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=print,
                      apg: APGConfig | None = None, save_interval: int = APG_SAVE_INTERVAL,
-                     rate_change_grad: float | None = None) -> dict:
+                     rate_change_grad: float | None = None, saturation: float | None = None) -> dict:
     """APG to `cfg.iterations` total iterations of `cfg.num_envs` envs (continuing the latest checkpoint with
     `resume`); returns the phase's numbers (as `train_phase1`'s, with the validation flight's).
-    rate_change_grad: the ΔΩ inputs' gradient factor (`rate_change_inputs`; None: `APG_RATE_CHANGE_GRAD`)."""
+    rate_change_grad: the ΔΩ inputs' gradient factor (`rate_change_inputs`; None: `APG_RATE_CHANGE_GRAD`);
+    saturation: the weight of `saturation_penalty` (None: `APG_SATURATION_PENALTY`)."""
     from torch.utils.tensorboard import SummaryWriter
 
     t_begin = time.time()
@@ -182,8 +201,9 @@ def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=prin
 
     observe(task.observations())
     rc = APG_RATE_CHANGE_GRAD if rate_change_grad is None else rate_change_grad
+    sat = APG_SATURATION_PENALTY if saturation is None else saturation
     trainer = APGTrainer(task, actor, critic, dataclasses.replace(apg, random_start=apg.random_start and state is None),
-                         observe=observe, inputs=apg_inputs(cfg, rc))
+                         observe=observe, inputs=apg_inputs(cfg, rc), penalty=saturation_penalty(sat))
     if state is not None:
         trainer.load_state_dict(state["trainer"])
     start, steps0 = trainer.iteration, trainer.env_steps
@@ -203,9 +223,11 @@ def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=prin
             "env_steps": steps, "wall_s": round(wall, 1), "windows_s": round(loop, 1),
             "env_steps_per_s": round(steps / loop, 1) if loop > 0 else None,
             "num_envs": cfg.num_envs, "processes": 1, "horizon": apg.horizon, "validation": val,
-            "apg": dataclasses.asdict(apg), "rate_change_grad": rc if cfg.rate_change_obs else None}
+            "apg": dataclasses.asdict(apg), "rate_change_grad": rc if cfg.rate_change_obs else None,
+            "saturation_penalty": sat}
 
 
-__all__ = ["APG_DEFAULTS", "APG_GRAD_FLOOR", "APG_ITERATIONS", "APG_NUM_ENVS", "APG_RATE_CHANGE_GRAD", "APG_RATE_CHANGE_OBS", "APG_SAVE_INTERVAL",
-           "RATE_CHANGE_COLUMNS", "VALIDATION_ENVS", "VALIDATION_STEPS", "apg_inputs", "rate_change_inputs", "train_phase1_apg",
-           "training_task_config", "validation_task"]
+__all__ = ["APG_DEFAULTS", "APG_GRAD_FLOOR", "APG_ITERATIONS", "APG_NUM_ENVS", "APG_RATE_CHANGE_GRAD", "APG_RATE_CHANGE_OBS",
+           "APG_SATURATION_PENALTY", "APG_SAVE_INTERVAL", "RATE_CHANGE_COLUMNS", "VALIDATION_ENVS", "VALIDATION_STEPS",
+           "apg_inputs", "rate_change_inputs", "saturation_penalty", "train_phase1_apg", "training_task_config",
+           "validation_task"]

@@ -20,7 +20,15 @@ import torch
 
 from diffquad.envs.task import QuadTask
 from diffquad.optim.apg import APGConfig, APGTrainer, validate
-from policies.xadap.apg_training import APG_DEFAULTS, _networks, apg_inputs, training_task_config, validation_task
+from policies.xadap.apg_training import (
+    APG_DEFAULTS,
+    APG_SATURATION_PENALTY,
+    _networks,
+    apg_inputs,
+    saturation_penalty,
+    training_task_config,
+    validation_task,
+)
 from policies.xadap.step import task_spec
 from policies.xadap.training import TrainConfig, _make_runner
 
@@ -68,7 +76,8 @@ def apg_curve(cfg: TrainConfig, apg: APGConfig, every: int, val_task_fn, val_ste
     rows = [_row("apg", 0, 0, 0.0, actor, val_task_fn, val_steps)]  # the networks PPO starts from
     t0 = time.time()
     observe(task.observations())
-    trainer = APGTrainer(task, actor, critic, apg, observe=observe, inputs=apg_inputs(cfg))
+    trainer = APGTrainer(task, actor, critic, apg, observe=observe, inputs=apg_inputs(cfg),
+                         penalty=saturation_penalty(APG_SATURATION_PENALTY))
     wall += time.time() - t0
     while trainer.iteration < cfg.iterations:
         t0 = time.time()
