@@ -172,10 +172,10 @@ def test_the_saturation_penalty_is_zero_inside_the_rotor_range_and_pushes_back_o
 
     pen = saturation_penalty(2.0)
     inside = torch.tensor([[0.2, 0.3, -0.4, 0.1]], requires_grad=True)
-    assert float(pen(inside)) == 0.0
+    assert float(pen(inside).detach()) == 0.0
     cut = torch.tensor([[-1.5, 0.0, 0.0, 0.0]], requires_grad=True)  # every rotor at a = −1.5
     cost = pen(cut)
-    assert float(cost) == pytest.approx(2.0 * 4 * 0.25)
+    assert float(cost.detach()) == pytest.approx(2.0 * 4 * 0.25)
     (g,) = torch.autograd.grad(cost.sum(), cut)
     assert float(g[0, 0]) < 0  # descending the cost raises the collective
     assert saturation_penalty(0.0) is None
