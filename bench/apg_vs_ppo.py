@@ -6,7 +6,7 @@ one process, one after the other (APG first); writes OUT/curves.csv, OUT/curves.
 OUT/tb/{ppo,apg} (`tensorboard --logdir OUT/tb`) and OUT/summary.json (where APG first reaches PPO's final
 validation return, and the env-step and wall-time ratios there). The numbers are in docs/benchmarks.md.
 
-    python bench/apg_vs_ppo.py --out /tmp/curves                        # PPO's default 500 iterations
+    python bench/apg_vs_ppo.py --out /tmp/curves                        # PPO's default 400 iterations
     python bench/apg_vs_ppo.py --out /tmp/curves --ppo_iterations 100   # a shorter comparison
 """
 
