@@ -6,7 +6,7 @@ one process, one after the other (APG first); writes OUT/curves.csv, OUT/curves.
 OUT/tb/{ppo,apg} (`tensorboard --logdir OUT/tb`) and OUT/summary.json (where APG first reaches PPO's final
 validation return, and the env-step and wall-time ratios there). The numbers are in docs/benchmarks.md.
 
-    python bench/apg_vs_ppo.py --out /tmp/curves                        # PPO's default 500 iterations
+    python bench/apg_vs_ppo.py --out /tmp/curves                        # PPO's default 400 iterations
     python bench/apg_vs_ppo.py --out /tmp/curves --ppo_iterations 100   # a shorter comparison
 """
 
@@ -21,7 +21,7 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    from policies.xadap.apg_training import APG_ITERATIONS, APG_NUM_ENVS
+    from policies.xadap.apg_training import APG_ITERATIONS, APG_NUM_ENVS, APG_RATE_CHANGE_OBS
     from policies.xadap.training import TrainConfig
 
     d = TrainConfig()
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
     ppo = TrainConfig(iterations=a.ppo_iterations, seed=a.seed, compile_sim=a.compile_sim)
     apg = dataclasses.replace(ppo, iterations=a.apg_iterations, num_envs=APG_NUM_ENVS, compile_sim=False,
-                              rate_change_obs=False)
+                              rate_change_obs=APG_RATE_CHANGE_OBS)
     res = compare(ppo, apg, ppo_every=a.ppo_every, apg_every=a.apg_every, val_envs=a.val_envs,
                   val_steps=a.val_steps, log=lambda m: print(m, flush=True))
     out = Path(a.out)

@@ -18,12 +18,19 @@ def test_a_short_apg_run_raises_the_validation_return():
     """12 windows of 64 envs (xadap's APG task and settings, fixed seeds) raise the deterministic return of the
     validation stream's flights well above the starting policy's."""
     from diffquad.envs.task import QuadTask
-    from policies.xadap.apg_training import APG_DEFAULTS, _networks, training_task_config, validation_task
+    from policies.xadap.apg_training import (
+        APG_DEFAULTS,
+        APG_RATE_CHANGE_OBS,
+        _networks,
+        apg_inputs,
+        training_task_config,
+        validation_task,
+    )
     from policies.xadap.step import task_spec
     from policies.xadap.training import TrainConfig
 
     torch.manual_seed(0)
-    cfg = TrainConfig(num_envs=64, seed=2, compile_sim=False, rate_change_obs=False)
+    cfg = TrainConfig(num_envs=64, seed=2, compile_sim=False, rate_change_obs=APG_RATE_CHANGE_OBS)
     _, actor, critic = _networks(cfg)
     task = QuadTask(training_task_config(cfg), task_spec(cfg.outer_loop(), cfg.commands()))
 
@@ -32,7 +39,7 @@ def test_a_short_apg_run_raises_the_validation_return():
         critic.update_normalization(o)
 
     observe(task.observations())
-    trainer = APGTrainer(task, actor, critic, APG_DEFAULTS, observe=observe)
+    trainer = APGTrainer(task, actor, critic, APG_DEFAULTS, observe=observe, inputs=apg_inputs(cfg))
 
     def val():
         actor.eval()
@@ -136,3 +143,41 @@ def test_learning_curve_command_writes_both_curves(tmp_path):
     with open(tmp_path / "curves.csv") as f:
         assert len(list(csv.DictReader(f))) == 6
     assert reach(rows[3:], float("inf")) is None and reach(rows[3:], -float("inf")) == rows[3]
+
+
+def test_the_rate_change_inputs_keep_their_values_and_scale_their_gradient():
+    """`rate_change_inputs(f)`: the ΔΩ columns (the "policy" group's last 3) pass their values unchanged and their
+    gradient × f; the other columns and groups are untouched; a factor outside [0, 1] is refused by name."""
+    from policies.xadap.apg_training import RATE_CHANGE_COLUMNS, rate_change_inputs
+
+    a, b = RATE_CHANGE_COLUMNS
+    assert (a, b) == (12, 15)
+    for f in (0.0, 0.25, 1.0):
+        x = torch.randn(3, 15, requires_grad=True)
+        priv = torch.randn(3, 29)
+        o = rate_change_inputs(f)({"policy": x, "priv": priv})
+        assert torch.equal(o["policy"], x) and o["priv"] is priv
+        (g,) = torch.autograd.grad((o["policy"] * torch.arange(15.0)).sum(), x)
+        want = torch.arange(15.0).expand(3, 15).clone()
+        want[:, a:b] *= f
+        assert torch.allclose(g, want)
+    with pytest.raises(ValueError, match="ΔΩ gradient factor.*1.5"):
+        rate_change_inputs(1.5)
+
+
+def test_the_saturation_penalty_is_zero_inside_the_rotor_range_and_pushes_back_outside():
+    """`saturation_penalty(w)`: 0 (and no gradient) while every per-rotor action MIX u is in [−1, 1]; beyond, the
+    cost is w Σ (|a| − 1)² and its gradient descent moves the collective back in; weight 0 is None, < 0 refused."""
+    from policies.xadap.apg_training import saturation_penalty
+
+    pen = saturation_penalty(2.0)
+    inside = torch.tensor([[0.2, 0.3, -0.4, 0.1]], requires_grad=True)
+    assert float(pen(inside).detach()) == 0.0
+    cut = torch.tensor([[-1.5, 0.0, 0.0, 0.0]], requires_grad=True)  # every rotor at a = −1.5
+    cost = pen(cut)
+    assert float(cost.detach()) == pytest.approx(2.0 * 4 * 0.25)
+    (g,) = torch.autograd.grad(cost.sum(), cut)
+    assert float(g[0, 0]) < 0  # descending the cost raises the collective
+    assert saturation_penalty(0.0) is None
+    with pytest.raises(ValueError, match="saturation penalty weight must be ≥ 0, got -1"):
+        saturation_penalty(-1.0)

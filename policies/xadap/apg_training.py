@@ -24,8 +24,9 @@ import torch
 
 from diffquad.envs.task import QuadTask, TaskConfig
 from diffquad.evaluation import run_guard
-from diffquad.optim.apg import APGConfig, APGTrainer, validate
+from diffquad.optim.apg import APGConfig, APGTrainer, scale_grad, validate
 from diffquad.optim.streams import stream_seed
+from policies.xadap.interface import MIX, OBS_DIM
 from policies.xadap.step import task_spec
 from policies.xadap.training import (
     TrainConfig,
@@ -45,6 +46,15 @@ APG_DEFAULTS = APGConfig(actor_lr=5e-3, linear_lr=True)
 #: without it the exp(−|Ω_z − Ω_z,cmd| / 0.5) term's gradient vanished once the yaw rate was off by a few rad/s,
 #: and a run could end with its heading lost
 APG_GRAD_FLOOR = 0.2
+#: `TrainConfig.rate_change_obs` of `--algo apg` runs (whether the policy observes ΔΩ)
+APG_RATE_CHANGE_OBS = False
+#: the gradient factor of the ΔΩ inputs (when the run observes them, `TrainConfig.rate_change_obs`) on its way
+#: back into the state (`rate_change_inputs`); their values and the weights' gradient on them are unchanged
+APG_RATE_CHANGE_GRAD = 0.0
+#: weight of `saturation_penalty` in the actor loss (0: none)
+APG_SATURATION_PENALTY = 0.0
+#: ΔΩ's columns in the "policy" group (`interface.policy_observation`: its last 3)
+RATE_CHANGE_COLUMNS = (OBS_DIM - 3, OBS_DIM)
 #: iterations between phase-1 checkpoints
 APG_SAVE_INTERVAL = 10
 #: the validation flight at the end of phase 1: envs (at most the training's), periods
@@ -62,6 +72,48 @@ def training_task_config(cfg: TrainConfig, seed_offset: int = 0) -> TaskConfig:
     """PPO's task of `cfg` (`task_config`) with the reward gradient floor `APG_GRAD_FLOOR`."""
     tc = task_config(cfg, cfg.num_envs, seed_offset=seed_offset)
     return dataclasses.replace(tc, rewards=dataclasses.replace(tc.rewards, grad_floor=APG_GRAD_FLOOR))
+
+
+def rate_change_inputs(factor: float):
+    """The trainer's `inputs` map (`APGTrainer`): the ΔΩ columns of the "policy" group with their gradient into
+    the state × `factor` (0: held as data; the weights' gradient on ΔΩ is kept). ΔΩ = Ω_k − Ω_k−1 over one
+    10-ms period is divided by its running standard deviation in the networks' normalisers (0.13-0.33 rad/s at
+    the start of a run, Ω's 3-4 rad/s): its path back into the state carries 10-30× the gain of Ω's. Held as
+    data, APG learns with ΔΩ observed (docs/xadap.md); an earlier APG run with ΔΩ and its full gradient did not
+    (validation return 139)."""
+    if not 0.0 <= factor <= 1.0:
+        raise ValueError(f"the ΔΩ gradient factor must be in [0, 1], got {factor!r}")
+    a, b = RATE_CHANGE_COLUMNS
+
+    def inputs(obs: dict) -> dict:
+        x = obs["policy"]
+        return {**obs, "policy": torch.cat((x[:, :a], scale_grad(x[:, a:b], factor), x[:, b:]), -1)}
+
+    return inputs
+
+
+def saturation_penalty(weight: float):
+    """The trainer's `penalty` (`APGTrainer`): weight · Σ_rotors max(|a| − 1, 0)² of the per-rotor actions
+    a = MIX u before their clip to [−1, 1] (`interface.MIX`): where the clip binds (a rotor cut at a = −1 or
+    at ω_max) the task passes no gradient, this cost does. None for weight 0."""
+    if not weight >= 0.0:
+        raise ValueError(f"the saturation penalty weight must be ≥ 0, got {weight!r}")
+    if weight == 0.0:
+        return None
+
+    def penalty(u: torch.Tensor) -> torch.Tensor:
+        a = u @ torch.tensor(MIX, dtype=u.dtype, device=u.device).T
+        return weight * ((a.abs() - 1.0).clamp_min(0.0) ** 2).sum(-1)
+
+    return penalty
+
+
+def apg_inputs(cfg: TrainConfig, rate_change_grad: float | None = None):
+    """The trainer's `inputs` map of a run of `cfg`: `rate_change_inputs` when it observes ΔΩ, else None;
+    rate_change_grad None: `APG_RATE_CHANGE_GRAD`."""
+    if not cfg.rate_change_obs:
+        return None
+    return rate_change_inputs(APG_RATE_CHANGE_GRAD if rate_change_grad is None else rate_change_grad)
 
 
 def _networks(cfg: TrainConfig):
@@ -119,9 +171,12 @@ def _iterate(trainer: APGTrainer, runner, total: int, folder: Path, offset: int,
 
 
 def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=print,
-                     apg: APGConfig | None = None, save_interval: int = APG_SAVE_INTERVAL) -> dict:
+                     apg: APGConfig | None = None, save_interval: int = APG_SAVE_INTERVAL,
+                     rate_change_grad: float | None = None, saturation: float | None = None) -> dict:
     """APG to `cfg.iterations` total iterations of `cfg.num_envs` envs (continuing the latest checkpoint with
-    `resume`); returns the phase's numbers (as `train_phase1`'s, with the validation flight's)."""
+    `resume`); returns the phase's numbers (as `train_phase1`'s, with the validation flight's).
+    rate_change_grad: the ΔΩ inputs' gradient factor (`rate_change_inputs`; None: `APG_RATE_CHANGE_GRAD`);
+    saturation: the weight of `saturation_penalty` (None: `APG_SATURATION_PENALTY`)."""
     from torch.utils.tensorboard import SummaryWriter
 
     t_begin = time.time()
@@ -145,8 +200,10 @@ def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=prin
         critic.update_normalization(obs)
 
     observe(task.observations())
+    rc = APG_RATE_CHANGE_GRAD if rate_change_grad is None else rate_change_grad
+    sat = APG_SATURATION_PENALTY if saturation is None else saturation
     trainer = APGTrainer(task, actor, critic, dataclasses.replace(apg, random_start=apg.random_start and state is None),
-                         observe=observe)
+                         observe=observe, inputs=apg_inputs(cfg, rc), penalty=saturation_penalty(sat))
     if state is not None:
         trainer.load_state_dict(state["trainer"])
     start, steps0 = trainer.iteration, trainer.env_steps
@@ -166,8 +223,11 @@ def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=prin
             "env_steps": steps, "wall_s": round(wall, 1), "windows_s": round(loop, 1),
             "env_steps_per_s": round(steps / loop, 1) if loop > 0 else None,
             "num_envs": cfg.num_envs, "processes": 1, "horizon": apg.horizon, "validation": val,
-            "apg": dataclasses.asdict(apg)}
+            "apg": dataclasses.asdict(apg), "rate_change_grad": rc if cfg.rate_change_obs else None,
+            "saturation_penalty": sat}
 
 
-__all__ = ["APG_DEFAULTS", "APG_GRAD_FLOOR", "APG_ITERATIONS", "APG_NUM_ENVS", "APG_SAVE_INTERVAL", "VALIDATION_ENVS", "VALIDATION_STEPS",
-           "train_phase1_apg", "training_task_config", "validation_task"]
+__all__ = ["APG_DEFAULTS", "APG_GRAD_FLOOR", "APG_ITERATIONS", "APG_NUM_ENVS", "APG_RATE_CHANGE_GRAD", "APG_RATE_CHANGE_OBS",
+           "APG_SATURATION_PENALTY", "APG_SAVE_INTERVAL", "RATE_CHANGE_COLUMNS", "VALIDATION_ENVS", "VALIDATION_STEPS",
+           "apg_inputs", "rate_change_inputs", "saturation_penalty", "train_phase1_apg", "training_task_config",
+           "validation_task"]
