@@ -11,7 +11,7 @@ import torch
 from diffquad.optim import gains as tuning
 from diffquad.optim.tune import TuneOptions, build_problem, check, initial_gains
 
-TINY = dict(batch=2, horizon=0.3, heldout_trials=2, heldout_duration=0.3, trajectory="circle")
+TINY = {"batch": 2, "horizon": 0.3, "heldout_trials": 2, "heldout_duration": 0.3, "trajectory": "circle"}
 
 
 @pytest.mark.slow

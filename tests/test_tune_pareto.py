@@ -7,11 +7,11 @@ from __future__ import annotations
 import json
 
 import pytest
+from cli_scripts import load_script
 
 from diffquad.control import registry
 from diffquad.optim import gains as tuning
 from diffquad.optim.compare import compare_gains, report_seed
-from cli_scripts import load_script
 
 TINY = ["--iterations", "1", "--eval_every", "1", "--batch", "2", "--heldout_trials", "1", "--horizon", "0.3",
         "--heldout_duration", "0.5", "--trajectory", "circle", "--report_trials", "2", "--no_progress",

@@ -28,7 +28,15 @@ from diffquad.evaluation import run_guard
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS
 from diffquad.optim.compare import compare_gains, report_seed
 from diffquad.optim.report import write_json
-from diffquad.optim.tune import HELDOUT_DURATION, HELDOUT_TRIALS, TUNE_SEED, TuneOptions, check, initial_gains, run
+from diffquad.optim.tune import (
+    HELDOUT_DURATION,
+    HELDOUT_TRIALS,
+    TUNE_SEED,
+    TuneOptions,
+    check,
+    initial_gains,
+    run,
+)
 from diffquad.trajectories import TRAJECTORIES
 
 #: default robustness weights: the nominal objective, then latency ranges of 0 … N periods
@@ -85,9 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def point_options(a: argparse.Namespace, point: dict[str, Any], out: Path) -> TuneOptions:
-    knobs = dict(budget=a.budget, iterations=a.iterations, batch=a.batch, horizon=a.horizon,
-                 eval_every=a.eval_every, robust=point["robust"], compare_trials=0, compile=not a.no_compile,
-                 out=str(out / point["label"] / "gains.json"), progress=not a.no_progress, tensorboard=False)
+    knobs = {"budget": a.budget, "iterations": a.iterations, "batch": a.batch, "horizon": a.horizon,
+             "eval_every": a.eval_every, "robust": point["robust"], "compare_trials": 0,
+             "compile": not a.no_compile, "out": str(out / point["label"] / "gains.json"),
+             "progress": not a.no_progress, "tensorboard": False}
     if point["robust"]:
         knobs["robust_latency_steps"] = point["robust_latency_steps"]
     return TuneOptions.create(a.controller, setting=a.setting, trajectory=a.trajectory, seed=a.seed,
