@@ -54,8 +54,9 @@ TUNE_SEED = 0
 @dataclass
 class TuneOptions:
     """One tuning run: `run`, its record (`TuneOptions.create`), and the tuning's knobs; see
-    `train/tune_gains.py --help` for every one (units: horizon / window s, budget env-seconds). The record's
-    `num_trials` / `duration` are the held-out trials and their length, its `seed` the tuning seed."""
+    `train/tune_gains.py --help` for every one (units: horizon / window s, budget env-seconds; `compile`: the
+    compiled closed loop, False the eager one). The record's `num_trials` / `duration` are the held-out
+    trials and their length, its `seed` the tuning seed."""
 
     run: RunConfig
     iterations: int = 40
@@ -146,6 +147,8 @@ def check(opts: TuneOptions) -> ControllerInfo:
     except ValueError as e:
         raise ValueError(f"grad_decay / window: {e}") from None
     robust.loss_config(opts)
+    if not isinstance(opts.compile, bool):
+        raise ValueError(f"compile must be True (the compiled closed loop) or False (eager), got {opts.compile!r}")
     if isinstance(opts.compare_trials, bool) or not isinstance(opts.compare_trials, int) or opts.compare_trials < 0:
         raise ValueError(f"compare_trials must be an integer ≥ 0 (0: no comparison), got {opts.compare_trials!r}")
     search_config(opts)
