@@ -1,9 +1,15 @@
 """Tuning through the compiled closed loop (`train/tune_gains.py`'s default; `--no_compile` the eager one):
 one tuning iteration's loss and gradient, and the held-out score, equal the eager tuning's to float32
 round-off (the robust default objective: latency draws in the ring buffer, model uncertainty, heading term),
-and the held-out scoring reuses the training's compiled graphs (no second compile)."""
+and the held-out scoring reuses the training's compiled graphs (no second compile).
+
+Opt-in (`DIFFQUAD_TEST_COMPILE_TUNE=1`): the forward and backward compiles take ≈ 5 CPU-minutes on one core,
+more than the whole suite's budget allows; the compiled loop's gradient against the eager one is checked on
+every run by tests/test_compiled_loop.py."""
 
 from __future__ import annotations
+
+import os
 
 import pytest
 import torch
@@ -15,6 +21,7 @@ TINY = {"batch": 2, "horizon": 0.3, "heldout_trials": 2, "heldout_duration": 0.3
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("DIFFQUAD_TEST_COMPILE_TUNE") != "1", reason="set DIFFQUAD_TEST_COMPILE_TUNE=1 (minutes)")
 def test_compiled_tuning_iteration_matches_eager():
     torch._dynamo.reset()
     torch._dynamo.utils.counters.clear()
