@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import sys
 import time
@@ -108,6 +109,8 @@ def algo_config(ap, a):
         ap.error(f"--algo apg trains in one process (WORLD_SIZE={world} under torchrun): run it without torchrun")
     if a.algo == "ppo" and a.horizon is not None:
         ap.error("--horizon is a setting of --algo apg (PPO's rollout length is fixed)")
+    if not (math.isfinite(a.heading_integral) and a.heading_integral >= 0):
+        ap.error(f"--heading_integral must be a finite number >= 0 (1/s^2; 0: none), got {a.heading_integral}")
     if a.algo == "ppo":
         return None
     try:
