@@ -79,8 +79,8 @@ def rate_change_inputs(factor: float):
     the state × `factor` (0: held as data; the weights' gradient on ΔΩ is kept). ΔΩ = Ω_k − Ω_k−1 over one
     10-ms period is divided by its running standard deviation in the networks' normalisers (0.13-0.33 rad/s at
     the start of a run, Ω's 3-4 rad/s): its path back into the state carries 10-30× the gain of Ω's. Held as
-    data, APG learns with ΔΩ observed (docs/xadap.md); an earlier APG run with ΔΩ and its full gradient did not
-    (validation return 139)."""
+    data, one seed of three learned with ΔΩ observed, all three with `saturation_penalty` besides
+    (docs/xadap.md)."""
     if not 0.0 <= factor <= 1.0:
         raise ValueError(f"the ΔΩ gradient factor must be in [0, 1], got {factor!r}")
     a, b = RATE_CHANGE_COLUMNS
