@@ -36,7 +36,7 @@ from policies.xadap.training import (
     task_config,
 )
 
-#: `--algo apg` defaults of the TrainConfig fields phase 1 reads (chosen on the validation stream: docs/xadap.md)
+#: `--algo apg` defaults of the TrainConfig fields phase 1 reads (chosen on the validation stream: docs/apg.md)
 APG_NUM_ENVS = 256
 APG_ITERATIONS = 40
 #: `--algo apg`'s SHAC settings (`APGConfig` with a larger actor step: 5e-3 reached the 1e-3 step's validation
@@ -80,7 +80,7 @@ def rate_change_inputs(factor: float):
     10-ms period is divided by its running standard deviation in the networks' normalisers (0.13-0.33 rad/s at
     the start of a run, Ω's 3-4 rad/s): its path back into the state carries 10-30× the gain of Ω's. Held as
     data, one seed of three learned with ΔΩ observed, all three with `saturation_penalty` besides
-    (docs/xadap.md)."""
+    (docs/apg.md)."""
     if not 0.0 <= factor <= 1.0:
         raise ValueError(f"the ΔΩ gradient factor must be in [0, 1], got {factor!r}")
     a, b = RATE_CHANGE_COLUMNS

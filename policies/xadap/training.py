@@ -76,7 +76,7 @@ class TrainConfig:
     #: (docs/benchmarks.md), more than it saves over a 400-iteration run
     compile_sim: bool = False
     #: ΔΩ among the policy's inputs (`CommandConfig.rate_change`): PPO learns from it what rate damping patched;
-    #: `--algo apg` reads `apg_training.APG_RATE_CHANGE_OBS` instead (False: held at 0; docs/xadap.md)
+    #: `--algo apg` reads `apg_training.APG_RATE_CHANGE_OBS` instead (False: held at 0; docs/apg.md)
     rate_change_obs: bool = True
     #: PPO's passes over each iteration's rollout and the mini-batches per pass (3 epochs: the update ≈ half of
     #: 5's cost; the mini-batch count barely changes it)
