@@ -374,7 +374,7 @@ def test_the_heading_recipe_flags_reach_the_training_task_and_the_deployed_loop(
     assert cfg.outer_loop().yaw_integral_gain == 2.0 and cfg.rate_change_obs
     assert (task_config(cfg, 8).rewards.yaw_rate, task_config(cfg, 8).rewards.yaw_rate_scale) == (0.3, 0.25)
     code, err = exit_code(cli, ["--heading_integral", "-1"], capsys)
-    assert code == 2 and "yaw_integral_gain" in err
+    assert code == 2 and "--heading_integral" in err
     code, err = exit_code(cli, ["--yaw_rate_reward", "0.3", "0"], capsys)
     assert code == 2 and "yaw_rate_reward_scale" in err
 

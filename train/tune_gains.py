@@ -83,17 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="truncated back-propagation window (s; 'none': whole flight)")
     p.add_argument("--popsize", type=int, default=None, help="cmaes / random: candidates per iteration")
     p.add_argument("--sigma", type=float, default=D.sigma, help="cmaes: initial step in log-gain units")
-    p.add_argument("--heading_weight", type=float, default=D.heading_weight,
-                   help="loss weight on yaw error² (m²/rad²; default: 4 with --robust on, 0 with it off)")
-    p.add_argument("--robust", choices=("on", "off"), default="on" if D.robust else "off",
-                   help="on: trials also carry model uncertainty and latency, the loss weights the heading "
-                        "(docs/tuning.md); off: the nominal objective")
-    p.add_argument("--robust_latency_steps", type=int, default=D.robust_latency_steps, metavar="N",
-                   help="robust: latency uniform over 0 … N control periods")
-    p.add_argument("--robust_uncertainty", type=float, default=D.robust_uncertainty, metavar="R",
-                   help="robust: reference-model parameters × (1 + U(−R, R))")
-    p.add_argument("--robust_rotor_eff", type=float, default=D.robust_rotor_eff, metavar="D",
-                   help="robust: each rotor's effectiveness × (1 + U(−D, D)) on the true vehicle (0: off)")
+    _add_objective_flags(p)
     p.add_argument("--compare_trials", type=int, default=D.compare_trials, metavar="N",
                    help="after tuning: start vs tuned on N held-out trials of every experiment and the delay "
                         "margin (0: skip)")
@@ -108,6 +98,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no_tensorboard", action="store_true", help="no TensorBoard log")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     return p
+
+
+def _add_objective_flags(p: argparse.ArgumentParser) -> None:
+    """The objective's flags: the heading weight and the robust draw (docs/tuning.md, "What is optimised")."""
+    p.add_argument("--heading_weight", type=float, default=D.heading_weight,
+                   help="loss weight on yaw error² (m²/rad²; default: 4 with --robust on, 0 with it off)")
+    p.add_argument("--robust", choices=("on", "off"), default="on" if D.robust else "off",
+                   help="on: trials also carry model uncertainty and latency, the loss weights the heading "
+                        "(docs/tuning.md); off: the nominal objective")
+    p.add_argument("--robust_latency_steps", type=int, default=D.robust_latency_steps, metavar="N",
+                   help="robust: latency uniform over 0 … N control periods")
+    p.add_argument("--robust_uncertainty", type=float, default=D.robust_uncertainty, metavar="R",
+                   help="robust: reference-model parameters × (1 + U(−R, R))")
+    p.add_argument("--robust_rotor_eff", type=float, default=D.robust_rotor_eff, metavar="D",
+                   help="robust: each rotor's effectiveness × (1 + U(−D, D)) on the true vehicle (0: off)")
 
 
 def options(a: argparse.Namespace) -> TuneOptions:

@@ -89,24 +89,14 @@ def fly(
     if compile == "aoti":
         return _fly_artifact(sim, controller, trajectory, reference, duration, record, sensor_noise,
                              sensor_generator)
-    controller.reset(reference)
-    if hasattr(controller, "set_trajectory"):
-        controller.set_trajectory(getattr(trajectory, "traj", trajectory))
+    _prepare(controller, reference, trajectory)
     alloc = Allocator(reference)
     n = int(round(duration / sim.dt))
-    series: dict[str, list[Tensor]] = {k: [] for k in ("pos", "vel", "quat", "omega", "rotor", "pos_des", "yaw",
-                                                        "yaw_des", "command", "wind")}
-
-    def sample(ref) -> None:
-        s = sim.state
-        for k, v in (("pos", s.pos), ("vel", s.vel), ("quat", s.quat), ("omega", s.omega), ("rotor", s.rotor),
-                     ("pos_des", ref.pos), ("yaw", yaw_from_quat(s.quat)), ("yaw_des", ref.yaw)):
-            _keep(series, k, v, record)
-
+    rec = _Series(record)
     control = _compiled_loop(sim, controller, compile) if compile else None
     for k in range(n):
         ref = trajectory(sim.t)
-        sample(ref)
+        rec.sample(sim, ref)
         # compiled, the first period still flies eagerly: what a controller or cache sets up lazily on its
         # first call, and the tensor layouts a step leaves, are then in place, so that one graph (its guards
         # check them) serves every later period
@@ -117,22 +107,24 @@ def fly(
             draws = draw_noise(sensor_noise, sim.batch_size, sim.device, sim.dtype, sensor_generator)
             cmd = control(sim, controller, alloc, ref, sensor_noise, draws)
         sim.step(cmd)
-        _keep(series, "command", cmd, record)
-        _keep(series, "wind", sim.wind, record)
-    sample(trajectory(sim.t))
-    stacked = {k: torch.stack(v, 0) for k, v in series.items()}
-    t = torch.arange(stacked["pos"].shape[0], dtype=sim.dtype, device=sim.device) * sim.dt
-    stats = controller.trial_stats() if hasattr(controller, "trial_stats") else {}
-    return Recording(t=t, diverged=sim.diverged.clone(), stats=dict(stats), **stacked)
+        rec.keep("command", cmd)
+        rec.keep("wind", sim.wind)
+    rec.sample(sim, trajectory(sim.t))
+    return rec.recording(sim, controller)
+
+
+def _prepare(controller: Controller, reference: QuadParams, trajectory) -> None:
+    """Reset the controller with the reference model; give it the trajectory where it wants one (MPC)."""
+    controller.reset(reference)
+    if hasattr(controller, "set_trajectory"):
+        controller.set_trajectory(getattr(trajectory, "traj", trajectory))
 
 
 def _fly_artifact(sim: QuadSim, controller: Controller, trajectory, reference: QuadParams, duration: float,
                   record: bool, sensor_noise: SensorNoise | None, sensor_generator) -> Recording:
     """`fly` with compile="aoti": the first period eager (recording its random draws), the others through the
     cached artifact's `Runner` (or eagerly where there is none)."""
-    controller.reset(reference)
-    if hasattr(controller, "set_trajectory"):
-        controller.set_trajectory(getattr(trajectory, "traj", trajectory))
+    _prepare(controller, reference, trajectory)
     alloc = Allocator(reference)
     n = int(round(duration / sim.dt))
     rec = _Series(record)
