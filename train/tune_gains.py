@@ -22,7 +22,7 @@ from diffquad.evaluation import run_guard
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS
 from diffquad.optim.compare import format_comparison
 from diffquad.optim.methods import METHODS
-from diffquad.optim.tune import TuneOptions, check, output_paths, run
+from diffquad.optim.tune import TuneOptions, check, output_paths, parse_budget, run
 from diffquad.scenarios import SCENARIOS
 from diffquad.trajectories import TRAJECTORIES
 
@@ -39,14 +39,6 @@ def _none_or_float(text: str) -> float | None:
 _none_or_float.__name__ = "number or 'none'"  # argparse names the type in its error
 
 
-def _budget(text: str) -> float | None:
-    """--budget: env-seconds > 0, or 'none' / 'off' (no limit); 0 is refused (SearchConfig), not 'no limit'."""
-    return None if text.lower() in ("none", "off") else float(text)
-
-
-_budget.__name__ = "env-seconds or 'none'"
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = run_guard.OneLineParser(prog="train/tune_gains.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -59,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="evaluation setting (vehicle, motor noise, starting gain set, controller options)")
     p.add_argument("--method", choices=METHODS, default=D.method, help="optimiser")
     p.add_argument("--iterations", type=int, default=D.iterations, help="maximum iterations")
-    p.add_argument("--budget", type=_budget, default=D.budget, metavar="ENV_S",
+    p.add_argument("--budget", type=parse_budget, default=D.budget, metavar="ENV_S",
                    help="budget in simulated env-seconds (envs × s; backward charged as its forward-equivalent "
                         "cost); 'none' for no limit")
     p.add_argument("--batch", type=int, default=D.batch,

@@ -35,6 +35,7 @@ from diffquad.optim.tune import (
     TuneOptions,
     check,
     initial_gains,
+    parse_budget,
     run,
 )
 from diffquad.trajectories import TRAJECTORIES
@@ -61,13 +62,6 @@ def parse_point(text: str) -> dict[str, Any]:
     return {"label": f"N={n}", "robust": True, "robust_latency_steps": n}
 
 
-def _budget(text: str) -> float | None:
-    return None if text.lower() in ("none", "off") else float(text)
-
-
-_budget.__name__ = "env-seconds or 'none'"
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = run_guard.OneLineParser(prog="train/tune_pareto.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -77,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--setting", choices=tuple(SETTINGS), default=DEFAULT_SETTING, help="evaluation setting")
     p.add_argument("--trajectory", choices=TRAJECTORIES, default="random", help="training trajectory")
     p.add_argument("--seed", type=int, default=TUNE_SEED, help="tuning seed (its report stream is the evaluation's)")
-    p.add_argument("--budget", type=_budget, default=None, metavar="ENV_S",
+    p.add_argument("--budget", type=parse_budget, default=None, metavar="ENV_S",
                    help="budget per point in env-seconds ('none': the iterations alone)")
     p.add_argument("--iterations", type=int, default=DEFAULT_ITERATIONS, help="Adam iterations per point")
     p.add_argument("--batch", type=int, default=64, help="training trials per iteration")

@@ -120,6 +120,15 @@ class TuneOptions:
         return out
 
 
+def parse_budget(text: str) -> float | None:
+    """A `--budget` value: env-seconds, or 'none' / 'off' for no limit (0 is refused by `SearchConfig`, it does
+    not mean 'no limit')."""
+    return None if text.lower() in ("none", "off") else float(text)
+
+
+parse_budget.__name__ = "env-seconds or 'none'"  # argparse names the type in its error
+
+
 def check(opts: TuneOptions) -> ControllerInfo:
     """Validate names and numbers (`ValueError` naming the value and what is allowed); returns what the
     controller declares (`diffquad.control.registry.info`), looked up once for the whole run."""
@@ -291,4 +300,4 @@ def make_record(opts: TuneOptions, res: SearchResult, problem: Problem, source: 
 
 
 __all__ = ["HELDOUT_DURATION", "HELDOUT_TRIALS", "TUNE_SEED", "TuneOptions", "build_problem", "check",
-           "initial_gains", "output_paths", "run"]
+           "initial_gains", "output_paths", "parse_budget", "run"]
