@@ -21,7 +21,7 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    from policies.xadap.apg_training import APG_ITERATIONS, APG_NUM_ENVS, APG_RATE_CHANGE_OBS
+    from policies.xadap.apg_training import APG_ITERATIONS, APG_NUM_ENVS
     from policies.xadap.training import TrainConfig
 
     d = TrainConfig()
@@ -49,8 +49,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(a.threads)
     ppo = TrainConfig(iterations=a.ppo_iterations, seed=a.seed, compile_sim=a.compile_sim)
-    apg = dataclasses.replace(ppo, iterations=a.apg_iterations, num_envs=APG_NUM_ENVS, compile_sim=False,
-                              rate_change_obs=APG_RATE_CHANGE_OBS)
+    apg = dataclasses.replace(ppo, iterations=a.apg_iterations, num_envs=APG_NUM_ENVS, compile_sim=False)
     res = compare(ppo, apg, ppo_every=a.ppo_every, apg_every=a.apg_every, val_envs=a.val_envs,
                   val_steps=a.val_steps, log=lambda m: print(m, flush=True))
     out = Path(a.out)

@@ -296,7 +296,7 @@ def test_resume_past_a_truncated_checkpoint(tmp_path):
 def test_ppo_interrupt_saves_the_current_iteration_and_resume_loses_nothing(tmp_path):
     pytest.importorskip("rsl_rl")
     out = tmp_path / "run"
-    p = subprocess.Popen([sys.executable, "-u", str(ROOT / "train" / "xadap.py"), "--num_envs", "16",
+    p = subprocess.Popen([sys.executable, "-u", str(ROOT / "train" / "xadap.py"), "--algo", "ppo", "--num_envs", "16",
                           "--iterations", "100000", "--phase", "1", "--no-compile_sim", "--threads", "1",
                           "--out", str(out)], cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)

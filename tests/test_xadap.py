@@ -423,9 +423,12 @@ def test_torchrun_processes_get_their_own_gpu_and_rank_zero_alone_writes(tmp_pat
     for bad in ("cpu", "cuda:0"):
         with pytest.raises(ValueError, match=r"torchrun \(WORLD_SIZE=4\).*cuda:1"):
             distributed_device(bad, env)
+    cli = subprocess.run([sys.executable, str(ROOT / "train" / "xadap.py"), "--algo", "ppo", "--out",
+                          str(tmp_path / "cli")], capture_output=True, text=True, env={**os.environ, "WORLD_SIZE": "2"})
+    assert cli.returncode == 2 and "--device 'cpu' under torchrun" in cli.stderr
     cli = subprocess.run([sys.executable, str(ROOT / "train" / "xadap.py"), "--out", str(tmp_path / "cli")],
                          capture_output=True, text=True, env={**os.environ, "WORLD_SIZE": "2"})
-    assert cli.returncode == 2 and "--device 'cpu' under torchrun" in cli.stderr
+    assert cli.returncode == 2 and "--algo apg trains in one process" in cli.stderr  # the default: run it alone
     assert not (tmp_path / "cli").exists()
 
     cfg = TrainConfig(num_envs=16, steps_per_env=4, iterations=1, adaptation_steps=2, adaptation_envs=8,
@@ -476,7 +479,9 @@ def test_shipped_file_is_the_output_of_its_recorded_command():
     assert argv[:2] == ["python", "train/xadap.py"]
     assert len(meta["commit"]) == 40 and meta["torch"] and meta["wall_s"] > 0
     cli = load_script("train_xadap_recorded", "train/xadap.py")
-    cfg = cli.config_from_args(cli.build_parser().parse_args(argv[2:]))
+    parsed = cli.build_parser().parse_args(argv[2:])
+    cfg = cli.config_from_args(parsed)
+    assert meta["phase1"]["algo"] == parsed.algo  # trained by the algorithm the command names
     # a field newer than the file is absent from its config; the run then flew that field's RUN_FIELDS value
     from policies.xadap.training import RUN_FIELDS
 

@@ -1,10 +1,12 @@
-"""Train the xadap policy: phase 1 PPO with the privileged latent, phase 2 the adaptation module.
+"""Train the xadap policy: phase 1 with the privileged latent, phase 2 the adaptation module.
 
     python train/xadap.py                      # both phases, defaults (docs/xadap.md), into runs/xadap-<time>/
-    python train/xadap.py --phase 1 --out runs/a   # PPO only;   --phase 2 --out runs/a: adaptation only
+    python train/xadap.py --phase 1 --out runs/a   # phase 1 only;   --phase 2 --out runs/a: adaptation only
     python train/xadap.py --resume --out runs/a    # continue an interrupted run
-    python train/xadap.py --algo apg --out runs/b  # phase 1 by analytic policy gradients (SHAC-style windows)
-    torchrun --nproc_per_node=4 train/xadap.py --device cuda --out runs/a   # PPO on 4 GPUs (--num_envs each)
+    python train/xadap.py --algo ppo --out runs/b  # phase 1 by rsl-rl's PPO instead of analytic policy gradients
+    torchrun --nproc_per_node=4 train/xadap.py --algo ppo --device cuda --out runs/a   # PPO on 4 GPUs
+Phase 1 trains by analytic policy gradients through the differentiable closed loop (--algo apg, the default:
+SHAC-style windows, docs/apg.md) or by rsl-rl's PPO (--algo ppo).
 Writes DIR/xadap.pt (deployable, same format as policies/checkpoints/xadap.pt) beside the rsl-rl checkpoints
 and TensorBoard logs; --export_to FILE also writes the policy there (e.g. policies/checkpoints/xadap.pt).
 The run folder is locked while the run lives (a second run into it exits 2). Ctrl-C / SIGTERM exit 130 after
@@ -65,13 +67,22 @@ def build_parser() -> argparse.ArgumentParser:
     d = TrainConfig()
     ap = run_guard.OneLineParser(prog="train/xadap.py", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--algo", default="ppo", help="phase 1 algorithm: ppo (default) or apg")
+    ap.add_argument("--algo", default="apg", help="phase 1 algorithm: apg (analytic policy gradients, default) "
+                    "or ppo (rsl-rl's PPO)")
     ap.add_argument("--num_envs", type=int, default=None,
                     help=f"parallel envs in phase 1 (default: ppo {d.num_envs}, apg {APG_NUM_ENVS})")
     ap.add_argument("--iterations", type=int, default=None,
                     help=f"phase-1 iterations, total with --resume (default: ppo {d.iterations}, apg {APG_ITERATIONS})")
     ap.add_argument("--horizon", type=int, default=None,
                     help=f"--algo apg: periods per back-propagation window (default {APG_DEFAULTS.horizon})")
+    ap.add_argument("--rate_change_grad", type=float, default=None, metavar="F",
+                    help="--algo apg: gradient factor of the ΔΩ inputs into the state, in [0, 1] "
+                    f"(default {d.apg_rate_change_grad}: held as data)")
+    ap.add_argument("--saturation_penalty", type=float, default=None, metavar="W",
+                    help=f"--algo apg: weight of the rotor-saturation penalty in the actor loss (default "
+                    f"{d.apg_saturation_penalty}; 0: none)")
+    ap.add_argument("--rate_change_obs", action=argparse.BooleanOptionalAction, default=d.rate_change_obs,
+                    help="ΔΩ among the policy's inputs (trained and deployed; default: on)")
     ap.add_argument("--adaptation_steps", type=int, default=d.adaptation_steps, help="phase-2 env steps")
     ap.add_argument("--adaptation_envs", type=int, default=d.adaptation_envs, help="parallel envs in phase 2")
     ap.add_argument("--device", default=d.device, help="cpu, cuda, cuda:0, ...")
@@ -107,8 +118,9 @@ def algo_config(ap, a):
     world = int(os.environ.get("WORLD_SIZE", "1") or 1)
     if a.algo == "apg" and world > 1:
         ap.error(f"--algo apg trains in one process (WORLD_SIZE={world} under torchrun): run it without torchrun")
-    if a.algo == "ppo" and a.horizon is not None:
-        ap.error("--horizon is a setting of --algo apg (PPO's rollout length is fixed)")
+    for flag in ("horizon", "rate_change_grad", "saturation_penalty"):
+        if a.algo == "ppo" and getattr(a, flag) is not None:
+            ap.error(f"--{flag} is a setting of --algo apg (PPO has none)")
     if not (math.isfinite(a.heading_integral) and a.heading_integral >= 0):
         ap.error(f"--heading_integral must be a finite number >= 0 (1/s^2; 0: none), got {a.heading_integral}")
     if a.algo == "ppo":
@@ -122,16 +134,19 @@ def algo_config(ap, a):
 def config_from_args(a):
     """The `TrainConfig` of parsed arguments, --num_envs / --iterations defaulting to the --algo's (ValueError
     for a bad value)."""
-    from policies.xadap.apg_training import APG_ITERATIONS, APG_NUM_ENVS, APG_RATE_CHANGE_OBS
+    from policies.xadap.apg_training import APG_ITERATIONS, APG_NUM_ENVS
     from policies.xadap.training import TrainConfig
 
-    d, apg = TrainConfig(), getattr(a, "algo", "ppo") == "apg"
+    d, apg = TrainConfig(), a.algo == "apg"
     num_envs = a.num_envs if a.num_envs is not None else (APG_NUM_ENVS if apg else d.num_envs)
     iterations = a.iterations if a.iterations is not None else (APG_ITERATIONS if apg else d.iterations)
     return TrainConfig(num_envs=num_envs, iterations=iterations, adaptation_steps=a.adaptation_steps,
                        adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
                        motor_noise_gain=tuple(a.motor_noise_gain), wind_prob=a.wind_prob, wind_gusts=a.wind_gusts,
-                       compile_sim=a.compile_sim, rate_change_obs=APG_RATE_CHANGE_OBS if apg else d.rate_change_obs,
+                       compile_sim=a.compile_sim, rate_change_obs=a.rate_change_obs,
+                       apg_rate_change_grad=d.apg_rate_change_grad if a.rate_change_grad is None else a.rate_change_grad,
+                       apg_saturation_penalty=(d.apg_saturation_penalty if a.saturation_penalty is None
+                                               else a.saturation_penalty),
                        yaw_integral_gain=a.heading_integral, yaw_rate_reward=a.yaw_rate_reward[0],
                        yaw_rate_reward_scale=a.yaw_rate_reward[1])
 

@@ -46,13 +46,6 @@ APG_DEFAULTS = APGConfig(actor_lr=5e-3, linear_lr=True)
 #: without it the exp(−|Ω_z − Ω_z,cmd| / 0.5) term's gradient vanished once the yaw rate was off by a few rad/s,
 #: and a run could end with its heading lost
 APG_GRAD_FLOOR = 0.2
-#: `TrainConfig.rate_change_obs` of `--algo apg` runs (whether the policy observes ΔΩ)
-APG_RATE_CHANGE_OBS = False
-#: the gradient factor of the ΔΩ inputs (when the run observes them, `TrainConfig.rate_change_obs`) on its way
-#: back into the state (`rate_change_inputs`); their values and the weights' gradient on them are unchanged
-APG_RATE_CHANGE_GRAD = 0.0
-#: weight of `saturation_penalty` in the actor loss (0: none)
-APG_SATURATION_PENALTY = 0.0
 #: ΔΩ's columns in the "policy" group (`interface.policy_observation`: its last 3)
 RATE_CHANGE_COLUMNS = (OBS_DIM - 3, OBS_DIM)
 #: iterations between phase-1 checkpoints
@@ -79,8 +72,8 @@ def rate_change_inputs(factor: float):
     the state × `factor` (0: held as data; the weights' gradient on ΔΩ is kept). ΔΩ = Ω_k − Ω_k−1 over one
     10-ms period is divided by its running standard deviation in the networks' normalisers (0.13-0.33 rad/s at
     the start of a run, Ω's 3-4 rad/s): its path back into the state carries 10-30× the gain of Ω's. Held as
-    data, one seed of three learned with ΔΩ observed, all three with `saturation_penalty` besides
-    (docs/apg.md)."""
+    data (`TrainConfig.apg_rate_change_grad` 0, the default), one seed of three learned with ΔΩ observed, all
+    three with `saturation_penalty` besides (docs/apg.md)."""
     if not 0.0 <= factor <= 1.0:
         raise ValueError(f"the ΔΩ gradient factor must be in [0, 1], got {factor!r}")
     a, b = RATE_CHANGE_COLUMNS
@@ -108,12 +101,10 @@ def saturation_penalty(weight: float):
     return penalty
 
 
-def apg_inputs(cfg: TrainConfig, rate_change_grad: float | None = None):
-    """The trainer's `inputs` map of a run of `cfg`: `rate_change_inputs` when it observes ΔΩ, else None;
-    rate_change_grad None: `APG_RATE_CHANGE_GRAD`."""
-    if not cfg.rate_change_obs:
-        return None
-    return rate_change_inputs(APG_RATE_CHANGE_GRAD if rate_change_grad is None else rate_change_grad)
+def apg_inputs(cfg: TrainConfig):
+    """The trainer's `inputs` map of a run of `cfg`: `rate_change_inputs(cfg.apg_rate_change_grad)` when it
+    observes ΔΩ (`cfg.rate_change_obs`), else None."""
+    return rate_change_inputs(cfg.apg_rate_change_grad) if cfg.rate_change_obs else None
 
 
 def _networks(cfg: TrainConfig):
@@ -171,12 +162,11 @@ def _iterate(trainer: APGTrainer, runner, total: int, folder: Path, offset: int,
 
 
 def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=print,
-                     apg: APGConfig | None = None, save_interval: int = APG_SAVE_INTERVAL,
-                     rate_change_grad: float | None = None, saturation: float | None = None) -> dict:
+                     apg: APGConfig | None = None, save_interval: int = APG_SAVE_INTERVAL) -> dict:
     """APG to `cfg.iterations` total iterations of `cfg.num_envs` envs (continuing the latest checkpoint with
-    `resume`); returns the phase's numbers (as `train_phase1`'s, with the validation flight's).
-    rate_change_grad: the ΔΩ inputs' gradient factor (`rate_change_inputs`; None: `APG_RATE_CHANGE_GRAD`);
-    saturation: the weight of `saturation_penalty` (None: `APG_SATURATION_PENALTY`)."""
+    `resume`); returns the phase's numbers (as `train_phase1`'s, with the validation flight's). The ΔΩ inputs'
+    gradient factor and the saturation penalty's weight are `cfg.apg_rate_change_grad` and
+    `cfg.apg_saturation_penalty`."""
     from torch.utils.tensorboard import SummaryWriter
 
     t_begin = time.time()
@@ -200,10 +190,8 @@ def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=prin
         critic.update_normalization(obs)
 
     observe(task.observations())
-    rc = APG_RATE_CHANGE_GRAD if rate_change_grad is None else rate_change_grad
-    sat = APG_SATURATION_PENALTY if saturation is None else saturation
     trainer = APGTrainer(task, actor, critic, dataclasses.replace(apg, random_start=apg.random_start and state is None),
-                         observe=observe, inputs=apg_inputs(cfg, rc), penalty=saturation_penalty(sat))
+                         observe=observe, inputs=apg_inputs(cfg), penalty=saturation_penalty(cfg.apg_saturation_penalty))
     if state is not None:
         trainer.load_state_dict(state["trainer"])
     start, steps0 = trainer.iteration, trainer.env_steps
@@ -223,11 +211,11 @@ def train_phase1_apg(cfg: TrainConfig, out: Path, resume: bool = False, log=prin
             "env_steps": steps, "wall_s": round(wall, 1), "windows_s": round(loop, 1),
             "env_steps_per_s": round(steps / loop, 1) if loop > 0 else None,
             "num_envs": cfg.num_envs, "processes": 1, "horizon": apg.horizon, "validation": val,
-            "apg": dataclasses.asdict(apg), "rate_change_grad": rc if cfg.rate_change_obs else None,
-            "saturation_penalty": sat}
+            "apg": dataclasses.asdict(apg),
+            "rate_change_grad": cfg.apg_rate_change_grad if cfg.rate_change_obs else None,
+            "saturation_penalty": cfg.apg_saturation_penalty}
 
 
-__all__ = ["APG_DEFAULTS", "APG_GRAD_FLOOR", "APG_ITERATIONS", "APG_NUM_ENVS", "APG_RATE_CHANGE_GRAD", "APG_RATE_CHANGE_OBS",
-           "APG_SATURATION_PENALTY", "APG_SAVE_INTERVAL", "RATE_CHANGE_COLUMNS", "VALIDATION_ENVS", "VALIDATION_STEPS",
+__all__ = ["APG_DEFAULTS", "APG_GRAD_FLOOR", "APG_ITERATIONS", "APG_NUM_ENVS", "APG_SAVE_INTERVAL", "RATE_CHANGE_COLUMNS", "VALIDATION_ENVS", "VALIDATION_STEPS",
            "apg_inputs", "rate_change_inputs", "saturation_penalty", "train_phase1_apg", "training_task_config",
            "validation_task"]

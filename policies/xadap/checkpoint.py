@@ -57,6 +57,24 @@ def save_policy(path: str | os.PathLike, policy: XAdapPolicy, outer: TiltPriorit
     return path
 
 
+def provenance(command: str | None) -> dict:
+    """What DIR/xadap.pt's meta records of how it was made: the command, the commit (with "+dirty" when the
+    tree had changes; None outside a git checkout) and torch's version."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent.parent
+    commit = None
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        if rev.returncode == 0:
+            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                                   capture_output=True, text=True, timeout=10).stdout.strip()
+            commit = rev.stdout.strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {"command": command, "commit": commit, "torch": str(torch.__version__)}
+
+
 def deployment_settings(blob: dict[str, Any]) -> dict[str, Any]:
     """The deployment settings of a loaded file, as `save_policy` keywords: latent_every, command_every,
     accel_cutoff_hz, rate_change (absent: True)."""
@@ -122,4 +140,4 @@ def load_policy(path: str | os.PathLike | None = None) -> tuple[XAdapPolicy, Til
     return policy, outer, blob
 
 
-__all__ = ["DEFAULT_CHECKPOINT", "FORMAT", "VERSION", "deployment_settings", "load_policy", "save_policy"]
+__all__ = ["DEFAULT_CHECKPOINT", "FORMAT", "VERSION", "deployment_settings", "load_policy", "provenance", "save_policy"]

@@ -22,7 +22,6 @@ from diffquad.envs.task import QuadTask
 from diffquad.optim.apg import APGConfig, APGTrainer, validate
 from policies.xadap.apg_training import (
     APG_DEFAULTS,
-    APG_SATURATION_PENALTY,
     _networks,
     apg_inputs,
     saturation_penalty,
@@ -77,7 +76,7 @@ def apg_curve(cfg: TrainConfig, apg: APGConfig, every: int, val_task_fn, val_ste
     t0 = time.time()
     observe(task.observations())
     trainer = APGTrainer(task, actor, critic, apg, observe=observe, inputs=apg_inputs(cfg),
-                         penalty=saturation_penalty(APG_SATURATION_PENALTY))
+                         penalty=saturation_penalty(cfg.apg_saturation_penalty))
     wall += time.time() - t0
     while trainer.iteration < cfg.iterations:
         t0 = time.time()

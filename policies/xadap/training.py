@@ -32,7 +32,7 @@ from diffquad.envs.randomization import DisturbanceMix
 from diffquad.envs.task import QuadTask, RewardWeights, TaskConfig
 from diffquad.evaluation import run_guard
 from diffquad.evaluation.results import atomic_write_text
-from policies.xadap.checkpoint import save_policy
+from policies.xadap.checkpoint import provenance, save_policy
 from policies.xadap.outer_loop import TiltPrioritizedLoop
 from policies.xadap.runner_files import atomic_runner_save, latest_runner_checkpoint, load_latest, runner_checkpoints
 from policies.xadap.step import CommandConfig, task_spec
@@ -75,9 +75,16 @@ class TrainConfig:
     #: off by default: with a fresh compile cache its first iterations cost 14-180 s each on 2 loaded cores
     #: (docs/benchmarks.md), more than it saves over a 400-iteration run
     compile_sim: bool = False
-    #: ΔΩ among the policy's inputs (`CommandConfig.rate_change`): PPO learns from it what rate damping patched;
-    #: `--algo apg` reads `apg_training.APG_RATE_CHANGE_OBS` instead (False: held at 0; docs/apg.md)
+    #: ΔΩ among the policy's inputs (`CommandConfig.rate_change`; both algorithms): the policy learns from it to
+    #: damp its own attitude on slow motors (what a deployed rate damping patched)
     rate_change_obs: bool = True
+    #: `--algo apg` only: the gradient factor of the ΔΩ inputs on their way back into the state
+    #: (`apg_training.rate_change_inputs`; 0: held as data, their values and the weights' gradient unchanged)
+    apg_rate_change_grad: float = 0.0
+    #: `--algo apg` only: the weight of `apg_training.saturation_penalty` in the actor loss (0: none). With ΔΩ
+    #: observed, its state gradient held and this weight 1, all three seeds learned on the "apg-validation"
+    #: stream (docs/apg.md); PPO ignores both fields
+    apg_saturation_penalty: float = 1.0
     #: PPO's passes over each iteration's rollout and the mini-batches per pass (3 epochs: the update ≈ half of
     #: 5's cost; the mini-batch count barely changes it)
     learning_epochs: int = 3
@@ -106,6 +113,11 @@ class TrainConfig:
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 <= v < float("inf")) or (
                     name.endswith("scale") and v == 0):
                 raise ValueError(f"{name} must be a number ≥ 0 (the scale > 0), got {v!r}")
+        g, w = self.apg_rate_change_grad, self.apg_saturation_penalty
+        if isinstance(g, bool) or not (isinstance(g, (int, float)) and 0.0 <= g <= 1.0):
+            raise ValueError(f"apg_rate_change_grad must be a number in [0, 1], got {g!r}")
+        if isinstance(w, bool) or not (isinstance(w, (int, float)) and 0.0 <= w < float("inf")):
+            raise ValueError(f"apg_saturation_penalty must be a finite number ≥ 0, got {w!r}")
         if self.wind_gusts and not self.wind_prob > 0:
             raise ValueError(f"wind_gusts gives the training's wind gusts, but wind_prob is {self.wind_prob!r}: "
                              "no episode has wind (give wind_prob > 0, e.g. --wind_prob 0.3)")
@@ -132,7 +144,8 @@ class TrainConfig:
 #: network shapes and the task; a field the summary lacks (a run older than the field) has the value given here
 RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "motor_noise_gain": (1.0, 1.0),
               "wind_prob": 0.0, "wind_gusts": False, "rate_change_obs": True, "yaw_integral_gain": 0.0,
-              "yaw_rate_reward": RewardWeights.yaw_rate, "yaw_rate_reward_scale": RewardWeights.yaw_rate_scale}
+              "yaw_rate_reward": RewardWeights.yaw_rate, "yaw_rate_reward_scale": RewardWeights.yaw_rate_scale,
+              "apg_rate_change_grad": 0.0, "apg_saturation_penalty": 0.0}
 
 
 def continued_config(cfg: TrainConfig, saved: dict) -> TrainConfig:
@@ -396,24 +409,6 @@ def save_deployable(path: Path, policy, cfg: TrainConfig, meta: dict) -> Path:
     c = cfg.commands()
     return save_policy(path, policy, cfg.outer_loop(), TaskConfig().dt, meta, cfg.latent_every, c.command_every,
                        c.accel_cutoff_hz, c.rate_change)
-
-
-def provenance(command: str | None) -> dict:
-    """What DIR/xadap.pt's meta records of how it was made: the command, the commit (with "+dirty" when the
-    tree had changes; None outside a git checkout) and torch's version."""
-    import subprocess
-
-    root = Path(__file__).resolve().parent.parent.parent
-    commit = None
-    try:
-        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
-        if rev.returncode == 0:
-            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                                   capture_output=True, text=True, timeout=10).stdout.strip()
-            commit = rev.stdout.strip() + ("+dirty" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return {"command": command, "commit": commit, "torch": str(torch.__version__)}
 
 
 def _run_summary(summary_file: Path, cfg: TrainConfig, phases, resume: bool, algo: str, log):
