@@ -48,8 +48,8 @@ def test_training_task_and_controller_give_identical_observations_histories_and_
         assert torch.equal(o.yaw_integral, task.observer.outer.yaw_integral)
         assert torch.equal(o.filter.state, task.observer.outer.filter.state)
         hist = obs["history"].view(B, H, OBS_DIM)
-        ring, pos = ctrl.step.ring, ctrl.step.pos
-        assert torch.equal(ring[:, pos:pos + H], pol.embed(hist))  # the controller keeps the embedded history
+        window = ctrl.step.window().transpose(1, 2)  # the controller keeps the embedded history
+        assert torch.equal(window, pol.embed(hist))
         with torch.no_grad():
             if k % every == 0:
                 z = pol.latent(hist)

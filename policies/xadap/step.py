@@ -11,7 +11,7 @@ Per control period:
      its policy input.
   2. `XAdapStep` (an `nn.Module`, TorchScript-compatible: it is what `export_torchscript` scripts): the
      history (the adaptation encoder's per-step
-     embeddings, each observation embedded once, in a ring buffer of twice the history length), the latent
+     embeddings, each observation embedded once, in a ring buffer of the history length), the latent
      refreshed every `latent_every` calls (the whole batch together) and held between, the head and the action
      mix → per-rotor actions a ∈ [−1, 1] (deterministic). ω = ω_max sqrt((a + 1)/2) gives rotor speeds
      (`diffquad.envs.task.action_to_rotor_speeds`).
@@ -120,9 +120,9 @@ class XAdapStep(nn.Module):
         self.history_len = policy.history
         self.latent_every = latent_every
         self.obs_dim = OBS_DIM
-        # ring [B, 2H, C]: slot i and i + H hold the same step, so the window (oldest first) is the view
-        # [:, pos : pos + H], with pos the slot the next step overwrites (time-major per env)
-        self.ring = torch.zeros(0, 2 * policy.history, policy.channels)
+        # ring [B, C, H], channel-major (the adaptation encoder's Conv1d layout): slot pos is the one the next
+        # step overwrites, so the window oldest first is slots pos … H−1 then 0 … pos−1 (`window`)
+        self.ring = torch.zeros(0, policy.channels, policy.history)
         self.empty = torch.zeros(policy.channels)
         self.pos = 0
         self.calls = 0
@@ -132,32 +132,35 @@ class XAdapStep(nn.Module):
     @torch.jit.export
     def reset(self, mask: Optional[Tensor] = None) -> None:
         if mask is None:
-            self.ring = torch.zeros(0, 2 * self.history_len, self.ring.shape[2])
+            self.ring = torch.zeros(0, self.ring.shape[1], self.history_len)
             self.calls = 0
             return
         if self.ring.shape[0] == mask.shape[0]:
-            self.ring = torch.where(mask[:, None, None], self.empty[None, None, :], self.ring)
+            self.ring = torch.where(mask[:, None, None], self.empty[None, :, None], self.ring)
+
+    @torch.jit.export
+    def window(self) -> Tensor:
+        """The embedded history [B, C, H], oldest step first (a copy)."""
+        pos = self.pos
+        return torch.cat((self.ring[:, :, pos:], self.ring[:, :, :pos]), 2)
 
     def forward(self, obs: Tensor) -> Tensor:
         B, H = obs.shape[0], self.history_len
         if self.ring.shape[0] != B or self.ring.dtype != obs.dtype or self.ring.device != obs.device:
             # the embedding of a zero observation: what an empty history slot holds
             self.empty = self.policy.embed(torch.zeros(1, self.obs_dim, dtype=obs.dtype, device=obs.device))[0]
-            self.ring = self.empty[None, None, :].expand(B, 2 * H, self.empty.shape[0]).contiguous()
+            self.ring = self.empty[None, :, None].expand(B, self.empty.shape[0], H).contiguous()
             self.pos = 0
             self.calls = 0
         e = self.policy.embed(obs)
         pos = self.pos
         if e.requires_grad or self.ring.requires_grad:  # out of place: autograd keeps every step's window
-            slots = torch.tensor([pos, pos + H], device=obs.device)
-            self.ring = self.ring.index_copy(1, slots, e[:, None, :].expand(B, 2, e.shape[1]))
+            self.ring = self.ring.index_copy(2, torch.tensor([pos], device=obs.device), e[:, :, None])
         else:
-            self.ring[:, pos] = e
-            self.ring[:, pos + H] = e
-        self.pos = pos = (pos + 1) % H
-        if self.calls % self.latent_every == 0:
-            # the vehicle estimate from the last H steps, oldest first
-            self.z = self.policy.adaptation.from_embedded(self.ring[:, pos:pos + H].transpose(1, 2))
+            self.ring[:, :, pos] = e
+        self.pos = (pos + 1) % H
+        if self.calls % self.latent_every == 0:  # the vehicle estimate from the last H steps
+            self.z = self.policy.adaptation.from_embedded(self.window())
         self.calls += 1
         self.u = self.policy.output(obs, self.z)
         return apply_mix(self.u, self.policy.mix)
