@@ -27,6 +27,26 @@ LATENT_DIM = 8
 NORM_EPS = 1e-2
 
 
+class TanhMLP(nn.Sequential):
+    """`nn.Sequential` of `nn.Linear` and `nn.Tanh` layers (the same parameters and state-dict keys) whose tanh
+    runs in place on the linear layer's fresh output when no gradient is asked for (deployment): the same
+    values, one [B, width] allocation less per layer."""
+
+    def __init__(self, *layers: nn.Module) -> None:
+        super().__init__(*layers)
+        if isinstance(layers[0], nn.Tanh) or not all(isinstance(m, (nn.Linear, nn.Tanh)) for m in layers):
+            raise ValueError("TanhMLP takes Linear and Tanh layers, a Linear first")
+        self.tanh_at: list[bool] = [isinstance(m, nn.Tanh) for m in layers]
+
+    def forward(self, x: Tensor) -> Tensor:
+        for i, m in enumerate(self):
+            if self.tanh_at[i] and not x.requires_grad:
+                x = x.tanh_()  # x is the previous Linear's output, used nowhere else
+            else:
+                x = m(x)
+        return x
+
+
 def mlp(sizes: list[int], out_tanh: bool = False) -> nn.Sequential:
     """Linear layers with tanh between them (and after the last one if `out_tanh`)."""
     layers: list[nn.Module] = []
@@ -34,7 +54,7 @@ def mlp(sizes: list[int], out_tanh: bool = False) -> nn.Sequential:
         layers.append(nn.Linear(sizes[i], sizes[i + 1]))
         if i < len(sizes) - 2 or out_tanh:
             layers.append(nn.Tanh())
-    return nn.Sequential(*layers)
+    return TanhMLP(*layers)
 
 
 def state_encoder(hidden: tuple[int, ...] = (128, 128)) -> nn.Sequential:
@@ -67,7 +87,7 @@ class AdaptationEncoder(nn.Module):
         if history < 8 or length < 1:
             raise ValueError(f"history must be ≥ 40 steps for the conv stack, got {history}")
         self.history = history
-        self.embed = nn.Sequential(nn.Linear(OBS_DIM, channels), nn.Tanh())
+        self.embed = TanhMLP(nn.Linear(OBS_DIM, channels), nn.Tanh())
         self.conv = nn.Sequential(
             nn.Conv1d(channels, channels, 8, stride=4), nn.LeakyReLU(),
             nn.Conv1d(channels, channels, 5, stride=1), nn.LeakyReLU(),
@@ -114,5 +134,5 @@ class XAdapPolicy(nn.Module):
         return apply_mix(self.output(obs, self.latent(hist)), self.mix)
 
 
-__all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "XAdapPolicy", "mlp",
+__all__ = ["LATENT_DIM", "AdaptationEncoder", "Normalizer", "TanhMLP", "XAdapPolicy", "mlp",
            "priv_encoder", "state_encoder"]
