@@ -132,7 +132,7 @@ def test_table_ii_clean_column(cli, tmp_path, capsys):
 
 #: docs/reproduction.md, the shipped xadap's line under Table II: setting → (RMSE mean m, RMSE std m, heading
 #: mean deg, heading std deg) of 100 trials (`python eval/run.py [--setting clean] --controller xadap`)
-TABLE_II_XADAP = {"paper": (0.025, 0.0030, 3.13, 0.670), "clean": (0.070, 0.0154, 7.03, 2.295)}
+TABLE_II_XADAP = {"paper": (0.010, 0.0025, 0.52, 0.179), "clean": (0.028, 0.0052, 1.68, 0.777)}
 
 
 @pytest.mark.parametrize("setting", list(TABLE_II_XADAP))

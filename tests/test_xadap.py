@@ -220,7 +220,7 @@ def test_short_training_raises_the_mean_reward():
                                                             ("aqb_quad", "circle", 0.08), ("large_quad", "circle", 0.1)])
 def test_shipped_checkpoint_flies_hover_and_circle(vehicle, trajectory, rmse_max):
     """Measured with the shipped file (2 m circle at 0.2 Hz from rest, no ramp; worst of the 4 envs): hover
-    0.022 m (large_quad) and 0.021 m (aqb_quad), circle 0.059 m on the paper's vehicle, 0.077 m on large_quad."""
+    0.008 m (large_quad) and 0.006 m (aqb_quad), circle 0.023 m on the paper's vehicle, 0.028 m on large_quad."""
     B = 4
     p = QuadParams.preset(vehicle, batch=B)
     ctrl = make_controller("xadap")
@@ -448,7 +448,7 @@ def test_torchrun_processes_get_their_own_gpu_and_rank_zero_alone_writes(tmp_pat
 def test_shipped_checkpoint_flies_the_paper_simulators_crazyflie_circle_under_its_motor_noise():
     """The Crazyflie of the paper's simulator (5-ms motors) under that file's 100 rad/s motor noise, clipped to
     the motor range, circle: the shipped file stays within 0.15 m of the reference and its worst RMSE over these
-    4 envs measured 0.073 m (geo: 0.256 m in 100 trials of `eval/run.py --vehicle aqb_crazyflie --trajectory
+    4 envs measured 0.081 m (geo: 0.256 m in 100 trials of `eval/run.py --vehicle aqb_crazyflie --trajectory
     circle --motor_noise 100`, docs/xadap.md)."""
     from diffquad.core.disturbance import Disturbances
 
