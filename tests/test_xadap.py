@@ -424,10 +424,11 @@ def test_torchrun_processes_get_their_own_gpu_and_rank_zero_alone_writes(tmp_pat
         with pytest.raises(ValueError, match=r"torchrun \(WORLD_SIZE=4\).*cuda:1"):
             distributed_device(bad, env)
     cli = subprocess.run([sys.executable, str(ROOT / "train" / "xadap.py"), "--algo", "ppo", "--out",
-                          str(tmp_path / "cli")], capture_output=True, text=True, env={**os.environ, "WORLD_SIZE": "2"})
+                          str(tmp_path / "cli")], capture_output=True, text=True, env={**os.environ, "WORLD_SIZE": "2"},
+                         check=False)
     assert cli.returncode == 2 and "--device 'cpu' under torchrun" in cli.stderr
     cli = subprocess.run([sys.executable, str(ROOT / "train" / "xadap.py"), "--out", str(tmp_path / "cli")],
-                         capture_output=True, text=True, env={**os.environ, "WORLD_SIZE": "2"})
+                         capture_output=True, text=True, env={**os.environ, "WORLD_SIZE": "2"}, check=False)
     assert cli.returncode == 2 and "--algo apg trains in one process" in cli.stderr  # the default: run it alone
     assert not (tmp_path / "cli").exists()
 

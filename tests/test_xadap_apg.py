@@ -198,7 +198,9 @@ def test_the_default_recipe_is_apg_with_dOmega_observed_and_the_saturation_penal
     from policies.xadap.training import TrainConfig, train
 
     cli = load_script("train_xadap_recipe", "train/xadap.py")
-    args = lambda *argv: cli.build_parser().parse_args(list(argv))  # noqa: E731
+    def args(*argv):
+        return cli.build_parser().parse_args(list(argv))
+
     cfg, d = cli.config_from_args(args()), TrainConfig()
     assert args().algo == "apg" and cli.algo_config(cli.build_parser(), args()) is not None
     assert (cfg.num_envs, cfg.iterations) == (APG_NUM_ENVS, APG_ITERATIONS)
@@ -209,9 +211,9 @@ def test_the_default_recipe_is_apg_with_dOmega_observed_and_the_saturation_penal
     assert cli.algo_config(cli.build_parser(), args("--algo", "ppo")) is None
     c = cli.config_from_args(args("--saturation_penalty", "0.5", "--rate_change_grad", "0.25", "--no-rate_change_obs"))
     assert (c.apg_saturation_penalty, c.apg_rate_change_grad, c.rate_change_obs) == (0.5, 0.25, False)
-    small = dict(num_envs=8, adaptation_envs=8, adaptation_batch=4, adaptation_steps=2, seed=4, compile_sim=False,
-                 apg_saturation_penalty=0.5)
-    s = train(TrainConfig(iterations=1, **small), tmp_path, log=quiet, algo="apg", apg=APGConfig(horizon=4))
+    cfg = TrainConfig(num_envs=8, iterations=1, adaptation_envs=8, adaptation_batch=4, adaptation_steps=2, seed=4,
+                      compile_sim=False, apg_saturation_penalty=0.5)
+    s = train(cfg, tmp_path, log=quiet, algo="apg", apg=APGConfig(horizon=4))
     assert (s["phase1"]["saturation_penalty"], s["phase1"]["rate_change_grad"]) == (0.5, 0.0)
     _, _, blob = load_policy(tmp_path / "xadap.pt")
     assert blob["meta"]["config"]["apg_saturation_penalty"] == 0.5 and blob["rate_change"] is True

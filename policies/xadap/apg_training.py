@@ -118,7 +118,7 @@ def _resume_state(runner, folder: Path, log) -> dict:
     last = load_latest(runner, folder, log)
     saved = torch.load(last, map_location="cpu", weights_only=False)
     if "apg" not in saved:
-        raise ValueError(f"{str(last)!r} was written by PPO, not --algo apg: continue that run without --algo apg")
+        raise ValueError(f"{str(last)!r} was written by PPO, not --algo apg: continue that run with --algo ppo")
     log(f"phase 1 (apg): resumed {last.name} at iteration {saved['apg']['trainer']['iteration']}")
     return saved["apg"]
 

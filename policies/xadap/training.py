@@ -1,4 +1,5 @@
-"""Training of xadap: phase 1 PPO with the privileged latent (rsl-rl), phase 2 the adaptation module.
+"""Training of xadap: phase 1 with the privileged latent (rsl-rl's PPO here; by analytic policy gradients, the
+CLI's default, in `policies.xadap.apg_training`), phase 2 the adaptation module.
 
 Layout of an output folder DIR:
   DIR/phase1/   rsl-rl runner checkpoints `model_<it>.pt` and TensorBoard logs (reward terms as
@@ -43,7 +44,8 @@ HOVER_ACTION_GUESS = -0.4
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Defaults of `python train/xadap.py` (the documented reproduce command uses them)."""
+    """Defaults of `python train/xadap.py` (the documented reproduce command uses them); `num_envs` and
+    `iterations` are `--algo ppo`'s (the CLI's default `--algo apg` takes `apg_training.APG_NUM_ENVS`, `APG_ITERATIONS`)."""
 
     num_envs: int = 1024
     #: with 3 PPO epochs a phase-1 iteration costs ≈ 1.0 s at 1024 envs on 2 cores (docs/benchmarks.md), so the
