@@ -156,7 +156,7 @@ def test_aoti_artifact_is_built_once_then_loaded_without_tracing(tmp_path, monke
     for build in (True, False):
         if not build:
             artifact._loaded.clear()
-            monkeypatch.setattr(pg, "trace", lambda *a: pytest.fail("traced again"))
+            monkeypatch.setattr(pg, "trace", lambda *a, **k: pytest.fail("traced again"))
         sim, ctrl, traj, p = _setup()
         with warnings.catch_warnings():
             warnings.simplefilter("error", RuntimeWarning)

@@ -70,10 +70,22 @@ def _packages(walked: sl.Slots) -> list[str]:
 def key_parts(roots: dict, specs: list) -> dict:
     """What the artifact of these objects depends on (see the module docstring)."""
     walked = sl.walk(roots)
-    sig = [x for x in walked.signature() if x[0] != sl._show(pg._STEPS)]
+    batch = roots["sim"].batch_size
+    comp = scalarizes(batch)
+    how = "batch" if comp else "row"
+    sig = [x for x in walked.signature(lambda t: pg.arrange(t, batch, how)) if x[0] != sl._show(pg._STEPS)]
     return {"torch": torch.__version__, "python": sys.version.split()[0], "machine": platform.machine(),
             "code": {n: _package_hash(n) for n in _packages(walked)},
-            "objects": sig, "draws": [[f, _json_path(p), list(s), d] for f, p, s, d in specs]}
+            "objects": sig, "draws": [[f, _json_path(p), list(s), d] for f, p, s, d in specs],
+            "scalarized": comp}
+
+
+def scalarizes(batch: int) -> bool:
+    """Whether the artifact of a batch of `batch` envs is built on per-env components
+    (`diffquad.evaluation.scalarize`): above `MIN_BATCH` envs, unless $DIFFQUAD_AOTI_SCALARIZE is "0"."""
+    from diffquad.evaluation.scalarize import MIN_BATCH
+
+    return batch > MIN_BATCH and os.environ.get("DIFFQUAD_AOTI_SCALARIZE", "1") != "0"
 
 
 def key_of(parts: dict) -> str:
@@ -95,7 +107,7 @@ def _build(roots: dict, specs: list, key: str, parts: dict) -> tuple[pg.Layout, 
     import torch._inductor  # only a build needs inductor (and dynamo, which it imports)
 
     t0 = time.perf_counter()
-    ep, layout, _ = pg.trace(roots, specs)
+    ep, layout, _ = pg.trace(roots, specs, scalarize=parts["scalarized"])
     t1 = time.perf_counter()
     d = cache_dir()
     d.mkdir(parents=True, exist_ok=True)

@@ -42,16 +42,38 @@ class Layout:
     inputs: the number of unique tensor inputs (then one input per draw); draws: (function name, generator
     path or None, size, dtype) per `torch.randn` / `torch.rand` call; outputs[k]: the unique input that output k + 1 replaces (output 0 is
     the command); aliases: (unique input, source input) for a tensor replaced by another input's value;
-    ref: the unique inputs of the reference, in `walk` order."""
+    ref: the unique inputs of the reference, in `walk` order; arrangement: the inputs' memory layout
+    ("row" or "batch": `arrange`)."""
 
     inputs: int
     draws: list
     outputs: list
     aliases: list
     ref: list
+    arrangement: str = "row"
 
     def to_json(self) -> dict:
         return asdict(self)
+
+
+def batch_major(t: Tensor, batch: int) -> Tensor:
+    """`t` stored with its first dimension of size `batch` fastest (the others in their order): a [B,3] field
+    as three contiguous rows of B values, the layout the component-wise graph (`scalarize`) reads and writes
+    with contiguous vector loads. A copy unless `t` is laid out so already; a tensor without a batch
+    dimension is made contiguous."""
+    if t.dim() < 2 or batch not in t.shape:
+        return t.contiguous()
+    d = t.shape.index(batch)
+    order = [i for i in range(t.dim()) if i != d] + [d]
+    moved = t.permute(order)
+    if moved.is_contiguous():
+        return t
+    return moved.contiguous().permute([order.index(i) for i in range(t.dim())])
+
+
+def arrange(t: Tensor, batch: int, arrangement: str) -> Tensor:
+    """`t` in the graph's input layout: "batch" (`batch_major`) or "row" (contiguous)."""
+    return batch_major(t, batch) if arrangement == "batch" else t.contiguous()
 
 
 def roots_of(sim, controller, alloc: Allocator, ref, noise, generator) -> dict:
@@ -126,7 +148,8 @@ def generator_paths(roots: dict, walked: sl.Slots) -> dict[int, sl.Path]:
 
 
 # ---------------------------------------------------------------------- tracing
-def _layout_of(before: sl.Slots, after: sl.Slots, placeholders: list, ref_inputs: list, specs) -> tuple:
+def _layout_of(before: sl.Slots, after: sl.Slots, placeholders: list, ref_inputs: list, specs,
+               arrangement: str) -> tuple:
     """(Layout, new output tensors) from the slots before and after a traced period."""
     pos = {id(t): u for u, t in enumerate(placeholders)}
     new_of: dict[int, object] = {}
@@ -144,7 +167,7 @@ def _layout_of(before: sl.Slots, after: sl.Slots, placeholders: list, ref_inputs
         else:
             outputs.append(u)
             tensors.append(t)
-    return Layout(len(placeholders), [list(s) for s in specs], outputs, aliases, ref_inputs), tensors
+    return Layout(len(placeholders), [list(s) for s in specs], outputs, aliases, ref_inputs, arrangement), tensors
 
 
 def _values(s: sl.Slots) -> list:
@@ -173,9 +196,12 @@ class _Period(torch.nn.Module):
         return self.fn(*flat)
 
 
-def trace(roots: dict, specs: list):
+def trace(roots: dict, specs: list, scalarize: bool = False):
     """Export one period of `roots` (after an eager one has run: lazy set-up done, `specs` recorded) →
-    (`torch.export.ExportedProgram`, `Layout`, example inputs). The objects are left as they were."""
+    (`torch.export.ExportedProgram`, `Layout`, example inputs). The objects are left as they were.
+    scalarize: export it once more as `diffquad.evaluation.scalarize.scalarized` runs it, on per-env
+    components (the form inductor's CPU loops vectorise along the batch; for batches above
+    `scalarize.MIN_BATCH`, where no other dimension has the batch's size)."""
     sim = roots["sim"]
     before = sl.walk(roots)
     if any(t.requires_grad for t in before.tensors):
@@ -192,12 +218,13 @@ def trace(roots: dict, specs: list):
             cmd = one_period(roots)
         after = sl.walk(roots)
         _check_same_structure(before, after)
-        got["layout"], tensors = _layout_of(before, after, placeholders, ref_inputs, specs)
+        got["layout"], tensors = _layout_of(before, after, placeholders, ref_inputs, specs, how)
         return (cmd, *tensors)
 
     # the example draws are zeros: drawing them would advance the flight's generators
-    example = [t.contiguous() for t in before.tensors] + [
-        torch.zeros(size, dtype=_dtype(dtype), device=sim.device) for _, _, size, dtype in specs]
+    how, B = ("batch" if scalarize else "row"), sim.batch_size
+    example = [arrange(t, B, how) for t in before.tensors] + [
+        arrange(torch.zeros(size, dtype=_dtype(dtype), device=sim.device), B, how) for _, _, size, dtype in specs]
     try:
         ep = torch.export.export(_Period(fn), tuple(example), strict=False)
     except NotCapturable:
@@ -209,7 +236,19 @@ def trace(roots: dict, specs: list):
         _put_back(roots, before)
     _check_no_random_ops(ep)
     _check_constants(ep)
+    if scalarize:
+        ep = _rescalarized(ep, sim.batch_size, example)
     return ep, got["layout"], example
+
+
+def _rescalarized(ep, batch: int, example: list):
+    from diffquad.evaluation.scalarize import scalarized
+
+    try:
+        return torch.export.export(_Period(scalarized(ep.module(), batch)), tuple(example), strict=False)
+    except Exception as e:  # noqa: BLE001 - an op the rewrite gets wrong: say which
+        first = (str(e).strip().splitlines() or [""])[0][:300]
+        raise NotCapturable(f"the component-wise period failed to export ({type(e).__name__}: {first})") from e
 
 
 def _put_back(roots: dict, before: sl.Slots) -> None:
@@ -255,7 +294,8 @@ class Runner:
         if len(walked.tensors) != layout.inputs:
             raise NotCapturable(f"the flight holds {len(walked.tensors)} tensors, the graph takes {layout.inputs}")
         self.roots, self.layout, self.fn = roots, layout, fn
-        self.cur = [t.contiguous() for t in walked.tensors]
+        self.batch = roots["sim"].batch_size
+        self.cur = [self._arranged(t) for t in walked.tensors]
         self.paths_of: dict[int, list] = {}
         for p, u in zip(walked.paths, walked.index):
             self.paths_of.setdefault(u, []).append(p)
@@ -266,16 +306,19 @@ class Runner:
         """One period with the reference `ref` (a `FlatRef` like the traced one) → the command [B,4]."""
         lay, cur = self.layout, self.cur
         for u, v in zip(lay.ref, sl.walk({"ref": ref}).tensors_per_path()):
-            cur[u] = v.contiguous()
-        outs = self.fn([*cur, *draw(self.roots, lay.draws, self.device)])
+            cur[u] = self._arranged(v)
+        outs = self.fn([*cur, *map(self._arranged, draw(self.roots, lay.draws, self.device))])
         new = list(cur)
         for u, src in lay.aliases:
             new[u] = cur[src]
         for u, t in zip(lay.outputs, outs[1:]):
-            new[u] = t.contiguous()
+            new[u] = self._arranged(t)
         self.cur = new
         for u in self.changed:
             for p in self.paths_of[u]:
                 sl.put(self.roots, p, new[u])
         self.roots["sim"].steps += 1
         return outs[0]
+
+    def _arranged(self, t: Tensor) -> Tensor:
+        return arrange(t, self.batch, self.layout.arrangement)

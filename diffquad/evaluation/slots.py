@@ -40,10 +40,13 @@ class Slots:
         """The tensor at each path, in `paths` order."""
         return [self.tensors[u] for u in self.index]
 
-    def signature(self) -> list:
+    def signature(self, arranged=None) -> list:
         """What fixes the traced graph besides the code: the structure, which path holds which unique tensor,
-        and each tensor's shape, strides, dtype, device and whether it requires grad."""
-        metas = [(tuple(t.shape), t.stride(), str(t.dtype), str(t.device), t.requires_grad) for t in self.tensors]
+        and each tensor's shape, strides, dtype, device and whether it requires grad (the strides of
+        `arranged(t)`, the tensor as the graph takes it, where given)."""
+        strides = [(t if arranged is None else arranged(t)).stride() for t in self.tensors]
+        metas = [(tuple(t.shape), st, str(t.dtype), str(t.device), t.requires_grad)
+                 for t, st in zip(self.tensors, strides)]
         return [[_show(p), s] for p, s in self.structure] + [[_show(p), j] for p, j in zip(self.paths, self.index)] \
             + [list(map(str, m)) for m in metas]
 

@@ -1,0 +1,566 @@
+"""The exported period rewritten on per-env component vectors: every [B, 3], [B, 4], [B, 3, 3] field as 3, 4
+or 9 tensors of shape [B].
+
+Inductor's CPU backend vectorises a loop along its innermost contiguous dimension: for the period's [B, 3]
+and [B, 4] fields that is a dimension of 3 or 4, so each AVX2 vector of 8 lanes is a third to a half full
+and its loads go through a masked scalar copy, and the hundreds of small buffers between the fused loops
+each sweep memory. Written on [B] components, the whole period is one iteration space: inductor fuses it
+into few loops along the batch, 8 envs per vector, with contiguous loads.
+
+`scalarized(gm, batch)` returns a function of the same flat inputs as the exported module `gm` (`torch.
+export`'s `ExportedProgram.module()`) with the same outputs, that runs `gm`'s graph node by node on
+components (`Comp`: an object array of [B] tensors over the non-batch dimensions of a tensor whose first
+dimension is the batch): selects, slices, views, stacks and concatenations rearrange the array, pointwise
+ops and reductions over non-batch dimensions act component by component, small matrix products become
+explicit sums. Any other op (one that mixes envs, a gather along the batch, a tensor whose batch dimension
+is not the first) gets its inputs stacked back into tensors and runs as it is; its result is split again.
+The values are those of the graph up to float32 round-off (sums of 3 or 4 terms in a fixed order). Tracing
+the returned function with `torch.export` gives the graph that `diffquad.evaluation.artifact` compiles.
+"""
+
+from __future__ import annotations
+
+import operator
+
+import numpy as np
+import torch
+from torch import Tensor
+
+aten = torch.ops.aten
+_MAX_COMPONENTS = 64  # a field with more components per env stays a tensor
+#: the smallest batch rewritten (+1): a batch dimension is told from the others by its size, so it must not
+#: equal any other dimension of the period's tensors (state 17, rotors 4, ...)
+MIN_BATCH = 64
+
+
+class Comp:
+    """A tensor [B, *inner] as an object array of shape `inner` whose items are [B] tensors (or 0-d tensors,
+    constant over the batch); `dtype` of the items."""
+
+    __slots__ = ("arr", "batch")
+
+    def __init__(self, arr: np.ndarray, batch: int) -> None:
+        self.arr, self.batch = arr, batch
+
+    @property
+    def inner(self) -> tuple:
+        return self.arr.shape
+
+    def tensor(self) -> Tensor:
+        """The components stacked back into one [B, *inner] tensor, stored batch-major (`period_graph.
+        batch_major`: each component a contiguous row of B values, written with contiguous stores)."""
+        B, inner = self.batch, self.arr.shape
+        items = [x.expand(B) for x in self.arr.reshape(-1)]
+        if not inner:
+            return items[0]
+        rows = torch.stack(items, 0).reshape(*inner, B)
+        return rows.permute(len(inner), *range(len(inner)))
+
+
+def _obj(items, shape) -> np.ndarray:
+    a = np.empty(len(items), dtype=object)
+    for i, x in enumerate(items):
+        a[i] = x
+    return a.reshape(shape)
+
+
+def split(t: Tensor, batch: int) -> Comp:
+    """A [B, *inner] tensor as its components."""
+    inner = tuple(t.shape[1:])
+    flat = t.reshape(batch, -1) if inner else t.reshape(batch, 1)
+    return Comp(_obj([flat[:, i] for i in range(flat.shape[1])], inner), batch)
+
+
+def _const_arr(t: Tensor) -> np.ndarray:
+    """A tensor without a batch dimension as an object array of its 0-d elements."""
+    flat = t.reshape(-1)
+    return _obj([flat[i] for i in range(flat.numel())], tuple(t.shape))
+
+
+class _Scalarizer:
+    def __init__(self, batch: int) -> None:
+        self.B = batch
+
+    # ------------------------------------------------------------------ classification
+    def is_batched(self, t: Tensor) -> bool:
+        return self.B in tuple(t.shape)
+
+    def wrap(self, v):
+        """A computed value as a Comp where it is a batch-first field small enough."""
+        if isinstance(v, Tensor) and v.dim() >= 1 and v.shape[0] == self.B and self.B not in v.shape[1:] \
+                and v.numel() // self.B <= _MAX_COMPONENTS:
+            return split(v, self.B)
+        if isinstance(v, (list, tuple)):
+            return type(v)(self.wrap(x) for x in v)
+        return v
+
+    @staticmethod
+    def unwrap(v):
+        if isinstance(v, Comp):
+            return v.tensor()
+        if isinstance(v, (list, tuple)):
+            return type(v)(_Scalarizer.unwrap(x) for x in v)
+        return v
+
+    # ------------------------------------------------------------------ dispatch
+    def call(self, target, args, kwargs):
+        comps = any(isinstance(a, Comp) for a in _leaves(args, kwargs))
+        if comps:
+            fn = _RULES.get(target)
+            if fn is None and _is_pointwise(target):
+                fn = _pointwise
+            if fn is not None:
+                out = fn(self, target, *args, **kwargs)
+                if out is not NotImplemented:
+                    return out
+        return self.wrap(target(*self.unwrap(args), **self.unwrap(kwargs)))
+
+
+def _leaves(args, kwargs):
+    for a in list(args) + list(kwargs.values()):
+        if isinstance(a, (list, tuple)):
+            yield from a
+        else:
+            yield a
+
+
+# ---------------------------------------------------------------------- pointwise
+_POINTWISE_NAMES = {
+    "add", "sub", "mul", "div", "neg", "minimum", "maximum", "where", "clamp", "clamp_min", "clamp_max", "lt",
+    "gt", "le", "ge", "eq", "ne", "bitwise_and", "bitwise_or", "bitwise_not", "bitwise_xor", "logical_and",
+    "logical_or", "logical_not", "__and__", "__or__", "__xor__", "cos", "sin", "tan", "abs", "sqrt", "rsqrt",
+    "isfinite", "isnan", "atan2", "atan", "asin", "acos", "pow", "reciprocal", "exp", "log", "tanh", "sign",
+    "sigmoid", "rsub", "remainder", "fmod", "floor", "ceil", "round", "square", "relu", "copysign", "hypot",
+    "erf", "expm1", "log1p", "sgn", "trunc", "frac", "nan_to_num", "masked_fill", "lerp", "clone",
+    "alias", "detach", "lift_fresh_copy", "contiguous", "_to_copy",
+}
+
+
+def _is_pointwise(target) -> bool:
+    name = getattr(target, "__name__", "").split(".")[0]
+    return name in _POINTWISE_NAMES
+
+
+def _arr_of(s: _Scalarizer, v, ndim_out: int):
+    """(object array aligned to the output's inner dims, or a Python value)."""
+    if isinstance(v, Comp):
+        return v.arr
+    if isinstance(v, Tensor):
+        if s.is_batched(v):
+            return None
+        if v.dim() == ndim_out:  # [1, ...] broadcast along the batch
+            if v.shape[0] != 1:
+                return None
+            v = v[0]
+        return _const_arr(v)
+    return v
+
+
+def _pointwise(s: _Scalarizer, target, *args, **kwargs):
+    ndim = 1 + max(a.arr.ndim for a in _leaves(args, kwargs) if isinstance(a, Comp))
+    for a in _leaves(args, kwargs):
+        if isinstance(a, Tensor) and a.dim() > ndim:
+            return NotImplemented
+    pos = [i for i, a in enumerate(args) if isinstance(a, (Comp, Tensor))]
+    keys = [k for k, a in kwargs.items() if isinstance(a, (Comp, Tensor))]
+    arrs = [_arr_of(s, args[i], ndim) for i in pos] + [_arr_of(s, kwargs[k], ndim) for k in keys]
+    if any(a is None for a in arrs):
+        return NotImplemented
+    try:
+        arrs = np.broadcast_arrays(*[np.asarray(a, dtype=object) if isinstance(a, np.ndarray) else a
+                                     for a in arrs])
+    except ValueError:
+        return NotImplemented
+    shape = arrs[0].shape
+    out = np.empty(shape, dtype=object)
+    for idx in np.ndindex(*shape):
+        a = list(args)
+        k = dict(kwargs)
+        for j, i in enumerate(pos):
+            a[i] = arrs[j][idx]
+        for j, key in enumerate(keys):
+            k[key] = arrs[len(pos) + j][idx]
+        out[idx] = target(*a, **k)
+    return Comp(out, s.B)
+
+
+# ---------------------------------------------------------------------- structural ops
+def _inner_dim(dim: int, ndim: int) -> int | None:
+    """The index into the inner dims of tensor dim `dim` of an ndim-dimensional tensor (None: the batch)."""
+    d = dim % ndim if ndim else 0
+    return None if d == 0 else d - 1
+
+
+def _select(s, target, x, dim, index):
+    if not isinstance(x, Comp):
+        return NotImplemented
+    d = _inner_dim(dim, 1 + x.arr.ndim)
+    if d is None:
+        return NotImplemented
+    return Comp(np.take(x.arr, index, axis=d), s.B) if x.arr.ndim > 1 else Comp(_obj([x.arr[index]], ()), s.B)
+
+
+def _slice(s, target, x, dim=0, start=None, end=None, step=1):
+    if not isinstance(x, Comp):
+        return NotImplemented
+    d = _inner_dim(dim, 1 + x.arr.ndim)
+    if d is None:
+        if (start in (None, 0)) and (end is None or end >= s.B) and step == 1:
+            return x
+        return NotImplemented
+    sl = [slice(None)] * x.arr.ndim
+    sl[d] = slice(start, end, step)
+    return Comp(x.arr[tuple(sl)], s.B)
+
+
+def _unsqueeze(s, target, x, dim):
+    if not isinstance(x, Comp):
+        return NotImplemented
+    d = _inner_dim(dim, 2 + x.arr.ndim)
+    if d is None:
+        return NotImplemented
+    return Comp(np.expand_dims(x.arr, d), s.B)
+
+
+def _reshape_to(s, x, shape):
+    shape = list(shape)
+    if -1 in shape:
+        known = int(np.prod([n for n in shape if n != -1]))
+        shape[shape.index(-1)] = (s.B * int(np.prod(x.arr.shape))) // max(known, 1)
+    if not shape or shape[0] != s.B:
+        return NotImplemented
+    return Comp(x.arr.reshape(tuple(shape[1:])), s.B)
+
+
+def _view(s, target, x, shape):
+    if not isinstance(x, Comp):
+        return NotImplemented
+    return _reshape_to(s, x, shape)
+
+
+def _unflatten(s, target, x, dim, sizes):
+    if not isinstance(x, Comp):
+        return NotImplemented
+    d = _inner_dim(dim, 1 + x.arr.ndim)
+    if d is None:
+        return NotImplemented
+    inner = list(x.arr.shape)
+    sizes = list(sizes)
+    if -1 in sizes:
+        known = int(np.prod([n for n in sizes if n != -1]))
+        sizes[sizes.index(-1)] = inner[d] // known
+    return Comp(x.arr.reshape(tuple(inner[:d] + sizes + inner[d + 1:])), s.B)
+
+
+def _flatten(s, target, x, start_dim=0, end_dim=-1):
+    if not isinstance(x, Comp):
+        return NotImplemented
+    n = 1 + x.arr.ndim
+    a, b = start_dim % n, end_dim % n
+    if a == 0:
+        return NotImplemented
+    inner = list(x.arr.shape)
+    new = inner[:a - 1] + [int(np.prod(inner[a - 1:b]))] + inner[b:]
+    return Comp(x.arr.reshape(tuple(new)), s.B)
+
+
+def _expand(s, target, x, sizes, implicit=False):
+    if not isinstance(x, Comp):
+        return NotImplemented
+    sizes = list(sizes)
+    if len(sizes) != 1 + x.arr.ndim or sizes[0] not in (-1, s.B):
+        return NotImplemented
+    inner = tuple(x.arr.shape[i] if n == -1 else n for i, n in enumerate(sizes[1:]))
+    return Comp(np.broadcast_to(x.arr, inner).copy(), s.B)
+
+
+def _stack(s, target, tensors, dim=0):
+    if not all(isinstance(t, Comp) for t in tensors):
+        return NotImplemented
+    d = _inner_dim(dim, 2 + tensors[0].arr.ndim)
+    if d is None:
+        return NotImplemented
+    return Comp(np.stack([t.arr for t in tensors], axis=d), s.B)
+
+
+def _cat(s, target, tensors, dim=0):
+    if not all(isinstance(t, Comp) for t in tensors) or tensors[0].arr.ndim == 0:
+        return NotImplemented
+    d = _inner_dim(dim, 1 + tensors[0].arr.ndim)
+    if d is None:
+        return NotImplemented
+    return Comp(np.concatenate([t.arr for t in tensors], axis=d), s.B)
+
+
+def _transpose(s, target, x, d0, d1):
+    if not isinstance(x, Comp):
+        return NotImplemented
+    n = 1 + x.arr.ndim
+    a, b = _inner_dim(d0, n), _inner_dim(d1, n)
+    if a is None or b is None:
+        return NotImplemented
+    return Comp(np.swapaxes(x.arr, a, b), s.B)
+
+
+def _permute(s, target, x, dims):
+    if not isinstance(x, Comp):
+        return NotImplemented
+    n = 1 + x.arr.ndim
+    dims = [d % n for d in dims]
+    if dims[0] != 0:
+        return NotImplemented
+    return Comp(np.transpose(x.arr, [d - 1 for d in dims[1:]]), s.B)
+
+
+def _broadcast_tensors(s, target, tensors):
+    if not all(isinstance(t, Comp) for t in tensors):
+        return NotImplemented
+    arrs = np.broadcast_arrays(*[t.arr for t in tensors])
+    return [Comp(a.copy(), s.B) for a in arrs]
+
+
+def _split_with_sizes(s, target, x, sizes, dim=0):
+    if not isinstance(x, Comp):
+        return NotImplemented
+    d = _inner_dim(dim, 1 + x.arr.ndim)
+    if d is None:
+        return NotImplemented
+    cuts = np.cumsum(sizes)[:-1]
+    return [Comp(a, s.B) for a in np.split(x.arr, cuts, axis=d)]
+
+
+def _split(s, target, x, size, dim=0):
+    if not isinstance(x, Comp):
+        return NotImplemented
+    d = _inner_dim(dim, 1 + x.arr.ndim)
+    if d is None:
+        return NotImplemented
+    n = x.arr.shape[d]
+    return _split_with_sizes(s, target, x, [min(size, n - i) for i in range(0, n, size)], dim)
+
+
+def _unbind(s, target, x, dim=0):
+    if not isinstance(x, Comp):
+        return NotImplemented
+    d = _inner_dim(dim, 1 + x.arr.ndim)
+    if d is None:
+        return NotImplemented
+    return [Comp(np.take(x.arr, i, axis=d) if x.arr.ndim > 1 else _obj([x.arr[i]], ()), s.B)
+            for i in range(x.arr.shape[d])]
+
+
+def _like(value):
+    def rule(s, target, x, *args, dtype=None, **kwargs):
+        if not isinstance(x, Comp):
+            return NotImplemented
+        v = value if value is not None else args[0]
+        dt = dtype or x.arr.flat[0].dtype
+        c = torch.full((), v, dtype=dt, device=x.arr.flat[0].device)
+        out = np.empty(x.arr.shape, dtype=object)
+        for idx in np.ndindex(*x.arr.shape):
+            out[idx] = c
+        return Comp(out, s.B)
+
+    return rule
+
+
+def _identity(s, target, x, *args, **kwargs):
+    return x if isinstance(x, Comp) else NotImplemented
+
+
+def _to(s, target, x, *args, **kwargs):
+    if not isinstance(x, Comp):
+        return NotImplemented
+    out = np.empty(x.arr.shape, dtype=object)
+    for idx in np.ndindex(*x.arr.shape):
+        out[idx] = target(x.arr[idx], *args, **kwargs)
+    return Comp(out, s.B)
+
+
+# ---------------------------------------------------------------------- reductions and products
+def _reduce(op, finish=None):
+    def rule(s, target, x, dim=None, keepdim=False, *, dtype=None, **kw):
+        if not isinstance(x, Comp) or dim is None:
+            return NotImplemented
+        dims = [dim] if isinstance(dim, int) else list(dim)
+        if not dims:
+            return NotImplemented
+        n = 1 + x.arr.ndim
+        inner = [_inner_dim(d, n) for d in dims]
+        if any(d is None for d in inner):
+            return NotImplemented
+        arr = x.arr
+        if dtype is not None:
+            arr = np.vectorize(lambda t: t.to(dtype), otypes=[object])(arr)
+        for d in sorted(inner, reverse=True):
+            parts = [np.take(arr, i, axis=d) for i in range(arr.shape[d])]
+            acc = parts[0]
+            for p in parts[1:]:
+                acc = _elementwise(op, acc, p)
+            arr = acc if isinstance(acc, np.ndarray) else _obj([acc], ())
+            if keepdim:
+                arr = np.expand_dims(arr, d)
+        if finish is not None:
+            arr = np.vectorize(finish, otypes=[object])(arr) if arr.ndim else _obj([finish(arr.item())], ())
+        return Comp(arr, s.B)
+
+    return rule
+
+
+def _elementwise(op, a, b):
+    if isinstance(a, np.ndarray):
+        out = np.empty(a.shape, dtype=object)
+        for idx in np.ndindex(*a.shape):
+            out[idx] = op(a[idx], b[idx])
+        return out
+    return op(a, b)
+
+
+def _norm(s, target, x, ord=2, dim=None, keepdim=False, *, dtype=None):
+    if ord != 2:
+        return NotImplemented
+    sq = Comp(np.vectorize(lambda t: t * t, otypes=[object])(x.arr) if x.arr.ndim else
+              _obj([x.arr.item() * x.arr.item()], ()), s.B) if isinstance(x, Comp) else None
+    if sq is None:
+        return NotImplemented
+    return _reduce(torch.add, torch.sqrt)(s, target, sq, dim, keepdim, dtype=dtype)
+
+
+def _cross(s, target, a, b, dim=-1):
+    if not (isinstance(a, Comp) and isinstance(b, Comp)):
+        return NotImplemented
+    a, b = _broadcast_tensors(s, None, [a, b])
+    d = _inner_dim(dim, 1 + a.arr.ndim)
+    if d is None or a.arr.shape[d] != 3:
+        return NotImplemented
+    A = [np.take(a.arr, i, axis=d) for i in range(3)]
+    Bv = [np.take(b.arr, i, axis=d) for i in range(3)]
+    mul = lambda u, v: _elementwise(torch.mul, u, v)  # noqa: E731
+    sub = lambda u, v: _elementwise(torch.sub, u, v)  # noqa: E731
+    comps = [sub(mul(A[1], Bv[2]), mul(A[2], Bv[1])), sub(mul(A[2], Bv[0]), mul(A[0], Bv[2])),
+             sub(mul(A[0], Bv[1]), mul(A[1], Bv[0]))]
+    if a.arr.ndim == 1:
+        return Comp(_obj(comps, (3,)), s.B)
+    return Comp(np.stack(comps, axis=d), s.B)
+
+
+def _matmul(s, target, a, b):
+    """[B,n,m] @ [B,m,k] (either a constant [n,m] / [m,k]), as explicit sums."""
+    A = a.arr if isinstance(a, Comp) else (_const_arr(a) if isinstance(a, Tensor) and not s.is_batched(a) else None)
+    Bm = b.arr if isinstance(b, Comp) else (_const_arr(b) if isinstance(b, Tensor) and not s.is_batched(b) else None)
+    if A is None or Bm is None or A.ndim != 2 or Bm.ndim != 2 or A.shape[1] != Bm.shape[0]:
+        return NotImplemented
+    n, m = A.shape
+    k = Bm.shape[1]
+    out = np.empty((n, k), dtype=object)
+    for i in range(n):
+        for j in range(k):
+            acc = A[i, 0] * Bm[0, j]
+            for q in range(1, m):
+                acc = acc + A[i, q] * Bm[q, j]
+            out[i, j] = acc
+    return Comp(out, s.B)
+
+
+def _getitem(s, target, x, i):
+    return NotImplemented if not isinstance(x, (list, tuple)) else x[i]
+
+
+_RULES = {
+    aten.select.int: _select,
+    aten.slice.Tensor: _slice,
+    aten.unsqueeze.default: _unsqueeze,
+    aten.view.default: _view,
+    aten.reshape.default: _view,
+    aten._unsafe_view.default: _view,
+    aten.unflatten.int: _unflatten,
+    aten.flatten.using_ints: _flatten,
+    aten.expand.default: _expand,
+    aten.stack.default: _stack,
+    aten.cat.default: _cat,
+    aten.transpose.int: _transpose,
+    aten.permute.default: _permute,
+    aten.broadcast_tensors.default: _broadcast_tensors,
+    aten.split_with_sizes.default: _split_with_sizes,
+    aten.split.Tensor: _split,
+    aten.unbind.int: _unbind,
+    aten.zeros_like.default: _like(0.0),
+    aten.ones_like.default: _like(1.0),
+    aten.full_like.default: _like(None),
+    aten.detach_.default: _identity,
+    aten.detach.default: _identity,
+    aten.alias.default: _identity,
+    aten.clone.default: _identity,
+    aten.contiguous.default: _identity,
+    aten.lift_fresh_copy.default: _identity,
+    aten.to.dtype: _to,
+    aten.to.device: _identity,
+    aten._to_copy.default: _to,
+    aten.sum.dim_IntList: _reduce(torch.add),
+    aten.amax.default: _reduce(torch.maximum),
+    aten.amin.default: _reduce(torch.minimum),
+    aten.all.dim: _reduce(torch.logical_and),
+    aten.any.dim: _reduce(torch.logical_or),
+    aten.linalg_vector_norm.default: _norm,
+    aten.linalg_cross.default: _cross,
+    aten.matmul.default: _matmul,
+    aten.bmm.default: _matmul,
+    operator.getitem: _getitem,
+}
+
+
+def _assert_meta(s, target, x, *args, **kwargs):
+    return None if isinstance(x, Comp) else NotImplemented
+
+
+_RULES[aten._assert_tensor_metadata.default] = _assert_meta
+
+
+def _cast(x: Comp, dtype: torch.dtype) -> Comp:
+    if all(t.dtype == dtype for t in x.arr.reshape(-1)):
+        return x
+    out = np.empty(x.arr.shape, dtype=object)
+    for idx in np.ndindex(*x.arr.shape):
+        out[idx] = x.arr[idx].to(dtype)
+    return Comp(out, x.batch)
+
+
+def scalarized(gm: torch.fx.GraphModule, batch: int):
+    """`gm`'s flat function run on components (module docstring): flat inputs → the same outputs."""
+
+    class Run(torch.fx.Interpreter):
+        def __init__(self):
+            super().__init__(gm)
+            self.s = _Scalarizer(batch)
+
+        def run_node(self, n):
+            out = super().run_node(n)
+            val = n.meta.get("val")
+            if isinstance(out, Comp) and isinstance(val, Tensor):  # the graph's dtype (a 0-d constant
+                out = _cast(out, val.dtype)  # component does not promote a [B] one as a [3] tensor does)
+            return out
+
+        def placeholder(self, target, args, kwargs):
+            return self.s.wrap(super().placeholder(target, args, kwargs))
+
+        def get_attr(self, target, args, kwargs):
+            return self.s.wrap(super().get_attr(target, args, kwargs))
+
+        def call_function(self, target, args, kwargs):
+            return self.s.call(target, args, kwargs)
+
+        def call_module(self, target, args, kwargs):
+            if target == "_guards_fn":  # export's input guards: checked by the tracer itself
+                return None
+            return self.s.wrap(super().call_module(target, *_Scalarizer.unwrap((args, kwargs))))
+
+        def call_method(self, target, args, kwargs):
+            return self.s.wrap(super().call_method(target, *_Scalarizer.unwrap((args, kwargs))))
+
+        def output(self, target, args, kwargs):
+            return _Scalarizer.unwrap(super().output(target, args, kwargs))
+
+    def fn(*flat):
+        return Run().run(*flat)
+
+    return fn

@@ -1,0 +1,97 @@
+"""The exported period rewritten on per-env components (`diffquad.evaluation.scalarize`): the same values as
+the graph it rewrites, and a graph whose ops act on [B] vectors only (the form inductor's CPU loops
+vectorise along the batch)."""
+
+import torch
+
+from diffquad import Disturbances, QuadParams, QuadSim
+from diffquad.control.allocation import Allocator
+from diffquad.control.registry import make_controller
+from diffquad.control.sensors import SensorNoise
+from diffquad.evaluation import period_graph as pg
+from diffquad.evaluation import slots as sl
+from diffquad.evaluation.closed_loop import fly
+from diffquad.evaluation.scalarize import MIN_BATCH, scalarized
+from diffquad.trajectories import make_trajectory
+
+B = MIN_BATCH + 8
+
+
+class _Ops(torch.nn.Module):
+    """Every structural rule, reductions, products, broadcasting with a constant and a fallback op."""
+
+    def forward(self, x, R, q, v):
+        g = torch.tensor((0.5, -1.0, 2.0))
+        a = x[:, 3:6] * g + torch.linalg.cross(x[:, :3], v, dim=-1)
+        M = R.transpose(-1, -2) @ R + torch.stack((a, v, a - v), -2)
+        n = torch.linalg.vector_norm(q, dim=-1, keepdim=True)
+        s = (M * a.unsqueeze(-2)).sum(-1) / n + torch.where(a > 0, a, 0.1 * a).amax(-1, keepdim=True)
+        flat = torch.cat((s, M.flatten(-2), q / n), -1)
+        back = flat[:, 3:12].unflatten(-1, (3, 3)).reshape(B, 9)
+        mixed = back - back.mean(0)  # mixes envs: runs as a tensor op
+        return s, torch.zeros_like(a) + 1.0, mixed, (M.amin(-2) * 2).clamp(-1.0, 1.0), torch.isfinite(flat).all(-1)
+
+
+def test_rules_give_the_values_of_the_graph_on_vectors_of_the_batch():
+    gen = torch.Generator().manual_seed(0)
+    args = (torch.randn(B, 17, generator=gen), torch.randn(B, 3, 3, generator=gen), torch.randn(B, 4, generator=gen),
+            torch.randn(B, 3, generator=gen))
+    ep = torch.export.export(_Ops(), args, strict=False)
+    fn = scalarized(ep.module(), B)
+    for got, want in zip(fn(*args), ep.module()(*args)):
+        assert got.shape == want.shape and got.dtype == want.dtype
+        assert torch.allclose(got, want, rtol=1e-5, atol=1e-6) if got.is_floating_point() else torch.equal(got, want)
+    rewritten = torch.export.export(_Wrap(fn), args, strict=False)
+    shapes = [tuple(n.meta["val"].shape) for n in rewritten.graph.nodes if n.op == "call_function"
+              and isinstance(n.meta.get("val"), torch.Tensor) and n.target not in _REBUILDS]
+    wide = [s for s in shapes if len(s) > 1 and s[0] == B]
+    assert wide == [], wide  # every op on [B] vectors: only the fallback's operand is stacked into a tensor
+    assert any(n.target == _a.mean.dim for n in rewritten.graph.nodes)
+
+
+_a = torch.ops.aten
+_REBUILDS = (_a.stack.default, _a.expand.default, _a.reshape.default, _a.view.default, _a.permute.default,
+             _a.select.int, _a.slice.Tensor, _a.unsqueeze.default)
+
+
+class _Wrap(torch.nn.Module):
+    def __init__(self, fn):
+        super().__init__()
+        self.fn = fn
+
+    def forward(self, *a):
+        return self.fn(*a)
+
+
+def test_component_wise_period_flies_as_the_eager_loop():
+    """geo with latency, external force, motor and sensor noise: 0.5 s through the rewritten graph (run as
+    an exported program) against the eager `fly`: the same flight to float32 round-off."""
+    noise = SensorNoise(accel=0.05, gyro=0.005, rotor=1.0)
+
+    def setup():
+        p = QuadParams.large_quad(batch=B)
+        d = Disturbances(force=0.3 * torch.randn(B, 3, generator=torch.Generator().manual_seed(2)),
+                         latency_steps=torch.arange(B) % 2, motor_noise_std=5.0)
+        sim = QuadSim(p, disturbances=d, generator=torch.Generator().manual_seed(3))
+        return sim, make_controller("geo"), make_trajectory("random", B, generator=torch.Generator().manual_seed(0)), p
+
+    sim, ctrl, traj, p = setup()
+    ref = fly(sim, ctrl, traj, p, 0.5, sensor_noise=noise, sensor_generator=torch.Generator().manual_seed(1))
+    sim, ctrl, traj, p = setup()
+    pos = [sim.state.pos]
+    with sim.traced_steps():
+        ctrl.reset(p)
+        roots = pg.roots_of(sim, ctrl, Allocator(p), traj(sim.t), noise, torch.Generator().manual_seed(1))
+        specs = []
+        with pg.record_draws(pg.generator_paths(roots, sl.walk(roots)), specs):
+            pg.one_period(roots)
+        roots["ref"] = traj(sim.t)
+        pos.append(sim.state.pos)
+        ep, layout, _ = pg.trace(roots, specs, scalarize=True)
+        assert not any(n.target == torch.ops.aten.bmm.default for n in ep.graph.nodes)
+        run = pg.Runner(roots, layout, pg.boxed(ep.module()))
+        for _ in range(49):
+            run.period(traj(sim.t))
+            pos.append(sim.state.pos)
+    err = (torch.stack(pos) - ref.pos).abs().max()
+    assert 0 <= err < 1e-5
