@@ -246,7 +246,7 @@ def _rescalarized(ep, batch: int, example: list):
 
     try:
         return torch.export.export(_Period(scalarized(ep.module(), batch)), tuple(example), strict=False)
-    except Exception as e:  # noqa: BLE001 - an op the rewrite gets wrong: say which
+    except Exception as e:
         first = (str(e).strip().splitlines() or [""])[0][:300]
         raise NotCapturable(f"the component-wise period failed to export ({type(e).__name__}: {first})") from e
 
