@@ -33,6 +33,7 @@ from diffquad.evaluation import slots as sl
 _loaded: dict[str, object] = {}  # package path → its run function (one load per process)
 _failed: set[str] = set()  # what could not be built (warned once each)
 _code_hashes: dict[str, str] = {}
+INDUCTOR_CONFIGS = {"cpp.dynamic_threads": True}  # what the build passes to AOTInductor (part of the key)
 
 
 def cache_dir() -> Path:
@@ -77,7 +78,7 @@ def key_parts(roots: dict, specs: list) -> dict:
     return {"torch": torch.__version__, "python": sys.version.split()[0], "machine": platform.machine(),
             "code": {n: _package_hash(n) for n in _packages(walked)},
             "objects": sig, "draws": [[f, _json_path(p), list(s), d] for f, p, s, d in specs],
-            "scalarized": comp}
+            "scalarized": comp, "inductor": INDUCTOR_CONFIGS}
 
 
 def scalarizes(batch: int) -> bool:
@@ -112,7 +113,9 @@ def _build(roots: dict, specs: list, key: str, parts: dict) -> tuple[pg.Layout, 
     d = cache_dir()
     d.mkdir(parents=True, exist_ok=True)
     tmp = d / f".{key}.{os.getpid()}.pt2"
-    torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp))
+    # dynamic threads: the kernels' loops split over however many threads torch has when the artifact runs
+    # (by default inductor builds for the thread count of the build, and one thread builds serial code)
+    torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp), inductor_configs=INDUCTOR_CONFIGS)
     meta = layout.to_json()
     meta["draws"] = [[f, _json_path(p), list(s), dt] for f, p, s, dt in layout.draws]
     info = {"layout": meta, "key": parts, "export_s": t1 - t0, "compile_s": time.perf_counter() - t1}
