@@ -10,8 +10,11 @@ source of every package whose objects the flight holds (diffquad itself, the con
 objects' structure (classes, flags, floats such as dt and noise levels, which path holds which tensor) and
 every tensor's shape, strides, dtype and device (so the controller set, batch size, vehicle model, term set
 and latency buffer), and the period's random draws. A flight whose key differs builds a new artifact; a
-stale one is never loaded. The cache is `$DIFFQUAD_CACHE/aoti` (default `~/.cache/diffquad/aoti`); each
-artifact is `<key>.pt2` with `<key>.json` (its layout and the key's parts).
+stale one is never loaded. A batch above `scalarize.MIN_BATCH` envs is compiled from the period rewritten on
+per-env components (`diffquad.evaluation.scalarize`: loops vectorised along the batch), with batch-major
+inputs; `DIFFQUAD_AOTI_SCALARIZE=0` keeps the graph as exported. The cache is `$DIFFQUAD_CACHE/aoti`
+(default `~/.cache/diffquad/aoti`); each artifact is `<key>.pt2` with `<key>.json` (its layout and the key's
+parts).
 """
 
 from __future__ import annotations
