@@ -10,8 +10,11 @@ source of every package whose objects the flight holds (diffquad itself, the con
 objects' structure (classes, flags, floats such as dt and noise levels, which path holds which tensor) and
 every tensor's shape, strides, dtype and device (so the controller set, batch size, vehicle model, term set
 and latency buffer), and the period's random draws. A flight whose key differs builds a new artifact; a
-stale one is never loaded. The cache is `$DIFFQUAD_CACHE/aoti` (default `~/.cache/diffquad/aoti`); each
-artifact is `<key>.pt2` with `<key>.json` (its layout and the key's parts).
+stale one is never loaded. A batch above `scalarize.MIN_BATCH` envs is compiled from the period rewritten on
+per-env components (`diffquad.evaluation.scalarize`: loops vectorised along the batch), with batch-major
+inputs; `DIFFQUAD_AOTI_SCALARIZE=0` keeps the graph as exported. The cache is `$DIFFQUAD_CACHE/aoti`
+(default `~/.cache/diffquad/aoti`); each artifact is `<key>.pt2` with `<key>.json` (its layout and the key's
+parts).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from diffquad.evaluation import slots as sl
 _loaded: dict[str, object] = {}  # package path → its run function (one load per process)
 _failed: set[str] = set()  # what could not be built (warned once each)
 _code_hashes: dict[str, str] = {}
+INDUCTOR_CONFIGS = {"cpp.dynamic_threads": True}  # what the build passes to AOTInductor (part of the key)
 
 
 def cache_dir() -> Path:
@@ -70,10 +74,22 @@ def _packages(walked: sl.Slots) -> list[str]:
 def key_parts(roots: dict, specs: list) -> dict:
     """What the artifact of these objects depends on (see the module docstring)."""
     walked = sl.walk(roots)
-    sig = [x for x in walked.signature() if x[0] != sl._show(pg._STEPS)]
+    batch = roots["sim"].batch_size
+    comp = scalarizes(batch)
+    how = "batch" if comp else "row"
+    sig = [x for x in walked.signature(lambda t: pg.arrange(t, batch, how)) if x[0] != sl._show(pg._STEPS)]
     return {"torch": torch.__version__, "python": sys.version.split()[0], "machine": platform.machine(),
             "code": {n: _package_hash(n) for n in _packages(walked)},
-            "objects": sig, "draws": [[f, _json_path(p), list(s), d] for f, p, s, d in specs]}
+            "objects": sig, "draws": [[f, _json_path(p), list(s), d] for f, p, s, d in specs],
+            "scalarized": comp, "inductor": INDUCTOR_CONFIGS}
+
+
+def scalarizes(batch: int) -> bool:
+    """Whether the artifact of a batch of `batch` envs is built on per-env components
+    (`diffquad.evaluation.scalarize`): above `MIN_BATCH` envs, unless $DIFFQUAD_AOTI_SCALARIZE is "0"."""
+    from diffquad.evaluation.scalarize import MIN_BATCH
+
+    return batch > MIN_BATCH and os.environ.get("DIFFQUAD_AOTI_SCALARIZE", "1") != "0"
 
 
 def key_of(parts: dict) -> str:
@@ -95,12 +111,14 @@ def _build(roots: dict, specs: list, key: str, parts: dict) -> tuple[pg.Layout, 
     import torch._inductor  # only a build needs inductor (and dynamo, which it imports)
 
     t0 = time.perf_counter()
-    ep, layout, _ = pg.trace(roots, specs)
+    ep, layout, _ = pg.trace(roots, specs, scalarize=parts["scalarized"])
     t1 = time.perf_counter()
     d = cache_dir()
     d.mkdir(parents=True, exist_ok=True)
     tmp = d / f".{key}.{os.getpid()}.pt2"
-    torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp))
+    # dynamic threads: the kernels' loops split over however many threads torch has when the artifact runs
+    # (by default inductor builds for the thread count of the build, and one thread builds serial code)
+    torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp), inductor_configs=INDUCTOR_CONFIGS)
     meta = layout.to_json()
     meta["draws"] = [[f, _json_path(p), list(s), dt] for f, p, s, dt in layout.draws]
     info = {"layout": meta, "key": parts, "export_s": t1 - t0, "compile_s": time.perf_counter() - t1}
