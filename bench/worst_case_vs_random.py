@@ -45,10 +45,11 @@ def factories(names, r):
 
 
 def run_pair(names, setting: str, experiment: str, intensity: float, num_trials: int, wc: WorstCaseConfig,
-             duration: float | None = None):
+             duration: float | None = None, seed: int | None = None):
     """(gradient result dict, random-search result dict, wall seconds of each) on the same trials."""
+    extra = {k: v for k, v in (("duration", duration), ("seed", seed)) if v is not None}
     cfg = resolve(setting, names, experiment=experiment, num_trials=num_trials, intensity=None, device="cpu",
-                  **({} if duration is None else {"duration": duration}))
+                  **extra)
     f = factories(names, cfg)
     t0 = time.perf_counter()
     grad = worst_case(f, cfg, worst=dataclasses.replace(wc, intensity=intensity))
@@ -89,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num_trials", type=int, default=20)
     p.add_argument("--iterations", type=int, default=WorstCaseConfig.iterations)
     p.add_argument("--duration", type=float, default=None, help="trial length (s; default: the setting's)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="trial seed (default: the setting's, 42 in paper); choices of the search's defaults were "
+                        "made on diffquad.optim.streams.stream_seed(42, 'worst_case_validation') = 1375770165")
     p.add_argument("--json", default=None, help="also write every number to this JSON file")
     a = p.parse_args(argv)
     if "OMP_NUM_THREADS" not in os.environ:
@@ -103,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
         i = a.intensity[j] if a.intensity else DEFAULT_INTENSITY.get(e, DEFAULT_BUDGET[e])
         try:
             i = check_budget(e, i)
-            grad, rnd, tg, tr = run_pair(a.controller, a.setting, e, i, a.num_trials, wc, a.duration)
+            grad, rnd, tg, tr = run_pair(a.controller, a.setting, e, i, a.num_trials, wc, a.duration, a.seed)
         except (ResolveError, ValueError) as err:
             p.error(str(err))
         print("\n".join(table(e, i, grad, rnd)))

@@ -140,3 +140,26 @@ def test_cli_payload_worst_case_writes_its_parameters(tmp_path):
     assert 0 <= w["mass_ratio"] <= 0.4 and len(w["offset_rel"]) == 3 and len(w["switch"]) >= 1
     assert d["controllers"]["geo"]["max_norm"] <= 0.4
     assert (out / "worst_case_payload.png").stat().st_size > 0
+
+
+def test_reach_lets_a_profile_reverse_a_base_at_the_bound():
+    """Knots within ‖u‖ ≤ reach · I: reach 2 turns a wind draw at the bound (3 m/s along x) into its reverse,
+    reach 1 only cancels it; the applied wind stays within the bound either way, and the uniform draws stay
+    uniform in the bounded set ‖u‖ ≤ I whatever the reach."""
+    tr = _trials("wind")
+    for reach, expect in ((1.0, 0.0), (2.0, -3.0)):
+        adv = make_adversary("wind", 3.0, tr, 0.2, reach=reach)
+        base = torch.zeros(1, adv.steps, 3, dtype=torch.float64)
+        base[..., 0] = 3.0
+        knots = torch.zeros(1, adv.G, 3, dtype=torch.float64)
+        knots[..., 0] = -10.0
+        p = adv.canonical(Points({"knots": knots}, {"base": base}))
+        assert float(p.values["knots"][..., 0].min()) == pytest.approx(-3.0 * reach)
+        v = adv.applied(p)
+        assert float(v[..., 0].max()) == pytest.approx(expect, abs=1e-9)
+        assert float(v.norm(dim=-1).max()) <= 3.0 * (1 + 1e-12)
+        u = adv.uniform(200, generator(0, "worst_case")).values["knots"]
+        assert float(u.norm(dim=-1).max()) <= 3.0 * (1 + 1e-12)
+    with pytest.raises(Exception, match="reach"):
+        WorstCaseConfig(reach=0.0)
+

@@ -107,6 +107,7 @@ class WorstCaseConfig:
     iterations: int = 5
     restarts: int = 2
     knot_dt: float = 0.5
+    reach: float = 1.0
     draws: int = 32
     lr: float = 0.3
     popsize: int = 4
@@ -129,7 +130,7 @@ class WorstCaseConfig:
         if self.random_budget is not None and not (math.isfinite(self.random_budget) and self.random_budget > 0):
             raise InputError(f"worst-case random_budget must be a finite number > 0 env-seconds, got "
                              f"{self.random_budget!r}")
-        for name in ("knot_dt", "lr"):
+        for name in ("knot_dt", "lr", "reach"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"worst-case {name} must be a finite number > 0, got {v!r}")
@@ -237,16 +238,20 @@ def _search_group(names, factories, trials, wc: WorstCaseConfig, adv: Adversary,
                       loss=LossConfig(objective=wc.objective, maximize=True, e_max=trials.config.e_max),
                       dtype=trials.dtype, reduce="sum")
     z0 = adv.flat_z(starts)
+    # adam's last point is not flown here: the re-simulation flies it beside the best points (`worst_case`)
     cfg = SearchConfig(method=method, iterations=wc.iterations, lr=wc.lr, clip=None, budget=budget,
-                       popsize=max(2, wc.popsize), spread=1.0, seed=wc.seed, per_trial=True)
+                       popsize=max(2, wc.popsize), spread=1.0, seed=wc.seed, per_trial=True,
+                       final_eval=method != "adam")
     res = search(problem, z0, cfg, progress=progress)
-    best_points = Points(space.decode(res.best_z), {k: v.cpu() for k, v in fixed.items()})
+    keep = {k: v.cpu() for k, v in fixed.items()}
+    best_points = Points(space.decode(res.best_z), keep)
     best = torch.as_tensor(res.best.per_env, dtype=torch.float64).reshape(K, R, B)
     pick = best.argmin(1)  # the restart with the largest objective (loss = −objective)
     idx = (torch.arange(K)[:, None] * N + pick * B + torch.arange(B)[None, :]).reshape(-1)
     bf = [h["backward_factor"] for h in res.history if h.get("backward_factor") is not None]
+    final = Points(space.decode(res.final_z), keep).detach() if method == "adam" else None
     return best_points.index(idx).detach(), {"env_seconds": res.env_seconds, "iterations": len(res.history),
-                                             "stopped": res.stopped, "backward_factor": bf}
+                                             "stopped": res.stopped, "backward_factor": bf, "final": final}
 
 
 def _draw_flights(names, factories, trials, wc: WorstCaseConfig, adv: Adversary
@@ -270,10 +275,20 @@ def _draw_flights(names, factories, trials, wc: WorstCaseConfig, adv: Adversary
                 out[n][key].append(v[k * count * B:(k + 1) * count * B].reshape(count, B))
 
     sampled = adv.canonical(adv.sampler(B * n_s, g, trials))
-    run(sampled, n_s)
     uniform = adv.canonical(adv.uniform(B * n_u, g))
-    run(uniform, n_u)
+    if _joinable(sampled, uniform):  # one flight of all K draws: a flight's cost is mostly per step, not per env
+        run(Points.cat([sampled, uniform]), n_s + n_u)
+    else:
+        run(sampled, n_s)
+        run(uniform, n_u)
     return {n: {k: torch.cat(v, 0) for k, v in per.items()} for n, per in out.items()}, n_s, sampled, uniform
+
+
+def _joinable(a: Points, b: Points) -> bool:
+    """Whether `a` and `b` hold the same parts with the same per-point shapes (`Points.cat` can join them)."""
+    parts = lambda p: {(name, k, tuple(v.shape[1:])) for name in ("values", "fixed", "z")
+                       for k, v in getattr(p, name).items()}
+    return parts(a) == parts(b)
 
 
 def _starts(group, draws, n_s: int, sampled: Points, uniform: Points, adv: Adversary, wc: WorstCaseConfig,
@@ -304,11 +319,14 @@ def _search_all(names, controllers, trials, wc, adv, draws, n_s, sampled, unifor
         starts = _starts(grad_names, draws, n_s, sampled, uniform, adv, wc, B, key, trials.seed)
         pts, rec = _search_group(grad_names, controllers, trials, wc, adv, "adam", None, progress, starts)
         bf = rec["backward_factor"]
-        per_ctrl_seconds = rec["env_seconds"] / len(grad_names)
+        # the last points' flight (in the re-simulation) is charged as the forward seconds it costs
+        per_ctrl_seconds = rec["env_seconds"] / len(grad_names) + wc.restarts * B * trials.duration
+        RB = wc.restarts * B
         for k, n in enumerate(grad_names):
             found[n] = pts.index(torch.arange(k * B, (k + 1) * B))
             info[n] = {"method": "adam", "iterations": rec["iterations"], "env_seconds": per_ctrl_seconds,
-                       "backward_factor": sum(bf) / len(bf) if bf else None}
+                       "backward_factor": sum(bf) / len(bf) if bf else None,
+                       "final": rec["final"].index(torch.arange(k * RB, (k + 1) * RB))}
     for n in names:
         if n in grad_names:
             continue
@@ -318,7 +336,7 @@ def _search_all(names, controllers, trials, wc, adv, draws, n_s, sampled, unifor
         found[n], rec = _search_group([n], controllers, trials, dataclasses.replace(wc, iterations=10**6), adv,
                                       "random", budget, progress, starts)
         info[n] = {"method": "random", "iterations": rec["iterations"], "env_seconds": rec["env_seconds"],
-                   "backward_factor": None}
+                   "backward_factor": None, "final": None}
     return found, info
 
 
@@ -337,28 +355,47 @@ def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, 
     trials = make_trials(cfg.replace(experiment="no", intensity=None, scenario_options={}))
     trials = dataclasses.replace(trials, config=trials.config.replace(experiment=experiment,
                                                                        scenario_options=cfg.scenario_options))
-    adv = make_adversary(experiment, wc.intensity, trials, wc.knot_dt)
+    adv = make_adversary(experiment, wc.intensity, trials, wc.knot_dt, wc.reach)
     names = list(controllers)
     draws, n_s, sampled, uniform = _draw_flights(names, controllers, trials, wc, adv)
     found, info = _search_all(names, controllers, trials, wc, adv, draws, n_s, sampled, uniform, progress)
-    # re-simulate the found disturbances without gradients, all controllers side by side
-    ctrls = [resolve_controller(controllers[n], n, cfg.dt) for n in names]
-    points = Points.cat([found[n] for n in names])
-    rec = fly_stack(ctrls, trials, adv, points, cfg.duration)
-    m = trial_metrics(rec, cfg.e_max)
-    extent = adv.extent(points, rec)
+    found, m, extent, rec = _resimulate(names, controllers, trials, wc, adv, found, info)
     res = WorstCaseResult(experiment=experiment, config=wc, trials=trials, knot_dt=wc.knot_dt, adversary=adv,
                           sampler_draws=n_s)
-    B = trials.num_trials
-    for k, n in enumerate(names):
-        sl = slice(k * B, (k + 1) * B)
+    for n in names:
         res.controllers[n] = ControllerWorstCase(
             name=n, method=info[n]["method"], iterations=info[n]["iterations"], env_seconds=info[n]["env_seconds"],
-            worst={key: v[sl] for key, v in m.items()}, draws=draws[n], found=found[n],
-            max_norm=float(extent[sl].max()), recording=recording_to_cpu(rec[sl]),
-            backward_factor=info[n]["backward_factor"])
+            worst=m[n], draws=draws[n], found=found[n], max_norm=float(extent[n].max()),
+            recording=rec[n], backward_factor=info[n]["backward_factor"])
     res.wall_s = time.perf_counter() - t0
     return res
+
+
+def _resimulate(names, controllers, trials, wc: WorstCaseConfig, adv: Adversary, found: dict, info: dict):
+    """Fly without gradients, all controllers side by side, each trial's best point and (adam) the R last
+    points of its search (a random-search controller flies its best point in their place); per controller
+    and trial the candidate with the largest objective is the found disturbance: (found [B], metrics [B],
+    extent [B], recording (CPU)) per controller."""
+    B, R, C = trials.num_trials, wc.restarts, 1 + wc.restarts
+    ctrls = [resolve_controller(controllers[n], n, trials.dt) for n in names]
+    cands = [Points.cat([found[n], info[n]["final"] if info[n]["final"] is not None else found[n].repeat(R)])
+             for n in names]
+    points = Points.cat(cands)
+    rec = fly_stack(ctrls, tiled(trials, C), adv, points, trials.duration)
+    m = trial_metrics(rec, trials.config.e_max)
+    extent = adv.extent(points, rec)
+    key = "pos_rmse" if wc.objective == "rmse" else "max_err"
+    out = tuple({} for _ in range(4))
+    for k, n in enumerate(names):
+        obj = m[key][k * C * B:(k + 1) * C * B].reshape(C, B)
+        # the best point first: a later candidate replaces it only where it is strictly worse for the controller
+        pick = torch.where(obj[1:].amax(0) > obj[0], 1 + obj[1:].argmax(0), torch.zeros(B, dtype=torch.long))
+        idx = pick * B + torch.arange(B)
+        out[0][n] = cands[k].index(idx)
+        out[1][n] = {kk: v[k * C * B:(k + 1) * C * B][idx] for kk, v in m.items()}
+        out[2][n] = extent[k * C * B:(k + 1) * C * B][idx]
+        out[3][n] = recording_to_cpu(rec[(k * C * B + idx).to(rec.pos.device)])
+    return out
 
 
 __all__ = ["DEFAULT_BUDGET", "NOT_SEARCHABLE", "OBJECTIVES", "SEARCHABLE", "TIE_RTOL", "ControllerWorstCase",

@@ -215,12 +215,13 @@ class Adversary:
 class ProfileAdversary(Adversary):
     """force / torque / wind: knot profiles over a per-period base (module docstring)."""
 
-    def __init__(self, experiment, intensity, trials, knot_dt) -> None:
+    def __init__(self, experiment, intensity, trials, knot_dt, reach: float = 1.0) -> None:
         super().__init__(experiment, intensity, trials, knot_dt)
         self.G = math.floor(trials.duration / knot_dt + 1e-9) + 1
+        self.reach = float(reach)
 
     def params(self, n: int) -> list[Param]:
-        return [Param("knots", (n, self.G, 3), Ball(self.intensity), per_trial=True)]
+        return [Param("knots", (n, self.G, 3), Ball(self.reach * self.intensity), per_trial=True)]
 
     def uniform(self, n: int, g: torch.Generator) -> Points:
         knots = random_ball(n * self.G, g, self.intensity).reshape(n, self.G, 3)
@@ -379,11 +380,15 @@ ADVERSARIES = {"force": ProfileAdversary, "torque": ProfileAdversary, "wind": Pr
                "payload": PayloadAdversary, "rotoreff": RotorEffAdversary, "uncertainty": UncertaintyAdversary}
 
 
-def make_adversary(experiment: str, intensity: float, trials: Trials, knot_dt: float) -> Adversary:
-    """The parametrisation of `experiment` at budget I; `InputError` where I is outside what it allows."""
+def make_adversary(experiment: str, intensity: float, trials: Trials, knot_dt: float,
+                   reach: float = 1.0) -> Adversary:
+    """The parametrisation of `experiment` at budget I (profiles: knots within ‖u‖ ≤ reach · I); `InputError`
+    where I is outside what it allows."""
     if experiment not in ADVERSARIES:
         raise InputError(f"worst-case search: experiment {experiment!r} has no parametrisation")
     check_limit(experiment, intensity, trials.config.scenario_options)
+    if experiment in PROFILE_EXPERIMENTS:
+        return ProfileAdversary(experiment, intensity, trials, knot_dt, reach)
     return ADVERSARIES[experiment](experiment, intensity, trials, knot_dt)
 
 

@@ -26,8 +26,9 @@ Per-trial problems (`SearchConfig(per_trial=True)`; parameters `Param(per_trial=
 to), and each trial keeps its own best point, from the iterations' own evaluations (no held-out scoring):
 `adam` evaluates z and its gradient, keeps each trial's slice of z where its loss improved, then steps (Adam
 per coordinate; no loss normalisation or norm clipping, which would couple the trials); after the last step
-the final z is evaluated once more without gradients. `random` evaluates z0, then draws `popsize`
-candidates z0 + spread · U(−1, 1)^D (projected) per iteration and keeps each trial's best. `budget` stops either
+the final z is evaluated once more without gradients (unless `final_eval` is off: then the caller evaluates
+`final_z`). `random` evaluates z0, then draws `popsize` candidates z0 + spread · U(−1, 1)^D (projected) per
+iteration and keeps each trial's best. `budget` stops either
 (env-seconds, backward charged as above).
 """
 
@@ -57,7 +58,8 @@ class SearchConfig:
     step) and `clip` (gradient-norm limit of the normalised loss, None = off), `popsize` (cmaes / random;
     None: cma's default 4 + ⌊3 ln D⌋), `sigma` (cmaes initial step in z), `spread` (random: half-width in z;
     ln 4 = gains from ¼ to 4 × the start), `seed` (candidate draws), `per_trial` (a per-trial problem: the
-    module docstring)."""
+    module docstring), `final_eval` (per-trial adam: evaluate the last step's point; False leaves it, as
+    `final_z`, to the caller, which then owes its cost)."""
 
     method: str = "adam"
     iterations: int = 100
@@ -70,6 +72,7 @@ class SearchConfig:
     spread: float = math.log(4.0)
     seed: int = 0
     per_trial: bool = False
+    final_eval: bool = True
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -322,8 +325,9 @@ def _search_per_trial(problem: Problem, z0: Tensor, cfg: SearchConfig, on_row, p
             break
     if opt is not None:
         final = z.detach().clone()
-        per_env, _ = problem.env_losses(final, trials)
-        best.keep(final, per_env)
+        if cfg.final_eval:
+            per_env, _ = problem.env_losses(final, trials)
+            best.keep(final, per_env)
     else:
         final = best.z.clone()
 
