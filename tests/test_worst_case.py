@@ -144,8 +144,10 @@ def test_found_disturbance_respects_its_bound_and_is_deterministic(experiment, i
     assert c.method == "adam" and c.iterations == 2
     knots = c.found.values["knots"]
     assert knots.shape == (2, 3, 3)  # 0.6 s at 0.25 s: knots at 0, 0.25, 0.5
-    assert float(knots.norm(dim=-1).max()) <= intensity * (1 + 1e-6)
-    assert 0 < c.max_norm <= intensity * (1 + 1e-5)  # checked on the re-simulation
+    reach = r1.config.reach  # the knots' ball (wind: 2 I, so a draw on the bound can be turned around)
+    assert reach == (2.0 if experiment == "wind" else 1.0)
+    assert float(knots.norm(dim=-1).max()) <= reach * intensity * (1 + 1e-6)
+    assert 0 < c.max_norm <= intensity * (1 + 1e-5)  # the applied profile, checked on the re-simulation
     assert c.draws["pos_rmse"].shape == (2, 2) and c.worst["pos_rmse"].shape == (2,)
     r2 = _tiny(experiment, intensity)
     assert torch.equal(knots, r2.controllers["geo"].found.values["knots"])

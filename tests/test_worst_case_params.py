@@ -163,3 +163,21 @@ def test_reach_lets_a_profile_reverse_a_base_at_the_bound():
     with pytest.raises(Exception, match="reach"):
         WorstCaseConfig(reach=0.0)
 
+
+
+def test_one_sided_projection_lets_a_descent_step_leave_the_bound_inward():
+    """At a base on the bound P's own derivative has no radial part; `one_sided` adds the radial part of the
+    gradient where a descent step points into the set, not where it points out; the same forward values."""
+    base = torch.tensor([[[2.0, 0.0, 0.0]]], dtype=torch.float64)
+    t = torch.tensor([0.0], dtype=torch.float64)
+    grads = {}
+    for one_sided in (False, True):
+        for sign in (1.0, -1.0):  # loss = sign · (v_x + v_y): descent moves v_x by −sign
+            knots = torch.zeros(1, 2, 3, dtype=torch.float64, requires_grad=True)
+            v = BaseKnotProfile(base, knots, 0.5, 0.01, 2.0, one_sided=one_sided)(t)
+            assert v.detach().tolist() == [[2.0, 0.0, 0.0]]
+            (g,) = torch.autograd.grad(sign * (v[0, 0] + v[0, 1]), knots)
+            grads[one_sided, sign] = g[0, 0].tolist()
+    assert grads[False, 1.0] == pytest.approx([0.0, 1.0, 0.0])
+    assert grads[True, 1.0] == pytest.approx([1.0, 1.0, 0.0])  # descent: v_x down, into the ball
+    assert grads[True, -1.0] == pytest.approx([0.0, -1.0, 0.0])  # descent: v_x up, cut by the bound

@@ -68,6 +68,11 @@ DEFAULT_BACKWARD_FACTOR = 2.0
 #: different sizes agrees to ~1e-7 relative in float32 on the CPU (vectorised kernels treat a batch's tail
 #: differently), so a trial whose best point is the draw it started from may re-simulate a hair below it
 TIE_RTOL = 1e-5
+#: per experiment: the knots' reach (× I) and the one-sided gradient through the bound (chosen on the
+#: validation trials of `diffquad.optim.streams.stream_seed(42, "worst_case_validation")`, docs/benchmarks.md);
+#: the other experiments have no profile and take the force entry, which they do not use
+PROFILE_DEFAULTS = {"force": {"reach": 1.0, "one_sided": False}, "torque": {"reach": 1.0, "one_sided": False},
+                    "wind": {"reach": 2.0, "one_sided": True}}
 #: the budget I of a search without an explicit intensity (N, N m, m/s, kg/kg, 1, 1)
 DEFAULT_BUDGET = {"force": 1.0, "torque": 0.1, "wind": 3.0, "payload": 0.5, "rotoreff": 0.3, "uncertainty": 0.1}
 
@@ -100,14 +105,17 @@ class WorstCaseConfig:
     method "auto" (Adam where the controller is differentiable, else random search) or "random" (random
     search for every controller: the baseline of the gradient search); random_budget: env-seconds per
     controller of the random search (None: what one gradient controller spent, else iterations ×
-    (1 + DEFAULT_BACKWARD_FACTOR) × trials × restarts × duration)."""
+    (1 + DEFAULT_BACKWARD_FACTOR) × trials × restarts × duration). Profiles (force, torque, wind): reach (the
+    knots' ball is reach · I, so a search can turn a start on the bound around) and one_sided (the gradient
+    through the bound, `adversary_params.BaseKnotProfile`); None: the experiment's `PROFILE_DEFAULTS`."""
 
     intensity: float = 1.0
     objective: str = "rmse"
     iterations: int = 5
     restarts: int = 2
     knot_dt: float = 0.5
-    reach: float = 1.0
+    reach: float | None = None
+    one_sided: bool | None = None
     draws: int = 32
     lr: float = 0.3
     popsize: int = 4
@@ -132,8 +140,17 @@ class WorstCaseConfig:
                              f"{self.random_budget!r}")
         for name in ("knot_dt", "lr", "reach"):
             v = getattr(self, name)
+            if name == "reach" and v is None:
+                continue
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"worst-case {name} must be a finite number > 0, got {v!r}")
+
+
+    def for_experiment(self, experiment: str) -> WorstCaseConfig:
+        """This configuration with `reach` and `one_sided` set (the experiment's defaults where None)."""
+        d = PROFILE_DEFAULTS.get(experiment, PROFILE_DEFAULTS["force"])
+        return dataclasses.replace(self, reach=d["reach"] if self.reach is None else self.reach,
+                                   one_sided=d["one_sided"] if self.one_sided is None else self.one_sided)
 
 
 def num_knots(duration: float, knot_dt: float) -> int:
@@ -348,14 +365,14 @@ def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, 
     budget its parametrisation does not allow."""
     t0 = time.perf_counter()
     controllers = check_controllers(controllers)
-    wc = worst or WorstCaseConfig()
     cfg = RunConfig.build(config, **fields)
     experiment = check_experiment(cfg.experiment)
+    wc = (worst or WorstCaseConfig()).for_experiment(experiment)
     # the trials without the experiment's own draw: the same vehicles, trajectories and initial states
     trials = make_trials(cfg.replace(experiment="no", intensity=None, scenario_options={}))
     trials = dataclasses.replace(trials, config=trials.config.replace(experiment=experiment,
                                                                        scenario_options=cfg.scenario_options))
-    adv = make_adversary(experiment, wc.intensity, trials, wc.knot_dt, wc.reach)
+    adv = make_adversary(experiment, wc.intensity, trials, wc.knot_dt, wc.reach, wc.one_sided)
     names = list(controllers)
     draws, n_s, sampled, uniform = _draw_flights(names, controllers, trials, wc, adv)
     found, info = _search_all(names, controllers, trials, wc, adv, draws, n_s, sampled, uniform, progress)
@@ -398,6 +415,6 @@ def _resimulate(names, controllers, trials, wc: WorstCaseConfig, adv: Adversary,
     return out
 
 
-__all__ = ["DEFAULT_BUDGET", "NOT_SEARCHABLE", "OBJECTIVES", "SEARCHABLE", "TIE_RTOL", "ControllerWorstCase",
-           "WorstCaseConfig", "WorstCaseResult", "check_budget", "check_experiment", "fly_stack", "num_knots",
-           "subset_trials", "tiled", "worst_case"]
+__all__ = ["DEFAULT_BUDGET", "NOT_SEARCHABLE", "OBJECTIVES", "PROFILE_DEFAULTS", "SEARCHABLE", "TIE_RTOL",
+           "ControllerWorstCase", "WorstCaseConfig", "WorstCaseResult", "check_budget", "check_experiment",
+           "fly_stack", "num_knots", "subset_trials", "tiled", "worst_case"]

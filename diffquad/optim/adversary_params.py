@@ -10,7 +10,7 @@ disturbance all fly through the same code (the same numbers for the same point).
 |---|---|---|---|---|---|
 | `force` | knots [G,3] N (world) | ‖v(t)‖ ≤ I N | knot = I·z, z projected onto the unit ball | base b [T,3] | `force_profile` |
 | `torque` | knots [G,3] N m (body) | ‖v(t)‖ ≤ I N m | as force | base b [T,3] | `torque_profile` |
-| `wind` | knots [G,3] m/s (world) | ‖w(t)‖ ≤ I m/s | as force | base b [T,3] | `ProfileWind` |
+| `wind` | knots [G,3] m/s (world) | ‖w(t)‖ ≤ I m/s | knot = reach·I·z (reach 2), as force | base b [T,3] | `ProfileWind` |
 | `payload` | mass ratio ρ, attach point r [3] (arm lengths, body) | 0 ≤ ρ ≤ I; ‖r‖∞ ≤ offset | ρ = I·z, r = offset·z, clamped | on/off schedule | `payload_mass` = ρ m, `payload_offset` = r · arm |
 | `rotoreff` | loss δ_i of rotors 1–4 | 0 ≤ δ_i ≤ I (I < 1) | δ = I·z, clamped | — | true `motor_eff` × (1 − δ_i) |
 | `uncertainty` | δ_j of the 15 reference-model factors | −I ≤ δ_j ≤ I (I < 1) | δ = I·z, clamped | — | reference × (1 + δ_j) |
@@ -36,6 +36,11 @@ inertia diagonal ×3, arm length, k_thrust, k_torque, tau_motor, omega_max, drag
 order of `diffquad.scenarios.uncertainty.PERTURBED`) × (1 + δ_j), −I ≤ δ_j ≤ I, I < 1; the `scaled` mode
 is refused. The box maps are projections (clamps) rather than a sigmoid so that the box's faces, where the
 worst case often lies and the sampler's draws sit (payload ratio exactly I), are reachable.
+
+Reach: the knots lie in the ball ‖u‖ ≤ reach · I (`ProfileAdversary(reach=…)`; `uniform` draws stay in
+‖u‖ ≤ I), so a search started on a base at the bound can reverse it, not only cancel it; every applied value
+is still projected into ‖v‖ ≤ I. One-sided gradient (`one_sided`): `BaseKnotProfile` passes, beside P's own
+derivative, the radial part of the gradient at the bound where a descent step points into the ball.
 """
 
 from __future__ import annotations
@@ -129,23 +134,54 @@ def project_ball(v: Tensor, radius: float) -> Tensor:
     return v / (v.norm(dim=-1, keepdim=True) / radius).clamp_min(1.0)
 
 
+class _OneSidedProjection(torch.autograd.Function):
+    """Forward: `project_ball(v, radius)` exactly. Backward: P's own derivative, plus, where v is at or beyond
+    the bound, the radial part of the incoming gradient g when a descent step (−g) points inward, i.e. into
+    the set: the step projected gradient descent on the applied value takes there (an outward step is cut
+    by the bound, an inward one is not). P's own derivative has no radial part at the bound, so without this
+    a search whose start lies on the bound (a sampler draw at full strength) never learns that a weaker
+    value there would hurt the controller more."""
+
+    @staticmethod
+    def forward(ctx, v: Tensor, radius: float) -> Tensor:
+        n = v.norm(dim=-1, keepdim=True)
+        ctx.save_for_backward(v, n)
+        ctx.radius = radius
+        return v / (n / radius).clamp_min(1.0)
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        v, n = ctx.saved_tensors
+        r = v / n.clamp_min(1e-30)
+        gr = (g * r).sum(-1, keepdim=True)
+        out = ctx.radius / n.clamp_min(1e-30) * (g - gr * r)  # beyond the bound: tangential, scaled
+        at = n >= ctx.radius * (1 - 1e-6)
+        out = out + r * gr.clamp_min(0.0)
+        return torch.where(at, out, g), None
+
+
 class BaseKnotProfile:
     """v(t) = P_radius(base[k] + u(t)) with k = round(t / dt) (clamped to the T periods of `base` [N,T,3]) and
     u the `KnotProfile` of `knots` [N,G,3]; a profile for `Disturbances` / `ProfileWind` (differentiable)."""
 
-    def __init__(self, base: Tensor, knots: Tensor, knot_dt: float, dt: float, radius: float) -> None:
+    def __init__(self, base: Tensor, knots: Tensor, knot_dt: float, dt: float, radius: float,
+                 one_sided: bool = False) -> None:
         self.base, self.knots, self.dt, self.radius = base, knots, float(dt), float(radius)
+        self.one_sided = bool(one_sided)
         self.inner = KnotProfile(knots, knot_dt)
         self.batch_size = knots.shape[0]
         self._rows = torch.arange(self.batch_size, device=knots.device)
 
     def __call__(self, t: Tensor) -> Tensor:
         k = (t.to(torch.float64) / self.dt).round().long().clamp(0, self.base.shape[1] - 1).to(self.base.device)
-        return project_ball(self.base[self._rows, k].to(self.knots.dtype) + self.inner(t), self.radius)
+        v = self.base[self._rows, k].to(self.knots.dtype) + self.inner(t)
+        if self.one_sided and v.requires_grad:
+            return _OneSidedProjection.apply(v, self.radius)
+        return project_ball(v, self.radius)
 
     def repeat(self, copies: int) -> BaseKnotProfile:
         return BaseKnotProfile(self.base.repeat(copies, 1, 1), self.knots.repeat(copies, 1, 1), self.inner.knot_dt,
-                               self.dt, self.radius)
+                               self.dt, self.radius, self.one_sided)
 
 
 def _noise(trials: Trials) -> dict:
@@ -215,10 +251,11 @@ class Adversary:
 class ProfileAdversary(Adversary):
     """force / torque / wind: knot profiles over a per-period base (module docstring)."""
 
-    def __init__(self, experiment, intensity, trials, knot_dt, reach: float = 1.0) -> None:
+    def __init__(self, experiment, intensity, trials, knot_dt, reach: float = 1.0,
+                 one_sided: bool = False) -> None:
         super().__init__(experiment, intensity, trials, knot_dt)
         self.G = math.floor(trials.duration / knot_dt + 1e-9) + 1
-        self.reach = float(reach)
+        self.reach, self.one_sided = float(reach), bool(one_sided)
 
     def params(self, n: int) -> list[Param]:
         return [Param("knots", (n, self.G, 3), Ball(self.reach * self.intensity), per_trial=True)]
@@ -243,7 +280,8 @@ class ProfileAdversary(Adversary):
         return Points({"knots": torch.zeros(n, self.G, 3, dtype=torch.float64)}, {"base": base})
 
     def profile(self, p: Points) -> BaseKnotProfile:
-        return BaseKnotProfile(p.fixed["base"], p.values["knots"], self.knot_dt, self.dt, self.intensity)
+        return BaseKnotProfile(p.fixed["base"], p.values["knots"], self.knot_dt, self.dt, self.intensity,
+                               self.one_sided)
 
     def flight_parts(self, p: Points, trials: Trials) -> tuple[Trials, Disturbances]:
         prof = self.profile(p)
@@ -381,14 +419,14 @@ ADVERSARIES = {"force": ProfileAdversary, "torque": ProfileAdversary, "wind": Pr
 
 
 def make_adversary(experiment: str, intensity: float, trials: Trials, knot_dt: float,
-                   reach: float = 1.0) -> Adversary:
+                   reach: float = 1.0, one_sided: bool = False) -> Adversary:
     """The parametrisation of `experiment` at budget I (profiles: knots within ‖u‖ ≤ reach · I); `InputError`
     where I is outside what it allows."""
     if experiment not in ADVERSARIES:
         raise InputError(f"worst-case search: experiment {experiment!r} has no parametrisation")
     check_limit(experiment, intensity, trials.config.scenario_options)
     if experiment in PROFILE_EXPERIMENTS:
-        return ProfileAdversary(experiment, intensity, trials, knot_dt, reach)
+        return ProfileAdversary(experiment, intensity, trials, knot_dt, reach, one_sided)
     return ADVERSARIES[experiment](experiment, intensity, trials, knot_dt)
 
 
