@@ -12,6 +12,8 @@ trials where the gradient search is ≥ the largest draw, env-seconds, backward 
 
     python bench/worst_case_vs_random.py                       # force + wind, geo geo-a l1geo indi-a xadap
     python bench/worst_case_vs_random.py --experiment force --controller geo --num_trials 4 --json out.json
+    python bench/worst_case_vs_random.py --experiment force --controller geo geo-a l1geo indi-a \
+        --gradient_json RUN/worst_case.json      # the gradient run of eval/run.py --worst_case, random search only
 """
 
 from __future__ import annotations
@@ -44,23 +46,41 @@ def factories(names, r):
     return out
 
 
+def load_gradient(path: str, names, experiment: str, intensity: float, num_trials: int, seed: int | None,
+                  duration: float | None = None) -> dict:
+    """The gradient run of an `eval/run.py --worst_case` run (its worst_case.json), checked to be of the same
+    controllers, experiment, budget, trials and seed."""
+    with open(path) as fh:
+        grad = json.load(fh)
+    want = {"experiment": experiment, "intensity": intensity, "num_trials": num_trials}
+    want.update({k: v for k, v in (("seed", seed), ("duration", duration)) if v is not None})
+    bad = {k: grad.get(k) for k, v in want.items() if grad.get(k) != v}
+    if bad or sorted(grad.get("controllers", {})) != sorted(names):
+        raise ValueError(f"--gradient_json {path}: not a run of {want} with controllers {list(names)} "
+                         f"(differs: {bad or sorted(grad.get('controllers', {}))})")
+    return grad
+
+
 def run_pair(names, setting: str, experiment: str, intensity: float, num_trials: int, wc: WorstCaseConfig,
-             duration: float | None = None, seed: int | None = None):
-    """(gradient result dict, random-search result dict, wall seconds of each) on the same trials."""
+             duration: float | None = None, seed: int | None = None, gradient: dict | None = None):
+    """(gradient result dict, random-search result dict, wall seconds of each) on the same trials;
+    `gradient`: the gradient run already made (a worst_case.json's content: only the random search flies)."""
     extra = {k: v for k, v in (("duration", duration), ("seed", seed)) if v is not None}
     cfg = resolve(setting, names, experiment=experiment, num_trials=num_trials, intensity=None, device="cpu",
                   **extra)
     f = factories(names, cfg)
     t0 = time.perf_counter()
-    grad = worst_case(f, cfg, worst=dataclasses.replace(wc, intensity=intensity))
+    grad = worst_case_dict(worst_case(f, cfg, worst=dataclasses.replace(wc, intensity=intensity))) \
+        if gradient is None else gradient
     t1 = time.perf_counter()
-    budget = {c.env_seconds for c in grad.controllers.values()}  # one share per controller of the stacked search
+    # one share per controller of the stacked search
+    budget = {c["env_seconds"] for c in grad["controllers"].values()}
     if len(budget) != 1:
         raise ValueError(f"the gradient search charged the controllers different env-seconds: {sorted(budget)}")
     res = worst_case(f, cfg, worst=dataclasses.replace(wc, intensity=intensity, method="random",
                                                        random_budget=budget.pop()))
     t2 = time.perf_counter()
-    return worst_case_dict(grad), worst_case_dict(res)["controllers"], t1 - t0, t2 - t1
+    return grad, worst_case_dict(res)["controllers"], t1 - t0, t2 - t1
 
 
 def table(experiment: str, intensity: float, grad: dict, rnd: dict) -> list[str]:
@@ -94,6 +114,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="trial seed (default: the setting's, 42 in paper); choices of the search's defaults were "
                         "made on diffquad.optim.streams.stream_seed(42, 'worst_case_validation') = 1375770165")
     p.add_argument("--json", default=None, help="also write every number to this JSON file")
+    p.add_argument("--gradient_json", default=None, metavar="PATH",
+                   help="one experiment only: take the gradient run from this worst_case.json of eval/run.py "
+                        "--worst_case (same controllers, budget, trials, seed) and fly only the random search")
     a = p.parse_args(argv)
     if "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(1)
@@ -101,13 +124,17 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--intensity needs one value per --experiment ({len(a.experiment)}), got {len(a.intensity)}")
     if a.num_trials < 1 or a.iterations < 1:
         p.error(f"--num_trials and --iterations must be integers ≥ 1, got {a.num_trials}, {a.iterations}")
+    if a.gradient_json and len(a.experiment) != 1:
+        p.error(f"--gradient_json takes one --experiment, got {len(a.experiment)}")
     wc = WorstCaseConfig(iterations=a.iterations)
     out = {}
     for j, e in enumerate(a.experiment):
         i = a.intensity[j] if a.intensity else DEFAULT_INTENSITY.get(e, DEFAULT_BUDGET[e])
         try:
             i = check_budget(e, i)
-            grad, rnd, tg, tr = run_pair(a.controller, a.setting, e, i, a.num_trials, wc, a.duration, a.seed)
+            given = None if a.gradient_json is None else \
+                load_gradient(a.gradient_json, a.controller, e, i, a.num_trials, a.seed, a.duration)
+            grad, rnd, tg, tr = run_pair(a.controller, a.setting, e, i, a.num_trials, wc, a.duration, a.seed, given)
         except (ResolveError, ValueError) as err:
             p.error(str(err))
         print("\n".join(table(e, i, grad, rnd)))
