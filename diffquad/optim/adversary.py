@@ -145,7 +145,6 @@ class WorstCaseConfig:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"worst-case {name} must be a finite number > 0, got {v!r}")
 
-
     def for_experiment(self, experiment: str) -> WorstCaseConfig:
         """This configuration with `reach` and `one_sided` set (the experiment's defaults where None)."""
         d = PROFILE_DEFAULTS.get(experiment, PROFILE_DEFAULTS["force"])
