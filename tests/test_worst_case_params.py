@@ -140,3 +140,44 @@ def test_cli_payload_worst_case_writes_its_parameters(tmp_path):
     assert 0 <= w["mass_ratio"] <= 0.4 and len(w["offset_rel"]) == 3 and len(w["switch"]) >= 1
     assert d["controllers"]["geo"]["max_norm"] <= 0.4
     assert (out / "worst_case_payload.png").stat().st_size > 0
+
+
+def test_reach_lets_a_profile_reverse_a_base_at_the_bound():
+    """Knots within ‖u‖ ≤ reach · I: reach 2 turns a wind draw at the bound (3 m/s along x) into its reverse,
+    reach 1 only cancels it; the applied wind stays within the bound either way, and the uniform draws stay
+    uniform in the bounded set ‖u‖ ≤ I whatever the reach."""
+    tr = _trials("wind")
+    for reach, expect in ((1.0, 0.0), (2.0, -3.0)):
+        adv = make_adversary("wind", 3.0, tr, 0.2, reach=reach)
+        base = torch.zeros(1, adv.steps, 3, dtype=torch.float64)
+        base[..., 0] = 3.0
+        knots = torch.zeros(1, adv.G, 3, dtype=torch.float64)
+        knots[..., 0] = -10.0
+        p = adv.canonical(Points({"knots": knots}, {"base": base}))
+        assert float(p.values["knots"][..., 0].min()) == pytest.approx(-3.0 * reach)
+        v = adv.applied(p)
+        assert float(v[..., 0].max()) == pytest.approx(expect, abs=1e-9)
+        assert float(v.norm(dim=-1).max()) <= 3.0 * (1 + 1e-12)
+        u = adv.uniform(200, generator(0, "worst_case")).values["knots"]
+        assert float(u.norm(dim=-1).max()) <= 3.0 * (1 + 1e-12)
+    with pytest.raises(Exception, match="reach"):
+        WorstCaseConfig(reach=0.0)
+
+
+
+def test_one_sided_projection_lets_a_descent_step_leave_the_bound_inward():
+    """At a base on the bound P's own derivative has no radial part; `one_sided` adds the radial part of the
+    gradient where a descent step points into the set, not where it points out; the same forward values."""
+    base = torch.tensor([[[2.0, 0.0, 0.0]]], dtype=torch.float64)
+    t = torch.tensor([0.0], dtype=torch.float64)
+    grads = {}
+    for one_sided in (False, True):
+        for sign in (1.0, -1.0):  # loss = sign · (v_x + v_y): descent moves v_x by −sign
+            knots = torch.zeros(1, 2, 3, dtype=torch.float64, requires_grad=True)
+            v = BaseKnotProfile(base, knots, 0.5, 0.01, 2.0, one_sided=one_sided)(t)
+            assert v.detach().tolist() == [[2.0, 0.0, 0.0]]
+            (g,) = torch.autograd.grad(sign * (v[0, 0] + v[0, 1]), knots)
+            grads[one_sided, sign] = g[0, 0].tolist()
+    assert grads[False, 1.0] == pytest.approx([0.0, 1.0, 0.0])
+    assert grads[True, 1.0] == pytest.approx([1.0, 1.0, 0.0])  # descent: v_x down, into the ball
+    assert grads[True, -1.0] == pytest.approx([0.0, -1.0, 0.0])  # descent: v_x up, cut by the bound
