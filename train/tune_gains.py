@@ -105,6 +105,9 @@ def _add_objective_flags(p: argparse.ArgumentParser) -> None:
                    help="robust: reference-model parameters × (1 + U(−R, R))")
     p.add_argument("--robust_rotor_eff", type=float, default=D.robust_rotor_eff, metavar="D",
                    help="robust: each rotor's effectiveness × (1 + U(−D, D)) on the true vehicle (0: off)")
+    p.add_argument("--latency_curriculum", choices=("on", "off"), default="on" if D.latency_curriculum else "off",
+                   help="robust: the latency range starts at the widest the start flies and widens while the "
+                        "held-out trials are flown (docs/tuning.md); off: 0 … N from the first iteration")
 
 
 def options(a: argparse.Namespace) -> TuneOptions:
@@ -115,7 +118,9 @@ def options(a: argparse.Namespace) -> TuneOptions:
         init_scale=a.init_scale, method=a.method, lr=a.lr, clip=a.clip, grad_decay=a.grad_decay,
         window=a.window, popsize=a.popsize, sigma=a.sigma, heading_weight=a.heading_weight,
         effort_weight=a.effort_weight, robust=a.robust == "on", robust_latency_steps=a.robust_latency_steps,
-        robust_uncertainty=a.robust_uncertainty, robust_rotor_eff=a.robust_rotor_eff, compare_trials=a.compare_trials, tune=None if a.tune is None else tuple(a.tune), out=a.out,
+        robust_uncertainty=a.robust_uncertainty, robust_rotor_eff=a.robust_rotor_eff,
+        latency_curriculum=a.latency_curriculum == "on", compare_trials=a.compare_trials,
+        tune=None if a.tune is None else tuple(a.tune), out=a.out,
         compile=not a.no_compile, device=a.device, progress=not a.no_progress, tensorboard=not a.no_tensorboard)
 
 

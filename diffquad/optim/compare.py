@@ -58,8 +58,8 @@ def compare_gains(controller: str | registry.ControllerInfo, gain_sets: Mapping[
     seed)`) and their delay margins on the five delay-margin trajectories (`max_delay` s). JSON-able:
     {"seed", "num_trials", "duration", "setting", "trajectory", "labels", "experiments": {exp: {label:
     summary}}, "delay_margin": {"e_th", "max_delay", "trajectories", "margins": {label: {traj: s}}, "min":
-    {label: s}}, "wall_s"}."""
-    t0 = time.perf_counter()
+    {label: s}}, "wall_s", "cpu_s"}."""
+    t0, c0 = time.perf_counter(), time.process_time()
     name = controller.name if isinstance(controller, registry.ControllerInfo) else controller
     gains = {label: _gains_dict(g) for label, g in gain_sets.items()}
     dev = torch.device(device)
@@ -86,6 +86,7 @@ def compare_gains(controller: str | registry.ControllerInfo, gain_sets: Mapping[
                                "margins": dm.margins, "min": dm.min}
         out.setdefault("setting", r.setting.name)
     out["wall_s"] = time.perf_counter() - t0
+    out["cpu_s"] = time.process_time() - c0  # this process's CPU (wall / cpu: the share of a core it got)
     return out
 
 

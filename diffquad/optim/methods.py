@@ -21,6 +21,14 @@ candidate of that iteration):
 Every `eval_every` iterations (and after the last) the current point is scored on the held-out trials; the
 best held-out point (by held-out loss) is kept. The starting point is scored first (iteration 0).
 
+With a curriculum (`search(..., curriculum=c)`, e.g. `diffquad.optim.robust.LatencyCurriculum`: `level`,
+`top`, `flown(score)`, `set(level)`, which moves the training and held-out trials): the start is scored at the
+top level and, while it does not fly it, one level lower, down to 0; at every checkpoint, while the current
+point flies its level, the level rises by one and the point is scored there again; a level reached so and not
+flown at the next checkpoint falls back to the last level flown, where the search stays. The best point is the
+one that flies the highest level (by held-out loss among those; losses of different levels are not compared);
+a point scored at a level it does not fly is kept only while no point flies any level.
+
 Per-trial problems (`SearchConfig(per_trial=True)`; parameters `Param(per_trial=True)`, a problem with
 `reduce="sum"`): every iteration flies the same trials, `problem.heldout` (the trials the parameters belong
 to), and each trial keeps its own best point, from the iterations' own evaluations (no held-out scoring):
@@ -107,6 +115,7 @@ class SearchResult:
     heldout_env_seconds: float = 0.0
     wall_s: float = 0.0
     stopped: str = "iterations"
+    levels: dict | None = None
 
 
 class _Adam:
@@ -178,20 +187,80 @@ class _Random:
         return float(losses[k]), cost, {"replaced": k > 0}
 
 
+class _Levels:
+    """The curriculum's side of a search (module docstring): held-out scores at the right level and the best
+    point by (flies its level, level, loss). Without a curriculum every score is at level 0."""
+
+    def __init__(self, problem: Problem, curriculum) -> None:
+        self.problem, self.cur = problem, curriculum
+        self.held_s = 0.0
+        self.best_z, self.best, self.best_level, self.best_key = None, None, -1, None
+        self.flown_level, self.frozen, self.start_level = -1, False, 0
+
+    @property
+    def level(self) -> int:
+        return 0 if self.cur is None else self.cur.level
+
+    def _score(self, z: Tensor) -> Score:
+        s = self.problem.score(z)
+        self.held_s += s.env_seconds
+        if self.cur is not None and self.cur.flown(s):
+            self.flown_level = max(self.flown_level, self.level)
+        self.keep(z, s)
+        return s
+
+    def start(self, z0: Tensor) -> Score:
+        s = self._score(z0)
+        while self.cur is not None and self.cur.level > 0 and not self.cur.flown(s):
+            self.cur.set(self.cur.level - 1)
+            s = self._score(z0)
+        self.start_level = self.level
+        return s
+
+    def checkpoint(self, z: Tensor) -> Score:
+        s = self._score(z)
+        if self.cur is None:
+            return s
+        if not self.cur.flown(s) and 0 <= self.flown_level < self.level:
+            # a widened level not flown after one checkpoint's training: back to the last level flown, for good
+            self.cur.set(self.flown_level)
+            self.frozen = True
+            s = self._score(z)
+        while not self.frozen and self.cur.level < self.cur.top and self.cur.flown(s):
+            self.cur.set(self.cur.level + 1)
+            s = self._score(z)
+        return s
+
+    def keep(self, z: Tensor, s: Score) -> None:
+        """Keep z if it is the best so far: with a curriculum, a point that flies its level beats one that
+        does not, then the higher level wins, then the lower loss."""
+        key = (self.cur is None or self.cur.flown(s), self.level)
+        if self.best is None or key > self.best_key or (key == self.best_key and math.isfinite(s.loss)
+                                                        and s.loss < self.best.loss):
+            self.best_z, self.best, self.best_level, self.best_key = z.clone(), s, self.level, key
+
+    def describe(self) -> dict | None:
+        return None if self.cur is None else {"top": self.cur.top, "start": self.start_level,
+                                               "final": self.level, "best": self.best_level,
+                                               "fell_back": self.frozen}
+
+
 def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[[dict], None] | None = None,
-           progress=None) -> SearchResult:
+           progress=None, curriculum=None) -> SearchResult:
     """Optimise `problem` from z0 [D] with `cfg.method` (see the module docstring). `on_row(row)` is called
     after every history row (e.g. TensorBoard logging); `progress` an optional tqdm-like bar, advanced by the
     env-seconds charged when `cfg.budget` is set (its total should then be the budget), else one tick per
     iteration. A KeyboardInterrupt (Ctrl-C, or SIGTERM through `diffquad.evaluation.run_guard`) after the start
-    was scored ends the search with what it has: `stopped` "interrupted", the best held-out point so far."""
+    was scored ends the search with what it has: `stopped` "interrupted", the best held-out point so far.
+    `curriculum`: see the module docstring (the history's held-out rows name their "level")."""
     t_start = time.perf_counter()
     z0 = problem.space.project(z0.detach().double().cpu())
     if cfg.per_trial:
+        if curriculum is not None:
+            raise ValueError("a per-trial search takes no curriculum")
         return _search_per_trial(problem, z0, cfg, on_row, progress, t_start)
-    start = problem.score(z0)
-    held_s = start.env_seconds
-    best_z, best = z0.clone(), start
+    lv = _Levels(problem, curriculum)
+    start = lv.start(z0)
     scale = start.loss if start.loss > 0 and math.isfinite(start.loss) else 1.0
     if cfg.method == "adam":
         method = _Adam(problem, z0, cfg, scale)
@@ -202,6 +271,8 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
     spent = 0.0
     row0 = {"iteration": 0, "env_seconds": 0.0, "wall_s": time.perf_counter() - t_start, "train_loss": None,
             "heldout_loss": start.loss, "heldout_rmse": start.rmse, "heldout_success": start.success_rate}
+    if curriculum is not None:
+        row0["level"] = lv.level
     history = [row0]
     if on_row is not None:
         on_row(row0)
@@ -212,12 +283,10 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
             out_of_budget = cfg.budget is not None and spent + cost >= cfg.budget
             row = {"iteration": it, "env_seconds": spent + cost, "train_loss": train_loss, **info}
             if it % cfg.eval_every == 0 or it == cfg.iterations or out_of_budget:
-                z = method.current()
-                s = problem.score(z)
-                held_s += s.env_seconds
+                s = lv.checkpoint(method.current())
                 row.update(heldout_loss=s.loss, heldout_rmse=s.rmse, heldout_success=s.success_rate)
-                if math.isfinite(s.loss) and s.loss < best.loss:
-                    best_z, best = z.clone(), s
+                if curriculum is not None:
+                    row["level"] = lv.level
             row["wall_s"] = time.perf_counter() - t_start
             spent += cost
             history.append(row)
@@ -225,15 +294,15 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
                 on_row(row)
             if progress is not None:
                 progress.update(min(cost, cfg.budget - (spent - cost)) if cfg.budget is not None else 1)
-                progress.set_postfix(train=f"{train_loss:.3g}", best=f"{best.loss:.3g}", refresh=False)
+                progress.set_postfix(train=f"{train_loss:.3g}", best=f"{lv.best.loss:.3g}", refresh=False)
             if out_of_budget:
                 stopped = "budget"
                 break
     except KeyboardInterrupt:
         stopped = "interrupted"
-    return SearchResult(best_z=best_z, best=best, start=start, final_z=method.current(), history=history,
-                        env_seconds=spent, heldout_env_seconds=held_s, wall_s=time.perf_counter() - t_start,
-                        stopped=stopped)
+    return SearchResult(best_z=lv.best_z, best=lv.best, start=start, final_z=method.current(), history=history,
+                        env_seconds=spent, heldout_env_seconds=lv.held_s, wall_s=time.perf_counter() - t_start,
+                        stopped=stopped, levels=lv.describe())
 
 
 class _PerTrialBest:

@@ -9,7 +9,7 @@ offers what the optimisers need, with the simulated cost of each call in env-sec
   backward pass can be charged as the forward seconds it costs);
 * `losses(zs, trials)`: the losses of several parameter vectors on the same trials, without gradients (all
   candidates flown as one stacked batch where the flights allow it);
-* `score(z)`: loss, mean RMSE and success rate on the held-out trials.
+* `score(z)`: loss, mean RMSE, success rate and each trial's largest error on the held-out trials.
 
 `reduce="sum"` (per-trial problems, whose parameters are one slice per trial: `Param(per_trial=True)`) sums
 the envs' losses instead of averaging them, so each trial's slice of the gradient is that of its own loss;
@@ -28,7 +28,7 @@ from torch import Tensor
 from diffquad.evaluation.closed_loop import Recording
 from diffquad.evaluation.harness import Trials, fly_controllers, score
 from diffquad.optim.params import ParamSpace
-from diffquad.optim.rollout import Flight, GradConfig, LossConfig, Score, env_losses, fly_flight
+from diffquad.optim.rollout import Flight, GradConfig, LossConfig, Score, env_losses, fly_flight, max_errors
 
 Build = Callable[[dict[str, Tensor], Trials], Flight]
 
@@ -132,7 +132,7 @@ class Problem:
         per_env = env_losses(rec, trials.reference_params, self.loss_cfg).detach().double().cpu()
         s = score("heldout", rec, self.loss_cfg.e_max, keep_recording=False).summary
         return Score(loss=float(per_env.mean()), rmse=s["pos_rmse_mean"], success_rate=float(s["success_rate"]),
-                     env_seconds=cost, per_env=per_env.tolist())
+                     env_seconds=cost, per_env=per_env.tolist(), max_err=max_errors(rec).detach().cpu().tolist())
 
 
 __all__ = ["Build", "GradResult", "Problem"]

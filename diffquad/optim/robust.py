@@ -18,6 +18,17 @@ restores the nominal objective) every trial of the chosen experiment additionall
 and the loss weights the heading error by `heading_weight` (m²/rad²). The draws come from their own seed
 streams ("robust-train" with the iteration index, "robust-heldout"; `diffquad.optim.streams.stream_seed`),
 so the experiment's trials are exactly those of the nominal objective, with the perturbations on top.
+
+Latency curriculum (`latency_curriculum`, default on; `LatencyCurriculum`): a controller whose start cannot fly
+the drawn latency loses nearly every trial, and the capped loss gives lost trials no gradient. So the drawn
+range is a level n ∈ {0, …, N}: each trial's latency is ⌊k (n + 1) / (N + 1)⌋ periods for its draw k uniform
+over {0, …, N} (n = N: the draw itself). A level is flown when at least `CURRICULUM_SUCCESS` of the held-out
+trials keep their position error below e_th, the delay-margin test's threshold (the setting's: 1 m in
+`paper`), so the level reached is the tuning's own measure of the delay the gains tolerate. The search
+(`diffquad.optim.methods.search`) starts at the widest level the starting gains fly and widens by one level,
+at every held-out checkpoint, while the current gains fly the current level (falling back for good to the
+last level flown when a widened one is not flown by the next checkpoint). A start that flies the full range
+(geo's `paper` gains) tunes on exactly the draws it would without the curriculum.
 """
 
 from __future__ import annotations
@@ -40,18 +51,23 @@ from diffquad.optim.streams import TrialStream, stream_seed
 #: heading weight of the robust objective (m²/rad²): at the goal (RMSE ≈ 0.015 m, heading ≈ 0.35°) the
 #: position term (≈ 2.3e-4 m²) and the heading term (4 · 0.0061² ≈ 1.5e-4) are of the same size
 ROBUST_HEADING_WEIGHT = 4.0
+#: share of the held-out trials that must keep their position error below the setting's delay-margin
+#: threshold e_th for the latency curriculum to count a level as flown (3 of 64 trials may exceed it)
+CURRICULUM_SUCCESS = 0.95
 
 
 @dataclass(frozen=True)
 class RobustConfig:
     """Per-env perturbations of the robust objective (module docstring): reference-model factors in
     1 ± `uncertainty_range`, latency uniform over {0, …, `max_latency_steps`} control periods;
-    `heading_weight` (m²/rad²) of the loss."""
+    `heading_weight` (m²/rad²) of the loss; `latency_curriculum`: the latency range widens from what the
+    start flies (module docstring)."""
 
     uncertainty_range: float = 0.1
     max_latency_steps: int = 5
     heading_weight: float = ROBUST_HEADING_WEIGHT
     rotor_eff_range: float = 0.15
+    latency_curriculum: bool = True
 
     def __post_init__(self) -> None:
         r = self.uncertainty_range
@@ -66,24 +82,30 @@ class RobustConfig:
         d = self.rotor_eff_range
         if not (isinstance(d, (int, float)) and math.isfinite(d) and 0 <= d < 1):
             raise ValueError(f"rotor_eff_range must be a number in [0, 1), got {d!r}")
+        if not isinstance(self.latency_curriculum, bool):
+            raise ValueError(f"latency_curriculum must be True or False, got {self.latency_curriculum!r}")
 
     def describe(self, dt: float) -> dict[str, Any]:
         """JSON-able description (latency also in seconds at control period dt s)."""
         return {"uncertainty_range": self.uncertainty_range, "max_latency_steps": self.max_latency_steps,
                 "max_latency_s": round(self.max_latency_steps * dt, 12), "rotor_eff_range": self.rotor_eff_range,
-                "heading_weight": self.heading_weight}
+                "heading_weight": self.heading_weight, "latency_curriculum": self.latency_curriculum,
+                "curriculum_flown_share": CURRICULUM_SUCCESS if self.latency_curriculum else None}
 
 
 @dataclass(eq=False)
 class RobustSample(ScenarioSample):
     """An experiment's draw `base` with `extra_latency` [B] control periods (int64) added to its latency, its
     reference model perturbed by `uncertainty` (reference / true factors) and its true vehicle's rotor
-    effectiveness × `rotor_eff` [B, 4] (None: unchanged)."""
+    effectiveness × `rotor_eff` [B, 4] (None: unchanged). `latency_ring`: the latency ring length − 1 its
+    flights use (`diffquad.optim.rollout.flight_sim`): the largest latency of the full range, whatever the
+    curriculum level, so every level flies the same compiled graphs."""
 
     base: ScenarioSample
     uncertainty: UncertaintySample
     extra_latency: Tensor
     rotor_eff: Tensor | None = None
+    latency_ring: int | None = None
 
     def true_params(self, nominal: QuadParams) -> QuadParams:
         return scale_rotors(self.base.true_params(nominal), self.rotor_eff)
@@ -111,19 +133,27 @@ def scale_rotors(p: QuadParams, k: Tensor | None) -> QuadParams:
     return p if k is None else p.replace(motor_eff=p.motor_eff * k.to(p.device, p.dtype))
 
 
-def perturb(trials: Trials, cfg: RobustConfig, seed: int) -> Trials:
+def perturb(trials: Trials, cfg: RobustConfig, seed: int, level: int | None = None) -> Trials:
     """`trials` with the robust perturbations of `cfg` drawn from `seed` (the experiment's own draw, the
-    trajectories and the true vehicles but for their rotors' effectiveness unchanged)."""
+    trajectories and the true vehicles but for their rotors' effectiveness unchanged); `level`: the latency
+    curriculum's level n (None: the full range N), latency ⌊k (n + 1) / (N + 1)⌋ for the draw k."""
     B = trials.num_trials
+    top = cfg.max_latency_steps
+    level = top if level is None else level
+    if isinstance(level, bool) or not isinstance(level, int) or not 0 <= level <= top:
+        raise ValueError(f"latency level must be an integer in [0, {top}], got {level!r}")
     g = torch.Generator().manual_seed(int(seed))
     unc = make_scenario("uncertainty", mode="uniform", uniform_range=cfg.uncertainty_range).sample(
         B, g, device=trials.device, dtype=trials.dtype)
-    lat = torch.randint(0, cfg.max_latency_steps + 1, (B,), generator=g).to(trials.device)
+    lat = torch.randint(0, top + 1, (B,), generator=g)
+    lat = (lat * (level + 1) // (top + 1) if level < top else lat).to(trials.device)
+    base_lat = trials.sample.disturbances(trials.nominal, trials.dt).latency_steps
+    ring = top + (0 if base_lat is None else int(base_lat.max()))
     # drawn after the others, so that the uncertainty and latency draws do not depend on rotor_eff_range
     k = (1.0 + cfg.rotor_eff_range * (2 * torch.rand(B, 4, generator=g, dtype=torch.float64) - 1)
          ).to(trials.device, trials.dtype) if cfg.rotor_eff_range > 0 else None
     sample = RobustSample(trials.sample.name, B, trials.sample.intensity, base=trials.sample, uncertainty=unc,
-                          extra_latency=lat, rotor_eff=k)
+                          extra_latency=lat, rotor_eff=k, latency_ring=ring)
     return dataclasses.replace(trials, sample=sample, true_params=scale_rotors(trials.true_params, k),
                                reference_params=unc.reference_params(trials.reference_params))
 
@@ -135,15 +165,46 @@ class RobustStream(TrialStream):
     def __init__(self, *args: Any, robust: RobustConfig, **kw: Any) -> None:
         super().__init__(*args, **kw)
         self.robust = robust
-        self._robust_heldout: Trials | None = None
+        self.latency_level = robust.max_latency_steps
+        self._robust_heldout: dict[int, Trials] = {}
 
     def __call__(self, i: int) -> Trials:
-        return perturb(super().__call__(i), self.robust, stream_seed(self.seed, "robust-train", i))
+        return perturb(super().__call__(i), self.robust, stream_seed(self.seed, "robust-train", i),
+                       self.latency_level)
 
     def heldout(self) -> Trials:
-        if self._robust_heldout is None:
-            self._robust_heldout = perturb(super().heldout(), self.robust, stream_seed(self.seed, "robust-heldout"))
-        return self._robust_heldout
+        """The held-out trials at the current latency level (the same draws at every level)."""
+        n = self.latency_level
+        if n not in self._robust_heldout:
+            self._robust_heldout[n] = perturb(super().heldout(), self.robust,
+                                              stream_seed(self.seed, "robust-heldout"), n)
+        return self._robust_heldout[n]
+
+
+class LatencyCurriculum:
+    """The latency curriculum of a `RobustStream` and the `Problem` flying it (module docstring): `level`
+    (current), `top` (N); `flown(score)`: the share of held-out trials whose largest position error stays
+    ≤ `e_th` m reaches `success`; `set(level)` moves the stream's training and held-out trials (the problem's
+    `heldout`) to that level."""
+
+    def __init__(self, stream: RobustStream, problem: Any, e_th: float, success: float = CURRICULUM_SUCCESS
+                 ) -> None:
+        self.stream, self.problem, self.e_th, self.success = stream, problem, float(e_th), float(success)
+        self.top = stream.robust.max_latency_steps
+
+    @property
+    def level(self) -> int:
+        return self.stream.latency_level
+
+    def flown(self, score: Any) -> bool:
+        errs = score.max_err
+        return bool(errs) and sum(e <= self.e_th for e in errs) >= self.success * len(errs)
+
+    def set(self, level: int) -> None:
+        if not 0 <= level <= self.top:
+            raise ValueError(f"latency level must be in [0, {self.top}], got {level!r}")
+        self.stream.latency_level = level
+        self.problem.heldout = self.stream.heldout()
 
 
 
@@ -155,10 +216,11 @@ def robust_config(opts: Any) -> RobustConfig | None:
         return None
     try:
         return RobustConfig(uncertainty_range=opts.robust_uncertainty, max_latency_steps=opts.robust_latency_steps,
-                            rotor_eff_range=opts.robust_rotor_eff)
+                            rotor_eff_range=opts.robust_rotor_eff, latency_curriculum=opts.latency_curriculum)
     except ValueError as e:  # name the options' fields (the CLI's flags), not this record's
         msg = str(e).replace("uncertainty_range", "robust_uncertainty").replace(
-            "max_latency_steps", "robust_latency_steps").replace("rotor_eff_range", "robust_rotor_eff")
+            "max_latency_steps", "robust_latency_steps").replace("rotor_eff_range", "robust_rotor_eff").replace(
+            "latency_curriculum", "latency_curriculum (--latency_curriculum on/off)")
         raise ValueError(msg) from None
 
 
@@ -180,6 +242,14 @@ def make_stream(opts: Any) -> TrialStream:
     return TrialStream(*args) if rc is None else RobustStream(*args, robust=rc)
 
 
+def curriculum(opts: Any, stream: TrialStream, problem: Any) -> LatencyCurriculum | None:
+    """The latency curriculum of a tuning run (None: robust off, the curriculum off, or no latency drawn)."""
+    rc = robust_config(opts)
+    if rc is None or not rc.latency_curriculum or rc.max_latency_steps == 0 or not isinstance(stream, RobustStream):
+        return None
+    return LatencyCurriculum(stream, problem, opts.run.e_th)
+
+
 def describe(opts: Any, dt: float) -> dict[str, Any]:
     """The objective of a `TuneOptions`, JSON-able (for `gains.tune.json`)."""
     rc = robust_config(opts)
@@ -188,8 +258,11 @@ def describe(opts: Any, dt: float) -> dict[str, Any]:
            "e_max": lc.e_max}
     if rc is not None:
         out.update({k: v for k, v in rc.describe(dt).items() if k != "heading_weight"})
+        if rc.latency_curriculum:
+            out["curriculum_e_th"] = opts.run.e_th
     return out
 
 
-__all__ = ["ROBUST_HEADING_WEIGHT", "RobustConfig", "RobustSample", "RobustStream", "describe", "loss_config",
-           "make_stream", "perturb", "robust_config", "scale_rotors"]
+__all__ = ["CURRICULUM_SUCCESS", "ROBUST_HEADING_WEIGHT", "LatencyCurriculum", "RobustConfig", "RobustSample",
+           "RobustStream", "curriculum", "describe", "loss_config", "make_stream", "perturb", "robust_config",
+           "scale_rotors"]

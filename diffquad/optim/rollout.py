@@ -151,10 +151,14 @@ class ShapedGradSim(QuadSim):
 def flight_sim(flight: Flight, grad: GradConfig | None = None, compile: bool = False) -> QuadSim:
     """The simulator of a flight (`diffquad.evaluation.stacking.make_sim`: the trials' vehicles and
     disturbances, motor noise seeded like the harness's, reset to the trials' initial state); a
-    `ShapedGradSim` when `grad` is given; `compile`: its period compiled (`QuadSim(compile=True)`)."""
+    `ShapedGradSim` when `grad` is given; `compile`: its period compiled (`QuadSim(compile=True)`). A scenario
+    draw with a `latency_ring` (the robust objective's) fixes the latency ring's length at that + 1."""
     tr = flight.trials
     d = flight.disturbances if flight.disturbances is not None else tr.disturbances()
     tiles = {} if flight.noise_tiles == 1 else {"noise_tiles": flight.noise_tiles}
+    ring = getattr(tr.sample, "latency_ring", None)
+    if ring is not None and flight.disturbances is None:
+        tiles["max_latency_steps"] = int(ring)
     if compile:
         tiles["compile"] = True
     if grad is None:
@@ -187,6 +191,12 @@ def env_losses(rec: Recording, reference, cfg: LossConfig) -> Tensor:
     return -loss if cfg.maximize else loss
 
 
+def max_errors(rec: Recording) -> Tensor:
+    """Each env's largest position error over the recording [B] (m; inf where the state diverged)."""
+    e = ((rec.pos - rec.pos_des) ** 2).sum(-1).sqrt().amax(0)
+    return torch.where(rec.diverged | ~torch.isfinite(e), torch.full_like(e, math.inf), e)
+
+
 def fly_flight(flight: Flight, grad: GradConfig | None = None, compile: bool = False) -> Recording:
     """Fly `flight` (differentiably when grad mode is on; `grad` shapes the state gradient). `compile`: the
     compiled closed loop (`QuadSim(compile=True)` and `fly(..., compile=True)`: the same flight to float32
@@ -206,14 +216,16 @@ def flight_loss(flight: Flight, cfg: LossConfig | None = None, grad: GradConfig 
 @dataclass
 class Score:
     """Held-out numbers of one parameter vector: loss (m²), mean position RMSE (m, over the successful
-    trials, as the harness reports it), success rate, and the simulated env-seconds it cost."""
+    trials, as the harness reports it), success rate, and the simulated env-seconds it cost; `per_env` the
+    trials' losses, `max_err` their largest position errors (m; inf for a diverged trial)."""
 
     loss: float
     rmse: float | None
     success_rate: float
     env_seconds: float
     per_env: list[float] = field(default_factory=list)
+    max_err: list[float] = field(default_factory=list)
 
 
 __all__ = ["OBJECTIVES", "Flight", "GradConfig", "LossConfig", "Score", "ShapedGradSim", "decay_grad", "env_losses", "flight_loss", "flight_sim",
-           "fly_flight"]
+           "fly_flight", "max_errors"]

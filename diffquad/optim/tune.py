@@ -79,6 +79,7 @@ class TuneOptions:
     robust_latency_steps: int = 5
     robust_uncertainty: float = 0.1
     robust_rotor_eff: float = 0.15
+    latency_curriculum: bool = True
     compare_trials: int = 100
     compile: bool = True
     tune: tuple[str, ...] | None = None
@@ -235,7 +236,7 @@ def run(opts: TuneOptions) -> dict[str, Any]:
     names = tuning.tuned_names(info, opts.tune)
     base = tuning.scaled(info, start_gains, names, opts.init_scale) if opts.init_scale != 1 else start_gains
     paths = output_paths(opts)
-    problem, _ = build_problem(opts, base, info)
+    problem, stream = build_problem(opts, base, info)
     z0 = problem.space.encode({n: getattr(base, n) for n in names})
     cfg = search_config(opts)
     tb = TensorBoardLog(paths["tensorboard"]) if opts.tensorboard else None
@@ -249,7 +250,8 @@ def run(opts: TuneOptions) -> dict[str, Any]:
                    mininterval=1.0, bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} {unit} [{elapsed}<{remaining}{postfix}]")
     t0 = time.perf_counter()
     try:
-        res = search(problem, z0, cfg, on_row=None if tb is None else tb.log, progress=bar)
+        res = search(problem, z0, cfg, on_row=None if tb is None else tb.log, progress=bar,
+                     curriculum=robust.curriculum(opts, stream, problem))
     finally:
         if bar is not None:
             bar.close()
@@ -262,6 +264,8 @@ def run(opts: TuneOptions) -> dict[str, Any]:
                   if opts.compare_trials and res.stopped != "interrupted" else None)
     record = make_record(opts, res, problem, source, base, best, wall_s)
     record.update(objective=robust.describe(opts, problem.heldout.dt), comparison=comparison)
+    if res.levels is not None:  # the latency curriculum's levels (control periods): start, final, best's
+        record["objective"]["latency_levels"] = res.levels
     write_json(paths["record"], record)
     plot_history({opts.method: res.history}, paths["plot"],
                  f"{opts.controller} · {opts.experiment} · {opts.trajectory} · batch {opts.batch} · seed {opts.seed}",
