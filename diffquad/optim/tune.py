@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import time
 from dataclasses import dataclass
 from datetime import datetime
@@ -248,7 +249,7 @@ def run(opts: TuneOptions) -> dict[str, Any]:
         total, unit = (opts.budget, "env-s") if opts.budget is not None else (opts.iterations, "it")
         bar = tqdm(total=total, desc=f"tune {opts.controller} ({opts.method})", unit=unit, dynamic_ncols=True,
                    mininterval=1.0, bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} {unit} [{elapsed}<{remaining}{postfix}]")
-    t0 = time.perf_counter()
+    t0, c0, load0 = time.perf_counter(), time.process_time(), _load()
     try:
         res = search(problem, z0, cfg, on_row=None if tb is None else tb.log, progress=bar,
                      curriculum=robust.curriculum(opts, stream, problem))
@@ -259,10 +260,12 @@ def run(opts: TuneOptions) -> dict[str, Any]:
             tb.close()
     best = tuning.gains_with(base, problem.space.to_lists(res.best_z))
     tuning.write_gains_file(paths["gains"], info, best)
-    wall_s = time.perf_counter() - t0
+    wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     comparison = (compare.compare_tuning(opts, info, base, best)
                   if opts.compare_trials and res.stopped != "interrupted" else None)
     record = make_record(opts, res, problem, source, base, best, wall_s)
+    # this process's CPU seconds (wall / CPU: the share of a core it got) and the machine's load around it
+    record["budget"].update(cpu_s=cpu_s, load_average={"start": load0, "end": _load()})
     record.update(objective=robust.describe(opts, problem.heldout.dt), comparison=comparison)
     if res.levels is not None:  # the latency curriculum's levels (control periods): start, final, best's
         record["objective"]["latency_levels"] = res.levels
@@ -277,6 +280,14 @@ def run(opts: TuneOptions) -> dict[str, Any]:
         raise Interrupted(f"kept the best gains of {len(res.history) - 1} iterations in {paths['gains']} and the "
                           f"history in {paths['record']}")
     return record
+
+
+def _load() -> list[float] | None:
+    """The 1/5/15-min load averages (None where the platform has none)."""
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
 
 
 def _score(s) -> dict[str, Any]:
