@@ -86,8 +86,10 @@ def test_search_levels_descend_widen_fall_back_and_select():
     # 4 still not flown at the next checkpoint: back to 3 for good (scored there: not flown, not kept)
     lv.checkpoint(torch.tensor([2.0, 0.0]))
     assert lv.level == 3 and lv.frozen and lv.best_level == 3 and float(lv.best_z[0]) == 3.0
+    assert torch.equal(lv.restart, lv.best_z)  # the search goes on from the best point of level 3
+    lv.restart = None
     lv.checkpoint(torch.tensor([5.0, 1.0]))  # flies everything: the best at 3, no more widening
-    assert lv.level == 3 and math.isclose(lv.best.loss, 4.0)
+    assert lv.level == 3 and math.isclose(lv.best.loss, 4.0) and lv.restart is None
     assert lv.describe() == {"top": 5, "start": 1, "final": 3, "best": 3, "fell_back": True}
     # without a curriculum: one score per call, best by loss
     q = _FakeProblem()

@@ -25,7 +25,8 @@ With a curriculum (`search(..., curriculum=c)`, e.g. `diffquad.optim.robust.Late
 `top`, `flown(score)`, `set(level)`, which moves the training and held-out trials): the start is scored at the
 top level and, while it does not fly it, one level lower, down to 0; at every checkpoint, while the current
 point flies its level, the level rises by one and the point is scored there again; a level reached so and not
-flown at the next checkpoint falls back to the last level flown, where the search stays. The best point is the
+flown at the next checkpoint falls back to the last level flown, where the search stays, going on from the
+best point of that level (Adam with a fresh state, CMA-ES with a fresh distribution). The best point is the
 one that flies the highest level (by held-out loss among those; losses of different levels are not compared);
 a point scored at a level it does not fly is kept only while no point flies any level.
 
@@ -127,6 +128,11 @@ class _Adam:
     def current(self) -> Tensor:
         return self.z.detach().clone()
 
+    def reset(self, z: Tensor) -> None:
+        """Go on from z with a fresh Adam state."""
+        self.z = z.detach().clone().requires_grad_(True)
+        self.opt = torch.optim.Adam([self.z], lr=self.cfg.lr)
+
     def step(self, trials) -> tuple[float, float, dict]:
         r = self.problem.loss_grad(self.z, trials)
         g = r.grad / self.scale
@@ -148,11 +154,15 @@ class _Adam:
 
 class _CMA:
     def __init__(self, problem: Problem, z0: Tensor, cfg: SearchConfig) -> None:
+        self.problem, self.cfg = problem, cfg
+        self.reset(z0)
+
+    def reset(self, z: Tensor) -> None:
+        """A fresh distribution around z."""
         import cma
 
-        self.problem = problem
-        self.es = cma.CMAEvolutionStrategy(z0.double().numpy(), cfg.sigma, {
-            "popsize": cfg.population(problem.space.dim), "seed": cfg.seed + 1, "verbose": -9})
+        self.es = cma.CMAEvolutionStrategy(z.double().numpy(), self.cfg.sigma, {
+            "popsize": self.cfg.population(self.problem.space.dim), "seed": self.cfg.seed + 1, "verbose": -9})
 
     def current(self) -> Tensor:
         return self.problem.space.project(torch.as_tensor(np.asarray(self.es.mean), dtype=torch.float64))
@@ -176,6 +186,10 @@ class _Random:
     def current(self) -> Tensor:
         return self.best.clone()
 
+    def reset(self, z: Tensor) -> None:
+        """z becomes the incumbent (candidates are still drawn around the start)."""
+        self.best = z.detach().double().clone()
+
     def step(self, trials) -> tuple[float, float, dict]:
         n, d = self.cfg.population(self.problem.space.dim), self.problem.space.dim
         u = torch.rand(n, d, generator=self.gen, dtype=torch.float64) * 2 - 1
@@ -196,6 +210,7 @@ class _Levels:
         self.held_s = 0.0
         self.best_z, self.best, self.best_level, self.best_key = None, None, -1, None
         self.flown_level, self.frozen, self.start_level = -1, False, 0
+        self.restart: Tensor | None = None
 
     @property
     def level(self) -> int:
@@ -222,10 +237,12 @@ class _Levels:
         if self.cur is None:
             return s
         if not self.cur.flown(s) and 0 <= self.flown_level < self.level:
-            # a widened level not flown after one checkpoint's training: back to the last level flown, for good
+            # a widened level not flown after one checkpoint's training: back to the last level flown, for good,
+            # and on from the best point there (the search resets its method to `restart`)
             self.cur.set(self.flown_level)
             self.frozen = True
             s = self._score(z)
+            self.restart = self.best_z.clone()
         while not self.frozen and self.cur.level < self.cur.top and self.cur.flown(s):
             self.cur.set(self.cur.level + 1)
             s = self._score(z)
@@ -287,6 +304,9 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
                 row.update(heldout_loss=s.loss, heldout_rmse=s.rmse, heldout_success=s.success_rate)
                 if curriculum is not None:
                     row["level"] = lv.level
+                if lv.restart is not None:
+                    method.reset(lv.restart)
+                    row["restarted_from_best"], lv.restart = True, None
             row["wall_s"] = time.perf_counter() - t_start
             spent += cost
             history.append(row)
