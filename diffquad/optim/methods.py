@@ -256,6 +256,10 @@ class _Levels:
                                                         and s.loss < self.best.loss):
             self.best_z, self.best, self.best_level, self.best_key = z.clone(), s, self.level, key
 
+    def fields(self) -> dict:
+        """A held-out history row's curriculum fields: its level (none without a curriculum)."""
+        return {} if self.cur is None else {"level": self.level}
+
     def describe(self) -> dict | None:
         return None if self.cur is None else {"top": self.cur.top, "start": self.start_level,
                                                "final": self.level, "best": self.best_level,
@@ -287,9 +291,8 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
         method = _Random(problem, z0, cfg)
     spent = 0.0
     row0 = {"iteration": 0, "env_seconds": 0.0, "wall_s": time.perf_counter() - t_start, "train_loss": None,
-            "heldout_loss": start.loss, "heldout_rmse": start.rmse, "heldout_success": start.success_rate}
-    if curriculum is not None:
-        row0["level"] = lv.level
+            "heldout_loss": start.loss, "heldout_rmse": start.rmse, "heldout_success": start.success_rate,
+            **lv.fields()}
     history = [row0]
     if on_row is not None:
         on_row(row0)
@@ -301,9 +304,7 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
             row = {"iteration": it, "env_seconds": spent + cost, "train_loss": train_loss, **info}
             if it % cfg.eval_every == 0 or it == cfg.iterations or out_of_budget:
                 s = lv.checkpoint(method.current())
-                row.update(heldout_loss=s.loss, heldout_rmse=s.rmse, heldout_success=s.success_rate)
-                if curriculum is not None:
-                    row["level"] = lv.level
+                row.update(heldout_loss=s.loss, heldout_rmse=s.rmse, heldout_success=s.success_rate, **lv.fields())
                 if lv.restart is not None:
                     method.reset(lv.restart)
                     row["restarted_from_best"], lv.restart = True, None
