@@ -21,6 +21,15 @@ candidate of that iteration):
 Every `eval_every` iterations (and after the last) the current point is scored on the held-out trials; the
 best held-out point (by held-out loss) is kept. The starting point is scored first (iteration 0).
 
+With a curriculum (`search(..., curriculum=c)`, e.g. `diffquad.optim.robust.LatencyCurriculum`: `level`,
+`top`, `flown(score)`, `set(level)`, which moves the training and held-out trials): the start is scored at the
+top level and, while it does not fly it, one level lower, down to 0; at every checkpoint, while the current
+point flies its level, the level rises by one and the point is scored there again; a level reached so and not
+flown at the next checkpoint falls back to the last level flown, where the search stays, going on from the
+best point of that level (Adam with a fresh state, CMA-ES with a fresh distribution). The best point is the
+one that flies the highest level (by held-out loss among those; losses of different levels are not compared);
+a point scored at a level it does not fly is kept only while no point flies any level.
+
 Per-trial problems (`SearchConfig(per_trial=True)`; parameters `Param(per_trial=True)`, a problem with
 `reduce="sum"`): every iteration flies the same trials, `problem.heldout` (the trials the parameters belong
 to), and each trial keeps its own best point, from the iterations' own evaluations (no held-out scoring):
@@ -110,6 +119,7 @@ class SearchResult:
     heldout_env_seconds: float = 0.0
     wall_s: float = 0.0
     stopped: str = "iterations"
+    levels: dict | None = None
 
 
 class _Adam:
@@ -120,6 +130,11 @@ class _Adam:
 
     def current(self) -> Tensor:
         return self.z.detach().clone()
+
+    def reset(self, z: Tensor) -> None:
+        """Go on from z with a fresh Adam state."""
+        self.z = z.detach().clone().requires_grad_(True)
+        self.opt = torch.optim.Adam([self.z], lr=self.cfg.lr)
 
     def step(self, trials) -> tuple[float, float, dict]:
         r = self.problem.loss_grad(self.z, trials)
@@ -142,11 +157,15 @@ class _Adam:
 
 class _CMA:
     def __init__(self, problem: Problem, z0: Tensor, cfg: SearchConfig) -> None:
+        self.problem, self.cfg = problem, cfg
+        self.reset(z0)
+
+    def reset(self, z: Tensor) -> None:
+        """A fresh distribution around z."""
         import cma
 
-        self.problem = problem
-        self.es = cma.CMAEvolutionStrategy(z0.double().numpy(), cfg.sigma, {
-            "popsize": cfg.population(problem.space.dim), "seed": cfg.seed + 1, "verbose": -9})
+        self.es = cma.CMAEvolutionStrategy(z.double().numpy(), self.cfg.sigma, {
+            "popsize": self.cfg.population(self.problem.space.dim), "seed": self.cfg.seed + 1, "verbose": -9})
 
     def current(self) -> Tensor:
         return self.problem.space.project(torch.as_tensor(np.asarray(self.es.mean), dtype=torch.float64))
@@ -170,6 +189,10 @@ class _Random:
     def current(self) -> Tensor:
         return self.best.clone()
 
+    def reset(self, z: Tensor) -> None:
+        """z becomes the incumbent (candidates are still drawn around the start)."""
+        self.best = z.detach().double().clone()
+
     def step(self, trials) -> tuple[float, float, dict]:
         n, d = self.cfg.population(self.problem.space.dim), self.problem.space.dim
         u = torch.rand(n, d, generator=self.gen, dtype=torch.float64) * 2 - 1
@@ -181,20 +204,87 @@ class _Random:
         return float(losses[k]), cost, {"replaced": k > 0}
 
 
+class _Levels:
+    """The curriculum's side of a search (module docstring): held-out scores at the right level and the best
+    point by (flies its level, level, loss). Without a curriculum every score is at level 0."""
+
+    def __init__(self, problem: Problem, curriculum) -> None:
+        self.problem, self.cur = problem, curriculum
+        self.held_s = 0.0
+        self.best_z, self.best, self.best_level, self.best_key = None, None, -1, None
+        self.flown_level, self.frozen, self.start_level = -1, False, 0
+        self.restart: Tensor | None = None
+
+    @property
+    def level(self) -> int:
+        return 0 if self.cur is None else self.cur.level
+
+    def _score(self, z: Tensor) -> Score:
+        s = self.problem.score(z)
+        self.held_s += s.env_seconds
+        if self.cur is not None and self.cur.flown(s):
+            self.flown_level = max(self.flown_level, self.level)
+        self.keep(z, s)
+        return s
+
+    def start(self, z0: Tensor) -> Score:
+        s = self._score(z0)
+        while self.cur is not None and self.cur.level > 0 and not self.cur.flown(s):
+            self.cur.set(self.cur.level - 1)
+            s = self._score(z0)
+        self.start_level = self.level
+        return s
+
+    def checkpoint(self, z: Tensor) -> Score:
+        s = self._score(z)
+        if self.cur is None:
+            return s
+        if not self.cur.flown(s) and 0 <= self.flown_level < self.level:
+            # a widened level not flown after one checkpoint's training: back to the last level flown, for good,
+            # and on from the best point there (the search resets its method to `restart`)
+            self.cur.set(self.flown_level)
+            self.frozen = True
+            s = self._score(z)
+            self.restart = self.best_z.clone()
+        while not self.frozen and self.cur.level < self.cur.top and self.cur.flown(s):
+            self.cur.set(self.cur.level + 1)
+            s = self._score(z)
+        return s
+
+    def keep(self, z: Tensor, s: Score) -> None:
+        """Keep z if it is the best so far: with a curriculum, a point that flies its level beats one that
+        does not, then the higher level wins, then the lower loss."""
+        key = (self.cur is None or self.cur.flown(s), self.level)
+        if self.best is None or key > self.best_key or (key == self.best_key and math.isfinite(s.loss)
+                                                        and s.loss < self.best.loss):
+            self.best_z, self.best, self.best_level, self.best_key = z.clone(), s, self.level, key
+
+    def fields(self) -> dict:
+        """A held-out history row's curriculum fields: its level (none without a curriculum)."""
+        return {} if self.cur is None else {"level": self.level}
+
+    def describe(self) -> dict | None:
+        return None if self.cur is None else {"top": self.cur.top, "start": self.start_level,
+                                               "final": self.level, "best": self.best_level,
+                                               "fell_back": self.frozen}
+
+
 def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[[dict], None] | None = None,
-           progress=None) -> SearchResult:
+           progress=None, curriculum=None) -> SearchResult:
     """Optimise `problem` from z0 [D] with `cfg.method` (see the module docstring). `on_row(row)` is called
     after every history row (e.g. TensorBoard logging); `progress` an optional tqdm-like bar, advanced by the
     env-seconds charged when `cfg.budget` is set (its total should then be the budget), else one tick per
     iteration. A KeyboardInterrupt (Ctrl-C, or SIGTERM through `diffquad.evaluation.run_guard`) after the start
-    was scored ends the search with what it has: `stopped` "interrupted", the best held-out point so far."""
+    was scored ends the search with what it has: `stopped` "interrupted", the best held-out point so far.
+    `curriculum`: see the module docstring (the history's held-out rows name their "level")."""
     t_start = time.perf_counter()
     z0 = problem.space.project(z0.detach().double().cpu())
     if cfg.per_trial:
+        if curriculum is not None:
+            raise ValueError("a per-trial search takes no curriculum")
         return _search_per_trial(problem, z0, cfg, on_row, progress, t_start)
-    start = problem.score(z0)
-    held_s = start.env_seconds
-    best_z, best = z0.clone(), start
+    lv = _Levels(problem, curriculum)
+    start = lv.start(z0)
     scale = start.loss if start.loss > 0 and math.isfinite(start.loss) else 1.0
     if cfg.method == "adam":
         method = _Adam(problem, z0, cfg, scale)
@@ -204,7 +294,8 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
         method = _Random(problem, z0, cfg)
     spent = 0.0
     row0 = {"iteration": 0, "env_seconds": 0.0, "wall_s": time.perf_counter() - t_start, "train_loss": None,
-            "heldout_loss": start.loss, "heldout_rmse": start.rmse, "heldout_success": start.success_rate}
+            "heldout_loss": start.loss, "heldout_rmse": start.rmse, "heldout_success": start.success_rate,
+            **lv.fields()}
     history = [row0]
     if on_row is not None:
         on_row(row0)
@@ -215,12 +306,11 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
             out_of_budget = cfg.budget is not None and spent + cost >= cfg.budget
             row = {"iteration": it, "env_seconds": spent + cost, "train_loss": train_loss, **info}
             if it % cfg.eval_every == 0 or it == cfg.iterations or out_of_budget:
-                z = method.current()
-                s = problem.score(z)
-                held_s += s.env_seconds
-                row.update(heldout_loss=s.loss, heldout_rmse=s.rmse, heldout_success=s.success_rate)
-                if math.isfinite(s.loss) and s.loss < best.loss:
-                    best_z, best = z.clone(), s
+                s = lv.checkpoint(method.current())
+                row.update(heldout_loss=s.loss, heldout_rmse=s.rmse, heldout_success=s.success_rate, **lv.fields())
+                if lv.restart is not None:
+                    method.reset(lv.restart)
+                    row["restarted_from_best"], lv.restart = True, None
             row["wall_s"] = time.perf_counter() - t_start
             spent += cost
             history.append(row)
@@ -228,15 +318,15 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
                 on_row(row)
             if progress is not None:
                 progress.update(min(cost, cfg.budget - (spent - cost)) if cfg.budget is not None else 1)
-                progress.set_postfix(train=f"{train_loss:.3g}", best=f"{best.loss:.3g}", refresh=False)
+                progress.set_postfix(train=f"{train_loss:.3g}", best=f"{lv.best.loss:.3g}", refresh=False)
             if out_of_budget:
                 stopped = "budget"
                 break
     except KeyboardInterrupt:
         stopped = "interrupted"
-    return SearchResult(best_z=best_z, best=best, start=start, final_z=method.current(), history=history,
-                        env_seconds=spent, heldout_env_seconds=held_s, wall_s=time.perf_counter() - t_start,
-                        stopped=stopped)
+    return SearchResult(best_z=lv.best_z, best=lv.best, start=start, final_z=method.current(), history=history,
+                        env_seconds=spent, heldout_env_seconds=lv.held_s, wall_s=time.perf_counter() - t_start,
+                        stopped=stopped, levels=lv.describe())
 
 
 class _PerTrialBest:
