@@ -83,6 +83,14 @@ def build_parser() -> argparse.ArgumentParser:
                     f"{d.apg_saturation_penalty}; 0: none)")
     ap.add_argument("--rate_change_obs", action=argparse.BooleanOptionalAction, default=d.rate_change_obs,
                     help="ΔΩ among the policy's inputs (trained and deployed; default: on)")
+    ap.add_argument("--head_hidden", type=int, nargs="+", default=d.head_hidden, metavar="N",
+                    help=f"the policy head's hidden widths (default {' '.join(map(str, d.head_hidden))})")
+    ap.add_argument("--state_hidden", type=int, nargs="+", default=d.state_hidden, metavar="N",
+                    help=f"the state encoder's hidden widths (default {' '.join(map(str, d.state_hidden))})")
+    ap.add_argument("--channels", type=int, default=d.adaptation_channels,
+                    help=f"the adaptation encoder's channels (default {d.adaptation_channels})")
+    ap.add_argument("--latent_every", type=int, default=d.latent_every,
+                    help=f"control periods between adaptation-latent refreshes (default {d.latent_every})")
     ap.add_argument("--adaptation_steps", type=int, default=d.adaptation_steps, help="phase-2 env steps")
     ap.add_argument("--adaptation_envs", type=int, default=d.adaptation_envs, help="parallel envs in phase 2")
     ap.add_argument("--device", default=d.device, help="cpu, cuda, cuda:0, ...")
@@ -148,7 +156,9 @@ def config_from_args(a):
                        apg_saturation_penalty=(d.apg_saturation_penalty if a.saturation_penalty is None
                                                else a.saturation_penalty),
                        yaw_integral_gain=a.heading_integral, yaw_rate_reward=a.yaw_rate_reward[0],
-                       yaw_rate_reward_scale=a.yaw_rate_reward[1])
+                       yaw_rate_reward_scale=a.yaw_rate_reward[1], head_hidden=tuple(a.head_hidden),
+                       state_hidden=tuple(a.state_hidden), adaptation_channels=a.channels,
+                       latent_every=a.latent_every)
 
 
 @run_guard.cli_main("train/xadap.py")

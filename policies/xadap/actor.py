@@ -45,11 +45,11 @@ class XAdapActor(MLPModel):
         x = self.normalized(obs)
         return torch.cat((self.state_encoder(x[:, :OBS_DIM]), self.priv_encoder(x[:, OBS_DIM:])), -1)
 
-    def to_policy(self, history: int) -> XAdapPolicy:
+    def to_policy(self, history: int, channels: int = 16) -> XAdapPolicy:
         """A deployable policy with this actor's normaliser (observation part), state encoder and head (its
-        adaptation encoder is fresh: phase 2 trains it)."""
+        adaptation encoder, of `channels` channels over `history` steps, is fresh: phase 2 trains it)."""
         head_hidden = tuple(m.out_features for m in self.mlp if isinstance(m, torch.nn.Linear))[:-1]
-        pol = XAdapPolicy(history=history, head_hidden=head_hidden, state_hidden=self.state_hidden)
+        pol = XAdapPolicy(history=history, head_hidden=head_hidden, state_hidden=self.state_hidden, channels=channels)
         norm = self.obs_normalizer
         if isinstance(norm, torch.nn.Identity):
             raise ValueError("XAdapActor needs obs_normalization=True to export a policy")

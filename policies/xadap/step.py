@@ -152,7 +152,8 @@ class XAdapStep(nn.Module):
             self.ring = self.empty[None, :, None].expand(B, self.empty.shape[0], H).contiguous()
             self.pos = 0
             self.calls = 0
-        e = self.policy.embed(obs)
+        x = self.policy.normalizer(obs)
+        e = self.policy.adaptation.embed(x)
         pos = self.pos
         if e.requires_grad or self.ring.requires_grad:  # out of place: autograd keeps every step's window
             self.ring = self.ring.index_copy(2, torch.tensor([pos], device=obs.device), e[:, :, None])
@@ -162,7 +163,7 @@ class XAdapStep(nn.Module):
         if self.calls % self.latent_every == 0:  # the vehicle estimate from the last H steps
             self.z = self.policy.adaptation.from_embedded(self.window())
         self.calls += 1
-        self.u = self.policy.output(obs, self.z)
+        self.u = self.policy.output_normalized(x, self.z)
         return apply_mix(self.u, self.policy.mix)
 
 

@@ -57,15 +57,19 @@ class TrainConfig:
     adaptation_batch: int = 256
     adaptation_lr: float = 1e-3
     history: int = 50
-    latent_every: int = 5
+    #: the adaptation latent's refresh period (control periods), in phase 2 and deployed
+    latent_every: int = 10
     seed: int = 0
     device: str = "cpu"
     save_interval: int = 50
     learning_rate: float = 1e-3
     init_std: float = 0.1
     entropy_coef: float = 0.002
-    head_hidden: tuple[int, ...] = (128, 128)
-    state_hidden: tuple[int, ...] = (128, 128)
+    #: the deployed networks' sizes (docs/xadap.md, "Networks": chosen for the inference cost at B = 4096)
+    head_hidden: tuple[int, ...] = (32, 32)
+    state_hidden: tuple[int, ...] = (32, 32)
+    #: channels of the adaptation encoder's per-step embedding and Conv1d stack (`AdaptationEncoder`)
+    adaptation_channels: int = 8
     critic_hidden: tuple[int, ...] = (128, 128)
     #: per-episode multiplier range of the 50 rad/s motor noise (default: `DisturbanceMix`'s)
     motor_noise_gain: tuple[float, float] = DisturbanceMix.motor_noise_gain
@@ -102,12 +106,17 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
                      "adaptation_batch", "save_interval", "latent_every", "history", "learning_epochs",
-                     "mini_batches"):
+                     "mini_batches", "adaptation_channels"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer ≥ 0, got {self.seed!r}")
+        for name in ("head_hidden", "state_hidden", "critic_hidden"):
+            v = getattr(self, name)
+            if not (isinstance(v, tuple) and v and all(isinstance(n, int) and not isinstance(n, bool) and n >= 1
+                                                          for n in v)):
+                raise ValueError(f"{name} must be a non-empty tuple of integer widths ≥ 1, got {v!r}")
         self.disturbance_mix()  # validates the ranges
         self.outer_loop()  # the heading integral's gain
         for name in ("yaw_rate_reward", "yaw_rate_reward_scale"):
@@ -144,7 +153,8 @@ class TrainConfig:
 
 #: the TrainConfig fields a continued run (--resume, or phase 2 alone) takes from the run's summary.json: the
 #: network shapes and the task; a field the summary lacks (a run older than the field) has the value given here
-RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "motor_noise_gain": (1.0, 1.0),
+RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "adaptation_channels": 16,
+              "latent_every": 5, "motor_noise_gain": (1.0, 1.0),
               "wind_prob": 0.0, "wind_gusts": False, "rate_change_obs": True, "yaw_integral_gain": 0.0,
               "yaw_rate_reward": RewardWeights.yaw_rate, "yaw_rate_reward_scale": RewardWeights.yaw_rate_scale,
               "apg_rate_change_grad": 0.0, "apg_saturation_penalty": 0.0}
@@ -352,7 +362,7 @@ def _adaptation_step(cfg: TrainConfig, task: QuadTask, actor, policy, opt, step:
 
 def _student(actor, cfg: TrainConfig):
     """The deployable policy of the phase-1 actor with only its adaptation encoder trainable, and its optimiser."""
-    policy = actor.to_policy(cfg.history)
+    policy = actor.to_policy(cfg.history, cfg.adaptation_channels)
     policy.requires_grad_(False)
     policy.adaptation.requires_grad_(True)
     return policy, torch.optim.Adam(policy.adaptation.parameters(), lr=cfg.adaptation_lr)
