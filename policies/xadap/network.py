@@ -1,17 +1,18 @@
 """The xadap networks (pure torch; no rsl-rl needed at deployment).
 
-Architecture (after the deployed original of Zhang et al., T-RO 2025, sized for a 2-core CPU budget):
-  state encoder  15 normalised observations → 128 → 128 → 8, tanh (as the original);
+Architecture (after the deployed original of Zhang et al., T-RO 2025, sized for the inference cost of the
+evaluation loop on a CPU; the sizes are `XAdapPolicy`'s arguments, `TrainConfig`'s fields and the checkpoint's
+"architecture"):
+  state encoder  15 normalised observations → hidden widths (`state_hidden`) → 8, tanh;
   latent z (8)   phase 1: privileged encoder 29 → 64 → 8, tanh (the true vehicle and disturbances);
                  phase 2 / deployed: `AdaptationEncoder` of the last `history` observations (RMA's
                  state-history encoder as in the original: per step Linear 15→C + tanh, Conv1d C channels
-                 (kernel 8 stride 4, 5/1, 5/1, LeakyReLU), flatten, Linear → 8, tanh), with C = 16 channels
-                 over 50 steps (0.5 s) instead of 32 over 100 (1 s): 8× cheaper per step, so the deployed
-                 policy costs about as much as the classical controllers in the evaluation loop;
-  head           [state code (8), z (8)] → 128 → 128 → 4 (collective, roll, pitch, yaw), tanh hidden layers,
-                 linear output mixed into per-rotor actions and clipped to [−1, 1] (`mix_actions`; the original:
-                 256 → 256 → 4 rotor actions → tanh; 128-wide layers halve the PPO update cost here, and the
-                 fixed mixer decouples the exploration noise of the four axes).
+                 (kernel 8 stride 4, 5/1, 5/1, LeakyReLU), flatten, Linear → 8, tanh), C channels over 50 steps
+                 (0.5 s) instead of the original's 32 over 100 (1 s);
+  head           [state code (8), z (8)] → hidden widths (`head_hidden`) → 4 (collective, roll, pitch, yaw),
+                 tanh hidden layers, linear output mixed into per-rotor actions and clipped to [−1, 1]
+                 (`mix_actions`; the original: 256 → 256 → 4 rotor actions → tanh; the fixed mixer decouples
+                 the exploration noise of the four axes).
 The observation normaliser is (x − μ)/(σ + 0.01) with μ, σ from PPO's running statistics (rsl-rl's
 `EmpiricalNormalization`), frozen after training; the history entries are normalised the same way.
 """

@@ -66,8 +66,8 @@ class TrainConfig:
     init_std: float = 0.1
     entropy_coef: float = 0.002
     #: the deployed networks' sizes (docs/xadap.md, "Networks": chosen for the inference cost at B = 4096)
-    head_hidden: tuple[int, ...] = (32, 32)
-    state_hidden: tuple[int, ...] = (32, 32)
+    head_hidden: tuple[int, ...] = (64,)
+    state_hidden: tuple[int, ...] = (64,)
     #: channels of the adaptation encoder's per-step embedding and Conv1d stack (`AdaptationEncoder`)
     adaptation_channels: int = 8
     critic_hidden: tuple[int, ...] = (128, 128)
