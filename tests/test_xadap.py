@@ -183,7 +183,7 @@ def test_short_training_raises_the_mean_reward():
     """40 PPO iterations (the default 3 epochs) of 128 envs × 16 steps (seed 0) on an easy variant of the task
     (hover from up to 0.5 rad of tilt and 1.5 rad/s, mid-size vehicles, no disturbance) raise the return of the
     deterministic policy on a fixed set of 256 evaluation episodes (2 s; the return of an episode stops at its
-    termination). Measured: 37 → 77 (20 iterations: 37 → 52)."""
+    termination). Measured with 128 × 128 networks: 37 → 77 (20 iterations: 37 → 52)."""
     from tensordict import TensorDict
 
     from diffquad.envs import QuadTask, TaskConfig
@@ -207,7 +207,8 @@ def test_short_training_raises_the_mean_reward():
             alive = alive * (~term).float()
         return total / 256
 
-    cfg = TrainConfig(num_envs=128, steps_per_env=16, seed=0, init_std=0.3)
+    cfg = TrainConfig(num_envs=128, steps_per_env=16, seed=0, init_std=0.3, head_hidden=(128, 128),
+                      state_hidden=(128, 128))
     runner = _make_runner(cfg, None, task=TaskConfig(num_envs=128, seed=0, **easy))
     before = mean_return(runner.alg.actor)
     runner.learn(40)
@@ -330,7 +331,7 @@ def test_a_continued_run_keeps_its_own_network_sizes_and_task():
     saved = json.loads(json.dumps(dataclasses.asdict(TrainConfig(head_hidden=(64, 64), motor_noise_gain=(0.2, 2.0),
                                                                  iterations=7))))
     got = continued_config(cfg, saved)
-    assert (got.head_hidden, got.motor_noise_gain, got.state_hidden) == ((64, 64), (0.2, 2.0), (128, 128))
+    assert (got.head_hidden, got.motor_noise_gain, got.state_hidden) == ((64, 64), (0.2, 2.0), cfg.state_hidden)
     assert got.iterations == cfg.iterations  # not a run field: the command line's
     del saved["motor_noise_gain"]
     assert continued_config(cfg, saved).motor_noise_gain == (1.0, 1.0)

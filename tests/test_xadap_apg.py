@@ -91,6 +91,9 @@ def test_apg_phase1_resumes_and_feeds_phase2(tmp_path):
     (["--algo", "ppo", "--rate_change_grad", "0"], "--rate_change_grad is a setting of --algo apg"),
     (["--saturation_penalty", "-1"], "apg_saturation_penalty must be a finite number ≥ 0, got -1.0"),
     (["--rate_change_grad", "2"], "apg_rate_change_grad must be a number in [0, 1], got 2.0"),
+    (["--head_hidden", "0"], "head_hidden must be a non-empty tuple of integer widths ≥ 1, got (0,)"),
+    (["--channels", "0"], "adaptation_channels must be an integer ≥ 1, got 0"),
+    (["--latent_every", "0"], "latent_every must be an integer ≥ 1, got 0"),
 ])
 def test_train_cli_refuses_bad_apg_input(argv, message, capsys, tmp_path):
     from cli_scripts import exit_code, load_script
@@ -211,6 +214,9 @@ def test_the_default_recipe_is_apg_with_dOmega_observed_and_the_saturation_penal
     assert cli.algo_config(cli.build_parser(), args("--algo", "ppo")) is None
     c = cli.config_from_args(args("--saturation_penalty", "0.5", "--rate_change_grad", "0.25", "--no-rate_change_obs"))
     assert (c.apg_saturation_penalty, c.apg_rate_change_grad, c.rate_change_obs) == (0.5, 0.25, False)
+    c = cli.config_from_args(args("--head_hidden", "32", "32", "--state_hidden", "16", "--channels", "4",
+                                  "--latent_every", "3"))
+    assert (c.head_hidden, c.state_hidden, c.adaptation_channels, c.latent_every) == ((32, 32), (16,), 4, 3)
     cfg = TrainConfig(num_envs=8, iterations=1, adaptation_envs=8, adaptation_batch=4, adaptation_steps=2, seed=4,
                       compile_sim=False, apg_saturation_penalty=0.5)
     s = train(cfg, tmp_path, log=quiet, algo="apg", apg=APGConfig(horizon=4))

@@ -38,7 +38,7 @@ from policies.xadap.training import (
 
 #: `--algo apg` defaults of the TrainConfig fields phase 1 reads (chosen on the validation stream: docs/apg.md)
 APG_NUM_ENVS = 256
-APG_ITERATIONS = 80
+APG_ITERATIONS = 40
 #: `--algo apg`'s SHAC settings (`APGConfig` with a larger actor step: 5e-3 reached the 1e-3 step's validation
 #: return of 60 windows in 20; both steps fall linearly to 0 over the run)
 APG_DEFAULTS = APGConfig(actor_lr=5e-3, linear_lr=True)

@@ -1,8 +1,8 @@
 """The xadap networks (pure torch; no rsl-rl needed at deployment).
 
-Architecture (after the deployed original of Zhang et al., T-RO 2025, sized for the inference cost of the
-evaluation loop on a CPU; the sizes are `XAdapPolicy`'s arguments, `TrainConfig`'s fields and the checkpoint's
-"architecture"):
+Architecture (after the deployed original of Zhang et al., T-RO 2025, sized for a 2-core CPU budget; the sizes
+are `XAdapPolicy`'s arguments, `TrainConfig`'s fields and the checkpoint's "architecture"; defaults: 128 × 128
+hidden layers, 16 channels):
   state encoder  15 normalised observations → hidden widths (`state_hidden`) → 8, tanh;
   latent z (8)   phase 1: privileged encoder 29 → 64 → 8, tanh (the true vehicle and disturbances);
                  phase 2 / deployed: `AdaptationEncoder` of the last `history` observations (RMA's

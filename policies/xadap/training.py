@@ -57,19 +57,19 @@ class TrainConfig:
     adaptation_batch: int = 256
     adaptation_lr: float = 1e-3
     history: int = 50
-    #: the adaptation latent's refresh period (control periods), in phase 2 and deployed
-    latent_every: int = 10
+    #: the adaptation latent's refresh period (control periods), in phase 2 and deployed (`--latent_every`)
+    latent_every: int = 5
     seed: int = 0
     device: str = "cpu"
     save_interval: int = 50
     learning_rate: float = 1e-3
     init_std: float = 0.1
     entropy_coef: float = 0.002
-    #: the deployed networks' sizes (docs/xadap.md, "Networks": chosen for the inference cost at B = 4096)
-    head_hidden: tuple[int, ...] = (64,)
-    state_hidden: tuple[int, ...] = (64,)
-    #: channels of the adaptation encoder's per-step embedding and Conv1d stack (`AdaptationEncoder`)
-    adaptation_channels: int = 8
+    #: the deployed networks' sizes (`--head_hidden`, `--state_hidden`, `--channels`: the channels of the adaptation
+    #: encoder's per-step embedding and Conv1d stack); docs/xadap.md, "Networks", has the measured smaller variant
+    head_hidden: tuple[int, ...] = (128, 128)
+    state_hidden: tuple[int, ...] = (128, 128)
+    adaptation_channels: int = 16
     critic_hidden: tuple[int, ...] = (128, 128)
     #: per-episode multiplier range of the 50 rad/s motor noise (default: `DisturbanceMix`'s)
     motor_noise_gain: tuple[float, float] = DisturbanceMix.motor_noise_gain
