@@ -99,9 +99,8 @@ def test_controller_history_matches_the_policy_on_the_full_history(tmp_path):
     ctrl = make_controller("xadap", checkpoint=f)
     ctrl.reset(p)
     pol = ctrl.policy
-    seen = []
-    embed = pol.embed
-    pol.embed = lambda x: (seen.append(x.clone()), embed(x))[1]
+    seen = []  # the observations the step receives
+    ctrl.step.register_forward_pre_hook(lambda module, args: seen.append(args[0].clone()))
     hist = torch.zeros(B, 48, OBS_DIM)
     traj = make_trajectory("circle", B, duration=2.0)
     g = torch.Generator().manual_seed(0)
