@@ -66,7 +66,7 @@ class TrainConfig:
     init_std: float = 0.1
     entropy_coef: float = 0.002
     #: the deployed networks' sizes (`--head_hidden`, `--state_hidden`, `--channels`: the channels of the adaptation
-    #: encoder's per-step embedding and Conv1d stack); docs/xadap.md, "Networks", has the measured smaller variant
+    #: encoder's per-step embedding and Conv1d stack); docs/benchmarks.md ("A smaller network") measures smaller ones
     head_hidden: tuple[int, ...] = (128, 128)
     state_hidden: tuple[int, ...] = (128, 128)
     adaptation_channels: int = 16
