@@ -65,8 +65,9 @@ class TrainConfig:
     learning_rate: float = 1e-3
     init_std: float = 0.1
     entropy_coef: float = 0.002
-    #: the deployed networks' sizes (`--head_hidden`, `--state_hidden`, `--channels`: the channels of the adaptation
-    #: encoder's per-step embedding and Conv1d stack); docs/benchmarks.md ("A smaller network") measures smaller ones
+    #: the deployed networks' sizes (`--head_hidden`, `--state_hidden`, `--channels`: the channels of the
+    #: adaptation encoder's per-step embedding and Conv1d stack); docs/benchmarks.md ("A smaller network")
+    #: measures smaller ones
     head_hidden: tuple[int, ...] = (128, 128)
     state_hidden: tuple[int, ...] = (128, 128)
     adaptation_channels: int = 16
@@ -114,8 +115,9 @@ class TrainConfig:
             raise ValueError(f"seed must be an integer ≥ 0, got {self.seed!r}")
         for name in ("head_hidden", "state_hidden", "critic_hidden"):
             v = getattr(self, name)
-            if not (isinstance(v, tuple) and v and all(isinstance(n, int) and not isinstance(n, bool) and n >= 1
-                                                          for n in v)):
+            ok = isinstance(v, tuple) and v and all(isinstance(n, int) and not isinstance(n, bool) and n >= 1
+                                                    for n in v)
+            if not ok:
                 raise ValueError(f"{name} must be a non-empty tuple of integer widths ≥ 1, got {v!r}")
         self.disturbance_mix()  # validates the ranges
         self.outer_loop()  # the heading integral's gain
