@@ -3,9 +3,10 @@
 * a level n maps each trial's full-range draw k to ⌊k (n + 1) / (N + 1)⌋ periods, the top level is the draw
   itself, every other draw (vehicles, reference models, rotors) is the same at every level, and the
   latency ring (the flights' buffer length) does not depend on the level;
-* the search starts at the widest level the start flies, widens while the held-out trials are flown, falls
-  back for good to the last level flown when a widened level is not flown by the next checkpoint, and keeps
-  the best point that flies the highest level.
+* the search starts at the widest level the start flies, widens while the held-out trials are flown, stays
+  at a widened level not yet flown while its share of trials flown rises from checkpoint to checkpoint, falls
+  back for good to the last level flown when it does not, and keeps the best point that flies the highest
+  level.
 """
 
 from __future__ import annotations
@@ -56,7 +57,8 @@ class _FakeProblem:
 
     def score(self, z):
         flown = self.level <= float(z[0])
-        errs = [0.5] * 20 if flown else [0.5] * 18 + [1.5, math.inf]  # 18 of 20 within e_th: 90 %
+        lost = int(z[2]) if len(z) > 2 else 2  # trials lost where not flown (default 2 of 20: 90 % flown)
+        errs = [0.5] * 20 if flown else [0.5] * (20 - lost) + [1.5] * (lost - 1) + [math.inf]
         return Score(loss=float(z[1]) + self.level, rmse=None, success_rate=1.0, env_seconds=1.0, max_err=errs)
 
 
@@ -97,6 +99,28 @@ def test_search_levels_descend_widen_fall_back_and_select():
     plain.start(torch.tensor([0.0, 2.0]))
     plain.checkpoint(torch.tensor([0.0, 3.0]))
     assert plain.best_level == 0 and math.isclose(plain.best.loss, 7.0) and plain.describe() is None
+
+
+def test_widened_level_stays_while_its_share_flown_rises():
+    p = _FakeProblem()
+    lv = _Levels(p, _FakeCurriculum(p))
+    lv.start(torch.tensor([1.0, 3.0, 8.0]))  # flies levels 0 and 1
+    lv.checkpoint(torch.tensor([1.0, 2.0, 8.0]))  # widened to 2: 12 of 20 flown there
+    assert lv.level == 2 and not lv.frozen and math.isclose(lv.cur.share(lv.problem.score(torch.tensor(
+        [1.0, 2.0, 8.0]))), 0.6)
+    lv.checkpoint(torch.tensor([1.0, 2.0, 4.0]))  # 16 of 20: rising, so level 2 trains on
+    assert lv.level == 2 and not lv.frozen and lv.restart is None
+    lv.checkpoint(torch.tensor([1.0, 2.0, 3.0]))  # 17 of 20: still rising
+    assert lv.level == 2 and not lv.frozen
+    lv.checkpoint(torch.tensor([1.0, 2.0, 3.0]))  # 17 again: no longer rising, back to level 1 for good
+    assert lv.level == 1 and lv.frozen and torch.equal(lv.restart, lv.best_z) and lv.best_level == 1
+    q = _FakeProblem()
+    lw = _Levels(q, _FakeCurriculum(q))
+    lw.start(torch.tensor([1.0, 3.0, 8.0]))
+    lw.checkpoint(torch.tensor([1.0, 2.0, 8.0]))
+    lw.checkpoint(torch.tensor([1.0, 2.0, 4.0]))  # rising at level 2 ...
+    lw.checkpoint(torch.tensor([2.0, 1.0, 4.0]))  # ... then flown: widens to 3, the best flies level 2
+    assert lw.level == 3 and lw.best_level == 2 and not lw.frozen
 
 
 def test_max_errors_marks_diverged_trials():

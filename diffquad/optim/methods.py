@@ -25,8 +25,9 @@ With a curriculum (`search(..., curriculum=c)`, e.g. `diffquad.optim.robust.Late
 `top`, `flown(score)`, `set(level)`, which moves the training and held-out trials): the start is scored at the
 top level and, while it does not fly it, one level lower, down to 0; at every checkpoint, while the current
 point flies its level, the level rises by one and the point is scored there again; a level reached so and not
-flown at the next checkpoint falls back to the last level flown, where the search stays, going on from the
-best point of that level (Adam with a fresh state, CMA-ES with a fresh distribution). The best point is the
+flown at a checkpoint stays while its share of trials flown (`share(score)`, where the curriculum has one)
+rose since the previous checkpoint, and otherwise falls back to the last level flown, where the search stays,
+going on from the best point of that level (Adam with a fresh state, CMA-ES with a fresh distribution). The best point is the
 one that flies the highest level (by held-out loss among those; losses of different levels are not compared);
 a point scored at a level it does not fly is kept only while no point flies any level.
 
@@ -214,6 +215,7 @@ class _Levels:
         self.best_z, self.best, self.best_level, self.best_key = None, None, -1, None
         self.flown_level, self.frozen, self.start_level = -1, False, 0
         self.restart: Tensor | None = None
+        self.last_share: float | None = None  # the current level's share flown at the last score there
 
     @property
     def level(self) -> int:
@@ -239,9 +241,9 @@ class _Levels:
         s = self._score(z)
         if self.cur is None:
             return s
-        if not self.cur.flown(s) and 0 <= self.flown_level < self.level:
-            # a widened level not flown after one checkpoint's training: back to the last level flown, for good,
-            # and on from the best point there (the search resets its method to `restart`)
+        if not self.cur.flown(s) and 0 <= self.flown_level < self.level and not self._rising(s):
+            # a widened level neither flown nor closer to it after a checkpoint's training: back to the last
+            # level flown, for good, and on from the best point there (the search resets its method to `restart`)
             self.cur.set(self.flown_level)
             self.frozen = True
             s = self._score(z)
@@ -249,7 +251,18 @@ class _Levels:
         while not self.frozen and self.cur.level < self.cur.top and self.cur.flown(s):
             self.cur.set(self.cur.level + 1)
             s = self._score(z)
+            self._rising(s)
         return s
+
+    def _rising(self, s: Score) -> bool:
+        """Whether the current level's share flown rose since its last score (and remember this one); False
+        for a curriculum without `share`."""
+        share = getattr(self.cur, "share", None)
+        if share is None:
+            return False
+        now, before = share(s), self.last_share
+        self.last_share = now
+        return before is not None and now > before
 
     def keep(self, z: Tensor, s: Score) -> None:
         """Keep z if it is the best so far: with a curriculum, a point that flies its level beats one that

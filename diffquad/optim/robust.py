@@ -27,7 +27,8 @@ trials keep their position error below e_th, the delay-margin test's threshold (
 `paper`), so the level reached is the tuning's own measure of the delay the gains tolerate. The search
 (`diffquad.optim.methods.search`) starts at the widest level the starting gains fly and widens by one level,
 at every held-out checkpoint, while the current gains fly the current level (falling back for good to the
-last level flown when a widened one is not flown by the next checkpoint). A start that flies the full range
+last level flown when a widened one is not flown at a checkpoint and its share of trials within e_th has not
+risen since the previous one). A start that flies the full range
 (geo's `paper` gains) tunes on exactly the draws it would without the curriculum.
 """
 
@@ -184,7 +185,7 @@ class RobustStream(TrialStream):
 class LatencyCurriculum:
     """The latency curriculum of a `RobustStream` and the `Problem` flying it (module docstring): `level`
     (current), `top` (N); `flown(score)`: the share of held-out trials whose largest position error stays
-    ≤ `e_th` m reaches `success`; `set(level)` moves the stream's training and held-out trials (the problem's
+    ≤ `e_th` m reaches `success` (`share(score)`: that share); `set(level)` moves the stream's training and held-out trials (the problem's
     `heldout`) to that level."""
 
     def __init__(self, stream: RobustStream, problem: Any, e_th: float, success: float = CURRICULUM_SUCCESS
@@ -195,6 +196,11 @@ class LatencyCurriculum:
     @property
     def level(self) -> int:
         return self.stream.latency_level
+
+    def share(self, score: Any) -> float:
+        """The share of `score`'s held-out trials whose largest position error stays ≤ `e_th`."""
+        errs = score.max_err
+        return sum(e <= self.e_th for e in errs) / len(errs) if errs else 0.0
 
     def flown(self, score: Any) -> bool:
         errs = score.max_err
