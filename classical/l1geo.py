@@ -57,6 +57,7 @@ from diffquad.core.checks import check_dt
 from diffquad.core.constants import GRAVITY
 from diffquad.core.params import QuadParams
 from diffquad.core.rotation import mtv, mv, quat_to_rotmat
+from diffquad.optim.params import Log
 
 _L1_SHAPES: dict[str, tuple[int, ...]] = {
     "as_v": (3,), "as_w": (3,), "w_thrust": (), "w_moment1": (3,), "w_moment2": (3,),
@@ -207,6 +208,16 @@ class L1Augmentation:
         return d_f, d_M
 
 
+#: the low-pass bandwidths a tuner moves by default
+L1_BANDWIDTHS = ("w_thrust", "w_moment1", "w_moment2")
+#: how they are tuned: in log space within 1–10 rad/s. A first-order filter of bandwidth ω lags a loop with a
+#: delay τ by about ω τ; the robust objective asks for τ up to 0.05 s (5 periods at 100 Hz), so ω τ ≤ 0.5
+#: gives ω ≤ 10 rad/s (on the tuner's validation stream the `paper` set's delay margin is 0.05 s on all five
+#: trajectories with the three bandwidths at 10 rad/s, 0.04 s at 20, 0.00 s at its 500). A start above the
+#: box (the `paper` set's 500 rad/s) is tuned from its edge; 1 rad/s is far below every feedback loop.
+BANDWIDTH_TRANSFORM = Log(1.0, 10.0)
+
+
 @dataclass(eq=False)
 class L1GeoGains(GeoGains):
     """`GeoGains` plus the `L1Config` parameters (same names, units and defaults)."""
@@ -237,8 +248,10 @@ class L1GeoController(GeoController):
     gain_sets: ClassVar[dict[str, dict]] = {"paper": PAPER["l1geo"]}
     option_sets: ClassVar[dict[str, dict]] = {
         "paper": {"measured_input": False, "heading": "projection", "feedback_derivatives": True}}
-    #: geo's feedback gains plus the predictor's Hurwitz poles (1/s); the low-pass bandwidths stay fixed
-    tuned_gains: ClassVar[tuple[str, ...]] = (*GEO_TUNED, "as_v", "as_w")
+    #: geo's feedback gains, the predictor's Hurwitz poles (1/s) and the low-pass bandwidths (rad/s): with the
+    #: predictor on the commanded wrench the bandwidths set the delay margin (500 rad/s: none; 10 rad/s: 0.05 s)
+    tuned_gains: ClassVar[tuple[str, ...]] = (*GEO_TUNED, "as_v", "as_w", *L1_BANDWIDTHS)
+    gain_transforms: ClassVar[dict[str, Log]] = {n: BANDWIDTH_TRANSFORM for n in L1_BANDWIDTHS}
 
     def __init__(self, gains: L1GeoGains | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  measured_input: bool = True, **options) -> None:
