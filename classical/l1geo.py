@@ -210,12 +210,11 @@ class L1Augmentation:
 
 #: the low-pass bandwidths a tuner moves by default
 L1_BANDWIDTHS = ("w_thrust", "w_moment1", "w_moment2")
-#: how they are tuned: in log space within 1–10 rad/s. A first-order filter of bandwidth ω lags a loop with a
-#: delay τ by about ω τ; the robust objective asks for τ up to 0.05 s (5 periods at 100 Hz), so ω τ ≤ 0.5
-#: gives ω ≤ 10 rad/s (on the tuner's validation stream the `paper` set's delay margin is 0.05 s on all five
-#: trajectories with the three bandwidths at 10 rad/s, 0.04 s at 20, 0.00 s at its 500). A start above the
-#: box (the `paper` set's 500 rad/s) is tuned from its edge; 1 rad/s is far below every feedback loop.
-BANDWIDTH_TRANSFORM = Log(1.0, 10.0)
+#: how they are tuned: in log space within 1–50 rad/s. A first-order filter of bandwidth ω lags a loop delayed
+#: by τ by about ω τ; ω τ ≤ 0.5 for a one-period delay (0.01 s at 100 Hz) gives ω ≤ 50 rad/s. The bound was
+#: chosen on the tuner's validation stream among 10, 50 and 1000 rad/s (docs/tuning.md, "Other controllers");
+#: a start above it (the `paper` set's 500 rad/s) is tuned from its edge; 1 rad/s is far below every loop.
+BANDWIDTH_TRANSFORM = Log(1.0, 50.0)
 
 
 @dataclass(eq=False)

@@ -64,12 +64,12 @@ def test_tuned_gain_lists():
     assert tuning.gain_space("geo-a").dim == 20
     assert tuning.gain_space("l1geo").dim == 25  # geo's 12, as_v, as_w and the bandwidths (1 + 3 + 3)
     bw = tuning.transform("l1geo", "w_moment1")
-    assert isinstance(bw, Log) and (bw.lo, bw.hi) == (1.0, 10.0)
+    assert isinstance(bw, Log) and (bw.lo, bw.hi) == (1.0, 50.0)
     # the paper set's 500 rad/s lies outside the box: the search starts from its edge
     space = tuning.gain_space("l1geo")
     paper = tuning.parse_gains("l1geo", tuning.check_controller("l1geo").gain_set("paper"))
     z0 = space.encode({n: getattr(paper, n) for n in space.names})
-    assert space.to_lists(z0)["w_moment2"] == pytest.approx([10.0] * 3)
+    assert space.to_lists(z0)["w_moment2"] == pytest.approx([50.0] * 3)
     assert tuning.gain_space("indi-a").dim == 16
     with pytest.raises(ValueError, match="cannot tune \\['nope'\\]"):
         tuning.tuned_names("geo", ["kx", "nope"])
