@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 
 import pytest
 import torch
@@ -181,3 +182,24 @@ def test_one_sided_projection_lets_a_descent_step_leave_the_bound_inward():
     assert grads[False, 1.0] == pytest.approx([0.0, 1.0, 0.0])
     assert grads[True, 1.0] == pytest.approx([1.0, 1.0, 0.0])  # descent: v_x down, into the ball
     assert grads[True, -1.0] == pytest.approx([0.0, -1.0, 0.0])  # descent: v_x up, cut by the bound
+
+
+def test_wind_scan_patterns_lie_on_the_bound_and_the_reference_row_is_one(capsys):
+    scan = load_script("worst_case_wind_scan", "bench/worst_case_wind_scan.py")
+    res = scan.scan(["geo"], "paper", 3.0, 1, 1375770165, azimuths=2, duration=0.5)
+    assert res["constant"]["geo"] == 1.0 and res["constant [m]"]["geo"] > 0
+    assert all(math.isfinite(v["geo"]) and v["geo"] > 0 for v in res.values())
+    assert {"constant-3d", "square 0.5", "sine 4", "rotating 2", "against horizontal velocity"} <= set(res)
+    trials = scan.search_trials(scan.resolve("paper", ["geo"], experiment="wind", num_trials=2, intensity=None,
+                                             device="cpu", seed=1375770165, duration=0.5))
+    t = torch.arange(21, dtype=torch.float64) * 0.01
+    for name, ws in scan.patterns(t, trials, 3.0, 4).items():
+        for w in ws:
+            n = w.norm(dim=-1)
+            assert w.shape == (2, 21, 3), name
+            if name.split()[0] in ("constant", "constant-3d", "square", "rotating"):
+                assert torch.allclose(n, torch.full_like(n, 3.0)), name
+            assert n.max() <= 3.0 + 1e-9, name
+    with pytest.raises(SystemExit) as e:
+        scan.main(["--intensity", "nan", "--num_trials", "1"])
+    assert e.value.code == 2 and "--intensity" in capsys.readouterr().err

@@ -356,6 +356,14 @@ def _search_all(names, controllers, trials, wc, adv, draws, n_s, sampled, unifor
     return found, info
 
 
+def search_trials(cfg: RunConfig) -> Trials:
+    """The run's trials without the experiment's own draw (the same vehicles, trajectories and initial states;
+    the config keeps the experiment and its options, which the parametrisation reads)."""
+    trials = make_trials(cfg.replace(experiment="no", intensity=None, scenario_options={}))
+    return dataclasses.replace(trials, config=trials.config.replace(experiment=cfg.experiment,
+                                                                    scenario_options=cfg.scenario_options))
+
+
 def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, /, *,
                worst: WorstCaseConfig | None = None, progress=None, **fields: Any) -> WorstCaseResult:
     """Search every trial's worst disturbance for every controller and compare it with K random draws on
@@ -367,10 +375,7 @@ def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, 
     cfg = RunConfig.build(config, **fields)
     experiment = check_experiment(cfg.experiment)
     wc = (worst or WorstCaseConfig()).for_experiment(experiment)
-    # the trials without the experiment's own draw: the same vehicles, trajectories and initial states
-    trials = make_trials(cfg.replace(experiment="no", intensity=None, scenario_options={}))
-    trials = dataclasses.replace(trials, config=trials.config.replace(experiment=experiment,
-                                                                       scenario_options=cfg.scenario_options))
+    trials = search_trials(cfg)
     adv = make_adversary(experiment, wc.intensity, trials, wc.knot_dt, wc.reach, wc.one_sided)
     names = list(controllers)
     draws, n_s, sampled, uniform = _draw_flights(names, controllers, trials, wc, adv)
@@ -416,4 +421,5 @@ def _resimulate(names, controllers, trials, wc: WorstCaseConfig, adv: Adversary,
 
 __all__ = ["DEFAULT_BUDGET", "NOT_SEARCHABLE", "OBJECTIVES", "PROFILE_DEFAULTS", "SEARCHABLE", "TIE_RTOL",
            "ControllerWorstCase", "WorstCaseConfig", "WorstCaseResult", "check_budget", "check_experiment",
-           "fly_stack", "num_knots", "subset_trials", "tiled", "worst_case"]
+           "fly_stack", "num_knots", "search_trials", "subset_trials", "tiled", "trial_metrics",
+           "worst_case"]
