@@ -108,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="one budget per experiment (default: force 1, wind 3, else DEFAULT_BUDGET)")
     p.add_argument("--setting", default="paper")
     p.add_argument("--num_trials", type=int, default=20)
-    p.add_argument("--iterations", type=int, default=WorstCaseConfig.iterations)
+    p.add_argument("--iterations", type=int, default=None,
+                   help="gradient iterations (default: the experiment's, diffquad.optim.adversary.ITERATIONS)")
     p.add_argument("--duration", type=float, default=None, help="trial length (s; default: the setting's)")
     p.add_argument("--seed", type=int, default=None,
                    help="trial seed (default: the setting's, 42 in paper); choices of the search's defaults were "
@@ -122,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(1)
     if a.intensity is not None and len(a.intensity) != len(a.experiment):
         p.error(f"--intensity needs one value per --experiment ({len(a.experiment)}), got {len(a.intensity)}")
-    if a.num_trials < 1 or a.iterations < 1:
+    if a.num_trials < 1 or (a.iterations is not None and a.iterations < 1):
         p.error(f"--num_trials and --iterations must be integers ≥ 1, got {a.num_trials}, {a.iterations}")
     if a.gradient_json and len(a.experiment) != 1:
         p.error(f"--gradient_json takes one --experiment, got {len(a.experiment)}")

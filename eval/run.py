@@ -113,7 +113,7 @@ def _add_mode_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--worst_case_objective", choices=("rmse", "max"), default=None,
                    help="what the worst-case search maximises: position RMSE (default) or max error")
     p.add_argument("--worst_case_iterations", type=int, default=None, metavar="N",
-                   help="worst-case search iterations (default: diffquad.optim.adversary.WorstCaseConfig's)")
+                   help="worst-case search iterations (default: 3 for force, else 5: diffquad.optim.adversary.ITERATIONS)")
 
 
 def _add_output_flags(p: argparse.ArgumentParser) -> None:

@@ -213,3 +213,13 @@ def test_random_search_path_spends_its_budget_within_the_bounds():
     assert c.method == "random"
     assert budget <= c.env_seconds <= budget + 2 * 2 * 0.6 + 1e-9  # stops at the flight that reaches it
     assert c.max_norm <= 0.05 * (1 + 1e-5)
+
+
+def test_default_iterations_are_the_experiments_and_an_explicit_count_is_kept():
+    from diffquad.optim.adversary import DEFAULT_ITERATIONS, ITERATIONS, WorstCaseConfig
+
+    assert WorstCaseConfig().for_experiment("force").iterations == ITERATIONS["force"] == 3
+    assert WorstCaseConfig().for_experiment("wind").iterations == DEFAULT_ITERATIONS == 5
+    assert WorstCaseConfig(iterations=7).for_experiment("force").iterations == 7
+    with pytest.raises(ValueError, match="iterations"):
+        WorstCaseConfig(iterations=0)

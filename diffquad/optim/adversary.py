@@ -73,6 +73,11 @@ TIE_RTOL = 1e-5
 #: the other experiments have no profile and take the force entry, which they do not use
 PROFILE_DEFAULTS = {"force": {"reach": 1.0, "one_sided": False}, "torque": {"reach": 1.0, "one_sided": False},
                     "wind": {"reach": 2.0, "one_sided": True}}
+#: per experiment: the default number of gradient iterations (`WorstCaseConfig.iterations` None); force: 3, which
+#: on the validation trials of `stream_seed(42, "worst_case_validation")` found 98.6–98.9 % of what 5 find
+#: at 3/5 of the time (docs/benchmarks.md, the time goal); the others: `DEFAULT_ITERATIONS`
+ITERATIONS = {"force": 3}
+DEFAULT_ITERATIONS = 5
 #: the budget I of a search without an explicit intensity (N, N m, m/s, kg/kg, 1, 1)
 DEFAULT_BUDGET = {"force": 1.0, "torque": 0.1, "wind": 3.0, "payload": 0.5, "rotoreff": 0.3, "uncertainty": 0.1}
 
@@ -100,7 +105,7 @@ def check_budget(experiment: str, intensity: float | None) -> float:
 @dataclass(frozen=True)
 class WorstCaseConfig:
     """intensity I (the bound, in the experiment's unit), objective "rmse" or "max" (m), iterations of the
-    search (per restart, all restarts in one batch), restarts per trial, knot_dt (s), draws K per trial, Adam
+    search (per restart, all restarts in one batch; None: the experiment's `ITERATIONS`), restarts per trial, knot_dt (s), draws K per trial, Adam
     lr (z units per step), popsize of the random search, seed of the starts, draws and random search;
     method "auto" (Adam where the controller is differentiable, else random search) or "random" (random
     search for every controller: the baseline of the gradient search); random_budget: env-seconds per
@@ -111,7 +116,7 @@ class WorstCaseConfig:
 
     intensity: float = 1.0
     objective: str = "rmse"
-    iterations: int = 5
+    iterations: int | None = None
     restarts: int = 2
     knot_dt: float = 0.5
     reach: float | None = None
@@ -131,6 +136,8 @@ class WorstCaseConfig:
             raise InputError(f"worst-case objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
         for name, lo in (("iterations", 1), ("restarts", 1), ("draws", 2), ("popsize", 1)):
             v = getattr(self, name)
+            if name == "iterations" and v is None:
+                continue
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise InputError(f"worst-case {name} must be an integer ≥ {lo}, got {v!r}")
         if self.method not in ("auto", "random"):
@@ -146,9 +153,11 @@ class WorstCaseConfig:
                 raise InputError(f"worst-case {name} must be a finite number > 0, got {v!r}")
 
     def for_experiment(self, experiment: str) -> WorstCaseConfig:
-        """This configuration with `reach` and `one_sided` set (the experiment's defaults where None)."""
+        """This configuration with `iterations`, `reach` and `one_sided` set (the experiment's defaults where
+        None: `ITERATIONS`, `PROFILE_DEFAULTS`)."""
         d = PROFILE_DEFAULTS.get(experiment, PROFILE_DEFAULTS["force"])
-        return dataclasses.replace(self, reach=d["reach"] if self.reach is None else self.reach,
+        it = ITERATIONS.get(experiment, DEFAULT_ITERATIONS) if self.iterations is None else self.iterations
+        return dataclasses.replace(self, iterations=it, reach=d["reach"] if self.reach is None else self.reach,
                                    one_sided=d["one_sided"] if self.one_sided is None else self.one_sided)
 
 
@@ -419,7 +428,7 @@ def _resimulate(names, controllers, trials, wc: WorstCaseConfig, adv: Adversary,
     return out
 
 
-__all__ = ["DEFAULT_BUDGET", "NOT_SEARCHABLE", "OBJECTIVES", "PROFILE_DEFAULTS", "SEARCHABLE", "TIE_RTOL",
+__all__ = ["DEFAULT_BUDGET", "DEFAULT_ITERATIONS", "ITERATIONS", "NOT_SEARCHABLE", "OBJECTIVES", "PROFILE_DEFAULTS", "SEARCHABLE", "TIE_RTOL",
            "ControllerWorstCase", "WorstCaseConfig", "WorstCaseResult", "check_budget", "check_experiment",
            "fly_stack", "num_knots", "search_trials", "subset_trials", "tiled", "trial_metrics",
            "worst_case"]
