@@ -20,7 +20,7 @@ from diffquad.core.params import QuadParams
 from diffquad.core.rotation import yaw_from_quat
 from diffquad.core.sim import QuadSim
 from diffquad.core.state import QuadState
-from diffquad.evaluation import artifact, period_graph, slots
+from diffquad.evaluation import artifact, period_graph, recorder, slots
 
 
 @dataclass
@@ -123,18 +123,21 @@ def _prepare(controller: Controller, reference: QuadParams, trajectory) -> None:
 def _fly_artifact(sim: QuadSim, controller: Controller, trajectory, reference: QuadParams, duration: float,
                   record: bool, sensor_noise: SensorNoise | None, sensor_generator) -> Recording:
     """`fly` with compile="aoti": the first period eager (recording its random draws), the others through the
-    cached artifact's `Runner` (or eagerly where there is none)."""
+    cached artifact's `Runner` (or eagerly where there is none). The reference is evaluated for many periods
+    per call and the recording kept in the graph's layout (`diffquad.evaluation.recorder`)."""
     _prepare(controller, reference, trajectory)
     alloc = Allocator(reference)
     n = int(round(duration / sim.dt))
-    rec = _Series(record)
+    refs = recorder.RefGrid(trajectory, sim, n, artifact.scalarizes(sim.batch_size),
+                            keep=("pos", "yaw") if record else ())
+    rec = recorder.BatchMajorSeries(record)
     roots = period_graph.roots_of(sim, controller, alloc, None, sensor_noise, sensor_generator)
     specs: list = []
     runner = None
     with sim.traced_steps():
         for k in range(n):
-            ref = trajectory(sim.t)
-            rec.sample(sim, ref)
+            ref = refs.at(k)
+            rec.sample(sim)
             roots["ref"] = ref
             if k == 1:
                 runner = artifact.period_runner(roots, specs, _kind(controller))
@@ -147,8 +150,14 @@ def _fly_artifact(sim: QuadSim, controller: Controller, trajectory, reference: Q
                 cmd = period_graph.one_period(roots)
             rec.keep("command", cmd)
             rec.keep("wind", sim.wind)
-    rec.sample(sim, trajectory(sim.t))
-    return rec.recording(sim, controller)
+    last = refs.at(n)
+    rec.sample(sim)
+    series = rec.stacked()
+    if record:
+        series["pos_des"], series["yaw_des"] = refs.series("pos"), refs.series("yaw")
+    else:
+        series["pos_des"], series["yaw_des"] = last.pos.unsqueeze(0), last.yaw.unsqueeze(0)
+    return _recording(series, sim, controller)
 
 
 class _Series:
@@ -169,10 +178,13 @@ class _Series:
             self.keep(k, v)
 
     def recording(self, sim: QuadSim, controller) -> Recording:
-        stacked = {k: torch.stack(v, 0) for k, v in self.series.items()}
-        t = torch.arange(stacked["pos"].shape[0], dtype=sim.dtype, device=sim.device) * sim.dt
-        stats = controller.trial_stats() if hasattr(controller, "trial_stats") else {}
-        return Recording(t=t, diverged=sim.diverged.clone(), stats=dict(stats), **stacked)
+        return _recording({k: torch.stack(v, 0) for k, v in self.series.items()}, sim, controller)
+
+
+def _recording(stacked: dict[str, Tensor], sim: QuadSim, controller) -> Recording:
+    t = torch.arange(stacked["pos"].shape[0], dtype=sim.dtype, device=sim.device) * sim.dt
+    stats = controller.trial_stats() if hasattr(controller, "trial_stats") else {}
+    return Recording(t=t, diverged=sim.diverged.clone(), stats=dict(stats), **stacked)
 
 
 def _keep(series: dict[str, list[Tensor]], key: str, value: Tensor, record: bool) -> None:

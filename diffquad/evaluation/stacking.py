@@ -7,6 +7,7 @@ With motor noise each controller's block gets the same noise sequence, the one a
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 
 import torch
@@ -21,6 +22,7 @@ from diffquad.core.sim import QuadSim
 from diffquad.core.state import QuadState
 from diffquad.evaluation.closed_loop import Recording, fly
 from diffquad.evaluation.config import InputError, derive_seed
+from diffquad.evaluation.recorder import evaluate_grid
 from diffquad.trajectories import FlatRef, Trajectory
 
 #: a controller factory (zero arguments → fresh `Controller`) or a `Controller` instance
@@ -113,6 +115,14 @@ class TiledTrajectory:
         ref = self.traj(t if t.dim() == 0 else t[:B])  # every copy runs on the same clock
         return ref.repeat(self.copies)
 
+    def at_grid(self, t: Tensor) -> FlatRef:
+        """At the times t [M, copies·B] (`Trajectory.at_grid`); ticks the bar once per instant."""
+        if self.bar is not None:
+            self.bar.update(t.shape[0])
+        B = self.traj.batch_size
+        ref = evaluate_grid(self.traj, t[:, :B])
+        return ref if self.copies == 1 else ref.map(lambda x: x.repeat(1, self.copies, *([1] * (x.dim() - 2))))
+
 
 class ConcatTrajectory:
     """Several trajectories side by side in one batch (env order: first trajectory's envs, then the next …)."""
@@ -130,6 +140,14 @@ class ConcatTrajectory:
         else:
             refs = [p(tt) for p, tt in zip(self.parts, torch.split(t, self.sizes))]
         return FlatRef.cat(refs)
+
+    def at_grid(self, t: Tensor) -> FlatRef:
+        """At the times t [M,B] (`Trajectory.at_grid`)."""
+        refs = [evaluate_grid(p, tt) for p, tt in zip(self.parts, torch.split(t, self.sizes, 1))]
+        first = refs[0]
+        return dataclasses.replace(first, **{
+            f.name: torch.cat([getattr(r, f.name) for r in refs], 1)
+            for f in dataclasses.fields(first) if isinstance(getattr(first, f.name), Tensor)})
 
 
 def make_sim(true_params: QuadParams, dt: float, d: Disturbances, seed: int, init: QuadState | None,

@@ -76,6 +76,11 @@ class Trajectory:
         t = self._time(t)
         return self._eval(t.clamp(0.0, self.duration)).hold(t > self.duration)
 
+    def at_grid(self, t: Tensor) -> FlatRef:
+        """The trajectory at the times t [M,B] (M instants of every env) → FlatRef [M,B,…]: one call, the
+        values of M calls `self(t[i])`."""
+        return self(t)
+
     def to(self, device=None, dtype=None) -> Trajectory:
         """Copy on another device and/or floating dtype (integer tensors keep their dtype)."""
         out = copy.copy(self)

@@ -1,0 +1,110 @@
+"""The per-period work of `fly(..., compile="aoti")` outside its graph, done in bulk: the reference trajectory
+evaluated for many control instants in one call, and the recording kept in the layout the graph returns.
+
+`RefGrid` evaluates the trajectory at the times the simulator's clock will show (period j of the flight:
+(k + j)·dt with k the per-env period counter at the start, computed as `QuadSim.t` computes it, so the times
+are the same floats) for `chunk` instants at a time, through the trajectory's `at_grid(t)` (t [M,B] → a
+`FlatRef` [M,B,…]) where it has one and one call per instant otherwise. Each field of a chunk is stored with
+the batch fastest (`period_graph.batch_major` per instant), the layout the component-wise graph reads, so
+the `Runner` passes it on without a copy.
+
+`BatchMajorSeries` keeps each sample of a series as its components ([*inner, B]: a contiguous copy-free view
+of what the graph returns) and stacks them once at the end into [T, *inner, B], returned as the [T, B, *inner]
+view of it: the values of `torch.stack` of the samples, without the transposing copy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import Tensor
+
+from diffquad.core.rotation import yaw_from_quat
+
+#: control instants the reference is evaluated for in one call
+CHUNK = 50
+
+
+def evaluate_grid(trajectory, t: Tensor):
+    """The trajectory at the times t [M,B] → its FlatRef with a leading [M] (through `at_grid` where the
+    trajectory has one, else one call per row, stacked)."""
+    at_grid = getattr(trajectory, "at_grid", None)
+    if at_grid is not None:
+        return at_grid(t)
+    refs = [trajectory(t[i]) for i in range(t.shape[0])]
+    first = refs[0]
+    return dataclasses.replace(first, **{
+        f.name: torch.stack([getattr(r, f.name) for r in refs], 0)
+        for f in dataclasses.fields(first) if isinstance(getattr(first, f.name), Tensor)})
+
+
+def _batch_fastest(x: Tensor) -> Tensor:
+    """x [M,B,*inner] stored as [M,*inner,B] (contiguous), returned as the [M,B,*inner] view."""
+    if x.dim() <= 2:
+        return x.contiguous()
+    return x.movedim(1, -1).contiguous().movedim(-1, 1)
+
+
+class RefGrid:
+    """The reference at control instants 0 … n of a flight starting now (module docstring). `at(j)` is
+    the FlatRef [B] of instant j (instants are asked for in increasing order); `series(name)` the field's
+    samples 0 … n stacked ([n+1, B, …], batch fastest) once every instant was asked for."""
+
+    def __init__(self, trajectory, sim, n: int, batch_major: bool, keep: tuple[str, ...] = (),
+                 chunk: int = CHUNK) -> None:
+        self.traj, self.k0, self.dt, self.dtype = trajectory, sim.k, sim.dt, sim.dtype
+        self.n, self.batch_major, self.chunk = n, batch_major, chunk
+        self.start, self.cur = None, None
+        self.kept: dict[str, list[Tensor]] = {name: [] for name in keep}
+
+    def _load(self, j: int) -> None:
+        m = min(self.chunk, self.n + 1 - j)
+        steps = torch.arange(j, j + m, device=self.k0.device, dtype=self.k0.dtype)
+        t = (self.k0.unsqueeze(0) + steps.unsqueeze(1)).to(self.dtype) * self.dt  # as QuadSim.t
+        ref = evaluate_grid(self.traj, t)
+        self.cur = ref.map(_batch_fastest) if self.batch_major else ref.map(Tensor.contiguous)
+        self.start = j
+        for name, parts in self.kept.items():
+            parts.append(getattr(self.cur, name))
+
+    def at(self, j: int):
+        if self.start is None or not self.start <= j < self.start + self.cur.pos.shape[0]:
+            self._load(j)
+        i = j - self.start
+        return self.cur.map(lambda x: x[i])
+
+    def series(self, name: str) -> Tensor:
+        parts = self.kept[name]
+        if parts[0].dim() <= 2:
+            return torch.cat(parts, 0)
+        return torch.cat([p.movedim(1, -1) for p in parts], 0).movedim(-1, 1)
+
+
+class BatchMajorSeries:
+    """The state, command and wind series of a `Recording` (or only their latest sample: `record` False),
+    kept as components; `yaw` computed once from the whole quaternion series."""
+
+    STATE = ("pos", "vel", "quat", "omega", "rotor")
+
+    def __init__(self, record: bool) -> None:
+        self.record = record
+        self.series: dict[str, list[Tensor]] = {k: [] for k in (*self.STATE, "command", "wind")}
+
+    def keep(self, key: str, value: Tensor) -> None:
+        comps = value.movedim(0, -1) if value.dim() > 1 else value
+        if self.record or not self.series[key]:
+            self.series[key].append(comps)
+        else:
+            self.series[key][-1] = comps
+
+    def sample(self, sim) -> None:
+        s = sim.state
+        for k, v in zip(self.STATE, (s.pos, s.vel, s.quat, s.omega, s.rotor)):
+            self.keep(k, v)
+
+    def stacked(self) -> dict[str, Tensor]:
+        out = {k: torch.stack(v, 0).movedim(-1, 1) if v[0].dim() > 1 else torch.stack(v, 0)
+               for k, v in self.series.items()}
+        out["yaw"] = yaw_from_quat(out["quat"])
+        return out
