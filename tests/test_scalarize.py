@@ -95,3 +95,28 @@ def test_component_wise_period_flies_as_the_eager_loop():
             pos.append(sim.state.pos)
     err = (torch.stack(pos) - ref.pos).abs().max()
     assert 0 <= err < 1e-5
+
+
+class _Inverses(torch.nn.Module):
+    def forward(self, G4, G3, G2):
+        inv, info = torch.linalg.inv_ex(G4)
+        return inv, info, torch.linalg.inv(G3), torch.linalg.inv_ex(G2)[0] * 2.0
+
+
+def test_small_inverses_are_component_formulas_with_the_lu_inverse_values():
+    """linalg.inv_ex / inv of [B,n,n] (n ≤ 4: indi-a's effectiveness matrix) by cofactors inside the fused
+    graph, not an op on the stacked matrix; the values of torch.linalg.inv (well-conditioned matrices) and
+    info 0 where the determinant is nonzero, 1 where it is zero."""
+    gen = torch.Generator().manual_seed(0)
+    args = [torch.eye(n) * 2.0 + 0.3 * torch.randn(B, n, n, generator=gen) for n in (4, 3, 2)]
+    args[0][5] = torch.ones(4, 4)  # singular
+    ep = torch.export.export(_Inverses(), tuple(args), strict=False)
+    fn = scalarized(ep.module(), B)
+    inv4, info, inv3, inv2 = fn(*args)
+    ok = torch.arange(B) != 5
+    assert torch.allclose(inv4[ok], torch.linalg.inv(args[0][ok]), rtol=1e-4, atol=1e-5)
+    assert torch.allclose(inv3, torch.linalg.inv(args[1]), rtol=1e-4, atol=1e-5)
+    assert torch.allclose(inv2, 2.0 * torch.linalg.inv(args[2]), rtol=1e-4, atol=1e-5)
+    assert info.dtype == torch.int32 and info.tolist() == [0] * 5 + [1] + [0] * (B - 6)
+    rewritten = torch.export.export(_Wrap(fn), tuple(args), strict=False)
+    assert not any("inv" in str(n.target) for n in rewritten.graph.nodes if n.op == "call_function")

@@ -372,42 +372,6 @@ def _norm(s, target, x, ord=2, dim=None, keepdim=False, *, dtype=None):
     return _reduce(torch.add, torch.sqrt)(s, target, sq, dim, keepdim, dtype=dtype)
 
 
-def _cross(s, target, a, b, dim=-1):
-    if not (isinstance(a, Comp) and isinstance(b, Comp)):
-        return NotImplemented
-    a, b = _broadcast_tensors(s, None, [a, b])
-    d = _inner_dim(dim, 1 + a.arr.ndim)
-    if d is None or a.arr.shape[d] != 3:
-        return NotImplemented
-    A = [np.take(a.arr, i, axis=d) for i in range(3)]
-    Bv = [np.take(b.arr, i, axis=d) for i in range(3)]
-    mul = lambda u, v: _elementwise(torch.mul, u, v)
-    sub = lambda u, v: _elementwise(torch.sub, u, v)
-    comps = [sub(mul(A[1], Bv[2]), mul(A[2], Bv[1])), sub(mul(A[2], Bv[0]), mul(A[0], Bv[2])),
-             sub(mul(A[0], Bv[1]), mul(A[1], Bv[0]))]
-    if a.arr.ndim == 1:
-        return Comp(_obj(comps, (3,)), s.B)
-    return Comp(np.stack(comps, axis=d), s.B)
-
-
-def _matmul(s, target, a, b):
-    """[B,n,m] @ [B,m,k] (either a constant [n,m] / [m,k]), as explicit sums."""
-    A = a.arr if isinstance(a, Comp) else (_const_arr(a) if isinstance(a, Tensor) and not s.is_batched(a) else None)
-    Bm = b.arr if isinstance(b, Comp) else (_const_arr(b) if isinstance(b, Tensor) and not s.is_batched(b) else None)
-    if A is None or Bm is None or A.ndim != 2 or Bm.ndim != 2 or A.shape[1] != Bm.shape[0]:
-        return NotImplemented
-    n, m = A.shape
-    k = Bm.shape[1]
-    out = np.empty((n, k), dtype=object)
-    for i in range(n):
-        for j in range(k):
-            acc = A[i, 0] * Bm[0, j]
-            for q in range(1, m):
-                acc = acc + A[i, q] * Bm[q, j]
-            out[i, j] = acc
-    return Comp(out, s.B)
-
-
 def _getitem(s, target, x, i):
     return NotImplemented if not isinstance(x, (list, tuple)) else x[i]
 
@@ -448,9 +412,6 @@ RULES = {
     aten.all.dim: _reduce(torch.logical_and),
     aten.any.dim: _reduce(torch.logical_or),
     aten.linalg_vector_norm.default: _norm,
-    aten.linalg_cross.default: _cross,
-    aten.matmul.default: _matmul,
-    aten.bmm.default: _matmul,
     operator.getitem: _getitem,
 }
 

@@ -24,7 +24,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from diffquad.evaluation.components import RULES, Comp, is_pointwise, leaves, pointwise, split
+from diffquad.evaluation.component_linalg import LINALG_RULES
+from diffquad.evaluation.components import RULES as _RULES
+from diffquad.evaluation.components import Comp, is_pointwise, leaves, pointwise, split
+
+RULES = {**_RULES, **LINALG_RULES}
 
 #: a field with more components per env stays a tensor
 MAX_COMPONENTS = 64
