@@ -131,6 +131,31 @@ def test_artifact_key_follows_what_changes_the_graph_and_a_mismatch_is_never_loa
     assert artifact._load(key, parts) is None  # its record names another key: never loaded
 
 
+def test_the_saved_key_is_the_key_a_later_process_computes(tmp_path, monkeypatch):
+    """AOTInductor adds entries to the inductor options it is given: the build passes a copy, so the key
+    saved beside the package is the one the next process computes (else every process would rebuild)."""
+    import torch._inductor
+
+    monkeypatch.setenv("DIFFQUAD_CACHE", str(tmp_path))
+
+    def fake_compile(ep, package_path, inductor_configs):
+        inductor_configs["aot_inductor.package"] = True  # what torch 2.13 does to the dict
+        open(package_path, "wb").write(b"package")
+
+    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", fake_compile)
+    monkeypatch.setattr(artifact, "_open", lambda pkg: "loaded")
+    sim, ctrl, traj, p = _setup()
+    with sim.traced_steps():
+        roots, specs = _roots_after_first_period(sim, ctrl, traj, p)
+        parts = artifact.key_parts(roots, specs)
+        key = artifact.key_of(parts)
+        artifact._build(roots, specs, key, parts)
+        again = artifact.key_parts(roots, specs)
+    assert artifact.key_of(again) == key and artifact.INDUCTOR_CONFIGS == {"cpp.dynamic_threads": True}
+    hit = artifact._load(key, again)
+    assert hit is not None and hit[1] == "loaded"
+
+
 def _setup_roots(setup, change):
     sim, ctrl, traj, p = setup
     if change == "batch":

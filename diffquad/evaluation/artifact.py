@@ -81,7 +81,7 @@ def key_parts(roots: dict, specs: list) -> dict:
     return {"torch": torch.__version__, "python": sys.version.split()[0], "machine": platform.machine(),
             "code": {n: _package_hash(n) for n in _packages(walked)},
             "objects": sig, "draws": [[f, _json_path(p), list(s), d] for f, p, s, d in specs],
-            "scalarized": comp, "inductor": INDUCTOR_CONFIGS}
+            "scalarized": comp, "inductor": dict(INDUCTOR_CONFIGS)}
 
 
 def scalarizes(batch: int) -> bool:
@@ -118,7 +118,8 @@ def _build(roots: dict, specs: list, key: str, parts: dict) -> tuple[pg.Layout, 
     tmp = d / f".{key}.{os.getpid()}.pt2"
     # dynamic threads: the kernels' loops split over however many threads torch has when the artifact runs
     # (by default inductor builds for the thread count of the build, and one thread builds serial code)
-    torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp), inductor_configs=INDUCTOR_CONFIGS)
+    # a copy: AOTInductor adds its own entries to the dict it is given, which would change the saved key
+    torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp), inductor_configs=dict(INDUCTOR_CONFIGS))
     meta = layout.to_json()
     meta["draws"] = [[f, _json_path(p), list(s), dt] for f, p, s, dt in layout.draws]
     info = {"layout": meta, "key": parts, "export_s": t1 - t0, "compile_s": time.perf_counter() - t1}
