@@ -10,6 +10,7 @@ the same hover scenario in the same process and the ratio is printed.
     python bench/sim_throughput.py                     # defaults below
     python bench/sim_throughput.py --batch 1024 16384 --threads 1 --steps 50 --no-compile
     python bench/sim_throughput.py --roofline --threads 1 2    # FLOPs per env-step against measured peaks
+    python bench/sim_throughput.py --batch 16384 65536 --aoti  # + the open loop through the period artifact
 """
 
 from __future__ import annotations
@@ -21,6 +22,9 @@ import time
 import torch
 
 from diffquad import Disturbances, QuadParams, QuadSim
+from diffquad.control.controller import ROTOR_SPEEDS, Command
+from diffquad.evaluation.closed_loop import fly
+from diffquad.trajectories import Hover
 
 
 def full_vehicle(B: int, device, dtype) -> QuadParams:
@@ -68,6 +72,37 @@ def time_diffquad(B, mode, compile_, steps, device, dtype, substeps=1) -> float:
     t0 = time.perf_counter()
     for _ in range(steps):
         sim.step(cmd)
+    _sync(device)
+    return B * steps / (time.perf_counter() - t0)
+
+
+class HoverCommand:
+    """A controller that sends the same rotor speeds every period (this benchmark's open-loop command), so
+    that the open-loop period flies through `fly(..., compile="aoti")`'s cached artifact: the simulator's
+    period rewritten on per-env components (`diffquad.evaluation.scalarize`), the unused sensors dropped."""
+
+    name, output_level, dt = "hover-command", ROTOR_SPEEDS, 0.01
+
+    def __init__(self, cmd: torch.Tensor) -> None:
+        self.cmd = cmd
+
+    def reset(self, reference_params, env_ids=None) -> None:
+        pass
+
+    def __call__(self, obs, ref) -> Command:
+        return Command(rotor_speeds=self.cmd)
+
+
+def time_aoti(B, mode, steps, device, dtype, substeps=1) -> float:
+    """Open loop through the period artifact (built on first use, minutes; cached in $DIFFQUAD_CACHE/aoti):
+    `steps` periods of one `fly`, whose first period is eager, timed after a warm-up flight."""
+    sim = _open_loop_sim(B, mode, False, device, dtype, substeps)
+    ctrl = HoverCommand(sim.params.hover_rotor_speeds() * 1.001)
+    traj = Hover(B, device=device, dtype=dtype, duration=1e3)
+    fly(sim, ctrl, traj, sim.params, 3 * sim.dt, record=False, compile="aoti")  # builds or loads the artifact
+    _sync(device)
+    t0 = time.perf_counter()
+    fly(sim, ctrl, traj, sim.params, steps * sim.dt, record=False, compile="aoti")
     _sync(device)
     return B * steps / (time.perf_counter() - t0)
 
@@ -197,6 +232,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=100, help="timed control periods per configuration")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows")
+    ap.add_argument("--aoti", action="store_true",
+                    help="add the open loop through the cached AOTInductor period artifact (full and paper; "
+                         "each batch size and term set builds one on first use: minutes)")
     ap.add_argument("--no-rotorpy", action="store_true", help="skip RotorPy even if installed")
     ap.add_argument("--rotorpy-max-batch", type=int, default=16384)
     ap.add_argument("--substeps", type=int, default=1,
@@ -212,9 +250,10 @@ def main() -> None:
     dtype = torch.float32
     print(f"# diffquad simulator throughput — {platform.processor() or platform.machine()}, torch {torch.__version__},"
           f" device {args.device}, float32, RK4, {args.substeps} substep(s) per 10 ms period\n")
-    print("| threads | B | full eager | full compiled | paper eager | paper compiled | RotorPy batched (f64) |"
-          " full compiled / RotorPy |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    aoti_cols = " full aoti | paper aoti |" if args.aoti else ""
+    print("| threads | B | full eager | full compiled | paper eager | paper compiled |" + aoti_cols +
+          " RotorPy batched (f64) | best full / RotorPy |")
+    print("|---:|---:|---:|---:|---:|---:|" + "---:|" * (2 if args.aoti else 0) + "---:|---:|")
     for n in args.threads:
         torch.set_num_threads(n)
         for B in args.batch:
@@ -226,14 +265,18 @@ def main() -> None:
             if not args.no_compile:
                 r["fc"] = time_diffquad(B, "full", True, steps, args.device, dtype, sub)
                 r["pc"] = time_diffquad(B, "paper", True, steps, args.device, dtype, sub)
+            if args.aoti:
+                r["fa"] = time_aoti(B, "full", steps, args.device, dtype, sub)
+                r["pa"] = time_aoti(B, "paper", steps, args.device, dtype, sub)
             rp = None
             if not args.no_rotorpy and B <= args.rotorpy_max_batch:
                 rp = time_rotorpy(B, max(3, min(steps, int(2e5 // B) + 3)), args.device)
             fmt = lambda v: f"{v:.3g}" if v is not None else "–"  # noqa: E731
-            best = r.get("fc", r["fe"])
+            best = max(r.get(k, 0.0) for k in ("fe", "fc", "fa"))
             ratio = f"{best / rp:.1f}×" if rp else "–"
+            aoti = f" {fmt(r['fa'])} | {fmt(r['pa'])} |" if args.aoti else ""
             print(f"| {n} | {B} | {fmt(r['fe'])} | {fmt(r.get('fc'))} | {fmt(r['pe'])} | {fmt(r.get('pc'))} |"
-                  f" {fmt(rp)} | {ratio} |", flush=True)
+                  f"{aoti} {fmt(rp)} | {ratio} |", flush=True)
     print("\nFigures are env-steps/s (one env-step = one 10 ms control period of one vehicle).")
 
 

@@ -102,3 +102,24 @@ def test_aoti_flight_records_the_eager_flight(monkeypatch):
                compile="aoti")
     assert last.pos.shape == (1, B, 3) and last.command.shape == (1, B, 4)
     assert torch.equal(last.pos_des[0], ref.pos_des[-1]) and torch.equal(last.pos[0], rec.pos[-1])
+
+
+def test_open_loop_benchmark_flies_the_simulator_through_the_period_graph(monkeypatch):
+    """bench/sim_throughput.py --aoti: a constant-command controller makes the open-loop period the graph
+    (sensors unused); full and paper terms give the stateful simulator's states."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "sim_throughput.py"
+    spec = importlib.util.spec_from_file_location("sim_throughput_bench", path)
+    st = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(st)
+    monkeypatch.setattr(artifact, "period_runner", _exported_runner)
+    monkeypatch.setenv("DIFFQUAD_AOTI_SCALARIZE", "0")  # the row-major graph: its trace takes seconds
+    for mode in ("paper", "full"):
+        sim, ref = (st._open_loop_sim(B, mode, False, "cpu", torch.float32, 1) for _ in range(2))
+        ctrl = st.HoverCommand(sim.params.hover_rotor_speeds() * 1.001)
+        st.fly(sim, ctrl, st.Hover(B, duration=1e3), sim.params, 0.2, record=False, compile="aoti")
+        for _ in range(20):
+            ref.step(ctrl.cmd)
+        assert sim.steps == 20 and 0 <= (sim.state.pos - ref.state.pos).abs().max() < 1e-6, mode

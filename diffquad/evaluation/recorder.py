@@ -22,8 +22,10 @@ from torch import Tensor
 
 from diffquad.core.rotation import yaw_from_quat
 
-#: control instants the reference is evaluated for in one call
+#: control instants the reference is evaluated for in one call (fewer where a chunk would exceed
+#: `CHUNK_VALUES` env-instants: its 17 values per env-instant stay a few tens of MB)
 CHUNK = 50
+CHUNK_VALUES = 1 << 20
 
 
 def evaluate_grid(trajectory, t: Tensor):
@@ -52,9 +54,10 @@ class RefGrid:
     samples 0 … n stacked ([n+1, B, …], batch fastest) once every instant was asked for."""
 
     def __init__(self, trajectory, sim, n: int, batch_major: bool, keep: tuple[str, ...] = (),
-                 chunk: int = CHUNK) -> None:
+                 chunk: int | None = None) -> None:
         self.traj, self.k0, self.dt, self.dtype = trajectory, sim.k, sim.dt, sim.dtype
-        self.n, self.batch_major, self.chunk = n, batch_major, chunk
+        self.n, self.batch_major = n, batch_major
+        self.chunk = chunk if chunk is not None else max(1, min(CHUNK, CHUNK_VALUES // sim.batch_size))
         self.start, self.cur = None, None
         self.kept: dict[str, list[Tensor]] = {name: [] for name in keep}
 
