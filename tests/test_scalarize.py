@@ -120,3 +120,28 @@ def test_small_inverses_are_component_formulas_with_the_lu_inverse_values():
     assert info.dtype == torch.int32 and info.tolist() == [0] * 5 + [1] + [0] * (B - 6)
     rewritten = torch.export.export(_Wrap(fn), tuple(args), strict=False)
     assert not any("inv" in str(n.target) for n in rewritten.graph.nodes if n.op == "call_function")
+
+
+class _Stack(torch.nn.Module):
+    """Two controllers' slices of the batch, each with its own tensors, their commands concatenated."""
+
+    def forward(self, x, g0, g1):
+        h = x.shape[0] // 2
+        a = torch.linalg.cross(x[:h, :3], g0, dim=-1) * 2.0
+        b = x[h:, 3:6] + g1.sum(-1, keepdim=True)
+        return torch.cat((a, b), 0), torch.cat((a[:, 0], b[:, 1]), 0) * x[:, 0]
+
+
+def test_a_stack_of_controllers_slices_and_concatenates_components():
+    """Slices of the batch (each above MIN_BATCH envs) and their concatenation stay component-wise."""
+    n = 2 * B
+    gen = torch.Generator().manual_seed(0)
+    args = (torch.randn(n, 6, generator=gen), torch.randn(B, 3, generator=gen), torch.randn(B, 2, generator=gen))
+    ep = torch.export.export(_Stack(), args, strict=False)
+    fn = scalarized(ep.module(), n)
+    for got, want in zip(fn(*args), ep.module()(*args)):
+        assert got.shape == want.shape and torch.allclose(got, want, rtol=1e-6, atol=1e-6)
+    rewritten = torch.export.export(_Wrap(fn), args, strict=False)
+    shapes = [tuple(n_.meta["val"].shape) for n_ in rewritten.graph.nodes if n_.op == "call_function"
+              and isinstance(n_.meta.get("val"), torch.Tensor) and n_.target not in _REBUILDS]
+    assert [s for s in shapes if len(s) > 1] == []

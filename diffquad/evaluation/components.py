@@ -153,10 +153,35 @@ def _slice(s, target, x, dim=0, start=None, end=None, step=1):
     if d is None:
         if (start in (None, 0)) and (end is None or end >= s.B) and step == 1:
             return x
-        return NotImplemented
+        return _batch_slice(s, x, start, end, step)
     sl = [slice(None)] * x.arr.ndim
     sl[d] = slice(start, end, step)
     return Comp(x.arr[tuple(sl)], s.B)
+
+
+def _batch_slice(s, x: Comp, start, end, step):
+    """Envs start … end of every component (a stack's controller taking its slice of the batch), where that
+    many envs are one of the graph's batches."""
+    lo, hi = start or 0, s.B if end is None else min(end, s.B)
+    if step != 1 or lo < 0 or hi - lo not in s.batches:
+        return NotImplemented
+    out = np.empty(x.arr.shape, dtype=object)
+    for idx in np.ndindex(*x.arr.shape):
+        t = x.arr[idx]
+        out[idx] = t if t.dim() == 0 else t[lo:hi]
+    return Comp(out, hi - lo)
+
+
+def _batch_cat(s, tensors):
+    """Comps one after the other along the batch (the stack's commands), where the total is a batch."""
+    total = sum(t.batch for t in tensors)
+    shapes = {t.arr.shape for t in tensors}
+    if total not in s.batches or len(shapes) != 1:
+        return NotImplemented
+    out = np.empty(tensors[0].arr.shape, dtype=object)
+    for idx in np.ndindex(*tensors[0].arr.shape):
+        out[idx] = torch.cat([t.arr[idx].expand(t.batch) for t in tensors], 0)
+    return Comp(out, total)
 
 
 def _unsqueeze(s, target, x, dim):
@@ -230,10 +255,12 @@ def _stack(s, target, tensors, dim=0):
 
 
 def _cat(s, target, tensors, dim=0):
-    if not all(isinstance(t, Comp) for t in tensors) or tensors[0].arr.ndim == 0:
+    if not all(isinstance(t, Comp) for t in tensors):
         return NotImplemented
     d = _inner_dim(dim, 1 + tensors[0].arr.ndim)
     if d is None:
+        return _batch_cat(s, tensors)
+    if tensors[0].arr.ndim == 0 or len({t.batch for t in tensors}) != 1:
         return NotImplemented
     return Comp(np.concatenate([t.arr for t in tensors], axis=d), s.B)
 

@@ -35,21 +35,38 @@ MAX_COMPONENTS = 64
 #: the smallest batch rewritten (+1): a batch dimension is told from the others by its size, so it must not
 #: equal any other dimension of the period's tensors (state 17, rotors 4, ...)
 MIN_BATCH = 64
+#: ops whose operands may be Comps of different batches (their rules check)
+_MIXED_BATCHES = (torch.ops.aten.cat.default,)
+
+
+def batch_sizes(gm: torch.fx.GraphModule, batch: int) -> frozenset:
+    """The batch and its sub-batches among the graph's inputs: leading dims above `MIN_BATCH` that divide
+    `batch` (the slices of a stack of controllers, each with its own tensors)."""
+    out = {batch}
+    for n in gm.graph.nodes:
+        v = n.meta.get("val") if n.op == "placeholder" else None
+        if isinstance(v, Tensor) and v.dim() >= 1 and MIN_BATCH < v.shape[0] < batch and batch % v.shape[0] == 0:
+            out.add(int(v.shape[0]))
+    return frozenset(out)
 
 
 class _Scalarizer:
-    def __init__(self, batch: int) -> None:
+    """The rewrite's state: `batches`, the batch sizes of the graph (the whole batch and the sub-batches a
+    stack of controllers slices it into); `B`, the batch of the op being rewritten (its components')."""
+
+    def __init__(self, batch: int, batches: frozenset = frozenset()) -> None:
         self.B = batch
+        self.batches = frozenset(batches) | {batch}
 
     # ------------------------------------------------------------------ classification
     def is_batched(self, t: Tensor) -> bool:
-        return self.B in tuple(t.shape)
+        return any(n in self.batches for n in tuple(t.shape))
 
     def wrap(self, v):
         """A computed value as a Comp where it is a batch-first field small enough."""
-        if isinstance(v, Tensor) and v.dim() >= 1 and v.shape[0] == self.B and self.B not in v.shape[1:] \
-                and v.numel() // self.B <= MAX_COMPONENTS:
-            return split(v, self.B)
+        if isinstance(v, Tensor) and v.dim() >= 1 and v.shape[0] in self.batches \
+                and not any(n in self.batches for n in v.shape[1:]) and v.numel() // v.shape[0] <= MAX_COMPONENTS:
+            return split(v, v.shape[0])
         if isinstance(v, (list, tuple)):
             return type(v)(self.wrap(x) for x in v)
         return v
@@ -64,8 +81,9 @@ class _Scalarizer:
 
     # ------------------------------------------------------------------ dispatch
     def call(self, target, args, kwargs):
-        comps = any(isinstance(a, Comp) for a in leaves(args, kwargs))
-        if comps:
+        sizes = {a.batch for a in leaves(args, kwargs) if isinstance(a, Comp)}
+        if len(sizes) == 1 or (sizes and target in _MIXED_BATCHES):
+            self.B = max(sizes)  # the rules build their results' Comps of this batch
             fn = RULES.get(target)
             if fn is None and is_pointwise(target):
                 fn = pointwise
@@ -91,7 +109,7 @@ def scalarized(gm: torch.fx.GraphModule, batch: int):
     class Run(torch.fx.Interpreter):
         def __init__(self):
             super().__init__(gm)
-            self.s = _Scalarizer(batch)
+            self.s = _Scalarizer(batch, batch_sizes(gm, batch))
 
         def run_node(self, n):
             out = super().run_node(n)
