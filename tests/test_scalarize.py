@@ -2,6 +2,9 @@
 the graph it rewrites, and a graph whose ops act on [B] vectors only (the form inductor's CPU loops
 vectorise along the batch)."""
 
+import os
+
+import pytest
 import torch
 
 from diffquad import Disturbances, QuadParams, QuadSim
@@ -145,3 +148,42 @@ def test_a_stack_of_controllers_slices_and_concatenates_components():
     shapes = [tuple(n_.meta["val"].shape) for n_ in rewritten.graph.nodes if n_.op == "call_function"
               and isinstance(n_.meta.get("val"), torch.Tensor) and n_.target not in _REBUILDS]
     assert [s for s in shapes if len(s) > 1] == []
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("DIFFQUAD_TEST_AOTI") != "1", reason="set DIFFQUAD_TEST_AOTI=1 (minutes)")
+def test_a_stacked_flight_is_component_wise_and_flies_as_the_eager_loop():
+    """geo and indi-a stacked on 2 × 72 envs (as the harness stacks controllers): the rewritten period has no
+    inverse op left (indi-a's 4×4 inverse is the cofactor formula) and flies 0.3 s as the eager loop."""
+    from diffquad.evaluation.stacking import StackedController, TiledTrajectory
+
+    half = B
+
+    def setup():
+        p = QuadParams.large_quad(batch=2 * half)
+        d = Disturbances(force=0.3 * torch.randn(2 * half, 3, generator=torch.Generator().manual_seed(2)),
+                         motor_noise_std=5.0)
+        sim = QuadSim(p, disturbances=d, generator=torch.Generator().manual_seed(3))
+        ctrl = StackedController([make_controller("geo"), make_controller("indi-a")], half)
+        return sim, ctrl, TiledTrajectory(make_trajectory("random", half, generator=torch.Generator().manual_seed(0)),
+                                          2), p
+
+    sim, ctrl, traj, p = setup()
+    ref = fly(sim, ctrl, traj, p, 0.3)
+    sim, ctrl, traj, p = setup()
+    pos = [sim.state.pos]
+    with sim.traced_steps():
+        ctrl.reset(p)
+        roots = pg.roots_of(sim, ctrl, Allocator(p), traj(sim.t), None, None)
+        specs = []
+        with pg.record_draws(pg.generator_paths(roots, sl.walk(roots)), specs):
+            pg.one_period(roots)
+        roots["ref"] = traj(sim.t)
+        pos.append(sim.state.pos)
+        ep, layout, _ = pg.trace(roots, specs, scalarize=True)
+        assert not [n for n in ep.graph.nodes if "inv" in str(n.target)]
+        run = pg.Runner(roots, layout, pg.boxed(ep.module()))
+        for _ in range(29):
+            run.period(traj(sim.t))
+            pos.append(sim.state.pos)
+    assert 0 <= (torch.stack(pos) - ref.pos).abs().max() < 1e-5
