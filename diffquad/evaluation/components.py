@@ -162,7 +162,10 @@ def _slice(s, target, x, dim=0, start=None, end=None, step=1):
 def _batch_slice(s, x: Comp, start, end, step):
     """Envs start … end of every component (a stack's controller taking its slice of the batch), where that
     many envs are one of the graph's batches."""
-    lo, hi = start or 0, s.B if end is None else min(end, s.B)
+    lo, hi = start or 0, s.B if end is None else end
+    if not all(isinstance(v, int) for v in (lo, hi, step)):
+        return NotImplemented
+    hi = min(hi, s.B)
     if step != 1 or lo < 0 or hi - lo not in s.batches:
         return NotImplemented
     out = np.empty(x.arr.shape, dtype=object)

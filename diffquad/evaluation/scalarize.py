@@ -59,13 +59,19 @@ class _Scalarizer:
         self.batches = frozenset(batches) | {batch}
 
     # ------------------------------------------------------------------ classification
+    def is_batch(self, n) -> bool:
+        """Whether a size is one of the batches (a symbolic size, e.g. data-dependent, counts as one: what
+        has it stays a tensor)."""
+        return not isinstance(n, int) or n in self.batches
+
     def is_batched(self, t: Tensor) -> bool:
-        return any(n in self.batches for n in tuple(t.shape))
+        return any(self.is_batch(n) for n in tuple(t.shape))
 
     def wrap(self, v):
         """A computed value as a Comp where it is a batch-first field small enough."""
-        if isinstance(v, Tensor) and v.dim() >= 1 and v.shape[0] in self.batches \
-                and not any(n in self.batches for n in v.shape[1:]) and v.numel() // v.shape[0] <= MAX_COMPONENTS:
+        if isinstance(v, Tensor) and v.dim() >= 1 and all(isinstance(n, int) for n in v.shape) \
+                and v.shape[0] in self.batches and not any(n in self.batches for n in v.shape[1:]) \
+                and v.numel() // v.shape[0] <= MAX_COMPONENTS:
             return split(v, v.shape[0])
         if isinstance(v, (list, tuple)):
             return type(v)(self.wrap(x) for x in v)
