@@ -2,6 +2,9 @@
 the graph it rewrites, and a graph whose ops act on [B] vectors only (the form inductor's CPU loops
 vectorise along the batch)."""
 
+import os
+
+import pytest
 import torch
 
 from diffquad import Disturbances, QuadParams, QuadSim
@@ -95,3 +98,92 @@ def test_component_wise_period_flies_as_the_eager_loop():
             pos.append(sim.state.pos)
     err = (torch.stack(pos) - ref.pos).abs().max()
     assert 0 <= err < 1e-5
+
+
+class _Inverses(torch.nn.Module):
+    def forward(self, G4, G3, G2):
+        inv, info = torch.linalg.inv_ex(G4)
+        return inv, info, torch.linalg.inv(G3), torch.linalg.inv_ex(G2)[0] * 2.0
+
+
+def test_small_inverses_are_component_formulas_with_the_lu_inverse_values():
+    """linalg.inv_ex / inv of [B,n,n] (n ≤ 4: indi-a's effectiveness matrix) by cofactors inside the fused
+    graph, not an op on the stacked matrix; the values of torch.linalg.inv (well-conditioned matrices) and
+    info 0 where the determinant is nonzero, 1 where it is zero."""
+    gen = torch.Generator().manual_seed(0)
+    args = [torch.eye(n) * 2.0 + 0.3 * torch.randn(B, n, n, generator=gen) for n in (4, 3, 2)]
+    args[0][5] = torch.ones(4, 4)  # singular
+    ep = torch.export.export(_Inverses(), tuple(args), strict=False)
+    fn = scalarized(ep.module(), B)
+    inv4, info, inv3, inv2 = fn(*args)
+    ok = torch.arange(B) != 5
+    assert torch.allclose(inv4[ok], torch.linalg.inv(args[0][ok]), rtol=1e-4, atol=1e-5)
+    assert torch.allclose(inv3, torch.linalg.inv(args[1]), rtol=1e-4, atol=1e-5)
+    assert torch.allclose(inv2, 2.0 * torch.linalg.inv(args[2]), rtol=1e-4, atol=1e-5)
+    assert info.dtype == torch.int32 and info.tolist() == [0] * 5 + [1] + [0] * (B - 6)
+    rewritten = torch.export.export(_Wrap(fn), tuple(args), strict=False)
+    assert not any("inv" in str(n.target) for n in rewritten.graph.nodes if n.op == "call_function")
+
+
+class _Stack(torch.nn.Module):
+    """Two controllers' slices of the batch, each with its own tensors, their commands concatenated."""
+
+    def forward(self, x, g0, g1):
+        h = x.shape[0] // 2
+        a = torch.linalg.cross(x[:h, :3], g0, dim=-1) * 2.0
+        b = x[h:, 3:6] + g1.sum(-1, keepdim=True)
+        return torch.cat((a, b), 0), torch.cat((a[:, 0], b[:, 1]), 0) * x[:, 0]
+
+
+def test_a_stack_of_controllers_slices_and_concatenates_components():
+    """Slices of the batch (each above MIN_BATCH envs) and their concatenation stay component-wise."""
+    n = 2 * B
+    gen = torch.Generator().manual_seed(0)
+    args = (torch.randn(n, 6, generator=gen), torch.randn(B, 3, generator=gen), torch.randn(B, 2, generator=gen))
+    ep = torch.export.export(_Stack(), args, strict=False)
+    fn = scalarized(ep.module(), n)
+    for got, want in zip(fn(*args), ep.module()(*args)):
+        assert got.shape == want.shape and torch.allclose(got, want, rtol=1e-6, atol=1e-6)
+    rewritten = torch.export.export(_Wrap(fn), args, strict=False)
+    shapes = [tuple(n_.meta["val"].shape) for n_ in rewritten.graph.nodes if n_.op == "call_function"
+              and isinstance(n_.meta.get("val"), torch.Tensor) and n_.target not in _REBUILDS]
+    assert [s for s in shapes if len(s) > 1] == []
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("DIFFQUAD_TEST_AOTI") != "1", reason="set DIFFQUAD_TEST_AOTI=1 (minutes)")
+def test_a_stacked_flight_is_component_wise_and_flies_as_the_eager_loop():
+    """geo and indi-a stacked on 2 × 72 envs (as the harness stacks controllers): the rewritten period has no
+    inverse op left (indi-a's 4×4 inverse is the cofactor formula) and flies 0.3 s as the eager loop."""
+    from diffquad.evaluation.stacking import StackedController, TiledTrajectory
+
+    half = B
+
+    def setup():
+        p = QuadParams.large_quad(batch=2 * half)
+        d = Disturbances(force=0.3 * torch.randn(2 * half, 3, generator=torch.Generator().manual_seed(2)),
+                         motor_noise_std=5.0)
+        sim = QuadSim(p, disturbances=d, generator=torch.Generator().manual_seed(3))
+        ctrl = StackedController([make_controller("geo"), make_controller("indi-a")], half)
+        return sim, ctrl, TiledTrajectory(make_trajectory("random", half, generator=torch.Generator().manual_seed(0)),
+                                          2), p
+
+    sim, ctrl, traj, p = setup()
+    ref = fly(sim, ctrl, traj, p, 0.3)
+    sim, ctrl, traj, p = setup()
+    pos = [sim.state.pos]
+    with sim.traced_steps():
+        ctrl.reset(p)
+        roots = pg.roots_of(sim, ctrl, Allocator(p), traj(sim.t), None, None)
+        specs = []
+        with pg.record_draws(pg.generator_paths(roots, sl.walk(roots)), specs):
+            pg.one_period(roots)
+        roots["ref"] = traj(sim.t)
+        pos.append(sim.state.pos)
+        ep, layout, _ = pg.trace(roots, specs, scalarize=True)
+        assert not [n for n in ep.graph.nodes if "inv" in str(n.target)]
+        run = pg.Runner(roots, layout, pg.boxed(ep.module()))
+        for _ in range(29):
+            run.period(traj(sim.t))
+            pos.append(sim.state.pos)
+    assert 0 <= (torch.stack(pos) - ref.pos).abs().max() < 1e-5

@@ -153,10 +153,38 @@ def _slice(s, target, x, dim=0, start=None, end=None, step=1):
     if d is None:
         if (start in (None, 0)) and (end is None or end >= s.B) and step == 1:
             return x
-        return NotImplemented
+        return _batch_slice(s, x, start, end, step)
     sl = [slice(None)] * x.arr.ndim
     sl[d] = slice(start, end, step)
     return Comp(x.arr[tuple(sl)], s.B)
+
+
+def _batch_slice(s, x: Comp, start, end, step):
+    """Envs start … end of every component (a stack's controller taking its slice of the batch), where that
+    many envs are one of the graph's batches."""
+    lo, hi = start or 0, s.B if end is None else end
+    if not all(isinstance(v, int) for v in (lo, hi, step)):
+        return NotImplemented
+    hi = min(hi, s.B)
+    if step != 1 or lo < 0 or hi - lo not in s.batches:
+        return NotImplemented
+    out = np.empty(x.arr.shape, dtype=object)
+    for idx in np.ndindex(*x.arr.shape):
+        t = x.arr[idx]
+        out[idx] = t if t.dim() == 0 else t[lo:hi]
+    return Comp(out, hi - lo)
+
+
+def _batch_cat(s, tensors):
+    """Comps one after the other along the batch (the stack's commands), where the total is a batch."""
+    total = sum(t.batch for t in tensors)
+    shapes = {t.arr.shape for t in tensors}
+    if total not in s.batches or len(shapes) != 1:
+        return NotImplemented
+    out = np.empty(tensors[0].arr.shape, dtype=object)
+    for idx in np.ndindex(*tensors[0].arr.shape):
+        out[idx] = torch.cat([t.arr[idx].expand(t.batch) for t in tensors], 0)
+    return Comp(out, total)
 
 
 def _unsqueeze(s, target, x, dim):
@@ -230,10 +258,12 @@ def _stack(s, target, tensors, dim=0):
 
 
 def _cat(s, target, tensors, dim=0):
-    if not all(isinstance(t, Comp) for t in tensors) or tensors[0].arr.ndim == 0:
+    if not all(isinstance(t, Comp) for t in tensors):
         return NotImplemented
     d = _inner_dim(dim, 1 + tensors[0].arr.ndim)
     if d is None:
+        return _batch_cat(s, tensors)
+    if tensors[0].arr.ndim == 0 or len({t.batch for t in tensors}) != 1:
         return NotImplemented
     return Comp(np.concatenate([t.arr for t in tensors], axis=d), s.B)
 
@@ -372,42 +402,6 @@ def _norm(s, target, x, ord=2, dim=None, keepdim=False, *, dtype=None):
     return _reduce(torch.add, torch.sqrt)(s, target, sq, dim, keepdim, dtype=dtype)
 
 
-def _cross(s, target, a, b, dim=-1):
-    if not (isinstance(a, Comp) and isinstance(b, Comp)):
-        return NotImplemented
-    a, b = _broadcast_tensors(s, None, [a, b])
-    d = _inner_dim(dim, 1 + a.arr.ndim)
-    if d is None or a.arr.shape[d] != 3:
-        return NotImplemented
-    A = [np.take(a.arr, i, axis=d) for i in range(3)]
-    Bv = [np.take(b.arr, i, axis=d) for i in range(3)]
-    mul = lambda u, v: _elementwise(torch.mul, u, v)
-    sub = lambda u, v: _elementwise(torch.sub, u, v)
-    comps = [sub(mul(A[1], Bv[2]), mul(A[2], Bv[1])), sub(mul(A[2], Bv[0]), mul(A[0], Bv[2])),
-             sub(mul(A[0], Bv[1]), mul(A[1], Bv[0]))]
-    if a.arr.ndim == 1:
-        return Comp(_obj(comps, (3,)), s.B)
-    return Comp(np.stack(comps, axis=d), s.B)
-
-
-def _matmul(s, target, a, b):
-    """[B,n,m] @ [B,m,k] (either a constant [n,m] / [m,k]), as explicit sums."""
-    A = a.arr if isinstance(a, Comp) else (_const_arr(a) if isinstance(a, Tensor) and not s.is_batched(a) else None)
-    Bm = b.arr if isinstance(b, Comp) else (_const_arr(b) if isinstance(b, Tensor) and not s.is_batched(b) else None)
-    if A is None or Bm is None or A.ndim != 2 or Bm.ndim != 2 or A.shape[1] != Bm.shape[0]:
-        return NotImplemented
-    n, m = A.shape
-    k = Bm.shape[1]
-    out = np.empty((n, k), dtype=object)
-    for i in range(n):
-        for j in range(k):
-            acc = A[i, 0] * Bm[0, j]
-            for q in range(1, m):
-                acc = acc + A[i, q] * Bm[q, j]
-            out[i, j] = acc
-    return Comp(out, s.B)
-
-
 def _getitem(s, target, x, i):
     return NotImplemented if not isinstance(x, (list, tuple)) else x[i]
 
@@ -448,9 +442,6 @@ RULES = {
     aten.all.dim: _reduce(torch.logical_and),
     aten.any.dim: _reduce(torch.logical_or),
     aten.linalg_vector_norm.default: _norm,
-    aten.linalg_cross.default: _cross,
-    aten.matmul.default: _matmul,
-    aten.bmm.default: _matmul,
     operator.getitem: _getitem,
 }
 
