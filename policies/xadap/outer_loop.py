@@ -45,6 +45,7 @@ from diffquad.core.constants import GRAVITY
 from diffquad.core.rotation import (quat_conj, quat_mul, quat_rotate, quat_rotate_inverse, rotmat_to_quat, wrap_angle,
                                     yaw_from_quat)
 from diffquad.core.state import QuadState
+from policies.xadap.checks import require_number, require_numbers
 
 
 @dataclass(frozen=True)
@@ -68,20 +69,12 @@ class TiltPrioritizedLoop:
     def __post_init__(self) -> None:
         for name in ("tau_rp", "tau_yaw", "max_acc", "min_vertical", "max_integral_acc", "drag_filter_hz",
                      "max_yaw_integral_rate"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 < v < float("inf")):
-                raise ValueError(f"TiltPrioritizedLoop.{name} must be a positive number, got {v!r}")
-        v = self.yaw_integral_gain
-        if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 <= v < float("inf")):
-            raise ValueError(f"TiltPrioritizedLoop.yaw_integral_gain must be a number ≥ 0 (1/s²), got {v!r}")
+            require_number(f"TiltPrioritizedLoop.{name}", getattr(self, name), positive=True)
+        require_number("TiltPrioritizedLoop.yaw_integral_gain", self.yaw_integral_gain, unit="1/s²")
         if self.min_vertical >= self.max_acc:
             raise ValueError("TiltPrioritizedLoop.min_vertical must be below max_acc")
         for name in ("kp", "kd", "integral_gain"):
-            v = getattr(self, name)
-            ok = isinstance(v, (tuple, list)) and len(v) == 3 and all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x < float("inf") for x in v)
-            if not ok:
-                raise ValueError(f"TiltPrioritizedLoop.{name} must be three numbers ≥ 0, got {v!r}")
+            require_numbers(f"TiltPrioritizedLoop.{name}", getattr(self, name), 3)
 
     def __call__(self, state: QuadState, ref, disturbance: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """The PD law with the disturbance estimate d [B,3] (m/s², world) to cancel (None: 0); `OuterLoop`

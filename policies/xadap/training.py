@@ -34,6 +34,7 @@ from diffquad.envs.task import QuadTask, RewardWeights, TaskConfig
 from diffquad.evaluation import run_guard
 from diffquad.evaluation.results import atomic_write_text
 from policies.xadap.checkpoint import provenance, save_policy
+from policies.xadap.checks import require_int, require_number, require_widths
 from policies.xadap.outer_loop import TiltPrioritizedLoop
 from policies.xadap.runner_files import atomic_runner_save, latest_runner_checkpoint, load_latest, runner_checkpoints
 from policies.xadap.step import CommandConfig, task_spec
@@ -108,29 +109,16 @@ class TrainConfig:
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
                      "adaptation_batch", "save_interval", "latent_every", "history", "learning_epochs",
                      "mini_batches", "adaptation_channels"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be an integer ≥ 1, got {v!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed must be an integer ≥ 0, got {self.seed!r}")
+            require_int(name, getattr(self, name))
+        require_int("seed", self.seed, low=0)
         for name in ("head_hidden", "state_hidden", "critic_hidden"):
-            v = getattr(self, name)
-            ok = isinstance(v, tuple) and v and all(isinstance(n, int) and not isinstance(n, bool) and n >= 1
-                                                    for n in v)
-            if not ok:
-                raise ValueError(f"{name} must be a non-empty tuple of integer widths ≥ 1, got {v!r}")
+            require_widths(name, getattr(self, name))
         self.disturbance_mix()  # validates the ranges
         self.outer_loop()  # the heading integral's gain
-        for name in ("yaw_rate_reward", "yaw_rate_reward_scale"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 <= v < float("inf")) or (
-                    name.endswith("scale") and v == 0):
-                raise ValueError(f"{name} must be a number ≥ 0 (the scale > 0), got {v!r}")
-        g, w = self.apg_rate_change_grad, self.apg_saturation_penalty
-        if isinstance(g, bool) or not (isinstance(g, (int, float)) and 0.0 <= g <= 1.0):
-            raise ValueError(f"apg_rate_change_grad must be a number in [0, 1], got {g!r}")
-        if isinstance(w, bool) or not (isinstance(w, (int, float)) and 0.0 <= w < float("inf")):
-            raise ValueError(f"apg_saturation_penalty must be a finite number ≥ 0, got {w!r}")
+        require_number("yaw_rate_reward", self.yaw_rate_reward)
+        require_number("yaw_rate_reward_scale", self.yaw_rate_reward_scale, positive=True, unit="rad/s")
+        require_number("apg_rate_change_grad", self.apg_rate_change_grad, high=1.0)
+        require_number("apg_saturation_penalty", self.apg_saturation_penalty)
         if self.wind_gusts and not self.wind_prob > 0:
             raise ValueError(f"wind_gusts gives the training's wind gusts, but wind_prob is {self.wind_prob!r}: "
                              "no episode has wind (give wind_prob > 0, e.g. --wind_prob 0.3)")
