@@ -105,14 +105,15 @@ def check_budget(experiment: str, intensity: float | None) -> float:
 @dataclass(frozen=True)
 class WorstCaseConfig:
     """intensity I (the bound, in the experiment's unit), objective "rmse" or "max" (m), iterations of the
-    search (per restart, all restarts in one batch; None: the experiment's `ITERATIONS`), restarts per trial, knot_dt (s), draws K per trial, Adam
-    lr (z units per step), popsize of the random search, seed of the starts, draws and random search;
-    method "auto" (Adam where the controller is differentiable, else random search) or "random" (random
-    search for every controller: the baseline of the gradient search); random_budget: env-seconds per
-    controller of the random search (None: what one gradient controller spent, else iterations ×
-    (1 + DEFAULT_BACKWARD_FACTOR) × trials × restarts × duration). Profiles (force, torque, wind): reach (the
-    knots' ball is reach · I, so a search can turn a start on the bound around) and one_sided (the gradient
-    through the bound, `adversary_params.BaseKnotProfile`); None: the experiment's `PROFILE_DEFAULTS`."""
+    search (per restart, all restarts in one batch; None: the experiment's `ITERATIONS`), restarts per trial,
+    knot_dt (s), draws K per trial, Adam lr (z units per step), popsize of the random search, seed of the
+    starts, draws and random search; method "auto" (Adam where the controller is differentiable, else random
+    search) or "random" (random search for every controller: the baseline of the gradient search);
+    random_budget: env-seconds per controller of the random search (None: what one gradient controller spent,
+    else iterations × (1 + DEFAULT_BACKWARD_FACTOR) × trials × restarts × duration). Profiles (force, torque,
+    wind): reach (the knots' ball is reach · I, so a search can turn a start on the bound around) and
+    one_sided (the gradient through the bound, `adversary_params.BaseKnotProfile`); None: the experiment's
+    `PROFILE_DEFAULTS`."""
 
     intensity: float = 1.0
     objective: str = "rmse"
