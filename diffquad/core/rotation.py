@@ -59,13 +59,17 @@ _CONST_CACHE: dict[tuple, Tensor] = {}
 
 
 def _const(name: str, data, ref: Tensor) -> Tensor:
-    """A constant tensor on ref's device and dtype, cached (no allocation in the step loop)."""
+    """A constant tensor on ref's device and dtype, cached (no allocation in the step loop). The cached tensor
+    is always a normal one, even when first asked for under `torch.inference_mode` (an inference tensor
+    cannot be saved for backward, so a later flight with gradients could not use it)."""
     key = (name, ref.device, ref.dtype)
     t = _CONST_CACHE.get(key)
     if t is None:
-        t = torch.tensor(data, dtype=ref.dtype, device=ref.device)
-        if not torch.compiler.is_compiling():
-            _CONST_CACHE[key] = t
+        if torch.compiler.is_compiling():  # a graph constant, not cached
+            return torch.tensor(data, dtype=ref.dtype, device=ref.device)
+        with torch.inference_mode(False):
+            t = torch.tensor(data, dtype=ref.dtype, device=ref.device)
+        _CONST_CACHE[key] = t
     return t
 
 
