@@ -3,17 +3,27 @@
 The rotor speeds are part of the RK4 state. The rotor command is clipped to [ω_min, ω_max] and held over the
 control period; the motor state itself is not clipped (as RotorPy does). The quaternion is renormalised
 after every RK4 substep. Everything is differentiable and free of host syncs and in-place writes.
+
+`step` and `rollout` derive a parameter set's `VehicleModel` (and read its motor time constant for the
+default substeps) once and reuse it on later calls with the same `QuadParams` object, as `QuadSim` does,
+unless a parameter requires grad (then every call derives it afresh, so gradients reach the parameters) or
+was changed in place; absent wind / force / torque are broadcast views of one cached zero. `compile=True`
+runs each RK4 substep through the simulator's compiled path (`diffquad.core.sim.compiled_or_eager`: one
+`torch.compile` graph per substep, reused by every substep and call of the same shapes, eager where
+compiling fails), with autograd.
 """
 
 from __future__ import annotations
 
 import math
+import weakref
 
 import torch
 from torch import Tensor
 
 from diffquad.core.dynamics import ALL_TERMS, Terms, VehicleModel, rhs, vehicle_model
-from diffquad.core.params import QuadParams
+from diffquad.core.params import FIELD_SHAPES, QuadParams
+from diffquad.core.rotation import _const
 from diffquad.core.state import QuadState
 
 
@@ -25,7 +35,11 @@ def default_substeps(params: QuadParams, dt: float) -> int:
     (tests/test_substeps.py). For the paper's vehicle at 100 Hz this is 2 (h = 5 ms).
     Reads a value: call at set-up only.
     """
-    tau = float(params.tau_motor.min())
+    return substeps_for(float(params.tau_motor.min()), dt)
+
+
+def substeps_for(tau: float, dt: float) -> int:
+    """`default_substeps` of a vehicle whose smallest motor time constant is `tau` (s)."""
     return max(1, math.ceil(2 * dt / tau * (1 - 1e-6)))  # tolerance: τ = 0.01 is 0.0099999998 in float32
 
 
@@ -73,9 +87,54 @@ def advance(
     return x
 
 
-def _zeros3(state: QuadState, v: Tensor | None) -> Tensor:
-    if v is None:
-        return torch.zeros_like(state.pos)
+def clipped_substep(m: VehicleModel, x: Tensor, command: Tensor, h: float, wind: Tensor, force: Tensor,
+                    torque: Tensor, terms: Terms) -> Tensor:
+    """One RK4 substep with the command clipped: the unit `advance_compiled` compiles."""
+    return rk4_substep(m, x, clip_command(m, command), h, wind, force, torque, terms)
+
+
+_FAST: list = []  # the compiled `clipped_substep` of this process, made on first use
+
+
+def advance_compiled(m: VehicleModel, x: Tensor, command: Tensor, dt: float, substeps: int, wind: Tensor,
+                     force: Tensor, torque: Tensor, terms: Terms = ALL_TERMS) -> Tensor:
+    """`advance` with every substep through one compiled graph (`diffquad.core.sim.compiled_or_eager`: the
+    first call of a shape, term set and grad mode compiles, 10–80 s on a CPU; eager where compiling fails).
+    The same period to float32 round-off; differentiable."""
+    if not _FAST:
+        from diffquad.core.sim import compiled_or_eager  # sim imports this module: resolved at first use
+
+        _FAST.append(compiled_or_eager(clipped_substep))
+    h = dt / substeps
+    for _ in range(substeps):
+        x = _FAST[0](m, x, command, h, wind, force, torque, terms)
+    return x
+
+
+# QuadParams → (key, vehicle model, min τ_m or None): what `step` / `rollout` derive once per parameter set
+_PREPARED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def prepared(params: QuadParams, need_tau: bool) -> tuple[VehicleModel, float | None]:
+    """The vehicle model of `params` and (if `need_tau`) its smallest motor time constant (s), reused from an
+    earlier call on the same object while no field requires grad, none was written in place (version
+    counters) and the inference mode is the same; else derived afresh (and kept where it can be)."""
+    fields = [getattr(params, f) for f in FIELD_SHAPES]
+    if any(t.requires_grad or t.is_inference() for t in fields):
+        return vehicle_model(params), float(params.tau_motor.min()) if need_tau else None
+    key = (tuple(t._version for t in fields), torch.is_inference_mode_enabled())
+    hit = _PREPARED.get(params)
+    if hit is None or hit[0] != key:
+        hit = (key, vehicle_model(params), None)
+    if need_tau and hit[2] is None:
+        hit = (key, hit[1], float(params.tau_motor.min()))
+    _PREPARED[params] = hit
+    return hit[1], hit[2]
+
+
+def _zeros3(state: QuadState, v: Tensor | None, name: str) -> Tensor:
+    if v is None:  # a broadcast view of a cached zero (no allocation); one per input, so no two alias
+        return _const(name, (0.0, 0.0, 0.0), state.pos).expand_as(state.pos)
     return v.to(dtype=state.dtype, device=state.device).expand_as(state.pos)
 
 
@@ -89,19 +148,23 @@ def step(
     force: Tensor | None = None,
     torque: Tensor | None = None,
     terms: Terms = ALL_TERMS,
+    compile: bool = False,
 ) -> QuadState:
     """Advance every env by one control period.
 
     params: the true vehicle; state: `QuadState` [B]; command [B,4] rotor speeds (rad/s, clipped and held);
-    dt (s): control period; substeps: RK4 substeps per period (None: `default_substeps`, which reads
-    τ_m from the device once per call — pass it explicitly in a loop); wind [B,3] m/s world, force [B,3] N world
-    (at the COM), torque [B,3] N m body — each held over the period, zero when None. `terms` may drop
-    groups of terms the vehicle does not have (`diffquad.core.dynamics.terms_for`); the default evaluates all.
+    dt (s): control period; substeps: RK4 substeps per period (None: `default_substeps`, read once per
+    parameter set, module docstring); wind [B,3] m/s world, force [B,3] N world (at the COM), torque [B,3]
+    N m body — each held over the period, zero when None. `terms` may drop groups of terms the vehicle does
+    not have (`diffquad.core.dynamics.terms_for`); the default evaluates all. compile: every substep through
+    one `torch.compile` graph (`advance_compiled`; the first call of a batch size, term set and grad mode
+    compiles), with autograd; the eager result to float32 round-off.
     """
-    m = vehicle_model(params)
-    substeps = default_substeps(params, dt) if substeps is None else substeps
-    x = advance(m, state.flat(), command, dt, substeps, _zeros3(state, wind), _zeros3(state, force),
-                _zeros3(state, torque), terms)
+    m, tau = prepared(params, substeps is None)
+    substeps = substeps_for(tau, dt) if substeps is None else substeps
+    adv = advance_compiled if compile else advance
+    x = adv(m, state.flat(), command, dt, substeps, _zeros3(state, wind, "zero-wind"),
+            _zeros3(state, force, "zero-force"), _zeros3(state, torque, "zero-torque"), terms)
     return QuadState.from_flat(x)
 
 
@@ -115,26 +178,27 @@ def rollout(
     force: Tensor | None = None,
     torque: Tensor | None = None,
     terms: Terms = ALL_TERMS,
+    compile: bool = False,
 ) -> QuadState:
     """Open-loop rollout of commands [T,B,4] from state0; returns a `QuadState` with leading dim T+1
     (state0 first). wind/force/torque may be [B,3] (constant) or [T,B,3] (per period). substeps None:
-    `default_substeps` (one read of τ_m per rollout)."""
+    `default_substeps` (read once per parameter set). compile: as `step`'s (one graph serves every period)."""
     if commands.dim() != 3 or commands.shape[-1] != 4 or commands.shape[1] != state0.batch_size:
         raise ValueError(
             f"commands must have shape (T, {state0.batch_size}, 4), got {tuple(commands.shape)}"
         )
-    m = vehicle_model(params)
-    substeps = default_substeps(params, dt) if substeps is None else substeps
+    m, tau = prepared(params, substeps is None)
+    substeps = substeps_for(tau, dt) if substeps is None else substeps
+    adv = advance_compiled if compile else advance
     T = commands.shape[0]
 
-    def at(v: Tensor | None, k: int) -> Tensor:
-        if v is not None and v.dim() == 3:
-            return _zeros3(state0, v[k])
-        return _zeros3(state0, v)
+    def at(v: Tensor | None, k: int, name: str) -> Tensor:
+        return _zeros3(state0, v[k] if v is not None and v.dim() == 3 else v, name)
 
     x = state0.flat()
     traj = [x]
     for k in range(T):
-        x = advance(m, x, commands[k], dt, substeps, at(wind, k), at(force, k), at(torque, k), terms)
+        x = adv(m, x, commands[k], dt, substeps, at(wind, k, "zero-wind"), at(force, k, "zero-force"),
+                at(torque, k, "zero-torque"), terms)
         traj.append(x)
     return QuadState.from_flat(torch.stack(traj, 0))
