@@ -113,8 +113,7 @@ class WorstCaseConfig:
     else iterations × (1 + DEFAULT_BACKWARD_FACTOR) × trials × restarts × duration). Profiles (force, torque,
     wind): reach (the knots' ball is reach · I, so a search can turn a start on the bound around) and
     one_sided (the gradient through the bound, `adversary_params.BaseKnotProfile`); None: the experiment's
-    `PROFILE_DEFAULTS`; surface: every applied value radially onto the sphere ‖v‖ = I (only the direction
-    searched)."""
+    `PROFILE_DEFAULTS`."""
 
     intensity: float = 1.0
     objective: str = "rmse"
@@ -129,7 +128,6 @@ class WorstCaseConfig:
     seed: int = 0
     method: str = "auto"
     random_budget: float | None = None
-    surface: bool = False
 
     def __post_init__(self) -> None:
         i = self.intensity
@@ -388,7 +386,7 @@ def worst_case(controllers: Mapping[str, Any], config: RunConfig | None = None, 
     experiment = check_experiment(cfg.experiment)
     wc = (worst or WorstCaseConfig()).for_experiment(experiment)
     trials = search_trials(cfg)
-    adv = make_adversary(experiment, wc.intensity, trials, wc.knot_dt, wc.reach, wc.one_sided, wc.surface)
+    adv = make_adversary(experiment, wc.intensity, trials, wc.knot_dt, wc.reach, wc.one_sided)
     names = list(controllers)
     draws, n_s, sampled, uniform = _draw_flights(names, controllers, trials, wc, adv)
     found, info = _search_all(names, controllers, trials, wc, adv, draws, n_s, sampled, uniform, progress)

@@ -165,9 +165,9 @@ class BaseKnotProfile:
     u the `KnotProfile` of `knots` [N,G,3]; a profile for `Disturbances` / `ProfileWind` (differentiable)."""
 
     def __init__(self, base: Tensor, knots: Tensor, knot_dt: float, dt: float, radius: float,
-                 one_sided: bool = False, surface: bool = False) -> None:
+                 one_sided: bool = False) -> None:
         self.base, self.knots, self.dt, self.radius = base, knots, float(dt), float(radius)
-        self.one_sided, self.surface = bool(one_sided), bool(surface)
+        self.one_sided = bool(one_sided)
         self.inner = KnotProfile(knots, knot_dt)
         self.batch_size = knots.shape[0]
         self._rows = torch.arange(self.batch_size, device=knots.device)
@@ -175,15 +175,13 @@ class BaseKnotProfile:
     def __call__(self, t: Tensor) -> Tensor:
         k = (t.to(torch.float64) / self.dt).round().long().clamp(0, self.base.shape[1] - 1).to(self.base.device)
         v = self.base[self._rows, k].to(self.knots.dtype) + self.inner(t)
-        if self.surface:  # on the sphere ‖v‖ = radius (zero stays zero): only the direction is searched
-            return self.radius * v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         if self.one_sided and v.requires_grad:
             return _OneSidedProjection.apply(v, self.radius)
         return project_ball(v, self.radius)
 
     def repeat(self, copies: int) -> BaseKnotProfile:
         return BaseKnotProfile(self.base.repeat(copies, 1, 1), self.knots.repeat(copies, 1, 1), self.inner.knot_dt,
-                               self.dt, self.radius, self.one_sided, self.surface)
+                               self.dt, self.radius, self.one_sided)
 
 
 def _noise(trials: Trials) -> dict:
@@ -254,10 +252,10 @@ class ProfileAdversary(Adversary):
     """force / torque / wind: knot profiles over a per-period base (module docstring)."""
 
     def __init__(self, experiment, intensity, trials, knot_dt, reach: float = 1.0,
-                 one_sided: bool = False, surface: bool = False) -> None:
+                 one_sided: bool = False) -> None:
         super().__init__(experiment, intensity, trials, knot_dt)
         self.G = math.floor(trials.duration / knot_dt + 1e-9) + 1
-        self.reach, self.one_sided, self.surface = float(reach), bool(one_sided), bool(surface)
+        self.reach, self.one_sided = float(reach), bool(one_sided)
 
     def params(self, n: int) -> list[Param]:
         return [Param("knots", (n, self.G, 3), Ball(self.reach * self.intensity), per_trial=True)]
@@ -283,7 +281,7 @@ class ProfileAdversary(Adversary):
 
     def profile(self, p: Points) -> BaseKnotProfile:
         return BaseKnotProfile(p.fixed["base"], p.values["knots"], self.knot_dt, self.dt, self.intensity,
-                               self.one_sided, self.surface)
+                               self.one_sided)
 
     def flight_parts(self, p: Points, trials: Trials) -> tuple[Trials, Disturbances]:
         prof = self.profile(p)
@@ -421,15 +419,14 @@ ADVERSARIES = {"force": ProfileAdversary, "torque": ProfileAdversary, "wind": Pr
 
 
 def make_adversary(experiment: str, intensity: float, trials: Trials, knot_dt: float,
-                   reach: float = 1.0, one_sided: bool = False, surface: bool = False) -> Adversary:
-    """The parametrisation of `experiment` at budget I (profiles: knots within ‖u‖ ≤ reach · I; surface: the
-    applied value on the sphere ‖v‖ = I, only its direction searched); `InputError` where I is outside what
-    it allows."""
+                   reach: float = 1.0, one_sided: bool = False) -> Adversary:
+    """The parametrisation of `experiment` at budget I (profiles: knots within ‖u‖ ≤ reach · I); `InputError`
+    where I is outside what it allows."""
     if experiment not in ADVERSARIES:
         raise InputError(f"worst-case search: experiment {experiment!r} has no parametrisation")
     check_limit(experiment, intensity, trials.config.scenario_options)
     if experiment in PROFILE_EXPERIMENTS:
-        return ProfileAdversary(experiment, intensity, trials, knot_dt, reach, one_sided, surface)
+        return ProfileAdversary(experiment, intensity, trials, knot_dt, reach, one_sided)
     return ADVERSARIES[experiment](experiment, intensity, trials, knot_dt)
 
 
