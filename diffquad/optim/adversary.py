@@ -183,14 +183,17 @@ def tiled(trials: Trials, copies: int) -> Trials:
 
 def fly_stack(ctrls: list, trials: Trials, adv: Adversary, points: Points, duration: float) -> Recording:
     """Fly controllers side by side without gradients: controller k on envs k·N … (k+1)·N − 1, where
-    `trials` [N] are tiled copies of the run's B trials and `points` [K·N] the disturbances of every env."""
+    `trials` [N] are tiled copies of the run's B trials and `points` [K·N] the disturbances of every env.
+    Under `torch.inference_mode` (no autograd bookkeeping at all: the K draws' flight of 2 controllers × 8
+    trials × 32 draws through 5 s took 20.8–21.0 s against 23.3–24.4 s under `no_grad`, the same numbers;
+    docs/benchmarks.md); the recording's tensors are inference tensors, read only by the metrics."""
     K, N, B = len(ctrls), trials.num_trials, adv.trials_per_copy
     env = tiled(trials, K)
     env, d = adv.flight_parts(points.to(trials.device, trials.dtype), env)
     ctrl = ctrls[0] if K == 1 else StackedController(ctrls, N)
     sim = make_sim(env.true_params, trials.dt, d, trials.seed, env.init_state, noise_tiles=K * N // B)
     traj = TiledTrajectory(trials.trajectory, K) if K > 1 else trials.trajectory
-    with torch.no_grad():
+    with torch.inference_mode():
         return fly(sim, ctrl, traj, env.reference_params, duration)
 
 
