@@ -11,6 +11,7 @@ the same hover scenario in the same process and the ratio is printed.
     python bench/sim_throughput.py --batch 1024 16384 --threads 1 --steps 50 --no-compile
     python bench/sim_throughput.py --roofline --threads 1 2    # FLOPs per env-step against measured peaks
     python bench/sim_throughput.py --batch 16384 65536 --aoti  # + the open loop through the period artifact
+    python bench/sim_throughput.py --batch 16384 --threads 2 --functional  # + diffquad.step, eager and compiled
 """
 
 from __future__ import annotations
@@ -103,6 +104,26 @@ def time_aoti(B, mode, steps, device, dtype, substeps=1) -> float:
     _sync(device)
     t0 = time.perf_counter()
     fly(sim, ctrl, traj, sim.params, steps * sim.dt, record=False, compile="aoti")
+    _sync(device)
+    return B * steps / (time.perf_counter() - t0)
+
+
+def time_functional(B, compile_, steps, device, dtype) -> float:
+    """The functional `diffquad.step` (`large_quad`, its own terms, default substeps) called in a loop."""
+    from diffquad import step
+    from diffquad.core.dynamics import terms_for
+    from diffquad.core.state import QuadState
+
+    if compile_:
+        torch._dynamo.reset()
+    p = QuadParams.large_quad(batch=B, device=device, dtype=dtype)
+    terms, s, cmd = terms_for(p), QuadState.hover(p), p.hover_rotor_speeds() * 1.001
+    for _ in range(3):  # warm-up (and compilation)
+        s = step(p, s, cmd, 0.01, terms=terms, compile=compile_)
+    _sync(device)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        s = step(p, s, cmd, 0.01, terms=terms, compile=compile_)
     _sync(device)
     return B * steps / (time.perf_counter() - t0)
 
@@ -236,6 +257,9 @@ def main() -> None:
                     help="add the open loop through the cached AOTInductor period artifact (full and paper; "
                          "each batch size and term set builds one on first use: minutes)")
     ap.add_argument("--no-rotorpy", action="store_true", help="skip RotorPy even if installed")
+    ap.add_argument("--functional", action="store_true",
+                    help="add the functional step (diffquad.step on large_quad, its terms, default substeps, "
+                         "eager and compile=True) and its ratio to RotorPy")
     ap.add_argument("--rotorpy-max-batch", type=int, default=16384)
     ap.add_argument("--substeps", type=int, default=1,
                     help="RK4 substeps per 10 ms period (1 matches RotorPy's single rk4 step; QuadSim's default "
@@ -251,9 +275,12 @@ def main() -> None:
     print(f"# diffquad simulator throughput — {platform.processor() or platform.machine()}, torch {torch.__version__},"
           f" device {args.device}, float32, RK4, {args.substeps} substep(s) per 10 ms period\n")
     aoti_cols = " full aoti | paper aoti |" if args.aoti else ""
+    fn_cols = " functional step, eager | functional step, compiled | functional compiled / RotorPy |" \
+        if args.functional else ""
     print("| threads | B | full eager | full compiled | paper eager | paper compiled |" + aoti_cols +
-          " RotorPy batched (f64) | best full / RotorPy |")
-    print("|---:|---:|---:|---:|---:|---:|" + "---:|" * (2 if args.aoti else 0) + "---:|---:|")
+          " RotorPy batched (f64) | best full / RotorPy |" + fn_cols)
+    print("|---:|---:|---:|---:|---:|---:|" + "---:|" * (2 if args.aoti else 0) + "---:|---:|" +
+          "---:|" * (3 if args.functional else 0))
     for n in args.threads:
         torch.set_num_threads(n)
         for B in args.batch:
@@ -265,6 +292,9 @@ def main() -> None:
             if not args.no_compile:
                 r["fc"] = time_diffquad(B, "full", True, steps, args.device, dtype, sub)
                 r["pc"] = time_diffquad(B, "paper", True, steps, args.device, dtype, sub)
+            if args.functional:
+                r["ne"] = time_functional(B, False, steps, args.device, dtype)
+                r["nc"] = time_functional(B, True, steps, args.device, dtype) if not args.no_compile else None
             if args.aoti:
                 r["fa"] = time_aoti(B, "full", steps, args.device, dtype, sub)
                 r["pa"] = time_aoti(B, "paper", steps, args.device, dtype, sub)
@@ -275,8 +305,10 @@ def main() -> None:
             best = max(r.get(k, 0.0) for k in ("fe", "fc", "fa"))
             ratio = f"{best / rp:.1f}×" if rp else "–"
             aoti = f" {fmt(r['fa'])} | {fmt(r['pa'])} |" if args.aoti else ""
+            fn = "" if not args.functional else f" {fmt(r['ne'])} | {fmt(r['nc'])} | " + \
+                (f"{r['nc'] / rp:.1f}× |" if rp and r["nc"] else "– |")
             print(f"| {n} | {B} | {fmt(r['fe'])} | {fmt(r.get('fc'))} | {fmt(r['pe'])} | {fmt(r.get('pc'))} |"
-                  f"{aoti} {fmt(rp)} | {ratio} |", flush=True)
+                  f"{aoti} {fmt(rp)} | {ratio} |{fn}", flush=True)
     print("\nFigures are env-steps/s (one env-step = one 10 ms control period of one vehicle).")
 
 
