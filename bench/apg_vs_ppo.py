@@ -21,14 +21,13 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    from policies.xadap.apg_training import APG_ITERATIONS, APG_NUM_ENVS
-    from policies.xadap.training import TrainConfig
+    from policies.xadap.training import PHASE1_SIZES, TrainConfig
 
-    d = TrainConfig()
+    d = TrainConfig(algo="ppo")
     ap = argparse.ArgumentParser(prog="bench/apg_vs_ppo.py", description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--ppo_iterations", type=int, default=d.iterations)
-    ap.add_argument("--apg_iterations", type=int, default=APG_ITERATIONS)
+    ap.add_argument("--apg_iterations", type=int, default=PHASE1_SIZES["apg"][1])
     ap.add_argument("--ppo_every", type=int, default=25, help="PPO iterations between validations")
     ap.add_argument("--apg_every", type=int, default=5, help="APG iterations between validations")
     ap.add_argument("--val_envs", type=int, default=128)
@@ -48,8 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     from policies.xadap.curves import compare, write_curves
 
     torch.set_num_threads(a.threads)
-    ppo = TrainConfig(iterations=a.ppo_iterations, seed=a.seed, compile_sim=a.compile_sim)
-    apg = dataclasses.replace(ppo, iterations=a.apg_iterations, num_envs=APG_NUM_ENVS, compile_sim=False)
+    ppo = TrainConfig(algo="ppo", iterations=a.ppo_iterations, seed=a.seed, compile_sim=a.compile_sim)
+    apg = dataclasses.replace(ppo, algo="apg", iterations=a.apg_iterations, num_envs=PHASE1_SIZES["apg"][0],
+                              compile_sim=False)
     res = compare(ppo, apg, ppo_every=a.ppo_every, apg_every=a.apg_every, val_envs=a.val_envs,
                   val_steps=a.val_steps, log=lambda m: print(m, flush=True))
     out = Path(a.out)

@@ -33,7 +33,7 @@ def time_variant(v: dict, iterations: int, num_envs: int) -> dict:
     from policies.xadap import training as tr
 
     w = (v["width"], v["width"])
-    cfg = tr.TrainConfig(num_envs=num_envs, learning_epochs=v["epochs"], mini_batches=v["mini_batches"],
+    cfg = tr.TrainConfig(algo="ppo", num_envs=num_envs, learning_epochs=v["epochs"], mini_batches=v["mini_batches"],
                          head_hidden=w, state_hidden=w, critic_hidden=w)
     ppo = tr.ppo_config
     if v["compile"]:  # rsl-rl compiles the actor and critic when the runner config names a mode

@@ -23,10 +23,10 @@ import torch
 
 
 def main(argv: list[str] | None = None) -> int:
-    from policies.xadap.training import TrainConfig, _make_runner
+    from policies.xadap.training import PHASE1_SIZES, TrainConfig, _make_runner
 
     ap = argparse.ArgumentParser(prog="bench/train_step.py", description=__doc__.splitlines()[0])
-    ap.add_argument("--num_envs", type=int, default=TrainConfig.num_envs)
+    ap.add_argument("--num_envs", type=int, default=PHASE1_SIZES["ppo"][0], help="PPO's envs (default: its default)")
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--compile_sim", action=argparse.BooleanOptionalAction, default=TrainConfig.compile_sim)
@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
     quiet = contextlib.redirect_stdout(io.StringIO())
     with quiet:
-        runner = _make_runner(TrainConfig(num_envs=a.num_envs, compile_sim=a.compile_sim), None)
+        runner = _make_runner(TrainConfig(algo="ppo", num_envs=a.num_envs, compile_sim=a.compile_sim), None)
     env, task_cpu = runner.env, [0.0]
     step = env.step
 

@@ -161,7 +161,7 @@ def test_short_training_is_deterministic_and_updates_the_policy():
     from diffquad.core.sim import control_period
     from policies.xadap.training import TrainConfig, _make_runner
 
-    cfg = TrainConfig(num_envs=16, iterations=2, steps_per_env=4, seed=3, compile_sim=True)  # off by default
+    cfg = TrainConfig(algo="ppo", num_envs=16, iterations=2, steps_per_env=4, seed=3, compile_sim=True)
 
     def run():
         runner = _make_runner(cfg, None)
@@ -206,7 +206,7 @@ def test_short_training_raises_the_mean_reward():
             alive = alive * (~term).float()
         return total / 256
 
-    cfg = TrainConfig(num_envs=128, steps_per_env=16, seed=0, init_std=0.3, head_hidden=(128, 128),
+    cfg = TrainConfig(algo="ppo", num_envs=128, steps_per_env=16, seed=0, init_std=0.3, head_hidden=(128, 128),
                       state_hidden=(128, 128))
     runner = _make_runner(cfg, None, task=TaskConfig(num_envs=128, seed=0, **easy))
     before = mean_return(runner.alg.actor)
@@ -385,7 +385,8 @@ def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):
     take the other run's latest checkpoint)."""
     from policies.xadap.training import TrainConfig, train
 
-    small = dict(num_envs=16, steps_per_env=4, adaptation_envs=8, adaptation_batch=4, seed=5, compile_sim=False)
+    small = dict(algo="ppo", num_envs=16, steps_per_env=4, adaptation_envs=8, adaptation_batch=4, seed=5,
+                 compile_sim=False)
     quiet = lambda *a: None
     s = train(TrainConfig(iterations=1, adaptation_steps=3, **small), tmp_path, log=quiet)
     assert (s["phase2"]["steps"], s["phase2"]["phase1_checkpoint"]) == (3, "model_0.pt")
@@ -432,7 +433,7 @@ def test_torchrun_processes_get_their_own_gpu_and_rank_zero_alone_writes(tmp_pat
     assert cli.returncode == 2 and "--algo apg trains in one process" in cli.stderr  # the default: run it alone
     assert not (tmp_path / "cli").exists()
 
-    cfg = TrainConfig(num_envs=16, steps_per_env=4, iterations=1, adaptation_steps=2, adaptation_envs=8,
+    cfg = TrainConfig(algo="ppo", num_envs=16, steps_per_env=4, iterations=1, adaptation_steps=2, adaptation_envs=8,
                       adaptation_batch=4, seed=5, compile_sim=False)
     from policies.xadap.training import RANK_SEED_STRIDE, _make_runner
 
@@ -487,6 +488,8 @@ def test_shipped_file_is_the_output_of_its_recorded_command():
     from policies.xadap.training import RUN_FIELDS
 
     newer = {k: v for k, v in RUN_FIELDS.items() if v is not None and k not in meta["config"]}
+    if "algo" not in meta["config"]:  # a file older than TrainConfig.algo: its phase 1's
+        newer["algo"] = meta["phase1"]["algo"]
     assert dataclasses.asdict(cfg) == {**meta["config"], **newer}
     c = cfg.commands()
     assert outer == cfg.outer_loop()

@@ -64,11 +64,11 @@ def test_apg_phase1_resumes_and_feeds_phase2(tmp_path):
 
     small = dict(num_envs=8, adaptation_envs=8, adaptation_batch=4, adaptation_steps=2, seed=4, compile_sim=False)
     apg = APGConfig(horizon=4)
-    s = train(TrainConfig(iterations=2, **small), tmp_path, ("1",), log=quiet, algo="apg", apg=apg)
+    s = train(TrainConfig(iterations=2, **small), tmp_path, ("1",), log=quiet, apg=apg)  # apg: the default
     assert (s["algo"], s["phase1"]["iterations"], s["phase1"]["env_steps"]) == ("apg", 2, 2 * 4 * 8)
     saved = torch.load(tmp_path / "phase1" / "model_2.pt", weights_only=False)
     assert saved["apg"]["trainer"]["iteration"] == 2 and "actor_state_dict" in saved
-    s = train(TrainConfig(iterations=3, **small), tmp_path, ("1", "2"), resume=True, log=quiet, algo="apg", apg=apg)
+    s = train(TrainConfig(iterations=3, **small), tmp_path, ("1", "2"), resume=True, log=quiet, apg=apg)
     assert (s["phase1"]["iterations"], s["phase1"]["total_iterations"]) == (1, 3)
     resumed = torch.load(tmp_path / "phase1" / "model_3.pt", weights_only=False)
     assert resumed["apg"]["trainer"]["env_steps"] == 3 * 4 * 8
@@ -78,9 +78,40 @@ def test_apg_phase1_resumes_and_feeds_phase2(tmp_path):
     _, _, blob = load_policy(tmp_path / "xadap.pt")
     assert blob["meta"]["phase1"]["algo"] == "apg"
     with pytest.raises(ValueError, match="--algo apg"):
-        train(TrainConfig(iterations=4, **small), tmp_path, ("1",), resume=True, log=quiet)
+        train(TrainConfig(algo="ppo", iterations=4, **small), tmp_path, ("1",), resume=True, log=quiet)
     with pytest.raises(ValueError, match="model_3.pt of an earlier run"):
-        train(TrainConfig(iterations=4, **small), tmp_path, ("1",), log=quiet, algo="apg")
+        train(TrainConfig(iterations=4, **small), tmp_path, ("1",), log=quiet)
+
+
+def test_train_and_the_cli_share_one_default_algorithm_and_its_sizes(tmp_path):
+    """`TrainConfig.algo` is the default of both `train()` and `train/xadap.py --algo`; envs and iterations left
+    at None become that algorithm's `PHASE1_SIZES`, given ones stay; an unknown algorithm is refused; phase 2
+    alone of a PPO run records the run's algorithm and sizes, not the default's."""
+    import inspect
+
+    from cli_scripts import load_script
+
+    from policies.xadap.training import PHASE1_SIZES, TrainConfig, train
+
+    assert "algo" not in inspect.signature(train).parameters  # the config alone names it
+    cli = load_script("train_xadap_default", "train/xadap.py")
+    parse = lambda *args: cli.config_from_args(cli.build_parser().parse_args(list(args)))
+    d = TrainConfig()
+    assert parse() == d and (d.algo, d.num_envs, d.iterations) == ("apg", *PHASE1_SIZES["apg"])
+    ppo = parse("--algo", "ppo")
+    assert ppo == TrainConfig(algo="ppo") and (ppo.num_envs, ppo.iterations) == PHASE1_SIZES["ppo"]
+    assert (TrainConfig(algo="ppo", num_envs=7).num_envs, TrainConfig(iterations=3).iterations) == (7, 3)
+    with pytest.raises(ValueError, match="unknown algo 'sgd'; allowed: apg, ppo"):
+        TrainConfig(algo="sgd")
+    small = {"num_envs": 8, "steps_per_env": 4, "adaptation_envs": 8, "adaptation_batch": 4, "adaptation_steps": 2,
+             "seed": 4, "compile_sim": False}
+    train(TrainConfig(algo="ppo", iterations=1, **small), tmp_path, ("1",), log=quiet)
+    s = train(TrainConfig(adaptation_steps=2, adaptation_envs=8, adaptation_batch=4, seed=4), tmp_path, ("2",),
+              log=quiet)
+    _, _, blob = load_policy(tmp_path / "xadap.pt")
+    assert s["algo"] == "ppo" and blob["meta"]["phase1"]["algo"] == "ppo"
+    assert {k: blob["meta"]["config"][k] for k in ("algo", "num_envs", "iterations")} == \
+        {"algo": "ppo", "num_envs": 8, "iterations": 1}
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -138,8 +169,10 @@ def test_learning_curve_command_writes_both_curves(tmp_path):
     from policies.xadap.curves import compare, reach, write_curves
     from policies.xadap.training import TrainConfig
 
-    ppo = TrainConfig(num_envs=16, steps_per_env=4, iterations=2, seed=1, compile_sim=False)
-    apg_cfg = dataclasses.replace(ppo, num_envs=8, iterations=2)
+    ppo = TrainConfig(algo="ppo", num_envs=16, steps_per_env=4, iterations=2, seed=1, compile_sim=False)
+    apg_cfg = dataclasses.replace(ppo, algo="apg", num_envs=8, iterations=2)
+    with pytest.raises(ValueError, match="algo='apg'"):
+        compare(ppo, ppo, APGConfig(horizon=4), log=quiet)  # each curve runs its own algorithm
     res = compare(ppo, apg_cfg, APGConfig(horizon=4), ppo_every=1, apg_every=1, val_envs=4, val_steps=5, log=quiet)
     rows = res["rows"]
     assert [(r["algo"], r["iteration"]) for r in rows] == [("ppo", 0), ("ppo", 1), ("ppo", 2), ("apg", 0), ("apg", 1),

@@ -61,18 +61,18 @@ def command_line(argv: list[str] | None) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from policies.xadap.apg_training import APG_DEFAULTS, APG_ITERATIONS, APG_NUM_ENVS
-    from policies.xadap.training import TrainConfig
+    from policies.xadap.apg_training import APG_DEFAULTS
+    from policies.xadap.training import ALGOS, PHASE1_SIZES, TrainConfig
 
     d = TrainConfig()
+    sizes = {k: ", ".join(f"{a} {PHASE1_SIZES[a][k]}" for a in ALGOS) for k in (0, 1)}
     ap = run_guard.OneLineParser(prog="train/xadap.py", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--algo", default="apg", help="phase 1 algorithm: apg (analytic policy gradients, default) "
-                    "or ppo (rsl-rl's PPO)")
-    ap.add_argument("--num_envs", type=int, default=None,
-                    help=f"parallel envs in phase 1 (default: ppo {d.num_envs}, apg {APG_NUM_ENVS})")
+    ap.add_argument("--algo", default=d.algo, help="phase 1 algorithm: apg (analytic policy gradients) or ppo "
+                    f"(rsl-rl's PPO); default {d.algo}")
+    ap.add_argument("--num_envs", type=int, default=None, help=f"parallel envs in phase 1 (default: {sizes[0]})")
     ap.add_argument("--iterations", type=int, default=None,
-                    help=f"phase-1 iterations, total with --resume (default: ppo {d.iterations}, apg {APG_ITERATIONS})")
+                    help=f"phase-1 iterations, total with --resume (default: {sizes[1]})")
     ap.add_argument("--horizon", type=int, default=None,
                     help=f"--algo apg: periods per back-propagation window (default {APG_DEFAULTS.horizon})")
     ap.add_argument("--rate_change_grad", type=float, default=None, metavar="F",
@@ -140,15 +140,12 @@ def algo_config(ap, a):
 
 
 def config_from_args(a):
-    """The `TrainConfig` of parsed arguments, --num_envs / --iterations defaulting to the --algo's (ValueError
-    for a bad value)."""
-    from policies.xadap.apg_training import APG_ITERATIONS, APG_NUM_ENVS
+    """The `TrainConfig` of parsed arguments, --num_envs / --iterations defaulting to the --algo's
+    (`TrainConfig` resolves them; ValueError for a bad value)."""
     from policies.xadap.training import TrainConfig
 
-    d, apg = TrainConfig(), a.algo == "apg"
-    num_envs = a.num_envs if a.num_envs is not None else (APG_NUM_ENVS if apg else d.num_envs)
-    iterations = a.iterations if a.iterations is not None else (APG_ITERATIONS if apg else d.iterations)
-    return TrainConfig(num_envs=num_envs, iterations=iterations, adaptation_steps=a.adaptation_steps,
+    d = TrainConfig()
+    return TrainConfig(algo=a.algo, num_envs=a.num_envs, iterations=a.iterations, adaptation_steps=a.adaptation_steps,
                        adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
                        motor_noise_gain=tuple(a.motor_noise_gain), wind_prob=a.wind_prob, wind_gusts=a.wind_gusts,
                        compile_sim=a.compile_sim, rate_change_obs=a.rate_change_obs,
@@ -202,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with run_guard.handle_signals():
             summary = train(cfg, out, phases, resume=a.resume, export_to=Path(a.export_to) if a.export_to else None,
-                            rank=rank, world_size=world, algo=a.algo, apg=apg, command=command_line(argv))
+                            rank=rank, world_size=world, apg=apg, command=command_line(argv))
     except ValueError as e:
         print(f"{ap.prog}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2

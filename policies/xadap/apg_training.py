@@ -29,6 +29,7 @@ from diffquad.optim.streams import stream_seed
 from policies.xadap.interface import MIX, OBS_DIM
 from policies.xadap.step import task_spec
 from policies.xadap.training import (
+    PHASE1_SIZES,
     TrainConfig,
     _make_runner,
     latest_runner_checkpoint,
@@ -36,9 +37,8 @@ from policies.xadap.training import (
     task_config,
 )
 
-#: `--algo apg` defaults of the TrainConfig fields phase 1 reads (chosen on the validation stream: docs/apg.md)
-APG_NUM_ENVS = 256
-APG_ITERATIONS = 40
+#: `--algo apg`'s default envs and iterations (`training.PHASE1_SIZES`; chosen on the validation stream: docs/apg.md)
+APG_NUM_ENVS, APG_ITERATIONS = PHASE1_SIZES["apg"]
 #: `--algo apg`'s SHAC settings (`APGConfig` with a larger actor step: 5e-3 reached the 1e-3 step's validation
 #: return of 60 windows in 20; both steps fall linearly to 0 over the run)
 APG_DEFAULTS = APGConfig(actor_lr=5e-3, linear_lr=True)

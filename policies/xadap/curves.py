@@ -43,8 +43,14 @@ def _row(algo: str, it: int, steps: int, wall: float, actor, val_task_fn, val_st
             "rmse": v["rmse"], "heading_deg": v["heading_deg"], "success": v["success"]}
 
 
+def _require_algo(cfg: TrainConfig, algo: str) -> None:
+    if cfg.algo != algo:
+        raise ValueError(f"the {algo.upper()} curve needs a TrainConfig with algo={algo!r}, got {cfg.algo!r}")
+
+
 def ppo_curve(cfg: TrainConfig, every: int, val_task_fn, val_steps: int, log=print) -> list[dict]:
     """PPO for `cfg.iterations`, validated every `every` iterations (and before the first)."""
+    _require_algo(cfg, "ppo")
     runner = _make_runner(cfg, None)
     actor = runner.alg.actor
     per_it = cfg.steps_per_env * cfg.num_envs
@@ -63,6 +69,7 @@ def ppo_curve(cfg: TrainConfig, every: int, val_task_fn, val_steps: int, log=pri
 
 def apg_curve(cfg: TrainConfig, apg: APGConfig, every: int, val_task_fn, val_steps: int, log=print) -> list[dict]:
     """APG for `cfg.iterations`, validated every `every` iterations (and before the first)."""
+    _require_algo(cfg, "apg")
     t0 = time.time()
     _, actor, critic = _networks(cfg)
     task = QuadTask(training_task_config(cfg), task_spec(cfg.outer_loop(), cfg.commands()))

@@ -1,19 +1,16 @@
-"""Training of xadap: phase 1 with the privileged latent (rsl-rl's PPO here; by analytic policy gradients, the
-CLI's default, in `policies.xadap.apg_training`), phase 2 the adaptation module.
+"""Training of xadap: phase 1 with the privileged latent (`TrainConfig.algo`: analytic policy gradients, the
+default, in `policies.xadap.apg_training`, or rsl-rl's PPO here), phase 2 the adaptation module.
 
 Layout of an output folder DIR:
-  DIR/phase1/   rsl-rl runner checkpoints `model_<it>.pt` and TensorBoard logs (reward terms as
-                `Episode/reward/<term>`, tracking errors `Episode/error/<name>`, `Perf/total_fps` = env-steps/s)
+  DIR/phase1/   runner checkpoints `model_<it>.pt` (rsl-rl's format) and TensorBoard logs
   DIR/phase2/   `adaptation.pt` (resumable state) and TensorBoard logs (`adaptation/loss`,
                 `adaptation/position_error`, `perf/env_steps_per_s`)
   DIR/xadap.pt  the deployable policy (same format as the shipped `policies/checkpoints/xadap.pt`)
   DIR/summary.json  iterations, env-steps, env-steps/s and wall time per phase
 Phase 1 (PPO): actor = `XAdapActor` on groups policy+priv, critic MLP on policy+priv+critic. Phase 2 (RMA):
 the adaptation encoder regresses the phase-1 latent from the last `history` observations on the student's
-own rollouts (the student acts: DAgger-style), everything else frozen. Both resume from their files, and
-both keep their progress on SIGINT/SIGTERM (`diffquad.evaluation.run_guard`): phase 1 finishes the PPO
-iteration in flight and writes `model_<it>.pt`, phase 2 writes `adaptation.pt` (then `Interrupted`). A
-checkpoint that cannot be read is named and the previous one is used. Every file is written atomically.
+own rollouts (the student acts: DAgger-style), everything else frozen. Both resume from their files and keep
+their progress on SIGINT/SIGTERM (`run_guard`; then `Interrupted`). Every file is written atomically.
 """
 
 from __future__ import annotations
@@ -41,17 +38,24 @@ from policies.xadap.step import CommandConfig, task_spec
 
 #: initial output bias of the actor: the hover action of a vehicle with thrust-to-weight ≈ 3.3
 HOVER_ACTION_GUESS = -0.4
+#: phase 1's algorithms: analytic policy gradients through the closed loop (`apg_training`) or rsl-rl's PPO
+ALGOS = ("apg", "ppo")
+#: per algorithm, phase 1's (envs, iterations) where `TrainConfig` leaves `num_envs` / `iterations` at None:
+#: APG's 40 windows of 256 envs (docs/apg.md); PPO's 400 iterations of 1024 envs × 16 steps
+PHASE1_SIZES = {"apg": (256, 40), "ppo": (1024, 400)}
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Defaults of `python train/xadap.py` (the documented reproduce command uses them); `num_envs` and
-    `iterations` are `--algo ppo`'s (the CLI's default `--algo apg` takes `apg_training.APG_NUM_ENVS`, `APG_ITERATIONS`)."""
+    """Defaults of `python train/xadap.py` and of `train()` (one set: the CLI's defaults are these fields).
+    `num_envs` and `iterations` left at None become `PHASE1_SIZES[algo]` on construction (so
+    `dataclasses.replace(cfg, algo=...)` keeps the sizes already resolved: give them anew)."""
 
-    num_envs: int = 1024
-    #: with 3 PPO epochs a phase-1 iteration costs ≈ 1.0 s at 1024 envs on 2 cores (docs/benchmarks.md), so the
-    #: default command fits in 8 minutes end to end
-    iterations: int = 400
+    #: phase 1's algorithm (`ALGOS`; `--algo`)
+    algo: str = "apg"
+    num_envs: int | None = None
+    #: with 3 PPO epochs a PPO iteration costs ≈ 1.0 s at 1024 envs on 2 cores (docs/benchmarks.md)
+    iterations: int | None = None
     steps_per_env: int = 16
     adaptation_steps: int = 1500
     adaptation_envs: int = 512
@@ -66,9 +70,8 @@ class TrainConfig:
     learning_rate: float = 1e-3
     init_std: float = 0.1
     entropy_coef: float = 0.002
-    #: the deployed networks' sizes (`--head_hidden`, `--state_hidden`, `--channels`: the channels of the
-    #: adaptation encoder's per-step embedding and Conv1d stack); docs/benchmarks.md ("A smaller network")
-    #: measures smaller ones
+    #: the deployed networks' sizes (`--head_hidden`, `--state_hidden`, `--channels`: the adaptation encoder's
+    #: embedding and Conv1d channels)
     head_hidden: tuple[int, ...] = (128, 128)
     state_hidden: tuple[int, ...] = (128, 128)
     adaptation_channels: int = 16
@@ -79,9 +82,8 @@ class TrainConfig:
     #: off by default: wind in training cost precision at this budget, docs/xadap.md)
     wind_prob: float = DisturbanceMix.wind_prob
     wind_gusts: bool = DisturbanceMix.wind_gusts
-    #: step phase 1's simulator through torch.compile (`QuadSim(compile=True)`, eager where compiling fails);
-    #: off by default: with a fresh compile cache its first iterations cost 14-180 s each on 2 loaded cores
-    #: (docs/benchmarks.md), more than it saves over a 400-iteration run
+    #: step phase 1's simulator through torch.compile (eager where compiling fails); off: with a fresh cache its
+    #: first iterations cost 14-180 s each on 2 loaded cores (docs/benchmarks.md), more than it saves
     compile_sim: bool = False
     #: ΔΩ among the policy's inputs (`CommandConfig.rate_change`; both algorithms): the policy learns from it to
     #: damp its own attitude on slow motors (what a deployed rate damping patched)
@@ -89,23 +91,25 @@ class TrainConfig:
     #: `--algo apg` only: the gradient factor of the ΔΩ inputs on their way back into the state
     #: (`apg_training.rate_change_inputs`; 0: held as data, their values and the weights' gradient unchanged)
     apg_rate_change_grad: float = 0.0
-    #: `--algo apg` only: the weight of `apg_training.saturation_penalty` in the actor loss (0: none). With ΔΩ
-    #: observed, its state gradient held and this weight 1, all three seeds learned on the "apg-validation"
-    #: stream (docs/apg.md); PPO ignores both fields
+    #: `--algo apg` only: the weight of `apg_training.saturation_penalty` in the actor loss (0: none; with it 1
+    #: all three seeds learned on "apg-validation", docs/apg.md)
     apg_saturation_penalty: float = 1.0
-    #: PPO's passes over each iteration's rollout and the mini-batches per pass (3 epochs: the update ≈ half of
-    #: 5's cost; the mini-batch count barely changes it)
+    #: PPO's passes over each rollout and mini-batches per pass (3 epochs: half 5's cost; docs/benchmarks.md)
     learning_epochs: int = 3
     mini_batches: int = 4
     #: the outer loop's heading integral k_ψ (1/s², `TiltPrioritizedLoop.yaw_integral_gain`; 0: none), trained and
-    #: deployed; `--heading_integral` (docs/xadap.md: with it and the sharper yaw-rate reward below, the heading
-    #: error fell in every validation case, the Hummingbird and heavy-quad RMSE rose: not the default)
+    #: deployed; `--heading_integral` (docs/xadap.md, "PPO": not the default)
     yaw_integral_gain: float = 0.0
     #: the reward's yaw-rate term (`RewardWeights.yaw_rate`, `yaw_rate_scale` rad/s); `--yaw_rate_reward W SCALE`
     yaw_rate_reward: float = RewardWeights.yaw_rate
     yaw_rate_reward_scale: float = RewardWeights.yaw_rate_scale
 
     def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"unknown algo {self.algo!r}; allowed: {', '.join(ALGOS)}")
+        for name, size in zip(("num_envs", "iterations"), PHASE1_SIZES[self.algo]):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, size)
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
                      "adaptation_batch", "save_interval", "latent_every", "history", "learning_epochs",
                      "mini_batches", "adaptation_channels"):
@@ -257,9 +261,9 @@ def train_phase1(cfg: TrainConfig, out: Path, resume: bool = False, log=print, r
     if world_size > 1 and torch.distributed.is_initialized():
         torch.distributed.destroy_process_group()  # phase 2 runs on rank 0 alone
     steps = todo * cfg.steps_per_env * cfg.num_envs * world_size
-    return {"iterations": todo, "total_iterations": cfg.iterations, "env_steps": steps, "wall_s": round(wall, 1),
-            "env_steps_per_s": round(steps / wall, 1) if wall > 0 else None, "num_envs": cfg.num_envs,
-            "processes": world_size}
+    return {"algo": "ppo", "iterations": todo, "total_iterations": cfg.iterations, "env_steps": steps,
+            "wall_s": round(wall, 1), "env_steps_per_s": round(steps / wall, 1) if wall > 0 else None,
+            "num_envs": cfg.num_envs, "processes": world_size}
 
 
 def _stop_after_iteration_on_signal(runner, folder: Path, total: int, rank: int) -> None:
@@ -413,18 +417,26 @@ def save_deployable(path: Path, policy, cfg: TrainConfig, meta: dict) -> Path:
                        c.accel_cutoff_hz, c.rate_change)
 
 
-def _run_summary(summary_file: Path, cfg: TrainConfig, phases, resume: bool, algo: str, log):
+def _run_summary(summary_file: Path, cfg: TrainConfig, phases, resume: bool, log):
     """(the run folder's summary so far, the config to train with: a continued run keeps its own sizes and
-    task); `ValueError` for a folder that is not a run's, a phase 1 already there without --resume, an unknown
-    algo or a resume with the other algo."""
+    task, phase 2 alone also the run's phase-1 algorithm and sizes); `ValueError` for a folder that is not a
+    run's, a phase 1 already there without --resume or a resume of phase 1 with the other algo."""
     out = summary_file.parent
     try:
         summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"{str(summary_file)!r} cannot be read ({type(e).__name__}): is {str(out)!r} an xadap "
                          "run folder?") from None
-    if summary.get("config") and (resume or "1" not in phases):  # continue with the run's own sizes and task
-        run_cfg = continued_config(cfg, summary["config"])
+    saved = summary.get("config") or {}
+    run_algo = summary.get("algo", saved.get("algo", "ppo"))  # a run older than the field: PPO's
+    if saved and resume and "1" in phases and run_algo != cfg.algo:
+        raise ValueError(f"{str(out)!r} holds a phase 1 trained with --algo {run_algo}: continue it with that "
+                         f"--algo, not {cfg.algo}")
+    if saved and (resume or "1" not in phases):  # continue with the run's own sizes and task
+        run_cfg = continued_config(cfg, saved)
+        if "1" not in phases:  # phase 2 alone records the phase 1 it builds on
+            run_cfg = dataclasses.replace(run_cfg, algo=run_algo, num_envs=saved.get("num_envs", cfg.num_envs),
+                                          iterations=saved.get("iterations", cfg.iterations))
         if run_cfg != cfg:
             log(f"using the network sizes and task of the run in {str(out)!r}: "
                 f"{ {k: getattr(run_cfg, k) for k in RUN_FIELDS} }")
@@ -433,42 +445,36 @@ def _run_summary(summary_file: Path, cfg: TrainConfig, phases, resume: bool, alg
     if "1" in phases and not resume and last is not None:  # before anything of that run is touched
         raise ValueError(f"{str(out / 'phase1')!r} already holds {last.name} of an earlier run: continue it with "
                          "--resume, or train into a new --out")
-    if algo not in ("ppo", "apg"):
-        raise ValueError(f"unknown algo {algo!r}; allowed: ppo, apg")
-    if summary.get("algo", "ppo") != algo and resume and "1" in phases and summary.get("config"):
-        raise ValueError(f"{str(out)!r} holds a phase 1 trained with --algo {summary.get('algo', 'ppo')}: continue it "
-                         f"with that --algo, not {algo}")
     return summary, cfg
 
 
 def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), resume: bool = False,
-          export_to: Path | None = None, log=print, rank: int = 0, world_size: int = 1, algo: str = "ppo",
-          apg=None, command: str | None = None) -> dict:
+          export_to: Path | None = None, log=print, rank: int = 0, world_size: int = 1, apg=None,
+          command: str | None = None) -> dict:
     """Run the requested phases into `out` and write out/xadap.pt (after phase 2) and out/summary.json;
     `command`: the command line to record in the file's meta.
 
     rank > 0 (a torchrun worker): phase 1 only, writing nothing (rank 0 writes, then runs phase 2 alone); returns {}.
-    algo: phase 1 by "ppo" or "apg" (`policies.xadap.apg_training`, with `apg` its `APGConfig`).
+    Phase 1 runs `cfg.algo`: "apg" (`policies.xadap.apg_training`, with `apg` its `APGConfig`) or "ppo".
     """
     t_start, made = time.time(), provenance(command)  # the tree as the run starts
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary_file = out / "summary.json"
-    summary, cfg = _run_summary(summary_file, cfg, phases, resume, algo, log)
+    summary, cfg = _run_summary(summary_file, cfg, phases, resume, log)
     if rank:  # read-only above: the same sizes and task as rank 0
         if "1" in phases:
             train_phase1(cfg, out, resume, log, rank, world_size)
         return {}
     summary["config"] = dataclasses.asdict(cfg)
-    if "1" in phases:  # phase 2 alone keeps the run's phase-1 algorithm
-        summary["algo"] = algo
+    summary["algo"] = cfg.algo  # phase 2 alone: the run's (`_run_summary`)
 
     def write_summary() -> None:
         atomic_write_text(summary_file, json.dumps(summary, indent=2))
 
     write_summary()  # the run's sizes and task first: an interrupted run resumes with them
     if "1" in phases:
-        if algo == "apg":
+        if cfg.algo == "apg":
             from policies.xadap.apg_training import train_phase1_apg
 
             summary["phase1"] = train_phase1_apg(cfg, out, resume, log, apg)
@@ -489,6 +495,6 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     return summary
 
 
-__all__ = ["RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device",
+__all__ = ["ALGOS", "PHASE1_SIZES", "RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device",
            "latest_runner_checkpoint", "load_latest", "load_phase1_actor", "ppo_config", "runner_checkpoints", "train",
            "train_phase1", "train_phase2"]
