@@ -103,6 +103,10 @@ def test_train_and_the_cli_share_one_default_algorithm_and_its_sizes(tmp_path):
     assert (TrainConfig(algo="ppo", num_envs=7).num_envs, TrainConfig(iterations=3).iterations) == (7, 3)
     with pytest.raises(ValueError, match="unknown algo 'sgd'; allowed: apg, ppo"):
         TrainConfig(algo="sgd")
+    from policies.xadap.training import task_config
+
+    wide = parse("--thrust_to_weight", "1.8", "8")  # the training vehicles' range, in every phase's task
+    assert task_config(wide, 4).vehicles.thrust_to_weight == wide.thrust_to_weight == (1.8, 8.0)
     small = {"num_envs": 8, "steps_per_env": 4, "adaptation_envs": 8, "adaptation_batch": 4, "adaptation_steps": 2,
              "seed": 4, "compile_sim": False}
     train(TrainConfig(algo="ppo", iterations=1, **small), tmp_path, ("1",), log=quiet)
@@ -125,6 +129,7 @@ def test_train_and_the_cli_share_one_default_algorithm_and_its_sizes(tmp_path):
     (["--head_hidden", "0"], "head_hidden must be a non-empty tuple of integer widths ≥ 1, got (0,)"),
     (["--channels", "0"], "adaptation_channels must be an integer ≥ 1, got 0"),
     (["--latent_every", "0"], "latent_every must be an integer ≥ 1, got 0"),
+    (["--thrust_to_weight", "0.5", "2"], "--thrust_to_weight must stay above 1, got (0.5, 2.0)"),
 ])
 def test_train_cli_refuses_bad_apg_input(argv, message, capsys, tmp_path):
     from cli_scripts import exit_code, load_script

@@ -101,6 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--export_to", default=None, help="also write the deployable policy to this file")
     ap.add_argument("--motor_noise_gain", type=float, nargs=2, default=d.motor_noise_gain, metavar=("LO", "HI"),
                     help="per-episode multiplier range of the training's 50 rad/s motor noise")
+    ap.add_argument("--thrust_to_weight", type=float, nargs=2, default=d.thrust_to_weight, metavar=("LO", "HI"),
+                    help="the training vehicles' thrust-to-weight range (uniform; default "
+                    f"{' '.join(map(str, d.thrust_to_weight))})")
     ap.add_argument("--wind_prob", type=float, default=d.wind_prob,
                     help="share of training episodes with a horizontal mean wind (0-3 m/s)")
     ap.add_argument("--wind_gusts", action="store_true", default=d.wind_gusts,
@@ -147,7 +150,8 @@ def config_from_args(a):
     d = TrainConfig()
     return TrainConfig(algo=a.algo, num_envs=a.num_envs, iterations=a.iterations, adaptation_steps=a.adaptation_steps,
                        adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
-                       motor_noise_gain=tuple(a.motor_noise_gain), wind_prob=a.wind_prob, wind_gusts=a.wind_gusts,
+                       motor_noise_gain=tuple(a.motor_noise_gain), thrust_to_weight=tuple(a.thrust_to_weight),
+                       wind_prob=a.wind_prob, wind_gusts=a.wind_gusts,
                        compile_sim=a.compile_sim, rate_change_obs=a.rate_change_obs,
                        apg_rate_change_grad=d.apg_rate_change_grad if a.rate_change_grad is None else a.rate_change_grad,
                        apg_saturation_penalty=(d.apg_saturation_penalty if a.saturation_penalty is None

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from diffquad.envs.randomization import DisturbanceMix
+from diffquad.envs.randomization import DisturbanceMix, VehicleFamily
 from diffquad.envs.task import QuadTask, RewardWeights, TaskConfig
 from diffquad.evaluation import run_guard
 from diffquad.evaluation.results import atomic_write_text
@@ -77,6 +77,8 @@ class TrainConfig:
     critic_hidden: tuple[int, ...] = (128, 128)
     #: per-episode multiplier range of the 50 rad/s motor noise (default: `DisturbanceMix`'s)
     motor_noise_gain: tuple[float, float] = DisturbanceMix.motor_noise_gain
+    #: the vehicle family's thrust-to-weight range (`VehicleFamily.thrust_to_weight`; `--thrust_to_weight LO HI`)
+    thrust_to_weight: tuple[float, float] = VehicleFamily.thrust_to_weight
     #: share of episodes with a horizontal mean wind, and whether it carries Dryden gusts (`EpisodeWind`;
     #: off by default: wind in training cost precision at this budget, docs/xadap.md)
     wind_prob: float = DisturbanceMix.wind_prob
@@ -117,6 +119,7 @@ class TrainConfig:
         for name in ("head_hidden", "state_hidden", "critic_hidden"):
             require_widths(name, getattr(self, name))
         self.disturbance_mix()  # validates the ranges
+        self.vehicles()
         self.outer_loop()  # the heading integral's gain
         require_number("yaw_rate_reward", self.yaw_rate_reward)
         require_number("yaw_rate_reward_scale", self.yaw_rate_reward_scale, positive=True, unit="rad/s")
@@ -138,6 +141,10 @@ class TrainConfig:
         """The command hold and observation filter the task trains with and DIR/xadap.pt deploys."""
         return CommandConfig(rate_change=self.rate_change_obs)
 
+    def vehicles(self) -> VehicleFamily:
+        """The training task's `VehicleFamily`: its defaults with this config's thrust-to-weight range."""
+        return VehicleFamily(thrust_to_weight=tuple(float(x) for x in self.thrust_to_weight))
+
     def disturbance_mix(self) -> DisturbanceMix:
         """The training task's `DisturbanceMix`: its defaults with this config's noise and wind fields."""
         return DisturbanceMix(motor_noise_gain=tuple(self.motor_noise_gain), wind_prob=float(self.wind_prob),
@@ -147,7 +154,7 @@ class TrainConfig:
 #: the TrainConfig fields a continued run (--resume, or phase 2 alone) takes from the run's summary.json: the
 #: network shapes and the task; a field the summary lacks (a run older than the field) has the value given here
 RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "adaptation_channels": 16,
-              "latent_every": 5, "motor_noise_gain": (1.0, 1.0),
+              "latent_every": 5, "motor_noise_gain": (1.0, 1.0), "thrust_to_weight": (2.0, 5.0),
               "wind_prob": 0.0, "wind_gusts": False, "rate_change_obs": True, "yaw_integral_gain": 0.0,
               "yaw_rate_reward": RewardWeights.yaw_rate, "yaw_rate_reward_scale": RewardWeights.yaw_rate_scale,
               "apg_rate_change_grad": 0.0, "apg_saturation_penalty": 0.0}
@@ -188,7 +195,8 @@ def ppo_config(cfg: TrainConfig) -> dict:
 def task_config(cfg: TrainConfig, num_envs: int, history: int = 0, seed_offset: int = 0,
                 compile: bool = False) -> TaskConfig:
     return TaskConfig(num_envs=num_envs, history=history, seed=cfg.seed + seed_offset, device=cfg.device,
-                      disturbances=cfg.disturbance_mix(), compile=compile, rewards=cfg.rewards())
+                      disturbances=cfg.disturbance_mix(), compile=compile, rewards=cfg.rewards(),
+                      vehicles=cfg.vehicles())
 
 
 def distributed_device(device: str, environ=None) -> tuple[str, int, int]:
