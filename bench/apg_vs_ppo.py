@@ -13,7 +13,6 @@ validation return, and the env-step and wall-time ratios there). The numbers are
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -21,13 +20,13 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    from policies.xadap.training import PHASE1_SIZES, TrainConfig
+    from policies.xadap.training import ALGO_DEFAULTS, TrainConfig
 
     d = TrainConfig(algo="ppo")
     ap = argparse.ArgumentParser(prog="bench/apg_vs_ppo.py", description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--ppo_iterations", type=int, default=d.iterations)
-    ap.add_argument("--apg_iterations", type=int, default=PHASE1_SIZES["apg"][1])
+    ap.add_argument("--apg_iterations", type=int, default=ALGO_DEFAULTS["apg"]["iterations"])
     ap.add_argument("--ppo_every", type=int, default=25, help="PPO iterations between validations")
     ap.add_argument("--apg_every", type=int, default=5, help="APG iterations between validations")
     ap.add_argument("--val_envs", type=int, default=128)
@@ -48,8 +47,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(a.threads)
     ppo = TrainConfig(algo="ppo", iterations=a.ppo_iterations, seed=a.seed, compile_sim=a.compile_sim)
-    apg = dataclasses.replace(ppo, algo="apg", iterations=a.apg_iterations, num_envs=PHASE1_SIZES["apg"][0],
-                              compile_sim=False)
+    apg = TrainConfig(algo="apg", iterations=a.apg_iterations, seed=a.seed, compile_sim=False)
     res = compare(ppo, apg, ppo_every=a.ppo_every, apg_every=a.apg_every, val_envs=a.val_envs,
                   val_steps=a.val_steps, log=lambda m: print(m, flush=True))
     out = Path(a.out)

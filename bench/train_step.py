@@ -23,10 +23,10 @@ import torch
 
 
 def main(argv: list[str] | None = None) -> int:
-    from policies.xadap.training import PHASE1_SIZES, TrainConfig, _make_runner
+    from policies.xadap.training import ALGO_DEFAULTS, TrainConfig, _make_runner
 
     ap = argparse.ArgumentParser(prog="bench/train_step.py", description=__doc__.splitlines()[0])
-    ap.add_argument("--num_envs", type=int, default=PHASE1_SIZES["ppo"][0], help="PPO's envs (default: its default)")
+    ap.add_argument("--num_envs", type=int, default=ALGO_DEFAULTS["ppo"]["num_envs"], help="PPO's envs (default: its default)")
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--compile_sim", action=argparse.BooleanOptionalAction, default=TrainConfig.compile_sim)

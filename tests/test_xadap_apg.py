@@ -85,21 +85,23 @@ def test_apg_phase1_resumes_and_feeds_phase2(tmp_path):
 
 def test_train_and_the_cli_share_one_default_algorithm_and_its_sizes(tmp_path):
     """`TrainConfig.algo` is the default of both `train()` and `train/xadap.py --algo`; envs and iterations left
-    at None become that algorithm's `PHASE1_SIZES`, given ones stay; an unknown algorithm is refused; phase 2
+    at None become that algorithm's `ALGO_DEFAULTS`, given ones stay; an unknown algorithm is refused; phase 2
     alone of a PPO run records the run's algorithm and sizes, not the default's."""
     import inspect
 
     from cli_scripts import load_script
 
-    from policies.xadap.training import PHASE1_SIZES, TrainConfig, train
+    from policies.xadap.training import ALGO_DEFAULTS, TrainConfig, train
 
     assert "algo" not in inspect.signature(train).parameters  # the config alone names it
     cli = load_script("train_xadap_default", "train/xadap.py")
     parse = lambda *args: cli.config_from_args(cli.build_parser().parse_args(list(args)))
     d = TrainConfig()
-    assert parse() == d and (d.algo, d.num_envs, d.iterations) == ("apg", *PHASE1_SIZES["apg"])
+    assert parse() == d and d.algo == "apg"
     ppo = parse("--algo", "ppo")
-    assert ppo == TrainConfig(algo="ppo") and (ppo.num_envs, ppo.iterations) == PHASE1_SIZES["ppo"]
+    assert ppo == TrainConfig(algo="ppo") and ppo.head_hidden == (128, 128) and d.head_hidden == (64,)
+    for cfg in (d, ppo):
+        assert {k: getattr(cfg, k) for k in ALGO_DEFAULTS[cfg.algo]} == ALGO_DEFAULTS[cfg.algo]
     assert (TrainConfig(algo="ppo", num_envs=7).num_envs, TrainConfig(iterations=3).iterations) == (7, 3)
     with pytest.raises(ValueError, match="unknown algo 'sgd'; allowed: apg, ppo"):
         TrainConfig(algo="sgd")

@@ -62,17 +62,21 @@ def command_line(argv: list[str] | None) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     from policies.xadap.apg_training import APG_DEFAULTS
-    from policies.xadap.training import ALGOS, PHASE1_SIZES, TrainConfig
+    from policies.xadap.training import ALGO_DEFAULTS, ALGOS, TrainConfig
 
     d = TrainConfig()
-    sizes = {k: ", ".join(f"{a} {PHASE1_SIZES[a][k]}" for a in ALGOS) for k in (0, 1)}
+
+    def per_algo(name: str) -> str:  # "apg X, ppo Y": the fields TrainConfig resolves per algorithm
+        show = lambda v: " ".join(map(str, v)) if isinstance(v, tuple) else str(v)  # noqa: E731
+        return ", ".join(f"{a} {show(ALGO_DEFAULTS[a][name])}" for a in ALGOS)
+
     ap = run_guard.OneLineParser(prog="train/xadap.py", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algo", default=d.algo, help="phase 1 algorithm: apg (analytic policy gradients) or ppo "
                     f"(rsl-rl's PPO); default {d.algo}")
-    ap.add_argument("--num_envs", type=int, default=None, help=f"parallel envs in phase 1 (default: {sizes[0]})")
+    ap.add_argument("--num_envs", type=int, default=None, help=f"parallel envs in phase 1 (default: {per_algo('num_envs')})")
     ap.add_argument("--iterations", type=int, default=None,
-                    help=f"phase-1 iterations, total with --resume (default: {sizes[1]})")
+                    help=f"phase-1 iterations, total with --resume (default: {per_algo('iterations')})")
     ap.add_argument("--horizon", type=int, default=None,
                     help=f"--algo apg: periods per back-propagation window (default {APG_DEFAULTS.horizon})")
     ap.add_argument("--rate_change_grad", type=float, default=None, metavar="F",
@@ -83,15 +87,16 @@ def build_parser() -> argparse.ArgumentParser:
                     f"{d.apg_saturation_penalty}; 0: none)")
     ap.add_argument("--rate_change_obs", action=argparse.BooleanOptionalAction, default=d.rate_change_obs,
                     help="ΔΩ among the policy's inputs (trained and deployed; default: on)")
-    ap.add_argument("--head_hidden", type=int, nargs="+", default=d.head_hidden, metavar="N",
-                    help=f"the policy head's hidden widths (default {' '.join(map(str, d.head_hidden))})")
-    ap.add_argument("--state_hidden", type=int, nargs="+", default=d.state_hidden, metavar="N",
-                    help=f"the state encoder's hidden widths (default {' '.join(map(str, d.state_hidden))})")
-    ap.add_argument("--channels", type=int, default=d.adaptation_channels,
-                    help=f"the adaptation encoder's channels (default {d.adaptation_channels})")
-    ap.add_argument("--latent_every", type=int, default=d.latent_every,
-                    help=f"control periods between adaptation-latent refreshes (default {d.latent_every})")
-    ap.add_argument("--adaptation_steps", type=int, default=d.adaptation_steps, help="phase-2 env steps")
+    ap.add_argument("--head_hidden", type=int, nargs="+", default=None, metavar="N",
+                    help=f"the policy head's hidden widths (default: {per_algo('head_hidden')})")
+    ap.add_argument("--state_hidden", type=int, nargs="+", default=None, metavar="N",
+                    help=f"the state encoder's hidden widths (default: {per_algo('state_hidden')})")
+    ap.add_argument("--channels", type=int, default=None,
+                    help=f"the adaptation encoder's channels (default: {per_algo('adaptation_channels')})")
+    ap.add_argument("--latent_every", type=int, default=None,
+                    help=f"control periods between adaptation-latent refreshes (default: {per_algo('latent_every')})")
+    ap.add_argument("--adaptation_steps", type=int, default=None,
+                    help=f"phase-2 env steps (default: {per_algo('adaptation_steps')})")
     ap.add_argument("--adaptation_envs", type=int, default=d.adaptation_envs, help="parallel envs in phase 2")
     ap.add_argument("--device", default=d.device, help="cpu, cuda, cuda:0, ...")
     ap.add_argument("--seed", type=int, default=d.seed)
@@ -101,9 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--export_to", default=None, help="also write the deployable policy to this file")
     ap.add_argument("--motor_noise_gain", type=float, nargs=2, default=d.motor_noise_gain, metavar=("LO", "HI"),
                     help="per-episode multiplier range of the training's 50 rad/s motor noise")
-    ap.add_argument("--thrust_to_weight", type=float, nargs=2, default=d.thrust_to_weight, metavar=("LO", "HI"),
-                    help="the training vehicles' thrust-to-weight range (uniform; default "
-                    f"{' '.join(map(str, d.thrust_to_weight))})")
+    ap.add_argument("--thrust_to_weight", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help=f"the training vehicles' thrust-to-weight range (uniform; default: {per_algo('thrust_to_weight')})")
     ap.add_argument("--wind_prob", type=float, default=d.wind_prob,
                     help="share of training episodes with a horizontal mean wind (0-3 m/s)")
     ap.add_argument("--wind_gusts", action="store_true", default=d.wind_gusts,
@@ -142,6 +146,10 @@ def algo_config(ap, a):
         ap.error(str(e))
 
 
+def _tuple(v):
+    return None if v is None else tuple(v)
+
+
 def config_from_args(a):
     """The `TrainConfig` of parsed arguments, --num_envs / --iterations defaulting to the --algo's
     (`TrainConfig` resolves them; ValueError for a bad value)."""
@@ -150,15 +158,15 @@ def config_from_args(a):
     d = TrainConfig()
     return TrainConfig(algo=a.algo, num_envs=a.num_envs, iterations=a.iterations, adaptation_steps=a.adaptation_steps,
                        adaptation_envs=a.adaptation_envs, seed=a.seed, device=a.device,
-                       motor_noise_gain=tuple(a.motor_noise_gain), thrust_to_weight=tuple(a.thrust_to_weight),
+                       motor_noise_gain=tuple(a.motor_noise_gain), thrust_to_weight=_tuple(a.thrust_to_weight),
                        wind_prob=a.wind_prob, wind_gusts=a.wind_gusts,
                        compile_sim=a.compile_sim, rate_change_obs=a.rate_change_obs,
                        apg_rate_change_grad=d.apg_rate_change_grad if a.rate_change_grad is None else a.rate_change_grad,
                        apg_saturation_penalty=(d.apg_saturation_penalty if a.saturation_penalty is None
                                                else a.saturation_penalty),
                        yaw_integral_gain=a.heading_integral, yaw_rate_reward=a.yaw_rate_reward[0],
-                       yaw_rate_reward_scale=a.yaw_rate_reward[1], head_hidden=tuple(a.head_hidden),
-                       state_hidden=tuple(a.state_hidden), adaptation_channels=a.channels,
+                       yaw_rate_reward_scale=a.yaw_rate_reward[1], head_hidden=_tuple(a.head_hidden),
+                       state_hidden=_tuple(a.state_hidden), adaptation_channels=a.channels,
                        latent_every=a.latent_every)
 
 

@@ -29,7 +29,7 @@ from diffquad.optim.streams import stream_seed
 from policies.xadap.interface import MIX, OBS_DIM
 from policies.xadap.step import task_spec
 from policies.xadap.training import (
-    PHASE1_SIZES,
+    ALGO_DEFAULTS,
     TrainConfig,
     _make_runner,
     latest_runner_checkpoint,
@@ -37,8 +37,8 @@ from policies.xadap.training import (
     task_config,
 )
 
-#: `--algo apg`'s default envs and iterations (`training.PHASE1_SIZES`; chosen on the validation stream: docs/apg.md)
-APG_NUM_ENVS, APG_ITERATIONS = PHASE1_SIZES["apg"]
+#: `--algo apg`'s default envs and iterations (`training.ALGO_DEFAULTS`; chosen on the validation streams)
+APG_NUM_ENVS, APG_ITERATIONS = ALGO_DEFAULTS["apg"]["num_envs"], ALGO_DEFAULTS["apg"]["iterations"]
 #: `--algo apg`'s SHAC settings (`APGConfig` with a larger actor step: 5e-3 reached the 1e-3 step's validation
 #: return of 60 windows in 20; both steps fall linearly to 0 over the run)
 APG_DEFAULTS = APGConfig(actor_lr=5e-3, linear_lr=True)

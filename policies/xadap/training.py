@@ -39,16 +39,23 @@ from policies.xadap.step import CommandConfig, task_spec
 HOVER_ACTION_GUESS = -0.4
 #: phase 1's algorithms: analytic policy gradients through the closed loop (`apg_training`) or rsl-rl's PPO
 ALGOS = ("apg", "ppo")
-#: per algorithm, phase 1's (envs, iterations) where `TrainConfig` leaves `num_envs` / `iterations` at None:
-#: APG's 40 windows of 256 envs (docs/apg.md); PPO's 400 iterations of 1024 envs × 16 steps
-PHASE1_SIZES = {"apg": (256, 40), "ppo": (1024, 400)}
+#: per algorithm, the values of the `TrainConfig` fields left at None: APG's 80 windows of 256 envs with one
+#: 64-wide hidden layer, 8 adaptation channels, the latent every 10 periods, 3000 phase-2 steps and T/W 1.8-5
+#: (chosen on "xadap-validation", docs/xadap.md); PPO's 400 iterations of 1024 envs × 16 steps with the
+#: 128 × 128 networks it was measured with
+ALGO_DEFAULTS = {
+    "apg": {"num_envs": 256, "iterations": 80, "head_hidden": (64,), "state_hidden": (64,), "adaptation_channels": 8,
+            "latent_every": 10, "adaptation_steps": 3000, "thrust_to_weight": (1.8, 5.0)},
+    "ppo": {"num_envs": 1024, "iterations": 400, "head_hidden": (128, 128), "state_hidden": (128, 128),
+            "adaptation_channels": 16, "latent_every": 5, "adaptation_steps": 1500, "thrust_to_weight": (2.0, 5.0)},
+}
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """Defaults of `python train/xadap.py` and of `train()` (one set: the CLI's defaults are these fields).
-    `num_envs` and `iterations` left at None become `PHASE1_SIZES[algo]` on construction (so
-    `dataclasses.replace(cfg, algo=...)` keeps the sizes already resolved: give them anew)."""
+    Fields left at None become `ALGO_DEFAULTS[algo]`'s on construction (so `dataclasses.replace(cfg, algo=...)`
+    keeps the values already resolved: give them anew)."""
 
     #: phase 1's algorithm (`ALGOS`; `--algo`)
     algo: str = "apg"
@@ -56,13 +63,13 @@ class TrainConfig:
     #: with 3 PPO epochs a PPO iteration costs ≈ 1.0 s at 1024 envs on 2 cores (docs/benchmarks.md)
     iterations: int | None = None
     steps_per_env: int = 16
-    adaptation_steps: int = 1500
+    adaptation_steps: int | None = None
     adaptation_envs: int = 512
     adaptation_batch: int = 256
     adaptation_lr: float = 1e-3
     history: int = 50
     #: the adaptation latent's refresh period (control periods), in phase 2 and deployed (`--latent_every`)
-    latent_every: int = 5
+    latent_every: int | None = None
     seed: int = 0
     device: str = "cpu"
     save_interval: int = 50
@@ -71,14 +78,14 @@ class TrainConfig:
     entropy_coef: float = 0.002
     #: the deployed networks' sizes (`--head_hidden`, `--state_hidden`, `--channels`: the adaptation encoder's
     #: embedding and Conv1d channels)
-    head_hidden: tuple[int, ...] = (128, 128)
-    state_hidden: tuple[int, ...] = (128, 128)
-    adaptation_channels: int = 16
+    head_hidden: tuple[int, ...] | None = None
+    state_hidden: tuple[int, ...] | None = None
+    adaptation_channels: int | None = None
     critic_hidden: tuple[int, ...] = (128, 128)
     #: per-episode multiplier range of the 50 rad/s motor noise (default: `DisturbanceMix`'s)
     motor_noise_gain: tuple[float, float] = DisturbanceMix.motor_noise_gain
     #: the vehicle family's thrust-to-weight range (`VehicleFamily.thrust_to_weight`; `--thrust_to_weight LO HI`)
-    thrust_to_weight: tuple[float, float] = VehicleFamily.thrust_to_weight
+    thrust_to_weight: tuple[float, float] | None = None
     #: share of episodes with a horizontal mean wind, and whether it carries Dryden gusts (`EpisodeWind`;
     #: off by default: wind in training cost precision at this budget, docs/xadap.md)
     wind_prob: float = DisturbanceMix.wind_prob
@@ -108,9 +115,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
             raise ValueError(f"unknown algo {self.algo!r}; allowed: {', '.join(ALGOS)}")
-        for name, size in zip(("num_envs", "iterations"), PHASE1_SIZES[self.algo]):
+        for name, value in ALGO_DEFAULTS[self.algo].items():
             if getattr(self, name) is None:
-                object.__setattr__(self, name, size)
+                object.__setattr__(self, name, value)
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
                      "adaptation_batch", "save_interval", "latent_every", "history", "learning_epochs",
                      "mini_batches", "adaptation_channels"):
@@ -153,7 +160,7 @@ class TrainConfig:
 
 #: the TrainConfig fields a continued run (--resume, or phase 2 alone) takes from the run's summary.json: the
 #: network shapes and the task; a field the summary lacks (a run older than the field) has the value given here
-RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "adaptation_channels": 16,
+RUN_FIELDS = {"head_hidden": (128, 128), "state_hidden": (128, 128), "critic_hidden": None, "adaptation_channels": 16,
               "latent_every": 5, "motor_noise_gain": (1.0, 1.0), "thrust_to_weight": (2.0, 5.0),
               "wind_prob": 0.0, "wind_gusts": False, "rate_change_obs": True, "yaw_integral_gain": 0.0,
               "yaw_rate_reward": RewardWeights.yaw_rate, "yaw_rate_reward_scale": RewardWeights.yaw_rate_scale,
@@ -407,6 +414,6 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     return summary
 
 
-__all__ = ["ALGOS", "PHASE1_SIZES", "RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device",
+__all__ = ["ALGOS", "ALGO_DEFAULTS", "RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device",
            "latest_runner_checkpoint", "load_latest", "load_phase1_actor", "ppo_config", "runner_checkpoints", "train",
            "train_phase1"]
