@@ -393,7 +393,7 @@ def test_resume_continues_each_phase_only_on_its_own_run(tmp_path):
     from policies.xadap.checkpoint import deployment_settings
 
     _, outer, blob = load_policy(tmp_path / "xadap.pt")  # deploys exactly what it trained with
-    cfg = TrainConfig()
+    cfg = TrainConfig(algo="ppo")  # the run's
     assert outer == cfg.outer_loop() and blob["meta"]["config"]["latent_every"] == cfg.latent_every
     assert deployment_settings(blob) == {"latent_every": cfg.latent_every, "command_every": cfg.commands().command_every,
                                          "accel_cutoff_hz": cfg.commands().accel_cutoff_hz,

@@ -244,7 +244,7 @@ def test_the_default_recipe_is_apg_with_dOmega_observed_and_the_saturation_penal
     def args(*argv):
         return cli.build_parser().parse_args(list(argv))
 
-    cfg, d = cli.config_from_args(args()), TrainConfig()
+    cfg, d = cli.config_from_args(args()), TrainConfig(algo="ppo")
     assert args().algo == "apg" and cli.algo_config(cli.build_parser(), args()) is not None
     assert (cfg.num_envs, cfg.iterations) == (APG_NUM_ENVS, APG_ITERATIONS)
     assert (cfg.rate_change_obs, cfg.apg_rate_change_grad, cfg.apg_saturation_penalty) == (True, 0.0, 1.0)
@@ -259,7 +259,7 @@ def test_the_default_recipe_is_apg_with_dOmega_observed_and_the_saturation_penal
     assert (c.head_hidden, c.state_hidden, c.adaptation_channels, c.latent_every) == ((32, 32), (16,), 4, 3)
     cfg = TrainConfig(num_envs=8, iterations=1, adaptation_envs=8, adaptation_batch=4, adaptation_steps=2, seed=4,
                       compile_sim=False, apg_saturation_penalty=0.5)
-    s = train(cfg, tmp_path, log=quiet, algo="apg", apg=APGConfig(horizon=4))
+    s = train(cfg, tmp_path, log=quiet, apg=APGConfig(horizon=4))
     assert (s["phase1"]["saturation_penalty"], s["phase1"]["rate_change_grad"]) == (0.5, 0.0)
     _, _, blob = load_policy(tmp_path / "xadap.pt")
     assert blob["meta"]["config"]["apg_saturation_penalty"] == 0.5 and blob["rate_change"] is True
