@@ -15,8 +15,10 @@ quiet = lambda *a: None
 
 
 def test_a_short_apg_run_raises_the_validation_return():
-    """12 windows of 64 envs (xadap's APG task and default settings, fixed seeds) raise the deterministic return
-    of the validation stream's flights well above the starting policy's."""
+    """12 windows of 64 envs (xadap's APG task and default APG settings with the 128 × 128 networks and T/W 2-5 of
+    the previous default, fixed seeds) raise the deterministic return of the validation stream's flights well
+    above the starting policy's. (The default 64-wide net learns more slowly: 64.8 -> 69.6 in these 12 windows;
+    docs/benchmarks.md, "Why this size".)"""
     from diffquad.envs.task import QuadTask
     from policies.xadap.apg_training import (
         APG_DEFAULTS,
@@ -30,7 +32,8 @@ def test_a_short_apg_run_raises_the_validation_return():
     from policies.xadap.training import TrainConfig
 
     torch.manual_seed(0)
-    cfg = TrainConfig(num_envs=64, seed=2, compile_sim=False)  # the default recipe: ΔΩ observed, penalty 1
+    cfg = TrainConfig(num_envs=64, seed=2, compile_sim=False, head_hidden=(128, 128), state_hidden=(128, 128),
+                      thrust_to_weight=(2.0, 5.0))  # ΔΩ observed, penalty 1: the default recipe
     _, actor, critic = _networks(cfg)
     task = QuadTask(training_task_config(cfg), task_spec(cfg.outer_loop(), cfg.commands()))
 
