@@ -60,6 +60,20 @@ def command_line(argv: list[str] | None) -> str:
     return " ".join(shlex.quote(x) for x in ["python", "train/xadap.py", *args])
 
 
+def _add_network_args(ap: argparse.ArgumentParser, per_algo) -> None:
+    """The network-size and phase-2 flags (their defaults resolved per algorithm by `TrainConfig`)."""
+    ap.add_argument("--head_hidden", type=int, nargs="+", default=None, metavar="N",
+                    help=f"the policy head's hidden widths (default: {per_algo('head_hidden')})")
+    ap.add_argument("--state_hidden", type=int, nargs="+", default=None, metavar="N",
+                    help=f"the state encoder's hidden widths (default: {per_algo('state_hidden')})")
+    ap.add_argument("--channels", type=int, default=None,
+                    help=f"the adaptation encoder's channels (default: {per_algo('adaptation_channels')})")
+    ap.add_argument("--latent_every", type=int, default=None,
+                    help=f"control periods between adaptation-latent refreshes (default: {per_algo('latent_every')})")
+    ap.add_argument("--adaptation_steps", type=int, default=None,
+                    help=f"phase-2 env steps (default: {per_algo('adaptation_steps')})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from policies.xadap.apg_training import APG_DEFAULTS
     from policies.xadap.training import ALGO_DEFAULTS, ALGOS, TrainConfig
@@ -87,16 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
                     f"{d.apg_saturation_penalty}; 0: none)")
     ap.add_argument("--rate_change_obs", action=argparse.BooleanOptionalAction, default=d.rate_change_obs,
                     help="ΔΩ among the policy's inputs (trained and deployed; default: on)")
-    ap.add_argument("--head_hidden", type=int, nargs="+", default=None, metavar="N",
-                    help=f"the policy head's hidden widths (default: {per_algo('head_hidden')})")
-    ap.add_argument("--state_hidden", type=int, nargs="+", default=None, metavar="N",
-                    help=f"the state encoder's hidden widths (default: {per_algo('state_hidden')})")
-    ap.add_argument("--channels", type=int, default=None,
-                    help=f"the adaptation encoder's channels (default: {per_algo('adaptation_channels')})")
-    ap.add_argument("--latent_every", type=int, default=None,
-                    help=f"control periods between adaptation-latent refreshes (default: {per_algo('latent_every')})")
-    ap.add_argument("--adaptation_steps", type=int, default=None,
-                    help=f"phase-2 env steps (default: {per_algo('adaptation_steps')})")
+    _add_network_args(ap, per_algo)
     ap.add_argument("--adaptation_envs", type=int, default=d.adaptation_envs, help="parallel envs in phase 2")
     ap.add_argument("--device", default=d.device, help="cpu, cuda, cuda:0, ...")
     ap.add_argument("--seed", type=int, default=d.seed)
