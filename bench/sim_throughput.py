@@ -246,7 +246,8 @@ def _sync(device) -> None:
         torch.cuda.synchronize()
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """The command line (`--help`)."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 64, 1024, 4096, 16384, 65536])
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
@@ -267,7 +268,11 @@ def main() -> None:
     ap.add_argument("--roofline", action="store_true",
                     help="print FLOPs per env-step (counted on the traced period), this machine's measured peaks "
                          "and the env-steps/s they bound, instead of the throughput table")
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def main() -> None:
+    args = parse_args()
     if args.roofline:
         roofline(args)
         return
