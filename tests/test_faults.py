@@ -275,8 +275,8 @@ def test_xadap_bad_input(xa, capsys, tmp_path):
     assert (ev_dir / "summary.json").read_text() == '{"experiment": "no"}'
 
 
-SMALL = {"num_envs": 16, "steps_per_env": 4, "adaptation_envs": 8, "adaptation_batch": 4, "seed": 5,
-         "compile_sim": False}
+SMALL = {"algo": "ppo", "num_envs": 16, "steps_per_env": 4, "adaptation_envs": 8, "adaptation_batch": 4,
+         "seed": 5, "compile_sim": False}  # a PPO run: its rsl-rl checkpoints model_<i>.pt
 
 
 def test_resume_past_a_truncated_checkpoint(tmp_path):
@@ -319,7 +319,7 @@ def test_ppo_interrupt_saves_the_current_iteration_and_resume_loses_nothing(tmp_
 
     assert latest_runner_checkpoint(out / "phase1").name == f"model_{k}.pt"
     logs: list[str] = []
-    s = train(TrainConfig(num_envs=16, iterations=k + 2, compile_sim=False), out, ("1",), resume=True,
+    s = train(TrainConfig(algo="ppo", num_envs=16, iterations=k + 2, compile_sim=False), out, ("1",), resume=True,
               log=logs.append)
     assert f"phase 1: resumed model_{k}.pt at iteration {k + 1}" in logs and s["phase1"]["iterations"] == 1
 
