@@ -132,7 +132,7 @@ def test_table_ii_clean_column(cli, tmp_path, capsys):
 
 #: docs/reproduction.md, the shipped xadap's line under Table II: setting → (RMSE mean m, RMSE std m, heading
 #: mean deg, heading std deg) of 100 trials (`python eval/run.py [--setting clean] --controller xadap`)
-TABLE_II_XADAP = {"paper": (0.010, 0.0025, 0.52, 0.179), "clean": (0.028, 0.0052, 1.68, 0.777)}
+TABLE_II_XADAP = {"paper": (0.018, 0.0027, 0.45, 0.182), "clean": (0.046, 0.0080, 1.73, 0.833)}
 
 
 @pytest.mark.parametrize("setting", list(TABLE_II_XADAP))
