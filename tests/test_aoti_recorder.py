@@ -74,7 +74,7 @@ def _exported_runner(roots, specs, kind):
         ep, layout, _ = pg.trace(roots, specs, scalarize=artifact.scalarizes(roots["sim"].batch_size))
         _built[key] = ep.module(), layout
     module, layout = _built[key]
-    return pg.Runner(roots, layout, pg.boxed(module))
+    return artifact.ArtifactRunner(roots, layout, pg.boxed(module))
 
 
 def test_aoti_flight_records_the_eager_flight(monkeypatch):
@@ -91,7 +91,7 @@ def test_aoti_flight_records_the_eager_flight(monkeypatch):
     for f in ("t", "pos", "vel", "quat", "omega", "rotor", "pos_des", "yaw", "yaw_des", "command", "wind",
               "diverged"):
         a, b = getattr(rec, f), getattr(ref, f)
-        assert a.shape == b.shape and a.dtype == b.dtype, f
+        assert a.shape == b.shape and a.dtype == b.dtype and a.is_contiguous(), f  # the eager loop's layout
         if f in ("t", "pos_des", "yaw_des", "diverged"):
             assert torch.equal(a, b), f
         else:

@@ -73,6 +73,38 @@ def test_exported_period_flies_as_the_eager_loop():
     assert (torch.stack(cmds) - ref.command[1:]).abs().max() < 1e-2
 
 
+def _stack_setup():
+    """geo and indi-a stacked on B envs each (indi-a's state holds tuples of tensors), force, latency, noise."""
+    from diffquad.evaluation.stacking import StackedController
+
+    p = QuadParams.large_quad(batch=2 * B)
+    traj = make_trajectory("random", 2 * B, generator=torch.Generator().manual_seed(0))
+    force = 0.3 * torch.randn(2 * B, 3, generator=torch.Generator().manual_seed(2))
+    d = Disturbances(force=force, latency_steps=torch.arange(2 * B) % 2, motor_noise_std=5.0)
+    sim = QuadSim(p, disturbances=d, generator=torch.Generator().manual_seed(3))
+    return sim, StackedController([make_controller("geo"), make_controller("indi-a")], B), traj, p
+
+
+def test_the_artifact_runner_flies_the_runner_s_periods_bit_for_bit():
+    """`artifact.ArtifactRunner` (what a loaded artifact flies with: bookkeeping worked out once) against
+    `Runner` on one exported program: the same commands and every tensor of the flight's objects the same."""
+    flights, traced = [], None
+    for cls in (pg.Runner, artifact.ArtifactRunner):
+        sim, ctrl, traj, p = _stack_setup()
+        with sim.traced_steps():
+            roots, specs = _roots_after_first_period(sim, ctrl, traj, p)
+            traced = traced or pg.trace(roots, specs)
+            run = cls(roots, traced[1], pg.boxed(traced[0].module()))
+            cmds = [run.period(traj(sim.t)) for _ in range(30)]
+        assert sim.steps == 31
+        flights.append((cmds, sl.walk(roots), ctrl.controllers[1]._prev_F))
+    (c0, w0, f0), (c1, w1, f1) = flights
+    assert isinstance(f1, tuple) and all(torch.equal(a, b) for a, b in zip(f0, f1))
+    assert all(torch.equal(a, b) for a, b in zip(c0, c1))
+    assert w0.paths == w1.paths and w0.structure == w1.structure
+    assert all(torch.equal(a, b) for a, b in zip(w0.tensors_per_path(), w1.tensors_per_path()))
+
+
 class _CountingGeo:
     """geo with a Python counter that changes every period: a graph would freeze it."""
 

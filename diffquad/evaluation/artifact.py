@@ -152,6 +152,58 @@ def _open(pkg: Path):
     return _loaded[str(pkg)]
 
 
+class ArtifactRunner(pg.Runner):
+    """`period_graph.Runner` with its per-period bookkeeping worked out once: the reference's tensors read by
+    their paths (no walk of the reference per period), a tensor re-laid out only where its strides are not
+    the graph's, and each replaced tensor written straight into the object that holds it (found once; a
+    tuple on the way is rebuilt by `slots.put` as before). The same inputs, outputs and objects as
+    `Runner.period` (tests/test_period_artifact.py); the flight's objects must not be replaced between
+    periods (their tensors may: those are the Runner's)."""
+
+    def __init__(self, roots: dict, layout: pg.Layout, fn) -> None:
+        super().__init__(roots, layout, fn)
+        walked = sl.walk(roots)
+        self.ref_paths = [p for p in walked.paths if p[0] == "ref"]
+        if len(self.ref_paths) != len(layout.ref):
+            raise pg.NotCapturable(f"the reference holds {len(self.ref_paths)} tensors, the graph takes "
+                                   f"{len(layout.ref)}")
+        self.strides = [t.stride() for t in self.cur]
+        self.setters = {u: [_setter(roots, p) for p in self.paths_of[u]] for u in self.changed}
+
+    def period(self, ref) -> torch.Tensor:
+        lay, cur, fit = self.layout, self.cur, self._fit
+        where = {"ref": ref}
+        for u, p in zip(lay.ref, self.ref_paths):
+            cur[u] = fit(u, sl.get(where, p))
+        outs = self.fn([*cur, *map(self._arranged, pg.draw(self.roots, lay.draws, self.device))])
+        new = list(cur)
+        for u, src in lay.aliases:
+            new[u] = cur[src]
+        for u, t in zip(lay.outputs, outs[1:]):
+            new[u] = fit(u, t)
+        self.cur = new
+        for u, setters in self.setters.items():
+            for put in setters:
+                put(new[u])
+        self.roots["sim"].steps += 1
+        return outs[0]
+
+    def _fit(self, u: int, t: torch.Tensor) -> torch.Tensor:
+        return t if t.stride() == self.strides[u] else self._arranged(t)
+
+
+def _setter(roots: dict, path: sl.Path):
+    """A function that puts a value at `path`: straight into its parent object where the parent is an object
+    or a list or dict outside the reference, else through `slots.put` (a tuple is rebuilt)."""
+    parent = sl.get(roots, path[:-1]) if len(path) > 1 and path[0] != "ref" else None
+    if parent is None or isinstance(parent, tuple):
+        return lambda v: sl.put(roots, path, v)
+    kind, key = path[-1]
+    if kind == "a":
+        return lambda v: object.__setattr__(parent, key, v)
+    return lambda v: parent.__setitem__(key, v)
+
+
 def period_runner(roots: dict, specs: list, kind: str) -> pg.Runner | None:
     """A `Runner` of the flight's later periods through its cached artifact (built now if missing), or None
     where the period cannot be captured or compiled (a warning, once per `kind` and process: the flight
@@ -163,7 +215,7 @@ def period_runner(roots: dict, specs: list, kind: str) -> pg.Runner | None:
         key = key_of(parts)
         hit = _load(key, parts)
         layout, fn = hit if hit is not None else _build(roots, specs, key, parts)
-        return pg.Runner(roots, layout, fn)
+        return ArtifactRunner(roots, layout, fn)
     except Exception as e:  # noqa: BLE001 - not capturable, no compiler, ...: the eager loop is the fallback
         first = (str(e).strip().splitlines() or [""])[0][:300]
         warnings.warn(f"the compiled period artifact of {kind} is not available ({type(e).__name__}: {first}); "

@@ -8,9 +8,10 @@ are the same floats) for `chunk` instants at a time, through the trajectory's `a
 the batch fastest (`period_graph.batch_major` per instant), the layout the component-wise graph reads, so
 the `Runner` passes it on without a copy.
 
-`BatchMajorSeries` keeps each sample of a series as its components ([*inner, B]: a contiguous copy-free view
-of what the graph returns) and stacks them once at the end into [T, *inner, B], returned as the [T, B, *inner]
-view of it: the values of `torch.stack` of the samples, without the transposing copy.
+`BatchMajorSeries` keeps each sample of a series as the graph returns it (a [B, *inner] view of batch-major
+storage: no copy per period) and stacks them once at the end into one contiguous [T, B, *inner] tensor, the
+layout of the eager loop's recording: the metrics then run the eager loop's reductions on it (a norm along a
+strided last dimension is ≈ 7× slower on the CPU, and its float32 sums round differently).
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def _batch_fastest(x: Tensor) -> Tensor:
 class RefGrid:
     """The reference at control instants 0 … n of a flight starting now (module docstring). `at(j)` is
     the FlatRef [B] of instant j (instants are asked for in increasing order); `series(name)` the field's
-    samples 0 … n stacked ([n+1, B, …], batch fastest) once every instant was asked for."""
+    samples 0 … n stacked ([n+1, B, …], contiguous) once every instant was asked for."""
 
     def __init__(self, trajectory, sim, n: int, batch_major: bool, keep: tuple[str, ...] = (),
                  chunk: int | None = None) -> None:
@@ -78,15 +79,13 @@ class RefGrid:
         return self.cur.map(lambda x: x[i])
 
     def series(self, name: str) -> Tensor:
-        parts = self.kept[name]
-        if parts[0].dim() <= 2:
-            return torch.cat(parts, 0)
-        return torch.cat([p.movedim(1, -1) for p in parts], 0).movedim(-1, 1)
+        return torch.cat(self.kept[name], 0).contiguous()
 
 
 class BatchMajorSeries:
     """The state, command and wind series of a `Recording` (or only their latest sample: `record` False),
-    kept as components; `yaw` computed once from the whole quaternion series."""
+    kept as the graph returns them and stacked contiguous at the end; `yaw` computed once from the whole
+    quaternion series."""
 
     STATE = ("pos", "vel", "quat", "omega", "rotor")
 
@@ -95,11 +94,10 @@ class BatchMajorSeries:
         self.series: dict[str, list[Tensor]] = {k: [] for k in (*self.STATE, "command", "wind")}
 
     def keep(self, key: str, value: Tensor) -> None:
-        comps = value.movedim(0, -1) if value.dim() > 1 else value
         if self.record or not self.series[key]:
-            self.series[key].append(comps)
+            self.series[key].append(value)
         else:
-            self.series[key][-1] = comps
+            self.series[key][-1] = value
 
     def sample(self, sim) -> None:
         s = sim.state
@@ -107,7 +105,8 @@ class BatchMajorSeries:
             self.keep(k, v)
 
     def stacked(self) -> dict[str, Tensor]:
-        out = {k: torch.stack(v, 0).movedim(-1, 1) if v[0].dim() > 1 else torch.stack(v, 0)
-               for k, v in self.series.items()}
+        # stacking the strided samples writes the contiguous [T, B, *inner] in one pass (faster than stacking
+        # their components and transposing)
+        out = {k: torch.stack(v, 0).contiguous() for k, v in self.series.items()}
         out["yaw"] = yaw_from_quat(out["quat"])
         return out

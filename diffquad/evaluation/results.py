@@ -156,10 +156,14 @@ def trial_rows(result, prefix: list[Any] | None = None) -> tuple[list[str], list
     rows = []
     for n, r in result.controllers.items():
         stats = getattr(r, "stats", {})
+        # whole columns to Python at once (one element at a time costs ≈ 25 µs a cell: 0.5 s for 4 × 1000 trials)
+        rmse, head, emax = (x.to(torch.float64).tolist() for x in (r.pos_rmse, r.heading_err_deg, r.max_err))
+        fail, div = (x.to(torch.bool).tolist() for x in (r.failed, r.diverged))
+        cols = {k: stats[k].to(torch.float64).tolist() for k in stat_keys if k in stats}
         for b in range(r.pos_rmse.shape[0]):
-            extra = [float(stats[k][b]) if k in stats else "" for k in stat_keys]
-            rows.append([*(prefix or []), n, b, float(r.pos_rmse[b]), float(r.heading_err_deg[b]), float(r.max_err[b]),
-                         bool(r.failed[b]), bool(r.diverged[b]), *(scen[b] if scen else []), *extra])
+            extra = [cols[k][b] if k in cols else "" for k in stat_keys]
+            rows.append([*(prefix or []), n, b, rmse[b], head[b], emax[b], fail[b], div[b],
+                         *(scen[b] if scen else []), *extra])
     return list(TRIAL_COLUMNS) + names + stat_keys, rows
 
 

@@ -116,12 +116,19 @@ class TiledTrajectory:
         return ref.repeat(self.copies)
 
     def at_grid(self, t: Tensor) -> FlatRef:
-        """At the times t [M, copies·B] (`Trajectory.at_grid`); ticks the bar once per instant."""
+        """At the times t [M, copies·B] (`Trajectory.at_grid`); ticks the bar once per instant. A tiled field
+        [M, copies·B, *inner] is stored with the batch fastest (the layout `recorder.RefGrid` keeps: no
+        second copy there)."""
         if self.bar is not None:
             self.bar.update(t.shape[0])
         B = self.traj.batch_size
         ref = evaluate_grid(self.traj, t[:, :B])
-        return ref if self.copies == 1 else ref.map(lambda x: x.repeat(1, self.copies, *([1] * (x.dim() - 2))))
+        return ref if self.copies == 1 else ref.map(self._tiled)
+
+    def _tiled(self, x: Tensor) -> Tensor:
+        if x.dim() <= 2:
+            return x.repeat(1, self.copies)
+        return x.movedim(1, -1).repeat(*([1] * (x.dim() - 1)), self.copies).movedim(-1, 1)
 
 
 class ConcatTrajectory:
