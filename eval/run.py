@@ -9,8 +9,8 @@ Three modes (see docs/eval.md):
 Results go to --out (default: results/<timestamp>_<experiment> under the current directory), a folder the run
 owns (locked while it runs; a folder holding another run's files is refused). Bad input exits with status 2
 and one line saying what is allowed; Ctrl-C / SIGTERM exit 130 keeping what was finished (when2fail: the
-intensities flown). `--setting` (default "paper", the paper code's setup;
-"clean": this project's) supplies every value a flag leaves unset (`diffquad.evaluation.resolve`).
+intensities flown). `--setting` (default "paper", the paper code's setup; "clean": this project's) supplies
+every value a flag leaves unset (`diffquad.evaluation.resolve`).
 """
 
 from __future__ import annotations
@@ -56,20 +56,11 @@ BYTES_PER_ENV = 16 * 1024
 BYTES_PER_RECORDED_STEP = 3 * 29 * 4
 
 
-class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows a flag's default, except an unset one (None: the setting decides, and the help text says so)."""
-
-    def _get_help_string(self, action):
-        if action.default is None:
-            return action.help
-        return super()._get_help_string(action)
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = run_guard.OneLineParser(
         prog="eval/run.py",
         description="Evaluate robust/adaptive quadrotor controllers in the diffquad simulator.",
-        formatter_class=_HelpFormatter,
+        formatter_class=run_guard.DefaultsHelpFormatter,
     )
     p.add_argument("--controller", nargs="+", required=True, metavar="NAME",
                    help="controller name(s), or 'all' for every available controller")
@@ -142,6 +133,8 @@ def _add_output_flags(p: argparse.ArgumentParser) -> None:
                         "--compile aoti, each period as one AOTInductor graph built on first use and loaded "
                         "from $DIFFQUAD_CACHE (default ~/.cache/diffquad) by later runs (docs/benchmarks.md)")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
+    p.add_argument("--timings", action="store_true", help="print the wall time of the run's phases on stderr: "
+                   "'timing PHASE S s', imports (since the process start), setup, trials, flight, scoring, writing")
     p.add_argument("--checkpoint", default=None, metavar="FILE",
                    help="policy file of the learned controller(s) (e.g. xadap) instead of the shipped one")
 
@@ -155,31 +148,24 @@ def _registry():
 
 def resolve_controllers(parser, names: list[str]) -> list[str]:
     reg = _registry()
-    registered = list(reg.registered())
-    available = reg.available_controllers()
     if "all" in names:
+        available = reg.available_controllers()
         if not available:
             parser.error("--controller all: no controller is available")
         return available
+    # imports the named controllers only (all of them: casadi, MPC code generation, learned policies, ≈ 1 s)
+    registered, available = reg.registered(), lambda: ", ".join(reg.available_controllers())
     out = []
     for n in names:
         if n not in registered:
-            parser.error(f"unknown controller {n!r}; allowed: {', '.join(available)} (or 'all')")
-        if n not in available:
-            try:
-                reg.controller_class(n)
-            except ImportError as e:
-                parser.error(f"controller {n!r} is not available here ({e}); available: {', '.join(available)}")
+            parser.error(f"unknown controller {n!r}; allowed: {available()} (or 'all')")
+        try:
+            reg.controller_class(n)
+        except ImportError as e:
+            parser.error(f"controller {n!r} is not available here ({e}); available: {available()}")
         if n not in out:
             out.append(n)
     return out
-
-
-def check_device(parser, spec: str) -> torch.device:
-    try:
-        return run_guard.check_device(spec)
-    except run_guard.GuardError as e:
-        parser.error(str(e))
 
 
 def check_args(parser, a) -> None:
@@ -379,6 +365,7 @@ def output_dir(a, label: str) -> tuple[Path, run_guard.RunLock, bool]:
 # ---------------------------------------------------------------------- modes
 def run_normal(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
     res = harness.evaluate(factories, cfg, progress=progress, keep_recordings=a.vis or a.save_trials)
+    t0 = time.perf_counter()
     print(results.format_summary(res))
     paths = results.write_summary(out, res, extra=cfg.record())
     if a.save_trials:
@@ -388,7 +375,14 @@ def run_normal(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[
 
         paths += plots.plot_rollout(res, out)
     print(f"({res.wall_s:.1f} s)", file=sys.stderr)
+    for name, s in {**res.phases, "writing": time.perf_counter() - t0}.items():
+        _timing(a, name, s)
     return paths
+
+
+def _timing(a, name: str, seconds: float | None) -> None:
+    if a.timings and seconds is not None:  # --timings
+        print(f"timing {name} {seconds:.3f} s", file=sys.stderr)
 
 
 def run_when2fail(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
@@ -443,14 +437,19 @@ def run_delay_margin(a, factories, cfg: RunConfig, out: Path, progress: bool) ->
 
 @run_guard.cli_main("eval/run.py")
 def main(argv: list[str] | None = None) -> int:
+    started, t_main = run_guard.since_process_start(), time.perf_counter()
     parser = build_parser()
     a = parser.parse_args(argv)
+    _timing(a, "imports", started)
     check_args(parser, a)
     if a.threads is not None:
         torch.set_num_threads(a.threads)
     elif "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(1)
-    device = check_device(parser, a.device)
+    try:
+        device = run_guard.check_device(a.device)
+    except run_guard.GuardError as e:
+        parser.error(str(e))
     names = resolve_controllers(parser, a.controller)
     setting = get_setting(a.setting)
     try:
@@ -474,6 +473,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(e) if isinstance(e, run_guard.GuardError) else f"--out: {e}")
     mode = (run_worst_case if a.worst_case else run_delay_margin if a.delay_margin else run_when2fail if a.when2fail
             else run_normal)
+    _timing(a, "setup", time.perf_counter() - t_main)
     try:
         with run_guard.handle_signals():
             paths = mode(a, factories, cfg, out, progress)
@@ -490,6 +490,7 @@ def main(argv: list[str] | None = None) -> int:
                                           f"into {out}")
     print(f"results in {out}:", ", ".join(p.name for p in paths))
     print(f"total {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    _timing(a, "process", None if started is None else started + time.perf_counter() - t_main)
     lock.release()
     return 0
 

@@ -151,3 +151,24 @@ def test_subprocess_vis_run_and_bad_input(tmp_path):
     assert (out / "rollout_wind.png").stat().st_size > 10_000
     p = _run(["--controller", "geo", "--experiment", "gale"], cwd=tmp_path)
     assert p.returncode == 2 and "invalid choice" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_run_imports_only_what_it_uses_and_times_its_phases(tmp_path):
+    """Named controllers import their own modules only (not the MPC's casadi and code generation nor the
+    learned policies), a run without --vis no plotting, without --compile no compiler; --timings prints
+    every phase."""
+    code = ("import runpy, sys\n"
+            f"sys.argv = [{str(RUN)!r}, '--controller', 'geo', 'l1geo', '--experiment', 'wind', '--trajectory', "
+            f"'circle', '--num_trials', '2', '--duration', '0.3', '--no_progress', '--timings', '--out', "
+            f"{str(tmp_path / 'o')!r}]\n"
+            "try:\n    runpy.run_path(sys.argv[0], run_name='__main__')\nexcept SystemExit as e:\n"
+            "    assert e.code == 0, e.code\n"
+            "print('LOADED', sorted(m for m in ('casadi', 'classical.mpc', 'policies.xadap', 'matplotlib', "
+            "'torch._dynamo', 'torch._inductor') if m in sys.modules))\n")
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
+                       timeout=300, check=False)
+    assert p.returncode == 0, p.stderr
+    assert "LOADED []" in p.stdout, p.stdout
+    timed = [line.split()[1] for line in p.stderr.splitlines() if line.startswith("timing ")]
+    assert timed == ["imports", "setup", "trials", "flight", "scoring", "writing", "process"], p.stderr

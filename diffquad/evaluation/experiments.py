@@ -123,6 +123,9 @@ class EvalResult:
     trials: Trials
     controllers: dict[str, ControllerResult]
     wall_s: float = 0.0
+    #: wall time (s) of the run's phases: "trials" (sampling them; `evaluate` only), "flight" (every flight,
+    #: the artifact's load or build included), "scoring" (the metrics)
+    phases: dict[str, float] = field(default_factory=dict)
 
     @property
     def experiment(self) -> str:
@@ -140,8 +143,10 @@ def evaluate(controllers: Mapping[str, ControllerSpec], config: RunConfig | None
     t0 = time.perf_counter()
     controllers = check_controllers(controllers)
     trials = make_trials(_record(config, "normal", fields))
+    t1 = time.perf_counter()
     res = evaluate_trials(controllers, trials, progress, keep_recordings=keep_recordings)
     res.wall_s = time.perf_counter() - t0
+    res.phases = {"trials": t1 - t0, **res.phases}
     return res
 
 
@@ -157,6 +162,7 @@ def evaluate_trials(controllers, trials: Trials, progress, *, keep_recordings: b
     n_flights = 1 if cfg.stack else len(controllers)
     bar = _progress(progress, n_flights * steps_per_flight(cfg.duration, cfg.dt),
                     desc or f"{cfg.experiment}: {', '.join(controllers)}")
+    t0 = time.perf_counter()
     try:
         recs = fly_controllers(
             controllers, true_params=trials.true_params, reference_params=trials.reference_params,
@@ -165,8 +171,10 @@ def evaluate_trials(controllers, trials: Trials, progress, *, keep_recordings: b
             compile=cfg.compile)
     finally:
         _close_bar(bar, progress)
+    t1 = time.perf_counter()
     results = {n: score(n, r, cfg.e_max, keep_recordings) for n, r in recs.items()}
-    return EvalResult(trials=trials, controllers=results)
+    return EvalResult(trials=trials, controllers=results,
+                      phases={"flight": t1 - t0, "scoring": time.perf_counter() - t1})
 
 
 # ====================================================================== when2fail

@@ -334,7 +334,27 @@ def cli_main(prog: str):
     return wrap
 
 
+def since_process_start() -> float | None:
+    """Wall seconds since this process started (Linux: from /proc, 10-ms resolution; None elsewhere)."""
+    try:
+        start = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        return max(0.0, uptime - start / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows a flag's default, except an unset one (None: the setting decides, and the help text says so)."""
+
+    def _get_help_string(self, action):
+        if action.default is None:
+            return action.help
+        return super()._get_help_string(action)
+
+
 __all__ = ["EXIT_INTERRUPTED", "available_memory", "LOCK_NAME", "GuardError", "Interrupted", "OneLineParser", "RunLock",
            "atomic_torch_save", "atomic_write_bytes", "check", "check_device", "claim_folder", "cli_main", "deferred",
            "exit_interrupted", "folder_files", "handle_signals", "interrupt_message", "is_training_folder",
-           "probe_writable", "remove_if_empty", "requested"]
+           "probe_writable", "remove_if_empty", "requested", "since_process_start", "DefaultsHelpFormatter"]
+
