@@ -16,6 +16,7 @@ every value a flag leaves unset (`diffquad.evaluation.resolve`).
 from __future__ import annotations
 
 import argparse
+import atexit
 import os
 import re
 import sys
@@ -26,6 +27,7 @@ from pathlib import Path
 # A separate, explicit CLI: `eval/` is not a package, everything it needs is installed (`pip install -e .`).
 import torch
 
+from diffquad.control import registry
 from diffquad.core.vehicles import VEHICLES
 from diffquad.evaluation import harness, results, run_guard
 from diffquad.evaluation.config import check_float
@@ -140,27 +142,20 @@ def _add_output_flags(p: argparse.ArgumentParser) -> None:
 
 
 # ---------------------------------------------------------------------- input checks (all → parser.error)
-def _registry():
-    from diffquad.control import registry  # names come from the installed entry points
-
-    return registry
-
-
 def resolve_controllers(parser, names: list[str]) -> list[str]:
-    reg = _registry()
     if "all" in names:
-        available = reg.available_controllers()
+        available = registry.available_controllers()
         if not available:
             parser.error("--controller all: no controller is available")
         return available
     # imports the named controllers only (all of them: casadi, MPC code generation, learned policies, ≈ 1 s)
-    registered, available = reg.registered(), lambda: ", ".join(reg.available_controllers())
+    registered, available = registry.registered(), lambda: ", ".join(registry.available_controllers())
     out = []
     for n in names:
         if n not in registered:
             parser.error(f"unknown controller {n!r}; allowed: {available()} (or 'all')")
         try:
-            reg.controller_class(n)
+            registry.controller_class(n)
         except ImportError as e:
             parser.error(f"controller {n!r} is not available here ({e}); available: {available()}")
         if n not in out:
@@ -311,7 +306,7 @@ def make_factories(parser, r: RunConfig, checkpoint: str | None = None) -> tuple
     before any flight. `checkpoint` goes to the learned controllers (classes with `accepts_checkpoint`);
     without one → exit 2. Controllers, gains, constructor options, dt and device come from the record `r`. Returns the
     factories and every gain of each built controller (its gains class's fields), for the run record."""
-    reg, names = _registry(), r.controllers
+    reg, names = registry, r.controllers
     factories, used_gains = {}, {n: dict(g) for n, g in r.gains.items()}
     learned = [n for n in names if reg.info(n).accepts_checkpoint]
     if checkpoint is not None and not learned:
@@ -385,6 +380,15 @@ def _timing(a, name: str, seconds: float | None) -> None:
         print(f"timing {name} {seconds:.3f} s", file=sys.stderr)
 
 
+def exit_now(code: int) -> None:
+    """`os._exit(code)`, artifacts released, output flushed, atexit run: skips torch's teardown (≈ 0.7 s CPU)."""
+    if "diffquad.evaluation.artifact" in sys.modules:
+        sys.modules["diffquad.evaluation.artifact"]._loaded.clear()
+    for finish in (sys.stdout.flush, sys.stderr.flush, atexit._run_exitfuncs):
+        finish()
+    os._exit(code)
+
+
 def run_when2fail(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
     exp = cfg.experiment
     ok = sweep(cfg)
@@ -442,10 +446,8 @@ def main(argv: list[str] | None = None) -> int:
     a = parser.parse_args(argv)
     _timing(a, "imports", started)
     check_args(parser, a)
-    if a.threads is not None:
-        torch.set_num_threads(a.threads)
-    elif "OMP_NUM_THREADS" not in os.environ:
-        torch.set_num_threads(1)
+    if a.threads is not None or "OMP_NUM_THREADS" not in os.environ:  # default 1 (docs/benchmarks.md)
+        torch.set_num_threads(a.threads or 1)
     try:
         device = run_guard.check_device(a.device)
     except run_guard.GuardError as e:
@@ -462,9 +464,8 @@ def main(argv: list[str] | None = None) -> int:
     check_memory(parser, a, len(names), device)
     factories, used_gains = make_factories(parser, cfg, checkpoint=a.checkpoint)
     cfg = cfg.replace(gains=used_gains)
-    label = "delay_margin" if a.delay_margin else (a.experiment or "no") + ("_when2fail" if a.when2fail else "")
-    if a.worst_case:
-        label = f"{a.experiment}_worst_case"
+    label = ("delay_margin" if a.delay_margin else f"{a.experiment}_worst_case" if a.worst_case
+             else (a.experiment or "no") + ("_when2fail" if a.when2fail else ""))
     progress = not a.no_progress
     t0 = time.perf_counter()
     try:
@@ -496,4 +497,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_now(main())
