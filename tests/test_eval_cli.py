@@ -157,12 +157,10 @@ def test_a_run_imports_only_what_it_uses_and_times_its_phases(tmp_path):
     """Named controllers import their own modules only (not the MPC's casadi and code generation nor the
     learned policies), a run without --vis no plotting, without --compile no compiler; --timings prints
     every phase."""
+    argv = ["--controller", "geo", "l1geo", "--experiment", "wind", "--trajectory", "circle", "--num_trials", "2",
+            "--duration", "0.3", "--no_progress", "--timings", "--out", str(tmp_path / "o")]
     code = ("import runpy, sys\n"
-            f"sys.argv = [{str(RUN)!r}, '--controller', 'geo', 'l1geo', '--experiment', 'wind', '--trajectory', "
-            f"'circle', '--num_trials', '2', '--duration', '0.3', '--no_progress', '--timings', '--out', "
-            f"{str(tmp_path / 'o')!r}]\n"
-            "try:\n    runpy.run_path(sys.argv[0], run_name='__main__')\nexcept SystemExit as e:\n"
-            "    assert e.code == 0, e.code\n"
+            f"assert runpy.run_path({str(RUN)!r}, run_name='eval_run')['main']({argv!r}) == 0\n"
             "print('LOADED', sorted(m for m in ('casadi', 'classical.mpc', 'policies.xadap', 'matplotlib', "
             "'torch._dynamo', 'torch._inductor') if m in sys.modules))\n")
     env = dict(os.environ, OMP_NUM_THREADS="1")
