@@ -51,21 +51,26 @@ def run_once(repo: Path, setting: str, cache: Path, out: Path, extra: list[str],
     if p.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} exited {p.returncode}:\n{p.stderr[-2000:]}")
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    own = re.findall(r"^\(([\d.]+) s\)$", p.stderr, re.MULTILINE)
-    total = re.findall(r"^total ([\d.]+) s$", p.stderr, re.MULTILINE)
-    phases = dict(re.findall(r"^timing ([\w-]+) ([\d.]+) s$", p.stderr, re.MULTILINE))
     summary = json.loads((out / "summary.json").read_text())
     metrics = {n: [c[m] for m in METRICS] for n, c in summary["controllers"].items()}
-    return {"wall": wall, "cpu": cpu, "own": float(own[-1]) if own else None,
-            "total": float(total[-1]) if total else None, "phases": {k: float(v) for k, v in phases.items()},
-            "metrics": metrics, "load": os.getloadavg()[0]}
+    return {"wall": wall, "cpu": cpu, **own_timers(p.stderr), "metrics": metrics, "load": os.getloadavg()[0]}
+
+
+def own_timers(stderr: str) -> dict:
+    """The command's own timers in its stderr: `(… s)` → own, `total … s` → total (None where absent), the
+    `--timings` lines → phases."""
+    own = re.findall(r"^\(([\d.]+) s\)$", stderr, re.MULTILINE)
+    total = re.findall(r"^total ([\d.]+) s$", stderr, re.MULTILINE)
+    phases = re.findall(r"^timing ([\w-]+) ([\d.]+) s$", stderr, re.MULTILINE)
+    return {"own": float(own[-1]) if own else None, "total": float(total[-1]) if total else None,
+            "phases": {k: float(v) for k, v in phases}}
 
 
 def _row(label: str, setting: str, kind: str, r: dict) -> str:
     phases = ", ".join(f"{k} {v:.2f}" for k, v in r["phases"].items()) or "–"
-    own = "–" if r["own"] is None else f"{r['own']:.2f}"
-    return (f"| {label} | {setting} | {kind} | {r['wall']:.2f} | {r['cpu']:.2f} | {own} | "
-            f"{r['total']:.2f} | {r['load']:.1f} | {phases} |")
+    own, total = ("–" if r[k] is None else f"{r[k]:.2f}" for k in ("own", "total"))
+    return (f"| {label} | {setting} | {kind} | {r['wall']:.2f} | {r['cpu']:.2f} | {own} | {total} | "
+            f"{r['load']:.1f} | {phases} |")
 
 
 def bench(args) -> int:
@@ -102,7 +107,7 @@ def _medians(results: dict) -> None:
             print(f"{label} {setting}: warm median wall {statistics.median(r['wall'] for r in warm):.2f} s "
                   f"(of {len(warm)}: {walls}), CPU "
                   f"{statistics.median(r['cpu'] for r in warm):.2f} s, own total "
-                  f"{statistics.median(r['total'] for r in warm):.2f} s")
+                  f"{statistics.median(r['total'] or 0.0 for r in warm):.2f} s")
 
 
 def main(argv: list[str] | None = None) -> int:
