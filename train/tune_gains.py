@@ -108,6 +108,12 @@ def _add_objective_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--latency_curriculum", choices=("on", "off"), default="on" if D.latency_curriculum else "off",
                    help="robust: the latency range starts at the widest the start flies and widens while the "
                         "held-out trials are flown (docs/tuning.md); off: 0 … N from the first iteration")
+    p.add_argument("--select", choices=("auto", "on", "off"), default="auto",
+                   help="on: write the lowest-loss checkpoint that keeps the start's heading and delay margin on "
+                        "a selection set of its own stream (docs/tuning.md); off: the lowest-loss checkpoint; "
+                        "auto: on with --robust on")
+    p.add_argument("--select_trials", type=int, default=D.select_trials, metavar="N",
+                   help="selection: trials of the experiment flown by the start and every candidate checkpoint")
 
 
 def options(a: argparse.Namespace) -> TuneOptions:
@@ -120,6 +126,7 @@ def options(a: argparse.Namespace) -> TuneOptions:
         effort_weight=a.effort_weight, robust=a.robust == "on", robust_latency_steps=a.robust_latency_steps,
         robust_uncertainty=a.robust_uncertainty, robust_rotor_eff=a.robust_rotor_eff,
         latency_curriculum=a.latency_curriculum == "on", compare_trials=a.compare_trials,
+        select={"auto": None, "on": True, "off": False}[a.select], select_trials=a.select_trials,
         tune=None if a.tune is None else tuple(a.tune), out=a.out,
         compile=not a.no_compile, device=a.device, progress=not a.no_progress, tensorboard=not a.no_tensorboard)
 

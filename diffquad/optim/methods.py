@@ -121,6 +121,8 @@ class SearchResult:
     wall_s: float = 0.0
     stopped: str = "iterations"
     levels: dict | None = None
+    #: every held-out checkpoint (the start first): (iteration, z, score, level, flown), as scored last there
+    checkpoints: list[tuple[int, Tensor, Score, int, bool]] = field(default_factory=list)
 
 
 class _Adam:
@@ -216,6 +218,7 @@ class _Levels:
         self.flown_level, self.frozen, self.start_level = -1, False, 0
         self.restart: Tensor | None = None
         self.last_share: float | None = None  # the current level's share flown at the last score there
+        self.checkpoints: list[tuple[int, Tensor, Score, int, bool]] = []
 
     @property
     def level(self) -> int:
@@ -235,9 +238,19 @@ class _Levels:
             self.cur.set(self.cur.level - 1)
             s = self._score(z0)
         self.start_level = self.level
+        self._remember(0, z0, s)
         return s
 
-    def checkpoint(self, z: Tensor) -> Score:
+    def _remember(self, iteration: int, z: Tensor, s: Score) -> None:
+        flown = self.cur is None or bool(self.cur.flown(s))
+        self.checkpoints.append((iteration, z.clone(), s, self.level, flown))
+
+    def checkpoint(self, z: Tensor, iteration: int = -1) -> Score:
+        s = self._checkpoint(z)
+        self._remember(iteration, z, s)
+        return s
+
+    def _checkpoint(self, z: Tensor) -> Score:
         s = self._score(z)
         if self.cur is None:
             return s
@@ -319,7 +332,7 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
             out_of_budget = cfg.budget is not None and spent + cost >= cfg.budget
             row = {"iteration": it, "env_seconds": spent + cost, "train_loss": train_loss, **info}
             if it % cfg.eval_every == 0 or it == cfg.iterations or out_of_budget:
-                s = lv.checkpoint(method.current())
+                s = lv.checkpoint(method.current(), it)
                 row.update(heldout_loss=s.loss, heldout_rmse=s.rmse, heldout_success=s.success_rate, **lv.fields())
                 if lv.restart is not None:
                     method.reset(lv.restart)
@@ -339,7 +352,7 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
         stopped = "interrupted"
     return SearchResult(best_z=lv.best_z, best=lv.best, start=start, final_z=method.current(), history=history,
                         env_seconds=spent, heldout_env_seconds=lv.held_s, wall_s=time.perf_counter() - t_start,
-                        stopped=stopped, levels=lv.describe())
+                        stopped=stopped, levels=lv.describe(), checkpoints=lv.checkpoints)
 
 
 class _PerTrialBest:

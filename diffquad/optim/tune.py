@@ -37,6 +37,7 @@ from diffquad.control.registry import ControllerInfo
 from diffquad.evaluation.config import InputError
 from diffquad.evaluation.resolve import Overrides, RunConfig, resolve
 from diffquad.optim import compare, robust
+from diffquad.optim import select as selection
 from diffquad.optim import gains as tuning
 from diffquad.optim.methods import GRADIENT_METHODS, METHODS, SearchConfig, SearchResult, search
 from diffquad.optim.problem import Problem
@@ -81,6 +82,8 @@ class TuneOptions:
     robust_uncertainty: float = 0.1
     robust_rotor_eff: float = 0.15
     latency_curriculum: bool = True
+    select: bool | None = None
+    select_trials: int = 100
     compare_trials: int = 100
     compile: bool = True
     tune: tuple[str, ...] | None = None
@@ -158,6 +161,9 @@ def check(opts: TuneOptions) -> ControllerInfo:
     except ValueError as e:
         raise ValueError(f"grad_decay / window: {e}") from None
     robust.loss_config(opts)
+    if opts.select is not None and not isinstance(opts.select, bool):
+        raise ValueError(f"select must be True, False or None (on with the robust objective), got {opts.select!r}")
+    selection.SelectConfig(trials=opts.select_trials)
     if not isinstance(opts.compile, bool):
         raise ValueError(f"compile must be True (the compiled closed loop) or False (eager), got {opts.compile!r}")
     if isinstance(opts.compare_trials, bool) or not isinstance(opts.compare_trials, int) or opts.compare_trials < 0:
@@ -258,6 +264,7 @@ def run(opts: TuneOptions) -> dict[str, Any]:
             bar.close()
         if tb is not None:
             tb.close()
+    chosen = choose_checkpoint(opts, info, base, problem, res)
     best = tuning.gains_with(base, problem.space.to_lists(res.best_z))
     tuning.write_gains_file(paths["gains"], info, best)
     wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
@@ -266,7 +273,7 @@ def run(opts: TuneOptions) -> dict[str, Any]:
     record = make_record(opts, res, problem, source, base, best, wall_s)
     # this process's CPU seconds (wall / CPU: the share of a core it got) and the machine's load around it
     record["budget"].update(cpu_s=cpu_s, load_average={"start": load0, "end": _load()})
-    record.update(objective=robust.describe(opts, problem.heldout.dt), comparison=comparison)
+    record.update(objective=robust.describe(opts, problem.heldout.dt), selection=chosen, comparison=comparison)
     if res.levels is not None:  # the latency curriculum's levels (control periods): start, final, best's
         record["objective"]["latency_levels"] = res.levels
     write_json(paths["record"], record)
@@ -280,6 +287,35 @@ def run(opts: TuneOptions) -> dict[str, Any]:
         raise Interrupted(f"kept the best gains of {len(res.history) - 1} iterations in {paths['gains']} and the "
                           f"history in {paths['record']}")
     return record
+
+
+def selecting(opts: TuneOptions) -> bool:
+    """Whether the run chooses its written checkpoint by `diffquad.optim.select` (default: with the robust
+    objective)."""
+    return opts.robust if opts.select is None else opts.select
+
+
+def choose_checkpoint(opts: TuneOptions, info: ControllerInfo, base: Gains, problem: Problem,
+                      res: SearchResult) -> dict[str, Any] | None:
+    """With selection on (`selecting`), replace `res.best_z` / `res.best` by the checkpoint
+    `diffquad.optim.select` chooses among those after the start that fly the level the loss-best flies;
+    returns the selection's record (None: off, interrupted, or no such checkpoint)."""
+    if not selecting(opts) or res.stopped == "interrupted" or not res.checkpoints:
+        return None
+    top = max((flown, lvl) for _, _, _, lvl, flown in res.checkpoints)
+    cands = [c for c in res.checkpoints if c[0] > 0 and (c[4], c[3]) == top]
+    if not cands:
+        return None
+    rec = selection.select(info, base.to_dict(), [tuning.gains_with(base, problem.space.to_lists(c[1])).to_dict()
+                                                  for c in cands],
+                           [c[2].loss for c in cands], setting=opts.run.setting, experiment=opts.experiment,
+                           trajectory=opts.trajectory, seed=opts.seed, duration=opts.heldout_duration,
+                           cfg=selection.SelectConfig(trials=opts.select_trials), device=opts.device)
+    it, z, s, lvl, _ = cands[rec["index"]]
+    loss_best = next((c[0] for c in res.checkpoints if torch.equal(c[1], res.best_z)), None)
+    rec.update(iteration=it, level=lvl, loss_best_iteration=loss_best, iterations=[c[0] for c in cands])
+    res.best_z, res.best = z.clone(), s
+    return rec
 
 
 def _load() -> list[float] | None:
@@ -311,6 +347,10 @@ def make_record(opts: TuneOptions, res: SearchResult, problem: Problem, source: 
                    "heldout_env_seconds": res.heldout_env_seconds, "wall_s": wall_s,
                    "mean_backward_factor": (sum(factors) / len(factors)) if factors else None},
         "history": clean_rows(res.history),
+        # every held-out checkpoint's tuned gains, level and score (the start first), for a later look
+        "checkpoints": [{"iteration": it, "level": lvl, "flown": flown, "heldout_loss": s.loss,
+                         "heldout_rmse": s.rmse, "gains": problem.space.to_lists(z)}
+                        for it, z, s, lvl, flown in res.checkpoints],
     }
 
 
