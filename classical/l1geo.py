@@ -215,6 +215,12 @@ L1_BANDWIDTHS = ("w_thrust", "w_moment1", "w_moment2")
 #: chosen on the tuner's validation stream among 10, 50 and 1000 rad/s (docs/tuning.md, "Other controllers");
 #: a start above it (the `paper` set's 500 rad/s) is tuned from its edge; 1 rad/s is far below every loop.
 BANDWIDTH_TRANSFORM = Log(1.0, 50.0)
+#: the moment filters (body x, y, z): roll and pitch within 1–50 rad/s as above, yaw within 1–500 rad/s (so
+#: the `paper` set's 500 rad/s is kept as the start): the yaw filter does not set the delay margin (the
+#: tuned roll/pitch filters with the yaw filters at 50 or at 500 rad/s: 0.03 s on all five trajectories) and
+#: the fast one cancels the `torque` experiment's yaw moment (heading error 2.74° → 2.18°, 30 trials), measured on the
+#: tuner's validation stream (docs/tuning.md, "Other controllers")
+MOMENT_BANDWIDTH_TRANSFORM = Log(1.0, (50.0, 50.0, 500.0))
 
 
 @dataclass(eq=False)
@@ -250,7 +256,8 @@ class L1GeoController(GeoController):
     #: geo's feedback gains, the predictor's Hurwitz poles (1/s) and the low-pass bandwidths (rad/s): with the
     #: predictor on the commanded wrench the bandwidths set the delay margin (500 rad/s: none; 10 rad/s: 0.05 s)
     tuned_gains: ClassVar[tuple[str, ...]] = (*GEO_TUNED, "as_v", "as_w", *L1_BANDWIDTHS)
-    gain_transforms: ClassVar[dict[str, Log]] = {n: BANDWIDTH_TRANSFORM for n in L1_BANDWIDTHS}
+    gain_transforms: ClassVar[dict[str, Log]] = {"w_thrust": BANDWIDTH_TRANSFORM, "w_moment1": MOMENT_BANDWIDTH_TRANSFORM,
+                                                 "w_moment2": MOMENT_BANDWIDTH_TRANSFORM}
 
     def __init__(self, gains: L1GeoGains | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  measured_input: bool = True, **options) -> None:

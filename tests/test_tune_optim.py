@@ -64,12 +64,21 @@ def test_tuned_gain_lists():
     assert tuning.gain_space("geo-a").dim == 20
     assert tuning.gain_space("l1geo").dim == 25  # geo's 12, as_v, as_w and the bandwidths (1 + 3 + 3)
     bw = tuning.transform("l1geo", "w_moment1")
-    assert isinstance(bw, Log) and (bw.lo, bw.hi) == (1.0, 50.0)
-    # the paper set's 500 rad/s lies outside the box: the search starts from its edge
+    assert isinstance(bw, Log) and (bw.lo, bw.hi) == (1.0, (50.0, 50.0, 500.0))  # roll, pitch; yaw
+    assert (tuning.transform("l1geo", "w_thrust").lo, tuning.transform("l1geo", "w_thrust").hi) == (1.0, 50.0)
+    # the paper set's 500 rad/s lies outside the roll/pitch box: the search starts from its edge (yaw: 500)
     space = tuning.gain_space("l1geo")
     paper = tuning.parse_gains("l1geo", tuning.check_controller("l1geo").gain_set("paper"))
     z0 = space.encode({n: getattr(paper, n) for n in space.names})
-    assert space.to_lists(z0)["w_moment2"] == pytest.approx([50.0] * 3)
+    assert space.to_lists(z0)["w_moment2"] == pytest.approx([50.0, 50.0, 500.0])
+    assert space.to_lists(z0)["w_thrust"] == pytest.approx(50.0)
+    low = space.to_lists(space.project(z0 - 100.0))
+    assert low["w_moment1"] == pytest.approx([1.0] * 3)
+    assert [r["hi"] for r in space.describe() if r["name"] == "w_moment1"] == [[50.0, 50.0, 500.0]]
+    with pytest.raises(ValueError, match="0 ≤ lo < hi"):
+        Log(1.0, (50.0, 0.5))
+    with pytest.raises(ValueError, match="3 upper bounds got 2"):
+        Log(1.0, (5.0, 5.0, 5.0)).project(torch.zeros(2))
     assert tuning.gain_space("indi-a").dim == 16
     with pytest.raises(ValueError, match="cannot tune \\['nope'\\]"):
         tuning.tuned_names("geo", ["kx", "nope"])

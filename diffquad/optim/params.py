@@ -33,14 +33,16 @@ from torch import Tensor
 
 @dataclass(frozen=True)
 class Log:
-    """x = exp(z) for x > 0; lo ≤ x ≤ hi kept by projection (lo ≥ 0, hi may be inf)."""
+    """x = exp(z) for x > 0; lo ≤ x ≤ hi kept by projection (lo ≥ 0, hi may be inf). `hi` may be a tuple,
+    one upper bound per component of the parameter (e.g. per body axis)."""
 
     lo: float = 0.0
-    hi: float = math.inf
+    hi: float | tuple[float, ...] = math.inf
     name = "log"
 
     def __post_init__(self) -> None:
-        if not (self.lo >= 0 and self.hi > self.lo):
+        his = self.hi if isinstance(self.hi, tuple) else (self.hi,)
+        if not (his and self.lo >= 0 and all(h > self.lo for h in his)):
             raise ValueError(f"Log bounds need 0 ≤ lo < hi, got ({self.lo}, {self.hi})")
 
     def forward(self, z: Tensor) -> Tensor:
@@ -53,8 +55,13 @@ class Log:
 
     def project(self, z: Tensor) -> Tensor:
         lo = -math.inf if self.lo == 0 else math.log(self.lo)
-        hi = math.inf if math.isinf(self.hi) else math.log(self.hi)
-        return z.clamp(lo, hi)
+        if not isinstance(self.hi, tuple):
+            return z.clamp(lo, math.inf if math.isinf(self.hi) else math.log(self.hi))
+        if z.shape[-1] != len(self.hi):
+            raise ValueError(f"a Log with {len(self.hi)} upper bounds got {z.shape[-1]} components")
+        hi = torch.tensor([math.log(h) if math.isfinite(h) else math.inf for h in self.hi], dtype=z.dtype,
+                          device=z.device)
+        return torch.minimum(z.clamp_min(lo), hi)
 
 
 @dataclass(frozen=True)
@@ -235,8 +242,9 @@ class ParamSpace:
         rows = []
         for p in self.params:
             t = p.transform
-            rows.append({"name": p.name, "shape": list(p.shape), "transform": t.name,
-                         "lo": t.lo if math.isfinite(t.lo) else None, "hi": t.hi if math.isfinite(t.hi) else None})
+            fin = lambda v: v if math.isfinite(v) else None  # noqa: E731
+            rows.append({"name": p.name, "shape": list(p.shape), "transform": t.name, "lo": fin(t.lo),
+                         "hi": [fin(h) for h in t.hi] if isinstance(t.hi, tuple) else fin(t.hi)})
         return rows
 
 
