@@ -20,8 +20,9 @@ from diffquad.optim.select import SelectConfig, checks, choose, selection_seed
 from diffquad.optim.streams import stream_seed
 from diffquad.optim.tune import TuneOptions, run
 
-TINY = dict(batch=2, horizon=0.5, heldout_trials=2, heldout_duration=0.5, trajectory="circle", compile=False,
-            iterations=2, eval_every=1, compare_trials=0, progress=False, tensorboard=False)
+TINY = {"batch": 2, "horizon": 0.5, "heldout_trials": 2, "heldout_duration": 0.5, "trajectory": "circle",
+        "compile": False, "iterations": 2, "eval_every": 1, "compare_trials": 0, "progress": False,
+        "tensorboard": False}
 
 
 def _report(heading: dict, margins: dict, success: dict | None = None) -> dict:

@@ -242,10 +242,13 @@ class ParamSpace:
         rows = []
         for p in self.params:
             t = p.transform
-            fin = lambda v: v if math.isfinite(v) else None  # noqa: E731
-            rows.append({"name": p.name, "shape": list(p.shape), "transform": t.name, "lo": fin(t.lo),
-                         "hi": [fin(h) for h in t.hi] if isinstance(t.hi, tuple) else fin(t.hi)})
+            rows.append({"name": p.name, "shape": list(p.shape), "transform": t.name, "lo": _finite(t.lo),
+                         "hi": [_finite(h) for h in t.hi] if isinstance(t.hi, tuple) else _finite(t.hi)})
         return rows
+
+
+def _finite(v: float) -> float | None:
+    return v if math.isfinite(v) else None
 
 
 __all__ = ["Affine", "Ball", "Log", "Logit", "Param", "ParamSpace", "Transform"]

@@ -37,8 +37,8 @@ from diffquad.control.registry import ControllerInfo
 from diffquad.evaluation.config import InputError
 from diffquad.evaluation.resolve import Overrides, RunConfig, resolve
 from diffquad.optim import compare, robust
-from diffquad.optim import select as selection
 from diffquad.optim import gains as tuning
+from diffquad.optim import select as selection
 from diffquad.optim.methods import GRADIENT_METHODS, METHODS, SearchConfig, SearchResult, search
 from diffquad.optim.problem import Problem
 from diffquad.optim.report import TensorBoardLog, clean_rows, plot_history, write_json
