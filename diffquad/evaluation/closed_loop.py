@@ -20,7 +20,7 @@ from diffquad.core.params import QuadParams
 from diffquad.core.rotation import yaw_from_quat
 from diffquad.core.sim import QuadSim
 from diffquad.core.state import QuadState
-from diffquad.evaluation import artifact, period_graph, recorder, slots
+from diffquad.evaluation import artifact, period_autograd, period_graph, recorder, slots
 
 
 @dataclass
@@ -84,11 +84,14 @@ def fly(
     allocation and the simulator's step, its substeps and latency buffer included) as one AOTInductor graph,
     built on first use and loaded from the on-disk cache by later processes (`diffquad.evaluation.artifact`;
     the simulator's own `compile` is then not used; no autograd: no tensor of the flight may require grad);
-    where the period cannot be captured it warns once and flies eagerly. False: the eager reference loop.
+    where the period cannot be captured it warns once and flies eagerly. "graph": every period after the
+    first as one `torch.compile` graph of the same exported period, with autograd (`diffquad.evaluation.
+    period_autograd`: one fused forward and one fused backward per period; gradients flow to every tensor of
+    the flight that requires grad; compiled once per process and key). False: the eager reference loop.
     """
-    if compile == "aoti":
-        return _fly_artifact(sim, controller, trajectory, reference, duration, record, sensor_noise,
-                             sensor_generator)
+    if compile in ("aoti", "graph"):
+        return _fly_periods(sim, controller, trajectory, reference, duration, record, sensor_noise,
+                            sensor_generator, compile)
     _prepare(controller, reference, trajectory)
     alloc = Allocator(reference)
     n = int(round(duration / sim.dt))
@@ -120,15 +123,17 @@ def _prepare(controller: Controller, reference: QuadParams, trajectory) -> None:
         controller.set_trajectory(getattr(trajectory, "traj", trajectory))
 
 
-def _fly_artifact(sim: QuadSim, controller: Controller, trajectory, reference: QuadParams, duration: float,
-                  record: bool, sensor_noise: SensorNoise | None, sensor_generator) -> Recording:
-    """`fly` with compile="aoti": the first period eager (recording its random draws), the others through the
-    cached artifact's `Runner` (or eagerly where there is none). The reference is evaluated for many periods
-    per call and the recording kept in the graph's layout (`diffquad.evaluation.recorder`)."""
+def _fly_periods(sim: QuadSim, controller: Controller, trajectory, reference: QuadParams, duration: float,
+                 record: bool, sensor_noise: SensorNoise | None, sensor_generator, how: str) -> Recording:
+    """`fly` with compile="aoti" or "graph": the first period eager (recording its random draws), the others
+    through the cached artifact's or the compiled period's `Runner` (or eagerly where there is none). The
+    reference is evaluated for many periods per call and the recording kept in the graph's layout
+    (`diffquad.evaluation.recorder`)."""
     _prepare(controller, reference, trajectory)
     alloc = Allocator(reference)
     n = int(round(duration / sim.dt))
-    refs = recorder.RefGrid(trajectory, sim, n, artifact.scalarizes(sim.batch_size),
+    module = artifact if how == "aoti" else period_autograd
+    refs = recorder.RefGrid(trajectory, sim, n, module.scalarizes(sim.batch_size),
                             keep=("pos", "yaw") if record else ())
     rec = recorder.BatchMajorSeries(record)
     roots = period_graph.roots_of(sim, controller, alloc, None, sensor_noise, sensor_generator)
@@ -140,13 +145,15 @@ def _fly_artifact(sim: QuadSim, controller: Controller, trajectory, reference: Q
             rec.sample(sim)
             roots["ref"] = ref
             if k == 1:
-                runner = artifact.period_runner(roots, specs, _kind(controller))
+                runner = module.period_runner(roots, specs, _kind(controller))
+            cmd = None
             if runner is not None:
-                cmd = runner.period(ref)
-            elif k == 0:
+                cmd = runner.period(ref) if k > 1 or how == "aoti" else _first_call(runner, ref, controller)
+                runner = runner if cmd is not None else None
+            if cmd is None and k == 0:
                 with period_graph.record_draws(period_graph.generator_paths(roots, slots.walk(roots)), specs):
                     cmd = period_graph.one_period(roots)
-            else:
+            elif cmd is None:
                 cmd = period_graph.one_period(roots)
             rec.keep("command", cmd)
             rec.keep("wind", sim.wind)
@@ -158,6 +165,19 @@ def _fly_artifact(sim: QuadSim, controller: Controller, trajectory, reference: Q
     else:
         series["pos_des"], series["yaw_des"] = last.pos.unsqueeze(0), last.yaw.unsqueeze(0)
     return _recording(series, sim, controller)
+
+
+def _first_call(runner, ref, controller) -> Tensor | None:
+    """The first period through a `torch.compile`d runner (where it compiles), or None where compiling
+    fails (warned once per controller kind: the flight goes on eagerly)."""
+    try:
+        return runner.period(ref)
+    except Exception as e:  # noqa: BLE001 - a compile failure; a genuine error reappears in eager
+        first = (str(e).strip().splitlines() or [""])[0][:300]
+        warnings.warn(f"torch.compile of the period of {_kind(controller)} failed ({type(e).__name__}: "
+                      f"{first}); flying it eagerly", RuntimeWarning, stacklevel=4)
+        period_autograd._failed.add(_kind(controller))
+        return None
 
 
 class _Series:

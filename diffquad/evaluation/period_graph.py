@@ -196,15 +196,17 @@ class _Period(torch.nn.Module):
         return self.fn(*flat)
 
 
-def trace(roots: dict, specs: list, scalarize: bool = False):
+def trace(roots: dict, specs: list, scalarize: bool = False, grad: bool = False):
     """Export one period of `roots` (after an eager one has run: lazy set-up done, `specs` recorded) →
     (`torch.export.ExportedProgram`, `Layout`, example inputs). The objects are left as they were.
+    grad: tensors of the flight may require grad (the graph is traced on detached copies; its ATen ops are
+    differentiated where it runs, e.g. through `torch.compile`); otherwise such a tensor is refused.
     scalarize: export it once more as `diffquad.evaluation.scalarize.scalarized` runs it, on per-env
     components (the form inductor's CPU loops vectorise along the batch; for batches above
     `scalarize.MIN_BATCH`, where no other dimension has the batch's size)."""
     sim = roots["sim"]
     before = sl.walk(roots)
-    if any(t.requires_grad for t in before.tensors):
+    if not grad and any(t.requires_grad for t in before.tensors):
         raise NotCapturable("a tensor of the flight requires grad (the exported period has no autograd)")
     ref_inputs = [u for p, u in zip(before.paths, before.index) if p[0] == "ref"]
     got = {}
@@ -223,7 +225,7 @@ def trace(roots: dict, specs: list, scalarize: bool = False):
 
     # the example draws are zeros: drawing them would advance the flight's generators
     how, B = ("batch" if scalarize else "row"), sim.batch_size
-    example = [arrange(t, B, how) for t in before.tensors] + [
+    example = [arrange(t.detach(), B, how) for t in before.tensors] + [
         arrange(torch.zeros(size, dtype=_dtype(dtype), device=sim.device), B, how) for _, _, size, dtype in specs]
     try:
         ep = torch.export.export(_Period(fn), tuple(example), strict=False)

@@ -41,6 +41,7 @@ from torch import Tensor
 from diffquad.control.controller import Controller
 from diffquad.core.disturbance import Disturbances
 from diffquad.core.sim import QuadSim
+from diffquad.evaluation import period_autograd
 from diffquad.evaluation.closed_loop import Recording, fly
 from diffquad.evaluation.harness import E_MAX, Trials
 from diffquad.evaluation.stacking import make_sim
@@ -197,17 +198,34 @@ def max_errors(rec: Recording) -> Tensor:
     return torch.where(rec.diverged | ~torch.isfinite(e), torch.full_like(e, math.inf), e)
 
 
-def fly_flight(flight: Flight, grad: GradConfig | None = None, compile: bool = False) -> Recording:
+def fly_flight(flight: Flight, grad: GradConfig | None = None, compile: bool | str = False) -> Recording:
     """Fly `flight` (differentiably when grad mode is on; `grad` shapes the state gradient). `compile`: the
-    compiled closed loop (`QuadSim(compile=True)` and `fly(..., compile=True)`: the same flight to float32
-    round-off, one compile per batch size, grad mode and term set); default the eager reference loop."""
-    sim = flight_sim(flight, grad, compile)
+    compiled closed loop, the same flight to float32 round-off: True picks the whole period as one graph
+    with autograd (`fly(..., compile="graph")`: one fused forward and backward kernel per period, compiled
+    once per process and key) for a batch of `period_autograd.MIN_BATCH` envs or more without gradient
+    shaping (`GradConfig()`), and otherwise the per-period compiled loop (`QuadSim(compile=True)` and
+    `fly(..., compile=True)`); "graph" or "loop" choose one; default False, the eager reference loop."""
+    how = _compiled_path(flight, grad, compile)
+    sim = flight_sim(flight, grad, how is True)
     return fly(sim, flight.controller, flight.trials.trajectory, flight.trials.reference_params, flight.horizon,
-               compile=compile)
+               compile=how)
+
+
+def _compiled_path(flight: Flight, grad: GradConfig | None, compile: bool | str) -> bool | str:
+    """`fly`'s `compile` for `fly_flight`'s (see there)."""
+    if compile not in (False, True, "graph", "loop"):
+        raise ValueError(f"compile must be False, True, 'graph' or 'loop', got {compile!r}")
+    if compile is True:
+        shaped = grad is not None and (grad.decay != 1.0 or grad.window is not None)
+        whole = not shaped and flight.trials.num_trials >= period_autograd.MIN_BATCH
+        return "graph" if whole else True
+    if compile == "graph" and grad is not None and (grad.decay != 1.0 or grad.window is not None):
+        raise ValueError("compile='graph' flies without gradient shaping: use GradConfig() or compile='loop'")
+    return True if compile == "loop" else compile
 
 
 def flight_loss(flight: Flight, cfg: LossConfig | None = None, grad: GradConfig | None = None,
-                compile: bool = False) -> tuple[Tensor, Recording]:
+                compile: bool | str = False) -> tuple[Tensor, Recording]:
     """The batch loss (scalar tensor, m²) of one flight (default `LossConfig()`) and its recording."""
     rec = fly_flight(flight, grad, compile)
     return env_losses(rec, flight.trials.reference_params, cfg or LossConfig()).mean(), rec

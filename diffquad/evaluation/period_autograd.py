@@ -1,0 +1,159 @@
+"""The closed loop's whole period as one `torch.compile` graph with autograd: the compiled path of flights
+whose gradients are wanted (gain tuning, the worst-case search).
+
+`fly(..., compile="graph")` flies its first period eagerly, then asks `period_runner` for a `Runner` of the
+rest: the period of `diffquad.evaluation.period_graph` (sensors, controller, allocation and the simulator's
+step with its substeps, disturbances and latency ring) exported with `torch.export` on detached copies of
+the flight's tensors, rewritten on per-env components for batches of `MIN_BATCH` envs or more
+(`diffquad.evaluation.scalarize`: loops vectorised along the batch), and compiled by `torch.compile`
+(inductor): AOT autograd differentiates the exported ATen graph, so each period is one fused forward kernel
+and one fused backward kernel, and the gains (or any tensor of the flight that requires grad) get their
+gradients through the chain of periods. The draws are made eagerly from the flight's generators as in the
+eager loop (`period_graph.draw`).
+
+One export and one compile per process for each key (`artifact.key_parts`: the objects' structure, every
+tensor's shape, strides, dtype and whether it requires grad, the draws); later flights with the same key
+reuse it. Inductor's FX graph and AOT autograd caches keep the generated code across processes; the export
+and dynamo's trace are redone in every new process. What cannot be captured warns once per controller kind
+and process and flies eagerly (`fly` then uses the per-period compiled loop, `compile=True`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+from pathlib import Path
+
+import torch
+
+from diffquad.evaluation import artifact
+from diffquad.evaluation import period_graph as pg
+
+#: the smallest batch whose period is rewritten on components (smaller batches: the graph as exported; a
+#: batch dimension is told from the others by its size, so it must not equal any other dimension: state
+#: 17, rotors 4, latency ring, schedules)
+MIN_BATCH = 64
+
+#: what compiles the period's flat module (a `torch.compile` backend's signature: (gm, example inputs) →
+#: callable); None: inductor (`torch._inductor.compile_fx.compile_fx`)
+COMPILER = None
+_compiled: dict[str, tuple[pg.Layout, object]] = {}  # key → (layout, compiled period)
+_failed: set[str] = set()  # controller kinds whose period could not be compiled (warned once each)
+
+
+def scalarizes(batch: int) -> bool:
+    return batch >= MIN_BATCH
+
+
+def graph_dir() -> Path:
+    """`$DIFFQUAD_CACHE/graph` (default `~/.cache/diffquad/graph`): the exported periods."""
+    return artifact.cache_dir().parent / "graph"
+
+
+def period_module(roots: dict, specs: list, key: str, parts: dict) -> tuple[torch.fx.GraphModule, pg.Layout]:
+    """(flat module, Layout) of the flight's period: loaded from `graph_dir()` where an earlier process saved
+    this key's, else traced (`period_graph.trace`, on components where `parts` says so), saved and loaded
+    back (so every process compiles the same module, and inductor's caches find it). The module is saved
+    pickled (its code and constants): `torch.export.load` of a period's program takes about a minute."""
+    d = graph_dir()
+    pkg, meta = d / f"{key}.gm", d / f"{key}.json"
+    if not (pkg.is_file() and meta.is_file() and _meta_key(meta) == json.loads(json.dumps(parts, default=str))):
+        ep, layout, _ = pg.trace(roots, specs, scalarize=parts["scalarized"], grad=True)
+        d.mkdir(parents=True, exist_ok=True)
+        tmp = d / f".{key}.{os.getpid()}"
+        torch.save(flat_module(ep), str(tmp) + ".gm")
+        lay = layout.to_json()
+        lay["draws"] = [[f, artifact._json_path(p), list(s), dt] for f, p, s, dt in layout.draws]
+        Path(str(tmp) + ".json").write_text(json.dumps({"layout": lay, "key": parts}, default=str))
+        os.replace(str(tmp) + ".gm", pkg)  # the module first: a json without its module is never read
+        os.replace(str(tmp) + ".json", meta)
+    info = json.loads(meta.read_text())
+    return torch.load(str(pkg), weights_only=False), artifact._layout_from(info["layout"])
+
+
+def _meta_key(meta: Path):
+    try:
+        return json.loads(meta.read_text()).get("key")
+    except (OSError, ValueError):
+        return None
+
+
+def flat_module(ep) -> torch.fx.GraphModule:
+    """The exported program as a GraphModule of its flat inputs returning the tuple of its flat outputs (the
+    form inductor's `compile_fx` takes), export's input guards dropped (the key fixes the inputs)."""
+    gm = ep.module()
+    for n in list(gm.graph.nodes):
+        if n.op == "call_module" and n.target == "_guards_fn":
+            gm.graph.erase_node(n)
+    gm.graph._codegen = torch.fx.graph.CodeGen()
+    out = next(n for n in gm.graph.nodes if n.op == "output")
+    vals = out.args[0]
+    out.args = (tuple(vals) if isinstance(vals, (list, tuple)) else (vals,),)
+    gm.graph.eliminate_dead_code()
+    gm.graph._tracer_cls, gm.graph._tracer_extras = None, {}  # export's tracer: not rebuilt by unpickling
+    return torch.fx.GraphModule(gm, gm.graph)  # only the attributes the graph reads (picklable: a cache key)
+
+
+class _Compiled:
+    """The flat module compiled by inductor (with AOT autograd) on its first call's inputs, whose
+    requires_grad decide which gradients the backward computes; later calls must match them."""
+
+    def __init__(self, gm: torch.fx.GraphModule) -> None:
+        self.gm, self.fn, self.grads = gm, None, None
+
+    def __call__(self, inputs: list):
+        grads = tuple(t.requires_grad for t in inputs)
+        if self.fn is None or grads != self.grads:
+            self.fn, self.grads = _compile(self.gm, list(inputs)), grads
+        return self.fn(*inputs)
+
+
+def _compile(gm: torch.fx.GraphModule, inputs: list):
+    """`COMPILER(gm, inputs)` inside a tracing context with a shape environment, as dynamo calls its backend
+    (without one inductor's FX graph cache and AOT autograd's cache are bypassed: every process would compile
+    the graph again)."""
+    from torch._guards import TracingContext, tracing
+    from torch._subclasses.fake_tensor import FakeTensorMode
+    from torch.fx.experimental.symbolic_shapes import ShapeEnv
+
+    mode = FakeTensorMode(shape_env=ShapeEnv(), allow_non_fake_inputs=True)  # the graph's small constants
+    fake = [mode.from_tensor(t, static_shapes=True) for t in inputs]
+    with tracing(TracingContext(mode)):
+        return (COMPILER or _inductor())(gm, fake)
+
+
+def _inductor():
+    from torch._inductor.compile_fx import compile_fx
+
+    return compile_fx
+
+
+def compiled_period(roots: dict, specs: list) -> tuple[pg.Layout, object]:
+    """(layout, compiled period: a function of the list of inputs) of the flight `roots` (after one eager
+    period recorded `specs`), from this process's cache where an earlier flight had the same key."""
+    parts = artifact.key_parts(roots, specs)
+    parts["scalarized"] = scalarizes(roots["sim"].batch_size)
+    parts["autograd"] = True
+    parts["grad_mode"] = torch.is_grad_enabled()
+    key = artifact.key_of(parts)
+    if key not in _compiled:
+        gm, layout = period_module(roots, specs, key, parts)
+        _compiled[key] = (layout, _Compiled(gm))
+    return _compiled[key]
+
+
+def period_runner(roots: dict, specs: list, kind: str) -> pg.Runner | None:
+    """A `Runner` of the flight's later periods through the compiled period, or None where the period
+    cannot be captured (a warning, once per `kind` and process)."""
+    if kind in _failed:
+        return None
+    try:
+        layout, fn = compiled_period(roots, specs)
+        return pg.Runner(roots, layout, fn)
+    except Exception as e:  # noqa: BLE001 - not capturable, ...: the caller flies eagerly
+        first = (str(e).strip().splitlines() or [""])[0][:300]
+        warnings.warn(f"the compiled period of {kind} is not available ({type(e).__name__}: {first}); "
+                      "flying it eagerly", RuntimeWarning, stacklevel=3)
+        _failed.add(kind)
+        return None
