@@ -88,7 +88,7 @@ def test_the_exported_period_is_loaded_from_disk_by_a_later_process(aot_eager, m
     assert torch.equal(g, _FLOWN["graph"][1])
 
 
-@pytest.mark.skipif(os.environ.get("DIFFQUAD_TEST_GRAPH") != "1", reason="set DIFFQUAD_TEST_GRAPH=1 (minutes)")
+@pytest.mark.skipif(os.environ.get("DIFFQUAD_TEST_GRAPH") != "1", reason="DIFFQUAD_TEST_GRAPH=1 (minutes)")
 def test_component_wise_inductor_graph_matches_eager(monkeypatch, tmp_path):
     monkeypatch.setenv("DIFFQUAD_CACHE", str(tmp_path))
     B = period_autograd.MIN_BATCH

@@ -85,7 +85,7 @@ def fly(
     built on first use and loaded from the on-disk cache by later processes (`diffquad.evaluation.artifact`;
     the simulator's own `compile` is then not used; no autograd: no tensor of the flight may require grad);
     where the period cannot be captured it warns once and flies eagerly. "graph": every period after the
-    first as one `torch.compile` graph of the same exported period, with autograd (`diffquad.evaluation.
+    first as one inductor graph of the same exported period, with autograd (`diffquad.evaluation.
     period_autograd`: one fused forward and one fused backward per period; gradients flow to every tensor of
     the flight that requires grad; compiled once per process and key). False: the eager reference loop.
     """

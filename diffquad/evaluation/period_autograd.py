@@ -1,21 +1,23 @@
-"""The closed loop's whole period as one `torch.compile` graph with autograd: the compiled path of flights
-whose gradients are wanted (gain tuning, the worst-case search).
+"""The closed loop's whole period as one inductor graph with autograd: the compiled path of flights
+whose gradients are wanted (gain tuning; `diffquad.optim.rollout.fly_flight`).
 
 `fly(..., compile="graph")` flies its first period eagerly, then asks `period_runner` for a `Runner` of the
 rest: the period of `diffquad.evaluation.period_graph` (sensors, controller, allocation and the simulator's
 step with its substeps, disturbances and latency ring) exported with `torch.export` on detached copies of
 the flight's tensors, rewritten on per-env components for batches of `MIN_BATCH` envs or more
-(`diffquad.evaluation.scalarize`: loops vectorised along the batch), and compiled by `torch.compile`
-(inductor): AOT autograd differentiates the exported ATen graph, so each period is one fused forward kernel
-and one fused backward kernel, and the gains (or any tensor of the flight that requires grad) get their
+(`diffquad.evaluation.scalarize`: loops vectorised along the batch), and compiled by inductor with AOT
+autograd, which differentiates the exported ATen graph: each period is one forward call of a few fused loops
+and one such backward call, and the gains (or any tensor of the flight that requires grad) get their
 gradients through the chain of periods. The draws are made eagerly from the flight's generators as in the
 eager loop (`period_graph.draw`).
 
-One export and one compile per process for each key (`artifact.key_parts`: the objects' structure, every
-tensor's shape, strides, dtype and whether it requires grad, the draws); later flights with the same key
-reuse it. Inductor's FX graph and AOT autograd caches keep the generated code across processes; the export
-and dynamo's trace are redone in every new process. What cannot be captured warns once per controller kind
-and process and flies eagerly (`fly` then uses the per-period compiled loop, `compile=True`).
+One compile per process for each key (`artifact.key_parts`: the objects' structure, every tensor's shape,
+strides, dtype and whether it requires grad, the draws, the grad mode); later flights with the same key reuse
+it. The exported period is saved pickled under `$DIFFQUAD_CACHE/graph/<key>.gm` (with `<key>.json`: its
+layout and key), so a later process skips the export; it is compiled by inductor's `compile_fx` directly
+(no dynamo trace) inside a tracing context with a shape environment, so inductor's FX graph cache and AOT
+autograd's cache give a later process the generated forward and backward without compiling. What cannot be
+captured or compiled warns once per controller kind and process and flies eagerly.
 """
 
 from __future__ import annotations
@@ -58,7 +60,8 @@ def period_module(roots: dict, specs: list, key: str, parts: dict) -> tuple[torc
     pickled (its code and constants): `torch.export.load` of a period's program takes about a minute."""
     d = graph_dir()
     pkg, meta = d / f"{key}.gm", d / f"{key}.json"
-    if not (pkg.is_file() and meta.is_file() and _meta_key(meta) == json.loads(json.dumps(parts, default=str))):
+    want = json.loads(json.dumps(parts, default=str))
+    if not (pkg.is_file() and meta.is_file() and _meta_key(meta) == want):
         ep, layout, _ = pg.trace(roots, specs, scalarize=parts["scalarized"], grad=True)
         d.mkdir(parents=True, exist_ok=True)
         tmp = d / f".{key}.{os.getpid()}"
