@@ -15,8 +15,10 @@ quiet = lambda *a: None
 
 
 def test_a_short_apg_run_raises_the_validation_return():
-    """12 windows of 64 envs (xadap's APG task and default settings, fixed seeds) raise the deterministic return
-    of the validation stream's flights well above the starting policy's."""
+    """12 windows of 64 envs (xadap's APG task and default APG settings with the 128 × 128 networks and T/W 2-5 of
+    the previous default, fixed seeds) raise the deterministic return of the validation stream's flights well
+    above the starting policy's. (The default 64-wide net learns more slowly: 64.8 -> 69.6 in these 12 windows;
+    docs/benchmarks.md, "Why this size".)"""
     from diffquad.envs.task import QuadTask
     from policies.xadap.apg_training import (
         APG_DEFAULTS,
@@ -30,7 +32,8 @@ def test_a_short_apg_run_raises_the_validation_return():
     from policies.xadap.training import TrainConfig
 
     torch.manual_seed(0)
-    cfg = TrainConfig(num_envs=64, seed=2, compile_sim=False)  # the default recipe: ΔΩ observed, penalty 1
+    cfg = TrainConfig(num_envs=64, seed=2, compile_sim=False, head_hidden=(128, 128), state_hidden=(128, 128),
+                      thrust_to_weight=(2.0, 5.0))  # ΔΩ observed, penalty 1: the default recipe
     _, actor, critic = _networks(cfg)
     task = QuadTask(training_task_config(cfg), task_spec(cfg.outer_loop(), cfg.commands()))
 
@@ -64,11 +67,11 @@ def test_apg_phase1_resumes_and_feeds_phase2(tmp_path):
 
     small = dict(num_envs=8, adaptation_envs=8, adaptation_batch=4, adaptation_steps=2, seed=4, compile_sim=False)
     apg = APGConfig(horizon=4)
-    s = train(TrainConfig(iterations=2, **small), tmp_path, ("1",), log=quiet, algo="apg", apg=apg)
+    s = train(TrainConfig(iterations=2, **small), tmp_path, ("1",), log=quiet, apg=apg)  # apg: the default
     assert (s["algo"], s["phase1"]["iterations"], s["phase1"]["env_steps"]) == ("apg", 2, 2 * 4 * 8)
     saved = torch.load(tmp_path / "phase1" / "model_2.pt", weights_only=False)
     assert saved["apg"]["trainer"]["iteration"] == 2 and "actor_state_dict" in saved
-    s = train(TrainConfig(iterations=3, **small), tmp_path, ("1", "2"), resume=True, log=quiet, algo="apg", apg=apg)
+    s = train(TrainConfig(iterations=3, **small), tmp_path, ("1", "2"), resume=True, log=quiet, apg=apg)
     assert (s["phase1"]["iterations"], s["phase1"]["total_iterations"]) == (1, 3)
     resumed = torch.load(tmp_path / "phase1" / "model_3.pt", weights_only=False)
     assert resumed["apg"]["trainer"]["env_steps"] == 3 * 4 * 8
@@ -78,9 +81,46 @@ def test_apg_phase1_resumes_and_feeds_phase2(tmp_path):
     _, _, blob = load_policy(tmp_path / "xadap.pt")
     assert blob["meta"]["phase1"]["algo"] == "apg"
     with pytest.raises(ValueError, match="--algo apg"):
-        train(TrainConfig(iterations=4, **small), tmp_path, ("1",), resume=True, log=quiet)
+        train(TrainConfig(algo="ppo", iterations=4, **small), tmp_path, ("1",), resume=True, log=quiet)
     with pytest.raises(ValueError, match="model_3.pt of an earlier run"):
-        train(TrainConfig(iterations=4, **small), tmp_path, ("1",), log=quiet, algo="apg")
+        train(TrainConfig(iterations=4, **small), tmp_path, ("1",), log=quiet)
+
+
+def test_train_and_the_cli_share_one_default_algorithm_and_its_sizes(tmp_path):
+    """`TrainConfig.algo` is the default of both `train()` and `train/xadap.py --algo`; envs and iterations left
+    at None become that algorithm's `ALGO_DEFAULTS`, given ones stay; an unknown algorithm is refused; phase 2
+    alone of a PPO run records the run's algorithm and sizes, not the default's."""
+    import inspect
+
+    from cli_scripts import load_script
+
+    from policies.xadap.training import ALGO_DEFAULTS, TrainConfig, train
+
+    assert "algo" not in inspect.signature(train).parameters  # the config alone names it
+    cli = load_script("train_xadap_default", "train/xadap.py")
+    parse = lambda *args: cli.config_from_args(cli.build_parser().parse_args(list(args)))
+    d = TrainConfig()
+    assert parse() == d and d.algo == "apg"
+    ppo = parse("--algo", "ppo")
+    assert ppo == TrainConfig(algo="ppo") and ppo.head_hidden == (128, 128) and d.head_hidden == (64,)
+    for cfg in (d, ppo):
+        assert {k: getattr(cfg, k) for k in ALGO_DEFAULTS[cfg.algo]} == ALGO_DEFAULTS[cfg.algo]
+    assert (TrainConfig(algo="ppo", num_envs=7).num_envs, TrainConfig(iterations=3).iterations) == (7, 3)
+    with pytest.raises(ValueError, match="unknown algo 'sgd'; allowed: apg, ppo"):
+        TrainConfig(algo="sgd")
+    from policies.xadap.training import task_config
+
+    wide = parse("--thrust_to_weight", "1.8", "8")  # the training vehicles' range, in every phase's task
+    assert task_config(wide, 4).vehicles.thrust_to_weight == wide.thrust_to_weight == (1.8, 8.0)
+    small = {"num_envs": 8, "steps_per_env": 4, "adaptation_envs": 8, "adaptation_batch": 4, "adaptation_steps": 2,
+             "seed": 4, "compile_sim": False}
+    train(TrainConfig(algo="ppo", iterations=1, **small), tmp_path, ("1",), log=quiet)
+    s = train(TrainConfig(adaptation_steps=2, adaptation_envs=8, adaptation_batch=4, seed=4), tmp_path, ("2",),
+              log=quiet)
+    _, _, blob = load_policy(tmp_path / "xadap.pt")
+    assert s["algo"] == "ppo" and blob["meta"]["phase1"]["algo"] == "ppo"
+    assert {k: blob["meta"]["config"][k] for k in ("algo", "num_envs", "iterations")} == \
+        {"algo": "ppo", "num_envs": 8, "iterations": 1}
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -94,6 +134,7 @@ def test_apg_phase1_resumes_and_feeds_phase2(tmp_path):
     (["--head_hidden", "0"], "head_hidden must be a non-empty tuple of integer widths ≥ 1, got (0,)"),
     (["--channels", "0"], "adaptation_channels must be an integer ≥ 1, got 0"),
     (["--latent_every", "0"], "latent_every must be an integer ≥ 1, got 0"),
+    (["--thrust_to_weight", "0.5", "2"], "--thrust_to_weight must stay above 1, got (0.5, 2.0)"),
 ])
 def test_train_cli_refuses_bad_apg_input(argv, message, capsys, tmp_path):
     from cli_scripts import exit_code, load_script
@@ -138,8 +179,10 @@ def test_learning_curve_command_writes_both_curves(tmp_path):
     from policies.xadap.curves import compare, reach, write_curves
     from policies.xadap.training import TrainConfig
 
-    ppo = TrainConfig(num_envs=16, steps_per_env=4, iterations=2, seed=1, compile_sim=False)
-    apg_cfg = dataclasses.replace(ppo, num_envs=8, iterations=2)
+    ppo = TrainConfig(algo="ppo", num_envs=16, steps_per_env=4, iterations=2, seed=1, compile_sim=False)
+    apg_cfg = dataclasses.replace(ppo, algo="apg", num_envs=8, iterations=2)
+    with pytest.raises(ValueError, match="algo='apg'"):
+        compare(ppo, ppo, APGConfig(horizon=4), log=quiet)  # each curve runs its own algorithm
     res = compare(ppo, apg_cfg, APGConfig(horizon=4), ppo_every=1, apg_every=1, val_envs=4, val_steps=5, log=quiet)
     rows = res["rows"]
     assert [(r["algo"], r["iteration"]) for r in rows] == [("ppo", 0), ("ppo", 1), ("ppo", 2), ("apg", 0), ("apg", 1),
@@ -204,7 +247,7 @@ def test_the_default_recipe_is_apg_with_dOmega_observed_and_the_saturation_penal
     def args(*argv):
         return cli.build_parser().parse_args(list(argv))
 
-    cfg, d = cli.config_from_args(args()), TrainConfig()
+    cfg, d = cli.config_from_args(args()), TrainConfig(algo="ppo")
     assert args().algo == "apg" and cli.algo_config(cli.build_parser(), args()) is not None
     assert (cfg.num_envs, cfg.iterations) == (APG_NUM_ENVS, APG_ITERATIONS)
     assert (cfg.rate_change_obs, cfg.apg_rate_change_grad, cfg.apg_saturation_penalty) == (True, 0.0, 1.0)
@@ -219,7 +262,7 @@ def test_the_default_recipe_is_apg_with_dOmega_observed_and_the_saturation_penal
     assert (c.head_hidden, c.state_hidden, c.adaptation_channels, c.latent_every) == ((32, 32), (16,), 4, 3)
     cfg = TrainConfig(num_envs=8, iterations=1, adaptation_envs=8, adaptation_batch=4, adaptation_steps=2, seed=4,
                       compile_sim=False, apg_saturation_penalty=0.5)
-    s = train(cfg, tmp_path, log=quiet, algo="apg", apg=APGConfig(horizon=4))
+    s = train(cfg, tmp_path, log=quiet, apg=APGConfig(horizon=4))
     assert (s["phase1"]["saturation_penalty"], s["phase1"]["rate_change_grad"]) == (0.5, 0.0)
     _, _, blob = load_policy(tmp_path / "xadap.pt")
     assert blob["meta"]["config"]["apg_saturation_penalty"] == 0.5 and blob["rate_change"] is True

@@ -1,19 +1,15 @@
-"""Training of xadap: phase 1 with the privileged latent (rsl-rl's PPO here; by analytic policy gradients, the
-CLI's default, in `policies.xadap.apg_training`), phase 2 the adaptation module.
+"""Training of xadap: phase 1 with the privileged latent (`TrainConfig.algo`: analytic policy gradients, the
+default, in `policies.xadap.apg_training`, or rsl-rl's PPO here), phase 2 the adaptation module.
 
 Layout of an output folder DIR:
-  DIR/phase1/   rsl-rl runner checkpoints `model_<it>.pt` and TensorBoard logs (reward terms as
-                `Episode/reward/<term>`, tracking errors `Episode/error/<name>`, `Perf/total_fps` = env-steps/s)
+  DIR/phase1/   runner checkpoints `model_<it>.pt` (rsl-rl's format) and TensorBoard logs
   DIR/phase2/   `adaptation.pt` (resumable state) and TensorBoard logs (`adaptation/loss`,
                 `adaptation/position_error`, `perf/env_steps_per_s`)
   DIR/xadap.pt  the deployable policy (same format as the shipped `policies/checkpoints/xadap.pt`)
   DIR/summary.json  iterations, env-steps, env-steps/s and wall time per phase
 Phase 1 (PPO): actor = `XAdapActor` on groups policy+priv, critic MLP on policy+priv+critic. Phase 2 (RMA):
-the adaptation encoder regresses the phase-1 latent from the last `history` observations on the student's
-own rollouts (the student acts: DAgger-style), everything else frozen. Both resume from their files, and
-both keep their progress on SIGINT/SIGTERM (`diffquad.evaluation.run_guard`): phase 1 finishes the PPO
-iteration in flight and writes `model_<it>.pt`, phase 2 writes `adaptation.pt` (then `Interrupted`). A
-checkpoint that cannot be read is named and the previous one is used. Every file is written atomically.
+`policies.xadap.phase2`. Both resume from their files and keep their progress on SIGINT/SIGTERM (`run_guard`;
+then `Interrupted`). Every file is written atomically.
 """
 
 from __future__ import annotations
@@ -29,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-from diffquad.envs.randomization import DisturbanceMix
+from diffquad.envs.randomization import DisturbanceMix, VehicleFamily
 from diffquad.envs.task import QuadTask, RewardWeights, TaskConfig
 from diffquad.evaluation import run_guard
 from diffquad.evaluation.results import atomic_write_text
@@ -41,47 +37,61 @@ from policies.xadap.step import CommandConfig, task_spec
 
 #: initial output bias of the actor: the hover action of a vehicle with thrust-to-weight ≈ 3.3
 HOVER_ACTION_GUESS = -0.4
+#: phase 1's algorithms: analytic policy gradients through the closed loop (`apg_training`) or rsl-rl's PPO
+ALGOS = ("apg", "ppo")
+#: per algorithm, the values of the `TrainConfig` fields left at None: APG's 80 windows of 256 envs with one
+#: 64-wide hidden layer, 8 adaptation channels, the latent every 10 periods, 3000 phase-2 steps and T/W 1.8-5
+#: (chosen on "xadap-validation", docs/xadap.md); PPO's 400 iterations of 1024 envs × 16 steps with the
+#: 128 × 128 networks it was measured with
+ALGO_DEFAULTS = {
+    "apg": {"num_envs": 256, "iterations": 80, "head_hidden": (64,), "state_hidden": (64,), "adaptation_channels": 8,
+            "latent_every": 10, "adaptation_steps": 3000, "thrust_to_weight": (1.8, 5.0)},
+    "ppo": {"num_envs": 1024, "iterations": 400, "head_hidden": (128, 128), "state_hidden": (128, 128),
+            "adaptation_channels": 16, "latent_every": 5, "adaptation_steps": 1500, "thrust_to_weight": (2.0, 5.0)},
+}
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Defaults of `python train/xadap.py` (the documented reproduce command uses them); `num_envs` and
-    `iterations` are `--algo ppo`'s (the CLI's default `--algo apg` takes `apg_training.APG_NUM_ENVS`, `APG_ITERATIONS`)."""
+    """Defaults of `python train/xadap.py` and of `train()` (one set: the CLI's defaults are these fields).
+    Fields left at None become `ALGO_DEFAULTS[algo]`'s on construction (so `dataclasses.replace(cfg, algo=...)`
+    keeps the values already resolved: give them anew)."""
 
-    num_envs: int = 1024
-    #: with 3 PPO epochs a phase-1 iteration costs ≈ 1.0 s at 1024 envs on 2 cores (docs/benchmarks.md), so the
-    #: default command fits in 8 minutes end to end
-    iterations: int = 400
+    #: phase 1's algorithm (`ALGOS`; `--algo`)
+    algo: str = "apg"
+    num_envs: int | None = None
+    #: with 3 PPO epochs a PPO iteration costs ≈ 1.0 s at 1024 envs on 2 cores (docs/benchmarks.md)
+    iterations: int | None = None
     steps_per_env: int = 16
-    adaptation_steps: int = 1500
+    adaptation_steps: int | None = None
     adaptation_envs: int = 512
     adaptation_batch: int = 256
     adaptation_lr: float = 1e-3
     history: int = 50
     #: the adaptation latent's refresh period (control periods), in phase 2 and deployed (`--latent_every`)
-    latent_every: int = 5
+    latent_every: int | None = None
     seed: int = 0
     device: str = "cpu"
     save_interval: int = 50
     learning_rate: float = 1e-3
     init_std: float = 0.1
     entropy_coef: float = 0.002
-    #: the deployed networks' sizes (`--head_hidden`, `--state_hidden`, `--channels`: the channels of the
-    #: adaptation encoder's per-step embedding and Conv1d stack); docs/benchmarks.md ("A smaller network")
-    #: measures smaller ones
-    head_hidden: tuple[int, ...] = (128, 128)
-    state_hidden: tuple[int, ...] = (128, 128)
-    adaptation_channels: int = 16
+    #: the deployed networks' sizes (`--head_hidden`, `--state_hidden`, `--channels`: the adaptation encoder's
+    #: embedding and Conv1d channels)
+    head_hidden: tuple[int, ...] | None = None
+    state_hidden: tuple[int, ...] | None = None
+    adaptation_channels: int | None = None
     critic_hidden: tuple[int, ...] = (128, 128)
     #: per-episode multiplier range of the 50 rad/s motor noise (default: `DisturbanceMix`'s)
     motor_noise_gain: tuple[float, float] = DisturbanceMix.motor_noise_gain
+    #: the vehicle family's thrust-to-weight range (`VehicleFamily.thrust_to_weight`; `--thrust_to_weight LO HI`)
+    thrust_to_weight: tuple[float, float] | None = None
     #: share of episodes with a horizontal mean wind, and whether it carries Dryden gusts (`EpisodeWind`;
     #: off by default: wind in training cost precision at this budget, docs/xadap.md)
     wind_prob: float = DisturbanceMix.wind_prob
     wind_gusts: bool = DisturbanceMix.wind_gusts
-    #: step phase 1's simulator through torch.compile (`QuadSim(compile=True)`, eager where compiling fails);
-    #: off by default: with a fresh compile cache its first iterations cost 14-180 s each on 2 loaded cores
-    #: (docs/benchmarks.md), more than it saves over a 400-iteration run
+    #: step phase 1's simulator through torch.compile (eager where compiling fails); off: with a fresh cache its
+    #: first iterations cost 14-180 s each on 2 loaded cores (docs/benchmarks.md), more than it saves
     compile_sim: bool = False
     #: ΔΩ among the policy's inputs (`CommandConfig.rate_change`; both algorithms): the policy learns from it to
     #: damp its own attitude on slow motors (what a deployed rate damping patched)
@@ -89,23 +99,25 @@ class TrainConfig:
     #: `--algo apg` only: the gradient factor of the ΔΩ inputs on their way back into the state
     #: (`apg_training.rate_change_inputs`; 0: held as data, their values and the weights' gradient unchanged)
     apg_rate_change_grad: float = 0.0
-    #: `--algo apg` only: the weight of `apg_training.saturation_penalty` in the actor loss (0: none). With ΔΩ
-    #: observed, its state gradient held and this weight 1, all three seeds learned on the "apg-validation"
-    #: stream (docs/apg.md); PPO ignores both fields
+    #: `--algo apg` only: the weight of `apg_training.saturation_penalty` in the actor loss (0: none; with it 1
+    #: all three seeds learned on "apg-validation", docs/apg.md)
     apg_saturation_penalty: float = 1.0
-    #: PPO's passes over each iteration's rollout and the mini-batches per pass (3 epochs: the update ≈ half of
-    #: 5's cost; the mini-batch count barely changes it)
+    #: PPO's passes over each rollout and mini-batches per pass (3 epochs: half 5's cost; docs/benchmarks.md)
     learning_epochs: int = 3
     mini_batches: int = 4
     #: the outer loop's heading integral k_ψ (1/s², `TiltPrioritizedLoop.yaw_integral_gain`; 0: none), trained and
-    #: deployed; `--heading_integral` (docs/xadap.md: with it and the sharper yaw-rate reward below, the heading
-    #: error fell in every validation case, the Hummingbird and heavy-quad RMSE rose: not the default)
+    #: deployed; `--heading_integral` (docs/xadap.md, "PPO": not the default)
     yaw_integral_gain: float = 0.0
     #: the reward's yaw-rate term (`RewardWeights.yaw_rate`, `yaw_rate_scale` rad/s); `--yaw_rate_reward W SCALE`
     yaw_rate_reward: float = RewardWeights.yaw_rate
     yaw_rate_reward_scale: float = RewardWeights.yaw_rate_scale
 
     def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"unknown algo {self.algo!r}; allowed: {', '.join(ALGOS)}")
+        for name, value in ALGO_DEFAULTS[self.algo].items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
         for name in ("num_envs", "iterations", "steps_per_env", "adaptation_steps", "adaptation_envs",
                      "adaptation_batch", "save_interval", "latent_every", "history", "learning_epochs",
                      "mini_batches", "adaptation_channels"):
@@ -114,6 +126,7 @@ class TrainConfig:
         for name in ("head_hidden", "state_hidden", "critic_hidden"):
             require_widths(name, getattr(self, name))
         self.disturbance_mix()  # validates the ranges
+        self.vehicles()
         self.outer_loop()  # the heading integral's gain
         require_number("yaw_rate_reward", self.yaw_rate_reward)
         require_number("yaw_rate_reward_scale", self.yaw_rate_reward_scale, positive=True, unit="rad/s")
@@ -135,6 +148,10 @@ class TrainConfig:
         """The command hold and observation filter the task trains with and DIR/xadap.pt deploys."""
         return CommandConfig(rate_change=self.rate_change_obs)
 
+    def vehicles(self) -> VehicleFamily:
+        """The training task's `VehicleFamily`: its defaults with this config's thrust-to-weight range."""
+        return VehicleFamily(thrust_to_weight=tuple(float(x) for x in self.thrust_to_weight))
+
     def disturbance_mix(self) -> DisturbanceMix:
         """The training task's `DisturbanceMix`: its defaults with this config's noise and wind fields."""
         return DisturbanceMix(motor_noise_gain=tuple(self.motor_noise_gain), wind_prob=float(self.wind_prob),
@@ -143,8 +160,8 @@ class TrainConfig:
 
 #: the TrainConfig fields a continued run (--resume, or phase 2 alone) takes from the run's summary.json: the
 #: network shapes and the task; a field the summary lacks (a run older than the field) has the value given here
-RUN_FIELDS = {"head_hidden": None, "state_hidden": None, "critic_hidden": None, "adaptation_channels": 16,
-              "latent_every": 5, "motor_noise_gain": (1.0, 1.0),
+RUN_FIELDS = {"head_hidden": (128, 128), "state_hidden": (128, 128), "critic_hidden": None, "adaptation_channels": 16,
+              "latent_every": 5, "motor_noise_gain": (1.0, 1.0), "thrust_to_weight": (2.0, 5.0),
               "wind_prob": 0.0, "wind_gusts": False, "rate_change_obs": True, "yaw_integral_gain": 0.0,
               "yaw_rate_reward": RewardWeights.yaw_rate, "yaw_rate_reward_scale": RewardWeights.yaw_rate_scale,
               "apg_rate_change_grad": 0.0, "apg_saturation_penalty": 0.0}
@@ -185,7 +202,8 @@ def ppo_config(cfg: TrainConfig) -> dict:
 def task_config(cfg: TrainConfig, num_envs: int, history: int = 0, seed_offset: int = 0,
                 compile: bool = False) -> TaskConfig:
     return TaskConfig(num_envs=num_envs, history=history, seed=cfg.seed + seed_offset, device=cfg.device,
-                      disturbances=cfg.disturbance_mix(), compile=compile, rewards=cfg.rewards())
+                      disturbances=cfg.disturbance_mix(), compile=compile, rewards=cfg.rewards(),
+                      vehicles=cfg.vehicles())
 
 
 def distributed_device(device: str, environ=None) -> tuple[str, int, int]:
@@ -257,9 +275,9 @@ def train_phase1(cfg: TrainConfig, out: Path, resume: bool = False, log=print, r
     if world_size > 1 and torch.distributed.is_initialized():
         torch.distributed.destroy_process_group()  # phase 2 runs on rank 0 alone
     steps = todo * cfg.steps_per_env * cfg.num_envs * world_size
-    return {"iterations": todo, "total_iterations": cfg.iterations, "env_steps": steps, "wall_s": round(wall, 1),
-            "env_steps_per_s": round(steps / wall, 1) if wall > 0 else None, "num_envs": cfg.num_envs,
-            "processes": world_size}
+    return {"algo": "ppo", "iterations": todo, "total_iterations": cfg.iterations, "env_steps": steps,
+            "wall_s": round(wall, 1), "env_steps_per_s": round(steps / wall, 1) if wall > 0 else None,
+            "num_envs": cfg.num_envs, "processes": world_size}
 
 
 def _stop_after_iteration_on_signal(runner, folder: Path, total: int, rank: int) -> None:
@@ -308,103 +326,6 @@ def load_phase1_actor(cfg: TrainConfig, out: Path):
     return actor, last
 
 
-def _resume_phase2(state_file: Path, source: Path, policy, opt, resume: bool, log) -> int:
-    """Load phase 2's saved encoder and optimiser when it regressed the latent of `source` (the phase-1
-    checkpoint in use); returns the step to start at (0: afresh)."""
-    if not (resume and state_file.is_file()):
-        return 0
-    try:
-        st = torch.load(state_file, map_location="cpu", weights_only=True)
-        st["step"], st["adaptation"], st["optimizer"]  # the keys a resume needs (KeyError otherwise)
-    except Exception as e:  # noqa: BLE001 - an unreadable state: start phase 2 afresh
-        log(f"warning: cannot read {state_file} ({type(e).__name__}); phase 2 starts afresh")
-        return 0
-    if st.get("phase1_checkpoint") != source.name:  # phase 1 went on since: that encoder regressed another latent
-        log(f"phase 2: {state_file.name} was trained on the latent of "
-            f"{st.get('phase1_checkpoint') or 'an unrecorded phase-1 checkpoint'}, phase 1 is now at "
-            f"{source.name}: phase 2 starts afresh")
-        return 0
-    policy.adaptation.load_state_dict(st["adaptation"])
-    opt.load_state_dict(st["optimizer"])
-    log(f"phase 2: resumed at step {int(st['step'])}")
-    return int(st["step"])
-
-
-def _adaptation_step(cfg: TrainConfig, task: QuadTask, actor, policy, opt, step: int, z_all):
-    """One phase-2 step: regress the phase-1 latent on a sub-batch, then the student acts with its own latent
-    (refreshed every `latent_every` steps, as the deployed controller does). Returns (loss, latent in use)."""
-    obs = task.observations()
-    B, H = task.num_envs, cfg.history
-    hist = obs["history"].view(B, H, -1)
-    with torch.no_grad():
-        target = actor.priv_latent(obs)
-        if z_all is None or step % cfg.latent_every == 0:
-            z_all = policy.latent(hist)
-    sub = torch.randperm(B)[: cfg.adaptation_batch]
-    loss = torch.nn.functional.mse_loss(policy.latent(hist[sub]), target[sub])
-    opt.zero_grad()
-    loss.backward()
-    opt.step()
-    with torch.no_grad():  # DAgger-style: the student's own rollouts
-        task.step(policy.output(obs["policy"], z_all))
-    return float(loss.detach()), z_all
-
-
-def _student(actor, cfg: TrainConfig):
-    """The deployable policy of the phase-1 actor with only its adaptation encoder trainable, and its optimiser."""
-    policy = actor.to_policy(cfg.history, cfg.adaptation_channels)
-    policy.requires_grad_(False)
-    policy.adaptation.requires_grad_(True)
-    return policy, torch.optim.Adam(policy.adaptation.parameters(), lr=cfg.adaptation_lr)
-
-
-def train_phase2(cfg: TrainConfig, out: Path, resume: bool = False, log=print):
-    """Adaptation module by latent regression; returns (policy, stats)."""
-    from torch.utils.tensorboard import SummaryWriter
-
-    actor, source = load_phase1_actor(cfg, out)
-    policy, opt = _student(actor, cfg)
-    folder = out / "phase2"
-    folder.mkdir(parents=True, exist_ok=True)
-    state_file = folder / "adaptation.pt"
-    start = _resume_phase2(state_file, source, policy, opt, resume, log)
-    torch.manual_seed(cfg.seed + 7)
-    task = QuadTask(task_config(cfg, cfg.adaptation_envs, cfg.history, seed_offset=start + 1000),
-                    task_spec(cfg.outer_loop(), cfg.commands()))
-    writer = SummaryWriter(str(folder), flush_secs=10)
-    t0, loss_avg, z_all, n = time.time(), None, None, cfg.adaptation_steps
-
-    def save_state(done: int) -> None:
-        run_guard.atomic_torch_save({"adaptation": policy.adaptation.state_dict(), "optimizer": opt.state_dict(),
-                                     "step": done, "phase1_checkpoint": source.name}, state_file)
-
-    with run_guard.deferred():  # a signal ends the step in flight, then saves the state
-        for step in range(start, n):
-            lv, z_all = _adaptation_step(cfg, task, actor, policy, opt, step, z_all)
-            if step % 50 == 0 or step == n - 1:
-                loss_avg = lv if loss_avg is None else 0.8 * loss_avg + 0.2 * lv
-                pos = float(task.last_errors["position_error"].nan_to_num(0.0).mean())
-                rate = (step + 1 - start) * task.num_envs / max(time.time() - t0, 1e-9)
-                for k, v in (("adaptation/loss", lv), ("adaptation/position_error", pos),
-                             ("perf/env_steps_per_s", rate)):
-                    writer.add_scalar(k, v, step)
-                log(f"phase 2: step {step + 1}/{n}  latent MSE {lv:.4f}  position error {pos:.3f} m"
-                    f"  {rate:,.0f} env-steps/s")
-            if (step + 1) % 500 == 0 or step == n - 1 or run_guard.requested() is not None:
-                save_state(step + 1)
-            if run_guard.requested() is not None:
-                writer.close()
-                raise run_guard.Interrupted(f"phase 2 saved {state_file} (step {step + 1} of {n}); "
-                                            "continue with --resume")
-    writer.close()
-    wall, steps = time.time() - t0, (n - start) * task.num_envs
-    policy.eval()
-    policy.requires_grad_(False)
-    return policy, {"steps": n - start, "env_steps": steps, "wall_s": round(wall, 1),
-                    "env_steps_per_s": round(steps / wall, 1) if wall > 0 else None, "num_envs": task.num_envs,
-                    "final_latent_mse": loss_avg, "phase1_checkpoint": source.name}
-
-
 def save_deployable(path: Path, policy, cfg: TrainConfig, meta: dict) -> Path:
     """DIR/xadap.pt: the policy with exactly the training's deployment settings (outer loop, command hold,
     observation filter, latent refresh, control period)."""
@@ -413,18 +334,26 @@ def save_deployable(path: Path, policy, cfg: TrainConfig, meta: dict) -> Path:
                        c.accel_cutoff_hz, c.rate_change)
 
 
-def _run_summary(summary_file: Path, cfg: TrainConfig, phases, resume: bool, algo: str, log):
+def _run_summary(summary_file: Path, cfg: TrainConfig, phases, resume: bool, log):
     """(the run folder's summary so far, the config to train with: a continued run keeps its own sizes and
-    task); `ValueError` for a folder that is not a run's, a phase 1 already there without --resume, an unknown
-    algo or a resume with the other algo."""
+    task, phase 2 alone also the run's phase-1 algorithm and sizes); `ValueError` for a folder that is not a
+    run's, a phase 1 already there without --resume or a resume of phase 1 with the other algo."""
     out = summary_file.parent
     try:
         summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"{str(summary_file)!r} cannot be read ({type(e).__name__}): is {str(out)!r} an xadap "
                          "run folder?") from None
-    if summary.get("config") and (resume or "1" not in phases):  # continue with the run's own sizes and task
-        run_cfg = continued_config(cfg, summary["config"])
+    saved = summary.get("config") or {}
+    run_algo = summary.get("algo", saved.get("algo", "ppo"))  # a run older than the field: PPO's
+    if saved and resume and "1" in phases and run_algo != cfg.algo:
+        raise ValueError(f"{str(out)!r} holds a phase 1 trained with --algo {run_algo}: continue it with that "
+                         f"--algo, not {cfg.algo}")
+    if saved and (resume or "1" not in phases):  # continue with the run's own sizes and task
+        run_cfg = continued_config(cfg, saved)
+        if "1" not in phases:  # phase 2 alone records the phase 1 it builds on
+            run_cfg = dataclasses.replace(run_cfg, algo=run_algo, num_envs=saved.get("num_envs", cfg.num_envs),
+                                          iterations=saved.get("iterations", cfg.iterations))
         if run_cfg != cfg:
             log(f"using the network sizes and task of the run in {str(out)!r}: "
                 f"{ {k: getattr(run_cfg, k) for k in RUN_FIELDS} }")
@@ -433,42 +362,36 @@ def _run_summary(summary_file: Path, cfg: TrainConfig, phases, resume: bool, alg
     if "1" in phases and not resume and last is not None:  # before anything of that run is touched
         raise ValueError(f"{str(out / 'phase1')!r} already holds {last.name} of an earlier run: continue it with "
                          "--resume, or train into a new --out")
-    if algo not in ("ppo", "apg"):
-        raise ValueError(f"unknown algo {algo!r}; allowed: ppo, apg")
-    if summary.get("algo", "ppo") != algo and resume and "1" in phases and summary.get("config"):
-        raise ValueError(f"{str(out)!r} holds a phase 1 trained with --algo {summary.get('algo', 'ppo')}: continue it "
-                         f"with that --algo, not {algo}")
     return summary, cfg
 
 
 def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), resume: bool = False,
-          export_to: Path | None = None, log=print, rank: int = 0, world_size: int = 1, algo: str = "ppo",
-          apg=None, command: str | None = None) -> dict:
+          export_to: Path | None = None, log=print, rank: int = 0, world_size: int = 1, apg=None,
+          command: str | None = None) -> dict:
     """Run the requested phases into `out` and write out/xadap.pt (after phase 2) and out/summary.json;
     `command`: the command line to record in the file's meta.
 
     rank > 0 (a torchrun worker): phase 1 only, writing nothing (rank 0 writes, then runs phase 2 alone); returns {}.
-    algo: phase 1 by "ppo" or "apg" (`policies.xadap.apg_training`, with `apg` its `APGConfig`).
+    Phase 1 runs `cfg.algo`: "apg" (`policies.xadap.apg_training`, with `apg` its `APGConfig`) or "ppo".
     """
     t_start, made = time.time(), provenance(command)  # the tree as the run starts
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary_file = out / "summary.json"
-    summary, cfg = _run_summary(summary_file, cfg, phases, resume, algo, log)
+    summary, cfg = _run_summary(summary_file, cfg, phases, resume, log)
     if rank:  # read-only above: the same sizes and task as rank 0
         if "1" in phases:
             train_phase1(cfg, out, resume, log, rank, world_size)
         return {}
     summary["config"] = dataclasses.asdict(cfg)
-    if "1" in phases:  # phase 2 alone keeps the run's phase-1 algorithm
-        summary["algo"] = algo
+    summary["algo"] = cfg.algo  # phase 2 alone: the run's (`_run_summary`)
 
     def write_summary() -> None:
         atomic_write_text(summary_file, json.dumps(summary, indent=2))
 
     write_summary()  # the run's sizes and task first: an interrupted run resumes with them
     if "1" in phases:
-        if algo == "apg":
+        if cfg.algo == "apg":
             from policies.xadap.apg_training import train_phase1_apg
 
             summary["phase1"] = train_phase1_apg(cfg, out, resume, log, apg)
@@ -476,6 +399,8 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
             summary["phase1"] = train_phase1(cfg, out, resume, log, rank, world_size)
         write_summary()
     if "2" in phases:
+        from policies.xadap.phase2 import train_phase2
+
         policy, summary["phase2"] = train_phase2(cfg, out, resume, log)
         walls = [summary.get(k, {}).get("wall_s") or 0.0 for k in ("phase1", "phase2")]
         meta = {**made, "wall_s": round(time.time() - t_start, 1), "phases_wall_s": walls,
@@ -489,6 +414,6 @@ def train(cfg: TrainConfig, out: Path, phases: tuple[str, ...] = ("1", "2"), res
     return summary
 
 
-__all__ = ["RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device",
+__all__ = ["ALGOS", "ALGO_DEFAULTS", "RANK_SEED_STRIDE", "RUN_FIELDS", "TrainConfig", "continued_config", "distributed_device",
            "latest_runner_checkpoint", "load_latest", "load_phase1_actor", "ppo_config", "runner_checkpoints", "train",
-           "train_phase1", "train_phase2"]
+           "train_phase1"]
