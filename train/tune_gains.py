@@ -86,6 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no_compile", action="store_true",
                    help="fly the eager closed loop (the reference) instead of the compiled one "
                         "(torch.compile: the same flights to float32 round-off, faster after a one-off compile)")
+    p.add_argument("--compile", choices=("loop", "graph"), default="loop",
+                   help="the compiled closed loop: 'loop', each period's simulator and controller graphs; "
+                        "'graph', the whole period with its gradient as one graph (faster per step, a longer "
+                        "one-off build; no --grad_decay / --window; docs/benchmarks.md)")
     p.add_argument("--device", default=D.device, help="torch device")
     p.add_argument("--no_tensorboard", action="store_true", help="no TensorBoard log")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
@@ -121,7 +125,14 @@ def options(a: argparse.Namespace) -> TuneOptions:
         robust_uncertainty=a.robust_uncertainty, robust_rotor_eff=a.robust_rotor_eff,
         latency_curriculum=a.latency_curriculum == "on", compare_trials=a.compare_trials,
         tune=None if a.tune is None else tuple(a.tune), out=a.out,
-        compile=not a.no_compile, device=a.device, progress=not a.no_progress, tensorboard=not a.no_tensorboard)
+        compile=_compile(a), device=a.device, progress=not a.no_progress, tensorboard=not a.no_tensorboard)
+
+
+def _compile(a: argparse.Namespace) -> bool | str:
+    """`TuneOptions.compile` of the flags: False (--no_compile), True (the per-period loop) or "graph"."""
+    if a.no_compile and a.compile != "loop":
+        raise ValueError(f"--no_compile flies the eager loop: it takes no --compile {a.compile}")
+    return False if a.no_compile else (True if a.compile == "loop" else "graph")
 
 
 @run_guard.cli_main("train/tune_gains.py")

@@ -28,7 +28,16 @@ from torch import Tensor
 from diffquad.evaluation.closed_loop import Recording
 from diffquad.evaluation.harness import Trials, fly_controllers, score
 from diffquad.optim.params import ParamSpace
-from diffquad.optim.rollout import Flight, GradConfig, LossConfig, Score, env_losses, fly_flight, max_errors
+from diffquad.optim.rollout import (
+    Flight,
+    GradConfig,
+    LossConfig,
+    Score,
+    check_compile,
+    env_losses,
+    fly_flight,
+    max_errors,
+)
 
 Build = Callable[[dict[str, Tensor], Trials], Flight]
 
@@ -50,15 +59,17 @@ class GradResult:
 class Problem:
     """See the module docstring. `dtype`: the dtype the decoded values are cast to before `build` (the
     simulation's; z itself is float64). `compile`: every flight through the compiled closed loop
-    (`diffquad.optim.rollout.fly_flight`); default the eager one."""
+    (`diffquad.optim.rollout.fly_flight`; "graph": the differentiable and held-out flights as one graph per
+    period, the gradient-free ones through the per-period loop); default the eager one."""
 
     def __init__(self, space: ParamSpace, build: Build, train_trials: Callable[[int], Trials], heldout: Trials,
                  loss: LossConfig | None = None, grad: GradConfig | None = None, dtype=torch.float32,
-                 reduce: str = "mean", compile: bool = False) -> None:
+                 reduce: str = "mean", compile: bool | str = False) -> None:
         if reduce not in ("mean", "sum"):
             raise ValueError(f"reduce must be 'mean' or 'sum', got {reduce!r}")
         self.reduce = reduce
-        self.compile = bool(compile)
+        check_compile(compile, grad)
+        self.compile = compile
         self.space = space
         self.build = build
         self.train_trials = train_trials
@@ -101,9 +112,9 @@ class Problem:
                 {str(i): f.controller for i, f in enumerate(flights)}, true_params=trials.true_params,
                 reference_params=trials.reference_params, disturbances=trials.disturbances,
                 trajectory=trials.trajectory, dt=trials.dt, duration=flights[0].horizon, seed=trials.seed,
-                init_state=trials.init_state, stack=True, compile=self.compile)
+                init_state=trials.init_state, stack=True, compile=bool(self.compile))
             return [recs[str(i)] for i in range(len(flights))], cost
-        return [fly_flight(f, compile=self.compile) for f in flights], cost
+        return [fly_flight(f, compile=bool(self.compile)) for f in flights], cost
 
     def losses(self, zs: Sequence[Tensor], trials: Trials) -> tuple[list[float], float]:
         """The loss (m²) of every z on the same trials, and the env-seconds it cost."""
@@ -123,7 +134,7 @@ class Problem:
         if self.compile:
             with torch.enable_grad():
                 flight = self.build(self.values(z.detach().clone().requires_grad_(True)), trials)
-                rec = fly_flight(flight, self.grad_cfg, True)
+                rec = fly_flight(flight, self.grad_cfg, self.compile)
             rec = Recording(**{k: ({n: x.detach() for n, x in v.items()} if k == "stats" else v.detach())
                                for k, v in vars(rec).items()})
             cost = flight.env_seconds

@@ -41,11 +41,9 @@ from torch import Tensor
 from diffquad.control.controller import Controller
 from diffquad.core.disturbance import Disturbances
 from diffquad.core.sim import QuadSim
-from diffquad.evaluation import period_autograd
 from diffquad.evaluation.closed_loop import Recording, fly
 from diffquad.evaluation.harness import E_MAX, Trials
 from diffquad.evaluation.stacking import make_sim
-
 
 #: `LossConfig.objective` choices
 OBJECTIVES = ("tracking", "rmse", "max")
@@ -199,29 +197,32 @@ def max_errors(rec: Recording) -> Tensor:
 
 
 def fly_flight(flight: Flight, grad: GradConfig | None = None, compile: bool | str = False) -> Recording:
-    """Fly `flight` (differentiably when grad mode is on; `grad` shapes the state gradient). `compile`: the
-    compiled closed loop, the same flight to float32 round-off: True picks the whole period as one graph
-    with autograd (`fly(..., compile="graph")`: one fused forward and backward kernel per period, compiled
-    once per process and key) for a batch of `period_autograd.MIN_BATCH` envs or more without gradient
-    shaping (`GradConfig()`), and otherwise the per-period compiled loop (`QuadSim(compile=True)` and
-    `fly(..., compile=True)`); "graph" or "loop" choose one; default False, the eager reference loop."""
-    how = _compiled_path(flight, grad, compile)
-    sim = flight_sim(flight, grad, how is True)
+    """Fly `flight` (differentiably when grad mode is on; `grad` shapes the state gradient). `compile`
+    (`COMPILE_CHOICES`; each the same flight as the eager loop to float32 round-off): True, the per-period
+    compiled loop (`QuadSim(compile=True)` and `fly(..., compile=True)`); "graph", the whole period as one
+    inductor graph with autograd (`fly(..., compile="graph")`: one fused forward and one fused backward call
+    per period, built once per key and cached on disk; no gradient shaping, `GradConfig()`); default False,
+    the eager reference loop."""
+    check_compile(compile, grad)
+    sim = flight_sim(flight, grad, compile is True)
     return fly(sim, flight.controller, flight.trials.trajectory, flight.trials.reference_params, flight.horizon,
-               compile=how)
+               compile=compile)
 
 
-def _compiled_path(flight: Flight, grad: GradConfig | None, compile: bool | str) -> bool | str:
-    """`fly`'s `compile` for `fly_flight`'s (see there)."""
-    if compile not in (False, True, "graph", "loop"):
-        raise ValueError(f"compile must be False, True, 'graph' or 'loop', got {compile!r}")
-    if compile is True:
+#: `fly_flight`'s `compile` values: the eager loop, the per-period compiled loop, the whole period as one graph
+COMPILE_CHOICES = (False, True, "graph")
+
+
+def check_compile(compile, grad: GradConfig | None = None) -> None:
+    """ValueError unless `compile` is one of `COMPILE_CHOICES` and, for "graph", `grad` shapes nothing."""
+    if compile is False or compile is True or compile == "graph":
         shaped = grad is not None and (grad.decay != 1.0 or grad.window is not None)
-        whole = not shaped and flight.trials.num_trials >= period_autograd.MIN_BATCH
-        return "graph" if whole else True
-    if compile == "graph" and grad is not None and (grad.decay != 1.0 or grad.window is not None):
-        raise ValueError("compile='graph' flies without gradient shaping: use GradConfig() or compile='loop'")
-    return True if compile == "loop" else compile
+        if compile == "graph" and shaped:
+            raise ValueError("compile 'graph' flies without gradient shaping (grad_decay 1, no window), got "
+                             f"decay {grad.decay!r}, window {grad.window!r}: use the per-period compiled loop")
+        return
+    raise ValueError(f"compile must be False (eager), True (the per-period compiled loop) or 'graph' (the whole "
+                     f"period as one graph), got {compile!r}")
 
 
 def flight_loss(flight: Flight, cfg: LossConfig | None = None, grad: GradConfig | None = None,
@@ -245,5 +246,5 @@ class Score:
     max_err: list[float] = field(default_factory=list)
 
 
-__all__ = ["OBJECTIVES", "Flight", "GradConfig", "LossConfig", "Score", "ShapedGradSim", "decay_grad", "env_losses", "flight_loss", "flight_sim",
-           "fly_flight", "max_errors"]
+__all__ = ["COMPILE_CHOICES", "OBJECTIVES", "Flight", "GradConfig", "LossConfig", "Score", "ShapedGradSim",
+           "check_compile", "decay_grad", "env_losses", "flight_loss", "flight_sim", "fly_flight", "max_errors"]

@@ -41,7 +41,7 @@ from diffquad.optim import gains as tuning
 from diffquad.optim.methods import GRADIENT_METHODS, METHODS, SearchConfig, SearchResult, search
 from diffquad.optim.problem import Problem
 from diffquad.optim.report import TensorBoardLog, clean_rows, plot_history, write_json
-from diffquad.optim.rollout import GradConfig
+from diffquad.optim.rollout import GradConfig, check_compile
 from diffquad.optim.streams import TrialStream
 
 #: default length (s) of the held-out trials: the evaluation's trial length
@@ -56,7 +56,7 @@ TUNE_SEED = 0
 class TuneOptions:
     """One tuning run: `run`, its record (`TuneOptions.create`), and the tuning's knobs; see
     `train/tune_gains.py --help` for every one (units: horizon / window s, budget env-seconds; `compile`: the
-    compiled closed loop, False the eager one). The record's `num_trials` / `duration` are the held-out
+    compiled closed loop, "graph" its whole period as one graph, False the eager one). The record's `num_trials` / `duration` are the held-out
     trials and their length, its `seed` the tuning seed."""
 
     run: RunConfig
@@ -82,7 +82,7 @@ class TuneOptions:
     robust_rotor_eff: float = 0.15
     latency_curriculum: bool = True
     compare_trials: int = 100
-    compile: bool = True
+    compile: bool | str = True
     tune: tuple[str, ...] | None = None
     out: str | None = None
     progress: bool = True
@@ -158,8 +158,7 @@ def check(opts: TuneOptions) -> ControllerInfo:
     except ValueError as e:
         raise ValueError(f"grad_decay / window: {e}") from None
     robust.loss_config(opts)
-    if not isinstance(opts.compile, bool):
-        raise ValueError(f"compile must be True (the compiled closed loop) or False (eager), got {opts.compile!r}")
+    check_compile(opts.compile, GradConfig(decay=opts.grad_decay, window=opts.window))
     if isinstance(opts.compare_trials, bool) or not isinstance(opts.compare_trials, int) or opts.compare_trials < 0:
         raise ValueError(f"compare_trials must be an integer ≥ 0 (0: no comparison), got {opts.compare_trials!r}")
     search_config(opts)
