@@ -79,7 +79,8 @@ def _loss_and_grad(B: int, compile, periods: int = PERIODS, substeps: int | None
     ctrl = make_controller("geo")
     ctrl.gains.requires_grad_()
     traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(0))
-    rec = fly(sim, ctrl, traj, p, periods * sim.dt, sensor_noise=SensorNoise(accel=0.05, gyro=0.005, rotor=1.0),
+    noise = SensorNoise(accel=0.05, gyro=0.005, rotor=1.0)
+    rec = fly(sim, ctrl, traj, p, periods * sim.dt, sensor_noise=noise,
               sensor_generator=torch.Generator().manual_seed(1), compile=compile)
     loss = ((rec.pos - rec.pos_des) ** 2).sum(-1).mean()
     loss.backward()

@@ -115,14 +115,16 @@ class _Compiled:
 def _compile(gm: torch.fx.GraphModule, inputs: list):
     """`COMPILER(gm, inputs)` inside a tracing context with a shape environment, as dynamo calls its backend
     (without one inductor's FX graph cache and AOT autograd's cache are bypassed: every process would compile
-    the graph again)."""
+    the graph again). The backward is compiled here too, not at the first backward call: a tuning step's
+    backward time is charged to its budget (`diffquad.optim.methods`), the first flight's is not."""
+    from torch._functorch import config as functorch_config
     from torch._guards import TracingContext, tracing
     from torch._subclasses.fake_tensor import FakeTensorMode
     from torch.fx.experimental.symbolic_shapes import ShapeEnv
 
     mode = FakeTensorMode(shape_env=ShapeEnv(), allow_non_fake_inputs=True)  # the graph's small constants
     fake = [mode.from_tensor(t, static_shapes=True) for t in inputs]
-    with tracing(TracingContext(mode)):
+    with tracing(TracingContext(mode)), functorch_config.patch(force_non_lazy_backward_lowering=True):
         return (COMPILER or _inductor())(gm, fake)
 
 

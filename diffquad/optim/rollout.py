@@ -209,7 +209,7 @@ def fly_flight(flight: Flight, grad: GradConfig | None = None, compile: bool | s
                compile=compile)
 
 
-#: `fly_flight`'s `compile` values: the eager loop, the per-period compiled loop, the whole period as one graph
+#: `fly_flight`'s `compile` values: the eager loop, the per-period compiled loop, the period as one graph
 COMPILE_CHOICES = (False, True, "graph")
 
 
@@ -218,11 +218,11 @@ def check_compile(compile, grad: GradConfig | None = None) -> None:
     if compile is False or compile is True or compile == "graph":
         shaped = grad is not None and (grad.decay != 1.0 or grad.window is not None)
         if compile == "graph" and shaped:
-            raise ValueError("compile 'graph' flies without gradient shaping (grad_decay 1, no window), got "
-                             f"decay {grad.decay!r}, window {grad.window!r}: use the per-period compiled loop")
+            raise ValueError("compile 'graph' flies without gradient shaping (grad_decay 1, no window), "
+                             f"got decay {grad.decay!r}, window {grad.window!r}: use the per-period loop")
         return
-    raise ValueError(f"compile must be False (eager), True (the per-period compiled loop) or 'graph' (the whole "
-                     f"period as one graph), got {compile!r}")
+    raise ValueError("compile must be False (eager), True (the per-period compiled loop) or 'graph' (the "
+                     f"whole period as one graph), got {compile!r}")
 
 
 def flight_loss(flight: Flight, cfg: LossConfig | None = None, grad: GradConfig | None = None,
@@ -247,4 +247,5 @@ class Score:
 
 
 __all__ = ["COMPILE_CHOICES", "OBJECTIVES", "Flight", "GradConfig", "LossConfig", "Score", "ShapedGradSim",
-           "check_compile", "decay_grad", "env_losses", "flight_loss", "flight_sim", "fly_flight", "max_errors"]
+           "check_compile", "decay_grad", "env_losses", "flight_loss", "flight_sim", "fly_flight",
+           "max_errors"]

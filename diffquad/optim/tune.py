@@ -55,9 +55,9 @@ TUNE_SEED = 0
 @dataclass
 class TuneOptions:
     """One tuning run: `run`, its record (`TuneOptions.create`), and the tuning's knobs; see
-    `train/tune_gains.py --help` for every one (units: horizon / window s, budget env-seconds; `compile`: the
-    compiled closed loop, "graph" its whole period as one graph, False the eager one). The record's `num_trials` / `duration` are the held-out
-    trials and their length, its `seed` the tuning seed."""
+    `train/tune_gains.py --help` for every one (units: horizon / window s, budget env-seconds; `compile`:
+    the compiled closed loop, "graph" its whole period as one graph, False the eager one). The record's
+    `num_trials` / `duration` are the held-out trials and their length, its `seed` the tuning seed."""
 
     run: RunConfig
     iterations: int = 40
