@@ -1,5 +1,6 @@
 """The closed loop's whole period as one inductor graph with autograd: the compiled path of flights
-whose gradients are wanted (gain tuning; `diffquad.optim.rollout.fly_flight`).
+whose gradients are wanted (opt-in: `diffquad.optim.rollout.fly_flight(..., compile="graph")`,
+`train/tune_gains.py --compile graph`).
 
 `fly(..., compile="graph")` flies its first period eagerly, then asks `period_runner` for a `Runner` of the
 rest: the period of `diffquad.evaluation.period_graph` (sensors, controller, allocation and the simulator's
