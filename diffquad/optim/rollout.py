@@ -45,7 +45,6 @@ from diffquad.evaluation.closed_loop import Recording, fly
 from diffquad.evaluation.harness import E_MAX, Trials
 from diffquad.evaluation.stacking import make_sim
 
-
 #: `LossConfig.objective` choices
 OBJECTIVES = ("tracking", "rmse", "max")
 
@@ -197,17 +196,37 @@ def max_errors(rec: Recording) -> Tensor:
     return torch.where(rec.diverged | ~torch.isfinite(e), torch.full_like(e, math.inf), e)
 
 
-def fly_flight(flight: Flight, grad: GradConfig | None = None, compile: bool = False) -> Recording:
-    """Fly `flight` (differentiably when grad mode is on; `grad` shapes the state gradient). `compile`: the
-    compiled closed loop (`QuadSim(compile=True)` and `fly(..., compile=True)`: the same flight to float32
-    round-off, one compile per batch size, grad mode and term set); default the eager reference loop."""
-    sim = flight_sim(flight, grad, compile)
+def fly_flight(flight: Flight, grad: GradConfig | None = None, compile: bool | str = False) -> Recording:
+    """Fly `flight` (differentiably when grad mode is on; `grad` shapes the state gradient). `compile`
+    (`COMPILE_CHOICES`; each the same flight as the eager loop to float32 round-off): True, the per-period
+    compiled loop (`QuadSim(compile=True)` and `fly(..., compile=True)`); "graph", the whole period as one
+    inductor graph with autograd (`fly(..., compile="graph")`: one fused forward and one fused backward call
+    per period, built once per key and cached on disk; no gradient shaping, `GradConfig()`); default False,
+    the eager reference loop."""
+    check_compile(compile, grad)
+    sim = flight_sim(flight, grad, compile is True)
     return fly(sim, flight.controller, flight.trials.trajectory, flight.trials.reference_params, flight.horizon,
                compile=compile)
 
 
+#: `fly_flight`'s `compile` values: the eager loop, the per-period compiled loop, the period as one graph
+COMPILE_CHOICES = (False, True, "graph")
+
+
+def check_compile(compile, grad: GradConfig | None = None) -> None:
+    """ValueError unless `compile` is one of `COMPILE_CHOICES` and, for "graph", `grad` shapes nothing."""
+    if compile is False or compile is True or compile == "graph":
+        shaped = grad is not None and (grad.decay != 1.0 or grad.window is not None)
+        if compile == "graph" and shaped:
+            raise ValueError("compile 'graph' flies without gradient shaping (grad_decay 1, no window), "
+                             f"got decay {grad.decay!r}, window {grad.window!r}: use the per-period loop")
+        return
+    raise ValueError("compile must be False (eager), True (the per-period compiled loop) or 'graph' (the "
+                     f"whole period as one graph), got {compile!r}")
+
+
 def flight_loss(flight: Flight, cfg: LossConfig | None = None, grad: GradConfig | None = None,
-                compile: bool = False) -> tuple[Tensor, Recording]:
+                compile: bool | str = False) -> tuple[Tensor, Recording]:
     """The batch loss (scalar tensor, m²) of one flight (default `LossConfig()`) and its recording."""
     rec = fly_flight(flight, grad, compile)
     return env_losses(rec, flight.trials.reference_params, cfg or LossConfig()).mean(), rec
@@ -227,5 +246,6 @@ class Score:
     max_err: list[float] = field(default_factory=list)
 
 
-__all__ = ["OBJECTIVES", "Flight", "GradConfig", "LossConfig", "Score", "ShapedGradSim", "decay_grad", "env_losses", "flight_loss", "flight_sim",
-           "fly_flight", "max_errors"]
+__all__ = ["COMPILE_CHOICES", "OBJECTIVES", "Flight", "GradConfig", "LossConfig", "Score", "ShapedGradSim",
+           "check_compile", "decay_grad", "env_losses", "flight_loss", "flight_sim", "fly_flight",
+           "max_errors"]

@@ -42,7 +42,7 @@ from diffquad.optim import select as selection
 from diffquad.optim.methods import GRADIENT_METHODS, METHODS, SearchConfig, SearchResult, search
 from diffquad.optim.problem import Problem
 from diffquad.optim.report import TensorBoardLog, clean_rows, plot_history, write_json
-from diffquad.optim.rollout import GradConfig
+from diffquad.optim.rollout import GradConfig, check_compile
 from diffquad.optim.streams import TrialStream
 
 #: default length (s) of the held-out trials: the evaluation's trial length
@@ -56,9 +56,9 @@ TUNE_SEED = 0
 @dataclass
 class TuneOptions:
     """One tuning run: `run`, its record (`TuneOptions.create`), and the tuning's knobs; see
-    `train/tune_gains.py --help` for every one (units: horizon / window s, budget env-seconds; `compile`: the
-    compiled closed loop, False the eager one). The record's `num_trials` / `duration` are the held-out
-    trials and their length, its `seed` the tuning seed."""
+    `train/tune_gains.py --help` for every one (units: horizon / window s, budget env-seconds; `compile`:
+    the compiled closed loop, "graph" its whole period as one graph, False the eager one). The record's
+    `num_trials` / `duration` are the held-out trials and their length, its `seed` the tuning seed."""
 
     run: RunConfig
     iterations: int = 40
@@ -85,7 +85,7 @@ class TuneOptions:
     select: bool | None = None
     select_trials: int = 100
     compare_trials: int = 100
-    compile: bool = True
+    compile: bool | str = True
     tune: tuple[str, ...] | None = None
     out: str | None = None
     progress: bool = True
@@ -164,8 +164,7 @@ def check(opts: TuneOptions) -> ControllerInfo:
     if opts.select is not None and not isinstance(opts.select, bool):
         raise ValueError(f"select must be True, False or None (on with the robust objective), got {opts.select!r}")
     selection.SelectConfig(trials=opts.select_trials)
-    if not isinstance(opts.compile, bool):
-        raise ValueError(f"compile must be True (the compiled closed loop) or False (eager), got {opts.compile!r}")
+    check_compile(opts.compile, GradConfig(decay=opts.grad_decay, window=opts.window))
     if isinstance(opts.compare_trials, bool) or not isinstance(opts.compare_trials, int) or opts.compare_trials < 0:
         raise ValueError(f"compare_trials must be an integer ≥ 0 (0: no comparison), got {opts.compare_trials!r}")
     search_config(opts)
