@@ -91,8 +91,9 @@ def point_options(a: argparse.Namespace, point: dict[str, Any], out: Path) -> Tu
              "eval_every": a.eval_every, "robust": point["robust"], "compare_trials": 0,
              "compile": not a.no_compile, "out": str(out / point["label"] / "gains.json"),
              "progress": not a.no_progress, "tensorboard": False,
-             "select": False}  # a point is its objective's loss-best checkpoint: the front shows the weights'
-    #                            trade-off, not tune_gains' admissibility filter (docs/tuning.md, "Which checkpoint is written")
+             "select": False}
+    # a point is its objective's lowest-loss checkpoint: the front shows the weights' trade-off, not
+    # tune_gains' admissibility filter (docs/tuning.md, "Which checkpoint is written")
     if point["robust"]:
         knobs["robust_latency_steps"] = point["robust_latency_steps"]
     return TuneOptions.create(a.controller, setting=a.setting, trajectory=a.trajectory, seed=a.seed,
