@@ -231,3 +231,12 @@ def test_run_config_takes_the_compile_modes_and_names_a_bad_one():
         assert resolve("clean", overrides=Overrides(compile=mode)).compile == mode
     with pytest.raises(InputError, match=r"compile must be one of .*'aoti'.*got 'inductor'"):
         resolve("clean", overrides=Overrides(compile="inductor"))
+
+
+def test_first_line_names_the_error_type_and_cuts_its_message():
+    from diffquad.core.checks import first_line
+
+    e = RuntimeError("  backend exploded\nTraceback follows\nmore  ")
+    assert first_line(e) == "RuntimeError: backend exploded"
+    assert first_line(ValueError("x" * 500), limit=10) == "ValueError: " + "x" * 10
+    assert first_line(KeyError()) == "KeyError: "

@@ -14,4 +14,10 @@ def check_dt(dt: Any, name: str = "dt") -> float:
     return float(dt)
 
 
+def first_line(e: BaseException, limit: int = 300) -> str:
+    """`ExcType: first line of its message` (at most `limit` characters of the line): how a warning or a wrapping
+    error names the failure of a compiler or an export, whose messages run to many lines."""
+    return f"{type(e).__name__}: {(str(e).strip().splitlines() or [''])[0][:limit]}"
+
+
 __all__ = ["check_dt"]

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from diffquad.core.batch import env_mask
-from diffquad.core.checks import check_dt
+from diffquad.core.checks import check_dt, first_line
 from diffquad.core.constants import GRAVITY
 from diffquad.core.disturbance import Disturbances, schedule_active
 from diffquad.core.dynamics import Terms, VehicleModel, derivatives, select_model
@@ -132,8 +132,7 @@ def compiled_or_eager(fn):
         try:
             out = compiled(*args, **kwargs)
         except Exception as e:  # noqa: BLE001 - any backend failure; a genuine error reappears in eager below
-            first_line = (str(e).strip().splitlines() or [""])[0][:200]
-            warnings.warn(f"torch.compile of the simulator failed ({type(e).__name__}: {first_line}); running it "
+            warnings.warn(f"torch.compile of the simulator failed ({first_line(e, 200)}); running it "
                           "eagerly", RuntimeWarning, stacklevel=3)
             chosen = fn
             return fn(*args, **kwargs)

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import torch
 
+from diffquad.core.checks import first_line
 from diffquad.evaluation import period_graph as pg
 from diffquad.evaluation import slots as sl
 
@@ -217,8 +218,7 @@ def period_runner(roots: dict, specs: list, kind: str) -> pg.Runner | None:
         layout, fn = hit if hit is not None else _build(roots, specs, key, parts)
         return ArtifactRunner(roots, layout, fn)
     except Exception as e:  # noqa: BLE001 - not capturable, no compiler, ...: the eager loop is the fallback
-        first = (str(e).strip().splitlines() or [""])[0][:300]
-        warnings.warn(f"the compiled period artifact of {kind} is not available ({type(e).__name__}: {first}); "
+        warnings.warn(f"the compiled period artifact of {kind} is not available ({first_line(e)}); "
                       "flying it eagerly", RuntimeWarning, stacklevel=3)
         _failed.add(kind)
         return None

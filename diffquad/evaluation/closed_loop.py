@@ -16,6 +16,7 @@ from torch import Tensor
 from diffquad.control.allocation import Allocator
 from diffquad.control.controller import Controller
 from diffquad.control.sensors import SensorNoise, draw_noise, observe, observe_with
+from diffquad.core.checks import first_line
 from diffquad.core.params import QuadParams
 from diffquad.core.rotation import yaw_from_quat
 from diffquad.core.sim import QuadSim
@@ -173,9 +174,8 @@ def _first_call(runner, ref, controller) -> Tensor | None:
     try:
         return runner.period(ref)
     except Exception as e:  # noqa: BLE001 - a compile failure; a genuine error reappears in eager
-        first = (str(e).strip().splitlines() or [""])[0][:300]
-        warnings.warn(f"torch.compile of the period of {_kind(controller)} failed ({type(e).__name__}: "
-                      f"{first}); flying it eagerly", RuntimeWarning, stacklevel=4)
+        warnings.warn(f"torch.compile of the period of {_kind(controller)} failed ({first_line(e)}); "
+                      "flying it eagerly", RuntimeWarning, stacklevel=4)
         period_autograd._failed.add(_kind(controller))
         return None
 
@@ -264,9 +264,8 @@ def compiled_control(controller: Controller, backend: str = "inductor"):
         try:
             out = compiled(*args)
         except Exception as e:  # noqa: BLE001 - any compile failure; a genuine error reappears in eager below
-            first_line = (str(e).strip().splitlines() or [""])[0][:200]
-            warnings.warn(f"torch.compile of the closed loop with {kind} failed ({type(e).__name__}: "
-                          f"{first_line}); flying it eagerly", RuntimeWarning, stacklevel=3)
+            warnings.warn(f"torch.compile of the closed loop with {kind} failed ({first_line(e, 200)}); "
+                          "flying it eagerly", RuntimeWarning, stacklevel=3)
             _eager_only.add((kind, backend))
             chosen = _control
             return _control(*args)

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import torch
 
+from diffquad.core.checks import first_line
 from diffquad.evaluation import artifact
 from diffquad.evaluation import period_graph as pg
 
@@ -158,8 +159,7 @@ def period_runner(roots: dict, specs: list, kind: str) -> pg.Runner | None:
         layout, fn = compiled_period(roots, specs)
         return pg.Runner(roots, layout, fn)
     except Exception as e:  # noqa: BLE001 - not capturable, ...: the caller flies eagerly
-        first = (str(e).strip().splitlines() or [""])[0][:300]
-        warnings.warn(f"the compiled period of {kind} is not available ({type(e).__name__}: {first}); "
+        warnings.warn(f"the compiled period of {kind} is not available ({first_line(e)}); "
                       "flying it eagerly", RuntimeWarning, stacklevel=3)
         _failed.add(kind)
         return None

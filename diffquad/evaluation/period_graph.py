@@ -25,6 +25,7 @@ from torch import Tensor
 
 from diffquad.control.allocation import Allocator
 from diffquad.control.sensors import observe
+from diffquad.core.checks import first_line
 from diffquad.evaluation import slots as sl
 
 _STEPS = ("sim", ("a", "steps"))  # the simulator's Python step counter: the one value a period may change
@@ -232,8 +233,7 @@ def trace(roots: dict, specs: list, scalarize: bool = False, grad: bool = False)
     except NotCapturable:
         raise
     except Exception as e:  # export's many failure types: a host sync, an unsupported op
-        first = (str(e).strip().splitlines() or [""])[0][:300]
-        raise NotCapturable(f"torch.export failed ({type(e).__name__}: {first})") from e
+        raise NotCapturable(f"torch.export failed ({first_line(e)})") from e
     finally:
         _put_back(roots, before)
     _check_no_random_ops(ep)
@@ -249,8 +249,7 @@ def _rescalarized(ep, batch: int, example: list):
     try:
         return torch.export.export(_Period(scalarized(ep.module(), batch)), tuple(example), strict=False)
     except Exception as e:
-        first = (str(e).strip().splitlines() or [""])[0][:300]
-        raise NotCapturable(f"the component-wise period failed to export ({type(e).__name__}: {first})") from e
+        raise NotCapturable(f"the component-wise period failed to export ({first_line(e)})") from e
 
 
 def _put_back(roots: dict, before: sl.Slots) -> None:
