@@ -67,3 +67,35 @@ def test_bad_points_exit_2(pareto, tmp_path, capsys, argv, message):
         pareto.main([*base, *argv])
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_pareto_labels_weigh_lost_trials(pareto):
+    # the RMSE is over successful trials: a point that loses trials does not dominate one that loses none
+    pts = {"lossy": {"rmse": 0.01, "delay_margin_min": 0.05, "success_rate": 0.5},
+           "safe": {"rmse": 0.02, "delay_margin_min": 0.04, "success_rate": 1.0},
+           "worse": {"rmse": 0.03, "delay_margin_min": 0.04, "success_rate": 1.0}}
+    assert pareto.pareto_labels(pts) == ["safe", "lossy"]
+
+
+def test_an_existing_point_file_is_refused_before_any_tuning(pareto, tmp_path, capsys):
+    out = tmp_path / "p"
+    (out / "N=2").mkdir(parents=True)
+    (out / "N=2" / "gains.json").write_text("{}")
+    with pytest.raises(SystemExit) as e:
+        pareto.main(["--controller", "geo", "--points", "off", "2", "--out", str(out), *TINY])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "N=2" in err and "never overwrites a gains file" in err
+    assert not (out / "off").exists()  # the first point was not tuned only to fail at the second
+
+
+def test_plot_leaves_out_a_set_without_a_successful_trial(pareto, tmp_path):
+    def point(label, rmse, margin, success=1.0):
+        return {"label": label, "rmse": rmse, "delay_margin_min": margin, "success_rate": success}
+    refs = {"start": point("start", 0.05, 0.07), "paper": point("paper", 0.05, 0.07),
+            "default": point("default", None, 0.0, 0.0)}
+    pts = [point("off", 0.02, 0.02, 0.97), point("N=2", 0.03, 0.04)]
+    record = {"controller": "geo", "setting": "paper", "report_seed": 1, "report_trials": 2, "points": pts,
+              "references": refs, "pareto": pareto.pareto_labels({**{p["label"]: p for p in pts}, **refs})}
+    assert "default" not in record["pareto"]
+    pareto.plot(record, tmp_path / "p.png")
+    assert (tmp_path / "p.png").stat().st_size > 0

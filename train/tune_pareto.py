@@ -35,6 +35,7 @@ from diffquad.optim.tune import (
     TuneOptions,
     check,
     initial_gains,
+    output_paths,
     parse_budget,
     run,
 )
@@ -115,10 +116,13 @@ def measure(info, gain_sets: dict[str, Any], a: argparse.Namespace) -> dict[str,
 
 
 def pareto_labels(points: dict[str, dict[str, Any]]) -> list[str]:
-    """Labels of the points no other point dominates (RMSE ≤ and margin ≥, one of them strictly), by margin."""
+    """Labels of the points no other point dominates (RMSE ≤, margin ≥ and success rate ≥, one of them
+    strictly), by margin. The RMSE is over a point's successful trials only, so a point that loses more trials never
+    dominates one that loses fewer; a point without a successful trial (RMSE None) is on no front."""
     def dominated(p, q):
-        return (q["rmse"] <= p["rmse"] and q["delay_margin_min"] >= p["delay_margin_min"]
-                and (q["rmse"] < p["rmse"] or q["delay_margin_min"] > p["delay_margin_min"]))
+        pq = (p["rmse"], -p["delay_margin_min"], -p.get("success_rate", 1.0))
+        qq = (q["rmse"], -q["delay_margin_min"], -q.get("success_rate", 1.0))
+        return all(b <= a for a, b in zip(pq, qq)) and any(b < a for a, b in zip(pq, qq))
     ok = {k: v for k, v in points.items() if v["rmse"] is not None}
     front = [k for k, p in ok.items() if not any(dominated(p, q) for j, q in ok.items() if j != k)]
     return sorted(front, key=lambda k: (ok[k]["delay_margin_min"], -ok[k]["rmse"]))
@@ -136,11 +140,15 @@ def plot(record: dict[str, Any], path: Path) -> None:
     tuned = [p for p in record["points"] if p["rmse"] is not None]
     ax.plot([p["delay_margin_min"] for p in tuned], [p["rmse"] for p in tuned], "o-", color="C0", lw=0.8,
             label="tuned (robustness weight)")
-    for p in tuned:
-        ax.annotate(p["label"], (p["delay_margin_min"], p["rmse"]), textcoords="offset points", xytext=(5, 4),
+    for p in tuned:  # a point that lost trials says so: its RMSE is over the successful ones only
+        ok = p["success_rate"] == 1
+        text = p["label"] if ok else f"{p['label']} ({100 * p['success_rate']:.0f} % success)"
+        ax.annotate(text, (p["delay_margin_min"], p["rmse"]), textcoords="offset points", xytext=(5, 4),
                     fontsize=8)
     styles = {"start": ("*", "k", 14), "paper": ("s", "C3", 9), "default": ("^", "C2", 9)}
     for label, ref in record["references"].items():
+        if ref["rmse"] is None:  # no successful trial: no RMSE to plot (pareto.json and the summary say so)
+            continue
         m, c, size = styles.get(label, ("D", "C4", 8))
         ax.plot(ref["delay_margin_min"], ref["rmse"], m, color=c, ms=size, mfc="none" if label == "start" else c,
                 ls="none", label=f"{label} gains")
@@ -187,8 +195,9 @@ def pareto(a: argparse.Namespace) -> dict[str, Any]:
     out = out_folder(a)
     first = point_options(a, points[0], out)
     info = check(first)
-    for p in points:  # every point's options are checked before the first tuning starts
+    for p in points:  # every point's options and gains file are checked before the first tuning starts
         check(point_options(a, p, out))
+        output_paths(point_options(a, p, out))
     start, _ = initial_gains(first, info)
     rows = tune_points(a, points, out)
     refs = {"start": start.to_dict(), **{s: info.gain_set(s) for s in REFERENCE_SETS}}
