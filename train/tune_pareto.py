@@ -151,12 +151,13 @@ def plot(record: dict[str, Any], path: Path) -> None:
             continue
         m, c, size = styles.get(label, ("D", "C4", 8))
         ax.plot(ref["delay_margin_min"], ref["rmse"], m, color=c, ms=size, mfc="none" if label == "start" else c,
-                ls="none", label=f"{label} gains")
+                ls="none", label=f"{label} gains", zorder=4 if label == "start" else 3)  # the hollow start on top
     allp = {p["label"]: p for p in tuned} | record["references"]
     front = [allp[k] for k in record["pareto"]]
     ax.plot([p["delay_margin_min"] for p in front], [p["rmse"] for p in front], "--", color="0.5", lw=1.0,
             label="non-dominated")
     ax.set_yscale("log")
+    ax.margins(x=0.12)  # room for the labels of the points at the largest margin
     ax.set_xlabel("delay margin [s] (minimum over the five delay-margin trajectories)")
     ax.set_ylabel("position RMSE [m] (no disturbance)")
     ax.set_title(f"{record['controller']} · {record['setting']} · report seed {record['report_seed']} · "
