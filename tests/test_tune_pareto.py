@@ -99,3 +99,23 @@ def test_plot_leaves_out_a_set_without_a_successful_trial(pareto, tmp_path):
     assert "default" not in record["pareto"]
     pareto.plot(record, tmp_path / "p.png")
     assert (tmp_path / "p.png").stat().st_size > 0
+
+
+def test_an_interrupt_names_the_points_already_tuned(pareto, tmp_path, capsys, monkeypatch):
+    from diffquad.evaluation import run_guard
+
+    calls = []
+
+    def fake_run(opts):  # the first point finishes, the second is interrupted after keeping its best gains
+        calls.append(opts.out)
+        if len(calls) == 2:
+            raise run_guard.Interrupted(f"kept the best gains of 3 iterations in {opts.out}")
+        return {"best_gains": {}, "paths": {"gains": opts.out}, "heldout": {}, "budget": {}}
+
+    monkeypatch.setattr(pareto, "run", fake_run)
+    out = tmp_path / "p"
+    assert pareto.main(["--controller", "geo", "--points", "off", "2", "--out", str(out), *TINY]) == 130
+    err = capsys.readouterr().err
+    assert len(calls) == 2 and f"the tuned points off are under {out}" in err
+    assert "kept the best gains of 3 iterations" in err and "no pareto.json written" in err
+    assert not (out / "pareto.json").exists()

@@ -179,13 +179,23 @@ def out_folder(a: argparse.Namespace) -> Path:
     return out
 
 
-def tune_points(a: argparse.Namespace, points: list[dict[str, Any]], out: Path) -> list[dict[str, Any]]:
-    rows = []
+def tune_points(a: argparse.Namespace, points: list[dict[str, Any]], out: Path,
+                rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Tune every point in turn, appending each finished one's row to `rows` (kept on an interrupt)."""
     for point in points:
         rec = run(point_options(a, point, out))
         rows.append({**point, "gains": rec["best_gains"], "path": rec["paths"]["gains"],
                      "heldout": rec["heldout"], "budget": rec["budget"]})
     return rows
+
+
+def interrupted(out: Path, rows: list[dict[str, Any]], e: KeyboardInterrupt) -> run_guard.Interrupted:
+    """What an interrupt before pareto.json leaves: the points tuned to the end (`rows`, their files under
+    `<out>/<label>/`) and, where the point in flight kept its best gains so far, what it says."""
+    done = [r["label"] for r in rows]
+    kept = f"the tuned points {', '.join(done)} are under {out}" if done else "no point was tuned to the end"
+    inner = f"; the point in flight {e}" if isinstance(e, run_guard.Interrupted) and str(e) else ""
+    return run_guard.Interrupted(f"{kept}{inner}; no pareto.json written")
 
 
 def pareto(a: argparse.Namespace) -> dict[str, Any]:
@@ -200,9 +210,13 @@ def pareto(a: argparse.Namespace) -> dict[str, Any]:
         check(point_options(a, p, out))
         output_paths(point_options(a, p, out))
     start, _ = initial_gains(first, info)
-    rows = tune_points(a, points, out)
     refs = {"start": start.to_dict(), **{s: info.gain_set(s) for s in REFERENCE_SETS}}
-    measured = measure(info, {**refs, **{r["label"]: r["gains"] for r in rows}}, a)
+    rows: list[dict[str, Any]] = []
+    try:
+        tune_points(a, points, out, rows)
+        measured = measure(info, {**refs, **{r["label"]: r["gains"] for r in rows}}, a)
+    except KeyboardInterrupt as e:  # Ctrl-C / SIGTERM: say which points' files were kept
+        raise interrupted(out, rows, e) from None
     for r in rows:
         r.update(measured[r["label"]])
     record = {"controller": a.controller, "setting": a.setting, "trajectory": a.trajectory, "seed": a.seed,
