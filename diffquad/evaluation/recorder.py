@@ -24,9 +24,11 @@ from torch import Tensor
 from diffquad.core.rotation import yaw_from_quat
 
 #: control instants the reference is evaluated for in one call (fewer where a chunk would exceed
-#: `CHUNK_VALUES` env-instants: its 17 values per env-instant stay a few tens of MB)
+#: `CHUNK_VALUES` env-instants: each of its [M,B,3] intermediates then stays within ≈ 1.5 MB, in cache; with
+#: 1 << 20, 50 instants of 16384 envs, every elementwise op of a random-primitive chunk swept 10 MB of memory
+#: and the chunk cost 2–3× as much per instant)
 CHUNK = 50
-CHUNK_VALUES = 1 << 20
+CHUNK_VALUES = 1 << 17
 
 
 def evaluate_grid(trajectory, t: Tensor):

@@ -61,6 +61,52 @@ class SegmentChain(Trajectory):
         )
         return FlatRef(pos, vel, acc, jerk, snap, yaw.squeeze(-1), yaw_rate.squeeze(-1), yaw_acc.squeeze(-1))
 
+    def at_grid(self, t: Tensor) -> FlatRef:
+        """The chain at the times t [M,B] → FlatRef [M,B,…]: the floats of `self(t[i])` row by row (the same
+        segment index and elementwise ops as `_eval`), each [M,B,3] field stored with the batch fastest
+        ([M,3,B] in memory). Each instant's segment coefficients are gathered (`index_select`) from a
+        component-major copy of `coef`, so the arithmetic runs on contiguous rows of B values instead of
+        strided [..., 3] slices of one [M,B,24] gather (≈ 10× less time for 16384 envs, M of a few)."""
+        t = torch.as_tensor(t, dtype=self.dtype, device=self.device)
+        if t.dim() != 2 or t.shape[1] != self.batch_size:
+            return super().at_grid(t)
+        tc = t.clamp(0.0, self.duration)
+        cols, starts = self._component_major()
+        idx = (tc.unsqueeze(1) >= starts).sum(1) - 1  # [M,B]: (t >= starts).sum(-1) - 1 as in _eval
+        idx = torch.minimum(idx.clamp(min=0), self.n_seg - 1)
+        M, (B, K, C) = tc.shape[0], self.coef.shape
+        flat = idx + torch.arange(B, device=idx.device) * K  # row of env b's segment in cols' [B*K] columns
+        c = torch.empty((M, C, B), dtype=cols.dtype, device=cols.device)
+        for m in range(M):
+            torch.index_select(cols, 1, flat[m], out=c[m])  # [M,24,B]: column j of an instant is one row
+
+        def f(lo: int, hi: int) -> Tensor:  # columns lo:hi as [M,B,hi-lo] (batch fastest)
+            return c[:, lo:hi].transpose(1, 2)
+
+        tau = tc - c[:, 0]
+        pos, vel, acc, jerk, snap = min_jerk_eval(f(2, 5), f(5, 8), f(8, 11), f(11, 14), f(14, 17), f(17, 20), tau)
+        y0 = f(20, 21)
+        zero = torch.zeros_like(y0)
+        yaw, yaw_rate, yaw_acc, _, _ = min_jerk_eval(y0, zero, zero, f(21, 22), f(22, 23), f(23, 24), tau)
+        yaw, yaw_rate, yaw_acc = yaw.squeeze(-1), yaw_rate.squeeze(-1), yaw_acc.squeeze(-1)
+        held = t > self.duration  # FlatRef.hold, in place on the fresh tensors
+        for x in (vel, acc, jerk, snap):
+            x.masked_fill_(held.unsqueeze(-1), 0.0)
+        for x in (yaw_rate, yaw_acc):
+            x.masked_fill_(held, 0.0)
+        return FlatRef(pos, vel, acc, jerk, snap, yaw, yaw_rate, yaw_acc)
+
+    def _component_major(self) -> tuple[Tensor, Tensor]:
+        """(coef as [24, B·K], contiguous; the segments' start times [1,K,B]) for `at_grid`, kept
+        until `coef` is replaced or changed in place."""
+        memo = self.__dict__.get("_cm")
+        if memo is None or memo[0] is not self.coef or memo[1] != self.coef._version:
+            B, K, C = self.coef.shape
+            cols = self.coef.permute(2, 0, 1).reshape(C, B * K).contiguous()
+            starts = self.coef[..., 0].T.contiguous().unsqueeze(0)  # [1,K,B]
+            memo = self._cm = (self.coef, self.coef._version, cols, starts)
+        return memo[2], memo[3]
+
     def _check_grid(self, dt: float, chunk: int = 16):
         """Per-segment local grids with step ≤ dt that include both segment ends, so both sides of every
         junction (where the jerk jumps) are checked; slots beyond n_seg are marked invalid."""
