@@ -14,7 +14,9 @@ of `--repeats` timings, taken in turns (a shared machine only ever slows a run d
 
 `--aoti` times `fly(..., compile="aoti")` (each period after the first as one AOTInductor graph, built on
 first use and cached: `diffquad.evaluation.artifact`) beside the eager loop; its "first flight s" is the
-build (or the load from the cache) plus one flight of 0.05 s.
+build (or the load from the cache) plus one flight of 0.05 s. Its "kernel only" column is the artifact alone
+(`kernel_rate`: called once per period on fixed inputs), so the gap to the end-to-end rate is the flight's
+work around the graph (the eager first period, the reference, the draws, the Python of each period).
 `--compile` times the compiled closed loop (`QuadSim(compile=True)`, `fly(..., compile=True)`) beside the eager
 one, alternating them, and prints each batch size's compile time (its first flight's warm-up: the compile cost
 in this process, smaller on a warm inductor cache). `--backward` also times d(loss)/d(gains) through a
@@ -30,11 +32,12 @@ import time
 
 import torch
 
-from diffquad.control.registry import make_controller
 from diffquad import QuadParams, QuadSim
+from diffquad.control.allocation import Allocator
+from diffquad.control.registry import make_controller
+from diffquad.evaluation import artifact, period_graph, recorder, slots
 from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import make_trajectory
-
 
 DEVICE = "cpu"  # --device
 
@@ -70,6 +73,36 @@ def closed_loop(name: str, B: int, duration: float, checkpoint: str | None = Non
     fly(sim, ctrl, traj, p, duration, record=False, compile=compile)
     _sync()
     return B * round(duration / sim.dt) / (time.perf_counter() - t0)
+
+
+def kernel_rate(name: str, B: int, periods: int, vehicle: str) -> float:
+    """Env-steps/s of the AOTInductor period alone: the artifact `fly(..., compile="aoti")` flies with (built or
+    loaded as there, after one eager period) called `periods` times in a row on one fixed list of inputs (no
+    reference, no draws, no write-back into the flight's objects: what the end-to-end rate adds is the gap)."""
+    p = QuadParams.preset(vehicle, B).to(device=DEVICE)
+    traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(0)).to(DEVICE)
+    ctrl = make_controller(name, device=DEVICE)
+    sim = QuadSim(p)
+    ctrl.reset(p)
+    refs = recorder.RefGrid(traj, sim, 2, artifact.scalarizes(B))
+    roots = period_graph.roots_of(sim, ctrl, Allocator(p), refs.at(0), None, None)
+    specs: list = []
+    with sim.traced_steps():
+        with period_graph.record_draws(period_graph.generator_paths(roots, slots.walk(roots)), specs):
+            period_graph.one_period(roots)
+        roots["ref"] = refs.at(1)
+        runner = artifact.period_runner(roots, specs, name)
+        if runner is None:
+            raise SystemExit(f"no artifact for {name} at B = {B} (see the warning above)")
+        runner.period(roots["ref"])
+        inputs = [*runner.cur, *map(runner._arranged, period_graph.draw(roots, runner.layout.draws, runner.device))]
+        runner.fn(list(inputs))  # the loaded library's first call
+        _sync()
+        t0 = time.perf_counter()
+        for _ in range(periods):
+            runner.fn(list(inputs))  # the library takes the list's tensors out of it
+        _sync()
+    return B * periods / (time.perf_counter() - t0)
 
 
 def _sync() -> None:
@@ -148,11 +181,12 @@ def compiled_table(args) -> None:
     label = {False: "eager", True: "compiled", "aoti": "aoti"}
     print(f"# closed-loop throughput — {platform.machine()}, torch {torch.__version__}, {DEVICE}, float32, "
           f"{args.vehicle}, default substeps; medians of {args.repeats} alternated runs\n")
-    cols = [f"{label[m]} env-steps/s" for m in modes] + [f"{label[m]} / eager" for m in modes[1:]] + \
-        [f"{label[m]} first flight s" for m in modes[1:]]
+    cols = [f"{label[m]} env-steps/s" for m in modes] + (["aoti kernel only env-steps/s"] if args.aoti else []) + \
+        [f"{label[m]} / eager" for m in modes[1:]] + [f"{label[m]} first flight s" for m in modes[1:]]
     print("| threads | B | controller | " + " | ".join(cols) + " |")
     print("|---:|---:|---|" + "---:|" * len(cols))
     warm: dict = {}
+    periods = max(1, round(args.duration / QuadSim(QuadParams.preset(args.vehicle, 1)).dt))
     for n in args.threads:
         torch.set_num_threads(n)
         for B in args.batch:
@@ -163,8 +197,10 @@ def compiled_table(args) -> None:
                         runs[m].append(closed_loop(name, B, args.duration, compile=m, warmups=warm,
                                                    vehicle=args.vehicle))
                 med = {m: statistics.median(runs[m]) for m in modes}
-                cells = [f"{med[m]:.3g}" for m in modes] + [f"{med[m] / med[False]:.2f}" for m in modes[1:]] + \
-                    [f"{warm[(n, name, B, m)]:.0f}" for m in modes[1:]]
+                kernel = [statistics.median(kernel_rate(name, B, periods, args.vehicle) for _ in range(args.repeats))
+                          ] if args.aoti else []
+                cells = [f"{med[m]:.3g}" for m in modes] + [f"{k:.3g}" for k in kernel] + \
+                    [f"{med[m] / med[False]:.2f}" for m in modes[1:]] + [f"{warm[(n, name, B, m)]:.0f}" for m in modes[1:]]
                 print(f"| {n} | {B} | {name} | " + " | ".join(cells) + " |", flush=True)
     if args.backward:
         print("\n| threads | B | controller | path | forward s | backward s | backward / forward |")
