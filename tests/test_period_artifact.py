@@ -177,13 +177,14 @@ def test_the_saved_key_is_the_key_a_later_process_computes(tmp_path, monkeypatch
     monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", fake_compile)
     monkeypatch.setattr(artifact, "_open", lambda pkg: "loaded")
     sim, ctrl, traj, p = _setup()
+    configs = dict(artifact.INDUCTOR_CONFIGS)
     with sim.traced_steps():
         roots, specs = _roots_after_first_period(sim, ctrl, traj, p)
         parts = artifact.key_parts(roots, specs)
         key = artifact.key_of(parts)
         artifact._build(roots, specs, key, parts)
         again = artifact.key_parts(roots, specs)
-    assert artifact.key_of(again) == key and artifact.INDUCTOR_CONFIGS == {"cpp.dynamic_threads": True}
+    assert artifact.key_of(again) == key and artifact.INDUCTOR_CONFIGS == configs
     hit = artifact._load(key, again)
     assert hit is not None and hit[1] == "loaded"
 

@@ -37,7 +37,12 @@ from diffquad.evaluation import slots as sl
 _loaded: dict[str, object] = {}  # package path → its run function (one load per process)
 _failed: set[str] = set()  # what could not be built (warned once each)
 _code_hashes: dict[str, str] = {}
-INDUCTOR_CONFIGS = {"cpp.dynamic_threads": True}  # what the build passes to AOTInductor (part of the key)
+#: what the build passes to AOTInductor (part of the key). dynamic threads: the kernels' loops split over however
+#: many threads torch has when the artifact runs. max_fusion_size: inductor fuses at most 64 nodes into one
+#: loop by default, which cut geo's period on components into 24 loops along the batch joined by ≈ 410
+#: intermediate [B] buffers; unbounded, the period is 2 loops that keep those values in registers (the same
+#: floats: no FMA contraction, `-ffp-contract=off`; ≈ 2.8× less time per period at 16384 envs)
+INDUCTOR_CONFIGS = {"cpp.dynamic_threads": True, "max_fusion_size": 100_000}
 
 
 def cache_dir() -> Path:
@@ -117,9 +122,9 @@ def _build(roots: dict, specs: list, key: str, parts: dict) -> tuple[pg.Layout, 
     d = cache_dir()
     d.mkdir(parents=True, exist_ok=True)
     tmp = d / f".{key}.{os.getpid()}.pt2"
-    # dynamic threads: the kernels' loops split over however many threads torch has when the artifact runs
-    # (by default inductor builds for the thread count of the build, and one thread builds serial code)
-    # a copy: AOTInductor adds its own entries to the dict it is given, which would change the saved key
+    # dynamic threads (INDUCTOR_CONFIGS): by default inductor builds for the thread count of the build, and one
+    # thread builds serial code. A copy: AOTInductor adds its own entries to the dict it is given, which would
+    # change the saved key
     torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp), inductor_configs=dict(INDUCTOR_CONFIGS))
     meta = layout.to_json()
     meta["draws"] = [[f, _json_path(p), list(s), dt] for f, p, s, dt in layout.draws]
