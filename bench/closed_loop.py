@@ -76,9 +76,10 @@ def closed_loop(name: str, B: int, duration: float, checkpoint: str | None = Non
 
 
 def kernel_rate(name: str, B: int, periods: int, vehicle: str) -> float:
-    """Env-steps/s of the AOTInductor period alone: the artifact `fly(..., compile="aoti")` flies with (built or
-    loaded as there, after one eager period) called `periods` times in a row on one fixed list of inputs (no
-    reference, no draws, no write-back into the flight's objects: what the end-to-end rate adds is the gap)."""
+    """Env-steps/s of the AOTInductor period alone: the artifact `fly(..., compile="aoti")` flies with (built
+    or loaded as there, after one eager period) called `periods` times in a row on one fixed list of inputs
+    (no reference, no draws, no write-back into the flight's objects: what the end-to-end rate adds is the
+    gap)."""
     p = QuadParams.preset(vehicle, B).to(device=DEVICE)
     traj = make_trajectory("random", B, generator=torch.Generator().manual_seed(0)).to(DEVICE)
     ctrl = make_controller(name, device=DEVICE)
@@ -95,7 +96,8 @@ def kernel_rate(name: str, B: int, periods: int, vehicle: str) -> float:
         if runner is None:
             raise SystemExit(f"no artifact for {name} at B = {B} (see the warning above)")
         runner.period(roots["ref"])
-        inputs = [*runner.cur, *map(runner._arranged, period_graph.draw(roots, runner.layout.draws, runner.device))]
+        draws = period_graph.draw(roots, runner.layout.draws, runner.device)
+        inputs = [*runner.cur, *map(runner._arranged, draws)]
         runner.fn(list(inputs))  # the loaded library's first call
         _sync()
         t0 = time.perf_counter()
@@ -181,8 +183,8 @@ def compiled_table(args) -> None:
     label = {False: "eager", True: "compiled", "aoti": "aoti"}
     print(f"# closed-loop throughput — {platform.machine()}, torch {torch.__version__}, {DEVICE}, float32, "
           f"{args.vehicle}, default substeps; medians of {args.repeats} alternated runs\n")
-    cols = [f"{label[m]} env-steps/s" for m in modes] + (["aoti kernel only env-steps/s"] if args.aoti else []) + \
-        [f"{label[m]} / eager" for m in modes[1:]] + [f"{label[m]} first flight s" for m in modes[1:]]
+    cols = [f"{label[m]} env-steps/s" for m in modes] + (["aoti kernel only env-steps/s"] if args.aoti else [])
+    cols += [f"{label[m]} / eager" for m in modes[1:]] + [f"{label[m]} first flight s" for m in modes[1:]]
     print("| threads | B | controller | " + " | ".join(cols) + " |")
     print("|---:|---:|---|" + "---:|" * len(cols))
     warm: dict = {}

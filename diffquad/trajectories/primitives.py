@@ -84,7 +84,8 @@ class SegmentChain(Trajectory):
             return c[:, lo:hi].transpose(1, 2)
 
         tau = tc - c[:, 0]
-        pos, vel, acc, jerk, snap = min_jerk_eval(f(2, 5), f(5, 8), f(8, 11), f(11, 14), f(14, 17), f(17, 20), tau)
+        pos, vel, acc, jerk, snap = min_jerk_eval(f(2, 5), f(5, 8), f(8, 11), f(11, 14), f(14, 17), f(17, 20),
+                                                  tau)
         y0 = f(20, 21)
         zero = torch.zeros_like(y0)
         yaw, yaw_rate, yaw_acc, _, _ = min_jerk_eval(y0, zero, zero, f(21, 22), f(22, 23), f(23, 24), tau)
