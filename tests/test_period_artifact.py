@@ -241,3 +241,14 @@ def test_first_line_names_the_error_type_and_cuts_its_message():
     assert first_line(e) == "RuntimeError: backend exploded"
     assert first_line(ValueError("x" * 500), limit=10) == "ValueError: " + "x" * 10
     assert first_line(KeyError()) == "KeyError: "
+
+
+def test_max_fusion_is_opt_in_part_of_the_key_and_a_bad_value_is_named(monkeypatch):
+    monkeypatch.delenv("DIFFQUAD_AOTI_MAX_FUSION", raising=False)
+    assert artifact._inductor_configs() == {"cpp.dynamic_threads": True}
+    monkeypatch.setenv("DIFFQUAD_AOTI_MAX_FUSION", "100000")
+    assert artifact._inductor_configs() == {"cpp.dynamic_threads": True, "max_fusion_size": 100000}
+    for bad in ("0", "-3", "many"):
+        monkeypatch.setenv("DIFFQUAD_AOTI_MAX_FUSION", bad)
+        with pytest.raises(ValueError, match=f"got '{bad}'"):
+            artifact._inductor_configs()

@@ -37,12 +37,27 @@ from diffquad.evaluation import slots as sl
 _loaded: dict[str, object] = {}  # package path → its run function (one load per process)
 _failed: set[str] = set()  # what could not be built (warned once each)
 _code_hashes: dict[str, str] = {}
-#: what the build passes to AOTInductor (part of the key). dynamic threads: the kernels' loops split over however
-#: many threads torch has when the artifact runs. max_fusion_size: inductor fuses at most 64 nodes into one
-#: loop by default, which cut geo's period on components into 24 loops along the batch joined by ≈ 410
-#: intermediate [B] buffers; unbounded, the period is 2 loops that keep those values in registers (the same
-#: floats: no FMA contraction, `-ffp-contract=off`; ≈ 2.8× less time per period at 16384 envs)
-INDUCTOR_CONFIGS = {"cpp.dynamic_threads": True, "max_fusion_size": 100_000}
+
+
+def _inductor_configs() -> dict:
+    """What the build passes to AOTInductor (part of the key). Dynamic threads: the kernels' loops split over
+    however many threads torch has when the artifact runs. `$DIFFQUAD_AOTI_MAX_FUSION` (opt-in, an integer
+    ≥ 1): inductor's `max_fusion_size`, the most nodes fused into one loop (64 by default, which cuts geo's
+    period on components into 24 loops joined by ≈ 410 intermediate [B] buffers; 100000 makes it 2 loops,
+    ≈ 2.8× less time per period at 16384 envs and the same bits; but the wind command's stack of four
+    controllers then falls back to scalar loops in part, whose `std::sin` rounds differently from the
+    vectorised one: summary.json moves at 5 × 10⁻⁸ relative, so it is not the default)."""
+    out: dict = {"cpp.dynamic_threads": True}
+    raw = os.environ.get("DIFFQUAD_AOTI_MAX_FUSION")
+    if raw:
+        if not raw.isdigit() or int(raw) < 1:
+            raise ValueError(f"DIFFQUAD_AOTI_MAX_FUSION must be an integer >= 1 (inductor's max_fusion_size), "
+                             f"got {raw!r}")
+        out["max_fusion_size"] = int(raw)
+    return out
+
+
+INDUCTOR_CONFIGS = _inductor_configs()
 
 
 def cache_dir() -> Path:
