@@ -12,6 +12,11 @@ the same hover scenario in the same process and the ratio is printed.
     python bench/sim_throughput.py --roofline --threads 1 2    # FLOPs per env-step against measured peaks
     python bench/sim_throughput.py --batch 16384 65536 --aoti  # + the open loop through the period artifact
     python bench/sim_throughput.py --batch 16384 --threads 2 --functional  # + diffquad.step, eager and compiled
+    python bench/sim_throughput.py --batch 65536 --threads 1 --paths compiled components --repeat 3
+
+Paths: "eager" (`QuadSim(compile=False)`), "compiled" (`compile=True`: `torch.compile` of the row-major substep),
+"components" (`compile="components"`: the substep rewritten on per-env components, one fused loop along the
+batch). `--repeat` measures every path of a row that many times, alternating them (ratios on a loaded machine).
 """
 
 from __future__ import annotations
@@ -26,6 +31,10 @@ from diffquad import Disturbances, QuadParams, QuadSim
 from diffquad.control.controller import ROTOR_SPEEDS, Command
 from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import Hover
+
+
+#: --paths: what `QuadSim(compile=...)` and `step(compile=...)` get
+_PATHS = {"eager": False, "compiled": True, "components": "components"}
 
 
 def full_vehicle(B: int, device, dtype) -> QuadParams:
@@ -63,6 +72,7 @@ def _open_loop_sim(B, mode, compile_, device, dtype, substeps) -> QuadSim:
 
 
 def time_diffquad(B, mode, compile_, steps, device, dtype, substeps=1) -> float:
+    """`steps` periods of `QuadSim(compile=compile_)` (False, True or "components") after 3 warm-up steps."""
     if compile_:
         torch._dynamo.reset()  # every configuration compiles afresh (the per-function recompile limit is 8)
     sim = _open_loop_sim(B, mode, compile_, device, dtype, substeps)
@@ -80,7 +90,7 @@ def time_diffquad(B, mode, compile_, steps, device, dtype, substeps=1) -> float:
 class HoverCommand:
     """A controller that sends the same rotor speeds every period (this benchmark's open-loop command), so
     that the open-loop period flies through `fly(..., compile="aoti")`'s cached artifact: the simulator's
-    period rewritten on per-env components (`diffquad.evaluation.scalarize`), the unused sensors dropped."""
+    period rewritten on per-env components (`diffquad.core.fuse.scalarize`), the unused sensors dropped."""
 
     name, output_level, dt = "hover-command", ROTOR_SPEEDS, 0.01
 
@@ -109,7 +119,8 @@ def time_aoti(B, mode, steps, device, dtype, substeps=1) -> float:
 
 
 def time_functional(B, compile_, steps, device, dtype) -> float:
-    """The functional `diffquad.step` (`large_quad`, its own terms, default substeps) called in a loop."""
+    """The functional `diffquad.step` (`large_quad`, its own terms, default substeps) called in a loop
+    (compile_: False, True or "components")."""
     from diffquad import step
     from diffquad.core.dynamics import terms_for
     from diffquad.core.state import QuadState
@@ -253,14 +264,17 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--steps", type=int, default=100, help="timed control periods per configuration")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows")
+    ap.add_argument("--paths", nargs="+", choices=sorted(_PATHS), default=["eager", "compiled", "components"],
+                    help="the simulator's paths to time (module docstring), in this order in every row")
+    ap.add_argument("--repeat", type=int, default=1, help="rows per configuration, the paths alternated")
+    ap.add_argument("--no-compile", action="store_true", help="time the eager path only")
     ap.add_argument("--aoti", action="store_true",
                     help="add the open loop through the cached AOTInductor period artifact (full and paper; "
                          "each batch size and term set builds one on first use: minutes)")
     ap.add_argument("--no-rotorpy", action="store_true", help="skip RotorPy even if installed")
     ap.add_argument("--functional", action="store_true",
                     help="add the functional step (diffquad.step on large_quad, its terms, default substeps, "
-                         "eager and compile=True) and its ratio to RotorPy")
+                         "on each of --paths) and its ratio to RotorPy")
     ap.add_argument("--rotorpy-max-batch", type=int, default=16384)
     ap.add_argument("--substeps", type=int, default=1,
                     help="RK4 substeps per 10 ms period (1 matches RotorPy's single rk4 step; QuadSim's default "
@@ -268,7 +282,30 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--roofline", action="store_true",
                     help="print FLOPs per env-step (counted on the traced period), this machine's measured peaks "
                          "and the env-steps/s they bound, instead of the throughput table")
-    return ap.parse_args()
+    args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error(f"--repeat must be an integer ≥ 1, got {args.repeat}")
+    return args
+
+
+def _row(args, B: int) -> dict:
+    """One row's figures: every selected path (and the functional step, the artifact, RotorPy)."""
+    dtype, dev, sub = torch.float32, args.device, args.substeps
+    steps = max(5, min(args.steps, int(2e6 // B) + 5))
+    r = {}
+    for mode in ("full", "paper"):
+        for path in args.paths:
+            r[f"{mode} {path}"] = time_diffquad(B, mode, _PATHS[path], steps, dev, dtype, sub)
+    if args.functional:
+        for path in args.paths:
+            r[f"functional {path}"] = time_functional(B, _PATHS[path], steps, dev, dtype)
+    if args.aoti:
+        r["full aoti"] = time_aoti(B, "full", steps, dev, dtype, sub)
+        r["paper aoti"] = time_aoti(B, "paper", steps, dev, dtype, sub)
+    r["RotorPy batched (f64)"] = None
+    if not args.no_rotorpy and B <= args.rotorpy_max_batch:
+        r["RotorPy batched (f64)"] = time_rotorpy(B, max(3, min(steps, int(2e5 // B) + 3)), dev)
+    return r
 
 
 def main() -> None:
@@ -276,44 +313,31 @@ def main() -> None:
     if args.roofline:
         roofline(args)
         return
-    dtype = torch.float32
+    if args.no_compile:
+        args.paths = [p for p in args.paths if p == "eager"]
     print(f"# diffquad simulator throughput — {platform.processor() or platform.machine()}, torch {torch.__version__},"
-          f" device {args.device}, float32, RK4, {args.substeps} substep(s) per 10 ms period\n")
-    aoti_cols = " full aoti | paper aoti |" if args.aoti else ""
-    fn_cols = " functional step, eager | functional step, compiled | functional compiled / RotorPy |" \
-        if args.functional else ""
-    print("| threads | B | full eager | full compiled | paper eager | paper compiled |" + aoti_cols +
-          " RotorPy batched (f64) | best full / RotorPy |" + fn_cols)
-    print("|---:|---:|---:|---:|---:|---:|" + "---:|" * (2 if args.aoti else 0) + "---:|---:|" +
-          "---:|" * (3 if args.functional else 0))
+          f" device {args.device}, float32, RK4, {args.substeps} substep(s) per 10 ms period (functional step: "
+          "default substeps)\n")
+    fmt = lambda v: f"{v:.3g}" if v is not None else "–"  # noqa: E731
+    header = None
     for n in args.threads:
         torch.set_num_threads(n)
         for B in args.batch:
-            steps = max(5, min(args.steps, int(2e6 // B) + 5))
-            r = {}
-            sub = args.substeps
-            r["fe"] = time_diffquad(B, "full", False, steps, args.device, dtype, sub)
-            r["pe"] = time_diffquad(B, "paper", False, steps, args.device, dtype, sub)
-            if not args.no_compile:
-                r["fc"] = time_diffquad(B, "full", True, steps, args.device, dtype, sub)
-                r["pc"] = time_diffquad(B, "paper", True, steps, args.device, dtype, sub)
-            if args.functional:
-                r["ne"] = time_functional(B, False, steps, args.device, dtype)
-                r["nc"] = time_functional(B, True, steps, args.device, dtype) if not args.no_compile else None
-            if args.aoti:
-                r["fa"] = time_aoti(B, "full", steps, args.device, dtype, sub)
-                r["pa"] = time_aoti(B, "paper", steps, args.device, dtype, sub)
-            rp = None
-            if not args.no_rotorpy and B <= args.rotorpy_max_batch:
-                rp = time_rotorpy(B, max(3, min(steps, int(2e5 // B) + 3)), args.device)
-            fmt = lambda v: f"{v:.3g}" if v is not None else "–"  # noqa: E731
-            best = max(r.get(k, 0.0) for k in ("fe", "fc", "fa"))
-            ratio = f"{best / rp:.1f}×" if rp else "–"
-            aoti = f" {fmt(r['fa'])} | {fmt(r['pa'])} |" if args.aoti else ""
-            fn = "" if not args.functional else f" {fmt(r['ne'])} | {fmt(r['nc'])} | " + \
-                (f"{r['nc'] / rp:.1f}× |" if rp and r["nc"] else "– |")
-            print(f"| {n} | {B} | {fmt(r['fe'])} | {fmt(r.get('fc'))} | {fmt(r['pe'])} | {fmt(r.get('pc'))} |"
-                  f"{aoti} {fmt(rp)} | {ratio} |{fn}", flush=True)
+            for _ in range(args.repeat):
+                r = _row(args, B)
+                rp = r["RotorPy batched (f64)"]
+                best = max(v for k, v in r.items() if k.startswith("full") and v is not None)
+                r["best full / RotorPy"] = f"{best / rp:.1f}×" if rp else "–"
+                fn = [k for k in r if k.startswith("functional") and k != "functional eager"]
+                if fn:
+                    fbest = max(r[k] for k in fn)
+                    r["best functional / RotorPy"] = f"{fbest / rp:.1f}×" if rp else "–"
+                if header is None:
+                    header = list(r)
+                    print("| threads | B | " + " | ".join(header) + " |")
+                    print("|---:|---:|" + "---:|" * len(header))
+                cells = [v if isinstance(v, str) else fmt(v) for v in (r.get(k) for k in header)]
+                print(f"| {n} | {B} | " + " | ".join(cells) + " |", flush=True)
     print("\nFigures are env-steps/s (one env-step = one 10 ms control period of one vehicle).")
 
 

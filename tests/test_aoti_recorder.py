@@ -13,7 +13,7 @@ from diffquad.evaluation import artifact
 from diffquad.evaluation import period_graph as pg
 from diffquad.evaluation.closed_loop import fly
 from diffquad.evaluation.recorder import RefGrid
-from diffquad.evaluation.scalarize import MIN_BATCH
+from diffquad.core.fuse.scalarize import MIN_BATCH
 from diffquad.evaluation.stacking import ConcatTrajectory, TiledTrajectory
 from diffquad.trajectories import make_trajectory
 

@@ -1,4 +1,4 @@
-"""The exported period rewritten on per-env components (`diffquad.evaluation.scalarize`): the same values as
+"""The exported period rewritten on per-env components (`diffquad.core.fuse.scalarize`): the same values as
 the graph it rewrites, and a graph whose ops act on [B] vectors only (the form inductor's CPU loops
 vectorise along the batch)."""
 
@@ -14,7 +14,7 @@ from diffquad.control.sensors import SensorNoise
 from diffquad.evaluation import period_graph as pg
 from diffquad.evaluation import slots as sl
 from diffquad.evaluation.closed_loop import fly
-from diffquad.evaluation.scalarize import MIN_BATCH, scalarized
+from diffquad.core.fuse.scalarize import MIN_BATCH, scalarized
 from diffquad.trajectories import make_trajectory
 
 B = MIN_BATCH + 8

@@ -10,7 +10,8 @@ unless a parameter requires grad (then every call derives it afresh, so gradient
 was changed in place; absent wind / force / torque are broadcast views of one cached zero. `compile=True`
 runs each RK4 substep through the simulator's compiled path (`diffquad.core.sim.compiled_or_eager`: one
 `torch.compile` graph per substep, reused by every substep and call of the same shapes, eager where
-compiling fails), with autograd.
+compiling fails), with autograd; `compile="components"` runs them through the substep rewritten on per-env
+components (`diffquad.core.fuse.compiled`), with autograd.
 """
 
 from __future__ import annotations
@@ -111,6 +112,43 @@ def advance_compiled(m: VehicleModel, x: Tensor, command: Tensor, dt: float, sub
     return x
 
 
+_COMPONENTS: list = []  # the `clipped_substep` of this process compiled on per-env components
+
+
+def advance_components(m: VehicleModel, x: Tensor, command: Tensor, dt: float, substeps: int, wind: Tensor,
+                       force: Tensor, torque: Tensor, terms: Terms = ALL_TERMS) -> Tensor:
+    """`advance` with every substep through one graph compiled on per-env components
+    (`diffquad.core.fuse.compiled`: one fused loop along the batch; batches of 64 envs or fewer take
+    `advance_compiled`'s graph), the state taken batch-major and returned so. The same period to float32
+    round-off; differentiable (AOT autograd of the rewritten graph)."""
+    if not _COMPONENTS:
+        from diffquad.core.fuse.compiled import components_compiled
+
+        if not _FAST:
+            from diffquad.core.sim import compiled_or_eager
+
+            _FAST.append(compiled_or_eager(clipped_substep))
+        _COMPONENTS.append(components_compiled(clipped_substep, small=_FAST[0]))
+    from diffquad.core.fuse.compiled import batch_major
+
+    x = batch_major(x)
+    h = dt / substeps
+    for _ in range(substeps):
+        x = _COMPONENTS[0](m, x, command, h, wind, force, torque, terms)
+    return x
+
+
+#: `step` / `rollout`'s `compile`: what advances a period
+_ADVANCE = {False: advance, True: advance_compiled, "components": advance_components}
+
+
+def _advance_of(compile) -> object:
+    adv = _ADVANCE.get(compile) if isinstance(compile, (bool, str)) else None
+    if adv is None:
+        raise ValueError(f"compile must be one of False, True, 'components', got {compile!r}")
+    return adv
+
+
 # QuadParams → (key, vehicle model, min τ_m or None): what `step` / `rollout` derive once per parameter set
 _PREPARED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
@@ -148,7 +186,7 @@ def step(
     force: Tensor | None = None,
     torque: Tensor | None = None,
     terms: Terms = ALL_TERMS,
-    compile: bool = False,
+    compile: bool | str = False,
 ) -> QuadState:
     """Advance every env by one control period.
 
@@ -158,11 +196,13 @@ def step(
     N m body — each held over the period, zero when None. `terms` may drop groups of terms the vehicle does
     not have (`diffquad.core.dynamics.terms_for`); the default evaluates all. compile: every substep through
     one `torch.compile` graph (`advance_compiled`; the first call of a batch size, term set and grad mode
-    compiles), with autograd; the eager result to float32 round-off.
+    compiles), with autograd; the eager result to float32 round-off. compile="components": every substep
+    through one graph on per-env components (`advance_components`: one fused loop along the batch; the
+    returned state's fields are views of a batch-major [B,17] tensor), with autograd.
     """
     m, tau = prepared(params, substeps is None)
     substeps = substeps_for(tau, dt) if substeps is None else substeps
-    adv = advance_compiled if compile else advance
+    adv = _advance_of(compile)
     x = adv(m, state.flat(), command, dt, substeps, _zeros3(state, wind, "zero-wind"),
             _zeros3(state, force, "zero-force"), _zeros3(state, torque, "zero-torque"), terms)
     return QuadState.from_flat(x)
@@ -178,7 +218,7 @@ def rollout(
     force: Tensor | None = None,
     torque: Tensor | None = None,
     terms: Terms = ALL_TERMS,
-    compile: bool = False,
+    compile: bool | str = False,
 ) -> QuadState:
     """Open-loop rollout of commands [T,B,4] from state0; returns a `QuadState` with leading dim T+1
     (state0 first). wind/force/torque may be [B,3] (constant) or [T,B,3] (per period). substeps None:
@@ -189,7 +229,7 @@ def rollout(
         )
     m, tau = prepared(params, substeps is None)
     substeps = substeps_for(tau, dt) if substeps is None else substeps
-    adv = advance_compiled if compile else advance
+    adv = _advance_of(compile)
     T = commands.shape[0]
 
     def at(v: Tensor | None, k: int, name: str) -> Tensor:

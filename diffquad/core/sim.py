@@ -118,6 +118,26 @@ def substep_period(substep=masked_substep):
     return period
 
 
+def components_period():
+    """`substep_period` of `masked_substep` compiled on per-env components (`diffquad.core.fuse.compiled`:
+    one fused loop along the batch per substep, 8 envs per AVX2 vector), the state taken batch-major (the
+    layout its graph writes: a state fed back is not copied). Batches of `MIN_BATCH` (64) envs or fewer run
+    `compile=True`'s graph. The eager period's values to float32 round-off (tests/test_fused_sim.py)."""
+    from diffquad.core.fuse.compiled import batch_major, components_compiled
+
+    period = substep_period(components_compiled(masked_substep))
+
+    def run(m, x, *args, **kwargs):
+        return period(m, batch_major(x), *args, **kwargs)
+
+    return run
+
+
+#: `QuadSim(compile=...)`: the period function each mode builds
+COMPILE_MODES = {False: lambda: control_period, True: lambda: substep_period(compiled_or_eager(masked_substep)),
+                 "components": components_period}
+
+
 def compiled_or_eager(fn):
     """`fn` through `torch.compile` (one full graph, static shapes), or `fn` itself where compiling fails: the
     first call compiles, and if that raises (no C++ compiler for the CPU backend, no Triton on a GPU, ...) it
@@ -149,11 +169,13 @@ class QuadSim:
 
     params: the true vehicle(s) (payload excluded: it comes from `disturbances`); dt: control period (s);
     substeps: RK4 substeps per period (default: `default_substeps`); disturbances: what to apply;
-    generator: a `torch.Generator` for motor noise; compile: run each RK4 substep of a period (with the
+    generator: a `torch.Generator` for motor noise; compile: True runs each RK4 substep of a period (with the
     period's noise and divergence masking: `substep_period`) through `torch.compile` (fast path, eager where
     compiling fails: `compiled_or_eager`; the first step compiles for 10–80 s, once per batch size and term
     set; torch keeps at most 8 versions per function, so reset with `torch._dynamo.reset()` when sweeping many
-    batch sizes in one process); all_terms: evaluate every term of the dynamics even where the vehicle's
+    batch sizes in one process); "components": the same substeps rewritten on per-env components and compiled
+    into one loop along the batch (`components_period`: 4–6× `True` at large batches; the state it returns is
+    stored batch-major; eager where it fails); False (default): eager, the reference; all_terms: evaluate every term of the dynamics even where the vehicle's
     coefficients are zero (default: only the groups it has, exact);
     max_latency_steps: length of the latency ring buffer minus one (default: the largest latency of the
     initial disturbances); noise_tiles: the motor noise of the batch is `noise_tiles` copies of the noise of
@@ -191,7 +213,10 @@ class QuadSim:
         self.noise_tiles = noise_tiles
         self.generator = generator
         self.all_terms = all_terms
-        self._period = substep_period(compiled_or_eager(masked_substep)) if compile else control_period
+        if not any(compile is k or (isinstance(compile, str) and compile == k) for k in COMPILE_MODES):
+            raise ValueError(f"compile must be one of False, True, 'components', got {compile!r}")
+        self._period = COMPILE_MODES[compile]()
+        self._flat = (None, None) if compile == "components" else None  # (state, its flat tensor) of the last step
         if max_latency_steps is not None and (isinstance(max_latency_steps, bool) or
                                               not isinstance(max_latency_steps, int) or max_latency_steps < 0):
             raise ValueError(f"max_latency_steps must be an integer ≥ 0 or None, got {max_latency_steps!r}")
@@ -328,13 +353,13 @@ class QuadSim:
         slot of the next write) written out of place, so a graph of a step serves every later step. `steps`
         still counts in Python; the caller advances it for the steps a graph took. On exit the head goes
         back to `steps`' count."""
-        saved = self._period
-        self._period = control_period
+        saved, flat = self._period, self._flat
+        self._period, self._flat = control_period, None
         self._head = torch.tensor(self.steps % self.rows.buf_len, device=self.device)
         try:
             yield self
         finally:
-            self._period, self._head = saved, None
+            self._period, self._head, self._flat = saved, None, None if flat is None else (None, None)
 
     def model(self) -> VehicleModel:
         """The per-env vehicle model in force now (payload attached where its schedule says so)."""
@@ -391,9 +416,12 @@ class QuadSim:
                 noise = noise.repeat(self.noise_tiles, 1)
             if self._noise_gain is not None:
                 noise = noise * self._noise_gain[:, None]
-        x, self.diverged = self._period(m, self.state.flat(), cmd, self.dt, self.substeps, self._wind, force,
+        x = self._flat[1] if self._flat is not None and self._flat[0] is self.state else self.state.flat()
+        x, self.diverged = self._period(m, x, cmd, self.dt, self.substeps, self._wind, force,
                                         torque, r.terms, noise, self.diverged, d.motor_noise_clip)
         self.state = QuadState.from_flat(x)
+        if self._flat is not None:  # the next step takes `x` as it is (batch-major) instead of concatenating
+            self._flat = (self.state, x)
         self.last_command = cmd
         self.k = self.k + 1
         self.steps += 1

@@ -11,7 +11,7 @@ objects' structure (classes, flags, floats such as dt and noise levels, which pa
 every tensor's shape, strides, dtype and device (so the controller set, batch size, vehicle model, term set
 and latency buffer), and the period's random draws. A flight whose key differs builds a new artifact; a
 stale one is never loaded. A batch above `scalarize.MIN_BATCH` envs is compiled from the period rewritten on
-per-env components (`diffquad.evaluation.scalarize`: loops vectorised along the batch), with batch-major
+per-env components (`diffquad.core.fuse.scalarize`: loops vectorised along the batch), with batch-major
 inputs; `DIFFQUAD_AOTI_SCALARIZE=0` keeps the graph as exported. The cache is `$DIFFQUAD_CACHE/aoti`
 (default `~/.cache/diffquad/aoti`); each artifact is `<key>.pt2` with `<key>.json` (its layout and the key's
 parts).
@@ -87,8 +87,8 @@ def key_parts(roots: dict, specs: list) -> dict:
 
 def scalarizes(batch: int) -> bool:
     """Whether the artifact of a batch of `batch` envs is built on per-env components
-    (`diffquad.evaluation.scalarize`): above `MIN_BATCH` envs, unless $DIFFQUAD_AOTI_SCALARIZE is "0"."""
-    from diffquad.evaluation.scalarize import MIN_BATCH
+    (`diffquad.core.fuse.scalarize`): above `MIN_BATCH` envs, unless $DIFFQUAD_AOTI_SCALARIZE is "0"."""
+    from diffquad.core.fuse.scalarize import MIN_BATCH
 
     return batch > MIN_BATCH and os.environ.get("DIFFQUAD_AOTI_SCALARIZE", "1") != "0"
 

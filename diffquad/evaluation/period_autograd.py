@@ -6,7 +6,7 @@ whose gradients are wanted (opt-in: `diffquad.optim.rollout.fly_flight(..., comp
 rest: the period of `diffquad.evaluation.period_graph` (sensors, controller, allocation and the simulator's
 step with its substeps, disturbances and latency ring) exported with `torch.export` on detached copies of
 the flight's tensors, rewritten on per-env components for batches of `MIN_BATCH` envs or more
-(`diffquad.evaluation.scalarize`: loops vectorised along the batch), and compiled by inductor with AOT
+(`diffquad.core.fuse.scalarize`: loops vectorised along the batch), and compiled by inductor with AOT
 autograd, which differentiates the exported ATen graph: each period is one forward call of a few fused loops
 and one such backward call, and the gains (or any tensor of the flight that requires grad) get their
 gradients through the chain of periods. The draws are made eagerly from the flight's generators as in the

@@ -202,7 +202,7 @@ def trace(roots: dict, specs: list, scalarize: bool = False, grad: bool = False)
     (`torch.export.ExportedProgram`, `Layout`, example inputs). The objects are left as they were.
     grad: tensors of the flight may require grad (the graph is traced on detached copies; its ATen ops are
     differentiated where it runs, e.g. through `torch.compile`); otherwise such a tensor is refused.
-    scalarize: export it once more as `diffquad.evaluation.scalarize.scalarized` runs it, on per-env
+    scalarize: export it once more as `diffquad.core.fuse.scalarize.scalarized` runs it, on per-env
     components (the form inductor's CPU loops vectorise along the batch; for batches above
     `scalarize.MIN_BATCH`, where no other dimension has the batch's size)."""
     sim = roots["sim"]
@@ -244,7 +244,7 @@ def trace(roots: dict, specs: list, scalarize: bool = False, grad: bool = False)
 
 
 def _rescalarized(ep, batch: int, example: list):
-    from diffquad.evaluation.scalarize import scalarized
+    from diffquad.core.fuse.scalarize import scalarized
 
     try:
         return torch.export.export(_Period(scalarized(ep.module(), batch)), tuple(example), strict=False)

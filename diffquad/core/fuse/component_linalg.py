@@ -1,6 +1,6 @@
-"""Component-wise forms of the small linear algebra of an exported period (`diffquad.evaluation.scalarize`):
+"""Component-wise forms of the small linear algebra of an exported period (`diffquad.core.fuse.scalarize`):
 cross products, matrix products and inverses of [B, n, n] fields as explicit sums of [B] vectors (the rules'
-protocol is `diffquad.evaluation.components`'s).
+protocol is `diffquad.core.fuse.components`'s).
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from diffquad.evaluation.components import (
+from diffquad.core.fuse.components import (
     Comp,
     _broadcast_tensors,
     _const_arr,

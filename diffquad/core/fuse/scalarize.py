@@ -24,9 +24,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from diffquad.evaluation.component_linalg import LINALG_RULES
-from diffquad.evaluation.components import RULES as _RULES
-from diffquad.evaluation.components import Comp, is_pointwise, leaves, pointwise, split
+from diffquad.core.fuse.component_linalg import LINALG_RULES
+from diffquad.core.fuse.components import RULES as _RULES
+from diffquad.core.fuse.components import Comp, is_pointwise, leaves, pointwise, split
 
 RULES = {**_RULES, **LINALG_RULES}
 

@@ -1,4 +1,4 @@
-"""Component-wise forms of the ATen ops of an exported period (`diffquad.evaluation.scalarize`).
+"""Component-wise forms of the ATen ops of an exported period (`diffquad.core.fuse.scalarize`).
 
 `Comp` holds a tensor [B, *inner] as an object array of shape `inner` whose items are [B] tensors (or 0-d
 tensors, constant over the batch). `RULES` maps an op to its component-wise form (`rule(s, op, *args,
