@@ -119,19 +119,21 @@ def advance_components(m: VehicleModel, x: Tensor, command: Tensor, dt: float, s
                        force: Tensor, torque: Tensor, terms: Terms = ALL_TERMS) -> Tensor:
     """`advance` with every substep through one graph compiled on per-env components
     (`diffquad.core.fuse.compiled`: one fused loop along the batch; batches of 64 envs or fewer take
-    `advance_compiled`'s graph), the state taken batch-major and returned so. The same period to float32
+    `advance_compiled`'s graph), the state taken batch-major and returned so, the vehicle model taken
+    batch-major (a copy, kept while the same model comes back: `fuse.compiled.model_arranger`). The same period to float32
     round-off; differentiable (AOT autograd of the rewritten graph)."""
     if not _COMPONENTS:
-        from diffquad.core.fuse.compiled import components_compiled
+        from diffquad.core.fuse.compiled import components_compiled, model_arranger
 
         if not _FAST:
             from diffquad.core.sim import compiled_or_eager
 
             _FAST.append(compiled_or_eager(clipped_substep))
         _COMPONENTS.append(components_compiled(clipped_substep, small=_FAST[0]))
+        _COMPONENTS.append(model_arranger())
     from diffquad.core.fuse.compiled import batch_major
 
-    x = batch_major(x)
+    x, m = batch_major(x), _COMPONENTS[1](m)
     h = dt / substeps
     for _ in range(substeps):
         x = _COMPONENTS[0](m, x, command, h, wind, force, torque, terms)

@@ -120,15 +120,16 @@ def substep_period(substep=masked_substep):
 
 def components_period():
     """`substep_period` of `masked_substep` compiled on per-env components (`diffquad.core.fuse.compiled`:
-    one fused loop along the batch per substep, 8 envs per AVX2 vector), the state taken batch-major (the
-    layout its graph writes: a state fed back is not copied). Batches of `MIN_BATCH` (64) envs or fewer run
+    one fused loop along the batch per substep, 8 envs per AVX2 vector), the state and the vehicle model taken
+    batch-major (the layout its graph writes: a state fed back is not copied; the model's copy is kept while
+    the same model comes back, `model_arranger`). Batches of `MIN_BATCH` (64) envs or fewer run
     `compile=True`'s graph. The eager period's values to float32 round-off (tests/test_fused_sim.py)."""
-    from diffquad.core.fuse.compiled import batch_major, components_compiled
+    from diffquad.core.fuse.compiled import batch_major, components_compiled, model_arranger
 
-    period = substep_period(components_compiled(masked_substep))
+    period, arranged = substep_period(components_compiled(masked_substep)), model_arranger()
 
     def run(m, x, *args, **kwargs):
-        return period(m, batch_major(x), *args, **kwargs)
+        return period(arranged(m), batch_major(x), *args, **kwargs)
 
     return run
 

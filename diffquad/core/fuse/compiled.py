@@ -60,12 +60,31 @@ def _graph(fn, leaves: list, spec, where: list[int], batch: int):
 
 
 def batch_major(x: Tensor) -> Tensor:
-    """A [B, n] tensor stored batch-major (each column a contiguous row of B values: what the graphs of
-    `components_compiled` write, so a state fed back is read with contiguous loads); `x` itself if it is so
-    already or has `MIN_BATCH` rows or fewer (those batches are not rewritten)."""
-    if x.dim() != 2 or x.shape[0] <= MIN_BATCH or x.stride(0) == 1:
+    """A tensor [B, ...] stored batch-major (the batch fastest: each component a contiguous row of B values,
+    what the graphs of `components_compiled` write, so a state fed back is read with contiguous loads); `x`
+    itself where it is so already, broadcast along the batch (stride 0: read as one value), or has
+    `MIN_BATCH` rows or fewer (those batches are not rewritten)."""
+    if x.dim() < 2 or x.shape[0] <= MIN_BATCH or x.stride(0) in (0, 1):
         return x
-    return x.t().contiguous().t()
+    order = [*range(1, x.dim()), 0]
+    return x.permute(order).contiguous().permute([x.dim() - 1, *range(x.dim() - 1)])
+
+
+def model_arranger():
+    """A function that returns a `VehicleModel` (a NamedTuple of tensors [B, ...]) with every field
+    `batch_major`, the last one's copy reused while the same model object comes back with its tensors
+    unchanged (version counters) and none requires grad (then every call copies, so gradients reach it)."""
+    last: list = [None, None, None]  # model, its fields' versions, its arranged copy
+
+    def arrange(m):
+        if any(t.requires_grad for t in m):
+            return type(m)(*(batch_major(t) for t in m))
+        versions = tuple(t._version for t in m)
+        if last[0] is not m or last[1] != versions:
+            last[:] = [m, versions, type(m)(*(batch_major(t) for t in m))]
+        return last[2]
+
+    return arrange
 
 
 def components_compiled(fn, small=None):
