@@ -25,7 +25,6 @@ from torch.utils import _pytree as pytree
 from diffquad.core.checks import first_line
 from diffquad.core.fuse.scalarize import MIN_BATCH, scalarized
 
-
 #: inductor's CPU loops are vectorised along the batch even where some inputs are read with a stride (a row-major
 #: [B,3] field, the command [B,4]): by default inductor keeps a loop scalar from 35 strided accesses on
 INDUCTOR_OPTIONS = {"cpp.enable_tiling_heuristics": False, "max_fusion_size": 100000}
