@@ -216,3 +216,24 @@ class _FakeFlight:
 
 class _Trials:
     pass
+
+
+def test_a_long_build_is_announced_and_a_short_one_is_not(monkeypatch):
+    """`announced`: a block still running after NOTICE_AFTER_S says so (and its time at the end); a block
+    that ends before says nothing."""
+    lines, seen = [], __import__("threading").Event()
+
+    def notice(line):
+        lines.append(line)
+        seen.set()
+
+    monkeypatch.setattr(period_autograd, "NOTICE", notice)
+    monkeypatch.setattr(period_autograd, "NOTICE_AFTER_S", 60.0)
+    with period_autograd.announced("building the compiled period of geo for 64 envs"):
+        pass
+    assert lines == []
+    monkeypatch.setattr(period_autograd, "NOTICE_AFTER_S", 0.01)
+    with period_autograd.announced("building the compiled period of geo for 64 envs"):
+        assert seen.wait(30)  # the block is still running when the notice comes
+    assert lines[0] == "building the compiled period of geo for 64 envs..."
+    assert lines[1].startswith("building the compiled period of geo for 64 envs: done in ") and len(lines) == 2

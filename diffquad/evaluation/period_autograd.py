@@ -18,13 +18,19 @@ it. The exported period is saved pickled under `$DIFFQUAD_CACHE/graph/<key>.gm` 
 layout and key), so a later process skips the export; it is compiled by inductor's `compile_fx` directly
 (no dynamo trace) inside a tracing context with a shape environment, so inductor's FX graph cache and AOT
 autograd's cache give a later process the generated forward and backward without compiling. What cannot be
-captured or compiled warns once per controller kind and process and flies eagerly.
+captured or compiled warns once per controller kind and process and flies eagerly. An export or a compile
+still running after `NOTICE_AFTER_S` seconds (a cold build: minutes) is announced on stderr (`NOTICE`), with
+its time when it ends.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import sys
+import threading
+import time
 import warnings
 from pathlib import Path
 
@@ -45,6 +51,39 @@ COMPILER = None
 _compiled: dict[str, tuple[pg.Layout, object]] = {}  # key → (layout, compiled period)
 _failed: set[str] = set()  # controller kinds whose period could not be compiled (warned once each)
 
+#: seconds an export or compile may run before it is announced (a cache hit takes a few)
+NOTICE_AFTER_S = 10.0
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+#: where the announcements go (a function of one line; None: nowhere)
+NOTICE = _stderr
+
+
+@contextlib.contextmanager
+def announced(what: str):
+    """Run the block; if it is still running after `NOTICE_AFTER_S` s, `NOTICE` says "<what>..." then, and
+    how long it took at its end."""
+    said, t0 = [], time.perf_counter()
+
+    def say() -> None:
+        if NOTICE is not None:
+            said.append(True)
+            NOTICE(f"{what}...")
+
+    timer = threading.Timer(NOTICE_AFTER_S, say)
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+        if said and NOTICE is not None:
+            NOTICE(f"{what}: done in {time.perf_counter() - t0:.0f} s")
+
 
 def scalarizes(batch: int) -> bool:
     return batch >= MIN_BATCH
@@ -55,7 +94,8 @@ def graph_dir() -> Path:
     return artifact.cache_dir().parent / "graph"
 
 
-def period_module(roots: dict, specs: list, key: str, parts: dict) -> tuple[torch.fx.GraphModule, pg.Layout]:
+def period_module(roots: dict, specs: list, key: str, parts: dict, label: str = "the flight"
+                  ) -> tuple[torch.fx.GraphModule, pg.Layout]:
     """(flat module, Layout) of the flight's period: loaded from `graph_dir()` where an earlier process saved
     this key's, else traced (`period_graph.trace`, on components where `parts` says so), saved and loaded
     back (so every process compiles the same module, and inductor's caches find it). The module is saved
@@ -64,7 +104,8 @@ def period_module(roots: dict, specs: list, key: str, parts: dict) -> tuple[torc
     pkg, meta = d / f"{key}.gm", d / f"{key}.json"
     want = json.loads(json.dumps(parts, default=str))
     if not (pkg.is_file() and meta.is_file() and _meta_key(meta) == want):
-        ep, layout, _ = pg.trace(roots, specs, scalarize=parts["scalarized"], grad=True)
+        with announced(f"exporting the period of {label} (first run only, then loaded from {d})"):
+            ep, layout, _ = pg.trace(roots, specs, scalarize=parts["scalarized"], grad=True)
         d.mkdir(parents=True, exist_ok=True)
         tmp = d / f".{key}.{os.getpid()}"
         torch.save(flat_module(ep), str(tmp) + ".gm")
@@ -104,13 +145,15 @@ class _Compiled:
     """The flat module compiled by inductor (with AOT autograd) on its first call's inputs, whose
     requires_grad decide which gradients the backward computes; later calls must match them."""
 
-    def __init__(self, gm: torch.fx.GraphModule) -> None:
-        self.gm, self.fn, self.grads = gm, None, None
+    def __init__(self, gm: torch.fx.GraphModule, label: str = "the flight") -> None:
+        self.gm, self.fn, self.grads, self.label = gm, None, None, label
 
     def __call__(self, inputs: list):
         grads = tuple(t.requires_grad for t in inputs)
         if self.fn is None or grads != self.grads:
-            self.fn, self.grads = _compile(self.gm, list(inputs)), grads
+            with announced(f"building the compiled period of {self.label} (first run only, then cached)"):
+                self.fn = _compile(self.gm, list(inputs))
+            self.grads = grads
         return self.fn(*inputs)
 
 
@@ -136,17 +179,19 @@ def _inductor():
     return compile_fx
 
 
-def compiled_period(roots: dict, specs: list) -> tuple[pg.Layout, object]:
+def compiled_period(roots: dict, specs: list, kind: str = "") -> tuple[pg.Layout, object]:
     """(layout, compiled period: a function of the list of inputs) of the flight `roots` (after one eager
-    period recorded `specs`), from this process's cache where an earlier flight had the same key."""
+    period recorded `specs`; `kind`: the controller's, for the announcements), from this process's cache
+    where an earlier flight had the same key."""
     parts = artifact.key_parts(roots, specs)
     parts["scalarized"] = scalarizes(roots["sim"].batch_size)
     parts["autograd"] = True
     parts["grad_mode"] = torch.is_grad_enabled()
     key = artifact.key_of(parts)
     if key not in _compiled:
-        gm, layout = period_module(roots, specs, key, parts)
-        _compiled[key] = (layout, _Compiled(gm))
+        label = f"{kind or 'the flight'} for {roots['sim'].batch_size} envs"
+        gm, layout = period_module(roots, specs, key, parts, label)
+        _compiled[key] = (layout, _Compiled(gm, label))
     return _compiled[key]
 
 
@@ -156,7 +201,7 @@ def period_runner(roots: dict, specs: list, kind: str) -> pg.Runner | None:
     if kind in _failed:
         return None
     try:
-        layout, fn = compiled_period(roots, specs)
+        layout, fn = compiled_period(roots, specs, kind)
         return pg.Runner(roots, layout, fn)
     except Exception as e:  # noqa: BLE001 - not capturable, ...: the caller flies eagerly
         warnings.warn(f"the compiled period of {kind} is not available ({first_line(e)}); "

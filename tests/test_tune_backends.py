@@ -1,0 +1,94 @@
+"""Tuning through each compiled path with a cheap backend: one iteration of the tuning problem
+(`diffquad.optim.tune.build_problem`, the robust default objective: latency draws, model uncertainty, rotor
+effectiveness, heading term) gives the eager tuning's loss, gradient and held-out score to float32 round-off.
+
+The suite does not compile a tuning batch with inductor (minutes per graph on one core: the opt-in tests of
+`tests/test_tune_compiled.py` and `tests/test_period_autograd.py`), so each `--compile` choice of
+`train/tune_gains.py` is checked here with the graph capture it uses and a backend without the C++ compile:
+`--compile loop` with dynamo's graphs run by `aot_eager` (the same functionalised graphs inductor gets),
+`--compile graph` with the exported period compiled by `aot_eager` (AOT autograd's forward and backward of
+the same flat module inductor gets).
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+
+import pytest
+import torch
+
+from diffquad.evaluation import closed_loop, period_autograd
+from diffquad.optim import gains as tuning
+from diffquad.optim.tune import TuneOptions, build_problem, check, initial_gains
+
+TINY = {"batch": 2, "horizon": 0.3, "heldout_trials": 2, "heldout_duration": 0.3, "trajectory": "circle"}
+
+
+def _problems(compile):
+    eager = TuneOptions.create("geo", compile=False, **TINY)
+    fast = TuneOptions.create("geo", compile=compile, **TINY)
+    info = check(eager)
+    base, _ = initial_gains(eager, info)
+    pe, se = build_problem(eager, base, info)
+    pc, sc = build_problem(fast, base, info)
+    z0 = pe.space.encode({n: getattr(base, n) for n in tuning.tuned_names(info)})
+    assert int(se(1).sample.extra_latency.max()) > 0  # the gradient flows through the latency ring too
+    return (pe, se), (pc, sc), z0
+
+
+def _assert_same_iteration(eager, fast, z0) -> None:
+    (pe, se), (pc, sc) = eager, fast
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # a fallback to the eager loop warns
+        ge, gc = pe.loss_grad(z0, se(1)), pc.loss_grad(z0, sc(1))
+        held_e, held_c = pe.score(z0), pc.score(z0)
+    assert gc.loss == pytest.approx(ge.loss, rel=1e-4)
+    assert float(ge.grad.abs().max()) > 0
+    assert torch.allclose(gc.grad, ge.grad, rtol=1e-3, atol=1e-3 * float(ge.grad.abs().max())), (gc.grad, ge.grad)
+    assert held_c.loss == pytest.approx(held_e.loss, rel=1e-4)
+    assert held_c.rmse == pytest.approx(held_e.rmse, rel=1e-4) and held_c.success_rate == held_e.success_rate
+
+
+@pytest.fixture
+def fresh_dynamo():
+    torch._dynamo.reset()
+    closed_loop._compiled.clear()
+    yield
+    torch._dynamo.reset()
+    closed_loop._compiled.clear()  # the patched backend's functions are not kept for later tests
+
+
+def test_loop_tuning_iteration_through_aot_eager_matches_eager(monkeypatch, fresh_dynamo):
+    compile_ = torch.compile
+    seen = []
+
+    def aot_eager(fn=None, **kw):  # every torch.compile of the loop (simulator substep, controller period)
+        seen.append(kw.get("backend", "inductor"))
+        return compile_(fn, **{**kw, "backend": "aot_eager"})
+
+    monkeypatch.setattr(torch, "compile", aot_eager)
+    torch._dynamo.utils.counters.clear()
+    eager, fast, z0 = _problems(True)
+    _assert_same_iteration(eager, fast, z0)
+    assert seen  # the per-period loop really went through torch.compile
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] >= 2  # controller period and substep
+
+
+def test_graph_tuning_iteration_through_aot_eager_matches_eager(monkeypatch, tmp_path):
+    from torch._dynamo.backends.debugging import aot_eager
+
+    calls = []
+
+    def counting(gm, inputs):
+        calls.append(len(inputs))
+        return aot_eager(gm, inputs)
+
+    monkeypatch.setattr(period_autograd, "COMPILER", counting)
+    monkeypatch.setenv("DIFFQUAD_CACHE", str(tmp_path))
+    monkeypatch.setattr(period_autograd, "_compiled", {})
+    monkeypatch.setattr(period_autograd, "_failed", set())
+    eager, fast, z0 = _problems("graph")
+    _assert_same_iteration(eager, fast, z0)
+    # one period graph, compiled once: the held-out batch (the training batch's size) reuses it
+    assert len(period_autograd._compiled) == 1 and len(calls) == 1
