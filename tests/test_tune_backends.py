@@ -6,8 +6,9 @@ The suite does not compile a tuning batch with inductor (minutes per graph on on
 `tests/test_tune_compiled.py` and `tests/test_period_autograd.py`), so each `--compile` choice of
 `train/tune_gains.py` is checked here with the graph capture it uses and a backend without the C++ compile:
 `--compile loop` with dynamo's graphs run by `aot_eager` (the same functionalised graphs inductor gets),
-`--compile graph` with the exported period compiled by `aot_eager` (AOT autograd's forward and backward of
-the same flat module inductor gets).
+`--compile graph` with the exported period's flat module (the one inductor compiles) run under eager
+autograd: the export, its inputs and outputs, the draws and the chain of periods of a tuning flight; the same
+module through AOT autograd (`aot_eager`) is `tests/test_period_autograd.py`'s flight test.
 """
 
 from __future__ import annotations
@@ -75,14 +76,12 @@ def test_loop_tuning_iteration_through_aot_eager_matches_eager(monkeypatch, fres
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] >= 2  # controller period and substep
 
 
-def test_graph_tuning_iteration_through_aot_eager_matches_eager(monkeypatch, tmp_path):
-    from torch._dynamo.backends.debugging import aot_eager
-
+def test_graph_tuning_iteration_through_the_exported_period_matches_eager(monkeypatch, tmp_path):
     calls = []
 
-    def counting(gm, inputs):
+    def counting(gm, inputs):  # the flat module as it is: eager autograd through its ATen ops
         calls.append(len(inputs))
-        return aot_eager(gm, inputs)
+        return gm
 
     monkeypatch.setattr(period_autograd, "COMPILER", counting)
     monkeypatch.setenv("DIFFQUAD_CACHE", str(tmp_path))
