@@ -32,7 +32,6 @@ from diffquad.control.controller import ROTOR_SPEEDS, Command
 from diffquad.evaluation.closed_loop import fly
 from diffquad.trajectories import Hover
 
-
 #: --paths: what `QuadSim(compile=...)` and `step(compile=...)` get
 _PATHS = {"eager": False, "compiled": True, "components": "components"}
 
@@ -40,7 +39,7 @@ _PATHS = {"eager": False, "compiled": True, "components": "components"}
 def full_vehicle(B: int, device, dtype) -> QuadParams:
     """The paper's vehicle with every optional term switched on at RotorPy-Hummingbird-like magnitudes."""
     p = QuadParams.large_quad(batch=B, device=device, dtype=dtype)
-    f = lambda *v: torch.tensor(v, device=device, dtype=dtype).expand(B, len(v))  # noqa: E731
+    f = lambda *v: torch.tensor(v, device=device, dtype=dtype).expand(B, len(v))
     return p.replace(
         rotor_drag=f(1.19e-4, 1.19e-4, 2.32e-4), k_flap=f(1e-5)[:, 0], drag_quad=f(5e-3, 5e-3, 1e-2),
         rotor_lift=f(3.39e-3)[:, 0], com=f(0.01, -0.005, -0.01), k_h=f(0.01)[:, 0],
@@ -188,7 +187,7 @@ def flops_per_env_step(mode: str, substeps: int) -> float:
     sim = _open_loop_sim(B, mode, False, "cpu", torch.float32, substeps)
     cmd = sim.params.hover_rotor_speeds() * 1.001
     m, f, tq = sim.model(), *sim.inputs()
-    fn = lambda x, c, w: control_period(m, x, c, sim.dt, substeps, w, f, tq, sim.terms, None, sim.diverged)  # noqa: E731
+    fn = lambda x, c, w: control_period(m, x, c, sim.dt, substeps, w, f, tq, sim.terms, None, sim.diverged)
     g = make_fx(fn)(sim.state.flat(), cmd, sim.wind)
     total = 0
     for node in g.graph.nodes:
@@ -318,7 +317,7 @@ def main() -> None:
     print(f"# diffquad simulator throughput — {platform.processor() or platform.machine()}, torch {torch.__version__},"
           f" device {args.device}, float32, RK4, {args.substeps} substep(s) per 10 ms period (functional step: "
           "default substeps)\n")
-    fmt = lambda v: f"{v:.3g}" if v is not None else "–"  # noqa: E731
+    fmt = lambda v: f"{v:.3g}" if v is not None else "–"
     header = None
     for n in args.threads:
         torch.set_num_threads(n)

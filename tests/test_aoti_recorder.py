@@ -9,11 +9,11 @@ import torch
 from diffquad import Disturbances, QuadParams, QuadSim
 from diffquad.control.registry import make_controller
 from diffquad.control.sensors import SensorNoise
+from diffquad.core.fuse.scalarize import MIN_BATCH
 from diffquad.evaluation import artifact
 from diffquad.evaluation import period_graph as pg
 from diffquad.evaluation.closed_loop import fly
 from diffquad.evaluation.recorder import RefGrid
-from diffquad.core.fuse.scalarize import MIN_BATCH
 from diffquad.evaluation.stacking import ConcatTrajectory, TiledTrajectory
 from diffquad.trajectories import make_trajectory
 

@@ -96,7 +96,7 @@ def test_small_batches_and_failures_take_the_fallbacks(monkeypatch):
     """A batch of MIN_BATCH envs or fewer runs `small` (compile=True's graph); where building fails, one
     warning and every call eager."""
     calls = []
-    small = lambda x: calls.append("small") or x + 1  # noqa: E731
+    small = lambda x: calls.append("small") or x + 1
     f = components_compiled(lambda x: x + 1, small=small)
     assert torch.equal(f(torch.zeros(MIN_BATCH, 3)), torch.ones(MIN_BATCH, 3)) and calls == ["small"]
 

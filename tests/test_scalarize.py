@@ -11,10 +11,10 @@ from diffquad import Disturbances, QuadParams, QuadSim
 from diffquad.control.allocation import Allocator
 from diffquad.control.registry import make_controller
 from diffquad.control.sensors import SensorNoise
+from diffquad.core.fuse.scalarize import MIN_BATCH, scalarized
 from diffquad.evaluation import period_graph as pg
 from diffquad.evaluation import slots as sl
 from diffquad.evaluation.closed_loop import fly
-from diffquad.core.fuse.scalarize import MIN_BATCH, scalarized
 from diffquad.trajectories import make_trajectory
 
 B = MIN_BATCH + 8

@@ -13,7 +13,6 @@ module through AOT autograd (`aot_eager`) is `tests/test_period_autograd.py`'s f
 
 from __future__ import annotations
 
-import functools
 import warnings
 
 import pytest
