@@ -17,24 +17,9 @@ import warnings
 
 import pytest
 import torch
+from tuning_problems import assert_same_gradient, assert_same_score, problems
 
 from diffquad.evaluation import closed_loop, period_autograd
-from diffquad.optim import gains as tuning
-from diffquad.optim.tune import TuneOptions, build_problem, check, initial_gains
-
-TINY = {"batch": 2, "horizon": 0.3, "heldout_trials": 2, "heldout_duration": 0.3, "trajectory": "circle"}
-
-
-def _problems(compile):
-    eager = TuneOptions.create("geo", compile=False, **TINY)
-    fast = TuneOptions.create("geo", compile=compile, **TINY)
-    info = check(eager)
-    base, _ = initial_gains(eager, info)
-    pe, se = build_problem(eager, base, info)
-    pc, sc = build_problem(fast, base, info)
-    z0 = pe.space.encode({n: getattr(base, n) for n in tuning.tuned_names(info)})
-    assert int(se(1).sample.extra_latency.max()) > 0  # the gradient flows through the latency ring too
-    return (pe, se), (pc, sc), z0
 
 
 def _assert_same_iteration(eager, fast, z0) -> None:
@@ -43,11 +28,8 @@ def _assert_same_iteration(eager, fast, z0) -> None:
         warnings.simplefilter("error", RuntimeWarning)  # a fallback to the eager loop warns
         ge, gc = pe.loss_grad(z0, se(1)), pc.loss_grad(z0, sc(1))
         held_e, held_c = pe.score(z0), pc.score(z0)
-    assert gc.loss == pytest.approx(ge.loss, rel=1e-4)
-    assert float(ge.grad.abs().max()) > 0
-    assert torch.allclose(gc.grad, ge.grad, rtol=1e-3, atol=1e-3 * float(ge.grad.abs().max())), (gc.grad, ge.grad)
-    assert held_c.loss == pytest.approx(held_e.loss, rel=1e-4)
-    assert held_c.rmse == pytest.approx(held_e.rmse, rel=1e-4) and held_c.success_rate == held_e.success_rate
+    assert_same_gradient(ge, gc)
+    assert_same_score(held_e, held_c)
 
 
 @pytest.fixture
@@ -69,7 +51,7 @@ def test_loop_tuning_iteration_through_aot_eager_matches_eager(monkeypatch, fres
 
     monkeypatch.setattr(torch, "compile", aot_eager)
     torch._dynamo.utils.counters.clear()
-    eager, fast, z0 = _problems(True)
+    eager, fast, z0 = problems(True)
     _assert_same_iteration(eager, fast, z0)
     assert seen  # the per-period loop really went through torch.compile
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] >= 2  # controller period and substep
@@ -86,7 +68,7 @@ def test_graph_tuning_iteration_through_the_exported_period_matches_eager(monkey
     monkeypatch.setenv("DIFFQUAD_CACHE", str(tmp_path))
     monkeypatch.setattr(period_autograd, "_compiled", {})
     monkeypatch.setattr(period_autograd, "_failed", set())
-    eager, fast, z0 = _problems("graph")
+    eager, fast, z0 = problems("graph")
     _assert_same_iteration(eager, fast, z0)
     # one period graph, compiled once: the held-out batch (the training batch's size) reuses it
     assert len(period_autograd._compiled) == 1 and len(calls) == 1
