@@ -94,17 +94,28 @@ def components_compiled(fn, small=None):
 
     small = compiled_or_eager(fn) if small is None else small
     graphs: dict = {}  # key → compiled flat graph
+    layouts: list = []  # (spec, tensor leaf positions, static leaf positions) of each argument structure seen
     failed: list = []
+
+    def layout(spec, leaves) -> tuple[int, list[int], list[int]]:
+        """(number of the argument structure `spec`, its tensor and its static leaf positions), found by
+        comparing the trees (no string or hash of the spec per call)."""
+        for n, (s, where, static) in enumerate(layouts):
+            if s == spec:
+                return n, where, static
+        where = [i for i, v in enumerate(leaves) if isinstance(v, Tensor)]
+        seen = set(where)
+        layouts.append((spec, where, [i for i in range(len(leaves)) if i not in seen]))
+        return len(layouts) - 1, where, layouts[-1][2]
 
     def call(*args):
         leaves, spec = pytree.tree_flatten(args)
-        where = [i for i, v in enumerate(leaves) if isinstance(v, Tensor)]
-        batch = leaves[where[0]].shape[0] if where and leaves[where[0]].dim() else 0
+        n, where, static = layout(spec, leaves)
+        tensors = [leaves[i] for i in where]
+        batch = tensors[0].shape[0] if tensors and tensors[0].dim() else 0
         if failed or batch <= MIN_BATCH:
             return (fn if failed else small)(*args)
-        key = (str(spec), tuple(v for i, v in enumerate(leaves) if i not in set(where)),
-               tuple((tuple(leaves[i].shape), leaves[i].dtype, leaves[i].device) for i in where))
-        tensors = [leaves[i] for i in where]
+        key = (n, tuple([leaves[i] for i in static]), tuple([(t.shape, t.dtype, t.device) for t in tensors]))
         try:
             g = graphs.get(key)
             if g is None:
