@@ -171,14 +171,14 @@ class QuadSim:
     params: the true vehicle(s) (payload excluded: it comes from `disturbances`); dt: control period (s);
     substeps: RK4 substeps per period (default: `default_substeps`); disturbances: what to apply;
     generator: a `torch.Generator` for motor noise; compile: one of False, True, "components". False
-    (default): eager, the reference. True: each RK4 substep of a period (with the period's noise and divergence
-    masking: `substep_period`) through `torch.compile` (fast path, eager where compiling fails:
+    (default): eager, the reference. True: each RK4 substep of a period (with the period's noise and
+    divergence masking: `substep_period`) through `torch.compile` (fast path, eager where compiling fails:
     `compiled_or_eager`; the first step compiles for 10–80 s, once per batch size and term set; torch keeps at
     most 8 versions per function, so reset with `torch._dynamo.reset()` when sweeping many batch sizes in one
-    process). "components": the same substeps rewritten on per-env components and compiled into one loop along
-    the batch (`components_period`: 4–6× `True` at large batches; the state it returns is stored batch-major;
-    eager where it fails). Anything else raises ValueError. all_terms: evaluate every term of the dynamics even
-    where the vehicle's coefficients are zero (default: only the groups it has, exact);
+    process). "components": the same substeps rewritten on per-env components and compiled into one loop
+    along the batch (`components_period`: 4–6× `True` at large batches; the state it returns is stored
+    batch-major; eager where it fails). Anything else raises ValueError. all_terms: evaluate every term of the
+    dynamics even where the vehicle's coefficients are zero (default: only the groups it has, exact);
     max_latency_steps: length of the latency ring buffer minus one (default: the largest latency of the
     initial disturbances); noise_tiles: the motor noise of the batch is `noise_tiles` copies of the noise of
     its first B / noise_tiles envs (a stack of K controllers on the same trials: each sees the noise of an
