@@ -252,3 +252,65 @@ def test_max_fusion_is_opt_in_part_of_the_key_and_a_bad_value_is_named(monkeypat
         monkeypatch.setenv("DIFFQUAD_AOTI_MAX_FUSION", bad)
         with pytest.raises(ValueError, match=f"got '{bad}'"):
             artifact._inductor_configs()
+
+
+def _fake_artifacts(monkeypatch, tmp_path):
+    """AOTInductor replaced by the exported program itself (its compile takes minutes): a 'package' file
+    per build, opened as the program that build traced."""
+    import torch._inductor
+
+    monkeypatch.setenv("DIFFQUAD_CACHE", str(tmp_path))
+    monkeypatch.setenv("DIFFQUAD_AOTI_SCALARIZE", "0")
+    programs = {}
+
+    def fake_compile(ep, package_path, inductor_configs):
+        open(package_path, "wb").write(b"package")
+        programs["built"] = ep.module()
+
+    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", fake_compile)
+    monkeypatch.setattr(artifact, "_open", lambda pkg: pg.boxed(programs["built"]))
+    eager = []
+    real = pg.one_period
+    monkeypatch.setattr(pg, "one_period", lambda roots: eager.append(1) or real(roots))
+    return eager
+
+
+def test_a_later_flight_flies_its_first_period_through_the_artifact(tmp_path, monkeypatch):
+    """The first flight flies period 0 eagerly and records that its artifact serves it; the next flight of
+    the same objects flies every period through the artifact, with the eager flight's noise and positions,
+    and leaves the state that reset returned as it was."""
+    eager = _fake_artifacts(monkeypatch, tmp_path)
+    ref = _eager(0.3)
+    eager.clear()
+    recs = []
+    for flight in range(2):
+        sim, ctrl, traj, p = _setup()
+        start = sim.state
+        before = start.pos.clone(), start.vel.clone()
+        recs.append(fly(sim, ctrl, traj, p, 0.3, sensor_noise=NOISE,
+                        sensor_generator=torch.Generator().manual_seed(1), compile="aoti"))
+        assert len(eager) == (2 if flight == 0 else 0), flight  # the eager period 0 and the trace's
+        eager.clear()
+        assert len(list(tmp_path.rglob("*.first.json"))) == 1 and sim.steps == 30
+        assert torch.equal(start.pos, before[0]) and torch.equal(start.vel, before[1])
+    for rec in recs:
+        assert (rec.pos - ref.pos).abs().max() < 1e-5 and (rec.command - ref.command).abs().max() < 1e-2
+        assert torch.equal(rec.pos_des, ref.pos_des) and torch.equal(rec.t, ref.t)
+
+
+def test_a_first_period_that_changes_python_state_stays_eager(tmp_path, monkeypatch):
+    """indi-a sets its filter up on its first call: no record, every flight's first period eager; and a
+    record that does not fit the objects is not used."""
+    eager = _fake_artifacts(monkeypatch, tmp_path)
+    for _ in range(2):
+        sim, ctrl, traj, p = _setup("indi-a")
+        fly(sim, ctrl, traj, p, 0.05, sensor_noise=NOISE, sensor_generator=torch.Generator().manual_seed(1),
+            compile="aoti")
+    assert len(eager) == 3 and not list(tmp_path.rglob("*.first.json"))  # 2 flights' period 0, 1 trace
+    sim, ctrl, traj, p = _setup()
+    with sim.traced_steps():
+        ctrl.reset(p)
+        roots = pg.roots_of(sim, ctrl, Allocator(p), traj(sim.t), NOISE, torch.Generator().manual_seed(1))
+        walked = sl.walk(roots)
+        with pytest.raises(pg.NotCapturable, match="holds another tensor"):
+            pg.unique_inputs(walked, [0] * len(walked.paths), 1)

@@ -19,6 +19,7 @@ parts).
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import os
@@ -181,8 +182,10 @@ class ArtifactRunner(pg.Runner):
     `Runner.period` (tests/test_period_artifact.py); the flight's objects must not be replaced between
     periods (their tensors may: those are the Runner's)."""
 
-    def __init__(self, roots: dict, layout: pg.Layout, fn) -> None:
-        super().__init__(roots, layout, fn)
+    def __init__(self, roots: dict, layout: pg.Layout, fn, index: list[int] | None = None,
+                 key: str | None = None) -> None:
+        super().__init__(roots, layout, fn, index)
+        self.key = key
         walked = sl.walk(roots)
         self.ref_paths = [p for p in walked.paths if p[0] == "ref"]
         if len(self.ref_paths) != len(layout.ref):
@@ -236,9 +239,80 @@ def period_runner(roots: dict, specs: list, kind: str) -> pg.Runner | None:
         key = key_of(parts)
         hit = _load(key, parts)
         layout, fn = hit if hit is not None else _build(roots, specs, key, parts)
-        return ArtifactRunner(roots, layout, fn)
+        return ArtifactRunner(roots, layout, fn, key=key)
     except Exception as e:  # noqa: BLE001 - not capturable, no compiler, ...: the eager loop is the fallback
         warnings.warn(f"the compiled period artifact of {kind} is not available ({first_line(e)}); "
                       "flying it eagerly", RuntimeWarning, stacklevel=3)
         _failed.add(kind)
         return None
+
+
+# ---------------------------------------------------------------------- the first period
+def first_period(roots: dict, kind: str) -> tuple[ArtifactRunner | None, dict | None]:
+    """At instant 0 of a flight, before its first period: (a `Runner` of every period from this one on, None)
+    where an earlier flight of the same objects recorded that its artifact serves their first period too
+    (`remember_first`), else (None, what `remember_first` needs after the eager first period). The record is
+    keyed by the objects as they are now (the key's parts at instant 0, no draws: those are the artifact's);
+    its artifact is the one `period_runner` would load after the first period."""
+    if kind in _failed:
+        return None, None
+    try:
+        first = {"key": key_of(dict(key_parts(roots, []), first=True)), "walked": sl.walk(roots)}
+    except Exception:  # noqa: BLE001 - what cannot be keyed now is met (and warned) after the first period
+        return None, None
+    try:
+        hit = _load_first(first["key"])
+        if hit is None:
+            return None, first
+        layout, fn, index, key = hit
+        sim = roots["sim"]
+        sim.state = copy.copy(sim.state)  # the runner writes into the state it holds, not into reset's
+        return ArtifactRunner(roots, layout, fn, index=index, key=key), None
+    except Exception:  # noqa: BLE001 - a record or package that does not serve: the first period flies eagerly
+        return None, first
+
+
+def remember_first(first: dict | None, roots: dict, runner) -> None:
+    """After the eager first period (`first` from `first_period`), with `runner` from `period_runner`: record
+    that the runner's artifact serves the first period of flights whose objects are as `first` saw them,
+    where the first period left their structure, every tensor path's shape, dtype and device and every path
+    shared by two of them as they were (only the Python step counter and tensors that were one object may
+    differ: the eager first period then runs the code the graph was traced from). Nothing is recorded
+    otherwise, or without a cached artifact."""
+    key = getattr(runner, "key", None)
+    if first is None or key is None:
+        return
+    post = sl.walk(roots)
+    if not _fits_first(first["walked"], post):
+        return
+    d = cache_dir()
+    tmp = d / f".{first['key']}.{os.getpid()}.first.json"
+    tmp.write_text(json.dumps({"artifact": key, "index": post.index}))
+    os.replace(tmp, d / f"{first['key']}.first.json")
+
+
+def _fits_first(pre: sl.Slots, post: sl.Slots) -> bool:
+    if pre.paths != post.paths:
+        return False
+    if [x for x in pre.structure if x[0] != pg._STEPS] != [x for x in post.structure if x[0] != pg._STEPS]:
+        return False
+    meta = [(tuple(t.shape), t.dtype, t.device, t.requires_grad) for t in pre.tensors_per_path()]
+    if meta != [(tuple(t.shape), t.dtype, t.device, t.requires_grad) for t in post.tensors_per_path()]:
+        return False
+    held: dict[int, int] = {}  # post's input → pre's tensor: one each
+    return all(held.setdefault(u, v) == v for u, v in zip(post.index, pre.index))
+
+
+def _load_first(first_key: str) -> tuple | None:
+    """(layout, loaded package, index, artifact key) of the record `first_key`, or None: no record, or its
+    artifact missing or not the one its name says."""
+    d = cache_dir()
+    try:
+        rec = json.loads((d / f"{first_key}.first.json").read_text())
+        key = rec["artifact"]
+        info = json.loads((d / f"{key}.json").read_text())
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if key_of(info.get("key")) != key or not (d / f"{key}.pt2").is_file():
+        return None
+    return _layout_from(info["layout"]), _open(d / f"{key}.pt2"), rec["index"], key

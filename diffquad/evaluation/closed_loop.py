@@ -127,9 +127,10 @@ def _prepare(controller: Controller, reference: QuadParams, trajectory) -> None:
 def _fly_periods(sim: QuadSim, controller: Controller, trajectory, reference: QuadParams, duration: float,
                  record: bool, sensor_noise: SensorNoise | None, sensor_generator, how: str) -> Recording:
     """`fly` with compile="aoti" or "graph": the first period eager (recording its random draws), the others
-    through the cached artifact's or the compiled period's `Runner` (or eagerly where there is none). The
-    reference is evaluated for many periods per call and the recording kept in the graph's layout
-    (`diffquad.evaluation.recorder`)."""
+    through the cached artifact's or the compiled period's `Runner` (or eagerly where there is none); "aoti"
+    flies the first period through the artifact too where an earlier flight of the same objects found that it
+    serves it (`artifact.first_period`). The reference is evaluated for many periods per call and the
+    recording kept in the graph's layout (`diffquad.evaluation.recorder`)."""
     _prepare(controller, reference, trajectory)
     alloc = Allocator(reference)
     n = int(round(duration / sim.dt))
@@ -139,14 +140,17 @@ def _fly_periods(sim: QuadSim, controller: Controller, trajectory, reference: Qu
     rec = recorder.BatchMajorSeries(record)
     roots = period_graph.roots_of(sim, controller, alloc, None, sensor_noise, sensor_generator)
     specs: list = []
-    runner = None
+    runner = first = None
     with sim.traced_steps():
         for k in range(n):
             ref = refs.at(k)
             rec.sample(sim)
             roots["ref"] = ref
-            if k == 1:
+            if k == 0 and how == "aoti":
+                runner, first = artifact.first_period(roots, _kind(controller))
+            elif k == 1 and runner is None:
                 runner = module.period_runner(roots, specs, _kind(controller))
+                artifact.remember_first(first, roots, runner)
             cmd = None
             if runner is not None:
                 cmd = runner.period(ref) if k > 1 or how == "aoti" else _first_call(runner, ref, controller)

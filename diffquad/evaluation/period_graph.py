@@ -284,21 +284,48 @@ def boxed(fn):
     return lambda inputs: fn(*inputs)
 
 
+def unique_inputs(walked: sl.Slots, index: list[int], n: int) -> list[Tensor]:
+    """The graph's `n` inputs from the objects' tensors when the graph numbers their paths by `index` (path j
+    holds input index[j]), not by the tensors the objects hold now: every path of one input must hold one
+    tensor (else `NotCapturable`); one tensor the objects hold at the paths of two inputs (the hover state's
+    zeros at a reset, which the first step makes distinct) is each later input's own copy."""
+    if len(index) != len(walked.paths):
+        raise NotCapturable(f"the flight has {len(walked.paths)} tensor paths, the graph's index {len(index)}")
+    out: list = [None] * n
+    for j, (t, u) in enumerate(zip(walked.tensors_per_path(), index)):
+        if out[u] is None:
+            out[u] = t
+        elif out[u] is not t:
+            raise NotCapturable(f"{sl._show(walked.paths[j])} holds another tensor than the graph's input {u}")
+    if any(t is None for t in out):
+        raise NotCapturable("the graph's index leaves inputs without a path")
+    seen: set[int] = set()
+    for u, t in enumerate(out):
+        if id(t) in seen:
+            out[u] = t.clone()
+        seen.add(id(t))
+    return out
+
+
 class Runner:
     """Flies periods of `roots` through `fn` (a callable of the list of the traced inputs → the outputs:
-    a loaded AOTInductor package's run, or `boxed(exported program's module)`) laid out by `layout`; keeps the current inputs and writes every
-    replaced tensor back into the objects after each period (the trajectory, the recording and the caller
-    see the flight as an eager one leaves it)."""
+    a loaded AOTInductor package's run, or `boxed(exported program's module)`) laid out by `layout`; keeps the
+    current inputs and writes every replaced tensor back into the objects after each period (the trajectory,
+    the recording and the caller see the flight as an eager one leaves it). index: the graph's input of each
+    of the objects' tensor paths (`unique_inputs`; default: the tensors the objects hold now, one input
+    each)."""
 
-    def __init__(self, roots: dict, layout: Layout, fn) -> None:
+    def __init__(self, roots: dict, layout: Layout, fn, index: list[int] | None = None) -> None:
         walked = sl.walk(roots)
-        if len(walked.tensors) != layout.inputs:
-            raise NotCapturable(f"the flight holds {len(walked.tensors)} tensors, the graph takes {layout.inputs}")
+        index = walked.index if index is None else list(index)
+        tensors = walked.tensors if index is walked.index else unique_inputs(walked, index, layout.inputs)
+        if len(tensors) != layout.inputs:
+            raise NotCapturable(f"the flight holds {len(tensors)} tensors, the graph takes {layout.inputs}")
         self.roots, self.layout, self.fn = roots, layout, fn
         self.batch = roots["sim"].batch_size
-        self.cur = [self._arranged(t) for t in walked.tensors]
+        self.cur = [self._arranged(t) for t in tensors]
         self.paths_of: dict[int, list] = {}
-        for p, u in zip(walked.paths, walked.index):
+        for p, u in zip(walked.paths, index):
             self.paths_of.setdefault(u, []).append(p)
         self.changed = sorted(set(layout.outputs) | {u for u, _ in layout.aliases})
         self.device = roots["sim"].device
