@@ -8,6 +8,7 @@ on one core); `DIFFQUAD_TEST_AOTI=1` also builds and loads a real artifact (≈ 
 import json
 import os
 import warnings
+from pathlib import Path
 
 import pytest
 import torch
@@ -177,14 +178,14 @@ def test_the_saved_key_is_the_key_a_later_process_computes(tmp_path, monkeypatch
     monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", fake_compile)
     monkeypatch.setattr(artifact, "_open", lambda pkg: "loaded")
     sim, ctrl, traj, p = _setup()
-    configs = dict(artifact.INDUCTOR_CONFIGS)
     with sim.traced_steps():
         roots, specs = _roots_after_first_period(sim, ctrl, traj, p)
         parts = artifact.key_parts(roots, specs)
         key = artifact.key_of(parts)
+        configs = dict(parts["inductor"])
         artifact._build(roots, specs, key, parts)
         again = artifact.key_parts(roots, specs)
-    assert artifact.key_of(again) == key and artifact.INDUCTOR_CONFIGS == configs
+    assert artifact.key_of(again) == key and parts["inductor"] == configs
     hit = artifact._load(key, again)
     assert hit is not None and hit[1] == "loaded"
 
@@ -243,15 +244,22 @@ def test_first_line_names_the_error_type_and_cuts_its_message():
     assert first_line(KeyError()) == "KeyError: "
 
 
-def test_max_fusion_is_opt_in_part_of_the_key_and_a_bad_value_is_named(monkeypatch):
+def test_one_controller_is_fused_a_stack_is_not_and_the_variable_overrides_both(monkeypatch):
     monkeypatch.delenv("DIFFQUAD_AOTI_MAX_FUSION", raising=False)
-    assert artifact._inductor_configs() == {"cpp.dynamic_threads": True}
-    monkeypatch.setenv("DIFFQUAD_AOTI_MAX_FUSION", "100000")
-    assert artifact._inductor_configs() == {"cpp.dynamic_threads": True, "max_fusion_size": 100000}
+    dyn = {"cpp.dynamic_threads": True}
+    assert artifact.inductor_configs(stacked=True) == dyn
+    assert artifact.inductor_configs(stacked=False) == {**dyn, "max_fusion_size": artifact.FUSED}
+    sim, ctrl, traj, p = _stack_setup()
+    with sim.traced_steps():
+        roots, specs = _roots_after_first_period(sim, ctrl, traj, p)
+        assert artifact.key_parts(roots, specs)["inductor"] == dyn
+    monkeypatch.setenv("DIFFQUAD_AOTI_MAX_FUSION", "64")
+    for stacked in (True, False):
+        assert artifact.inductor_configs(stacked) == {**dyn, "max_fusion_size": 64}
     for bad in ("0", "-3", "many"):
         monkeypatch.setenv("DIFFQUAD_AOTI_MAX_FUSION", bad)
         with pytest.raises(ValueError, match=f"got '{bad}'"):
-            artifact._inductor_configs()
+            artifact.inductor_configs(False)
 
 
 def _fake_artifacts(monkeypatch, tmp_path):
@@ -264,7 +272,7 @@ def _fake_artifacts(monkeypatch, tmp_path):
     programs = {}
 
     def fake_compile(ep, package_path, inductor_configs):
-        open(package_path, "wb").write(b"package")
+        Path(package_path).write_bytes(b"package")
         programs["built"] = ep.module()
 
     monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", fake_compile)

@@ -3,7 +3,10 @@
 `fly(..., compile="aoti")` flies its first period eagerly, then asks `period_runner` for a `Runner` of the
 rest: the period (`diffquad.evaluation.period_graph`) exported with `torch.export` and compiled ahead of time
 by AOTInductor (`torch._inductor.aoti_compile_and_package`) into one shared library, saved in the cache and
-loaded (`aoti_load_package`) without tracing in every later process whose flight has the same key.
+loaded (`aoti_load_package`) without tracing in every later process whose flight has the same key. Where the
+first period left the flight's objects as the graph takes them (`remember_first`), a small record keyed by
+the objects before it says so, and later flights fly their first period through the artifact too
+(`first_period`).
 
 The key is a hash of everything the graph depends on: torch's and Python's versions and the machine, the
 source of every package whose objects the flight holds (diffquad itself, the controllers' package), the
@@ -14,7 +17,8 @@ stale one is never loaded. A batch above `scalarize.MIN_BATCH` envs is compiled 
 per-env components (`diffquad.core.fuse.scalarize`: loops vectorised along the batch), with batch-major
 inputs; `DIFFQUAD_AOTI_SCALARIZE=0` keeps the graph as exported. The cache is `$DIFFQUAD_CACHE/aoti`
 (default `~/.cache/diffquad/aoti`); each artifact is `<key>.pt2` with `<key>.json` (its layout and the key's
-parts).
+parts); each first-period record `<key before the first period>.first.json` (the artifact's key, the graph's
+input of each tensor path).
 """
 
 from __future__ import annotations
@@ -40,14 +44,21 @@ _failed: set[str] = set()  # what could not be built (warned once each)
 _code_hashes: dict[str, str] = {}
 
 
-def _inductor_configs() -> dict:
+#: inductor's `max_fusion_size` (the most nodes fused into one loop; its own default is 64) for the artifact
+#: of one controller's flight (`inductor_configs`)
+FUSED = 100000
+
+
+def inductor_configs(stacked: bool) -> dict:
     """What the build passes to AOTInductor (part of the key). Dynamic threads: the kernels' loops split over
-    however many threads torch has when the artifact runs. `$DIFFQUAD_AOTI_MAX_FUSION` (opt-in, an integer
-    ≥ 1): inductor's `max_fusion_size`, the most nodes fused into one loop (64 by default, which cuts geo's
-    period on components into 24 loops joined by ≈ 410 intermediate [B] buffers; 100000 makes it 2 loops,
-    ≈ 2.8× less time per period at 16384 envs and the same bits; but the wind command's stack of four
-    controllers then falls back to scalar loops in part, whose `std::sin` rounds differently from the
-    vectorised one: summary.json moves at 5 × 10⁻⁸ relative, so it is not the default)."""
+    however many threads torch has when the artifact runs. Fusion: one controller's flight is built with
+    `max_fusion_size` = `FUSED` (geo's period on components is then 2 loops whose intermediates stay in
+    registers instead of inductor's default 24 loops joined by ≈ 410 intermediate [B] buffers: ≈ 2.8× less
+    time per period at 16384 envs, and the same bits as the eager loop); a stack of controllers (the
+    harness's side-by-side flights) keeps inductor's default: fused that way, the wind command's stack of
+    four falls back in part to scalar loops, whose `std::sin` rounds differently from the vectorised one
+    (summary.json's means move at 5 × 10⁻⁸ relative). `$DIFFQUAD_AOTI_MAX_FUSION` (an integer ≥ 1) sets
+    `max_fusion_size` for every flight (64: inductor's default everywhere)."""
     out: dict = {"cpp.dynamic_threads": True}
     raw = os.environ.get("DIFFQUAD_AOTI_MAX_FUSION")
     if raw:
@@ -55,10 +66,14 @@ def _inductor_configs() -> dict:
             raise ValueError(f"DIFFQUAD_AOTI_MAX_FUSION must be an integer >= 1 (inductor's max_fusion_size), "
                              f"got {raw!r}")
         out["max_fusion_size"] = int(raw)
+    elif not stacked:
+        out["max_fusion_size"] = FUSED
     return out
 
 
-INDUCTOR_CONFIGS = _inductor_configs()
+def _stacked(roots: dict) -> bool:
+    """Whether the flight's controller is a stack of controllers (`stacking.StackedController`)."""
+    return getattr(roots["ctrl"], "controllers", None) is not None
 
 
 def cache_dir() -> Path:
@@ -103,7 +118,7 @@ def key_parts(roots: dict, specs: list) -> dict:
     return {"torch": torch.__version__, "python": sys.version.split()[0], "machine": platform.machine(),
             "code": {n: _package_hash(n) for n in _packages(walked)},
             "objects": sig, "draws": [[f, _json_path(p), list(s), d] for f, p, s, d in specs],
-            "scalarized": comp, "inductor": dict(INDUCTOR_CONFIGS)}
+            "scalarized": comp, "inductor": inductor_configs(_stacked(roots))}
 
 
 def scalarizes(batch: int) -> bool:
@@ -138,10 +153,10 @@ def _build(roots: dict, specs: list, key: str, parts: dict) -> tuple[pg.Layout, 
     d = cache_dir()
     d.mkdir(parents=True, exist_ok=True)
     tmp = d / f".{key}.{os.getpid()}.pt2"
-    # dynamic threads (INDUCTOR_CONFIGS): by default inductor builds for the thread count of the build, and one
-    # thread builds serial code. A copy: AOTInductor adds its own entries to the dict it is given, which would
-    # change the saved key
-    torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp), inductor_configs=dict(INDUCTOR_CONFIGS))
+    # dynamic threads (`inductor_configs`): by default inductor builds for the thread count of the build, and
+    # one thread builds serial code. A copy: AOTInductor adds its own entries to the dict it is given, which
+    # would change the saved key
+    torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp), inductor_configs=dict(parts["inductor"]))
     meta = layout.to_json()
     meta["draws"] = [[f, _json_path(p), list(s), dt] for f, p, s, dt in layout.draws]
     info = {"layout": meta, "key": parts, "export_s": t1 - t0, "compile_s": time.perf_counter() - t1}

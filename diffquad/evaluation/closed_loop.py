@@ -83,7 +83,8 @@ def fly(
     trajectory, the noise draws and the recording stay eager). The simulator's own period is compiled when it
     was built with `QuadSim(compile=True)`. "aoti": every period after the first (sensors, controller,
     allocation and the simulator's step, its substeps and latency buffer included) as one AOTInductor graph,
-    built on first use and loaded from the on-disk cache by later processes (`diffquad.evaluation.artifact`;
+    built on first use and loaded from the on-disk cache by later processes, the first period too where an
+    earlier flight found that the graph serves it (`diffquad.evaluation.artifact`;
     the simulator's own `compile` is then not used; no autograd: no tensor of the flight may require grad);
     where the period cannot be captured it warns once and flies eagerly. "graph": every period after the
     first as one inductor graph of the same exported period, with autograd (`diffquad.evaluation.
