@@ -12,11 +12,13 @@ of `--repeats` timings, taken in turns (a shared machine only ever slows a run d
     python bench/closed_loop.py --compile --batch 1024 4096 16384 --threads 1 2 --controllers geo [--backward]
     python bench/closed_loop.py --aoti --vehicle aqb_quad --batch 4096 16384 --threads 1 2 --controllers geo
 
-`--aoti` times `fly(..., compile="aoti")` (each period after the first as one AOTInductor graph, built on
-first use and cached: `diffquad.evaluation.artifact`) beside the eager loop; its "first flight s" is the
-build (or the load from the cache) plus one flight of 0.05 s. Its "kernel only" column is the artifact alone
-(`kernel_rate`: called once per period on fixed inputs), so the gap to the end-to-end rate is the flight's
-work around the graph (the eager first period, the reference, the draws, the Python of each period).
+`--aoti` times `fly(..., compile="aoti")` (each period as one AOTInductor graph, built on first use and
+cached: `diffquad.evaluation.artifact`) beside the eager loop; its "first flight s" is the build (or the load
+from the cache) plus one flight of 0.05 s, which flies its first period eagerly and records whether the
+graph serves the first period too (geo's: then every period of the timed flights goes through it). Its
+"kernel only" column is the artifact alone (`kernel_rate`: called once per period on fixed inputs), so the
+gap to the end-to-end rate is the flight's work around the graph (the reference, the draws, the Python of
+each period, and the first period where it stays eager).
 `--compile` times the compiled closed loop (`QuadSim(compile=True)`, `fly(..., compile=True)`) beside the eager
 one, alternating them, and prints each batch size's compile time (its first flight's warm-up: the compile cost
 in this process, smaller on a warm inductor cache). `--backward` also times d(loss)/d(gains) through a
