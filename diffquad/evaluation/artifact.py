@@ -54,7 +54,8 @@ def inductor_configs(stacked: bool) -> dict:
     however many threads torch has when the artifact runs. Fusion: one controller's flight is built with
     `max_fusion_size` = `FUSED` (geo's period on components is then 2 loops whose intermediates stay in
     registers instead of inductor's default 24 loops joined by ≈ 410 intermediate [B] buffers: ≈ 2.8× less
-    time per period at 16384 envs, and the same bits as the eager loop); a stack of controllers (the
+    time per period at 16384 envs; geo's flight without disturbance records the same floats as with the
+    default, its wind runs agree with the eager loop to float32 round-off); a stack of controllers (the
     harness's side-by-side flights) keeps inductor's default: fused that way, the wind command's stack of
     four falls back in part to scalar loops, whose `std::sin` rounds differently from the vectorised one
     (summary.json's means move at 5 × 10⁻⁸ relative). `$DIFFQUAD_AOTI_MAX_FUSION` (an integer ≥ 1) sets
