@@ -8,6 +8,7 @@ on one core); `DIFFQUAD_TEST_AOTI=1` also builds and loads a real artifact (≈ 
 import json
 import os
 import warnings
+from pathlib import Path
 
 import pytest
 import torch
@@ -177,14 +178,14 @@ def test_the_saved_key_is_the_key_a_later_process_computes(tmp_path, monkeypatch
     monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", fake_compile)
     monkeypatch.setattr(artifact, "_open", lambda pkg: "loaded")
     sim, ctrl, traj, p = _setup()
-    configs = dict(artifact.INDUCTOR_CONFIGS)
     with sim.traced_steps():
         roots, specs = _roots_after_first_period(sim, ctrl, traj, p)
         parts = artifact.key_parts(roots, specs)
         key = artifact.key_of(parts)
+        configs = dict(parts["inductor"])
         artifact._build(roots, specs, key, parts)
         again = artifact.key_parts(roots, specs)
-    assert artifact.key_of(again) == key and artifact.INDUCTOR_CONFIGS == configs
+    assert artifact.key_of(again) == key and parts["inductor"] == configs
     hit = artifact._load(key, again)
     assert hit is not None and hit[1] == "loaded"
 
@@ -243,12 +244,81 @@ def test_first_line_names_the_error_type_and_cuts_its_message():
     assert first_line(KeyError()) == "KeyError: "
 
 
-def test_max_fusion_is_opt_in_part_of_the_key_and_a_bad_value_is_named(monkeypatch):
+def test_one_controller_is_fused_a_stack_is_not_and_the_variable_overrides_both(monkeypatch):
     monkeypatch.delenv("DIFFQUAD_AOTI_MAX_FUSION", raising=False)
-    assert artifact._inductor_configs() == {"cpp.dynamic_threads": True}
-    monkeypatch.setenv("DIFFQUAD_AOTI_MAX_FUSION", "100000")
-    assert artifact._inductor_configs() == {"cpp.dynamic_threads": True, "max_fusion_size": 100000}
+    dyn = {"cpp.dynamic_threads": True}
+    assert artifact.inductor_configs(stacked=True) == dyn
+    assert artifact.inductor_configs(stacked=False) == {**dyn, "max_fusion_size": artifact.FUSED}
+    sim, ctrl, traj, p = _stack_setup()
+    with sim.traced_steps():
+        roots, specs = _roots_after_first_period(sim, ctrl, traj, p)
+        assert artifact.key_parts(roots, specs)["inductor"] == dyn
+    monkeypatch.setenv("DIFFQUAD_AOTI_MAX_FUSION", "64")
+    for stacked in (True, False):
+        assert artifact.inductor_configs(stacked) == {**dyn, "max_fusion_size": 64}
     for bad in ("0", "-3", "many"):
         monkeypatch.setenv("DIFFQUAD_AOTI_MAX_FUSION", bad)
         with pytest.raises(ValueError, match=f"got '{bad}'"):
-            artifact._inductor_configs()
+            artifact.inductor_configs(False)
+
+
+def _fake_artifacts(monkeypatch, tmp_path):
+    """AOTInductor replaced by the exported program itself (its compile takes minutes): a 'package' file
+    per build, opened as the program that build traced."""
+    import torch._inductor
+
+    monkeypatch.setenv("DIFFQUAD_CACHE", str(tmp_path))
+    monkeypatch.setenv("DIFFQUAD_AOTI_SCALARIZE", "0")
+    programs = {}
+
+    def fake_compile(ep, package_path, inductor_configs):
+        Path(package_path).write_bytes(b"package")
+        programs["built"] = ep.module()
+
+    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", fake_compile)
+    monkeypatch.setattr(artifact, "_open", lambda pkg: pg.boxed(programs["built"]))
+    eager = []
+    real = pg.one_period
+    monkeypatch.setattr(pg, "one_period", lambda roots: eager.append(1) or real(roots))
+    return eager
+
+
+def test_a_later_flight_flies_its_first_period_through_the_artifact(tmp_path, monkeypatch):
+    """The first flight flies period 0 eagerly and records that its artifact serves it; the next flight of
+    the same objects flies every period through the artifact, with the eager flight's noise and positions,
+    and leaves the state that reset returned as it was."""
+    eager = _fake_artifacts(monkeypatch, tmp_path)
+    ref = _eager(0.3)
+    eager.clear()
+    recs = []
+    for flight in range(2):
+        sim, ctrl, traj, p = _setup()
+        start = sim.state
+        before = start.pos.clone(), start.vel.clone()
+        recs.append(fly(sim, ctrl, traj, p, 0.3, sensor_noise=NOISE,
+                        sensor_generator=torch.Generator().manual_seed(1), compile="aoti"))
+        assert len(eager) == (2 if flight == 0 else 0), flight  # the eager period 0 and the trace's
+        eager.clear()
+        assert len(list(tmp_path.rglob("*.first.json"))) == 1 and sim.steps == 30
+        assert torch.equal(start.pos, before[0]) and torch.equal(start.vel, before[1])
+    for rec in recs:
+        assert (rec.pos - ref.pos).abs().max() < 1e-5 and (rec.command - ref.command).abs().max() < 1e-2
+        assert torch.equal(rec.pos_des, ref.pos_des) and torch.equal(rec.t, ref.t)
+
+
+def test_a_first_period_that_changes_python_state_stays_eager(tmp_path, monkeypatch):
+    """indi-a sets its filter up on its first call: no record, every flight's first period eager; and a
+    record that does not fit the objects is not used."""
+    eager = _fake_artifacts(monkeypatch, tmp_path)
+    for _ in range(2):
+        sim, ctrl, traj, p = _setup("indi-a")
+        fly(sim, ctrl, traj, p, 0.05, sensor_noise=NOISE, sensor_generator=torch.Generator().manual_seed(1),
+            compile="aoti")
+    assert len(eager) == 3 and not list(tmp_path.rglob("*.first.json"))  # 2 flights' period 0, 1 trace
+    sim, ctrl, traj, p = _setup()
+    with sim.traced_steps():
+        ctrl.reset(p)
+        roots = pg.roots_of(sim, ctrl, Allocator(p), traj(sim.t), NOISE, torch.Generator().manual_seed(1))
+        walked = sl.walk(roots)
+        with pytest.raises(pg.NotCapturable, match="holds another tensor"):
+            pg.unique_inputs(walked, [0] * len(walked.paths), 1)

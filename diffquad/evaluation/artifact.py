@@ -3,7 +3,10 @@
 `fly(..., compile="aoti")` flies its first period eagerly, then asks `period_runner` for a `Runner` of the
 rest: the period (`diffquad.evaluation.period_graph`) exported with `torch.export` and compiled ahead of time
 by AOTInductor (`torch._inductor.aoti_compile_and_package`) into one shared library, saved in the cache and
-loaded (`aoti_load_package`) without tracing in every later process whose flight has the same key.
+loaded (`aoti_load_package`) without tracing in every later process whose flight has the same key. Where the
+first period left the flight's objects as the graph takes them (`remember_first`), a small record keyed by
+the objects before it says so, and later flights fly their first period through the artifact too
+(`first_period`).
 
 The key is a hash of everything the graph depends on: torch's and Python's versions and the machine, the
 source of every package whose objects the flight holds (diffquad itself, the controllers' package), the
@@ -14,11 +17,13 @@ stale one is never loaded. A batch above `scalarize.MIN_BATCH` envs is compiled 
 per-env components (`diffquad.core.fuse.scalarize`: loops vectorised along the batch), with batch-major
 inputs; `DIFFQUAD_AOTI_SCALARIZE=0` keeps the graph as exported. The cache is `$DIFFQUAD_CACHE/aoti`
 (default `~/.cache/diffquad/aoti`); each artifact is `<key>.pt2` with `<key>.json` (its layout and the key's
-parts).
+parts); each first-period record `<key before the first period>.first.json` (the artifact's key, the graph's
+input of each tensor path).
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import os
@@ -39,14 +44,22 @@ _failed: set[str] = set()  # what could not be built (warned once each)
 _code_hashes: dict[str, str] = {}
 
 
-def _inductor_configs() -> dict:
+#: inductor's `max_fusion_size` (the most nodes fused into one loop; its own default is 64) for the artifact
+#: of one controller's flight (`inductor_configs`)
+FUSED = 100000
+
+
+def inductor_configs(stacked: bool) -> dict:
     """What the build passes to AOTInductor (part of the key). Dynamic threads: the kernels' loops split over
-    however many threads torch has when the artifact runs. `$DIFFQUAD_AOTI_MAX_FUSION` (opt-in, an integer
-    ≥ 1): inductor's `max_fusion_size`, the most nodes fused into one loop (64 by default, which cuts geo's
-    period on components into 24 loops joined by ≈ 410 intermediate [B] buffers; 100000 makes it 2 loops,
-    ≈ 2.8× less time per period at 16384 envs and the same bits; but the wind command's stack of four
-    controllers then falls back to scalar loops in part, whose `std::sin` rounds differently from the
-    vectorised one: summary.json moves at 5 × 10⁻⁸ relative, so it is not the default)."""
+    however many threads torch has when the artifact runs. Fusion: one controller's flight is built with
+    `max_fusion_size` = `FUSED` (geo's period on components is then 2 loops whose intermediates stay in
+    registers instead of inductor's default 24 loops joined by ≈ 410 intermediate [B] buffers: ≈ 2.8× less
+    time per period at 16384 envs; geo's flight without disturbance records the same floats as with the
+    default, its wind runs agree with the eager loop to float32 round-off); a stack of controllers (the
+    harness's side-by-side flights) keeps inductor's default: fused that way, the wind command's stack of
+    four falls back in part to scalar loops, whose `std::sin` rounds differently from the vectorised one
+    (summary.json's means move at 5 × 10⁻⁸ relative). `$DIFFQUAD_AOTI_MAX_FUSION` (an integer ≥ 1) sets
+    `max_fusion_size` for every flight (64: inductor's default everywhere)."""
     out: dict = {"cpp.dynamic_threads": True}
     raw = os.environ.get("DIFFQUAD_AOTI_MAX_FUSION")
     if raw:
@@ -54,10 +67,14 @@ def _inductor_configs() -> dict:
             raise ValueError(f"DIFFQUAD_AOTI_MAX_FUSION must be an integer >= 1 (inductor's max_fusion_size), "
                              f"got {raw!r}")
         out["max_fusion_size"] = int(raw)
+    elif not stacked:
+        out["max_fusion_size"] = FUSED
     return out
 
 
-INDUCTOR_CONFIGS = _inductor_configs()
+def _stacked(roots: dict) -> bool:
+    """Whether the flight's controller is a stack of controllers (`stacking.StackedController`)."""
+    return getattr(roots["ctrl"], "controllers", None) is not None
 
 
 def cache_dir() -> Path:
@@ -102,7 +119,7 @@ def key_parts(roots: dict, specs: list) -> dict:
     return {"torch": torch.__version__, "python": sys.version.split()[0], "machine": platform.machine(),
             "code": {n: _package_hash(n) for n in _packages(walked)},
             "objects": sig, "draws": [[f, _json_path(p), list(s), d] for f, p, s, d in specs],
-            "scalarized": comp, "inductor": dict(INDUCTOR_CONFIGS)}
+            "scalarized": comp, "inductor": inductor_configs(_stacked(roots))}
 
 
 def scalarizes(batch: int) -> bool:
@@ -137,10 +154,10 @@ def _build(roots: dict, specs: list, key: str, parts: dict) -> tuple[pg.Layout, 
     d = cache_dir()
     d.mkdir(parents=True, exist_ok=True)
     tmp = d / f".{key}.{os.getpid()}.pt2"
-    # dynamic threads (INDUCTOR_CONFIGS): by default inductor builds for the thread count of the build, and one
-    # thread builds serial code. A copy: AOTInductor adds its own entries to the dict it is given, which would
-    # change the saved key
-    torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp), inductor_configs=dict(INDUCTOR_CONFIGS))
+    # dynamic threads (`inductor_configs`): by default inductor builds for the thread count of the build, and
+    # one thread builds serial code. A copy: AOTInductor adds its own entries to the dict it is given, which
+    # would change the saved key
+    torch._inductor.aoti_compile_and_package(ep, package_path=str(tmp), inductor_configs=dict(parts["inductor"]))
     meta = layout.to_json()
     meta["draws"] = [[f, _json_path(p), list(s), dt] for f, p, s, dt in layout.draws]
     info = {"layout": meta, "key": parts, "export_s": t1 - t0, "compile_s": time.perf_counter() - t1}
@@ -181,8 +198,10 @@ class ArtifactRunner(pg.Runner):
     `Runner.period` (tests/test_period_artifact.py); the flight's objects must not be replaced between
     periods (their tensors may: those are the Runner's)."""
 
-    def __init__(self, roots: dict, layout: pg.Layout, fn) -> None:
-        super().__init__(roots, layout, fn)
+    def __init__(self, roots: dict, layout: pg.Layout, fn, index: list[int] | None = None,
+                 key: str | None = None) -> None:
+        super().__init__(roots, layout, fn, index)
+        self.key = key
         walked = sl.walk(roots)
         self.ref_paths = [p for p in walked.paths if p[0] == "ref"]
         if len(self.ref_paths) != len(layout.ref):
@@ -236,9 +255,80 @@ def period_runner(roots: dict, specs: list, kind: str) -> pg.Runner | None:
         key = key_of(parts)
         hit = _load(key, parts)
         layout, fn = hit if hit is not None else _build(roots, specs, key, parts)
-        return ArtifactRunner(roots, layout, fn)
+        return ArtifactRunner(roots, layout, fn, key=key)
     except Exception as e:  # noqa: BLE001 - not capturable, no compiler, ...: the eager loop is the fallback
         warnings.warn(f"the compiled period artifact of {kind} is not available ({first_line(e)}); "
                       "flying it eagerly", RuntimeWarning, stacklevel=3)
         _failed.add(kind)
         return None
+
+
+# ---------------------------------------------------------------------- the first period
+def first_period(roots: dict, kind: str) -> tuple[ArtifactRunner | None, dict | None]:
+    """At instant 0 of a flight, before its first period: (a `Runner` of every period from this one on, None)
+    where an earlier flight of the same objects recorded that its artifact serves their first period too
+    (`remember_first`), else (None, what `remember_first` needs after the eager first period). The record is
+    keyed by the objects as they are now (the key's parts at instant 0, no draws: those are the artifact's);
+    its artifact is the one `period_runner` would load after the first period."""
+    if kind in _failed:
+        return None, None
+    try:
+        first = {"key": key_of(dict(key_parts(roots, []), first=True)), "walked": sl.walk(roots)}
+    except Exception:  # noqa: BLE001 - what cannot be keyed now is met (and warned) after the first period
+        return None, None
+    try:
+        hit = _load_first(first["key"])
+        if hit is None:
+            return None, first
+        layout, fn, index, key = hit
+        sim = roots["sim"]
+        sim.state = copy.copy(sim.state)  # the runner writes into the state it holds, not into reset's
+        return ArtifactRunner(roots, layout, fn, index=index, key=key), None
+    except Exception:  # noqa: BLE001 - a record or package that does not serve: the first period flies eagerly
+        return None, first
+
+
+def remember_first(first: dict | None, roots: dict, runner) -> None:
+    """After the eager first period (`first` from `first_period`), with `runner` from `period_runner`: record
+    that the runner's artifact serves the first period of flights whose objects are as `first` saw them,
+    where the first period left their structure, every tensor path's shape, dtype and device and every path
+    shared by two of them as they were (only the Python step counter and tensors that were one object may
+    differ: the eager first period then runs the code the graph was traced from). Nothing is recorded
+    otherwise, or without a cached artifact."""
+    key = getattr(runner, "key", None)
+    if first is None or key is None:
+        return
+    post = sl.walk(roots)
+    if not _fits_first(first["walked"], post):
+        return
+    d = cache_dir()
+    tmp = d / f".{first['key']}.{os.getpid()}.first.json"
+    tmp.write_text(json.dumps({"artifact": key, "index": post.index}))
+    os.replace(tmp, d / f"{first['key']}.first.json")
+
+
+def _fits_first(pre: sl.Slots, post: sl.Slots) -> bool:
+    if pre.paths != post.paths:
+        return False
+    if [x for x in pre.structure if x[0] != pg._STEPS] != [x for x in post.structure if x[0] != pg._STEPS]:
+        return False
+    meta = [(tuple(t.shape), t.dtype, t.device, t.requires_grad) for t in pre.tensors_per_path()]
+    if meta != [(tuple(t.shape), t.dtype, t.device, t.requires_grad) for t in post.tensors_per_path()]:
+        return False
+    held: dict[int, int] = {}  # post's input → pre's tensor: one each
+    return all(held.setdefault(u, v) == v for u, v in zip(post.index, pre.index))
+
+
+def _load_first(first_key: str) -> tuple | None:
+    """(layout, loaded package, index, artifact key) of the record `first_key`, or None: no record, or its
+    artifact missing or not the one its name says."""
+    d = cache_dir()
+    try:
+        rec = json.loads((d / f"{first_key}.first.json").read_text())
+        key = rec["artifact"]
+        info = json.loads((d / f"{key}.json").read_text())
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if key_of(info.get("key")) != key or not (d / f"{key}.pt2").is_file():
+        return None
+    return _layout_from(info["layout"]), _open(d / f"{key}.pt2"), rec["index"], key

@@ -83,7 +83,8 @@ def fly(
     trajectory, the noise draws and the recording stay eager). The simulator's own period is compiled when it
     was built with `QuadSim(compile=True)`. "aoti": every period after the first (sensors, controller,
     allocation and the simulator's step, its substeps and latency buffer included) as one AOTInductor graph,
-    built on first use and loaded from the on-disk cache by later processes (`diffquad.evaluation.artifact`;
+    built on first use and loaded from the on-disk cache by later processes, the first period too where an
+    earlier flight found that the graph serves it (`diffquad.evaluation.artifact`;
     the simulator's own `compile` is then not used; no autograd: no tensor of the flight may require grad);
     where the period cannot be captured it warns once and flies eagerly. "graph": every period after the
     first as one inductor graph of the same exported period, with autograd (`diffquad.evaluation.
@@ -127,9 +128,10 @@ def _prepare(controller: Controller, reference: QuadParams, trajectory) -> None:
 def _fly_periods(sim: QuadSim, controller: Controller, trajectory, reference: QuadParams, duration: float,
                  record: bool, sensor_noise: SensorNoise | None, sensor_generator, how: str) -> Recording:
     """`fly` with compile="aoti" or "graph": the first period eager (recording its random draws), the others
-    through the cached artifact's or the compiled period's `Runner` (or eagerly where there is none). The
-    reference is evaluated for many periods per call and the recording kept in the graph's layout
-    (`diffquad.evaluation.recorder`)."""
+    through the cached artifact's or the compiled period's `Runner` (or eagerly where there is none); "aoti"
+    flies the first period through the artifact too where an earlier flight of the same objects found that it
+    serves it (`artifact.first_period`). The reference is evaluated for many periods per call and the
+    recording kept in the graph's layout (`diffquad.evaluation.recorder`)."""
     _prepare(controller, reference, trajectory)
     alloc = Allocator(reference)
     n = int(round(duration / sim.dt))
@@ -139,14 +141,17 @@ def _fly_periods(sim: QuadSim, controller: Controller, trajectory, reference: Qu
     rec = recorder.BatchMajorSeries(record)
     roots = period_graph.roots_of(sim, controller, alloc, None, sensor_noise, sensor_generator)
     specs: list = []
-    runner = None
+    runner = first = None
     with sim.traced_steps():
         for k in range(n):
             ref = refs.at(k)
             rec.sample(sim)
             roots["ref"] = ref
-            if k == 1:
+            if k == 0 and how == "aoti":
+                runner, first = artifact.first_period(roots, _kind(controller))
+            elif k == 1 and runner is None:
                 runner = module.period_runner(roots, specs, _kind(controller))
+                artifact.remember_first(first, roots, runner)
             cmd = None
             if runner is not None:
                 cmd = runner.period(ref) if k > 1 or how == "aoti" else _first_call(runner, ref, controller)
