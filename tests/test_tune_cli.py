@@ -120,7 +120,25 @@ def test_bad_init_file_exits_2(tune, tmp_path, capsys, content, message):
     (["--controller", "geo", "--batch", "0"], "batch must be an integer ≥ 1"),
     (["--controller", "geo", "--grad_decay", "2"], "gradient decay must be in (0, 1]"),
     (["--controller", "geo", "--method", "sgd"], "invalid choice: 'sgd'"),
+    (["--controller", "geo", "--threads", "0"], "argument --threads: invalid integer ≥ 1 value: '0'"),
 ])
 def test_bad_arguments_exit_2(tune, capsys, argv, message):
     code, err = _exit(tune, argv, capsys)
     assert code == 2 and message in err, err
+
+
+@pytest.mark.parametrize("env, argv, want", [
+    (None, [], [1]),  # torch is imported before main runs: OMP_NUM_THREADS set there would change nothing
+    (None, ["--threads", "2"], [2]),
+    ("2", [], []),  # the caller's OMP_NUM_THREADS, read by torch at its import, is kept
+    ("2", ["--threads", "1"], [1]),
+])
+def test_thread_count_is_set_before_the_run(tune, monkeypatch, capsys, env, argv, want):
+    if env is None:
+        monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    else:
+        monkeypatch.setenv("OMP_NUM_THREADS", env)
+    calls = []
+    monkeypatch.setattr(tune.torch, "set_num_threads", calls.append)
+    code, err = _exit(tune, ["--controller", "pid", *argv], capsys)  # refused after the threads are set
+    assert code == 2 and "cannot be tuned" in err and calls == want, (calls, err)

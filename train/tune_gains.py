@@ -18,6 +18,8 @@ import os
 import sys
 from types import SimpleNamespace
 
+import torch
+
 from diffquad.evaluation import run_guard
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS
 from diffquad.optim.compare import format_comparison
@@ -30,6 +32,16 @@ from diffquad.trajectories import TRAJECTORIES
 D = SimpleNamespace(**{f.name: f.default for f in dataclasses.fields(TuneOptions) if f.name != "run"},
                     **{k: p.default for k, p in inspect.signature(TuneOptions.create).parameters.items()
                        if p.kind is p.KEYWORD_ONLY})
+
+
+def _threads(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise ValueError(text)
+    return n
+
+
+_threads.__name__ = "integer ≥ 1"  # argparse names the type in its error
 
 
 def _none_or_float(text: str) -> float | None:
@@ -91,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "'graph', the whole period with its gradient as one graph (faster per step, a longer "
                         "one-off build; no --grad_decay / --window; docs/benchmarks.md)")
     p.add_argument("--device", default=D.device, help="torch device")
+    p.add_argument("--threads", type=_threads, default=None,
+                   help="torch CPU threads (default: 1 unless OMP_NUM_THREADS is set; the tuning's batches of 64 "
+                        "envs run fastest on one thread, docs/benchmarks.md, \"Gain tuning\")")
     p.add_argument("--no_tensorboard", action="store_true", help="no TensorBoard log")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     return p
@@ -144,9 +159,11 @@ def _compile(a: argparse.Namespace) -> bool | str:
 
 @run_guard.cli_main("train/tune_gains.py")
 def main(argv: list[str] | None = None) -> int:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     parser = build_parser()
     a = parser.parse_args(argv)
+    # torch is imported above, so OMP_NUM_THREADS set here would be read by nothing: set the count itself
+    if a.threads is not None or "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(a.threads or 1)
     lock, gains, created = None, None, None
     try:
         run_guard.check_device(a.device)
