@@ -24,6 +24,8 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from diffquad.evaluation import run_guard
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS
 from diffquad.optim.compare import compare_gains, report_seed
@@ -244,9 +246,10 @@ def summary(record: dict[str, Any]) -> str:
 
 @run_guard.cli_main("train/tune_pareto.py")
 def main(argv: list[str] | None = None) -> int:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     parser = build_parser()
     a = parser.parse_args(argv)
+    if "OMP_NUM_THREADS" not in os.environ:  # torch is imported: setting the variable now would change nothing
+        torch.set_num_threads(1)  # one thread, as train/tune_gains.py (docs/benchmarks.md, "Gain tuning")
     try:
         record = pareto(a)
     except (ValueError, FileExistsError, OSError) as e:
