@@ -104,8 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "one-off build; no --grad_decay / --window; docs/benchmarks.md)")
     p.add_argument("--device", default=D.device, help="torch device")
     p.add_argument("--threads", type=_threads, default=None,
-                   help="torch CPU threads (default: 1 unless OMP_NUM_THREADS is set; the tuning's batches of 64 "
-                        "envs run fastest on one thread, docs/benchmarks.md, \"Gain tuning\")")
+                   help="torch CPU threads (default: 1 unless OMP_NUM_THREADS is set: with two, the compiled "
+                        "kernels' threads wait for each other at every barrier when the machine is shared; "
+                        "docs/benchmarks.md, \"Gain tuning\")")
     p.add_argument("--no_tensorboard", action="store_true", help="no TensorBoard log")
     p.add_argument("--no_progress", action="store_true", help="no progress bar")
     return p
