@@ -160,3 +160,52 @@ def test_bad_robust_arguments_exit_2(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
         tune.main(["--controller", "geo", *argv])
     assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_nominal_share_keeps_the_last_envs_unperturbed_and_the_others_draws():
+    """`nominal_share` s: the last round(s·B) envs fly the experiment's own draw alone (no extra latency, the
+    reference model and rotors unchanged); the other envs keep exactly the draws they get without the share."""
+    args = (resolve("clean", experiment="no", trajectory="circle", seed=7, num_trials=8, duration=0.5), 16, 0.5)
+    plain = TrialStream(*args)
+    full = RobustStream(*args, robust=RobustConfig(max_latency_steps=3))
+    share = RobustStream(*args, robust=RobustConfig(max_latency_steps=3, nominal_share=0.25))
+    a, b, c = plain(2), full(2), share(2)
+    nom = c.sample.nominal
+    assert nom.tolist() == [False] * 12 + [True] * 4
+    assert int(c.sample.extra_latency[nom].abs().max()) == 0
+    assert torch.equal(c.sample.extra_latency[~nom], b.sample.extra_latency[~nom])
+    assert int(b.sample.extra_latency[nom].max()) > 0  # without the share these envs were delayed
+    for f in ("mass", "k_torque", "tau_motor"):
+        assert torch.equal(getattr(c.reference_params, f)[nom], getattr(a.reference_params, f)[nom]), f
+        assert torch.equal(getattr(c.reference_params, f)[~nom], getattr(b.reference_params, f)[~nom]), f
+    assert torch.equal(c.true_params.motor_eff[nom], a.true_params.motor_eff[nom])
+    assert torch.equal(c.true_params.motor_eff[~nom], b.true_params.motor_eff[~nom])
+    with pytest.raises(ValueError, match="nominal_share must be a number in"):
+        RobustConfig(nominal_share=1.0)
+
+
+def test_nominal_share_weighs_the_heading_on_the_nominal_envs_alone():
+    """With a nominal share the heading term is each nominal env's × 1 / share and 0 on the others: the loss
+    is the position loss plus, on the nominal envs, heading_weight / share × the mean squared yaw error."""
+    from diffquad.optim.problem import trial_losses
+    from diffquad.optim.rollout import env_losses, fly_flight
+
+    opts = TuneOptions.create("geo", robust_nominal_share=0.5, robust_latency_steps=2, **{**TINY, "batch": 4})
+    info = tuning.check_controller("geo")
+    base, _ = initial_gains(opts, info)
+    problem, stream = build_problem(opts, base, info)
+    trials = stream(1)
+    z = problem.space.encode({n: getattr(base, n) for n in tuning.tuned_names(info, None)})
+    with torch.no_grad():
+        rec = fly_flight(problem.build(problem.values(z), trials))
+    cfg = problem.loss_cfg
+    assert cfg.heading_weight == ROBUST_HEADING_WEIGHT
+    pos = env_losses(rec, trials.reference_params, LossConfig(heading_weight=0.0))
+    head = env_losses(rec, trials.reference_params, LossConfig(heading_weight=1.0)) - pos
+    nom = trials.sample.nominal
+    assert nom.tolist() == [False, False, True, True] and float(head.min()) > 0
+    got = trial_losses(rec, trials, cfg)
+    want = pos + torch.where(nom, cfg.heading_weight / 0.5 * head, torch.zeros_like(head))
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-9)
+    # the problem's own loss and held-out score are that loss
+    assert problem.loss_grad(z, trials).loss == pytest.approx(float(got.mean()), rel=1e-5)

@@ -109,6 +109,9 @@ def _add_objective_flags(p: argparse.ArgumentParser) -> None:
                    help="robust: reference-model parameters × (1 + U(−R, R))")
     p.add_argument("--robust_rotor_eff", type=float, default=D.robust_rotor_eff, metavar="D",
                    help="robust: each rotor's effectiveness × (1 + U(−D, D)) on the true vehicle (0: off)")
+    p.add_argument("--robust_nominal_share", type=float, default=D.robust_nominal_share, metavar="S",
+                   help="robust: share of each batch flown without the robust draws, the only trials whose "
+                        "heading error the loss weighs (by heading_weight / S; 0: every trial's, by heading_weight)")
     p.add_argument("--latency_curriculum", choices=("on", "off"), default="on" if D.latency_curriculum else "off",
                    help="robust: the latency range starts at the widest the start flies and widens while the "
                         "held-out trials are flown (docs/tuning.md); off: 0 … N from the first iteration")
@@ -129,6 +132,7 @@ def options(a: argparse.Namespace) -> TuneOptions:
         window=a.window, popsize=a.popsize, sigma=a.sigma, heading_weight=a.heading_weight,
         effort_weight=a.effort_weight, robust=a.robust == "on", robust_latency_steps=a.robust_latency_steps,
         robust_uncertainty=a.robust_uncertainty, robust_rotor_eff=a.robust_rotor_eff,
+        robust_nominal_share=a.robust_nominal_share,
         latency_curriculum=a.latency_curriculum == "on", compare_trials=a.compare_trials,
         select={"auto": None, "on": True, "off": False}[a.select], select_trials=a.select_trials,
         tune=None if a.tune is None else tuple(a.tune), out=a.out,

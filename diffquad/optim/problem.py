@@ -11,6 +11,10 @@ offers what the optimisers need, with the simulated cost of each call in env-sec
   candidates flown as one stacked batch where the flights allow it);
 * `score(z)`: loss, mean RMSE, success rate and each trial's largest error on the held-out trials.
 
+Trials whose sample marks some envs `nominal` (a bool [B] mask: `diffquad.optim.robust`'s nominal share) weigh
+the heading term on those envs alone: each nominal env's heading term × 1 / (the share of nominal envs), the
+others' × 0, so the batch mean keeps the loss's heading weight.
+
 `reduce="sum"` (per-trial problems, whose parameters are one slice per trial: `Param(per_trial=True)`) sums
 the envs' losses instead of averaging them, so each trial's slice of the gradient is that of its own loss;
 `loss_grad` returns the per-env losses too and `env_losses(z, trials)` gives them without gradients.
@@ -18,6 +22,7 @@ the envs' losses instead of averaging them, so each trial's slice of the gradien
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -40,6 +45,21 @@ from diffquad.optim.rollout import (
 )
 
 Build = Callable[[dict[str, Tensor], Trials], Flight]
+
+
+def trial_losses(rec: Recording, trials: Trials, cfg: LossConfig) -> Tensor:
+    """Per-env loss [B] of `rec` flown on `trials` (`env_losses`), with the heading term on the nominal envs
+    alone where `trials.sample` marks some (module docstring)."""
+    nominal = getattr(trials.sample, "nominal", None)
+    if nominal is None or not cfg.heading_weight or cfg.objective != "tracking" or cfg.maximize:
+        return env_losses(rec, trials.reference_params, cfg)
+    base = env_losses(rec, trials.reference_params, dataclasses.replace(cfg, heading_weight=0.0))
+    w = nominal.to(base.dtype) / nominal.to(base.dtype).mean()
+    d = rec.yaw - rec.yaw_des
+    head = (torch.atan2(torch.sin(d), torch.cos(d)) ** 2).mean(0)
+    loss = base + cfg.heading_weight * w * head
+    lost = rec.diverged | ~torch.isfinite(loss)
+    return torch.where(lost, torch.full_like(loss, cfg.e_max ** 2), loss)
 
 
 @dataclass
@@ -89,7 +109,7 @@ class Problem:
         t0 = time.process_time()
         flight = self.build(self.values(zl), trials)
         rec = fly_flight(flight, self.grad_cfg, self.compile)
-        per_env = env_losses(rec, trials.reference_params, self.loss_cfg)
+        per_env = trial_losses(rec, trials, self.loss_cfg)
         loss = per_env.sum() if self.reduce == "sum" else per_env.mean()
         t1 = time.process_time()
         # a loss with no graph (e.g. a truncation window of one period detaches every sample): zero gradient
@@ -119,12 +139,12 @@ class Problem:
     def losses(self, zs: Sequence[Tensor], trials: Trials) -> tuple[list[float], float]:
         """The loss (m²) of every z on the same trials, and the env-seconds it cost."""
         recs, cost = self.recordings(zs, trials)
-        return [float(env_losses(r, trials.reference_params, self.loss_cfg).mean()) for r in recs], cost
+        return [float(trial_losses(r, trials, self.loss_cfg).mean()) for r in recs], cost
 
     def env_losses(self, z: Tensor, trials: Trials) -> tuple[Tensor, float]:
         """The per-env losses [B] (float64, CPU) of z on `trials` without gradients, and their env-seconds."""
         (rec,), cost = self.recordings([z], trials)
-        return env_losses(rec, trials.reference_params, self.loss_cfg).detach().double().cpu(), cost
+        return trial_losses(rec, trials, self.loss_cfg).detach().double().cpu(), cost
 
     def score(self, z: Tensor, trials: Trials | None = None) -> Score:
         """Loss, mean RMSE and success rate of z on the held-out trials (or `trials`). Compiled, z is flown as
@@ -140,10 +160,10 @@ class Problem:
             cost = flight.env_seconds
         else:
             (rec,), cost = self.recordings([z], trials)
-        per_env = env_losses(rec, trials.reference_params, self.loss_cfg).detach().double().cpu()
+        per_env = trial_losses(rec, trials, self.loss_cfg).detach().double().cpu()
         s = score("heldout", rec, self.loss_cfg.e_max, keep_recording=False).summary
         return Score(loss=float(per_env.mean()), rmse=s["pos_rmse_mean"], success_rate=float(s["success_rate"]),
                      env_seconds=cost, per_env=per_env.tolist(), max_err=max_errors(rec).detach().cpu().tolist())
 
 
-__all__ = ["Build", "GradResult", "Problem"]
+__all__ = ["Build", "GradResult", "Problem", "trial_losses"]

@@ -69,6 +69,7 @@ class RobustConfig:
     heading_weight: float = ROBUST_HEADING_WEIGHT
     rotor_eff_range: float = 0.15
     latency_curriculum: bool = True
+    nominal_share: float = 0.0
 
     def __post_init__(self) -> None:
         r = self.uncertainty_range
@@ -83,6 +84,9 @@ class RobustConfig:
         d = self.rotor_eff_range
         if not (isinstance(d, (int, float)) and math.isfinite(d) and 0 <= d < 1):
             raise ValueError(f"rotor_eff_range must be a number in [0, 1), got {d!r}")
+        s = self.nominal_share
+        if not (isinstance(s, (int, float)) and math.isfinite(s) and 0 <= s < 1):
+            raise ValueError(f"nominal_share must be a number in [0, 1), got {s!r}")
         if not isinstance(self.latency_curriculum, bool):
             raise ValueError(f"latency_curriculum must be True or False, got {self.latency_curriculum!r}")
 
@@ -91,7 +95,8 @@ class RobustConfig:
         return {"uncertainty_range": self.uncertainty_range, "max_latency_steps": self.max_latency_steps,
                 "max_latency_s": round(self.max_latency_steps * dt, 12), "rotor_eff_range": self.rotor_eff_range,
                 "heading_weight": self.heading_weight, "latency_curriculum": self.latency_curriculum,
-                "curriculum_flown_share": CURRICULUM_SUCCESS if self.latency_curriculum else None}
+                "curriculum_flown_share": CURRICULUM_SUCCESS if self.latency_curriculum else None,
+                "nominal_share": self.nominal_share}
 
 
 @dataclass(eq=False)
@@ -107,6 +112,7 @@ class RobustSample(ScenarioSample):
     extra_latency: Tensor
     rotor_eff: Tensor | None = None
     latency_ring: int | None = None
+    nominal: Tensor | None = None
 
     def true_params(self, nominal: QuadParams) -> QuadParams:
         return scale_rotors(self.base.true_params(nominal), self.rotor_eff)
@@ -153,8 +159,17 @@ def perturb(trials: Trials, cfg: RobustConfig, seed: int, level: int | None = No
     # drawn after the others, so that the uncertainty and latency draws do not depend on rotor_eff_range
     k = (1.0 + cfg.rotor_eff_range * (2 * torch.rand(B, 4, generator=g, dtype=torch.float64) - 1)
          ).to(trials.device, trials.dtype) if cfg.rotor_eff_range > 0 else None
+    nominal = None
+    if cfg.nominal_share > 0:  # the last envs of the batch keep the experiment's own draw alone
+        nominal = torch.arange(B, device=trials.device) >= B - max(1, round(cfg.nominal_share * B))
+        lat = torch.where(nominal, torch.zeros_like(lat), lat)
+        unc = dataclasses.replace(unc, factors={n: torch.where(nominal.view(-1, *([1] * (f.dim() - 1))),
+                                                               torch.ones_like(f), f)
+                                                for n, f in unc.factors.items()})
+        if k is not None:
+            k = torch.where(nominal[:, None], torch.ones_like(k), k)
     sample = RobustSample(trials.sample.name, B, trials.sample.intensity, base=trials.sample, uncertainty=unc,
-                          extra_latency=lat, rotor_eff=k, latency_ring=ring)
+                          extra_latency=lat, rotor_eff=k, latency_ring=ring, nominal=nominal)
     return dataclasses.replace(trials, sample=sample, true_params=scale_rotors(trials.true_params, k),
                                reference_params=unc.reference_params(trials.reference_params))
 
@@ -222,11 +237,13 @@ def robust_config(opts: Any) -> RobustConfig | None:
         return None
     try:
         return RobustConfig(uncertainty_range=opts.robust_uncertainty, max_latency_steps=opts.robust_latency_steps,
-                            rotor_eff_range=opts.robust_rotor_eff, latency_curriculum=opts.latency_curriculum)
+                            rotor_eff_range=opts.robust_rotor_eff, latency_curriculum=opts.latency_curriculum,
+                            nominal_share=getattr(opts, "robust_nominal_share", 0.0))
     except ValueError as e:  # name the options' fields (the CLI's flags), not this record's
         msg = str(e).replace("uncertainty_range", "robust_uncertainty").replace(
             "max_latency_steps", "robust_latency_steps").replace("rotor_eff_range", "robust_rotor_eff").replace(
-            "latency_curriculum", "latency_curriculum (--latency_curriculum on/off)")
+            "latency_curriculum", "latency_curriculum (--latency_curriculum on/off)").replace(
+            "nominal_share", "robust_nominal_share")
         raise ValueError(msg) from None
 
 

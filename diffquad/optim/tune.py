@@ -81,6 +81,7 @@ class TuneOptions:
     robust_latency_steps: int = 5
     robust_uncertainty: float = 0.1
     robust_rotor_eff: float = 0.15
+    robust_nominal_share: float = 0.0
     latency_curriculum: bool = True
     select: bool | None = None
     select_trials: int = 100
