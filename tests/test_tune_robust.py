@@ -209,3 +209,23 @@ def test_nominal_share_weighs_the_heading_on_the_nominal_envs_alone():
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-9)
     # the problem's own loss and held-out score are that loss
     assert problem.loss_grad(z, trials).loss == pytest.approx(float(got.mean()), rel=1e-5)
+
+
+def test_a_controller_class_declares_its_own_robust_defaults(monkeypatch):
+    """`robust_defaults` on a controller class sets the knobs left None (latency range, nominal share); a value
+    given explicitly wins; an unknown knob is refused naming the allowed ones."""
+    from diffquad.control import registry
+    from diffquad.optim.robust import robust_config
+
+    plain = robust_config(TuneOptions.create("geo", **TINY))
+    assert (plain.max_latency_steps, plain.nominal_share) == (5, 0.0)
+    cls = registry.info("geo").cls
+    monkeypatch.setattr(cls, "robust_defaults", {"robust_latency_steps": 2, "robust_nominal_share": 0.25},
+                        raising=False)
+    own = robust_config(TuneOptions.create("geo", **TINY))
+    assert (own.max_latency_steps, own.nominal_share) == (2, 0.25)
+    given = robust_config(TuneOptions.create("geo", robust_latency_steps=4, robust_nominal_share=0.0, **TINY))
+    assert (given.max_latency_steps, given.nominal_share) == (4, 0.0)
+    monkeypatch.setattr(cls, "robust_defaults", {"robust_lr": 1.0})
+    with pytest.raises(ValueError, match="robust_defaults for \\['robust_lr'\\]; allowed: robust_latency_steps"):
+        robust_config(TuneOptions.create("geo", **TINY))

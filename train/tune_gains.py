@@ -104,14 +104,16 @@ def _add_objective_flags(p: argparse.ArgumentParser) -> None:
                    help="on: trials also carry model uncertainty and latency, the loss weights the heading "
                         "(docs/tuning.md); off: the nominal objective")
     p.add_argument("--robust_latency_steps", type=int, default=D.robust_latency_steps, metavar="N",
-                   help="robust: latency uniform over 0 … N control periods")
+                   help="robust: latency uniform over 0 … N control periods (default: 5, or the controller's "
+                        "robust_defaults, docs/tuning.md)")
     p.add_argument("--robust_uncertainty", type=float, default=D.robust_uncertainty, metavar="R",
                    help="robust: reference-model parameters × (1 + U(−R, R))")
     p.add_argument("--robust_rotor_eff", type=float, default=D.robust_rotor_eff, metavar="D",
                    help="robust: each rotor's effectiveness × (1 + U(−D, D)) on the true vehicle (0: off)")
     p.add_argument("--robust_nominal_share", type=float, default=D.robust_nominal_share, metavar="S",
                    help="robust: share of each batch flown without the robust draws, the only trials whose "
-                        "heading error the loss weighs (by heading_weight / S; 0: every trial's, by heading_weight)")
+                        "heading error the loss weighs (by heading_weight / S; 0: every trial's, by heading_weight; default: 0, "
+                        "or the controller's robust_defaults)")
     p.add_argument("--latency_curriculum", choices=("on", "off"), default="on" if D.latency_curriculum else "off",
                    help="robust: the latency range starts at the widest the start flies and widens while the "
                         "held-out trials are flown (docs/tuning.md); off: 0 … N from the first iteration")

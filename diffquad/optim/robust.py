@@ -231,14 +231,43 @@ class LatencyCurriculum:
 
 
 # ---------------------------------------------------------------------- the tuning run's objective
+#: the robust knobs of a `TuneOptions` whose None means "the controller's default": a controller class may
+#: declare its own in a `robust_defaults` class attribute (knob → value; docs/tuning.md), else these
+ROBUST_KNOB_DEFAULTS = {"robust_latency_steps": 5, "robust_nominal_share": 0.0}
+
+
+def controller_defaults(controller: str | None) -> dict[str, Any]:
+    """The robust knobs controller `controller`'s class declares (`robust_defaults`; {} for none or None)."""
+    if controller is None:
+        return {}
+    from diffquad.control import registry
+
+    table = dict(getattr(registry.info(controller).cls, "robust_defaults", None) or {})
+    bad = sorted(set(table) - set(ROBUST_KNOB_DEFAULTS))
+    if bad:
+        raise ValueError(f"controller {controller!r} declares robust_defaults for {bad}; allowed: "
+                         f"{', '.join(ROBUST_KNOB_DEFAULTS)}")
+    return table
+
+
+def knob(opts: Any, name: str) -> Any:
+    """Robust knob `name` of a `TuneOptions`: its value, or where None the controller's default
+    (`controller_defaults`), or `ROBUST_KNOB_DEFAULTS`."""
+    v = getattr(opts, name, None)
+    if v is not None:
+        return v
+    return controller_defaults(getattr(opts, "controller", None)).get(name, ROBUST_KNOB_DEFAULTS[name])
+
+
 def robust_config(opts: Any) -> RobustConfig | None:
     """The robust perturbations of a `TuneOptions` (None with `robust` off)."""
     if not opts.robust:
         return None
     try:
-        return RobustConfig(uncertainty_range=opts.robust_uncertainty, max_latency_steps=opts.robust_latency_steps,
+        return RobustConfig(uncertainty_range=opts.robust_uncertainty,
+                            max_latency_steps=knob(opts, "robust_latency_steps"),
                             rotor_eff_range=opts.robust_rotor_eff, latency_curriculum=opts.latency_curriculum,
-                            nominal_share=getattr(opts, "robust_nominal_share", 0.0))
+                            nominal_share=knob(opts, "robust_nominal_share"))
     except ValueError as e:  # name the options' fields (the CLI's flags), not this record's
         msg = str(e).replace("uncertainty_range", "robust_uncertainty").replace(
             "max_latency_steps", "robust_latency_steps").replace("rotor_eff_range", "robust_rotor_eff").replace(
@@ -286,6 +315,6 @@ def describe(opts: Any, dt: float) -> dict[str, Any]:
     return out
 
 
-__all__ = ["CURRICULUM_SUCCESS", "ROBUST_HEADING_WEIGHT", "LatencyCurriculum", "RobustConfig", "RobustSample",
+__all__ = ["CURRICULUM_SUCCESS", "ROBUST_HEADING_WEIGHT", "ROBUST_KNOB_DEFAULTS", "controller_defaults", "knob", "LatencyCurriculum", "RobustConfig", "RobustSample",
            "RobustStream", "curriculum", "describe", "loss_config", "make_stream", "perturb", "robust_config",
            "scale_rotors"]

@@ -78,10 +78,10 @@ class TuneOptions:
     heading_weight: float | None = None
     effort_weight: float = 0.0
     robust: bool = True
-    robust_latency_steps: int = 5
+    robust_latency_steps: int | None = None
     robust_uncertainty: float = 0.1
     robust_rotor_eff: float = 0.15
-    robust_nominal_share: float = 0.0
+    robust_nominal_share: float | None = None
     latency_curriculum: bool = True
     select: bool | None = None
     select_trials: int = 100
