@@ -212,7 +212,8 @@ def test_nominal_share_weighs_the_heading_on_the_nominal_envs_alone():
 
 
 def test_a_controller_class_declares_its_own_robust_defaults(monkeypatch):
-    """`robust_defaults` on a controller class sets the knobs left None (latency range, nominal share); a value
+    """`robust_defaults` on a controller class sets the knobs left None (latency range, nominal share, heading
+    weight); a value
     given explicitly wins; an unknown knob is refused naming the allowed ones."""
     from diffquad.control import registry
     from diffquad.optim.robust import robust_config
@@ -220,10 +221,13 @@ def test_a_controller_class_declares_its_own_robust_defaults(monkeypatch):
     plain = robust_config(TuneOptions.create("geo", **TINY))
     assert (plain.max_latency_steps, plain.nominal_share) == (5, 0.0)
     cls = registry.info("geo").cls
-    monkeypatch.setattr(cls, "robust_defaults", {"robust_latency_steps": 2, "robust_nominal_share": 0.25},
-                        raising=False)
+    monkeypatch.setattr(cls, "robust_defaults", {"robust_latency_steps": 2, "robust_nominal_share": 0.25,
+                                                 "heading_weight": 16.0}, raising=False)
     own = robust_config(TuneOptions.create("geo", **TINY))
     assert (own.max_latency_steps, own.nominal_share) == (2, 0.25)
+    assert loss_config(TuneOptions.create("geo", **TINY)).heading_weight == 16.0
+    assert loss_config(TuneOptions.create("geo", heading_weight=1.0, **TINY)).heading_weight == 1.0
+    assert loss_config(TuneOptions.create("geo", robust=False, **TINY)).heading_weight == 0.0
     given = robust_config(TuneOptions.create("geo", robust_latency_steps=4, robust_nominal_share=0.0, **TINY))
     assert (given.max_latency_steps, given.nominal_share) == (4, 0.0)
     monkeypatch.setattr(cls, "robust_defaults", {"robust_lr": 1.0})

@@ -233,7 +233,8 @@ class LatencyCurriculum:
 # ---------------------------------------------------------------------- the tuning run's objective
 #: the robust knobs of a `TuneOptions` whose None means "the controller's default": a controller class may
 #: declare its own in a `robust_defaults` class attribute (knob → value; docs/tuning.md), else these
-ROBUST_KNOB_DEFAULTS = {"robust_latency_steps": 5, "robust_nominal_share": 0.0}
+ROBUST_KNOB_DEFAULTS = {"robust_latency_steps": 5, "robust_nominal_share": 0.0,
+                        "heading_weight": ROBUST_HEADING_WEIGHT}
 
 
 def controller_defaults(controller: str | None) -> dict[str, Any]:
@@ -278,11 +279,12 @@ def robust_config(opts: Any) -> RobustConfig | None:
 
 def loss_config(opts: Any) -> LossConfig:
     """The loss weights of a `TuneOptions`: `heading_weight` None means the objective's default
-    (`ROBUST_HEADING_WEIGHT` with `robust` on, 0 with it off); `ValueError` for bad values."""
+    (with `robust` on the controller's `robust_defaults` value, else `ROBUST_HEADING_WEIGHT`; 0 with it off);
+    `ValueError` for bad values."""
     rc = robust_config(opts)
     h = opts.heading_weight
     if h is None:
-        h = rc.heading_weight if rc is not None else 0.0
+        h = knob(opts, "heading_weight") if rc is not None else 0.0
     return LossConfig(heading_weight=h, effort_weight=opts.effort_weight)
 
 
