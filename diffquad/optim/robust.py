@@ -317,6 +317,21 @@ def describe(opts: Any, dt: float) -> dict[str, Any]:
     return out
 
 
-__all__ = ["CURRICULUM_SUCCESS", "ROBUST_HEADING_WEIGHT", "ROBUST_KNOB_DEFAULTS", "controller_defaults", "knob", "LatencyCurriculum", "RobustConfig", "RobustSample",
-           "RobustStream", "curriculum", "describe", "loss_config", "make_stream", "perturb", "robust_config",
-           "scale_rotors"]
+__all__ = [
+    "CURRICULUM_SUCCESS",
+    "ROBUST_HEADING_WEIGHT",
+    "ROBUST_KNOB_DEFAULTS",
+    "LatencyCurriculum",
+    "RobustConfig",
+    "RobustSample",
+    "RobustStream",
+    "controller_defaults",
+    "curriculum",
+    "describe",
+    "knob",
+    "loss_config",
+    "make_stream",
+    "perturb",
+    "robust_config",
+    "scale_rotors",
+]
