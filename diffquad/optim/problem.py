@@ -22,7 +22,6 @@ the envs' losses instead of averaging them, so each trial's slice of the gradien
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -51,15 +50,10 @@ def trial_losses(rec: Recording, trials: Trials, cfg: LossConfig) -> Tensor:
     """Per-env loss [B] of `rec` flown on `trials` (`env_losses`), with the heading term on the nominal envs
     alone where `trials.sample` marks some (module docstring)."""
     nominal = getattr(trials.sample, "nominal", None)
-    if nominal is None or not cfg.heading_weight or cfg.objective != "tracking" or cfg.maximize:
+    if nominal is None or cfg.maximize:
         return env_losses(rec, trials.reference_params, cfg)
-    base = env_losses(rec, trials.reference_params, dataclasses.replace(cfg, heading_weight=0.0))
-    w = nominal.to(base.dtype) / nominal.to(base.dtype).mean()
-    d = rec.yaw - rec.yaw_des
-    head = (torch.atan2(torch.sin(d), torch.cos(d)) ** 2).mean(0)
-    loss = base + cfg.heading_weight * w * head
-    lost = rec.diverged | ~torch.isfinite(loss)
-    return torch.where(lost, torch.full_like(loss, cfg.e_max ** 2), loss)
+    w = nominal.to(rec.pos.dtype)
+    return env_losses(rec, trials.reference_params, cfg, heading_scale=w / w.mean())
 
 
 @dataclass

@@ -167,9 +167,10 @@ def flight_sim(flight: Flight, grad: GradConfig | None = None, compile: bool = F
                     window_steps=steps, **tiles)
 
 
-def env_losses(rec: Recording, reference, cfg: LossConfig) -> Tensor:
+def env_losses(rec: Recording, reference, cfg: LossConfig, heading_scale: Tensor | None = None) -> Tensor:
     """Per-env loss ℓ [B] of a recording (see the module docstring); `reference` is the reference model
-    (`QuadParams` [B]) the effort term is normalised by."""
+    (`QuadParams` [B]) the effort term is normalised by. `heading_scale` [B] (tracking objective only): each
+    env's heading term × its value (`diffquad.optim.problem.trial_losses`: the robust batch's nominal share)."""
     e2 = ((rec.pos - rec.pos_des) ** 2).sum(-1)  # [T+1, B]
     if cfg.objective != "tracking":
         val = e2.mean(0).sqrt() if cfg.objective == "rmse" else e2.amax(0).sqrt()
@@ -179,12 +180,16 @@ def env_losses(rec: Recording, reference, cfg: LossConfig) -> Tensor:
     per_step = e2.clamp(max=cfg.e_max ** 2)
     if cfg.heading_weight:
         d = rec.yaw - rec.yaw_des
-        per_step = per_step + cfg.heading_weight * torch.atan2(torch.sin(d), torch.cos(d)) ** 2
+        head = torch.atan2(torch.sin(d), torch.cos(d)) ** 2  # [T+1, B] rad²
+        if heading_scale is None:
+            per_step = per_step + cfg.heading_weight * head
     loss = per_step.mean(0)
     if cfg.effort_weight:
         hover = reference.hover_rotor_speeds()  # [B, 4]
         u = (rec.command - hover) / reference.omega_max[:, None]
         loss = loss + cfg.effort_weight * (u ** 2).mean(-1).mean(0)
+    if cfg.heading_weight and heading_scale is not None:
+        loss = loss + cfg.heading_weight * heading_scale * head.mean(0)
     lost = rec.diverged | ~torch.isfinite(loss)
     loss = torch.where(lost, torch.full_like(loss, cfg.e_max ** 2), loss)
     return -loss if cfg.maximize else loss
