@@ -9,10 +9,17 @@ Time-varying inputs: `KnotProfile` is a vector [B,3] linearly interpolated betwe
 `torque_profile` it is added to the constant force / torque (unswitched); `ProfileWind` turns one into a
 `WindModel`. Each is differentiable in its knots (the adversarial search of `diffquad.optim.adversary`
 moves them).
+
+Several batches in one: `concat_disturbances` puts the disturbances of batches of B_1, B_2, … envs side by
+side (env order: the first batch's envs, then the next …) with neutral values where a batch lacks a part
+(zero force / torque / payload, switched off; latency 0; zero wind from `ConcatWind`, zero profile from
+`ConcatProfile`), so that each batch's envs fly exactly as they would alone.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -188,3 +195,150 @@ class Disturbances(Batched):
         if not (self.motor_noise_std >= 0 and self.motor_noise_std < float("inf")):
             raise ValueError(f"Disturbances.motor_noise_std must be finite and ≥ 0, got {self.motor_noise_std}")
         return self
+
+
+# ---------------------------------------------------------------------- several batches in one
+def _check_parts(kind: str, parts: Sequence, sizes: Sequence[int]) -> list[int]:
+    """`sizes` as ints; `ValueError` unless there is one per part and every part that is there (not None) has
+    that batch."""
+    if not parts or len(parts) != len(sizes):
+        raise ValueError(f"{kind} needs one size per part, got {len(parts)} parts and {len(sizes)} sizes")
+    for j, (p, n) in enumerate(zip(parts, sizes)):
+        if p is not None and getattr(p, "batch_size", n) != n:
+            raise ValueError(f"{kind} part {j} has batch {p.batch_size}, expected {n}")
+    return [int(n) for n in sizes]
+
+
+def _part_masks(env_ids, sizes: Sequence[int], device) -> list[Tensor]:
+    """Per part, the bool mask [B_j] of its envs among `env_ids` (index tensor or bool mask of the whole)."""
+    total = sum(sizes)
+    ids = torch.as_tensor(env_ids, device=device)
+    if ids.dtype != torch.bool:
+        ids = torch.zeros(total, dtype=torch.bool, device=device).index_fill(0, ids.long().reshape(-1), True)
+    return list(torch.split(ids, list(sizes)))
+
+
+class ConcatWind:
+    """`WindModel` of batches side by side: part j (a `WindModel` of `sizes[j]` envs, or None: no wind, zero
+    m/s) drives envs sum(sizes[:j]) … ; each part steps its own model (its own gusts and generator), exactly
+    as it would alone."""
+
+    def __init__(self, parts: Sequence[WindModel | None], sizes: Sequence[int], *, device=None,
+                 dtype: torch.dtype = torch.float32) -> None:
+        self.parts, self.sizes = list(parts), _check_parts("ConcatWind", parts, sizes)
+        self.batch_size = sum(self.sizes)
+        self.device, self.dtype = torch.device(device or "cpu"), dtype
+        self._zeros = {j: torch.zeros(n, 3, device=self.device, dtype=dtype)
+                       for j, (w, n) in enumerate(zip(self.parts, self.sizes)) if w is None}
+
+    def reset(self, env_ids: Tensor | None = None) -> None:
+        if env_ids is None:
+            for w in self.parts:
+                if w is not None:
+                    w.reset(None)
+            return
+        for w, m in zip(self.parts, _part_masks(env_ids, self.sizes, self.device)):
+            if w is not None and bool(m.any()):
+                w.reset(m)
+
+    def step(self, dt: float) -> Tensor:
+        return torch.cat([self._zeros[j] if w is None else w.step(dt).to(self.device, self.dtype)
+                          for j, w in enumerate(self.parts)], 0)
+
+
+class ConcatProfile:
+    """A profile (t [B] s → [B,3]) of batches side by side: part j (a profile of `sizes[j]` envs, or None:
+    zero) evaluated on its own envs' times."""
+
+    def __init__(self, parts: Sequence, sizes: Sequence[int], *, device=None,
+                 dtype: torch.dtype = torch.float32) -> None:
+        self.parts, self.sizes = list(parts), _check_parts("ConcatProfile", parts, sizes)
+        self.batch_size = sum(self.sizes)
+        self.device, self.dtype = device, dtype
+
+    def __call__(self, t: Tensor) -> Tensor:
+        out = [torch.zeros(tt.shape[0], 3, device=tt.device, dtype=self.dtype) if p is None else p(tt)
+               for p, tt in zip(self.parts, torch.split(t, self.sizes))]
+        return torch.cat([x.to(self.dtype) for x in out], 0)
+
+    def repeat(self, copies: int) -> "ConcatProfile":
+        return ConcatProfile(self.parts * copies, self.sizes * copies, device=self.device,
+                             dtype=self.dtype)
+
+
+def _cat_vectors(parts: Sequence[Disturbances], sizes, name: str, width: int | None, like: Tensor):
+    """Field `name` of every part concatenated, zeros ([B_j] or [B_j, width]) where a part lacks it."""
+    out = []
+    for d, n in zip(parts, sizes):
+        v = getattr(d, name)
+        out.append(v.to(like.device, like.dtype) if v is not None else
+                   torch.zeros((n,) if width is None else (n, width), device=like.device, dtype=like.dtype))
+    return torch.cat(out, 0)
+
+
+def _cat_switches(parts: Sequence[Disturbances], sizes, name: str, value: str, like: Tensor) -> Tensor:
+    """Schedules `name` side by side, padded with +inf (unused slots) to the widest: where a part has the
+    value but no schedule, always on (one switch at 0 s); where it lacks the value, never on."""
+    cols = []
+    for d, n in zip(parts, sizes):
+        sw = getattr(d, name)
+        if sw is None:
+            sw = torch.full((n, 1), 0.0 if getattr(d, value) is not None else math.inf, device=like.device,
+                            dtype=like.dtype)
+        cols.append(sw.to(like.device, like.dtype))
+    K = max(c.shape[1] for c in cols)
+    return torch.cat([torch.cat((c, torch.full((c.shape[0], K - c.shape[1]), math.inf, device=like.device,
+                                               dtype=like.dtype)), 1) for c in cols], 0)
+
+
+def concat_disturbances(parts: Sequence[Disturbances], sizes: Sequence[int]) -> Disturbances:
+    """The disturbances of batches of `sizes[j]` envs side by side in one batch (module docstring): each part
+    present in one batch is neutral in the others. The batch-wide motor noise (std, clip) must be the same in
+    every part. Part j's own batch must be `sizes[j]` (`validate`d); `ValueError` otherwise."""
+    parts = list(parts)
+    sizes = _check_parts("concat_disturbances", [None] * len(parts), sizes)
+    for j, (d, n) in enumerate(zip(parts, sizes)):
+        d.validate(n)
+        if (d.motor_noise_std, d.motor_noise_clip) != (parts[0].motor_noise_std, parts[0].motor_noise_clip):
+            raise ValueError(f"concat_disturbances: part {j} has motor noise (std {d.motor_noise_std}, clip "
+                             f"{d.motor_noise_clip}), part 0 (std {parts[0].motor_noise_std}, clip "
+                             f"{parts[0].motor_noise_clip}); the motor noise is batch-wide and must agree")
+    dev, dtype = _device_dtype(parts)
+    like = torch.empty(0, device=dev, dtype=dtype)
+    has = lambda name: any(getattr(d, name) is not None for d in parts)
+    out = Disturbances(motor_noise_std=parts[0].motor_noise_std, motor_noise_clip=parts[0].motor_noise_clip)
+    for value, switch in (("force", "force_switch"), ("torque", "torque_switch")):
+        if has(value):
+            setattr(out, value, _cat_vectors(parts, sizes, value, 3, like))
+        if has(switch):
+            setattr(out, switch, _cat_switches(parts, sizes, switch, value, like))
+    if has("payload_mass"):
+        out.payload_mass = _cat_vectors(parts, sizes, "payload_mass", None, like)
+        out.payload_offset = _cat_vectors(parts, sizes, "payload_offset", 3, like)
+        if has("payload_switch") or any(d.payload_mass is None for d in parts):
+            out.payload_switch = _cat_switches(parts, sizes, "payload_switch", "payload_mass", like)
+    if has("latency_steps"):
+        out.latency_steps = torch.cat([torch.zeros(n, dtype=torch.long, device=dev) if d.latency_steps is None
+                                       else d.latency_steps.to(dev) for d, n in zip(parts, sizes)], 0)
+    if has("wind"):
+        out.wind = ConcatWind([d.wind for d in parts], sizes, device=dev, dtype=dtype)
+    for name in ("force_profile", "torque_profile"):
+        if has(name):
+            profiles = [getattr(d, name) for d in parts]
+            setattr(out, name, ConcatProfile(profiles, sizes, device=dev, dtype=dtype))
+    return out.validate(sum(sizes))
+
+
+def _device_dtype(parts: Sequence[Disturbances]) -> tuple[torch.device, torch.dtype]:
+    """Device and float dtype of the parts: those of their first floating tensor, else of the first wind
+    model that names them (else the latency's device, float32)."""
+    for d in parts:
+        for name in ("force", "torque", "payload_mass", "payload_offset"):
+            v = getattr(d, name)
+            if v is not None:
+                return v.device, v.dtype
+    for d in parts:
+        if d.wind is not None and isinstance(getattr(d.wind, "dtype", None), torch.dtype):
+            return torch.device(getattr(d.wind, "device", "cpu")), d.wind.dtype
+    lat = next((d.latency_steps for d in parts if d.latency_steps is not None), None)
+    return (lat.device if lat is not None else torch.device("cpu")), torch.float32

@@ -189,12 +189,15 @@ def fly_controllers(
     stack: bool = True,
     progress=None,
     compile: bool | str = False,
+    noise_tiles: int = 1,
 ) -> dict[str, Recording]:
     """Fly every controller on the same batch (fresh simulator and controller each, or all stacked in one
     simulator) and return its `Recording` (on the device). `disturbances()` builds a fresh `Disturbances`.
     `progress`: an optional tqdm-like bar, ticked once per control step of each flight. `compile`: the
     compiled closed loop (True: `QuadSim(compile=True)` and `fly(..., compile=True)`; "aoti": `fly(...,
-    compile="aoti")`); default the eager one."""
+    compile="aoti")`); default the eager one. `noise_tiles`: the batch is that many blocks of equal size that
+    each see the motor noise of one block's own flight (trials of several runs side by side,
+    `diffquad.evaluation.concat`)."""
     names = list(controllers)
     ctrls = {n: resolve_controller(controllers[n], n, dt) for n in names}
     if len({id(c) for c in ctrls.values()}) < len(ctrls):
@@ -205,7 +208,8 @@ def fly_controllers(
         K = len(names)
         # noise_tiles: every controller sees the motor noise of an unstacked flight
         sim = make_sim(true_params.repeat(K), dt, d0.repeat(K), seed,
-                       None if init_state is None else init_state.map(lambda t: repeat_envs(t, K)), noise_tiles=K,
+                       None if init_state is None else init_state.map(lambda t: repeat_envs(t, K)),
+                       noise_tiles=K * noise_tiles,
                        **({"compile": True} if compile is True else {}))
         stacked = StackedController([ctrls[n] for n in names], B)
         try:
@@ -218,7 +222,8 @@ def fly_controllers(
     try:
         for i, n in enumerate(names):
             d = d0 if i == 0 else disturbances()
-            sim = make_sim(true_params, dt, d, seed, init_state, **({"compile": True} if compile is True else {}))
+            sim = make_sim(true_params, dt, d, seed, init_state, noise_tiles=noise_tiles,
+                           **({"compile": True} if compile is True else {}))
             out[n] = fly(sim, ctrls[n], TiledTrajectory(trajectory, 1, progress), reference_params, duration,
                          compile=compile)
     finally:

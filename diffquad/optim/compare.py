@@ -10,7 +10,11 @@ gains file reproduces its column. The seed (`report_seed`) is derived from the t
 it, and it is never `eval/run.py`'s default seed (42).
 
 Gain sets fly stacked in one batch (paired trials: the same vehicles, disturbances and trajectories for
-each), which equals one flight per gain set to float32 rounding.
+each), which equals one flight per gain set to float32 rounding, and the experiments' trials fly side by side
+in that batch (`diffquad.evaluation.concat.evaluate_runs`: each experiment's trials drawn and scored as
+`evaluate` draws and scores them), so the normal-mode experiments are one flight. The delay-margin test is a
+second one: with the motor noise of the `paper` setting its 5 × 51 envs draw their own noise sequence from
+the run's seed, which the trials' blocks (each with the noise of its own flight) cannot share.
 """
 
 from __future__ import annotations
@@ -24,7 +28,8 @@ import torch
 
 from diffquad.control import registry
 from diffquad.control.gains import Gains
-from diffquad.evaluation.experiments import delay_margin, evaluate
+from diffquad.evaluation.concat import evaluate_runs
+from diffquad.evaluation.experiments import delay_margin
 from diffquad.evaluation.resolve import Overrides, resolve
 from diffquad.evaluation.settings import SETTINGS, Setting
 from diffquad.optim.streams import stream_seed
@@ -72,12 +77,12 @@ def compare_gains(controller: str | registry.ControllerInfo, gain_sets: Mapping[
 
     out: dict[str, Any] = {"seed": seed, "num_trials": num_trials, "duration": duration, "labels": list(gains),
                            "experiments": {}}
-    for exp in experiments:
-        r = resolve(setting, [name], experiment=exp, trajectory=trajectory, seed=seed, num_trials=num_trials,
-                    duration=duration, device=dev)
-        res = evaluate(factories(r), r, keep_recordings=False)
-        out["experiments"][exp] = {label: dict(c.summary) for label, c in res.controllers.items()}
-        out["setting"], out["trajectory"] = r.setting.name, r.trajectory
+    runs = [resolve(setting, [name], experiment=exp, trajectory=trajectory, seed=seed, num_trials=num_trials,
+                    duration=duration, device=dev) for exp in experiments]
+    if runs:  # every experiment's trials in one flight (`evaluate_runs`: each summary as `evaluate` gives it)
+        for exp, res in zip(experiments, evaluate_runs(factories(runs[0]), runs)):
+            out["experiments"][exp] = {label: dict(c.summary) for label, c in res.controllers.items()}
+        out["setting"], out["trajectory"] = runs[-1].setting.name, runs[-1].trajectory
     if with_delay_margin:
         r = resolve(setting, [name], run_mode="delay_margin", seed=seed, num_trials=num_trials, duration=duration,
                     device=dev)
