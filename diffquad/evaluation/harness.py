@@ -5,10 +5,12 @@ It is split along its seams; this module re-exports their public names:
 - `diffquad.evaluation.config`: seed streams, `InputError`;
 - `diffquad.evaluation.trials`: the paired trials of a run (`make_trials`, `Trials`);
 - `diffquad.evaluation.stacking`: flying several controllers on the same trials (`fly_controllers`);
-- `diffquad.evaluation.experiments`: `evaluate`, `when2fail`, `delay_margin` and their result types.
+- `diffquad.evaluation.experiments`: `evaluate`, `when2fail`, `delay_margin` and their result types;
+- `diffquad.evaluation.concat`: several runs' trials in one flight (`evaluate_runs`, `concat_trials`).
 This package never imports a controller package.
 """
 
+from diffquad.evaluation.concat import ConcatTrials, concat_trials, evaluate_runs
 from diffquad.evaluation.config import InputError, derive_seed
 from diffquad.evaluation.experiments import (
     DELAY_TRAJECTORIES,
@@ -39,6 +41,7 @@ __all__ = [
     "E_MAX",
     "HOVER_OFFSET",
     "RANDOM_LEVELS",
+    "ConcatTrials",
     "ControllerResult",
     "ControllerSpec",
     "DelayMarginResult",
@@ -48,10 +51,12 @@ __all__ = [
     "Trajectory",
     "Trials",
     "When2FailResult",
+    "concat_trials",
     "delay_margin",
     "delay_trajectory",
     "derive_seed",
     "evaluate",
+    "evaluate_runs",
     "evaluate_trials",
     "fly_controllers",
     "intensity_grid",
