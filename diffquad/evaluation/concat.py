@@ -27,7 +27,7 @@ from diffquad.core.disturbance import Disturbances, concat_disturbances
 from diffquad.core.params import QuadParams
 from diffquad.core.state import QuadState
 from diffquad.evaluation.config import InputError
-from diffquad.evaluation.experiments import EvalResult, score
+from diffquad.evaluation.experiments import EvalResult, evaluate, score
 from diffquad.evaluation.resolve import RunConfig
 from diffquad.evaluation.stacking import ConcatTrajectory, ControllerSpec, check_controllers, fly_controllers
 from diffquad.evaluation.trials import Trials, make_trials
@@ -135,7 +135,9 @@ def evaluate_runs(controllers: Mapping[str, ControllerSpec], configs: Sequence[R
                   keep_recordings: bool = False) -> list[EvalResult]:
     """`evaluate(controllers, config)` of every config (normal mode or a fixed intensity), all flown as one
     batch (module docstring): one `EvalResult` per config, in order. `InputError` for bad or incompatible
-    configs (`concat_trials`)."""
+    configs (`concat_trials`). One config is `evaluate` itself."""
+    if len(configs) == 1:
+        return [evaluate(controllers, configs[0], keep_recordings=keep_recordings)]
     t0 = time.perf_counter()
     controllers = check_controllers(controllers)
     joint = concat_trials([make_trials(c) for c in configs])
