@@ -22,8 +22,10 @@ the envs' losses instead of averaging them, so each trial's slice of the gradien
 
 from __future__ import annotations
 
+import gc
 import time
 from collections.abc import Callable, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -54,6 +56,22 @@ def trial_losses(rec: Recording, trials: Trials, cfg: LossConfig) -> Tensor:
         return env_losses(rec, trials.reference_params, cfg)
     w = nominal.to(rec.pos.dtype)
     return env_losses(rec, trials.reference_params, cfg, heading_scale=w / w.mean())
+
+
+@contextmanager
+def gc_paused():
+    """Python's cyclic garbage collector off for the block, on again after it where it was on. A flight
+    allocates ~10⁵ tensors (a compiled substep at 64 envs returns ≈ 120, most saved for the backward pass),
+    and their Python wrappers trigger collections that traverse every young tensor: ≈ 14 % of a compiled
+    training forward (docs/benchmarks.md, "Gain tuning"). What a flight frees, reference counting frees;
+    the few cycles it leaves are collected once the collector runs again. Changes no value."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 @dataclass
@@ -100,15 +118,17 @@ class Problem:
     def loss_grad(self, z: Tensor, trials: Trials) -> GradResult:
         """Training loss of z [D] on `trials` and its gradient (with the problem's gradient shaping)."""
         zl = z.detach().clone().requires_grad_(True)
-        t0 = time.process_time()
-        flight = self.build(self.values(zl), trials)
-        rec = fly_flight(flight, self.grad_cfg, self.compile)
-        per_env = trial_losses(rec, trials, self.loss_cfg)
-        loss = per_env.sum() if self.reduce == "sum" else per_env.mean()
-        t1 = time.process_time()
-        # a loss with no graph (e.g. a truncation window of one period detaches every sample): zero gradient
-        (g,) = torch.autograd.grad(loss, zl, allow_unused=True) if loss.requires_grad else (None,)
-        t2 = time.process_time()
+        with gc_paused():
+            t0 = time.process_time()
+            flight = self.build(self.values(zl), trials)
+            rec = fly_flight(flight, self.grad_cfg, self.compile)
+            per_env = trial_losses(rec, trials, self.loss_cfg)
+            loss = per_env.sum() if self.reduce == "sum" else per_env.mean()
+            t1 = time.process_time()
+            # a loss with no graph (e.g. a truncation window of one period detaches every sample): zero gradient
+            (g,) = torch.autograd.grad(loss, zl, allow_unused=True) if loss.requires_grad else (None,)
+            t2 = time.process_time()
+            del rec, loss  # the graph goes while the collector is still off
         g = torch.zeros_like(zl) if g is None else g
         return GradResult(float(per_env.detach().mean()), g.detach().double().cpu(), t1 - t0, t2 - t1,
                           flight.env_seconds, per_env.detach().double().cpu())
@@ -118,6 +138,10 @@ class Problem:
     def recordings(self, zs: Sequence[Tensor], trials: Trials):
         """Recordings of every z on the same trials (one stacked flight if every flight uses the trials' own
         disturbances and horizon), and the env-seconds they cost."""
+        with gc_paused():
+            return self._recordings(zs, trials)
+
+    def _recordings(self, zs: Sequence[Tensor], trials: Trials):
         flights = [self.build(self.values(z), trials) for z in zs]
         cost = sum(f.env_seconds for f in flights)
         same = all(f.disturbances is None and f.horizon == flights[0].horizon for f in flights)
@@ -146,7 +170,7 @@ class Problem:
         compiled for training serve held-out trials of the training batch's size without a second compile."""
         trials = self.heldout if trials is None else trials
         if self.compile:
-            with torch.enable_grad():
+            with torch.enable_grad(), gc_paused():
                 flight = self.build(self.values(z.detach().clone().requires_grad_(True)), trials)
                 rec = fly_flight(flight, self.grad_cfg, self.compile)
             rec = Recording(**{k: ({n: x.detach() for n, x in v.items()} if k == "stats" else v.detach())
@@ -160,4 +184,4 @@ class Problem:
                      env_seconds=cost, per_env=per_env.tolist(), max_err=max_errors(rec).detach().cpu().tolist())
 
 
-__all__ = ["Build", "GradResult", "Problem", "trial_losses"]
+__all__ = ["Build", "GradResult", "Problem", "gc_paused", "trial_losses"]
