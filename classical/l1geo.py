@@ -260,9 +260,9 @@ class L1GeoController(GeoController):
                                                  "w_moment2": MOMENT_BANDWIDTH_TRANSFORM}
     #: the tuner's robust objective for l1geo (docs/tuning.md, "A controller's own defaults"): latency 0-2 periods,
     #: what the boxed bandwidths fly; a quarter of each batch nominal, the only trials whose heading is weighed,
-    #: at 4 x the robust objective's heading weight
+    #: at 8 x the robust objective's heading weight (chosen on the tuner's tune-validation stream)
     robust_defaults: ClassVar[dict[str, float]] = {"robust_latency_steps": 2, "robust_nominal_share": 0.25,
-                                                   "heading_weight": 16.0}
+                                                   "heading_weight": 32.0}
 
     def __init__(self, gains: L1GeoGains | None = None, dt: float = 0.01, device="cpu", dtype=torch.float32,
                  measured_input: bool = True, **options) -> None:

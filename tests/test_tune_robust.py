@@ -233,3 +233,26 @@ def test_a_controller_class_declares_its_own_robust_defaults(monkeypatch):
     monkeypatch.setattr(cls, "robust_defaults", {"robust_lr": 1.0})
     with pytest.raises(ValueError, match="robust_defaults for \\['robust_lr'\\]; allowed: robust_latency_steps"):
         robust_config(TuneOptions.create("geo", **TINY))
+
+
+#: the robust objective each built-in controller's default run tunes with (latency N, nominal share S, heading
+#: weight): geo and geo-a declare no robust_defaults (the objective's defaults), l1geo and indi-a their own,
+#: chosen on the tuner's tune-validation stream (docs/tuning.md, "Other controllers")
+BUILT_IN_OBJECTIVES = {"geo": (5, 0.0, ROBUST_HEADING_WEIGHT), "geo-a": (5, 0.0, ROBUST_HEADING_WEIGHT),
+                       "l1geo": (2, 0.25, 32.0), "indi-a": (5, 0.0, ROBUST_HEADING_WEIGHT)}
+
+
+@pytest.mark.parametrize("controller", sorted(BUILT_IN_OBJECTIVES))
+def test_the_built_in_controllers_robust_defaults(controller):
+    """The default command's objective per built-in controller: the documented robust_defaults, and none for
+    geo and geo-a, whose runs must stay those of the objective's own defaults."""
+    from diffquad.control import registry
+    from diffquad.optim.robust import controller_defaults, robust_config
+
+    opts = TuneOptions.create(controller, **TINY)
+    rc = robust_config(opts)
+    assert (rc.max_latency_steps, rc.nominal_share, loss_config(opts).heading_weight) == \
+        BUILT_IN_OBJECTIVES[controller]
+    if controller in ("geo", "geo-a"):
+        assert controller_defaults(controller) == {}
+        assert getattr(registry.info(controller).cls, "robust_defaults", None) is None
