@@ -188,6 +188,9 @@ class INDIAdaptiveController:
     #: geo's feedback gains plus the LMS rates (a rate in (0, 1): tuned through a logit)
     tuned_gains: ClassVar[tuple[str, ...]] = (*GEO_TUNED, "lms_rate")
     gain_transforms: ClassVar[dict[str, Logit]] = {"lms_rate": Logit(0.0, 1.0)}
+    #: the tuner's robust objective for indi-a (docs/tuning.md, "A controller's own defaults"): a tenth of each
+    #: batch nominal, the only trials whose heading is weighed (chosen on the tuner's tune-validation stream)
+    robust_defaults: ClassVar[dict[str, float]] = {"robust_nominal_share": 0.1}
 
     def __init__(self, gains: INDIAdaptiveGains | None = None, dt: float = 0.01, device="cpu",
                  dtype=torch.float32, min_thrust_ratio: float = 0.05, air_mode: bool = True,

@@ -239,7 +239,7 @@ def test_a_controller_class_declares_its_own_robust_defaults(monkeypatch):
 #: weight): geo and geo-a declare no robust_defaults (the objective's defaults), l1geo and indi-a their own,
 #: chosen on the tuner's tune-validation stream (docs/tuning.md, "Other controllers")
 BUILT_IN_OBJECTIVES = {"geo": (5, 0.0, ROBUST_HEADING_WEIGHT), "geo-a": (5, 0.0, ROBUST_HEADING_WEIGHT),
-                       "l1geo": (2, 0.25, 32.0), "indi-a": (5, 0.0, ROBUST_HEADING_WEIGHT)}
+                       "l1geo": (2, 0.25, 32.0), "indi-a": (5, 0.1, ROBUST_HEADING_WEIGHT)}
 
 
 @pytest.mark.parametrize("controller", sorted(BUILT_IN_OBJECTIVES))
