@@ -81,15 +81,41 @@ TABLE_II_PAPER_MPC = {
 }
 
 
+#: flights shared between tests: stacked controllers fly the same trials as alone, to the last float (checked:
+#: xadap's and the MPCs' summaries equal with and without the others in the stack), so the MPC rows and the
+#: shipped xadap's `paper` line come from one 20-trial flight, the `clean` column and xadap's `clean` line from
+#: another; the tests that read one flight share an xdist group (pyproject.toml: `--dist loadgroup`), so it is
+#: flown once per run
+SHARED = pytest.mark.xdist_group("reproduction_shared_flights")
+
+
+def _shared_flight(cli, tmp_path_factory, setting: str, controllers) -> object:
+    out = tmp_path_factory.mktemp(f"no_{setting}_20")
+    _run(cli, out, "--setting", setting, "--controller", *controllers, "--experiment", "no", "--num_trials", "20")
+    return out
+
+
+@pytest.fixture(scope="module")
+def paper_no_20(cli, tmp_path_factory):
+    """mpc, l1mpc and xadap, `paper`, no disturbance, 20 trials: the run's folder."""
+    return _shared_flight(cli, tmp_path_factory, "paper", (*TABLE_II_PAPER_MPC, "xadap"))
+
+
+@pytest.fixture(scope="module")
+def clean_no_20(cli, tmp_path_factory):
+    """The `clean` column's controllers and xadap, no disturbance, 20 trials: the run's folder."""
+    return _shared_flight(cli, tmp_path_factory, "clean", (*TABLE_II_CLEAN, "xadap"))
+
+
 @pytest.mark.slow
-def test_table_ii_paper_mpc_rows_and_ranking(cli, tmp_path, capsys):
+@SHARED
+def test_table_ii_paper_mpc_rows_and_ranking(paper_no_20, capsys):
     """The MPC rows of the same column, 20 trials each (≈ 10 s): within 3 σ₁₀₀ / √20 of the documented
     100-trial means (RMSE ±0.009 m; heading ±0.20° / ±0.14°), 100 % success, and the order of the docs:
     l1mpc below mpc on the paired trials (100 trials: −0.0050 ± 0.0005 m), l1mpc's heading below mpc's, and
     both MPCs below geo's documented 0.055 m (the docs' indi-a < {l1mpc, mpc} < l1geo < geo; indi-a, l1geo
     and geo are ranked against each other above)."""
-    n = 20
-    _run(cli, tmp_path, "--controller", *TABLE_II_PAPER_MPC, "--experiment", "no", "--num_trials", str(n))
+    n, tmp_path = 20, paper_no_20
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["setting"] == "paper" and summary["num_trials"] == n
     for name, (rmse, rmse_std, head, head_std) in TABLE_II_PAPER_MPC.items():
@@ -114,13 +140,12 @@ TABLE_II_CLEAN = {
 
 
 @pytest.mark.slow
-def test_table_ii_clean_column(cli, tmp_path, capsys):
+@SHARED
+def test_table_ii_clean_column(clean_no_20, capsys):
     """The `clean` column, 20 trials per controller: 100 % success and each mean within 3 σ₁₀₀ / √20 of the
     documented value, plus half its last printed digit (the docs round RMSE to 1 mm and heading to 0.001°)."""
     n = 20
-    _run(cli, tmp_path, "--setting", "clean", "--controller", *TABLE_II_CLEAN, "--experiment", "no",
-         "--num_trials", str(n))
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    summary = json.loads((clean_no_20 / "summary.json").read_text())
     assert summary["setting"] == "clean" and summary["num_trials"] == n
     for name, (rmse, rmse_std, head, head_std) in TABLE_II_CLEAN.items():
         s = summary["controllers"][name]
@@ -135,13 +160,18 @@ def test_table_ii_clean_column(cli, tmp_path, capsys):
 TABLE_II_XADAP = {"paper": (0.018, 0.0027, 0.45, 0.182), "clean": (0.046, 0.0080, 1.73, 0.833)}
 
 
+@pytest.mark.slow
+@SHARED
 @pytest.mark.parametrize("setting", list(TABLE_II_XADAP))
-def test_table_ii_shipped_xadap(cli, tmp_path, capsys, setting):
-    """The shipped checkpoint's no-disturbance figures, 20 trials: 100 % success and each mean within
-    3 σ₁₀₀ / √20 of the documented one plus half its last printed digit."""
+def test_table_ii_shipped_xadap(request, capsys, setting):
+    """The shipped checkpoint's no-disturbance figures, 20 trials (flown in the stack of the same setting's
+    shared flight): 100 % success and each mean within 3 σ₁₀₀ / √20 of the documented one plus half its last
+    printed digit."""
     n = 20
-    _run(cli, tmp_path, "--setting", setting, "--controller", "xadap", "--experiment", "no", "--num_trials", str(n))
-    s = json.loads((tmp_path / "summary.json").read_text())["controllers"]["xadap"]
+    folder = request.getfixturevalue(f"{setting}_no_20")
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["setting"] == setting and summary["num_trials"] == n
+    s = summary["controllers"]["xadap"]
     rmse, rmse_std, head, head_std = TABLE_II_XADAP[setting]
     assert s["success_rate"] == 1.0
     assert abs(s["pos_rmse_mean"] - rmse) < 3 * rmse_std / math.sqrt(n) + 5e-4, s["pos_rmse_mean"]
