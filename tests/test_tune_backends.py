@@ -41,6 +41,7 @@ def fresh_dynamo():
     closed_loop._compiled.clear()  # the patched backend's functions are not kept for later tests
 
 
+@pytest.mark.slow  # a dynamo trace or an export of the tuning flight
 def test_loop_tuning_iteration_through_aot_eager_matches_eager(monkeypatch, fresh_dynamo):
     compile_ = torch.compile
     seen = []
@@ -57,6 +58,7 @@ def test_loop_tuning_iteration_through_aot_eager_matches_eager(monkeypatch, fres
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] >= 2  # controller period and substep
 
 
+@pytest.mark.slow  # a dynamo trace or an export of the tuning flight
 def test_graph_tuning_iteration_through_the_exported_period_matches_eager(monkeypatch, tmp_path):
     calls = []
 
