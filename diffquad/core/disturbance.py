@@ -261,7 +261,7 @@ class ConcatProfile:
                for p, tt in zip(self.parts, torch.split(t, self.sizes))]
         return torch.cat([x.to(self.dtype) for x in out], 0)
 
-    def repeat(self, copies: int) -> "ConcatProfile":
+    def repeat(self, copies: int) -> ConcatProfile:
         return ConcatProfile(self.parts * copies, self.sizes * copies, device=self.device,
                              dtype=self.dtype)
 
