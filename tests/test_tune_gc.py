@@ -10,7 +10,7 @@ import gc
 import pytest
 
 from diffquad.optim.problem import gc_paused
-from tests.tuning_problems import problems
+from tuning_problems import problems
 
 
 @pytest.fixture
