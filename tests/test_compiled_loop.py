@@ -105,3 +105,38 @@ def test_controller_that_cannot_compile_flies_eagerly_warned_once():
         warnings.simplefilter("error")  # said once per process
         again, _ = _flight(None, "eager", duration=0.2, controller=_BreakingGeo())
     assert torch.equal(again.pos, ref.pos)
+
+
+class _CountingTrajectory:
+    """A trajectory that counts its evaluations (per-instant calls and grid calls)."""
+
+    def __init__(self, traj):
+        self.traj, self.calls, self.grid_calls = traj, 0, 0
+
+    def __call__(self, t):
+        self.calls += 1
+        return self.traj(t)
+
+    def at_grid(self, t):
+        self.grid_calls += 1
+        return self.traj.at_grid(t)
+
+
+def test_compiled_loop_evaluates_the_reference_in_chunks_with_the_eager_values():
+    """Compiled, the reference is evaluated many instants per call (`recorder.RefGrid`) at the times the
+    clock shows: the recorded reference equals the eager loop's bit for bit; eager, one call per instant."""
+    from diffquad.evaluation import recorder
+
+    torch._dynamo.reset()  # the other tests' aot_eager graphs of stateful controllers would be tried first
+    n = 250  # periods of the 2.5-s flight
+    p = QuadParams.large_quad(batch=B)
+    recs = {}
+    for compile in (False, "aot_eager"):
+        traj = _CountingTrajectory(make_trajectory("random", B, generator=torch.Generator().manual_seed(0)))
+        recs[compile] = fly(QuadSim(p), make_controller("geo"), traj, p, n * 0.01, compile=compile)
+        if compile:
+            assert traj.calls == 0 and traj.grid_calls == -(-(n + 1) // recorder.CHUNK)
+        else:
+            assert (traj.calls, traj.grid_calls) == (n + 1, 0)
+    for name in ("pos_des", "yaw_des"):
+        assert torch.equal(getattr(recs[False], name), getattr(recs["aot_eager"], name))

@@ -80,8 +80,9 @@ def fly(
 
     compile: run each period's sensors, controller and allocation (after the first period, eager) as one
     `torch.compile` graph (`compiled_control`; True: inductor, or the name of a `torch.compile` backend; the
-    trajectory, the noise draws and the recording stay eager). The simulator's own period is compiled when it
-    was built with `QuadSim(compile=True)`. "aoti": every period after the first (sensors, controller,
+    noise draws and the recording stay eager; the reference is evaluated for many instants per call,
+    `recorder.RefGrid`, at the times the clock shows: the eager loop's values). The simulator's own period
+    is compiled when it was built with `QuadSim(compile=True)`. "aoti": every period after the first (sensors, controller,
     allocation and the simulator's step, its substeps and latency buffer included) as one AOTInductor graph,
     built on first use and loaded from the on-disk cache by later processes, the first period too where an
     earlier flight found that the graph serves it (`diffquad.evaluation.artifact`;
@@ -99,8 +100,11 @@ def fly(
     n = int(round(duration / sim.dt))
     rec = _Series(record)
     control = _compiled_loop(sim, controller, compile) if compile else None
+    # compiled, the reference is evaluated for many instants per call (`recorder.RefGrid`: the times the
+    # clock shows, so the same floats); eager, once per period
+    refs = recorder.RefGrid(trajectory, sim, n, batch_major=False) if control is not None else None
     for k in range(n):
-        ref = trajectory(sim.t)
+        ref = trajectory(sim.t) if refs is None else refs.at(k)
         rec.sample(sim, ref)
         # compiled, the first period still flies eagerly: what a controller or cache sets up lazily on its
         # first call, and the tensor layouts a step leaves, are then in place, so that one graph (its guards
@@ -114,7 +118,7 @@ def fly(
         sim.step(cmd)
         rec.keep("command", cmd)
         rec.keep("wind", sim.wind)
-    rec.sample(sim, trajectory(sim.t))
+    rec.sample(sim, trajectory(sim.t) if refs is None else refs.at(n))
     return rec.recording(sim, controller)
 
 
