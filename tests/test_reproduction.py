@@ -202,20 +202,53 @@ PER_DISTURBANCE = {
 }
 
 
+PER_DISTURBANCE_TRIALS = 20
+
+
+def _per_disturbance(setting: str) -> dict:
+    """Every experiment of the per-disturbance table in `setting`, 20 trials per controller, the runs
+    `python eval/run.py --setting S --controller ... --experiment E --num_trials 20` resolves, flown as one
+    batch (`evaluate_runs`: each run's trials and summaries as its own flight gives them, to float32
+    rounding): experiment → controller → summary."""
+    from diffquad.control.registry import make_controller
+    from diffquad.evaluation.concat import evaluate_runs
+    from diffquad.evaluation.resolve import resolve
+
+    exps = [e for e, s in PER_DISTURBANCE if s == setting]
+    names = list(PER_DISTURBANCE[(exps[0], setting)])
+    runs = [resolve(setting, names, experiment=e, num_trials=PER_DISTURBANCE_TRIALS) for e in exps]
+    r = runs[0]  # the controllers as eval/run.py builds them (`make_factories`)
+    kw = {n: dict(gains=r.gains.get(n) or None, dt=r.dt, device=r.device, dtype=r.dtype, workers=r.workers,
+                  **r.controller_options.get(n, {})) for n in names}
+    results = evaluate_runs({n: (lambda n=n: make_controller(n, **kw[n])) for n in names}, runs)
+    return {e: {n: dict(c.summary) for n, c in r.controllers.items()} for e, r in zip(exps, results)}
+
+
+@pytest.fixture(scope="module")
+def per_disturbance_paper():
+    return _per_disturbance("paper")
+
+
+@pytest.fixture(scope="module")
+def per_disturbance_clean():
+    return _per_disturbance("clean")
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("experiment, setting", list(PER_DISTURBANCE), ids=[f"{e}-{s}" for e, s in PER_DISTURBANCE])
-def test_per_disturbance_rows(cli, tmp_path, capsys, experiment, setting):
+@pytest.mark.parametrize("experiment, setting", [
+    pytest.param(e, s, id=f"{e}-{s}", marks=pytest.mark.xdist_group(f"reproduction_per_disturbance_{s}"))
+    for e, s in PER_DISTURBANCE])
+def test_per_disturbance_rows(request, experiment, setting):
     """Every row of the per-disturbance table, 20 trials per controller: each mean within 3 standard errors of
     the 100-trial spread (3 σ₁₀₀ / √20) plus half the docs' last printed digit, the success rate within 3
     binomial standard errors of the documented one (100 %: every trial); in the `paper` latency experiment
-    (0.02 s) l1geo fails every trial, as its 0.00-s delay margin predicts."""
-    n = 20
+    (0.02 s) l1geo fails every trial, as its 0.00-s delay margin predicts. One flight per setting serves its
+    rows (the tests of a setting share an xdist group)."""
+    n = PER_DISTURBANCE_TRIALS
     row = PER_DISTURBANCE[(experiment, setting)]
-    _run(cli, tmp_path, "--setting", setting, "--controller", *row, "--experiment", experiment,
-         "--num_trials", str(n))
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    summaries = request.getfixturevalue(f"per_disturbance_{setting}")[experiment]
     for name, expected in row.items():
-        s = summary["controllers"][name]
+        s = summaries[name]
         if expected is None:
             assert s["success_rate"] == 0.0 and s["pos_rmse_mean"] is None, (name, s)
             continue
@@ -223,7 +256,6 @@ def test_per_disturbance_rows(cli, tmp_path, capsys, experiment, setting):
         assert s["success_rate"] >= success - 3 * math.sqrt(success * (1 - success) / n) - 1e-9, (name, s)
         assert abs(s["pos_rmse_mean"] - rmse) < 3 * rmse_std / math.sqrt(n) + 5e-4, (name, s["pos_rmse_mean"])
         assert abs(s["heading_err_mean_deg"] - head) < 3 * head_std / math.sqrt(n) + 5e-3, (name, s["heading_err_mean_deg"])
-    capsys.readouterr()
 
 
 #: docs/reproduction.md, "Delay margin", this project's `paper` row (e_th 1 m, motor noise 50 rad/s):
