@@ -9,6 +9,7 @@ loop has no host syncs: an env whose state goes non-finite is frozen at its last
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from contextlib import contextmanager
 
 import torch
@@ -163,6 +164,27 @@ def compiled_or_eager(fn):
     return call
 
 
+def _noise_blocks(blocks, batch: int, generator: torch.Generator | None) -> tuple:
+    """`QuadSim`'s checked `noise_blocks` (rows, tiles, generator) covering `batch` envs (None: one block)."""
+    if blocks is None:
+        return ((batch, 1, generator),)
+    if generator is not None:
+        raise ValueError("with noise_blocks the generators are the blocks' own: pass generator=None")
+    out = []
+    for b in blocks:
+        rows, tiles, g = b
+        for name, v in (("rows", rows), ("tiles", tiles)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"noise block {name} must be an integer ≥ 1, got {v!r}")
+        if g is not None and not isinstance(g, torch.Generator):
+            raise ValueError(f"noise block generator must be a torch.Generator or None, got {type(g).__name__}")
+        out.append((rows, tiles, g))
+    if not out or sum(r * t for r, t, _ in out) != batch:
+        raise ValueError(f"noise_blocks must cover the batch / noise_tiles = {batch} envs, got "
+                         f"{sum(r * t for r, t, _ in out)}")
+    return tuple(out)
+
+
 class QuadSim:
     """Batched simulator of `params.batch_size` vehicles: the data of `diffquad.core.sim_rows` (`rows`, what
     each env flies with; the episode: state, clock, divergence flags, latency ring, last command, wind) and a
@@ -182,7 +204,10 @@ class QuadSim:
     max_latency_steps: length of the latency ring buffer minus one (default: the largest latency of the
     initial disturbances); noise_tiles: the motor noise of the batch is `noise_tiles` copies of the noise of
     its first B / noise_tiles envs (a stack of K controllers on the same trials: each sees the noise of an
-    unstacked run of the trials). The term set and the buffer length are fixed at construction (and by
+    unstacked run of the trials); noise_blocks: those first B / noise_tiles envs as blocks side by side,
+    (rows, tiles, generator) each: `tiles` copies of a [rows, 4] draw from its own generator per period (the
+    runs of one joint flight, each block the noise of its own flight; `generator` must then be None);
+    default one block (B / noise_tiles, 1, generator). The term set and the buffer length are fixed at construction (and by
     `set_disturbances`): `reset(env_ids, params=..., disturbances=...)` swaps vehicles and disturbances of some
     envs without host syncs, so construct with a superset (`all_terms=True` for vehicles with rotor
     aerodynamics or a payload that the first ones lack, `max_latency_steps` ≥ any later latency).
@@ -199,6 +224,7 @@ class QuadSim:
         all_terms: bool = False,
         max_latency_steps: int | None = None,
         noise_tiles: int = 1,
+        noise_blocks: Sequence[tuple[int, int, torch.Generator | None]] | None = None,
     ) -> None:
         if not isinstance(params, QuadParams):
             raise ValueError(f"params must be a QuadParams, got {type(params).__name__}")
@@ -214,6 +240,7 @@ class QuadSim:
                              f"got {noise_tiles!r}")
         self.noise_tiles = noise_tiles
         self.generator = generator
+        self.noise_blocks = _noise_blocks(noise_blocks, params.batch_size // noise_tiles, generator)
         self.all_terms = all_terms
         if not any(compile is k or (isinstance(compile, str) and compile == k) for k in COMPILE_MODES):
             raise ValueError(f"compile must be one of False, True, 'components', got {compile!r}")
@@ -410,10 +437,7 @@ class QuadSim:
         self._wind = d.wind.step(self.dt).to(self.device, self.dtype) if d.wind is not None else self._wind
         noise = None
         if d.motor_noise_std > 0:
-            noise = d.motor_noise_std * torch.randn(
-                (self.batch_size // self.noise_tiles, 4), generator=self.generator, device=self.device,
-                dtype=self.dtype
-            )
+            noise = self._draw_motor_noise(d.motor_noise_std)
             if self.noise_tiles > 1:
                 noise = noise.repeat(self.noise_tiles, 1)
             if self._noise_gain is not None:
@@ -428,6 +452,15 @@ class QuadSim:
         self.k = self.k + 1
         self.steps += 1
         return self.state
+
+    def _draw_motor_noise(self, std: float) -> Tensor:
+        """This period's motor noise of the first B / noise_tiles envs [B / noise_tiles, 4] (rad/s): each block
+        of `noise_blocks` drawn from its own generator, tiled."""
+        parts = []
+        for rows, tiles, g in self.noise_blocks:
+            x = std * torch.randn((rows, 4), generator=g, device=self.device, dtype=self.dtype)
+            parts.append(x if tiles == 1 else x.repeat(tiles, 1))
+        return parts[0] if len(parts) == 1 else torch.cat(parts, 0)
 
     @property
     def t(self) -> Tensor:

@@ -157,14 +157,31 @@ class ConcatTrajectory:
             for f in dataclasses.fields(first) if isinstance(getattr(first, f.name), Tensor)})
 
 
+#: a block of a joint flight's motor noise: (rows, tiles, run seed), `tiles` copies of `rows` envs that see the
+#: noise of their own run's flight (its generator on `derive_seed(run seed, "sim")`)
+NoiseRun = tuple[int, int, int]
+
+
+def _sim_generator(device: torch.device, seed: int) -> torch.Generator:
+    g = torch.Generator(device=device)
+    g.manual_seed(derive_seed(seed, "sim"))
+    return g
+
+
 def make_sim(true_params: QuadParams, dt: float, d: Disturbances, seed: int, init: QuadState | None,
-             sim_class: type[QuadSim] = QuadSim, **options) -> QuadSim:
+             sim_class: type[QuadSim] = QuadSim, noise_runs: Sequence[NoiseRun] | None = None,
+             **options) -> QuadSim:
     """A fresh simulator of trials (vehicles `true_params` [B], disturbances `d`), its motor-noise generator
     on the run's "sim" seed stream (`derive_seed(seed, "sim")`), reset to `init` (None: hover at the origin).
-    `sim_class` (a `QuadSim` subclass) and `options` (its further constructor arguments) choose the kind."""
-    g = torch.Generator(device=true_params.device)
-    g.manual_seed(derive_seed(seed, "sim"))
-    sim = sim_class(true_params, dt, disturbances=d, generator=g, **options)
+    `noise_runs`: the motor noise in blocks instead (`QuadSim(noise_blocks=...)`), each from a fresh generator
+    on its own run seed's stream. `sim_class` (a `QuadSim` subclass) and `options` (its further constructor
+    arguments) choose the kind."""
+    dev = true_params.device
+    if noise_runs is None:
+        sim = sim_class(true_params, dt, disturbances=d, generator=_sim_generator(dev, seed), **options)
+    else:
+        blocks = [(rows, tiles, _sim_generator(dev, s)) for rows, tiles, s in noise_runs]
+        sim = sim_class(true_params, dt, disturbances=d, noise_blocks=blocks, **options)
     sim.reset(state=init)
     return sim
 
@@ -190,6 +207,7 @@ def fly_controllers(
     progress=None,
     compile: bool | str = False,
     noise_tiles: int = 1,
+    noise_runs: Sequence[NoiseRun] | None = None,
 ) -> dict[str, Recording]:
     """Fly every controller on the same batch (fresh simulator and controller each, or all stacked in one
     simulator) and return its `Recording` (on the device). `disturbances()` builds a fresh `Disturbances`.
@@ -197,7 +215,10 @@ def fly_controllers(
     compiled closed loop (True: `QuadSim(compile=True)` and `fly(..., compile=True)`; "aoti": `fly(...,
     compile="aoti")`); default the eager one. `noise_tiles`: the batch is that many blocks of equal size that
     each see the motor noise of one block's own flight (trials of several runs side by side,
-    `diffquad.evaluation.concat`)."""
+    `diffquad.evaluation.concat`); `noise_runs`: the batch as blocks of runs with their own noise instead
+    (`make_sim`; then `noise_tiles` must be 1)."""
+    if noise_runs is not None and noise_tiles != 1:
+        raise InputError("give noise_tiles or noise_runs, not both")
     names = list(controllers)
     ctrls = {n: resolve_controller(controllers[n], n, dt) for n in names}
     if len({id(c) for c in ctrls.values()}) < len(ctrls):
@@ -209,7 +230,7 @@ def fly_controllers(
         # noise_tiles: every controller sees the motor noise of an unstacked flight
         sim = make_sim(true_params.repeat(K), dt, d0.repeat(K), seed,
                        None if init_state is None else init_state.map(lambda t: repeat_envs(t, K)),
-                       noise_tiles=K * noise_tiles,
+                       noise_tiles=K * noise_tiles, noise_runs=noise_runs,
                        **({"compile": True} if compile is True else {}))
         stacked = StackedController([ctrls[n] for n in names], B)
         try:
@@ -222,7 +243,7 @@ def fly_controllers(
     try:
         for i, n in enumerate(names):
             d = d0 if i == 0 else disturbances()
-            sim = make_sim(true_params, dt, d, seed, init_state, noise_tiles=noise_tiles,
+            sim = make_sim(true_params, dt, d, seed, init_state, noise_tiles=noise_tiles, noise_runs=noise_runs,
                            **({"compile": True} if compile is True else {}))
             out[n] = fly(sim, ctrls[n], TiledTrajectory(trajectory, 1, progress), reference_params, duration,
                          compile=compile)
@@ -246,6 +267,7 @@ def steps_per_flight(duration: float, dt: float) -> int:
 __all__ = [
     "ConcatTrajectory",
     "ControllerSpec",
+    "NoiseRun",
     "StackedController",
     "TiledTrajectory",
     "check_controllers",
