@@ -92,15 +92,19 @@ def test_runs_flown_together_must_share_the_batch_wide_settings():
     short = cfgs[1].replace(duration=0.5)
     with pytest.raises(InputError, match="must share duration: 0.6"):
         concat_trials([make_trials(cfgs[0]), make_trials(short)])
-    with pytest.raises(InputError, match="share the seed and number of trials"):
-        concat_trials([make_trials(cfgs[0]), make_trials(cfgs[1].replace(seed=4))])
     with pytest.raises(InputError, match="at least one"):
         concat_trials([])
-    # without motor noise the seeds may differ: each run keeps its own draws
-    clean = _configs("clean")
-    joint = concat_trials([make_trials(clean[0]), make_trials(clean[1].replace(seed=4, num_trials=3))])
-    assert joint.noise_tiles == 1 and joint.true_params.batch_size == B + 3
-    assert [s.stop - s.start for s in joint.slices] == [B, 3]
+    # the seeds and sizes may differ: each run keeps its own draws and its own motor-noise block (runs of the
+    # same seed and size side by side share one draw, tiled)
+    joint = concat_trials([make_trials(c) for c in (cfgs[0], cfgs[1], cfgs[2].replace(seed=4, num_trials=3),
+                                                   cfgs[3])])
+    assert joint.noise_runs == [(B, 2, 3), (3, 1, 4), (B, 1, 3)] and joint.true_params.batch_size == 3 * B + 3
+    assert [s.stop - s.start for s in joint.slices] == [B, B, 3, B]
+    # and fly as their own flights, motor noise included
+    pair = [cfgs[0], cfgs[1].replace(seed=4, num_trials=3)]
+    ctrls = _controllers(cfgs[0])
+    for a, b in zip([evaluate(ctrls, c, keep_recordings=False) for c in pair], evaluate_runs(ctrls, pair)):
+        _assert_same(a, b)
 
 
 def test_concat_disturbances_is_neutral_where_a_batch_lacks_a_part():

@@ -27,29 +27,48 @@ from diffquad.core.disturbance import Disturbances, concat_disturbances
 from diffquad.core.params import QuadParams
 from diffquad.core.state import QuadState
 from diffquad.evaluation.config import InputError
-from diffquad.evaluation.experiments import EvalResult, evaluate, score
+from diffquad.evaluation.experiments import (
+    DelayBatch,
+    DelayMarginResult,
+    EvalResult,
+    delay_batch,
+    delay_margin,
+    evaluate,
+    read_delay_margin,
+    score,
+)
 from diffquad.evaluation.resolve import RunConfig
-from diffquad.evaluation.stacking import ConcatTrajectory, ControllerSpec, check_controllers, fly_controllers
+from diffquad.evaluation.stacking import (
+    ConcatTrajectory,
+    ControllerSpec,
+    NoiseRun,
+    check_controllers,
+    fly_controllers,
+)
 from diffquad.evaluation.trials import Trials, make_trials
 
 #: what every run of one joint flight must share (the simulator's and the loop's batch-wide settings)
 SHARED_FIELDS = ("dt", "duration", "device", "dtype", "stack", "compile", "motor_noise", "motor_noise_clip")
 
 
+#: a part of a joint flight: one run's trials, or one run's delay-margin batch
+Part = Trials | DelayBatch
+
+
 @dataclass(eq=False)
 class ConcatTrials:
-    """The trials of several runs in one batch: `parts[j]` drives envs `slices[j]`; `true_params`,
-    `reference_params` [ΣB_j], `trajectory` [ΣB_j], `init_state` [ΣB_j] or None (every run from hover);
-    `noise_tiles`: how many equal blocks see the same motor-noise sequence (len(parts) when every run has
-    the same number of trials, else 1)."""
+    """The trials (and delay-margin batches) of several runs in one batch: `parts[j]` drives envs `slices[j]`;
+    `true_params`, `reference_params` [ΣB_j], `trajectory` [ΣB_j], `init_state` [ΣB_j] or None (every run
+    from hover); `noise_runs`: the motor-noise blocks (`fly_controllers`' `noise_runs`: consecutive runs of
+    the same seed and size share one draw, tiled)."""
 
-    parts: list[Trials]
+    parts: list[Part]
     slices: list[slice]
     true_params: QuadParams
     reference_params: QuadParams
     trajectory: object
     init_state: QuadState | None
-    noise_tiles: int
+    noise_runs: list[NoiseRun]
 
     @property
     def config(self) -> RunConfig:
@@ -61,45 +80,70 @@ class ConcatTrials:
         return concat_disturbances([p.disturbances() for p in self.parts], [p.num_trials for p in self.parts])
 
 
-def concat_trials(trials: Sequence[Trials]) -> ConcatTrials:
-    """The runs' trials side by side (module docstring). `InputError` where they cannot share one flight:
-    a different `SHARED_FIELDS` value, or, with motor noise, a different seed or number of trials."""
+def shared_mismatch(a: RunConfig, b: RunConfig) -> str | None:
+    """The first of `SHARED_FIELDS` in which two runs differ (None: they can share a flight)."""
+    return next((name for name in SHARED_FIELDS if getattr(a, name) != getattr(b, name)), None)
+
+
+def concat_trials(trials: Sequence[Part]) -> ConcatTrials:
+    """The runs' trials (or delay-margin batches) side by side (module docstring). `InputError` where they
+    cannot share one flight: a different `SHARED_FIELDS` value."""
     parts = list(trials)
     if not parts:
         raise InputError("concat_trials needs at least one run's trials")
     first = parts[0].config
     for p in parts[1:]:
-        for name in SHARED_FIELDS:
-            if getattr(p.config, name) != getattr(first, name):
-                raise InputError(f"runs flown together must share {name}: {getattr(first, name)!r} "
-                                 f"({first.experiment}) vs {getattr(p.config, name)!r} ({p.config.experiment})")
-        if first.motor_noise and (p.config.seed, p.num_trials) != (first.seed, parts[0].num_trials):
-            raise InputError("with motor noise, runs flown together must share the seed and number of "
-                             f"trials (each block sees its own flight's noise): seed {first.seed}, "
-                             f"{parts[0].num_trials} trials vs seed {p.config.seed}, {p.num_trials} trials")
+        name = shared_mismatch(first, p.config)
+        if name is not None:
+            raise InputError(f"runs flown together must share {name}: {getattr(first, name)!r} "
+                             f"({first.experiment}) vs {getattr(p.config, name)!r} ({p.config.experiment})")
     sizes = [p.num_trials for p in parts]
     edges = [sum(sizes[:j]) for j in range(len(sizes) + 1)]
     return ConcatTrials(
         parts=parts, slices=[slice(a, b) for a, b in itertools.pairwise(edges)],
         true_params=QuadParams.cat([p.true_params for p in parts]),
         reference_params=QuadParams.cat([p.reference_params for p in parts]),
-        trajectory=_trajectory(parts), init_state=_init_state(parts),
-        noise_tiles=len(parts) if len(set(sizes)) == 1 else 1)
+        trajectory=_trajectory(parts), init_state=_init_state(parts), noise_runs=_noise_runs(parts))
 
 
-def _trajectory_key(cfg: RunConfig) -> str:
-    """What `make_trials`' trajectory draw depends on: equal keys, equal draws."""
+def _noise_runs(parts: list[Part]) -> list[NoiseRun]:
+    """One motor-noise block per part, (envs, 1, seed), consecutive equal blocks merged into one tiled draw
+    (each part the noise of its own flight: a part's flight draws [envs, 4] per period from its seed)."""
+    out: list[list[int]] = []
+    for p in parts:
+        if out and (out[-1][0], out[-1][2]) == (p.num_trials, p.config.seed):
+            out[-1][1] += 1
+        else:
+            out.append([p.num_trials, 1, p.config.seed])
+    return [(rows, tiles, seed) for rows, tiles, seed in out]
+
+
+def _trajectory_key(p: Part) -> str | None:
+    """What `make_trials`' trajectory draw depends on: equal keys, equal draws (None: not a run's trials)."""
+    if not isinstance(p, Trials):
+        return None
+    cfg = p.config
     return json.dumps([cfg.trajectory, cfg.num_trials, cfg.vehicle, cfg.seed, cfg.duration, str(cfg.device),
                        str(cfg.dtype), cfg.trajectory_options], sort_keys=True, default=str)
 
 
-def _trajectory(parts: list[Trials]):
-    """The runs' trajectories side by side: where every run drew the same ones (same key) the first run's,
-    indexed once per run (one evaluation per period instead of one per run); else a `ConcatTrajectory`."""
-    if len({_trajectory_key(p.config) for p in parts}) == 1:
-        B = parts[0].num_trials
-        return parts[0].trajectory[torch.arange(B).repeat(len(parts))]
-    return ConcatTrajectory([p.trajectory for p in parts])
+def _trajectory(parts: list[Part]):
+    """The parts' trajectories side by side: consecutive runs that drew the same ones (same key) as the first
+    of them, indexed once per run (one evaluation per period instead of one per run); the groups, where
+    several, as one flat `ConcatTrajectory`."""
+    groups: list[tuple[str | None, list[Part]]] = []
+    for p in parts:
+        key = _trajectory_key(p)
+        if groups and key is not None and groups[-1][0] == key:
+            groups[-1][1].append(p)
+        else:
+            groups.append((key, [p]))
+    trajs = []
+    for _, ps in groups:
+        one = ps[0].trajectory
+        t = one if len(ps) == 1 else one[torch.arange(ps[0].num_trials).repeat(len(ps))]
+        trajs += t.parts if isinstance(t, ConcatTrajectory) else [t]
+    return trajs[0] if len(trajs) == 1 else ConcatTrajectory(trajs)
 
 
 def _init_state(parts: list[Trials]) -> QuadState | None:
@@ -111,20 +155,24 @@ def _init_state(parts: list[Trials]) -> QuadState | None:
 
 
 def fly_concat(controllers: Mapping[str, ControllerSpec], joint: ConcatTrials, *,
-               keep_recordings: bool = False) -> list[EvalResult]:
+               keep_recordings: bool = False) -> list[EvalResult | DelayMarginResult]:
     """Fly `controllers` once on the joint trials and score each run on its own envs (`score`, with its run's
-    `e_max`): one `EvalResult` per run, in order; their "flight" phase is the joint flight's wall time."""
+    `e_max`; a delay-margin batch through `read_delay_margin`): one result per part, in order; their
+    "flight" phase (a delay margin's `wall_s`) is the joint flight's wall time."""
     cfg = joint.config
     t0 = time.perf_counter()
     recs = fly_controllers(
         check_controllers(controllers), true_params=joint.true_params, reference_params=joint.reference_params,
         disturbances=joint.disturbances, trajectory=joint.trajectory, dt=cfg.dt, duration=cfg.duration,
         seed=cfg.seed, init_state=joint.init_state, stack=cfg.stack, compile=cfg.compile,
-        noise_tiles=joint.noise_tiles)
+        noise_runs=joint.noise_runs)
     t1 = time.perf_counter()
     out = []
     for part, sl in zip(joint.parts, joint.slices):
         s0 = time.perf_counter()
+        if isinstance(part, DelayBatch):
+            out.append(read_delay_margin(part, {n: r[sl] for n, r in recs.items()}, keep_recordings, t0))
+            continue
         results = {n: score(n, r[sl], part.config.e_max, keep_recordings) for n, r in recs.items()}
         out.append(EvalResult(trials=part, controllers=results,
                               phases={"flight": t1 - t0, "scoring": time.perf_counter() - s0}))
@@ -149,4 +197,27 @@ def evaluate_runs(controllers: Mapping[str, ControllerSpec], configs: Sequence[R
     return res
 
 
-__all__ = ["SHARED_FIELDS", "ConcatTrials", "concat_trials", "evaluate_runs", "fly_concat"]
+def evaluate_with_margin(controllers: Mapping[str, ControllerSpec], configs: Sequence[RunConfig],
+                         delay_config: RunConfig, *, max_delay: float = 0.5,
+                         keep_recordings: bool = False) -> tuple[list[EvalResult], DelayMarginResult]:
+    """`evaluate_runs(controllers, configs)` and `delay_margin(controllers, delay_config, max_delay=...)`
+    (`delay_config` in the delay-margin run mode) in one flight where every run shares `SHARED_FIELDS`, else
+    the delay margin as a second flight: (an `EvalResult` per config, the `DelayMarginResult`). The same
+    numbers either way (the margins exactly, the summaries to float32 rounding: tests/test_concat_margin.py);
+    the delay margin's `wall_s` is the joint flight's when joined."""
+    if not configs or any(shared_mismatch(configs[0], c) for c in [*configs[1:], delay_config]):
+        runs = evaluate_runs(controllers, configs, keep_recordings=keep_recordings) if configs else []
+        return runs, delay_margin(controllers, delay_config, max_delay=max_delay, keep_recordings=keep_recordings)
+    t0 = time.perf_counter()
+    controllers = check_controllers(controllers)
+    joint = concat_trials([*(make_trials(c) for c in configs), delay_batch(delay_config, max_delay)])
+    t1 = time.perf_counter()
+    *res, dm = fly_concat(controllers, joint, keep_recordings=keep_recordings)
+    wall = time.perf_counter() - t0
+    for r in res:
+        r.wall_s, r.phases = wall, {"trials": t1 - t0, **r.phases}
+    return res, dm
+
+
+__all__ = ["SHARED_FIELDS", "ConcatTrials", "concat_trials", "evaluate_runs", "evaluate_with_margin", "fly_concat",
+           "shared_mismatch"]

@@ -333,17 +333,41 @@ class DelayMarginResult:
     motor_noise: float = 0.0
 
 
-def delay_margin(controllers: Mapping[str, ControllerSpec], config: RunConfig | None = None, /, *,
-                 max_delay: float = 0.5, e_th: float | None = None, trajectories: Sequence[str] = DELAY_TRAJECTORIES,
-                 hover_offset: float | None = None, circle_ramp_s: float | None = None,
-                 progress: bool | Any = False, keep_recordings: bool = True, **fields: Any) -> DelayMarginResult:
-    """Delay margin of every controller on each of `trajectories` (module docstring); the record gives the
-    vehicle (and reference vehicle), seed, dt, duration, device, dtype, stacking, the motor noise (0: none),
-    the initial rotor speeds and, where the arguments are None, `e_th`, `hover_offset` and `circle_ramp_s`
-    (the circle's ramp-up, see `delay_trajectory`)."""
-    t0 = time.perf_counter()
-    controllers = check_controllers(controllers)
-    cfg = _record(config, "delay_margin", fields)
+@dataclass(eq=False)
+class DelayBatch:
+    """The delay-margin test's batch of one run (`delay_batch`): trajectory j's delays at envs j·N … (j+1)·N − 1
+    (env k of a block delayed by k control periods). `true_params`, `reference_params`, `trajectory`,
+    `latency` (control periods), `init_state` [N·J]; `num_trials` the batch (N·J, as `Trials` names it for
+    `diffquad.evaluation.concat`)."""
+
+    config: RunConfig
+    e_th: float
+    max_delay: float
+    hover_offset: float
+    circle_ramp_s: float
+    delays: list[float]
+    trajectories: list[str]
+    true_params: QuadParams
+    reference_params: QuadParams
+    trajectory: object
+    latency: Tensor
+    init_state: QuadState
+
+    @property
+    def num_trials(self) -> int:
+        return len(self.delays) * len(self.trajectories)
+
+    def disturbances(self) -> Disturbances:
+        """A fresh `Disturbances` of the batch: the delays and the run's motor noise (0: none)."""
+        cfg = self.config
+        return Disturbances(latency_steps=self.latency.clone(), motor_noise_std=cfg.motor_noise,
+                            motor_noise_clip=cfg.motor_noise_clip)
+
+
+def delay_batch(cfg: RunConfig, max_delay: float = 0.5, e_th: float | None = None,
+                trajectories: Sequence[str] = DELAY_TRAJECTORIES, hover_offset: float | None = None,
+                circle_ramp_s: float | None = None) -> DelayBatch:
+    """The checked delay-margin batch of run record `cfg` (`delay_margin`'s arguments; None: the record's)."""
     max_delay = check_float("max_delay", max_delay)
     e_th = check_float("e_th", cfg.e_th if e_th is None else e_th, strict=True)
     hover_offset = check_float("hover_offset", cfg.hover_offset if hover_offset is None else hover_offset)
@@ -357,25 +381,48 @@ def delay_margin(controllers: Mapping[str, ControllerSpec], config: RunConfig | 
     delays = [round(k * cfg.dt, 12) for k in range(n_steps + 1)]
     params, reference, traj, latency, init = _delay_flights(cfg, trajectories, len(delays), hover_offset,
                                                             circle_ramp_s)
+    return DelayBatch(config=cfg, e_th=e_th, max_delay=max_delay, hover_offset=hover_offset,
+                      circle_ramp_s=circle_ramp_s, delays=delays, trajectories=trajectories, true_params=params,
+                      reference_params=reference, trajectory=traj, latency=latency, init_state=init)
+
+
+def delay_margin(controllers: Mapping[str, ControllerSpec], config: RunConfig | None = None, /, *,
+                 max_delay: float = 0.5, e_th: float | None = None, trajectories: Sequence[str] = DELAY_TRAJECTORIES,
+                 hover_offset: float | None = None, circle_ramp_s: float | None = None,
+                 progress: bool | Any = False, keep_recordings: bool = True, **fields: Any) -> DelayMarginResult:
+    """Delay margin of every controller on each of `trajectories` (module docstring); the record gives the
+    vehicle (and reference vehicle), seed, dt, duration, device, dtype, stacking, the motor noise (0: none),
+    the initial rotor speeds and, where the arguments are None, `e_th`, `hover_offset` and `circle_ramp_s`
+    (the circle's ramp-up, see `delay_trajectory`)."""
+    t0 = time.perf_counter()
+    controllers = check_controllers(controllers)
+    cfg = _record(config, "delay_margin", fields)
+    batch = delay_batch(cfg, max_delay, e_th, trajectories, hover_offset, circle_ramp_s)
     bar = _progress(progress, (1 if cfg.stack else len(controllers)) * steps_per_flight(cfg.duration, cfg.dt),
                     f"delay margin: {', '.join(controllers)}")
     try:
-        recs = fly_controllers(controllers, true_params=params, reference_params=reference,
-                               disturbances=lambda: Disturbances(latency_steps=latency.clone(),
-                                                                 motor_noise_std=cfg.motor_noise,
-                                                                 motor_noise_clip=cfg.motor_noise_clip),
-                               trajectory=traj, dt=cfg.dt, duration=cfg.duration, seed=cfg.seed, init_state=init,
+        recs = fly_controllers(controllers, true_params=batch.true_params, reference_params=batch.reference_params,
+                               disturbances=batch.disturbances, trajectory=batch.trajectory, dt=cfg.dt,
+                               duration=cfg.duration, seed=cfg.seed, init_state=batch.init_state,
                                stack=cfg.stack, progress=bar, compile=cfg.compile)
     finally:
         _close_bar(bar, progress)
-    margins, errs, firsts, keep = _read_margins(recs, trajectories, delays, e_th, keep_recordings)
+    return read_delay_margin(batch, recs, keep_recordings, t0)
+
+
+def read_delay_margin(batch: DelayBatch, recs: Mapping[str, Recording], keep_recordings: bool,
+                      t0: float) -> DelayMarginResult:
+    """The `DelayMarginResult` of every controller's recording [T+1, N·J] of `batch` (`wall_s` since `t0`,
+    a `time.perf_counter()`)."""
+    margins, errs, firsts, keep = _read_margins(recs, batch.trajectories, batch.delays, batch.e_th,
+                                                keep_recordings)
     means = {n: round(sum(m.values()) / len(m), 12) for n, m in margins.items()}
     mins = {n: float(min(m.values())) for n, m in margins.items()}
-    return DelayMarginResult(e_th=e_th, max_delay=max_delay, delays=delays, trajectories=trajectories,
-                             margins=margins, mean=means, min=mins, max_err=errs, first_fail=firsts,
-                             recordings=keep, hover_offset=hover_offset, seed=cfg.seed,
-                             wall_s=time.perf_counter() - t0, circle_ramp_s=circle_ramp_s,
-                             motor_noise=cfg.motor_noise)
+    return DelayMarginResult(e_th=batch.e_th, max_delay=batch.max_delay, delays=batch.delays,
+                             trajectories=batch.trajectories, margins=margins, mean=means, min=mins,
+                             max_err=errs, first_fail=firsts, recordings=keep, hover_offset=batch.hover_offset,
+                             seed=batch.config.seed, wall_s=time.perf_counter() - t0,
+                             circle_ramp_s=batch.circle_ramp_s, motor_noise=batch.config.motor_noise)
 
 
 def _delay_flights(cfg: RunConfig, trajectories: list[str], N: int, hover_offset: float, circle_ramp_s: float):

@@ -28,8 +28,7 @@ import torch
 
 from diffquad.control import registry
 from diffquad.control.gains import Gains
-from diffquad.evaluation.concat import evaluate_runs
-from diffquad.evaluation.experiments import delay_margin
+from diffquad.evaluation.concat import evaluate_runs, evaluate_with_margin
 from diffquad.evaluation.resolve import Overrides, resolve
 from diffquad.evaluation.settings import SETTINGS, Setting
 from diffquad.optim.streams import stream_seed
@@ -79,14 +78,18 @@ def compare_gains(controller: str | registry.ControllerInfo, gain_sets: Mapping[
                            "experiments": {}}
     runs = [resolve(setting, [name], experiment=exp, trajectory=trajectory, seed=seed, num_trials=num_trials,
                     duration=duration, device=dev) for exp in experiments]
-    if runs:  # every experiment's trials in one flight (`evaluate_runs`: each summary as `evaluate` gives it)
-        for exp, res in zip(experiments, evaluate_runs(factories(runs[0]), runs)):
-            out["experiments"][exp] = {label: dict(c.summary) for label, c in res.controllers.items()}
-        out["setting"], out["trajectory"] = runs[-1].setting.name, runs[-1].trajectory
-    if with_delay_margin:
+    dm = None
+    if with_delay_margin:  # the experiments' trials and the delay-margin batch in one flight where they can share it
         r = resolve(setting, [name], run_mode="delay_margin", seed=seed, num_trials=num_trials, duration=duration,
                     device=dev)
-        dm = delay_margin(factories(r), r, max_delay=max_delay, keep_recordings=False)
+        results, dm = evaluate_with_margin(factories(r), runs, r, max_delay=max_delay)
+    elif runs:  # every experiment's trials in one flight (`evaluate_runs`: each summary as `evaluate` gives it)
+        results = evaluate_runs(factories(runs[0]), runs)
+    if runs:
+        for exp, res in zip(experiments, results):
+            out["experiments"][exp] = {label: dict(c.summary) for label, c in res.controllers.items()}
+        out["setting"], out["trajectory"] = runs[-1].setting.name, runs[-1].trajectory
+    if dm is not None:
         out["delay_margin"] = {"e_th": dm.e_th, "max_delay": dm.max_delay, "trajectories": list(dm.trajectories),
                                "margins": dm.margins, "min": dm.min}
         out.setdefault("setting", r.setting.name)
