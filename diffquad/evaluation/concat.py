@@ -1,16 +1,22 @@
 """Several runs' trials in one flight: the trials of each run sampled exactly as `make_trials` samples them
 (its own config, scenario and seed), side by side in one batch (env order: the first run's trials, then the
-next …), flown once, and each run scored on its own envs exactly as `evaluate` scores it.
+next …), flown once, and each run scored on its own envs exactly as `evaluate` scores it. A run's
+delay-margin batch (`diffquad.evaluation.experiments.delay_batch`) can be one of the parts, read as
+`delay_margin` reads it (`evaluate_with_margin`).
 
 The closed loop's cost on a CPU is mostly per control period (kernel launches), not per env, so one flight
 of E runs of B trials costs little more than one run's flight. Each run's envs fly exactly as in its own
 flight: its vehicles, reference models, trajectories and initial states, and its disturbances with neutral
 values where it lacks one that another run has (`diffquad.core.disturbance.concat_disturbances`: zero force,
-torque and payload, switched off; latency 0; zero wind). With motor noise every run's block sees the noise
-sequence of its own flight, which needs the same seed and number of trials in every run.
+torque and payload, switched off; latency 0; zero wind; the latency ring as long as the largest latency of
+any run). With motor noise every run's block sees the noise sequence of its own flight: its own generator on
+its seed's "sim" stream, drawing its own number of envs per period (`QuadSim(noise_blocks=...)`; consecutive
+runs of the same seed and size share one draw, tiled). The motor-noise level itself is batch-wide, so runs
+with different levels cannot share a flight.
 
 `evaluate_runs(controllers, configs)` gives the `EvalResult` of each config, the same summaries as
-`evaluate(controllers, config)` to float32 rounding (tests/test_concat.py).
+`evaluate(controllers, config)` to float32 rounding (tests/test_concat.py); `evaluate_with_margin` adds the
+`DelayMarginResult` of a delay-margin record, the same margins as `delay_margin` (tests/test_concat_margin.py).
 """
 
 from __future__ import annotations

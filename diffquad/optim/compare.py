@@ -10,11 +10,13 @@ gains file reproduces its column. The seed (`report_seed`) is derived from the t
 it, and it is never `eval/run.py`'s default seed (42).
 
 Gain sets fly stacked in one batch (paired trials: the same vehicles, disturbances and trajectories for
-each), which equals one flight per gain set to float32 rounding, and the experiments' trials fly side by side
-in that batch (`diffquad.evaluation.concat.evaluate_runs`: each experiment's trials drawn and scored as
-`evaluate` draws and scores them), so the normal-mode experiments are one flight. The delay-margin test is a
-second one: with the motor noise of the `paper` setting its 5 × 51 envs draw their own noise sequence from
-the run's seed, which the trials' blocks (each with the noise of its own flight) cannot share.
+each), which equals one flight per gain set to float32 rounding, and the experiments' trials and the
+delay-margin test's 5 × 51 envs fly side by side in that batch (`diffquad.evaluation.concat.
+evaluate_with_margin`: each experiment's trials drawn and scored as `evaluate` draws and scores them, the
+delay-margin envs built and read as `delay_margin` builds and reads them, each run's block with the motor
+noise of its own flight), so the whole comparison is one flight. Where the delay-margin record cannot share
+it (another motor noise: a setting whose delay-margin flights have none), the delay margin is a second
+flight.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ other stream of the tuner):
 * `trials` trials of `duration` s of the run's experiment (its own draws, no robust perturbation): position
   RMSE, heading error and success, as `eval/run.py --experiment E` measures them;
 * the delay-margin test on its five trajectories (`diffquad.evaluation.experiments.delay_margin`, up to
-  `max_delay` s).
+  `max_delay` s), in the same flight as the trials (`compare_gains`).
 
 A candidate is *admissible* when its success rate is no lower than the start's, its heading error is no
 larger than the start's and its delay margin on every trajectory is at least min(the start's there,
