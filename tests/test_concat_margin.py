@@ -72,8 +72,8 @@ def test_the_exported_period_replays_every_block_s_draw():
 
     def setup():
         p = QuadParams.large_quad(batch=7)
-        sim = QuadSim(p, disturbances=Disturbances(motor_noise_std=5.0),
-                      noise_blocks=[(2, 2, torch.Generator().manual_seed(1)), (3, 1, torch.Generator().manual_seed(2))])
+        blocks = [(2, 2, torch.Generator().manual_seed(1)), (3, 1, torch.Generator().manual_seed(2))]
+        sim = QuadSim(p, disturbances=Disturbances(motor_noise_std=5.0), noise_blocks=blocks)
         return sim, registry.make_controller("geo"), make_trajectory("circle", 7), p
 
     sim, ctrl, traj, p = setup()

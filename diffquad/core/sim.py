@@ -207,10 +207,11 @@ class QuadSim:
     unstacked run of the trials); noise_blocks: those first B / noise_tiles envs as blocks side by side,
     (rows, tiles, generator) each: `tiles` copies of a [rows, 4] draw from its own generator per period (the
     runs of one joint flight, each block the noise of its own flight; `generator` must then be None);
-    default one block (B / noise_tiles, 1, generator). The term set and the buffer length are fixed at construction (and by
-    `set_disturbances`): `reset(env_ids, params=..., disturbances=...)` swaps vehicles and disturbances of some
-    envs without host syncs, so construct with a superset (`all_terms=True` for vehicles with rotor
-    aerodynamics or a payload that the first ones lack, `max_latency_steps` ≥ any later latency).
+    default one block (B / noise_tiles, 1, generator). The term set and the buffer length are fixed at
+    construction (and by `set_disturbances`): `reset(env_ids, params=..., disturbances=...)` swaps vehicles
+    and disturbances of some envs without host syncs, so construct with a superset (`all_terms=True` for
+    vehicles with rotor aerodynamics or a payload that the first ones lack, `max_latency_steps` ≥ any later
+    latency).
     """
 
     def __init__(
