@@ -10,11 +10,13 @@ gains file reproduces its column. The seed (`report_seed`) is derived from the t
 it, and it is never `eval/run.py`'s default seed (42).
 
 Gain sets fly stacked in one batch (paired trials: the same vehicles, disturbances and trajectories for
-each), which equals one flight per gain set to float32 rounding, and the experiments' trials fly side by side
-in that batch (`diffquad.evaluation.concat.evaluate_runs`: each experiment's trials drawn and scored as
-`evaluate` draws and scores them), so the normal-mode experiments are one flight. The delay-margin test is a
-second one: with the motor noise of the `paper` setting its 5 × 51 envs draw their own noise sequence from
-the run's seed, which the trials' blocks (each with the noise of its own flight) cannot share.
+each), which equals one flight per gain set to float32 rounding, and the experiments' trials and the
+delay-margin test's 5 × 51 envs fly side by side in that batch (`diffquad.evaluation.concat.
+evaluate_with_margin`: each experiment's trials drawn and scored as `evaluate` draws and scores them, the
+delay-margin envs built and read as `delay_margin` builds and reads them, each run's block with the motor
+noise of its own flight), so the whole comparison is one flight. Where the delay-margin record cannot share
+it (another motor noise: a setting whose delay-margin flights have none), the delay margin is a second
+flight.
 """
 
 from __future__ import annotations
@@ -28,8 +30,7 @@ import torch
 
 from diffquad.control import registry
 from diffquad.control.gains import Gains
-from diffquad.evaluation.concat import evaluate_runs
-from diffquad.evaluation.experiments import delay_margin
+from diffquad.evaluation.concat import evaluate_runs, evaluate_with_margin
 from diffquad.evaluation.resolve import Overrides, resolve
 from diffquad.evaluation.settings import SETTINGS, Setting
 from diffquad.optim.streams import stream_seed
@@ -79,14 +80,18 @@ def compare_gains(controller: str | registry.ControllerInfo, gain_sets: Mapping[
                            "experiments": {}}
     runs = [resolve(setting, [name], experiment=exp, trajectory=trajectory, seed=seed, num_trials=num_trials,
                     duration=duration, device=dev) for exp in experiments]
-    if runs:  # every experiment's trials in one flight (`evaluate_runs`: each summary as `evaluate` gives it)
-        for exp, res in zip(experiments, evaluate_runs(factories(runs[0]), runs)):
-            out["experiments"][exp] = {label: dict(c.summary) for label, c in res.controllers.items()}
-        out["setting"], out["trajectory"] = runs[-1].setting.name, runs[-1].trajectory
-    if with_delay_margin:
+    dm = None
+    if with_delay_margin:  # the experiments' trials and the delay-margin batch in one flight where they can share it
         r = resolve(setting, [name], run_mode="delay_margin", seed=seed, num_trials=num_trials, duration=duration,
                     device=dev)
-        dm = delay_margin(factories(r), r, max_delay=max_delay, keep_recordings=False)
+        results, dm = evaluate_with_margin(factories(r), runs, r, max_delay=max_delay)
+    elif runs:  # every experiment's trials in one flight (`evaluate_runs`: each summary as `evaluate` gives it)
+        results = evaluate_runs(factories(runs[0]), runs)
+    if runs:
+        for exp, res in zip(experiments, results):
+            out["experiments"][exp] = {label: dict(c.summary) for label, c in res.controllers.items()}
+        out["setting"], out["trajectory"] = runs[-1].setting.name, runs[-1].trajectory
+    if dm is not None:
         out["delay_margin"] = {"e_th": dm.e_th, "max_delay": dm.max_delay, "trajectories": list(dm.trajectories),
                                "margins": dm.margins, "min": dm.min}
         out.setdefault("setting", r.setting.name)
