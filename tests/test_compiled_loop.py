@@ -127,16 +127,21 @@ def test_compiled_loop_evaluates_the_reference_in_chunks_with_the_eager_values()
     clock shows: the recorded reference equals the eager loop's bit for bit; eager, one call per instant."""
     from diffquad.evaluation import recorder
 
-    torch._dynamo.reset()  # the other tests' aot_eager graphs of stateful controllers would be tried first
     n = 250  # periods of the 2.5-s flight
     p = QuadParams.large_quad(batch=B)
     recs = {}
     for compile in (False, "aot_eager"):
         traj = _CountingTrajectory(make_trajectory("random", B, generator=torch.Generator().manual_seed(0)))
-        recs[compile] = fly(QuadSim(p), make_controller("geo"), traj, p, n * 0.01, compile=compile)
+        with warnings.catch_warnings():
+            # a fallback to the eager loop warns: geo must get graphs of its own after the stateful
+            # controllers' tests above (one compiled `_control` per kind: with one shared dynamo cache the
+            # lookup of indi-a's graphs raised AttributeError `G` on this geo controller: it flew eagerly)
+            warnings.simplefilter("error", RuntimeWarning)
+            recs[compile] = fly(QuadSim(p), make_controller("geo"), traj, p, n * 0.01, compile=compile)
         if compile:
             assert traj.calls == 0 and traj.grid_calls == -(-(n + 1) // recorder.CHUNK)
         else:
             assert (traj.calls, traj.grid_calls) == (n + 1, 0)
     for name in ("pos_des", "yaw_des"):
         assert torch.equal(getattr(recs[False], name), getattr(recs["aot_eager"], name))
+

@@ -7,6 +7,7 @@ allocation and the simulator's latency buffer.
 
 from __future__ import annotations
 
+import types
 import warnings
 from dataclasses import dataclass, field
 
@@ -242,7 +243,7 @@ def _control(sim: QuadSim, controller: Controller, alloc: Allocator, ref, noise:
     return alloc.rotor_speeds(controller(obs, ref), controller.output_level)
 
 
-_compiled: dict[str, object] = {}  # backend → the compiled `_control`
+_compiled: dict[tuple[str, str], object] = {}  # (controller kind, backend) → its compiled `_control`
 _eager_only: set[tuple[str, str]] = set()  # (controller kind, backend) whose compile failed (warned once each)
 
 
@@ -250,6 +251,14 @@ def _kind(controller) -> str:
     subs = getattr(controller, "controllers", None)  # a stack of controllers compiles as one graph
     names = [type(c).__name__ for c in subs] if subs is not None else [type(controller).__name__]
     return "+".join(names)
+
+
+def _own_code(fn):
+    """A copy of function `fn` with a code object of its own. Dynamo keeps its compiled graphs and their guards
+    on the code object, so each controller kind's `_control` gets its own cache: with one shared cache, geo
+    flown after indi-a in one process met indi-a's cached graphs, the lookup raised AttributeError (indi-a's
+    `G` on the geo controller) and the flight went to the eager loop (tests/test_compiled_loop.py)."""
+    return types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
 
 
 def compiled_control(controller: Controller, backend: str = "inductor"):
@@ -261,9 +270,10 @@ def compiled_control(controller: Controller, backend: str = "inductor"):
     kind = _kind(controller)
     if (kind, backend) in _eager_only:
         return _control
-    if backend not in _compiled:
-        _compiled[backend] = torch.compile(_control, fullgraph=True, dynamic=False, backend=backend)
-    compiled = _compiled[backend]
+    if (kind, backend) not in _compiled:
+        _compiled[kind, backend] = torch.compile(_own_code(_control), fullgraph=True, dynamic=False,
+                                                 backend=backend)
+    compiled = _compiled[kind, backend]
     chosen = None
 
     def call(*args):
