@@ -80,18 +80,17 @@ def fly(
     None: ideal sensors).
 
     compile: run each period's sensors, controller and allocation (after the first period, eager) as one
-    `torch.compile` graph (`compiled_control`; True: inductor, or the name of a `torch.compile` backend; the
-    noise draws and the recording stay eager; the reference is evaluated for many instants per call,
-    `recorder.RefGrid`, at the times the clock shows: the eager loop's values). The simulator's own period
-    is compiled when it was built with `QuadSim(compile=True)`. "aoti": every period after the first (sensors, controller,
-    allocation and the simulator's step, its substeps and latency buffer included) as one AOTInductor graph,
-    built on first use and loaded from the on-disk cache by later processes, the first period too where an
-    earlier flight found that the graph serves it (`diffquad.evaluation.artifact`;
-    the simulator's own `compile` is then not used; no autograd: no tensor of the flight may require grad);
-    where the period cannot be captured it warns once and flies eagerly. "graph": every period after the
-    first as one inductor graph of the same exported period, with autograd (`diffquad.evaluation.
-    period_autograd`: one fused forward and one fused backward per period; gradients flow to every tensor of
-    the flight that requires grad; compiled once per process and key). False: the eager reference loop.
+    `torch.compile` graph (`compiled_control`; True: inductor, or the name of a `torch.compile` backend; noise
+    draws and recording eager; the reference for many instants per call, `recorder.RefGrid`: the eager
+    values). The simulator's own period is compiled when it was built with `QuadSim(compile=True)`. "aoti":
+    every period after the first (sensors, controller, allocation and the simulator's step, its substeps and
+    latency buffer included) as one AOTInductor graph, built on first use and loaded from the on-disk cache
+    by later processes, the first period too where an earlier flight found that the graph serves it
+    (`diffquad.evaluation.artifact`; the simulator's own `compile` is then not used; no autograd: no tensor
+    of the flight may require grad); where the period cannot be captured it warns once and flies eagerly.
+    "graph": every later period as one inductor graph of the exported period, with autograd
+    (`diffquad.evaluation.period_autograd`: one fused forward and one fused backward per period; gradients
+    flow to every tensor that requires grad; compiled once per process and key). False: the eager loop.
     """
     if compile in ("aoti", "graph"):
         return _fly_periods(sim, controller, trajectory, reference, duration, record, sensor_noise,
@@ -101,8 +100,7 @@ def fly(
     n = int(round(duration / sim.dt))
     rec = _Series(record)
     control = _compiled_loop(sim, controller, compile) if compile else None
-    # compiled, the reference is evaluated for many instants per call (`recorder.RefGrid`: the times the
-    # clock shows, so the same floats); eager, once per period
+    # compiled, the reference comes in chunks of instants (`recorder.RefGrid`, same floats); eager, per period
     refs = recorder.RefGrid(trajectory, sim, n, batch_major=False) if control is not None else None
     for k in range(n):
         ref = trajectory(sim.t) if refs is None else refs.at(k)
