@@ -57,3 +57,33 @@ def assert_nominal_flights(rec):
     assert float(rec.pos[:, 3, 0].max()) < 1.10
     assert float((rec.pos[int(3.0 / DT):, 3] - torch.tensor([1.0, 0.0, 0.0])).norm(dim=-1).max()) < 0.02
     assert circle_rmse(rec, 4) < 0.01
+
+
+def traced_period_flight(setup, field: str, periods: int = 30, scalarize: bool = False):
+    """The flight `setup()` builds (a fresh (sim, controller, trajectory, reference) per call) flown twice:
+    by the eager loop for `periods` control periods, and through the exported period (`period_graph`: the
+    first period eager with its random draws recorded, the other `periods` − 1 by the `Runner` of its export,
+    `scalarize`: on per-env components). Returns the eager recording, the traced flight's `field` of the state
+    at every instant stacked [periods + 1, B, …], the draws' specs and the exported program."""
+    from diffquad.control.allocation import Allocator
+    from diffquad.evaluation import period_graph as pg
+    from diffquad.evaluation import slots as sl
+
+    sim, ctrl, traj, p = setup()
+    ref = fly(sim, ctrl, traj, p, periods * sim.dt)
+    sim, ctrl, traj, p = setup()
+    seen = [getattr(sim.state, field)]
+    with sim.traced_steps():
+        ctrl.reset(p)
+        roots = pg.roots_of(sim, ctrl, Allocator(p), traj(sim.t), None, None)
+        specs = []
+        with pg.record_draws(pg.generator_paths(roots, sl.walk(roots)), specs):
+            pg.one_period(roots)
+        seen.append(getattr(sim.state, field))
+        roots["ref"] = traj(sim.t)
+        ep, layout, _ = pg.trace(roots, specs, scalarize=scalarize)
+        run = pg.Runner(roots, layout, pg.boxed(ep.module()))
+        for _ in range(periods - 1):
+            run.period(traj(sim.t))
+            seen.append(getattr(sim.state, field))
+    return ref, torch.stack(seen), specs, ep

@@ -64,10 +64,8 @@ def test_the_exported_period_replays_every_block_s_draw():
     """`fly(compile="aoti"/"graph")`'s period graph finds each block's generator in the simulator and draws
     from it outside the graph, in the eager order: the graph's rotor speeds (noise added there) are the eager
     flight's to round-off, far below the 5 rad/s noise a wrong draw would add."""
-    from diffquad.control.allocation import Allocator
-    from diffquad.evaluation import period_graph as pg
-    from diffquad.evaluation import slots as sl
-    from diffquad.evaluation.closed_loop import fly
+    from flights import traced_period_flight
+
     from diffquad.trajectories import make_trajectory
 
     def setup():
@@ -76,26 +74,10 @@ def test_the_exported_period_replays_every_block_s_draw():
         sim = QuadSim(p, disturbances=Disturbances(motor_noise_std=5.0), noise_blocks=blocks)
         return sim, registry.make_controller("geo"), make_trajectory("circle", 7), p
 
-    sim, ctrl, traj, p = setup()
-    ref = fly(sim, ctrl, traj, p, 0.3)
-    sim, ctrl, traj, p = setup()
-    rotor = [sim.state.rotor]
-    with sim.traced_steps():
-        ctrl.reset(p)
-        roots = pg.roots_of(sim, ctrl, Allocator(p), traj(sim.t), None, None)
-        specs = []
-        with pg.record_draws(pg.generator_paths(roots, sl.walk(roots)), specs):
-            pg.one_period(roots)
-        rotor.append(sim.state.rotor)
-        gens = [s[1] for s in specs]
-        assert len(specs) == 2 and gens[0] != gens[1] and all("noise_blocks" in str(g) for g in gens)
-        roots["ref"] = traj(sim.t)
-        ep, layout, _ = pg.trace(roots, specs)
-        run = pg.Runner(roots, layout, pg.boxed(ep.module()))
-        for _ in range(29):
-            run.period(traj(sim.t))
-            rotor.append(sim.state.rotor)
-    err = (torch.stack(rotor) - ref.rotor).abs().max()
+    ref, rotor, specs, _ = traced_period_flight(setup, "rotor")
+    gens = [s[1] for s in specs]
+    assert len(specs) == 2 and gens[0] != gens[1] and all("noise_blocks" in str(g) for g in gens)
+    err = (rotor - ref.rotor).abs().max()
     assert 0 <= err < 0.05
 
 

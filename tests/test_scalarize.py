@@ -155,6 +155,8 @@ def test_a_stack_of_controllers_slices_and_concatenates_components():
 def test_a_stacked_flight_is_component_wise_and_flies_as_the_eager_loop():
     """geo and indi-a stacked on 2 × 72 envs (as the harness stacks controllers): the rewritten period has no
     inverse op left (indi-a's 4×4 inverse is the cofactor formula) and flies 0.3 s as the eager loop."""
+    from flights import traced_period_flight
+
     from diffquad.evaluation.stacking import StackedController, TiledTrajectory
 
     half = B
@@ -168,22 +170,6 @@ def test_a_stacked_flight_is_component_wise_and_flies_as_the_eager_loop():
         return sim, ctrl, TiledTrajectory(make_trajectory("random", half, generator=torch.Generator().manual_seed(0)),
                                           2), p
 
-    sim, ctrl, traj, p = setup()
-    ref = fly(sim, ctrl, traj, p, 0.3)
-    sim, ctrl, traj, p = setup()
-    pos = [sim.state.pos]
-    with sim.traced_steps():
-        ctrl.reset(p)
-        roots = pg.roots_of(sim, ctrl, Allocator(p), traj(sim.t), None, None)
-        specs = []
-        with pg.record_draws(pg.generator_paths(roots, sl.walk(roots)), specs):
-            pg.one_period(roots)
-        roots["ref"] = traj(sim.t)
-        pos.append(sim.state.pos)
-        ep, layout, _ = pg.trace(roots, specs, scalarize=True)
-        assert not [n for n in ep.graph.nodes if "inv" in str(n.target)]
-        run = pg.Runner(roots, layout, pg.boxed(ep.module()))
-        for _ in range(29):
-            run.period(traj(sim.t))
-            pos.append(sim.state.pos)
-    assert 0 <= (torch.stack(pos) - ref.pos).abs().max() < 1e-5
+    ref, pos, _, ep = traced_period_flight(setup, "pos", scalarize=True)
+    assert not [n for n in ep.graph.nodes if "inv" in str(n.target)]
+    assert 0 <= (pos - ref.pos).abs().max() < 1e-5
