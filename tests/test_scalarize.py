@@ -32,7 +32,9 @@ class _Ops(torch.nn.Module):
         flat = torch.cat((s, M.flatten(-2), q / n), -1)
         back = flat[:, 3:12].unflatten(-1, (3, 3)).reshape(B, 9)
         mixed = back - back.mean(0)  # mixes envs: runs as a tensor op
-        return s, torch.zeros_like(a) + 1.0, mixed, (M.amin(-2) * 2).clamp(-1.0, 1.0), torch.isfinite(flat).all(-1)
+        toggles = (x[:, :5] > 0).sum(-1)  # a sum of bools counts (int64), it is not a logical or
+        return (s, torch.zeros_like(a) + 1.0, mixed, (M.amin(-2) * 2).clamp(-1.0, 1.0), torch.isfinite(flat).all(-1),
+                toggles, toggles % 2 == 1)
 
 
 def test_rules_give_the_values_of_the_graph_on_vectors_of_the_batch():
@@ -67,13 +69,17 @@ class _Wrap(torch.nn.Module):
 
 
 def test_component_wise_period_flies_as_the_eager_loop():
-    """geo with latency, external force, motor and sensor noise: 0.5 s through the rewritten graph (run as
-    an exported program) against the eager `fly`: the same flight to float32 round-off."""
+    """geo with latency, external force and torque switched on and off (schedules of 3 and 2 switch times
+    within the flight), motor and sensor noise: 0.5 s through the rewritten graph (run as an exported
+    program) against the eager `fly`: the same flight to float32 round-off."""
     noise = SensorNoise(accel=0.05, gyro=0.005, rotor=1.0)
 
     def setup():
         p = QuadParams.large_quad(batch=B)
-        d = Disturbances(force=0.3 * torch.randn(B, 3, generator=torch.Generator().manual_seed(2)),
+        gen = torch.Generator().manual_seed(2)
+        d = Disturbances(force=3.0 * torch.randn(B, 3, generator=gen), torque=0.05 * torch.randn(B, 3, generator=gen),
+                         force_switch=torch.rand(B, 3, generator=gen).sort(-1).values * 0.5,
+                         torque_switch=torch.rand(B, 2, generator=gen).sort(-1).values * 0.5,
                          latency_steps=torch.arange(B) % 2, motor_noise_std=5.0)
         sim = QuadSim(p, disturbances=d, generator=torch.Generator().manual_seed(3))
         return sim, make_controller("geo"), make_trajectory("random", B, generator=torch.Generator().manual_seed(0)), p

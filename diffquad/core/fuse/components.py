@@ -354,10 +354,17 @@ def _to(s, target, x, *args, **kwargs):
 
 
 # ---------------------------------------------------------------------- reductions and products
-def _reduce(op, finish=None):
+def _reduce(op, finish=None, widen=False):
+    """The rule of a reduction that folds the reduced components with `op` and maps `finish` over the result.
+    `widen`: torch's sum of bool or integer tensors is int64 (a fold of `torch.add` on bool components would
+    be a logical or, and would keep narrow integer types): its components are cast to int64 first."""
+
     def rule(s, target, x, dim=None, keepdim=False, *, dtype=None, **kw):
         if not isinstance(x, Comp) or dim is None:
             return NotImplemented
+        if widen and dtype is None and x.arr.size and not x.arr.flat[0].dtype.is_floating_point \
+                and not x.arr.flat[0].dtype.is_complex:
+            dtype = torch.int64
         dims = [dim] if isinstance(dim, int) else list(dim)
         if not dims:
             return NotImplemented
@@ -436,7 +443,7 @@ RULES = {
     aten.to.dtype: _to,
     aten.to.device: _identity,
     aten._to_copy.default: _to,
-    aten.sum.dim_IntList: _reduce(torch.add),
+    aten.sum.dim_IntList: _reduce(torch.add, widen=True),
     aten.amax.default: _reduce(torch.maximum),
     aten.amin.default: _reduce(torch.minimum),
     aten.all.dim: _reduce(torch.logical_and),
