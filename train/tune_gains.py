@@ -97,7 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gains file (default: a new folder under runs/)")
     p.add_argument("--no_compile", action="store_true",
                    help="fly the eager closed loop (the reference) instead of the compiled one "
-                        "(torch.compile: the same flights to float32 round-off, faster after a one-off compile)")
+                        "(torch.compile for the search, the cached AOTInductor artifact for the comparison, built "
+                        "during the search: the same flights to float32 round-off, faster after a one-off build)")
     p.add_argument("--compile", choices=("loop", "graph"), default="loop",
                    help="the compiled closed loop: 'loop', each period's simulator and controller graphs; "
                         "'graph', the whole period with its gradient as one graph (faster per step, a longer "

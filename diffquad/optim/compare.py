@@ -33,6 +33,7 @@ from diffquad.control.gains import Gains
 from diffquad.evaluation.concat import evaluate_runs, evaluate_with_margin
 from diffquad.evaluation.resolve import Overrides, resolve
 from diffquad.evaluation.settings import SETTINGS, Setting
+from diffquad.optim import prebuild
 from diffquad.optim.streams import stream_seed
 
 #: the normal-mode experiments of the comparison (every scenario of the evaluation suite)
@@ -58,13 +59,14 @@ def compare_gains(controller: str | registry.ControllerInfo, gain_sets: Mapping[
                   *, setting: str | Setting | None = None, trajectory: str = "random", num_trials: int = 100,
                   seed: int = 0, duration: float = Overrides.duration, max_delay: float = 0.5,
                   experiments: Sequence[str] = NORMAL_EXPERIMENTS, with_delay_margin: bool = True,
-                  device: str = "cpu") -> dict[str, Any]:
+                  device: str = "cpu", compile: bool | str = False) -> dict[str, Any]:
     """Held-out summaries of every gain set (label → gains of `controller`) under each of `experiments`
     (`num_trials` trials of `duration` s at `seed`, the comparison's own seed: pass `report_seed(tuning
     seed)`) and their delay margins on the five delay-margin trajectories (`max_delay` s). JSON-able:
     {"seed", "num_trials", "duration", "setting", "trajectory", "labels", "experiments": {exp: {label:
     summary}}, "delay_margin": {"e_th", "max_delay", "trajectories", "margins": {label: {traj: s}}, "min":
-    {label: s}}, "wall_s", "cpu_s"}."""
+    {label: s}}, "wall_s", "cpu_s"}. `compile`: the closed loop's path (`fly`'s `compile`; "aoti": the flight's
+    cached artifact, the eager loop's numbers to float32 round-off)."""
     t0, c0 = time.perf_counter(), time.process_time()
     name = controller.name if isinstance(controller, registry.ControllerInfo) else controller
     gains = {label: _gains_dict(g) for label, g in gain_sets.items()}
@@ -79,11 +81,11 @@ def compare_gains(controller: str | registry.ControllerInfo, gain_sets: Mapping[
     out: dict[str, Any] = {"seed": seed, "num_trials": num_trials, "duration": duration, "labels": list(gains),
                            "experiments": {}}
     runs = [resolve(setting, [name], experiment=exp, trajectory=trajectory, seed=seed, num_trials=num_trials,
-                    duration=duration, device=dev) for exp in experiments]
+                    duration=duration, device=dev, compile=compile) for exp in experiments]
     dm = None
     if with_delay_margin:  # the experiments' trials and the delay-margin batch in one flight where they can share it
         r = resolve(setting, [name], run_mode="delay_margin", seed=seed, num_trials=num_trials, duration=duration,
-                    device=dev)
+                    device=dev, compile=compile)
         results, dm = evaluate_with_margin(factories(r), runs, r, max_delay=max_delay)
     elif runs:  # every experiment's trials in one flight (`evaluate_runs`: each summary as `evaluate` gives it)
         results = evaluate_runs(factories(runs[0]), runs)
@@ -105,7 +107,8 @@ def compare_tuning(opts: Any, info: registry.ControllerInfo, start: Gains, tuned
     `opts.heldout_duration` s, its setting and trajectory, at `report_seed(opts.seed)`, plus the `goals`."""
     rep = compare_gains(info, {"start": start, "tuned": tuned}, setting=opts.run.setting,
                         trajectory=opts.trajectory, num_trials=opts.compare_trials, seed=report_seed(opts.seed),
-                        duration=opts.heldout_duration, device=opts.device)
+                        duration=opts.heldout_duration, device=opts.device,
+                        compile=prebuild.after_search_compile(opts.compile))
     rep["goals"] = goals(rep)
     return rep
 

@@ -298,9 +298,8 @@ class _Levels:
 def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[[dict], None] | None = None,
            progress=None, curriculum=None) -> SearchResult:
     """Optimise `problem` from z0 [D] with `cfg.method` (see the module docstring). `on_row(row)` is called
-    after every history row (e.g. TensorBoard logging); `progress` an optional tqdm-like bar, advanced by the
-    env-seconds charged when `cfg.budget` is set (its total should then be the budget), else one tick per
-    iteration. A KeyboardInterrupt (Ctrl-C, or SIGTERM through `diffquad.evaluation.run_guard`) after the start
+    after every history row (e.g. TensorBoard logging); `progress` an optional tqdm-like bar, one tick per
+    iteration (its total: `cfg.iterations`), the env-seconds charged so far in its postfix. A KeyboardInterrupt (Ctrl-C, or SIGTERM through `diffquad.evaluation.run_guard`) after the start
     was scored ends the search with what it has: `stopped` "interrupted", the best held-out point so far.
     `curriculum`: see the module docstring (the history's held-out rows name their "level")."""
     t_start = time.perf_counter()
@@ -343,8 +342,9 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
             if on_row is not None:
                 on_row(row)
             if progress is not None:
-                progress.update(min(cost, cfg.budget - (spent - cost)) if cfg.budget is not None else 1)
-                progress.set_postfix(train=f"{train_loss:.3g}", best=f"{lv.best.loss:.3g}", refresh=False)
+                progress.update(1)
+                progress.set_postfix(env_s=f"{spent:.0f}", train=f"{train_loss:.3g}", best=f"{lv.best.loss:.3g}",
+                                     refresh=False)
             if out_of_budget:
                 stopped = "budget"
                 break

@@ -36,7 +36,7 @@ from diffquad.control.gains import Gains
 from diffquad.control.registry import ControllerInfo
 from diffquad.evaluation.config import InputError
 from diffquad.evaluation.resolve import Overrides, RunConfig, resolve
-from diffquad.optim import compare, robust
+from diffquad.optim import compare, prebuild, robust
 from diffquad.optim import gains as tuning
 from diffquad.optim import select as selection
 from diffquad.optim.methods import GRADIENT_METHODS, METHODS, SearchConfig, SearchResult, search
@@ -251,28 +251,34 @@ def run(opts: TuneOptions) -> dict[str, Any]:
     if opts.progress:
         from tqdm import tqdm
 
-        # the budget (env-s), not the iteration cap, is what ends a default run: the bar counts it
-        total, unit = (opts.budget, "env-s") if opts.budget is not None else (opts.iterations, "it")
-        bar = tqdm(total=total, desc=f"tune {opts.controller} ({opts.method})", unit=unit, dynamic_ncols=True,
-                   mininterval=1.0, bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} {unit} [{elapsed}<{remaining}{postfix}]")
+        # iterations (the cap that ends a default run: 40 of them charge ≈ 23 000 of its 40 000 env-s); the
+        # env-seconds charged so far in the postfix (a run out of budget stops the bar short)
+        bar = tqdm(total=opts.iterations, desc=f"tune {opts.controller} ({opts.method})", unit="it",
+                   dynamic_ncols=True, mininterval=1.0)
     t0, c0, load0 = time.perf_counter(), time.process_time(), _load()
+    pre = after_search_prebuild(opts, info, base)
     try:
-        res = search(problem, z0, cfg, on_row=None if tb is None else tb.log, progress=bar,
-                     curriculum=robust.curriculum(opts, stream, problem))
+        try:
+            res = search(problem, z0, cfg, on_row=None if tb is None else tb.log, progress=bar,
+                         curriculum=robust.curriculum(opts, stream, problem))
+        finally:
+            if bar is not None:
+                bar.close()
+            if tb is not None:
+                tb.close()
+        chosen = choose_checkpoint(opts, info, base, problem, res)
+        best = tuning.gains_with(base, problem.space.to_lists(res.best_z))
+        tuning.write_gains_file(paths["gains"], info, best)
+        wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
+        built = None if pre is None or res.stopped == "interrupted" else pre.wait(print if opts.progress else None)
+        comparison = (compare.compare_tuning(opts, info, base, best)
+                      if opts.compare_trials and res.stopped != "interrupted" else None)
     finally:
-        if bar is not None:
-            bar.close()
-        if tb is not None:
-            tb.close()
-    chosen = choose_checkpoint(opts, info, base, problem, res)
-    best = tuning.gains_with(base, problem.space.to_lists(res.best_z))
-    tuning.write_gains_file(paths["gains"], info, best)
-    wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
-    comparison = (compare.compare_tuning(opts, info, base, best)
-                  if opts.compare_trials and res.stopped != "interrupted" else None)
+        if pre is not None:
+            pre.stop()
     record = make_record(opts, res, problem, source, base, best, wall_s)
     # this process's CPU seconds (wall / CPU: the share of a core it got) and the machine's load around it
-    record["budget"].update(cpu_s=cpu_s, load_average={"start": load0, "end": _load()})
+    record["budget"].update(cpu_s=cpu_s, load_average={"start": load0, "end": _load()}, prebuild=built)
     record.update(objective=robust.describe(opts, problem.heldout.dt), selection=chosen, comparison=comparison)
     if res.levels is not None:  # the latency curriculum's levels (control periods): start, final, best's
         record["objective"]["latency_levels"] = res.levels
@@ -287,6 +293,13 @@ def run(opts: TuneOptions) -> dict[str, Any]:
         raise Interrupted(f"kept the best gains of {len(res.history) - 1} iterations in {paths['gains']} and the "
                           f"history in {paths['record']}")
     return record
+
+
+def after_search_prebuild(opts: TuneOptions, info: ControllerInfo, base: Gains) -> prebuild.Prebuild | None:
+    """The process that builds the comparison's compiled flight during the search (`diffquad.optim.prebuild`);
+    None where it flies eagerly (`--no_compile`) or there is none."""
+    jobs = prebuild.jobs_of(opts, info, base.to_dict()) if opts.compile else []
+    return prebuild.Prebuild.start(jobs) if jobs else None
 
 
 def selecting(opts: TuneOptions) -> bool:
