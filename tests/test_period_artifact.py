@@ -322,3 +322,31 @@ def test_a_first_period_that_changes_python_state_stays_eager(tmp_path, monkeypa
         walked = sl.walk(roots)
         with pytest.raises(pg.NotCapturable, match="holds another tensor"):
             pg.unique_inputs(walked, [0] * len(walked.paths), 1)
+
+
+def test_the_code_key_is_the_source_the_process_imported(tmp_path):
+    """A source file edited after `import diffquad` does not change the running process's code hash (its
+    artifacts are keyed by the code it runs); a process started after the edit hashes the edited source."""
+    import shutil
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    shutil.copytree(root / "diffquad", tmp_path / "diffquad", ignore=shutil.ignore_patterns("__pycache__"))
+    edited = tmp_path / "diffquad" / "core" / "params.py"
+    script = ("import sys, pathlib, diffquad.evaluation.artifact as a\n"
+              "if sys.argv[1] == 'edit':\n"
+              f"    p = pathlib.Path({str(edited)!r}); p.write_text(p.read_text() + '\\n# edited\\n')\n"
+              "print(a._package_hash('diffquad'))\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+
+    def run(arg):
+        out = subprocess.run([sys.executable, "-c", script, arg], env=env, cwd=tmp_path, capture_output=True,
+                             text=True, timeout=120, check=True)
+        return out.stdout.strip()
+
+    pristine = run("read")
+    during = run("edit")  # imported, then the file edited, then the first hash asked for
+    after = run("read")
+    assert during == pristine  # the process keys its artifacts by the code it imported
+    assert after != pristine  # a process started after the edit sees it

@@ -9,9 +9,9 @@ the objects before it says so, and later flights fly their first period through 
 (`first_period`).
 
 The key is a hash of everything the graph depends on: torch's and Python's versions and the machine, the
-source of every package whose objects the flight holds (diffquad itself, the controllers' package), the
-objects' structure (classes, flags, floats such as dt and noise levels, which path holds which tensor) and
-every tensor's shape, strides, dtype and device (so the controller set, batch size, vehicle model, term set
+source of every package whose objects the flight holds (diffquad itself, read as it is imported; the
+controllers' package, at its first build), the objects' structure (classes, flags, floats such as dt and
+noise levels, which path holds which tensor) and every tensor's shape, strides, dtype and device (so the controller set, batch size, vehicle model, term set
 and latency buffer), and the period's random draws. A flight whose key differs builds a new artifact; a
 stale one is never loaded. A batch above `scalarize.MIN_BATCH` envs is compiled from the period rewritten on
 per-env components (`diffquad.core.fuse.scalarize`: loops vectorised along the batch), with batch-major
@@ -97,6 +97,11 @@ def _package_hash(name: str) -> str:
                 h.update(p.read_bytes())
         _code_hashes[name] = h.hexdigest()
     return _code_hashes[name]
+
+
+# diffquad's own sources are hashed as the package is imported (≈ 7 ms), not at the first build: a file edited
+# while a long run goes on must not give the artifact of the code this process runs the edited code's key
+_package_hash("diffquad")
 
 
 def _packages(walked: sl.Slots) -> list[str]:
