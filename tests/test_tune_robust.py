@@ -256,3 +256,25 @@ def test_the_built_in_controllers_robust_defaults(controller):
     if controller in ("geo", "geo-a"):
         assert controller_defaults(controller) == {}
         assert getattr(registry.info(controller).cls, "robust_defaults", None) is None
+
+
+def test_goals_against_a_start_that_fails_every_trial():
+    """A start with no successful trial under an experiment has no mean (summary None): a tuned set that
+    flies it meets the RMSE and heading goals there; one that fails too meets none; the means compare
+    otherwise."""
+    from diffquad.optim.compare import goals
+
+    def row(rmse, head, success):
+        return {"pos_rmse_mean": rmse, "heading_err_mean_deg": head, "success_rate": success}
+
+    rep = {"experiments": {"no": {"start": row(0.05, 0.3, 1.0), "tuned": row(0.02, 0.29, 1.0)},
+                           "latency": {"start": row(None, None, 0.0), "tuned": row(0.012, 1.1, 1.0)},
+                           "wind": {"start": row(0.10, 0.4, 1.0), "tuned": row(0.11, 0.4, 1.0)}},
+           "delay_margin": {"margins": {"tuned": {"hover": 0.06}}}}
+    g = goals(rep)
+    assert g["latency_rmse_le_start"] and g["latency_heading_le_1.25x"] and g["latency_success_100"]
+    assert g["no_rmse_2x_lower"] and g["no_heading_no_worse"] and not g["wind_rmse_le_start"]
+    assert g["wind_heading_le_1.25x"] and not g["all"]
+    rep["experiments"]["latency"]["tuned"] = row(None, None, 0.0)
+    g = goals(rep)
+    assert not (g["latency_rmse_le_start"] or g["latency_heading_le_1.25x"] or g["latency_success_100"])

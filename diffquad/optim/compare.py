@@ -121,7 +121,8 @@ def goals(report: Mapping[str, Any], start: str = "start", tuned: str = "tuned")
     """The issue's goals for `tuned` against `start` in a `compare_gains` report: no-disturbance RMSE at least
     `GOAL_NO_RMSE_FACTOR` × lower and heading no worse; under every experiment RMSE ≤ start's, heading ≤
     `GOAL_HEADING_FACTOR` × start's, success 100 %; delay margin ≥ `GOAL_DELAY_MARGIN` s on every trajectory.
-    {goal: bool} plus "all"."""
+    A start without a successful trial under an experiment has no mean: any finite tuned mean meets its RMSE
+    and heading goals there. {goal: bool} plus "all"."""
     ex = report["experiments"]
     out: dict[str, Any] = {}
     if "no" in ex:
@@ -143,7 +144,9 @@ def goals(report: Mapping[str, Any], start: str = "start", tuned: str = "tuned")
 
 
 def _le(a, b) -> bool:
-    return a is not None and b is not None and math.isfinite(a) and a <= b
+    """`a` (the tuned's mean) no larger than `b` (the start's bound); `b` None: the start flew no trial
+    successfully (its error unbounded), so any finite `a` is no worse; `a` None: the tuned flew none."""
+    return a is not None and math.isfinite(a) and (b is None or a <= b)
 
 
 def _f(v, fmt: str) -> str:
