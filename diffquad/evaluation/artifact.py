@@ -11,8 +11,8 @@ the objects before it says so, and later flights fly their first period through 
 The key is a hash of everything the graph depends on: torch's and Python's versions and the machine, the
 source of every package whose objects the flight holds (diffquad itself, read as it is imported; the
 controllers' package, at its first build), the objects' structure (classes, flags, floats such as dt and
-noise levels, which path holds which tensor) and every tensor's shape, strides, dtype and device (so the controller set, batch size, vehicle model, term set
-and latency buffer), and the period's random draws. A flight whose key differs builds a new artifact; a
+noise levels, which path holds which tensor) and every tensor's shape, strides, dtype and device (so the
+controller set, batch size, vehicle model, term set and latency buffer), and the period's random draws. A flight whose key differs builds a new artifact; a
 stale one is never loaded. A batch above `scalarize.MIN_BATCH` envs is compiled from the period rewritten on
 per-env components (`diffquad.core.fuse.scalarize`: loops vectorised along the batch), with batch-major
 inputs; `DIFFQUAD_AOTI_SCALARIZE=0` keeps the graph as exported. The cache is `$DIFFQUAD_CACHE/aoti`

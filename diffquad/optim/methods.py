@@ -299,8 +299,9 @@ def search(problem: Problem, z0: Tensor, cfg: SearchConfig, *, on_row: Callable[
            progress=None, curriculum=None) -> SearchResult:
     """Optimise `problem` from z0 [D] with `cfg.method` (see the module docstring). `on_row(row)` is called
     after every history row (e.g. TensorBoard logging); `progress` an optional tqdm-like bar, one tick per
-    iteration (its total: `cfg.iterations`), the env-seconds charged so far in its postfix. A KeyboardInterrupt (Ctrl-C, or SIGTERM through `diffquad.evaluation.run_guard`) after the start
-    was scored ends the search with what it has: `stopped` "interrupted", the best held-out point so far.
+    iteration (its total: `cfg.iterations`), the env-seconds charged so far in its postfix. A
+    KeyboardInterrupt (Ctrl-C, or SIGTERM through `diffquad.evaluation.run_guard`) after the start was scored
+    ends the search with what it has: `stopped` "interrupted", the best held-out point so far.
     `curriculum`: see the module docstring (the history's held-out rows name their "level")."""
     t_start = time.perf_counter()
     z0 = problem.space.project(z0.detach().double().cpu())

@@ -1,16 +1,17 @@
-"""The compiled flights after a tuning search, built while the search runs.
+"""The comparison after a tuning search, compiled while the search runs.
 
 With the compiled closed loop on (`TuneOptions.compile`, the default), the start-against-tuned comparison
-(`diffquad.optim.compare.compare_tuning`) flies through its flight's cached period artifact (`fly(..., compile="aoti")`, `diffquad.evaluation.artifact`: one AOTInductor library
-per flight shape and code version, loaded by later processes without tracing). Gains are the artifact's
-inputs, never baked into it, so a flight of the start gains in both slots has the key of the real one:
-`Prebuild` flies it in a second process (spawned, one torch thread, lower priority) while the
-search runs on the first, so a run that finds no artifact builds it on the otherwise idle core and a later
-run only loads it. Before the comparison the run waits for that process (`Prebuild.wait`); where it failed,
-the comparison's own flight builds what is missing. The checkpoint selection (`diffquad.optim.select`) flies
-eagerly: a second artifact would cost its build again for seconds saved. The numbers never depend on which process built the
-artifact (the same library either way) and equal the eager loop's to float32 round-off
-(tests/test_tune_prebuild.py). `--no_compile` flies everything eagerly.
+(`diffquad.optim.compare.compare_tuning`) flies through its flight's cached period artifact (`fly(...,
+compile="aoti")`, `diffquad.evaluation.artifact`: one AOTInductor library per flight shape and code version,
+loaded by later processes without tracing). Gains are the artifact's inputs, never baked into it, so a
+flight of the start gains in both slots has the key of the real one: `Prebuild` flies it in a second process
+(spawned, one torch thread, lower priority) while the search runs on the first, so a run that finds no
+artifact builds it on the otherwise idle core and a later run only loads it. Before the comparison the run
+waits for that process (`Prebuild.wait`); where it failed, the comparison's own flight builds what is
+missing. The numbers never depend on which process built the artifact (the same library either way) and
+equal the eager loop's to float32 round-off (tests/test_tune_prebuild.py). The checkpoint selection
+(`diffquad.optim.select`) flies eagerly: a second artifact would cost a second build for seconds saved.
+`--no_compile` flies everything eagerly.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ AFTER_SEARCH_COMPILE = "aoti"
 
 
 def after_search_compile(compile_: bool | str) -> bool | str:
-    """The `fly` path of a tuning run's selection and comparison flights given its `TuneOptions.compile`."""
+    """The `fly` path of a tuning run's comparison given its `TuneOptions.compile`."""
     return AFTER_SEARCH_COMPILE if compile_ else False
 
 
@@ -57,7 +58,8 @@ class Prebuild:
 
     def __init__(self, jobs: list[dict[str, Any]]) -> None:
         self.jobs = jobs
-        self.proc = multiprocessing.get_context("spawn").Process(target=_run, args=(jobs,), name="diffquad-prebuild")
+        ctx = multiprocessing.get_context("spawn")
+        self.proc = ctx.Process(target=_run, args=(jobs,), name="diffquad-prebuild")
         self.proc.start()
         self.started = time.perf_counter()
 
