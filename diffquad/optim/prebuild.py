@@ -43,6 +43,7 @@ def _run(jobs: list[dict[str, Any]]) -> None:
     null = os.open(os.devnull, os.O_WRONLY)
     os.dup2(null, 1)
     os.dup2(null, 2)
+    os.close(null)
     import torch
 
     from diffquad.optim.compare import compare_gains
@@ -57,7 +58,6 @@ class Prebuild:
     the artifact, so that their artifacts exist when the parent needs them."""
 
     def __init__(self, jobs: list[dict[str, Any]]) -> None:
-        self.jobs = jobs
         ctx = multiprocessing.get_context("spawn")
         self.proc = ctx.Process(target=_run, args=(jobs,), name="diffquad-prebuild")
         self.proc.start()
