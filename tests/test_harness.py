@@ -165,7 +165,7 @@ def test_delay_margin_batched_equals_sequential():
     nominal = QuadParams.preset("large_quad", 1)
     for tname in trajs:
         traj = harness.delay_trajectory(tname, 1, nominal, 0, 1.0)
-        errs = []
+        errs, tilts = [], []
         for k in range(3):
             sim = QuadSim(nominal, 0.01, disturbances=Disturbances(latency_steps=torch.tensor([k])))
             init = None
@@ -174,7 +174,12 @@ def test_delay_margin_batched_equals_sequential():
             sim.reset(state=init)
             rec = fly(sim, PD(), traj, nominal, 1.0)
             errs.append(float(metrics.max_position_error(rec.pos, rec.pos_des)[0]))
+            tilts.append(float(metrics.max_tilt_deg(rec.quat)[0]))
         assert res.max_err["pd"][tname] == pytest.approx(errs, rel=1e-5, abs=1e-6)
+        assert res.max_tilt_deg["pd"][tname] == pytest.approx(tilts, rel=1e-4, abs=1e-3)
+        k = res.first_fail["pd"][tname]
+        k = len(res.delays) - 1 if k is None else k - 1
+        assert res.tilt_at_margin("pd", tname) == (None if k < 0 else res.max_tilt_deg["pd"][tname][k])
         assert res.margins["pd"][tname] == metrics.delay_margin(errs, res.delays, 0.5)
     assert res.mean["pd"] == pytest.approx(sum(res.margins["pd"].values()) / 2)
     assert res.min["pd"] == min(res.margins["pd"].values())
@@ -254,6 +259,30 @@ def test_delay_margin_known_values():
     assert loose.margins["pd"]["hover"] == 0.02 and loose.first_fail["pd"]["hover"] is None
     data = results.delay_margin_dict(loose)
     assert data["e_th"] == 100.0 and set(data["controllers"]["pd"]) >= {"margins", "mean", "min"}
+
+
+def test_tilt_at_margin_is_the_margin_flights_tilt(tmp_path):
+    """`tilt_at_margin`: the largest tilt of the longest delay flown within e_th (the last one where none
+    fails; None where the undelayed flight already fails); written to delay_margin.json and .csv and printed."""
+    import csv
+
+    res = harness.delay_margin({"pd": PD}, setting="clean", max_delay=0.02, e_th=100.0, duration=0.3,
+                               trajectories=("hover", "circle"))
+    tilts = {t: [10.0, 20.0, 170.0] for t in ("hover", "circle")}
+    res.max_tilt_deg = {"pd": tilts}
+    res.first_fail = {"pd": {"hover": 2, "circle": None}}
+    assert res.tilt_at_margin("pd", "hover") == 20.0 and res.tilt_at_margin("pd", "circle") == 170.0
+    res.first_fail["pd"]["hover"] = 0
+    assert res.tilt_at_margin("pd", "hover") is None
+    data = results.delay_margin_dict(res)
+    assert data["controllers"]["pd"]["max_tilt_at_margin_deg"] == {"hover": None, "circle": 170.0}
+    text = results.format_delay_margin(res)
+    assert "largest tilt of the flight at the margin [deg]" in text
+    assert text.splitlines()[-1].split() == ["pd", "—", "170"]
+    results.write_delay_margin(tmp_path, res)
+    with open(tmp_path / "delay_margin.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [float(r["max_tilt_deg"]) for r in rows if r["trajectory"] == "circle"] == [10.0, 20.0, 170.0]
 
 
 @pytest.mark.parametrize("kw, msg", [

@@ -10,6 +10,7 @@ from diffquad.evaluation.metrics import (
     failed,
     heading_error_deg,
     max_position_error,
+    max_tilt_deg,
     position_rmse,
     summarize,
 )
@@ -87,3 +88,45 @@ def test_delay_margin():
     assert delay_margin([0.1, 0.2, float("nan"), 0.1, 0.1], delays, 1.0) == 0.01
     with pytest.raises(ValueError):
         delay_margin([0.1], delays, 1.0)
+
+
+def test_max_tilt_is_the_angle_between_body_and_world_z():
+    """Against an independent Rodrigues rotation (numpy): a yaw ψ, then a tilt θ about a horizontal axis,
+    leaves the body z axis θ from the world z whatever ψ; the largest over time per env; a mask hides an
+    instant; upside down is 180°."""
+    import numpy as np
+
+    def quat(axis, angle):
+        axis = np.asarray(axis, float) / np.linalg.norm(axis)
+        return np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis])
+
+    def qmul(p, q):
+        w1, v1, w2, v2 = p[0], p[1:], q[0], q[1:]
+        return np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+
+    def body_z(q):  # Rodrigues: R e3 for the rotation of q
+        w, v = q[0], q[1:]
+        e3 = np.array([0.0, 0.0, 1.0])
+        return e3 + 2 * w * np.cross(v, e3) + 2 * np.cross(v, np.cross(v, e3))
+
+    rng = np.random.default_rng(0)
+    T, B = 6, 4
+    qs = np.zeros((T, B, 4))
+    want = np.zeros((T, B))
+    for t in range(T):
+        for b in range(B):
+            a, psi, theta = rng.uniform(0, 2 * math.pi), rng.uniform(-math.pi, math.pi), rng.uniform(0, math.pi)
+            q = qmul(quat([0, 0, 1], psi), quat([math.cos(a), math.sin(a), 0], theta))
+            qs[t, b] = q
+            want[t, b] = math.degrees(math.acos(np.clip(body_z(q)[2], -1, 1)))
+            assert want[t, b] == pytest.approx(math.degrees(theta), abs=1e-9)
+    q = torch.tensor(qs, dtype=torch.float64)
+    torch.testing.assert_close(max_tilt_deg(q), torch.tensor(want.max(0)), rtol=0, atol=1e-6)
+    mask = torch.ones(T, B, dtype=torch.bool)
+    top = want.argmax(0)
+    mask[torch.tensor(top), torch.arange(B)] = False
+    masked = np.where(mask.numpy(), want, 0.0).max(0)
+    torch.testing.assert_close(max_tilt_deg(q, mask), torch.tensor(masked), rtol=0, atol=1e-6)
+    flipped = torch.tensor([[[0.0, 1.0, 0.0, 0.0]], [[1.0, 0.0, 0.0, 0.0]]])  # 180° about x, then upright
+    assert float(max_tilt_deg(flipped)[0]) == pytest.approx(180.0, abs=1e-3)
+    assert float(max_tilt_deg(flipped[1:])[0]) == 0.0

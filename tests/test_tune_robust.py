@@ -143,8 +143,12 @@ def test_comparison_matches_eval_run(tmp_path, capsys):
         res = tmp_path / f"{label}-dm"
         assert evalrun.main([*common, "--gains", str(path), "--delay_margin", "--duration", "0.5",
                              "--out", str(res)]) == 0
-        want = json.loads((res / "delay_margin.json").read_text())["controllers"]["geo"]["margins"]
-        assert comp["delay_margin"]["margins"][label] == want
+        want = json.loads((res / "delay_margin.json").read_text())["controllers"]["geo"]
+        assert comp["delay_margin"]["margins"][label] == want["margins"]
+        tilt = comp["delay_margin"]["max_tilt_at_margin_deg"][label]
+        for t, deg in want["max_tilt_at_margin_deg"].items():  # the file's 0.1° resolution
+            assert (tilt[t] is None) == (deg is None) and (deg is None or abs(tilt[t] - deg) <= 0.05 + 1e-3), t
+    assert "largest tilt of the flight at the margin" in printed
     capsys.readouterr()
 
 

@@ -314,7 +314,8 @@ def delay_trajectory(name: str, batch: int, nominal: QuadParams, seed: int, dura
 class DelayMarginResult:
     """`margins[name][traj]` (s), `mean`/`min` over trajectories; `max_err[name][traj]` [n_delays] (m, inf
     where the flight diverged); `first_fail[name][traj]` index of the first failing delay or None; recordings
-    [T+1, n_delays] per (name, traj) on the CPU when kept."""
+    [T+1, n_delays] per (name, traj) on the CPU when kept; `max_tilt_deg[name][traj]` [n_delays] the largest
+    tilt of each flight (deg, inf where diverged; `tilt_at_margin`)."""
 
     e_th: float
     max_delay: float
@@ -331,6 +332,16 @@ class DelayMarginResult:
     wall_s: float = 0.0
     circle_ramp_s: float | None = None
     motor_noise: float = 0.0
+    max_tilt_deg: dict[str, dict[str, list[float]]] = field(default_factory=dict)
+
+    def tilt_at_margin(self, name: str, traj: str) -> float | None:
+        """Largest tilt (deg) of controller `name`'s flight on `traj` at its margin's delay, the longest delay
+        flown below e_th (None: no delay flown, or no tilt recorded). A flight can keep its position error
+        below e_th while it tumbles: this says whether the margin's flight was upright."""
+        tilts = self.max_tilt_deg.get(name, {}).get(traj)
+        first = self.first_fail[name][traj]
+        k = (len(self.delays) if first is None else first) - 1
+        return None if tilts is None or k < 0 else tilts[k]
 
 
 @dataclass(eq=False)
@@ -414,13 +425,14 @@ def read_delay_margin(batch: DelayBatch, recs: Mapping[str, Recording], keep_rec
                       t0: float) -> DelayMarginResult:
     """The `DelayMarginResult` of every controller's recording [T+1, N·J] of `batch` (`wall_s` since `t0`,
     a `time.perf_counter()`)."""
-    margins, errs, firsts, keep = _read_margins(recs, batch.trajectories, batch.delays, batch.e_th,
-                                                keep_recordings)
+    margins, errs, firsts, keep, tilts = _read_margins(recs, batch.trajectories, batch.delays, batch.e_th,
+                                                       keep_recordings)
     means = {n: round(sum(m.values()) / len(m), 12) for n, m in margins.items()}
     mins = {n: float(min(m.values())) for n, m in margins.items()}
     return DelayMarginResult(e_th=batch.e_th, max_delay=batch.max_delay, delays=batch.delays,
                              trajectories=batch.trajectories, margins=margins, mean=means, min=mins,
                              max_err=errs, first_fail=firsts, recordings=keep, hover_offset=batch.hover_offset,
+                             max_tilt_deg=tilts,
                              seed=batch.config.seed, wall_s=time.perf_counter() - t0,
                              circle_ramp_s=batch.circle_ramp_s, motor_noise=batch.config.motor_noise)
 
@@ -450,21 +462,25 @@ def _delay_flights(cfg: RunConfig, trajectories: list[str], N: int, hover_offset
 def _read_margins(recs: Mapping[str, Recording], trajectories: list[str], delays: list[float], e_th: float,
                   keep_recordings: bool):
     """Per controller and trajectory: the margin (s), the max errors [N] (inf where diverged), the first
-    failing delay's index (None: none fails) and, when kept, the recording on the CPU."""
+    failing delay's index (None: none fails), when kept the recording on the CPU, and the largest tilts [N]
+    (deg, inf where diverged)."""
     N = len(delays)
-    margins, errs, firsts, keep = {}, {}, {}, {}
+    margins, errs, firsts, keep, tilts = {}, {}, {}, {}, {}
     for name, rec in recs.items():
         err = metrics.max_position_error(rec.pos, rec.pos_des)
         err = torch.where(rec.diverged, torch.full_like(err, math.inf), err).detach().to("cpu", torch.float64)
-        margins[name], errs[name], firsts[name] = {}, {}, {}
+        tilt = metrics.max_tilt_deg(rec.quat)
+        tilt = torch.where(rec.diverged, torch.full_like(tilt, math.inf), tilt).detach().to("cpu", torch.float64)
+        margins[name], errs[name], firsts[name], tilts[name] = {}, {}, {}, {}
         if keep_recordings:
             keep[name] = {}
         for j, tname in enumerate(trajectories):
             e = err[j * N:(j + 1) * N].tolist()
             margins[name][tname] = metrics.delay_margin(e, delays, e_th)
             errs[name][tname] = e
+            tilts[name][tname] = tilt[j * N:(j + 1) * N].tolist()
             bad = [k for k, x in enumerate(e) if not (math.isfinite(x) and x <= e_th)]
             firsts[name][tname] = bad[0] if bad else None
             if keep_recordings:
                 keep[name][tname] = recording_to_cpu(rec[slice(j * N, (j + 1) * N)])
-    return margins, errs, firsts, keep
+    return margins, errs, firsts, keep, tilts

@@ -1,4 +1,5 @@
-"""Evaluation metrics (paper §V): tracking error, heading error, failure, summary statistics, delay margin.
+"""Evaluation metrics (paper §V): tracking error, heading error, failure, summary statistics, delay margin;
+the largest tilt (what a delay-margin flight at its margin looks like).
 
 Time series have a leading time dim: positions [T,B,3] (m, world), yaw [T,B] (rad). The optional `mask`
 [T,B] (bool) marks the valid instants (e.g. before an env's episode ended); None means all valid. Per-env
@@ -14,7 +15,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from diffquad.core.rotation import wrap_angle
+from diffquad.core.rotation import quat_to_rotmat, wrap_angle
 
 #: a trial fails when the position error exceeds this (m) at any instant (the paper's rule)
 E_MAX = 5.0
@@ -55,6 +56,17 @@ def max_position_error(pos: Tensor, pos_des: Tensor, mask: Tensor | None = None)
     if mask is not None:
         err = torch.where(mask.to(torch.bool), err, torch.zeros_like(err))
     return err.amax(0)
+
+
+def max_tilt_deg(quat: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Largest tilt [B] (deg) over the valid instants: the angle between the body z axis and the world z axis,
+    acos(R₃₃) of the attitude R (body → world) of the unit quaternions `quat` (w, x, y, z) [T,B,4]; 0 upright,
+    180 upside down. Where no instant is valid: 0."""
+    r33 = quat_to_rotmat(quat)[..., 2, 2]
+    tilt = torch.rad2deg(torch.acos(r33.clamp(-1.0, 1.0)))
+    if mask is not None:
+        tilt = torch.where(mask.to(torch.bool), tilt, torch.zeros_like(tilt))
+    return tilt.amax(dim=0)
 
 
 def failed(pos: Tensor, pos_des: Tensor, finite: Tensor | None = None, e_max: float = E_MAX,

@@ -11,10 +11,12 @@ summary.json      {"experiment", "trajectory", "intensity", "num_trials", "seed"
 when2fail.json    {"experiment", "intensities": [...], ("partial": true where the sweep was interrupted)
                    "controllers": {NAME: [{"intensity", "success_rate", "pos_rmse_mean",
                                            "heading_err_mean_deg"}, ...]}}
-delay_margin.json {"e_th", "controllers": {NAME: {"margins": {TRAJECTORY: seconds}, "mean", "min"}}}
+delay_margin.json {"e_th", "controllers": {NAME: {"margins": {TRAJECTORY: seconds}, "mean", "min",
+                                            "max_tilt_at_margin_deg": {TRAJECTORY: deg}}}}
 trials.csv        controller, trial, pos_rmse, heading_err_deg, max_err, failed, diverged, <scenario values>
                   (when2fail_trials.csv has an intensity column first; delay_margin.csv has one row per
-                  controller × trajectory × delay: controller, trajectory, delay, max_err, failed)
+                  controller × trajectory × delay: controller, trajectory, delay, max_err, failed,
+                  max_tilt_deg)
 """
 
 from __future__ import annotations
@@ -235,6 +237,8 @@ def delay_margin_dict(res) -> dict[str, Any]:
         ctrls[n] = {"margins": dict(res.margins[n]), "mean": res.mean[n], "min": res.min[n],
                     "first_failing_delay": {t: (None if k is None else res.delays[k])
                                             for t, k in res.first_fail[n].items()}}
+        if res.max_tilt_deg.get(n):
+            ctrls[n]["max_tilt_at_margin_deg"] = {t: _round(res.tilt_at_margin(n, t)) for t in res.trajectories}
     return {
         "e_th": res.e_th,
         "max_delay": res.max_delay,
@@ -253,10 +257,17 @@ def write_delay_margin(out_dir: str | os.PathLike, res, extra: dict[str, Any] | 
     rows = []
     for n, per_traj in res.max_err.items():
         for t, errs in per_traj.items():
-            for d, e in zip(res.delays, errs):
-                rows.append([n, t, d, e, not (math.isfinite(e) and e <= res.e_th)])
+            tilts = res.max_tilt_deg.get(n, {}).get(t) or [None] * len(errs)
+            for d, e, tilt in zip(res.delays, errs, tilts):
+                rows.append([n, t, d, e, not (math.isfinite(e) and e <= res.e_th), tilt])
     return [write_json(out / "delay_margin.json", {**delay_margin_dict(res), **(extra or {})}),
-            write_csv(out / "delay_margin.csv", ["controller", "trajectory", "delay", "max_err", "failed"], rows)]
+            write_csv(out / "delay_margin.csv", ["controller", "trajectory", "delay", "max_err", "failed",
+                                                 "max_tilt_deg"], rows)]
+
+
+def _round(x: float | None) -> float | None:
+    """A tilt (deg) for the files: 0.1° resolution; None and inf as they are."""
+    return x if x is None or not math.isfinite(x) else round(x, 1)
 
 
 # ---------------------------------------------------------------------- printed tables
@@ -302,4 +313,10 @@ def format_delay_margin(res) -> str:
     header = ["controller", *res.trajectories, "mean", "min"]
     rows = [[n, *(f"{res.margins[n][t]:.2f}" for t in res.trajectories), f"{res.mean[n]:.3f}", f"{res.min[n]:.2f}"]
             for n in res.margins]
-    return f"delay margin [s] (e_th = {res.e_th:g} m, max delay {res.max_delay:g} s)\n" + _table(header, rows)
+    text = f"delay margin [s] (e_th = {res.e_th:g} m, max delay {res.max_delay:g} s)\n" + _table(header, rows)
+    if not res.max_tilt_deg:
+        return text
+    tilt = [[n, *("—" if (x := res.tilt_at_margin(n, t)) is None else f"{x:.0f}" for t in res.trajectories)]
+            for n in res.margins]
+    return (text + "\nlargest tilt of the flight at the margin [deg] (0 upright, 180 upside down: a flight can "
+            "tumble and keep its position error below e_th)\n" + _table(["controller", *res.trajectories], tilt))

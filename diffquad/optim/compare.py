@@ -65,8 +65,10 @@ def compare_gains(controller: str | registry.ControllerInfo, gain_sets: Mapping[
     seed)`) and their delay margins on the five delay-margin trajectories (`max_delay` s). JSON-able:
     {"seed", "num_trials", "duration", "setting", "trajectory", "labels", "experiments": {exp: {label:
     summary}}, "delay_margin": {"e_th", "max_delay", "trajectories", "margins": {label: {traj: s}}, "min":
-    {label: s}}, "wall_s", "cpu_s"}. `compile`: the closed loop's path (`fly`'s `compile`; "aoti": the flight's
-    cached artifact, the eager loop's numbers to float32 round-off)."""
+    {label: s}, "max_tilt_at_margin_deg": {label: {traj: deg or None}}}, "wall_s", "cpu_s"} (the tilt: the
+    largest of the flight at each margin's delay, `DelayMarginResult.tilt_at_margin`). `compile`: the closed
+    loop's path (`fly`'s `compile`; "aoti": the flight's cached artifact, the eager loop's numbers to float32
+    round-off)."""
     t0, c0 = time.perf_counter(), time.process_time()
     name = controller.name if isinstance(controller, registry.ControllerInfo) else controller
     gains = {label: _gains_dict(g) for label, g in gain_sets.items()}
@@ -95,7 +97,9 @@ def compare_gains(controller: str | registry.ControllerInfo, gain_sets: Mapping[
         out["setting"], out["trajectory"] = runs[-1].setting.name, runs[-1].trajectory
     if dm is not None:
         out["delay_margin"] = {"e_th": dm.e_th, "max_delay": dm.max_delay, "trajectories": list(dm.trajectories),
-                               "margins": dm.margins, "min": dm.min}
+                               "margins": dm.margins, "min": dm.min,
+                               "max_tilt_at_margin_deg": {lb: {t: dm.tilt_at_margin(lb, t) for t in dm.trajectories}
+                                                          for lb in dm.margins}}
         out.setdefault("setting", r.setting.name)
     out["wall_s"] = time.perf_counter() - t0
     out["cpu_s"] = time.process_time() - c0  # this process's CPU (wall / cpu: the share of a core it got)
@@ -180,6 +184,12 @@ def format_comparison(report: Mapping[str, Any]) -> str:
                 for lb in labels]
         text += [f"delay margin [s] (e_th = {dm['e_th']:g} m, max delay {dm['max_delay']:g} s)",
                  _table(["gains", *dm["trajectories"], "min"], rows)]
+        tilt = dm.get("max_tilt_at_margin_deg")
+        if tilt:
+            rows = [[lb, *("—" if tilt[lb][t] is None else f"{tilt[lb][t]:.0f}" for t in dm["trajectories"])]
+                    for lb in labels]
+            text += ["largest tilt of the flight at the margin [deg] (0 upright, 180 upside down)",
+                     _table(["gains", *dm["trajectories"]], rows)]
     if "goals" in report:
         missed = [k for k, v in report["goals"].items() if k != "all" and not v]
         text.append("goals: all met" if not missed else f"goals missed: {', '.join(missed)}")
