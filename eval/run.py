@@ -31,6 +31,7 @@ from diffquad.control import registry
 from diffquad.core.vehicles import VEHICLES
 from diffquad.evaluation import harness, results, run_guard
 from diffquad.evaluation.config import check_float
+from diffquad.evaluation.experiments import check_max_tilt
 from diffquad.evaluation.resolve import Overrides, RunConfig, recorded_gains, resolve
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS, get_setting
 from diffquad.scenarios import INTENSITY, SCENARIO_CLASSES, SCENARIOS, make_scenario, when2fail_defaults
@@ -100,6 +101,9 @@ def _add_mode_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max_delay", type=float, default=None, help=f"largest delay tried (s; default {MAX_DELAY})")
     p.add_argument("--e_th", type=float, default=None,
                    help="delay-margin position error threshold (m; default: the setting's)")
+    p.add_argument("--max_tilt", type=float, default=None, metavar="DEG",
+                   help="delay margin: a delay also fails where its flight tilts the vehicle beyond DEG degrees "
+                        "(default: none, the paper's test on the position error alone)")
     p.add_argument("--worst_case", action="store_true",
                    help="search every trial's worst disturbance within the budget --intensity (force, torque, "
                         "wind, payload, rotoreff, uncertainty): worst_case.json, worst_case_<experiment>.png")
@@ -191,7 +195,7 @@ def check_args(parser, a) -> None:
     for flag in ("max_intensity", "intensity_step", "fail_threshold"):
         if getattr(a, flag) is not None and not a.when2fail:
             parser.error(f"--{flag} only applies to --when2fail")
-    for flag in ("max_delay", "e_th"):
+    for flag in ("max_delay", "e_th", "max_tilt"):
         if getattr(a, flag) is not None and not a.delay_margin:
             parser.error(f"--{flag} only applies to --delay_margin")
     if a.vis and (a.when2fail or a.delay_margin):
@@ -285,6 +289,7 @@ def check_run(parser, a, cfg: RunConfig) -> None:
                 raise harness.InputError(f"--fail_threshold is a success rate in [0, 1], got {cfg.fail_threshold}")
         if a.delay_margin:
             check_float("max_delay", MAX_DELAY if a.max_delay is None else a.max_delay)
+            check_max_tilt(a.max_tilt)
     except ValueError as e:  # InputError, or a scenario option's own rule
         msg = re.sub(r"^([a-z_]+) must", r"--\1 must", str(e))
         for o in SCENARIO_CLASSES[exp].cli_options:
@@ -427,7 +432,7 @@ def run_worst_case(a, factories, cfg: RunConfig, out: Path, progress: bool) -> l
 
 def run_delay_margin(a, factories, cfg: RunConfig, out: Path, progress: bool) -> list[Path]:
     res = harness.delay_margin(factories, cfg, max_delay=MAX_DELAY if a.max_delay is None else a.max_delay,
-                               progress=progress)  # e_th, hover offset, circle ramp: the record's
+                               max_tilt=a.max_tilt, progress=progress)  # e_th, hover offset, circle ramp: the record's
     print(results.format_delay_margin(res))
     from diffquad.evaluation import plots
 

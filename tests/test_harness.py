@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import pytest
 import torch
@@ -348,3 +349,37 @@ def test_controller_hooks_trajectory_stats_and_close(tmp_path, stack):
     assert "calls" in header
     col = header.index("calls")
     assert [r[col] for r in rows if r[0] == "counting"] == [50.0] * 3
+
+
+def test_max_tilt_fails_a_delay_whose_flight_tilts_beyond_it(tmp_path):
+    """`max_tilt`: a delay fails where its error exceeds e_th or its flight's largest tilt exceeds max_tilt,
+    so the margin is the last delay before the first such one; the same flights otherwise (errors and tilts
+    unchanged); recorded in the result, delay_margin.json, the CSV's failed column and the printed header;
+    a bad value is refused naming it."""
+    import csv
+
+    kw = {"setting": "clean", "max_delay": 0.05, "e_th": 100.0, "duration": 1.0, "trajectories": ("hover", "circle")}
+    plain = harness.delay_margin({"pd": PD}, **kw)
+    assert plain.max_tilt is None and all(m == 0.05 for m in plain.margins["pd"].values())
+    for tname in ("hover", "circle"):
+        tilts = plain.max_tilt_deg["pd"][tname]
+        assert max(tilts) > min(tilts) > 0
+    limit = sorted(plain.max_tilt_deg["pd"]["circle"])[3]  # between the circle's tilts: some delays fail
+    res = harness.delay_margin({"pd": PD}, max_tilt=limit, **kw)
+    assert res.max_tilt == limit and res.max_err == plain.max_err and res.max_tilt_deg == plain.max_tilt_deg
+    for tname in ("hover", "circle"):
+        tilts = plain.max_tilt_deg["pd"][tname]
+        bad = [k for k, a in enumerate(tilts) if a > limit]
+        first = bad[0] if bad else None
+        assert res.first_fail["pd"][tname] == first, tname
+        assert res.margins["pd"][tname] == (0.05 if first is None else (res.delays[first - 1] if first else 0.0))
+    assert res.first_fail["pd"]["circle"] is not None
+    assert results.delay_margin_dict(res)["max_tilt"] == limit and results.delay_margin_dict(plain)["max_tilt"] is None
+    assert f"tilt ≤ {limit:g}°" in results.format_delay_margin(res)
+    results.write_delay_margin(tmp_path, res)
+    with open(tmp_path / "delay_margin.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["trajectory"] == "circle"]
+    assert [r["failed"] in ("1", "True") for r in rows] == [a > limit for a in plain.max_tilt_deg["pd"]["circle"]]
+    for bad, msg in ((0.0, "max_tilt must be a finite number > 0"), (181.0, "max_tilt must be in (0, 180]")):
+        with pytest.raises(harness.InputError, match=re.escape(msg)):
+            harness.delay_margin({"pd": PD}, max_tilt=bad, **kw)

@@ -315,7 +315,8 @@ class DelayMarginResult:
     """`margins[name][traj]` (s), `mean`/`min` over trajectories; `max_err[name][traj]` [n_delays] (m, inf
     where the flight diverged); `first_fail[name][traj]` index of the first failing delay or None; recordings
     [T+1, n_delays] per (name, traj) on the CPU when kept; `max_tilt_deg[name][traj]` [n_delays] the largest
-    tilt of each flight (deg, inf where diverged; `tilt_at_margin`)."""
+    tilt of each flight (deg, inf where diverged; `tilt_at_margin`); `max_tilt` (deg) the tilt criterion the
+    margins were read with (None: the paper's test, the position error alone)."""
 
     e_th: float
     max_delay: float
@@ -333,6 +334,7 @@ class DelayMarginResult:
     circle_ramp_s: float | None = None
     motor_noise: float = 0.0
     max_tilt_deg: dict[str, dict[str, list[float]]] = field(default_factory=dict)
+    max_tilt: float | None = None
 
     def tilt_at_margin(self, name: str, traj: str) -> float | None:
         """Largest tilt (deg) of controller `name`'s flight on `traj` at its margin's delay, the longest delay
@@ -363,6 +365,7 @@ class DelayBatch:
     trajectory: object
     latency: Tensor
     init_state: QuadState
+    max_tilt: float | None = None
 
     @property
     def num_trials(self) -> int:
@@ -375,11 +378,23 @@ class DelayBatch:
                             motor_noise_clip=cfg.motor_noise_clip)
 
 
+def check_max_tilt(value: Any) -> float | None:
+    """The delay margin's tilt criterion (deg) checked: None, or a number in (0, 180]."""
+    if value is None:
+        return None
+    v = check_float("max_tilt", value, strict=True)
+    if v > 180.0:
+        raise InputError(f"max_tilt must be in (0, 180] degrees, got {value!r}")
+    return v
+
+
 def delay_batch(cfg: RunConfig, max_delay: float = 0.5, e_th: float | None = None,
                 trajectories: Sequence[str] = DELAY_TRAJECTORIES, hover_offset: float | None = None,
-                circle_ramp_s: float | None = None) -> DelayBatch:
-    """The checked delay-margin batch of run record `cfg` (`delay_margin`'s arguments; None: the record's)."""
+                circle_ramp_s: float | None = None, max_tilt: float | None = None) -> DelayBatch:
+    """The checked delay-margin batch of run record `cfg` (`delay_margin`'s arguments; None: the record's;
+    `max_tilt` None: no tilt criterion)."""
     max_delay = check_float("max_delay", max_delay)
+    max_tilt = check_max_tilt(max_tilt)
     e_th = check_float("e_th", cfg.e_th if e_th is None else e_th, strict=True)
     hover_offset = check_float("hover_offset", cfg.hover_offset if hover_offset is None else hover_offset)
     circle_ramp_s = check_float("circle_ramp_s", cfg.circle_ramp_s if circle_ramp_s is None else circle_ramp_s)
@@ -394,21 +409,24 @@ def delay_batch(cfg: RunConfig, max_delay: float = 0.5, e_th: float | None = Non
                                                             circle_ramp_s)
     return DelayBatch(config=cfg, e_th=e_th, max_delay=max_delay, hover_offset=hover_offset,
                       circle_ramp_s=circle_ramp_s, delays=delays, trajectories=trajectories, true_params=params,
-                      reference_params=reference, trajectory=traj, latency=latency, init_state=init)
+                      reference_params=reference, trajectory=traj, latency=latency, init_state=init,
+                      max_tilt=max_tilt)
 
 
 def delay_margin(controllers: Mapping[str, ControllerSpec], config: RunConfig | None = None, /, *,
                  max_delay: float = 0.5, e_th: float | None = None, trajectories: Sequence[str] = DELAY_TRAJECTORIES,
                  hover_offset: float | None = None, circle_ramp_s: float | None = None,
-                 progress: bool | Any = False, keep_recordings: bool = True, **fields: Any) -> DelayMarginResult:
+                 progress: bool | Any = False, keep_recordings: bool = True, max_tilt: float | None = None,
+                 **fields: Any) -> DelayMarginResult:
     """Delay margin of every controller on each of `trajectories` (module docstring); the record gives the
     vehicle (and reference vehicle), seed, dt, duration, device, dtype, stacking, the motor noise (0: none),
     the initial rotor speeds and, where the arguments are None, `e_th`, `hover_offset` and `circle_ramp_s`
-    (the circle's ramp-up, see `delay_trajectory`)."""
+    (the circle's ramp-up, see `delay_trajectory`). `max_tilt` (deg; None, the paper's test: no such
+    criterion): a delay also fails where its flight tilts the vehicle beyond it."""
     t0 = time.perf_counter()
     controllers = check_controllers(controllers)
     cfg = _record(config, "delay_margin", fields)
-    batch = delay_batch(cfg, max_delay, e_th, trajectories, hover_offset, circle_ramp_s)
+    batch = delay_batch(cfg, max_delay, e_th, trajectories, hover_offset, circle_ramp_s, max_tilt)
     bar = _progress(progress, (1 if cfg.stack else len(controllers)) * steps_per_flight(cfg.duration, cfg.dt),
                     f"delay margin: {', '.join(controllers)}")
     try:
@@ -426,13 +444,13 @@ def read_delay_margin(batch: DelayBatch, recs: Mapping[str, Recording], keep_rec
     """The `DelayMarginResult` of every controller's recording [T+1, N·J] of `batch` (`wall_s` since `t0`,
     a `time.perf_counter()`)."""
     margins, errs, firsts, keep, tilts = _read_margins(recs, batch.trajectories, batch.delays, batch.e_th,
-                                                       keep_recordings)
+                                                       keep_recordings, batch.max_tilt)
     means = {n: round(sum(m.values()) / len(m), 12) for n, m in margins.items()}
     mins = {n: float(min(m.values())) for n, m in margins.items()}
     return DelayMarginResult(e_th=batch.e_th, max_delay=batch.max_delay, delays=batch.delays,
                              trajectories=batch.trajectories, margins=margins, mean=means, min=mins,
                              max_err=errs, first_fail=firsts, recordings=keep, hover_offset=batch.hover_offset,
-                             max_tilt_deg=tilts,
+                             max_tilt_deg=tilts, max_tilt=batch.max_tilt,
                              seed=batch.config.seed, wall_s=time.perf_counter() - t0,
                              circle_ramp_s=batch.circle_ramp_s, motor_noise=batch.config.motor_noise)
 
@@ -460,10 +478,10 @@ def _delay_flights(cfg: RunConfig, trajectories: list[str], N: int, hover_offset
 
 
 def _read_margins(recs: Mapping[str, Recording], trajectories: list[str], delays: list[float], e_th: float,
-                  keep_recordings: bool):
+                  keep_recordings: bool, max_tilt: float | None = None):
     """Per controller and trajectory: the margin (s), the max errors [N] (inf where diverged), the first
     failing delay's index (None: none fails), when kept the recording on the CPU, and the largest tilts [N]
-    (deg, inf where diverged)."""
+    (deg, inf where diverged). With `max_tilt` (deg) a delay whose flight tilts beyond it fails too."""
     N = len(delays)
     margins, errs, firsts, keep, tilts = {}, {}, {}, {}, {}
     for name, rec in recs.items():
@@ -476,9 +494,11 @@ def _read_margins(recs: Mapping[str, Recording], trajectories: list[str], delays
             keep[name] = {}
         for j, tname in enumerate(trajectories):
             e = err[j * N:(j + 1) * N].tolist()
-            margins[name][tname] = metrics.delay_margin(e, delays, e_th)
             errs[name][tname] = e
             tilts[name][tname] = tilt[j * N:(j + 1) * N].tolist()
+            if max_tilt is not None:  # a tumbling flight fails as one beyond e_th does
+                e = [x if a <= max_tilt else math.inf for x, a in zip(e, tilts[name][tname])]
+            margins[name][tname] = metrics.delay_margin(e, delays, e_th)
             bad = [k for k, x in enumerate(e) if not (math.isfinite(x) and x <= e_th)]
             firsts[name][tname] = bad[0] if bad else None
             if keep_recordings:

@@ -11,7 +11,7 @@ summary.json      {"experiment", "trajectory", "intensity", "num_trials", "seed"
 when2fail.json    {"experiment", "intensities": [...], ("partial": true where the sweep was interrupted)
                    "controllers": {NAME: [{"intensity", "success_rate", "pos_rmse_mean",
                                            "heading_err_mean_deg"}, ...]}}
-delay_margin.json {"e_th", "controllers": {NAME: {"margins": {TRAJECTORY: seconds}, "mean", "min",
+delay_margin.json {"e_th", "max_tilt", "controllers": {NAME: {"margins": {TRAJECTORY: seconds}, "mean", "min",
                                             "max_tilt_at_margin_deg": {TRAJECTORY: deg}}}}
 trials.csv        controller, trial, pos_rmse, heading_err_deg, max_err, failed, diverged, <scenario values>
                   (when2fail_trials.csv has an intensity column first; delay_margin.csv has one row per
@@ -241,6 +241,7 @@ def delay_margin_dict(res) -> dict[str, Any]:
             ctrls[n]["max_tilt_at_margin_deg"] = {t: _round(res.tilt_at_margin(n, t)) for t in res.trajectories}
     return {
         "e_th": res.e_th,
+        "max_tilt": res.max_tilt,
         "max_delay": res.max_delay,
         "delay_step": res.delays[1] - res.delays[0] if len(res.delays) > 1 else None,
         "trajectories": list(res.trajectories),
@@ -259,7 +260,8 @@ def write_delay_margin(out_dir: str | os.PathLike, res, extra: dict[str, Any] | 
         for t, errs in per_traj.items():
             tilts = res.max_tilt_deg.get(n, {}).get(t) or [None] * len(errs)
             for d, e, tilt in zip(res.delays, errs, tilts):
-                rows.append([n, t, d, e, not (math.isfinite(e) and e <= res.e_th), tilt])
+                upright = res.max_tilt is None or (tilt is not None and tilt <= res.max_tilt)
+                rows.append([n, t, d, e, not (math.isfinite(e) and e <= res.e_th and upright), tilt])
     return [write_json(out / "delay_margin.json", {**delay_margin_dict(res), **(extra or {})}),
             write_csv(out / "delay_margin.csv", ["controller", "trajectory", "delay", "max_err", "failed",
                                                  "max_tilt_deg"], rows)]
@@ -313,7 +315,9 @@ def format_delay_margin(res) -> str:
     header = ["controller", *res.trajectories, "mean", "min"]
     rows = [[n, *(f"{res.margins[n][t]:.2f}" for t in res.trajectories), f"{res.mean[n]:.3f}", f"{res.min[n]:.2f}"]
             for n in res.margins]
-    text = f"delay margin [s] (e_th = {res.e_th:g} m, max delay {res.max_delay:g} s)\n" + _table(header, rows)
+    tilt_rule = "" if res.max_tilt is None else f", tilt ≤ {res.max_tilt:g}°"
+    text = (f"delay margin [s] (e_th = {res.e_th:g} m{tilt_rule}, max delay {res.max_delay:g} s)\n"
+            + _table(header, rows))
     if not res.max_tilt_deg:
         return text
     tilt = [[n, *("—" if (x := res.tilt_at_margin(n, t)) is None else f"{x:.0f}" for t in res.trajectories)]
