@@ -30,8 +30,7 @@ import torch
 from diffquad.control import registry
 from diffquad.core.vehicles import VEHICLES
 from diffquad.evaluation import harness, results, run_guard
-from diffquad.evaluation.config import check_float
-from diffquad.evaluation.experiments import check_max_tilt
+from diffquad.evaluation.config import check_float, check_max_tilt
 from diffquad.evaluation.resolve import Overrides, RunConfig, recorded_gains, resolve
 from diffquad.evaluation.settings import DEFAULT_SETTING, SETTINGS, get_setting
 from diffquad.scenarios import INTENSITY, SCENARIO_CLASSES, SCENARIOS, make_scenario, when2fail_defaults
@@ -99,11 +98,9 @@ def _add_mode_flags(p: argparse.ArgumentParser) -> None:
                         "setting's; paper: at 0 %%)")
     p.add_argument("--delay_margin", action="store_true", help="find each controller's delay margin")
     p.add_argument("--max_delay", type=float, default=None, help=f"largest delay tried (s; default {MAX_DELAY})")
-    p.add_argument("--e_th", type=float, default=None,
-                   help="delay-margin position error threshold (m; default: the setting's)")
-    p.add_argument("--max_tilt", type=float, default=None, metavar="DEG",
-                   help="delay margin: a delay also fails where its flight tilts the vehicle beyond DEG degrees "
-                        "(default: none, the paper's test on the position error alone)")
+    p.add_argument("--e_th", type=float, default=None, help="delay-margin error threshold (m; default: setting's)")
+    p.add_argument("--max_tilt", type=float, default=None, metavar="DEG", help="delay margin: a delay also "
+                   "fails where its flight tilts the vehicle beyond DEG degrees (default: the position error alone)")
     p.add_argument("--worst_case", action="store_true",
                    help="search every trial's worst disturbance within the budget --intensity (force, torque, "
                         "wind, payload, rotoreff, uncertainty): worst_case.json, worst_case_<experiment>.png")
@@ -192,12 +189,10 @@ def check_args(parser, a) -> None:
     if a.when2fail and exp == "no":
         parser.error("--when2fail sweeps a disturbance's intensity: choose an --experiment "
                      f"({', '.join(e for e in EXPERIMENTS if e != 'no')})")
-    for flag in ("max_intensity", "intensity_step", "fail_threshold"):
-        if getattr(a, flag) is not None and not a.when2fail:
-            parser.error(f"--{flag} only applies to --when2fail")
-    for flag in ("max_delay", "e_th", "max_tilt"):
-        if getattr(a, flag) is not None and not a.delay_margin:
-            parser.error(f"--{flag} only applies to --delay_margin")
+    for mode, flags in (("when2fail", ("max_intensity", "intensity_step", "fail_threshold")),
+                        ("delay_margin", ("max_delay", "e_th", "max_tilt"))):
+        for flag in (f for f in flags if getattr(a, f) is not None and not getattr(a, mode)):
+            parser.error(f"--{flag} only applies to --{mode}")
     if a.vis and (a.when2fail or a.delay_margin):
         parser.error("--vis plots a normal-mode rollout; --when2fail and --delay_margin draw their own figures")
     if a.trajectory is not None and a.delay_margin:

@@ -67,11 +67,22 @@ def check_float(name: str, value: Any, lo: float = 0.0, strict: bool = False) ->
     return v
 
 
+def check_max_tilt(value: Any) -> float | None:
+    """The delay margin's tilt criterion (deg) checked: None, or a number in (0, 180]."""
+    if value is None:
+        return None
+    v = check_float("max_tilt", value, strict=True)
+    if v > 180.0:
+        raise InputError(f"max_tilt must be in (0, 180] degrees, got {value!r}")
+    return v
+
+
 __all__ = [
     "InputError",
     "check_choice",
     "check_float",
     "check_int",
+    "check_max_tilt",
     "derive_seed",
     "generator",
 ]

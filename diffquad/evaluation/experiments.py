@@ -45,7 +45,7 @@ from diffquad.core.params import QuadParams
 from diffquad.core.state import QuadState
 from diffquad.evaluation import metrics
 from diffquad.evaluation.closed_loop import Recording
-from diffquad.evaluation.config import InputError, check_choice, check_float
+from diffquad.evaluation.config import InputError, check_choice, check_float, check_max_tilt
 from diffquad.evaluation.resolve import RunConfig
 from diffquad.evaluation.stacking import (
     ConcatTrajectory,
@@ -376,16 +376,6 @@ class DelayBatch:
         cfg = self.config
         return Disturbances(latency_steps=self.latency.clone(), motor_noise_std=cfg.motor_noise,
                             motor_noise_clip=cfg.motor_noise_clip)
-
-
-def check_max_tilt(value: Any) -> float | None:
-    """The delay margin's tilt criterion (deg) checked: None, or a number in (0, 180]."""
-    if value is None:
-        return None
-    v = check_float("max_tilt", value, strict=True)
-    if v > 180.0:
-        raise InputError(f"max_tilt must be in (0, 180] degrees, got {value!r}")
-    return v
 
 
 def delay_batch(cfg: RunConfig, max_delay: float = 0.5, e_th: float | None = None,
