@@ -338,8 +338,8 @@ class DelayMarginResult:
 
     def tilt_at_margin(self, name: str, traj: str) -> float | None:
         """Largest tilt (deg) of controller `name`'s flight on `traj` at its margin's delay, the longest delay
-        flown below e_th (None: no delay flown, or no tilt recorded). A flight can keep its position error
-        below e_th while it tumbles: this says whether the margin's flight was upright."""
+        before the first failing one (None: the first fails, or no tilt recorded). A flight can keep its
+        position error below e_th while it tumbles: this says whether the margin's flight was upright."""
         tilts = self.max_tilt_deg.get(name, {}).get(traj)
         first = self.first_fail[name][traj]
         k = (len(self.delays) if first is None else first) - 1
