@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from diffquad.evaluation.metrics import (
+    delay_failed,
     delay_margin,
     failed,
     heading_error_deg,
@@ -130,3 +131,14 @@ def test_max_tilt_is_the_angle_between_body_and_world_z():
     flipped = torch.tensor([[[0.0, 1.0, 0.0, 0.0]], [[1.0, 0.0, 0.0, 0.0]]])  # 180° about x, then upright
     assert float(max_tilt_deg(flipped)[0]) == pytest.approx(180.0, abs=1e-3)
     assert float(max_tilt_deg(flipped[1:])[0]) == 0.0
+
+
+def test_delay_failed_rule():
+    """A flight fails beyond e_th or when not finite; with a tilt criterion also beyond max_tilt (or with
+    no tilt); at exactly the thresholds it passes."""
+    assert not delay_failed(1.0, 1.0) and delay_failed(1.0001, 1.0) and delay_failed(math.inf, 1.0)
+    assert delay_failed(math.nan, 1.0)
+    assert not delay_failed(0.5, 1.0, tilt=170.0)  # no criterion: the tilt is ignored
+    assert not delay_failed(0.5, 1.0, tilt=90.0, max_tilt=90.0) and delay_failed(0.5, 1.0, 90.1, 90.0)
+    assert delay_failed(0.5, 1.0, None, 90.0) and delay_failed(0.5, 1.0, math.nan, 90.0)
+    assert delay_failed(2.0, 1.0, 0.0, 90.0)

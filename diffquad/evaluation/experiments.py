@@ -487,9 +487,10 @@ def _read_margins(recs: Mapping[str, Recording], trajectories: list[str], delays
             errs[name][tname] = e
             tilts[name][tname] = tilt[j * N:(j + 1) * N].tolist()
             if max_tilt is not None:  # a tumbling flight fails as one beyond e_th does
-                e = [x if a <= max_tilt else math.inf for x, a in zip(e, tilts[name][tname])]
+                e = [x if not metrics.delay_failed(x, e_th, a, max_tilt) else math.inf
+                     for x, a in zip(e, tilts[name][tname])]
             margins[name][tname] = metrics.delay_margin(e, delays, e_th)
-            bad = [k for k, x in enumerate(e) if not (math.isfinite(x) and x <= e_th)]
+            bad = [k for k, x in enumerate(e) if metrics.delay_failed(x, e_th)]
             firsts[name][tname] = bad[0] if bad else None
             if keep_recordings:
                 keep[name][tname] = recording_to_cpu(rec[slice(j * N, (j + 1) * N)])

@@ -111,6 +111,15 @@ def summarize(rmse, heading, failed) -> dict:
     return dict(zip(SUMMARY_KEYS, values))
 
 
+def delay_failed(max_err: float, e_th: float, tilt: float | None = None, max_tilt: float | None = None) -> bool:
+    """Whether one delay-margin flight fails: its largest position error `max_err` (m) exceeds `e_th` or is
+    non-finite (the paper's rule), or, with a tilt criterion `max_tilt` (deg), its largest tilt `tilt` exceeds
+    it (a missing tilt fails then)."""
+    if not math.isfinite(max_err) or max_err > e_th:
+        return True
+    return max_tilt is not None and (tilt is None or not tilt <= max_tilt)
+
+
 def delay_margin(max_errors: Sequence[float], delays: Sequence[float], e_th: float) -> float:
     """Largest delay (s) before the first run whose max error exceeds e_th (or is non-finite).
 
@@ -125,7 +134,7 @@ def delay_margin(max_errors: Sequence[float], delays: Sequence[float], e_th: flo
         raise ValueError(f"delays must be ascending, got {ds}")
     margin = 0.0
     for e, d in zip(errs, ds):
-        if not math.isfinite(e) or e > e_th:
+        if delay_failed(e, e_th):
             return margin
         margin = d
     return margin

@@ -33,7 +33,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from diffquad.evaluation.metrics import SUMMARY_KEYS
+from diffquad.evaluation.metrics import SUMMARY_KEYS, delay_failed
 
 TRIAL_COLUMNS = ("controller", "trial", "pos_rmse", "heading_err_deg", "max_err", "failed", "diverged")
 
@@ -260,8 +260,7 @@ def write_delay_margin(out_dir: str | os.PathLike, res, extra: dict[str, Any] | 
         for t, errs in per_traj.items():
             tilts = res.max_tilt_deg.get(n, {}).get(t) or [None] * len(errs)
             for d, e, tilt in zip(res.delays, errs, tilts):
-                upright = res.max_tilt is None or (tilt is not None and tilt <= res.max_tilt)
-                rows.append([n, t, d, e, not (math.isfinite(e) and e <= res.e_th and upright), tilt])
+                rows.append([n, t, d, e, delay_failed(e, res.e_th, tilt, res.max_tilt), tilt])
     return [write_json(out / "delay_margin.json", {**delay_margin_dict(res), **(extra or {})}),
             write_csv(out / "delay_margin.csv", ["controller", "trajectory", "delay", "max_err", "failed",
                                                  "max_tilt_deg"], rows)]
